@@ -1,0 +1,1 @@
+"""Benchmarks: each bench_<stage>.py prints a ratio against the relevant bound."""

@@ -1,0 +1,136 @@
+"""Config sections of the simulator: vehicle, tracks, safety signals and the expert.
+
+Defaults are the thesis's (chapter 3, Table 3.1) where it gives a value.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Literal
+
+
+def _positive(name: str, value: float) -> None:
+    if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
+        raise ValueError(f"{name} must be a positive number, got {value!r}")
+
+
+@dataclass(frozen=True)
+class SimConfig:
+    """The car and the road: a kinematic bicycle at constant speed on a procedural road."""
+
+    speed_kmh: float = 20.0
+    """Constant forward speed (the thesis: 20 km/h)."""
+    control_hz: float = 5.0
+    """Control (and camera/log) rate; the thesis tested its rule at 5 Hz."""
+    substeps: int = 10
+    """Physics sub-steps per control step."""
+    wheelbase_m: float = 2.7
+    """Distance between the axles of the bicycle model."""
+    max_steer_deg: float = 30.0
+    """Wheel angle at steering = ±1."""
+    car_width_m: float = 1.8
+    """Car width; the road must be wider than this."""
+    road_width_m: float = 3.1
+    """Road width (the thesis's roadWidth = 3.1 m)."""
+    min_radius_m: float = 15.0
+    """Smallest curve radius a generated road may have (at least 12 m)."""
+
+    def __post_init__(self) -> None:
+        for name in ("speed_kmh", "control_hz", "wheelbase_m", "max_steer_deg", "car_width_m",
+                     "road_width_m", "min_radius_m"):
+            _positive(f"sim.{name}", getattr(self, name))
+        if not isinstance(self.substeps, int) or self.substeps < 1:
+            raise ValueError(f"sim.substeps must be an integer >= 1, got {self.substeps!r}")
+        if self.road_width_m <= self.car_width_m:
+            raise ValueError(
+                f"sim.road_width_m = {self.road_width_m} m is too narrow for a car "
+                f"{self.car_width_m} m wide"
+            )
+        if self.max_steer_deg >= 90:
+            raise ValueError(f"sim.max_steer_deg must be below 90, got {self.max_steer_deg}")
+
+    @property
+    def speed_ms(self) -> float:
+        """Speed in metres per second."""
+        return self.speed_kmh / 3.6
+
+    @property
+    def dt(self) -> float:
+        """Seconds per control step."""
+        return 1.0 / self.control_hz
+
+
+@dataclass(frozen=True)
+class TracksConfig:
+    """Which roads are driven: one base track, N training tracks per iteration, test tracks."""
+
+    base_seconds: float = 1200.0
+    """Drive time of the base track (iteration 0, expert only)."""
+    train_tracks: int = 10
+    """Training tracks per DAgger iteration."""
+    train_seconds: float = 30.0
+    """Drive time of each training track."""
+    test_tracks: int = 1
+    """Held-out test tracks."""
+    test_seconds: float = 900.0
+    """Drive time of each test track."""
+    themes: tuple[str, ...] = ("fields", "city", "desert")
+    """Visual themes a track's seed picks from."""
+
+    def __post_init__(self) -> None:
+        for name in ("base_seconds", "train_seconds", "test_seconds"):
+            _positive(f"tracks.{name}", getattr(self, name))
+        for name in ("train_tracks", "test_tracks"):
+            value = getattr(self, name)
+            if not isinstance(value, int) or value < 1:
+                raise ValueError(f"tracks.{name} must be an integer >= 1, got {value!r}")
+        if not self.themes:
+            raise ValueError("tracks.themes must name at least one theme")
+
+
+@dataclass(frozen=True)
+class SignalsConfig:
+    """RG-DAgger's safety signals (Table 3.1): lane layers and heading-error bins."""
+
+    lane_probs: tuple[float, ...] = (1.0, 1.0, 1.0, 0.7, 0.6, 0.5, 0.4, 0.3, 0.2, 0.1)
+    """probLane, innermost layer first; layer k sits at (k+1)·roadWidth/len(lane_probs)."""
+    orient_edges_deg: tuple[float, ...] = (25.0, 45.0, 55.0)
+    """Lower edges of the heading-error bins, ascending (below the first: probability 0)."""
+    orient_probs: tuple[float, ...] = (0.4, 0.5, 1.0)
+    """Probability for each heading-error bin."""
+
+    def __post_init__(self) -> None:
+        if not self.lane_probs:
+            raise ValueError("signals.lane_probs must not be empty")
+        for name in ("lane_probs", "orient_probs"):
+            for p in getattr(self, name):
+                if not 0.0 <= p <= 1.0:
+                    raise ValueError(f"signals.{name}: {p} is not a probability in [0, 1]")
+        if len(self.orient_edges_deg) != len(self.orient_probs):
+            raise ValueError("signals.orient_edges_deg and orient_probs must have equal length")
+        if list(self.orient_edges_deg) != sorted(self.orient_edges_deg):
+            raise ValueError("signals.orient_edges_deg must be ascending")
+
+
+@dataclass(frozen=True)
+class ExpertConfig:
+    """Who the expert is: the AI expert, or a simulated human wrapped around it."""
+
+    kind: Literal["ai", "human"] = "ai"
+    """'ai' (pure pursuit on the centreline) or 'human' (AI plus reaction delay, noise, lag)."""
+    lookahead_m: float = 5.0
+    """Pure-pursuit lookahead distance."""
+    reaction_delay_s: float = 0.3
+    """Simulated human: time from a takeover until the human's own steering applies."""
+    noise_std: float = 0.05
+    """Simulated human: std of Gaussian steering noise (in steering units)."""
+    lag_tau_s: float = 0.15
+    """Simulated human: time constant of the first-order actuator lag."""
+
+    def __post_init__(self) -> None:
+        _positive("expert.lookahead_m", self.lookahead_m)
+        for name in ("reaction_delay_s", "noise_std", "lag_tau_s"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value >= 0):
+                raise ValueError(f"expert.{name} must be >= 0, got {value!r}")

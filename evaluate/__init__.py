@@ -1,0 +1,1 @@
+"""rgdagger.evaluate stage."""
