@@ -51,8 +51,11 @@ def main(argv: list[str] | None = None) -> int:
     table = markdown(rows)
     (out / "results.md").write_text(table + "\n")
     with (out / "results.csv").open("w", newline="") as fh:
-        writer = csv.DictWriter(fh, fieldnames=["bench", "metric", "value", "unit", "ratio", "bound"],
-                                extrasaction="ignore")
+        writer = csv.DictWriter(
+            fh,
+            fieldnames=["bench", "metric", "value", "unit", "ratio", "bound"],
+            extrasaction="ignore",
+        )
         writer.writeheader()
         writer.writerows(rows)
     print("\n" + table)

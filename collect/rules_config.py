@@ -28,9 +28,12 @@ class RulesConfig:
     """SafeDAgger: expert drives when the classifier's P(unsafe) exceeds this."""
     doubt_scale: float = 0.02
     """RG-doubt: variance at which the RG probability is left unscaled (familiar below)."""
+    doubt_floor: float = 0.0
+    """RG-doubt: smallest familiarity factor; the share of the RG probability kept even in the
+    most familiar states (0: a state the novice is sure of never hands control over)."""
 
     def __post_init__(self) -> None:
-        for name in ("beta0", "lam", "hg_release", "safe_threshold"):
+        for name in ("beta0", "lam", "hg_release", "safe_threshold", "doubt_floor"):
             v = getattr(self, name)
             if not (math.isfinite(v) and 0.0 <= v <= 1.0):
                 raise ValueError(f"rules.{name} must be in [0, 1], got {v!r}")

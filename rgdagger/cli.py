@@ -29,7 +29,9 @@ def add_common_args(parser: argparse.ArgumentParser, *, config: bool = True) -> 
         )
 
 
-def run_main(main: Callable[[Sequence[str] | None], int | None], argv: Sequence[str] | None = None) -> int:
+def run_main(
+    main: Callable[[Sequence[str] | None], int | None], argv: Sequence[str] | None = None
+) -> int:
     """Run a command's main: user errors become one `error:` line and exit status 2.
 
     With --debug anywhere on the command line, exceptions propagate with their traceback.
@@ -54,6 +56,8 @@ def run_main(main: Callable[[Sequence[str] | None], int | None], argv: Sequence[
     except Exception as exc:  # an internal bug: say so, point at --debug
         if debug:
             raise
-        print(f"internal error: {type(exc).__name__}: {exc} (run with --debug for the traceback)",
-              file=sys.stderr)
+        print(
+            f"internal error: {type(exc).__name__}: {exc} (run with --debug for the traceback)",
+            file=sys.stderr,
+        )
         return 1

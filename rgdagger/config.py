@@ -42,7 +42,9 @@ class Config:
     """Novice training."""
 
 
-def load_config(path: str | Path | None = None, overrides: list[str] | tuple[str, ...] = ()) -> Config:
+def load_config(
+    path: str | Path | None = None, overrides: list[str] | tuple[str, ...] = ()
+) -> Config:
     """Built-in defaults, then ``path`` (TOML), then ``--set`` overrides."""
     return configlib.load(Config, path, overrides)
 
