@@ -37,8 +37,15 @@ class SimConfig:
     """Smallest curve radius a generated road may have (at least 12 m)."""
 
     def __post_init__(self) -> None:
-        for name in ("speed_kmh", "control_hz", "wheelbase_m", "max_steer_deg", "car_width_m",
-                     "road_width_m", "min_radius_m"):
+        for name in (
+            "speed_kmh",
+            "control_hz",
+            "wheelbase_m",
+            "max_steer_deg",
+            "car_width_m",
+            "road_width_m",
+            "min_radius_m",
+        ):
             _positive(f"sim.{name}", getattr(self, name))
         if not isinstance(self.substeps, int) or self.substeps < 1:
             raise ValueError(f"sim.substeps must be an integer >= 1, got {self.substeps!r}")
@@ -49,6 +56,11 @@ class SimConfig:
             )
         if self.max_steer_deg >= 90:
             raise ValueError(f"sim.max_steer_deg must be below 90, got {self.max_steer_deg}")
+        if self.min_turn_radius_m >= self.min_radius_m:
+            raise ValueError(
+                f"sim.min_radius_m = {self.min_radius_m} m is tighter than the car can turn "
+                f"(wheelbase_m / tan(max_steer_deg) = {self.min_turn_radius_m:.2f} m)"
+            )
 
     @property
     def speed_ms(self) -> float:
@@ -59,6 +71,16 @@ class SimConfig:
     def dt(self) -> float:
         """Seconds per control step."""
         return 1.0 / self.control_hz
+
+    @property
+    def max_steer_rad(self) -> float:
+        """Wheel angle at steering = ±1, radians."""
+        return math.radians(self.max_steer_deg)
+
+    @property
+    def min_turn_radius_m(self) -> float:
+        """Tightest circle the rear axle can drive: wheelbase / tan(max wheel angle)."""
+        return self.wheelbase_m / math.tan(self.max_steer_rad)
 
 
 @dataclass(frozen=True)
@@ -77,10 +99,47 @@ class TracksConfig:
     """Drive time of each test track."""
     themes: tuple[str, ...] = ("fields", "city", "desert")
     """Visual themes a track's seed picks from."""
+    fresh_each_iteration: bool = False
+    """Draw new training tracks every iteration (the thesis drove the same ten each time)."""
+    max_deviation_deg: float = 75.0
+    """Largest angle between the road and its overall direction; below 90 the road always
+    makes progress along that direction, so it can never turn back and cross itself."""
+    piece_min_m: float = 25.0
+    """Shortest road piece between two heading knots (longer where a sharp turn needs it)."""
+    piece_max_m: float = 150.0
+    """Longest road piece between two heading knots."""
+    straight_prob: float = 0.25
+    """Chance that a road piece keeps the previous heading (a straight)."""
+    clearance_m: float = 20.0
+    """Least distance between parts of the road that are far apart along it."""
+    clearance_window_m: float = 60.0
+    """Parts of the road closer than this along the road are neighbours, not 'far apart'."""
+    end_margin_m: float = 100.0
+    """Road beyond the distance driven in the drive time, so the road never ends first."""
 
     def __post_init__(self) -> None:
-        for name in ("base_seconds", "train_seconds", "test_seconds"):
+        for name in (
+            "base_seconds",
+            "train_seconds",
+            "test_seconds",
+            "piece_min_m",
+            "piece_max_m",
+            "clearance_m",
+            "clearance_window_m",
+        ):
             _positive(f"tracks.{name}", getattr(self, name))
+        if not 0.0 < self.max_deviation_deg < 90.0:
+            raise ValueError(
+                f"tracks.max_deviation_deg must be in (0, 90), got {self.max_deviation_deg!r}"
+            )
+        if self.piece_min_m > self.piece_max_m:
+            raise ValueError(
+                f"tracks.piece_min_m = {self.piece_min_m} exceeds piece_max_m = {self.piece_max_m}"
+            )
+        if not 0.0 <= self.straight_prob < 1.0:
+            raise ValueError(f"tracks.straight_prob must be in [0, 1), got {self.straight_prob!r}")
+        if not (math.isfinite(self.end_margin_m) and self.end_margin_m >= 0):
+            raise ValueError(f"tracks.end_margin_m must be >= 0, got {self.end_margin_m!r}")
         for name in ("train_tracks", "test_tracks"):
             value = getattr(self, name)
             if not isinstance(value, int) or value < 1:
@@ -94,7 +153,11 @@ class SignalsConfig:
     """RG-DAgger's safety signals (Table 3.1): lane layers and heading-error bins."""
 
     lane_probs: tuple[float, ...] = (1.0, 1.0, 1.0, 0.7, 0.6, 0.5, 0.4, 0.3, 0.2, 0.1)
-    """probLane, innermost layer first; layer k sits at (k+1)·roadWidth/len(lane_probs)."""
+    """probLane, innermost layer first; layer k sits at (k+1)·span/len(lane_probs)."""
+    lane_span: Literal["half_width", "width"] = "half_width"
+    """What the layers span: 'half_width' (centreline to edge, so a centred car gets the
+    outermost probability, 0.1) or 'width' (the thesis's literal roadWidth/10 spacing, which
+    puts a centred car on a 3.1 m road at layer 5, P = 0.6; see the README)."""
     orient_edges_deg: tuple[float, ...] = (25.0, 45.0, 55.0)
     """Lower edges of the heading-error bins, ascending (below the first: probability 0)."""
     orient_probs: tuple[float, ...] = (0.4, 0.5, 1.0)
@@ -111,6 +174,9 @@ class SignalsConfig:
             raise ValueError("signals.orient_edges_deg and orient_probs must have equal length")
         if list(self.orient_edges_deg) != sorted(self.orient_edges_deg):
             raise ValueError("signals.orient_edges_deg must be ascending")
+        for edge in self.orient_edges_deg:
+            if not 0.0 <= edge <= 180.0:
+                raise ValueError(f"signals.orient_edges_deg: {edge} is not an angle in [0, 180]")
 
 
 @dataclass(frozen=True)

@@ -39,8 +39,8 @@ from dataclasses import dataclass, field, replace
 from typing import ClassVar, Literal, Protocol
 
 import numpy as np
-from rgdagger.collect.rules_config import RulesConfig
 
+from rgdagger.collect.rules_config import RulesConfig
 from rgdagger.errors import ConfigError, DataError, RgDaggerError
 
 LabelSteps = Literal["queried", "expert_controlled"]
@@ -517,6 +517,25 @@ class RGDoubtDAgger(Rule):
         p = _rg_probability_arrays(steps) * factor
         controls = _hits_arrays(z, p)
         return controls, controls, {"z": z, "doubt": var, "p": p}
+
+
+@dataclass(frozen=True, slots=True)
+class NoviceOnly(Rule):
+    """Test drives: the novice always drives; the expert is queried every step for labels only."""
+
+    name: ClassVar[str] = "test"
+    label_steps: ClassVar[LabelSteps] = "queried"
+
+    def decide(
+        self, ctx: RuleContext, query_expert: Callable[[], float], rng: UniformSource
+    ) -> Decision:
+        """Novice in control, expert queried; no draws."""
+        self._mean(ctx)
+        return Decision(False, True, _ask(query_expert), NO_INPUTS)
+
+    def _arrays(self, steps, expert, z, starts):
+        n = len(steps)
+        return np.zeros(n, dtype=bool), np.ones(n, dtype=bool), {}
 
 
 RULES: dict[str, type[Rule]] = {
