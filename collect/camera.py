@@ -1,0 +1,866 @@
+"""The driver-view camera: a forward pinhole view of the road, rendered on the CPU.
+
+Rendering is split into work done once and work done per frame, so a 66x200 frame costs a
+fraction of a millisecond on one core:
+
+- once per camera: for every ground pixel its forward/lateral offset on the ground plane
+  (a pitched pinhole looking at a flat world), the texture detail level of each image row
+  (a mip level chosen from the pixel footprint, so distant ground does not shimmer), and
+  for every sky pixel its azimuth/elevation;
+- once per track: the theme's textures under the track's lighting, a 360-degree sky
+  panorama with clouds and a skyline, distance haze, and the road's offset polylines
+  (edges, edge lines, kerbs), centre-line dashes, posts and buildings;
+- per frame: rotate/translate the precomputed ground offsets into texture coordinates and
+  look the ground up with ``cv2.remap``; look the sky up by yaw; project the part of the
+  road near the car (a window of centreline points around the nearest index, never the
+  whole track) and fill it with ``cv2.fillPoly``; draw markings, posts and buildings.
+
+Frames are RGB uint8 (H, W, 3). ``to_network_input`` turns a larger frame (the thesis
+logged 480x640) into the network's 66x200 with the same framing as a direct 66x200 render.
+"""
+
+from __future__ import annotations
+
+import bisect
+import math
+from collections import OrderedDict
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from rgdagger.collect import themes as th
+from rgdagger.collect.camera_config import CameraConfig
+from rgdagger.collect.track import Track
+
+NET_HEIGHT, NET_WIDTH = 66, 200
+"""The novice network's input size."""
+
+_SHIFT = 4  # fixed-point fraction bits of the polygon vertices handed to OpenCV
+_ONE = 1 << _SHIFT
+_EDGE_LINE_W = 0.12  # width of the white edge lines, metres
+_EDGE_LINE_IN = 0.08  # distance of the edge lines inside the road edge
+_CENTRE_W = 0.10
+_DASH_ON, _DASH_PERIOD = 3.0, 7.5
+_KERB_W = 0.25
+_POLE_W = 0.12
+_SCENES_CACHED = 3
+
+
+def _wrap(angle: float) -> float:
+    return (angle + math.pi) % (2 * math.pi) - math.pi
+
+
+# --------------------------------------------------------------------------- polygon clipping
+
+
+@dataclass(frozen=True)
+class _PolyLayout:
+    """Polygons as one flat vertex gather plus, per vertex, its polygon and next vertex."""
+
+    gather: np.ndarray  # (M,) indices into the flat vertex source
+    poly: np.ndarray  # (M,) polygon id of each vertex
+    nxt: np.ndarray  # (M,) position (in 0..M-1) of the next vertex of the same polygon
+    counts: np.ndarray  # (P,) vertices per polygon
+
+
+def _layout(polys: list[np.ndarray]) -> _PolyLayout:
+    counts = np.array([len(p) for p in polys], np.int64)
+    starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    gather = np.concatenate(polys).astype(np.int64)
+    poly = np.repeat(np.arange(len(polys)), counts)
+    local = np.arange(len(gather)) - starts[poly]
+    nxt = starts[poly] + (local + 1) % counts[poly]
+    return _PolyLayout(gather, poly, nxt, counts)
+
+
+def _clip(
+    verts: np.ndarray, dist: np.ndarray, layout: _PolyLayout
+) -> tuple[np.ndarray, np.ndarray]:
+    """Clip many polygons against the half-space ``dist >= 0`` at once (Sutherland-Hodgman).
+
+    ``verts`` (M, C) are the vertex attributes (interpolated at crossings), ``dist`` (M,)
+    their signed distances. Returns the clipped vertices and the new per-polygon counts.
+    Works for non-convex polygons too (a clipped strip may gain edges along the plane).
+    """
+    inside = dist >= 0.0
+    if inside.all():
+        return verts, layout.counts
+    j = layout.nxt
+    cross = inside != inside[j]
+    denom = np.where(cross, dist - dist[j], 1.0)
+    t = (dist / denom)[:, None]
+    hit = verts + t * (verts[j] - verts)
+    cand = np.stack([verts, hit], axis=1).reshape(-1, verts.shape[1])
+    keep = np.stack([inside, cross], axis=1).ravel()
+    ids = np.repeat(layout.poly, 2)[keep]
+    return cand[keep], np.bincount(ids, minlength=len(layout.counts))
+
+
+def _split(points: np.ndarray, counts: np.ndarray) -> list[np.ndarray]:
+    """Per-polygon int32 vertex arrays, dropping polygons left with fewer than 3 vertices."""
+    parts = np.split(points, np.cumsum(counts)[:-1])
+    return [p for p in parts if len(p) >= 3]
+
+
+# --------------------------------------------------------------------------- per-camera geometry
+
+
+@dataclass(frozen=True)
+class _Band:
+    """Image rows (relative to the first ground row) sampled from one texture detail level."""
+
+    level: int
+    r0: int
+    r1: int
+
+
+class _ViewGeometry:
+    """Everything about the camera that does not depend on the track or the pose."""
+
+    def __init__(self, cfg: CameraConfig) -> None:
+        w, h = cfg.width, cfg.height
+        self.width, self.height = w, h
+        self.f = (w / 2) / math.tan(math.radians(cfg.fov_deg) / 2)
+        self.cx, self.cy = w / 2, h / 2
+        pitch = math.radians(cfg.pitch_deg)
+        self.sp, self.cp = math.sin(pitch), math.cos(pitch)
+        self.cam_h = cfg.mount_height_m
+        self.view = cfg.view_distance_m
+        self.far = 4.0 * cfg.view_distance_m
+        u = (np.arange(w) + 0.5 - self.cx) / self.f
+        v = (np.arange(h) + 0.5 - self.cy) / self.f
+        down = self.sp + v * self.cp  # downward component of each row's ray
+        fwd_dir = self.cp - v * self.sp
+        ground = down > 1e-6
+        self.r_ground = int(np.argmax(ground)) if ground.any() else h
+        self.horizon_row = self.cy - self.f * math.tan(pitch)
+
+        # Ground rows: distances along the ground plane.
+        rows = slice(self.r_ground, h)
+        t = self.cam_h / down[rows]
+        dist_f = t * fwd_dir[rows]  # true forward distance of each ground row
+        scale = np.minimum(1.0, self.far / dist_f)
+        self.row_forward = dist_f  # unclamped, for haze
+        fwd = dist_f * scale
+        left = -(t * scale)[:, None] * u[None, :]
+        self.f_bottom = float(dist_f[-1]) if len(dist_f) else self.far
+        self.f_near = 0.9 * self.f_bottom  # ground behind this line is below the frame
+        lateral_fp = t / self.f
+        depth_fp = np.abs(np.gradient(dist_f)) if len(dist_f) > 1 else lateral_fp
+        footprint = np.sqrt(lateral_fp * np.maximum(depth_fp, lateral_fp))
+        level = np.clip(np.round(np.log2(footprint / th.TEXEL_M + 1e-9)), 0, th.MIP_LEVELS - 1)
+        level = np.maximum.accumulate(level[::-1])[::-1].astype(int)  # monotone to the horizon
+        self.bands: list[_Band] = []
+        start = 0
+        for i in range(1, len(level) + 1):
+            if i == len(level) or level[i] != level[start]:
+                self.bands.append(_Band(int(level[start]), start, i))
+                start = i
+        self.ground_fwd = (fwd / th.TEXEL_M).astype(np.float32)[:, None]  # texels
+        self.ground_left = np.ascontiguousarray(left / th.TEXEL_M, dtype=np.float32)
+        n_ground = h - self.r_ground
+        self.map_x = np.empty((n_ground, w), np.float32)
+        self.map_y = np.empty((n_ground, w), np.float32)
+
+        # Sky rows: azimuth/elevation of each pixel, as panorama pixel coordinates.
+        self.pano_k = self.f  # panorama pixels per radian
+        self.pano_w = max(16, round(2 * math.pi * self.pano_k))
+        sky = slice(0, self.r_ground)
+        fw = np.broadcast_to(fwd_dir[sky, None], (self.r_ground, w))
+        lf = np.broadcast_to(-u[None, :], (self.r_ground, w))
+        up = -np.broadcast_to(down[sky, None], (self.r_ground, w))
+        az = np.arctan2(lf, fw)
+        elev = np.arctan2(up, np.hypot(fw, lf))
+        if self.r_ground > 0:
+            self.elev_min = float(elev.min()) - 2 / self.pano_k
+            self.elev_max = float(elev.max()) + 2 / self.pano_k
+        else:
+            self.elev_min, self.elev_max = 0.0, 0.1
+        self.pano_h = max(2, math.ceil((self.elev_max - self.elev_min) * self.pano_k) + 2)
+        az_px = az * self.pano_k
+        self.az_min_px = float(az_px.min()) if az.size else 0.0
+        self.sky_pad = math.ceil(float(az_px.max() - az_px.min())) + 4 if az.size else 4
+        # Panorama columns sampled: (yaw mod 2pi) * k + (az - az_min) * k, inside the
+        # panorama widened by sky_pad wrapped columns, so no border handling is needed.
+        self.sky_x0 = (az_px - (az_px.min() if az.size else 0.0)).astype(np.float32)
+        self.sky_y = ((self.elev_max - elev) * self.pano_k).astype(np.float32)  # row 0 = top
+        self.sky_x = np.empty_like(self.sky_x0)
+        self.interp = {
+            "auto": cv2.INTER_NEAREST if w < 320 else cv2.INTER_LINEAR,
+            "nearest": cv2.INTER_NEAREST,
+            "linear": cv2.INTER_LINEAR,
+        }[cfg.texture_filter]
+
+    def haze_weight(self, haze: float) -> np.ndarray:
+        """(ground rows,) haze weight in [0, 1]: grows with distance, 1 past the road's end."""
+        d = self.row_forward / self.view
+        near = haze * np.minimum(d, 1.0) ** 1.5
+        far = np.clip((d - 1.0) / 0.6, 0.0, 1.0)
+        return np.clip(near + (1.0 - near) * far, 0.0, 1.0)
+
+    def project_ground(self, fwd: np.ndarray, left: np.ndarray) -> np.ndarray:
+        """Ground points (camera frame, metres) -> int32 fixed-point pixel coordinates."""
+        z = fwd * self.cp + self.cam_h * self.sp
+        inv = self.f / z
+        pts = np.empty((len(fwd), 2), np.int32)
+        pts[:, 0] = np.rint((self.cx - 0.5 - left * inv) * _ONE)
+        pts[:, 1] = np.rint((self.cy - 0.5 + (self.cam_h * self.cp - fwd * self.sp) * inv) * _ONE)
+        return pts
+
+
+# --------------------------------------------------------------------------- per-track scene
+
+
+def _offset_lines(track: Track, offsets: list[float]) -> np.ndarray:
+    """(N, K, 2) centreline offset to the left by each of ``offsets`` (metres)."""
+    normals = track.normals
+    return np.stack([track.points + normals * o for o in offsets], axis=1)
+
+
+def _rgb(colour: np.ndarray) -> tuple[int, int, int]:
+    return tuple(round(float(c)) for c in colour)  # type: ignore[return-value]
+
+
+def _far_from_road(track: Track, samples: np.ndarray, clearance: float) -> np.ndarray:
+    """(B,) whether every sample point of each building (B, S, 2) keeps ``clearance`` metres
+    from the centreline, via a distance transform of the road rasterised once."""
+    lo = track.points.min(axis=0) - 40.0
+    hi = track.points.max(axis=0) + 40.0
+    res = max(0.5, float((hi - lo).max()) / 2048.0)
+    shape = (math.ceil((hi[1] - lo[1]) / res) + 1, math.ceil((hi[0] - lo[0]) / res) + 1)
+    raster = np.full(shape, 255, np.uint8)
+    pix = np.rint((track.points - lo) / res).astype(np.int32)
+    cv2.polylines(raster, [pix.reshape(-1, 1, 2)], False, 0, 1)
+    dist = cv2.distanceTransform(raster, cv2.DIST_L2, 5) * res
+    sp = np.rint((samples - lo) / res).astype(int)
+    sp[..., 0] = np.clip(sp[..., 0], 0, shape[1] - 1)
+    sp[..., 1] = np.clip(sp[..., 1], 0, shape[0] - 1)
+    return (dist[sp[..., 1], sp[..., 0]] > clearance + 1.5 * res).all(axis=1)
+
+
+def _window_offsets(spacing: float, reach_m: float) -> np.ndarray:
+    """Sorted index offsets from the nearest point: every point within 12 m, every metre to
+    30 m, every 2 m beyond (distant road is a few pixels; fewer vertices, same picture)."""
+    out = []
+    for lo, hi, step in ((0.0, 12.0, spacing), (12.0, 30.0, 1.0), (30.0, reach_m, 2.0)):
+        stride = max(1, round(step / spacing))
+        a, b = math.ceil(lo / spacing), math.floor(hi / spacing)
+        out.append(np.arange(a, b + 1, stride))
+    pos = np.unique(np.concatenate(out))
+    return np.concatenate([-pos[:0:-1], pos]).astype(np.int64)
+
+
+class _Scene:
+    """One track as this camera draws it: lit textures, sky, haze, road geometry, objects."""
+
+    def __init__(self, track: Track, view: _ViewGeometry, cfg: CameraConfig) -> None:
+        self.track = track
+        self.theme = theme = th.get_theme(track.theme)
+        self.light = light = th.lighting_for(track.seed, theme)
+        self.last_index = 0
+        tex = th.theme_textures(theme.name)
+        self.terrain = [
+            th.light_texture(g, sh, light) for g, sh in zip(tex.ground, tex.shadow, strict=True)
+        ]
+        self.asphalt = [
+            th.light_texture(a, sh, light) for a, sh in zip(tex.asphalt, tex.shadow, strict=True)
+        ]
+        self.tile_m = th.TEXTURE_SIZE * th.TEXEL_M
+        self.haze = light.apply(theme.sky_horizon) * 0.85 + 0.15 * 255 * light.brightness
+        self.haze = np.clip(self.haze, 0, 255)
+        self.haze_list = [float(c) for c in self.haze]
+        self.pano = self._panorama(view, theme, light)
+        w = view.haze_weight(light.haze)[:, None, None]
+        n_ground = view.height - view.r_ground
+        self.fog_mul = np.ascontiguousarray(
+            np.broadcast_to(np.rint((1.0 - w) * 255), (n_ground, view.width, 3)), np.uint8
+        )
+        self.fog_add = np.ascontiguousarray(
+            np.broadcast_to(np.rint(w * self.haze), (n_ground, view.width, 3)), np.uint8
+        )
+        self.marking = _rgb(light.apply(theme.marking))
+        self.centre = (
+            _rgb(light.apply(theme.centre_line))
+            if theme.centre_line is not None and cfg.markings_center
+            else None
+        )
+        road = theme.roadside if cfg.roadside_objects else th.RoadsideObjects()
+        self.kerb = _rgb(light.apply(road.kerb_colour)) if road.kerb_colour else None
+
+        half = track.width / 2
+        offs = [
+            half,
+            -half,
+            half - _EDGE_LINE_IN,
+            half - _EDGE_LINE_IN - _EDGE_LINE_W,
+            -half + _EDGE_LINE_IN + _EDGE_LINE_W,
+            -half + _EDGE_LINE_IN,
+            half - _EDGE_LINE_IN - _EDGE_LINE_W / 2,
+            -half + _EDGE_LINE_IN + _EDGE_LINE_W / 2,
+        ]
+        if self.kerb is not None:
+            offs += [half + _KERB_W, -half - _KERB_W]
+        self.lines = _offset_lines(track, offs)  # (N, K, 2)
+        self.n_lines = len(offs)
+        self.window_offsets = _window_offsets(track.spacing, 1.25 * view.view + 6.0 + track.width)
+        # Polygons between pairs of offset lines: the road, the two edge lines, the two thin
+        # (1 px) edge lines that keep distant markings visible, and the kerbs.
+        self.strips = [(0, 1), (2, 3), (4, 5), (6, 6), (7, 7)]
+        self.roles = ["road", "line", "line", "thin", "thin"]
+        if self.kerb is not None:
+            self.strips += [(8, 9)]  # kerb-to-kerb, drawn under the road
+            self.roles += ["kerb"]
+        self._layouts: dict[int, _PolyLayout] = {}
+        self._dashes(track)
+        self._poles(track, road)
+        self._buildings(track, road, light)
+
+    # --- textures and sky
+
+    def _panorama(self, view: _ViewGeometry, theme: th.Theme, light: th.Lighting) -> np.ndarray:
+        rng = np.random.default_rng([self.track.seed & 0xFFFFFFFFFFFF, 0x534B59])
+        hp, wp, k = view.pano_h, view.pano_w, view.pano_k
+        elev = view.elev_max - (np.arange(hp) + 0.5) / k  # per row
+        az = np.arange(wp) / k
+        tz = np.clip(elev / 0.45, 0.0, 1.0) ** 0.6
+        zen, hor = light.apply(theme.sky_zenith), light.apply(theme.sky_horizon)
+        sky = hor[None, :] + (zen - hor)[None, :] * tz[:, None]  # (hp, 3)
+        img = np.broadcast_to(sky[:, None, :], (hp, wp, 3)).astype(np.float32)
+        # Sun glow near the horizon in the sun's direction.
+        d_az = np.angle(np.exp(1j * (az - light.sun_azimuth)))
+        glow = np.exp(-(d_az[None, :] ** 2) / 0.5) * np.exp(-np.maximum(elev, 0) / 0.3)[:, None]
+        img += (glow * 40.0 * light.brightness)[..., None]
+        # Clouds: periodic noise, more of them when shadows are strong.
+        noise = th.periodic_noise(rng, 256, 8) * 0.7 + th.periodic_noise(rng, 256, 24) * 0.3
+        noise = cv2.resize(noise, (wp, 256), interpolation=cv2.INTER_LINEAR)
+        rows = np.clip(((elev - elev.min()) / 0.6 * 255).astype(int), 0, 255)
+        cover = 0.72 - 0.5 * light.shadow_strength
+        cloud = np.clip((noise[rows] - cover) / 0.15, 0, 1) * np.clip(elev / 0.04, 0, 1)[:, None]
+        white = light.apply((245, 245, 248))
+        img += (white - img) * (0.85 * cloud)[..., None]
+        # Skyline: distant trees / blocks / dunes, half lost in the haze.
+        prof = theme.skyline(rng, wp)
+        skyline = light.apply(theme.skyline_colour) * 0.6 + self.haze * 0.4
+        below = elev[:, None] < prof[None, :]
+        img[below] = skyline
+        img[elev < 0] = self.haze
+        img = np.concatenate([img, img[:, : view.sky_pad]], axis=1)
+        return np.ascontiguousarray(np.clip(img, 0, 255).astype(np.uint8))
+
+    # --- road layout
+
+    def layout(self, n: int) -> _PolyLayout:
+        """The strips as polygons over a window of ``n`` points (for the general clipper)."""
+        cached = self._layouts.get(n)
+        if cached is not None:
+            return cached
+        idx = np.arange(n) * self.n_lines  # flat (n * K) vertex index of each line's point
+        polys = [np.concatenate([idx + a, (idx + b)[::-1]]) for a, b in self.strips]
+        out = _layout(polys)
+        if len(self._layouts) > 8:
+            self._layouts.clear()
+        self._layouts[n] = out
+        return out
+
+    def _dashes(self, track: Track) -> None:
+        self.dash_start = np.zeros(0, np.int64)
+        self.dash_ends = np.zeros((0, 2, 2, 2))
+        if self.centre is None:
+            return
+        step = max(1, round(_DASH_PERIOD / track.spacing))
+        on = max(2, round(_DASH_ON / track.spacing))
+        starts = np.arange(0, len(track.points) - on, step)
+        if len(starts) == 0:
+            return
+        ids = np.stack([starts, starts + on], axis=1)  # (D, 2): start and end of each dash
+        pts, nrm = track.points[ids], track.normals[ids]
+        hw = _CENTRE_W / 2
+        self.dash_ends = np.stack([pts + nrm * hw, pts - nrm * hw], axis=1)  # (D, side, end, 2)
+        self.dash_start = starts
+
+    def _poles(self, track: Track, road: th.RoadsideObjects) -> None:
+        self.pole_anchor = np.zeros(0, np.int64)
+        self.pole_xy = np.zeros((0, 2))
+        self.pole_list: list[int] = []
+        if road.pole_colour is None:
+            return
+        step = max(1, round(road.pole_spacing_m / track.spacing))
+        anchors = np.arange(step // 2, len(track.points), step)
+        side = np.where(np.arange(len(anchors)) % 2 == 0, 1.0, -1.0)  # alternate sides
+        off = (track.width / 2 + road.pole_offset_m) * side
+        self.pole_xy = track.points[anchors] + track.normals[anchors] * off[:, None]
+        self.pole_anchor = anchors
+        self.pole_list = anchors.tolist()
+        self.pole_xy_list = self.pole_xy.tolist()
+        self.pole_colour = [float(c) for c in self.light.apply(road.pole_colour)]
+        self.pole_height = road.pole_height_m
+
+    def _buildings(self, track: Track, road: th.RoadsideObjects, light: th.Lighting) -> None:
+        self.bld_anchor = np.zeros(0, np.int64)
+        if not road.buildings or not road.building_colours:
+            return
+        rng = np.random.default_rng([track.seed & 0xFFFFFFFFFFFF, 0x424C44])
+        boxes, anchors, heights, colours = [], [], [], []
+        half = track.width / 2
+        for side in (1.0, -1.0):
+            s = float(rng.uniform(0, 10))
+            while s < track.length:
+                length = rng.uniform(8.0, 20.0)
+                mid = s + length / 2
+                i = min(int(mid / track.spacing), len(track.points) - 1)
+                if rng.random() < 0.85:
+                    setback = half + _KERB_W + rng.uniform(2.5, 6.0)
+                    depth = rng.uniform(6.0, 14.0)
+                    p, hdg = track.points[i], track.heading[i]
+                    t = np.array([math.cos(hdg), math.sin(hdg)])
+                    n = np.array([-t[1], t[0]]) * side
+                    a, b = -length / 2, length / 2
+                    c0, c1 = setback, setback + depth
+                    quad = np.array(
+                        [
+                            p + t * a + n * c0,
+                            p + t * b + n * c0,
+                            p + t * b + n * c1,
+                            p + t * a + n * c1,
+                        ]
+                    )
+                    if side < 0:  # keep the corners counter-clockwise
+                        quad = quad[::-1]
+                    boxes.append(quad)
+                    anchors.append(i)
+                    heights.append(rng.uniform(4.0, 16.0))
+                    colours.append(road.building_colours[rng.integers(len(road.building_colours))])
+                s += length + rng.uniform(1.0, 8.0)
+        if not boxes:
+            return
+        quads = np.array(boxes)
+        samples = np.concatenate(
+            [quads, (quads + np.roll(quads, -1, axis=1)) / 2, quads.mean(axis=1, keepdims=True)],
+            axis=1,
+        )
+        ok = _far_from_road(track, samples, half + _KERB_W + 1.0)
+        order = np.argsort(np.array(anchors)[ok], kind="stable")
+        self.bld_quad = quads[ok][order]
+        self.bld_anchor = np.array(anchors)[ok][order]
+        self.bld_height = np.array(heights)[ok][order]
+        self.bld_colour = np.array([light.apply(c) for c in colours])[ok][order]
+        sun = np.array([math.cos(light.sun_azimuth), math.sin(light.sun_azimuth)])
+        edge = np.roll(self.bld_quad, -1, axis=1) - self.bld_quad
+        self.bld_normal = np.stack([edge[..., 1], -edge[..., 0]], axis=-1)  # outward
+        unit = self.bld_normal / np.linalg.norm(self.bld_normal, axis=-1, keepdims=True)
+        self.bld_shade = 0.62 + 0.38 * np.clip(unit @ sun, 0.0, 1.0)  # (B, 4) per wall
+
+
+# --------------------------------------------------------------------------- the camera
+
+
+class Camera:
+    """Renders the driver view of a track from a pose; keeps per-track scenes cached."""
+
+    def __init__(self, cfg: CameraConfig) -> None:
+        self.cfg = cfg
+        self._view = _ViewGeometry(cfg)
+        self._scenes: OrderedDict[int, _Scene] = OrderedDict()
+        self._mask = np.zeros((cfg.height, cfg.width), np.uint8)
+        self._asphalt = np.zeros((cfg.height - self._view.r_ground, cfg.width, 3), np.uint8)
+        self.crop = network_crop(cfg)
+        """(top, bottom, left, right) pixel box that ``to_network_input`` resizes to 66x200."""
+
+    # --- scenes and the nearest road point
+
+    def scene(self, track: Track) -> _Scene:
+        """The cached per-track scene (textures under the track's lighting, road geometry)."""
+        key = id(track)
+        sc = self._scenes.get(key)
+        if sc is not None and sc.track is track:
+            self._scenes.move_to_end(key)
+            return sc
+        sc = _Scene(track, self._view, self.cfg)
+        self._scenes[key] = sc
+        while len(self._scenes) > _SCENES_CACHED:
+            self._scenes.popitem(last=False)
+        return sc
+
+    def nearest_index(self, track: Track, x: float, y: float, hint: int | None = None) -> int:
+        """Index of the centreline point nearest (x, y): a local search around ``hint`` (or
+        the last frame's index), falling back to the whole track only when the car jumped."""
+        sc = self.scene(track)
+        pts = track.points
+        n = len(pts)
+        start = sc.last_index if hint is None else min(max(int(hint), 0), n - 1)
+        lo, hi = max(0, start - 48), min(n, start + 49)
+        d = (pts[lo:hi, 0] - x) ** 2 + (pts[lo:hi, 1] - y) ** 2
+        k = int(np.argmin(d))
+        at_edge = (k == 0 and lo > 0) or (k == hi - lo - 1 and hi < n)
+        if at_edge or d[k] > (3.0 * track.width + 2.0) ** 2:
+            d_all = (pts[:, 0] - x) ** 2 + (pts[:, 1] - y) ** 2
+            idx = int(np.argmin(d_all))
+        else:
+            idx = lo + k
+        sc.last_index = idx
+        return idx
+
+    # --- rendering
+
+    def render(
+        self,
+        track: Track,
+        x: float,
+        y: float,
+        yaw: float,
+        out: np.ndarray | None = None,
+        hint: int | None = None,
+    ) -> np.ndarray:
+        """The driver view from (x, y) looking along ``yaw`` (radians, world frame).
+
+        ``out`` (H, W, 3) uint8 C-contiguous is filled in place when given; ``hint`` is an
+        index near the car (e.g. the simulator's projection index) to skip the search.
+        """
+        v = self._view
+        shape = (v.height, v.width, 3)
+        if out is None:
+            out = np.empty(shape, np.uint8)
+        elif out.shape != shape or out.dtype != np.uint8 or not out.flags.c_contiguous:
+            raise ValueError(f"out must be a C-contiguous uint8 array of shape {shape}")
+        sc = self.scene(track)
+        x, y, yaw = float(x), float(y), float(yaw)
+        cy, sy = math.cos(yaw), math.sin(yaw)
+        idx = self.nearest_index(track, x, y, hint)
+
+        self._sky(sc, yaw, out)
+        ground = out[v.r_ground :]
+        self._ground_maps(sc, x, y, cy, sy)
+        self._lookup(sc.terrain, ground)
+        sel = self._window(sc, idx, yaw)
+        i0, i1 = int(sel[0]), int(sel[-1]) + 1
+        self._road(sc, x, y, cy, sy, sel, i0, i1, out, ground)
+        cv2.multiply(ground, sc.fog_mul, dst=ground, scale=1.0 / 255.0)
+        cv2.add(ground, sc.fog_add, dst=ground)
+        if len(sc.pole_anchor):
+            self._draw_poles(sc, x, y, cy, sy, i0, i1, out)
+        if len(sc.bld_anchor):
+            self._draw_buildings(sc, x, y, cy, sy, i0, i1, out)
+        return out
+
+    def _sky(self, sc: _Scene, yaw: float, out: np.ndarray) -> None:
+        v = self._view
+        if v.r_ground == 0:
+            return
+        np.add(v.sky_x0, (yaw * v.pano_k + v.az_min_px) % v.pano_w, out=v.sky_x)
+        cv2.remap(
+            sc.pano,
+            v.sky_x,
+            v.sky_y,
+            cv2.INTER_LINEAR,
+            dst=out[: v.r_ground],
+            borderMode=cv2.BORDER_REPLICATE,
+        )
+
+    def _ground_maps(self, sc: _Scene, x: float, y: float, c: float, s: float) -> None:
+        """Texture coordinates of every ground pixel: the precomputed ground-plane offsets
+        rotated by the yaw and shifted by the car's position (modulo the texture tile)."""
+        v = self._view
+        ox = ((x + sc.light.texture_offset[0]) % sc.tile_m) / th.TEXEL_M
+        oy = ((y + sc.light.texture_offset[1]) % sc.tile_m) / th.TEXEL_M
+        np.multiply(v.ground_left, -s, out=v.map_x)
+        v.map_x += v.ground_fwd * c + ox
+        np.multiply(v.ground_left, c, out=v.map_y)
+        v.map_y += v.ground_fwd * s + oy
+
+    def _lookup(self, levels: list[np.ndarray], dst: np.ndarray, first_row: int = 0) -> None:
+        """Sample a texture (one remap per detail band) into ``dst`` from ``first_row`` on."""
+        v = self._view
+        for band in v.bands:
+            r0 = max(band.r0, first_row)
+            if r0 >= band.r1:
+                continue
+            r1 = band.r1
+            cv2.remap(
+                levels[band.level],
+                v.map_x[r0:r1],
+                v.map_y[r0:r1],
+                v.interp,
+                dst=dst[r0:r1],
+                borderMode=cv2.BORDER_WRAP,
+            )
+
+    def _window(self, sc: _Scene, idx: int, yaw: float) -> np.ndarray:
+        """Indices of the centreline points worth drawing, ahead of the car along the way it
+        faces: every point near the car, sparser further away (never the whole track)."""
+        track = sc.track
+        err = _wrap(yaw - float(track.heading[idx]))
+        reach = 1.25 * self._view.view
+        margin = 6.0 + track.width
+        ahead = (margin + reach * max(math.cos(err), 0.0)) / track.spacing
+        behind = (margin + reach * max(-math.cos(err), 0.0)) / track.spacing
+        n = len(track.points)
+        offs = sc.window_offsets
+        lo = int(np.searchsorted(offs, max(-behind, -idx), side="left"))
+        hi = int(np.searchsorted(offs, min(ahead, n - 1 - idx), side="right"))
+        sel = idx + offs[lo:hi]
+        if len(sel) < 2:
+            sel = np.array([max(0, idx - 1), min(n - 1, max(idx, 1))])
+        return sel
+
+    def _to_camera(
+        self, xy: np.ndarray, x: float, y: float, c: float, s: float
+    ) -> tuple[np.ndarray, np.ndarray]:
+        dx, dy = xy[..., 0] - x, xy[..., 1] - y
+        return dx * c + dy * s, dy * c - dx * s
+
+    def _road_polygons(
+        self, sc: _Scene, fwd: np.ndarray, left: np.ndarray
+    ) -> dict[str, list[np.ndarray]]:
+        """Projected, near-clipped road/marking/kerb polygons by role from the window's
+        offset polylines (n, K) in camera coordinates.
+
+        Fast path: along each polyline the points go from behind the near line to in front
+        of it at most once (the usual case), so each polyline is clipped by one interpolated
+        point. Otherwise every polygon goes through the general clipper.
+        """
+        v = self._view
+        n, k = fwd.shape
+        roles = sc.roles
+        polys: dict[str, list[np.ndarray]] = {"road": [], "line": [], "thin": [], "kerb": []}
+        valid = fwd >= v.f_near
+        if n > 1 and not (valid[1:] >= valid[:-1]).all():
+            layout = sc.layout(n)
+            flat = np.stack([fwd.ravel()[layout.gather], left.ravel()[layout.gather]], axis=1)
+            verts, counts = _clip(flat, flat[:, 0] - v.f_near, layout)
+            pts = v.project_ground(verts[:, 0], verts[:, 1])
+            starts = np.concatenate([[0], np.cumsum(counts)])
+            for role, a, b in zip(roles, starts[:-1], starts[1:], strict=True):
+                if b - a >= 3:
+                    polys[role].append(pts[a:b])
+            return polys
+        first = np.argmax(valid, axis=0)  # first point in front of the near line, per line
+        alive = valid[-1]
+        f_cut, l_cut = np.where(valid, fwd, v.f_near), left
+        cut = np.flatnonzero(alive & (first > 0))
+        if cut.size:  # move the last point behind the line onto it, along the polyline
+            a = first[cut]
+            f0, f1 = fwd[a - 1, cut], fwd[a, cut]
+            t = (v.f_near - f0) / (f1 - f0)
+            l_cut = left.copy()
+            l_cut[a - 1, cut] = left[a - 1, cut] + t * (left[a, cut] - left[a - 1, cut])
+        pts = v.project_ground(f_cut.ravel(), l_cut.ravel()).reshape(n, k, 2)
+        begin = np.maximum(first - 1, 0)
+        lines = [pts[begin[j] :, j] if alive[j] else None for j in range(k)]
+        for role, (ja, jb) in zip(roles, sc.strips, strict=True):
+            la, lb = lines[ja], lines[jb]
+            if la is None or lb is None:
+                continue
+            poly = np.concatenate([la, lb[::-1]])
+            if len(poly) >= 3:
+                polys[role].append(poly)
+        return polys
+
+    def _road(
+        self,
+        sc: _Scene,
+        x: float,
+        y: float,
+        c: float,
+        s: float,
+        sel: np.ndarray,
+        i0: int,
+        i1: int,
+        out: np.ndarray,
+        ground: np.ndarray,
+    ) -> None:
+        v = self._view
+        fwd, left = self._to_camera(sc.lines[sel], x, y, c, s)
+        polys = self._road_polygons(sc, fwd, left)
+        if polys["kerb"]:
+            cv2.fillPoly(out, polys["kerb"], sc.kerb, cv2.LINE_AA, _SHIFT)
+        mask = self._mask
+        mask.fill(0)
+        if polys["road"]:
+            cv2.fillPoly(mask, polys["road"], 255, cv2.LINE_8, _SHIFT)
+            top = min(int(p[:, 1].min()) for p in polys["road"]) >> _SHIFT
+            self._lookup(sc.asphalt, self._asphalt, max(0, top - v.r_ground))
+            cv2.copyTo(self._asphalt, mask[v.r_ground :], ground)
+        if polys["line"]:
+            cv2.fillPoly(out, polys["line"], sc.marking, cv2.LINE_AA, _SHIFT)
+            cv2.polylines(out, polys["thin"], True, sc.marking, 1, cv2.LINE_AA, _SHIFT)
+        if sc.centre is not None and len(sc.dash_start):
+            a, b = np.searchsorted(sc.dash_start, [i0, i1])
+            if b > a:
+                dashes = self._dash_polygons(sc, x, y, c, s, a, b)
+                if dashes is not None:
+                    cv2.fillPoly(out, dashes, sc.centre, cv2.LINE_AA, _SHIFT)
+
+    def _dash_polygons(
+        self, sc: _Scene, x: float, y: float, c: float, s: float, a: int, b: int
+    ) -> np.ndarray | None:
+        """Centre-line dashes (m, 4, 2) int32, each side cut at the near line."""
+        v = self._view
+        fwd, left = self._to_camera(sc.dash_ends[a:b], x, y, c, s)  # (m, 2 sides, 2 ends)
+        ahead = fwd >= v.f_near
+        keep = ahead.any(axis=(1, 2))
+        if not keep.any():
+            return None
+        fwd, left, ahead = fwd[keep], left[keep], ahead[keep]
+        part = ahead[..., 0] != ahead[..., 1]  # (m, 2) side crossing the near line
+        if part.any():
+            f0, f1 = fwd[..., 0], fwd[..., 1]
+            t = np.where(part, (v.f_near - f0) / np.where(part, f1 - f0, 1.0), 0.0)
+            behind = ~ahead & part[..., None]
+            lcut = left[..., 0] + t * (left[..., 1] - left[..., 0])
+            fwd = np.where(behind, v.f_near, fwd)
+            left = np.where(behind, lcut[..., None], left)
+            fwd = np.maximum(fwd, v.f_near)
+        # vertex order: left start, left end, right end, right start
+        pts = v.project_ground(fwd.ravel(), left.ravel()).reshape(-1, 2, 2, 2)
+        return np.ascontiguousarray(
+            np.stack([pts[:, 0, 0], pts[:, 0, 1], pts[:, 1, 1], pts[:, 1, 0]], axis=1)
+        )
+
+    def _fogged(self, sc: _Scene, colour: np.ndarray, dist: float) -> tuple[int, int, int]:
+        """A colour seen through the haze at ``dist`` metres (same law as the ground)."""
+        d = dist / self._view.view
+        near = sc.light.haze * min(d, 1.0) ** 1.5
+        w = near + (1 - near) * min(max((d - 1.0) / 0.6, 0.0), 1.0)
+        hz = sc.haze_list
+        return (
+            round(colour[0] * (1 - w) + hz[0] * w),
+            round(colour[1] * (1 - w) + hz[1] * w),
+            round(colour[2] * (1 - w) + hz[2] * w),
+        )
+
+    def _project3(self, fwd: np.ndarray, left: np.ndarray, height: np.ndarray) -> np.ndarray:
+        v = self._view
+        rel = v.cam_h - height
+        z = fwd * v.cp + rel * v.sp
+        inv = v.f / z
+        pts = np.empty((*fwd.shape, 2), np.int32)
+        pts[..., 0] = np.rint((v.cx - 0.5 - left * inv) * _ONE)
+        pts[..., 1] = np.rint((v.cy - 0.5 + (rel * v.cp - fwd * v.sp) * inv) * _ONE)
+        return pts
+
+    def _draw_poles(
+        self, sc: _Scene, x: float, y: float, c: float, s: float, i0: int, i1: int, out: np.ndarray
+    ) -> None:
+        """Posts beside the road: a handful per frame, so plain Python arithmetic."""
+        v = self._view
+        a, b = bisect.bisect_left(sc.pole_list, i0), bisect.bisect_left(sc.pole_list, i1)
+        h, hp, cp, sp, f = v.cam_h, v.cam_h - sc.pole_height, v.cp, v.sp, v.f
+        spread = v.width / v.f
+        drawn = []
+        for j in range(a, b):
+            px, py = sc.pole_xy_list[j]
+            dx, dy = px - x, py - y
+            fw, lf = dx * c + dy * s, dy * c - dx * s
+            z0, z1 = fw * cp + h * sp, fw * cp + hp * sp
+            if fw < 0.5 or z1 < 0.05 or abs(lf) > fw * spread + 1.0:
+                continue
+            drawn.append((fw, lf, z0, z1))
+        for fw, lf, z0, z1 in sorted(drawn, reverse=True):
+            p0 = (
+                round((v.cx - 0.5 - f * lf / z0) * _ONE),
+                round((v.cy - 0.5 + f * (h * cp - fw * sp) / z0) * _ONE),
+            )
+            p1 = (
+                round((v.cx - 0.5 - f * lf / z1) * _ONE),
+                round((v.cy - 0.5 + f * (hp * cp - fw * sp) / z1) * _ONE),
+            )
+            thick = max(1, round(f * _POLE_W / z0))
+            col = self._fogged(sc, sc.pole_colour, fw)
+            cv2.line(out, p0, p1, col, thick, cv2.LINE_AA, _SHIFT)
+
+    def _draw_buildings(
+        self, sc: _Scene, x: float, y: float, c: float, s: float, i0: int, i1: int, out: np.ndarray
+    ) -> None:
+        """Building blocks: the walls turned towards the camera, far to near (painter's)."""
+        v = self._view
+        pad = int(25.0 / sc.track.spacing)
+        a, b = np.searchsorted(sc.bld_anchor, [i0 - pad, i1 + pad])
+        if b <= a:
+            return
+        quads = sc.bld_quad[a:b]  # (m, 4, 2) world footprints, counter-clockwise
+        fwd, left = self._to_camera(quads, x, y, c, s)  # (m, 4)
+        dist = np.hypot(fwd, left).mean(axis=1)
+        rel_w = quads - np.array([x, y])
+        facing = (sc.bld_normal[a:b] * rel_w).sum(axis=-1) < 0  # (m, 4) walls seen from outside
+        facing &= ((fwd.max(axis=1) > 0.5) & (dist < 1.3 * v.view))[:, None]
+        bi, fj = np.nonzero(facing)
+        if len(bi) == 0:
+            return
+        fn = (fj + 1) % 4
+        fp = np.stack([fwd[bi, fj], fwd[bi, fn]], axis=1)  # (q, 2) wall footprint ends
+        lp = np.stack([left[bi, fj], left[bi, fn]], axis=1)
+        # Cut each wall's footprint where its top would pass behind the camera (a wall that
+        # close to the side is outside the field of view when the car is on the road).
+        hgt = sc.bld_height[a:b][bi]
+        f_cut = (0.05 - (v.cam_h - hgt) * v.sp) / v.cp + 0.05
+        ahead = fp >= f_cut[:, None]
+        seen = ahead.any(axis=1)
+        part = seen & (ahead[:, 0] != ahead[:, 1])
+        if part.any():
+            t = np.where(part, (f_cut - fp[:, 0]) / np.where(part, fp[:, 1] - fp[:, 0], 1.0), 0)
+            l_hit = lp[:, 0] + t * (lp[:, 1] - lp[:, 0])
+            behind = ~ahead & part[:, None]
+            fp = np.where(behind, f_cut[:, None], fp)
+            lp = np.where(behind, l_hit[:, None], lp)
+        f4, l4 = fp[:, [0, 1, 1, 0]], lp[:, [0, 1, 1, 0]]
+        h4 = np.zeros_like(f4)
+        h4[:, 2:] = hgt[:, None]
+        pts = self._project3(f4, l4, h4)
+        # Colours: facade under the sun, then the haze at the building's distance.
+        d = dist[bi] / v.view
+        near = sc.light.haze * np.minimum(d, 1.0) ** 1.5
+        w = (near + (1 - near) * np.clip((d - 1.0) / 0.6, 0.0, 1.0))[:, None]
+        col = sc.bld_colour[a:b][bi] * sc.bld_shade[a:b][bi, fj][:, None]
+        colours = np.rint(col * (1 - w) + sc.haze * w).astype(int).tolist()
+        order = np.argsort(-dist[bi], kind="stable")
+        for i in order[seen[order]].tolist():
+            cv2.fillConvexPoly(out, pts[i], colours[i], cv2.LINE_AA, _SHIFT)
+
+    def road_mask(self) -> np.ndarray:
+        """(H, W) uint8 copy of the last frame's road-surface mask (255 = road), for tests
+        and labels; markings and objects drawn over the road are not subtracted."""
+        return self._mask.copy()
+
+    # --- network input
+
+    def to_network_input(self, frame: np.ndarray) -> np.ndarray:
+        """A frame of this camera as the network's (66, 200, 3) uint8 input (crop + resize)."""
+        return to_network_input(frame, self.crop)
+
+
+_QUAD = _layout([np.arange(4)])
+
+
+def network_crop(cfg: CameraConfig) -> tuple[int, int, int, int]:
+    """(top, bottom, left, right) box of a ``cfg`` frame that a 66x200 camera with the same
+    field of view and pitch would see: the full width and a band of rows around the optical
+    centre (the sky and the bonnet-side rows outside it are cropped away)."""
+    w, h = cfg.width, cfg.height
+    if (h, w) == (NET_HEIGHT, NET_WIDTH):
+        return 0, h, 0, w
+    rows = w * NET_HEIGHT / NET_WIDTH  # same pixels per radian as the 66x200 view
+    if rows <= h:
+        top = (h - rows) / 2
+        return round(top), round(top + rows), 0, w
+    cols = h * NET_WIDTH / NET_HEIGHT  # frame too wide: keep the height, crop the sides
+    left = (w - cols) / 2
+    return 0, h, round(left), round(left + cols)
+
+
+def to_network_input(
+    frame: np.ndarray, crop: tuple[int, int, int, int] | None = None
+) -> np.ndarray:
+    """Crop (default: the centred 200:66 band) and resize a frame to (66, 200, 3) uint8."""
+    if frame.ndim != 3 or frame.shape[2] != 3 or frame.dtype != np.uint8:
+        raise ValueError(f"expected an (H, W, 3) uint8 frame, got {frame.shape} {frame.dtype}")
+    h, w = frame.shape[:2]
+    if (h, w) == (NET_HEIGHT, NET_WIDTH) and crop is None:
+        return frame
+    if crop is None:
+        crop = network_crop(CameraConfig(width=w, height=h))
+    top, bottom, left, right = crop
+    part = frame[top:bottom, left:right]
+    if part.shape[:2] == (NET_HEIGHT, NET_WIDTH):
+        return np.ascontiguousarray(part)
+    return cv2.resize(part, (NET_WIDTH, NET_HEIGHT), interpolation=cv2.INTER_AREA)
