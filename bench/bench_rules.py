@@ -12,6 +12,7 @@ import statistics
 import time
 
 import numpy as np
+
 from rgdagger.collect.rules import (
     RULES,
     LoggedSignals,

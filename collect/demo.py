@@ -20,8 +20,9 @@ from rgdagger.cli import add_common_args, run_main
 
 def demo_main(argv: Sequence[str] | None = None) -> int:
     """Drive one track per theme with the AI expert; write the pictures."""
-    parser = argparse.ArgumentParser(prog="python -m rgdagger.collect.demo",
-                                     description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(
+        prog="python -m rgdagger.collect.demo", description=__doc__.splitlines()[0]
+    )
     parser.add_argument("--out", type=Path, default=Path("out/demo"), help="output folder")
     parser.add_argument("--seconds", type=float, default=60.0, help="drive time per track")
     parser.add_argument("--seed", type=int, default=None, help="override the config's seed")
@@ -64,10 +65,17 @@ def demo_main(argv: Sequence[str] | None = None) -> int:
                 labels.append(f"{theme} 480x640->66x200")
                 save_png(args.out / f"frame_{theme}_480x640.png", big)
             falls += sim.step(expert.act(sim.expert_view(), True)).fall
-        plot_track_topdown(track, np.asarray(path), None, args.out / f"track_{theme}.png",
-                           title=f"{track.track_id} ({theme}): AI expert, {falls} falls")
-        print(f"{track.track_id}: {theme}, {track.length:.0f} m, {sim.step_index} steps, "
-              f"{falls} falls")
+        plot_track_topdown(
+            track,
+            np.asarray(path),
+            None,
+            args.out / f"track_{theme}.png",
+            title=f"{track.track_id} ({theme}): AI expert, {falls} falls",
+        )
+        print(
+            f"{track.track_id}: {theme}, {track.length:.0f} m, {sim.step_index} steps, "
+            f"{falls} falls"
+        )
     save_png(args.out / "contact_sheet.png", contact_sheet(frames, labels, cols=4))
     print(f"wrote {args.out}/contact_sheet.png and track_*.png")
     return 0

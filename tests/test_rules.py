@@ -7,6 +7,8 @@ from dataclasses import dataclass
 
 import numpy as np
 import pytest
+
+from rgdagger import configlib
 from rgdagger.collect.rules import (
     RULES,
     BehaviorCloning,
@@ -31,8 +33,6 @@ from rgdagger.collect.rules import (
     tally,
 )
 from rgdagger.collect.rules_config import RulesConfig
-
-from rgdagger import configlib
 from rgdagger.errors import ConfigError, DataError, RgDaggerError
 
 

@@ -34,13 +34,34 @@ class TrainConfig:
     """'auto' (GPU when present), 'cpu' or 'cuda'."""
     threads: int = 0
     """CPU threads for torch; 0 = one per core."""
+    channels_last: bool = True
+    """channels_last memory layout for the convolutions (never slower here on CPU; 1.0-1.36x)."""
+    val_block_steps: int = 100
+    """When no whole track fits the validation share (one long track, iteration 0), blocks of
+    this many contiguous steps stand in for tracks."""
+    safety_head: bool = False
+    """Also train the SafeDAgger safety classifier (P(novice error² > rules.tau))."""
+    safety_epochs: int = 10
+    """Maximum epochs of the safety classifier (same early stopping)."""
+    progress: bool = True
+    """Show a progress bar with the loss (on a terminal)."""
 
     def __post_init__(self) -> None:
-        for name in ("epochs", "batch_size", "members"):
+        for name in ("epochs", "batch_size", "members", "val_block_steps", "safety_epochs"):
             v = getattr(self, name)
             if not isinstance(v, int) or v < 1:
                 raise ValueError(f"train.{name} must be an integer >= 1, got {v!r}")
         if not self.lr > 0:
             raise ValueError(f"train.lr must be positive, got {self.lr!r}")
+        if not self.weight_decay >= 0:
+            raise ValueError(f"train.weight_decay must be >= 0, got {self.weight_decay!r}")
+        if not isinstance(self.patience, int) or self.patience < 0:
+            raise ValueError(f"train.patience must be an integer >= 0, got {self.patience!r}")
+        if not isinstance(self.threads, int) or self.threads < 0:
+            raise ValueError(f"train.threads must be an integer >= 0, got {self.threads!r}")
+        if self.device not in ("auto", "cpu", "cuda") and not self.device.startswith("cuda:"):
+            raise ValueError(
+                f"train.device must be 'auto', 'cpu' or 'cuda[:N]', got {self.device!r}"
+            )
         if not 0.0 <= self.val_fraction < 1.0:
             raise ValueError(f"train.val_fraction must be in [0, 1), got {self.val_fraction!r}")
