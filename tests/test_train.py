@@ -1,0 +1,275 @@
+"""Training: split by track, bootstrap rows, overfitting, determinism, paths, warm start, CLI."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from rgdagger.errors import CheckpointError, DataError
+from rgdagger.train.__main__ import main as train_cli
+from rgdagger.train.checkpoint import Checkpoint, card_path, load_checkpoint
+from rgdagger.train.config import TrainConfig
+from rgdagger.train.data import TrainingSet, member_rows, split_by_track
+from rgdagger.train.ensemble import StackedNet, stack_states
+from rgdagger.train.model import PilotNet
+from rgdagger.train.novice import load_novice
+from rgdagger.train.synthetic import make_synthetic_set, write_training_set
+from rgdagger.train.trainer import (
+    BatchReader,
+    augment_batch,
+    choose_member_path,
+    fit_network,
+    fit_stacked,
+    seed_torch,
+    train_novice,
+)
+
+FAST = TrainConfig(epochs=2, batch_size=8, val_fraction=0.25, threads=1, progress=False)
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory) -> TrainingSet:
+    return TrainingSet.open(
+        make_synthetic_set(tmp_path_factory.mktemp("set") / "d", n=48, tracks=4)
+    )
+
+
+# --- pure pieces -----------------------------------------------------------------------------
+
+
+def test_split_holds_out_whole_tracks_within_budget():
+    ids = np.array(["a"] * 10 + ["b"] * 10 + ["c"] * 10 + ["d"] * 10 + ["big"] * 60)
+    steps = np.arange(100)
+    split = split_by_track(ids, steps, val_fraction=0.25, seed=0)
+    assert split.by == "track"
+    assert len(split.val_groups) == 2 and "big" not in split.val_groups  # 20 <= 25 < 30
+    assert len(split.val) == 20 and len(split.train) == 80
+    assert not set(ids[split.train]) & set(ids[split.val])
+    assert sorted(np.concatenate([split.train, split.val]).tolist()) == list(range(100))
+    again = split_by_track(ids, steps, 0.25, seed=0)  # seeded
+    assert np.array_equal(again.val, split.val) and again.val_groups == split.val_groups
+    assert len(split_by_track(ids, steps, 0.0, seed=0).val) == 0
+
+
+def test_split_of_one_track_uses_step_blocks():
+    ids = np.array(["base"] * 1000)
+    split = split_by_track(ids, np.arange(1000), val_fraction=0.15, seed=1, block_steps=100)
+    assert split.by == "block" and len(split.val) == 100  # one block of 100 fits 150
+    val_steps = np.sort(split.val)
+    assert val_steps[-1] - val_steps[0] == 99  # contiguous
+
+
+def test_member_rows_follow_bootstrap_with_replacement():
+    train = np.array([0, 1, 2, 3, 4, 5])
+    parts = np.array([0, 0, 1, 1, 2, 9, 9])  # row 6 (part 9) is validation: not in train
+    rows = member_rows(train, parts, [[0, 1, 1], [2, 9]], members=2)
+    assert rows[0].tolist() == [0, 1, 2, 2, 3, 3]
+    assert rows[1].tolist() == [4, 5]
+    assert member_rows(train, parts, [], members=1)[0].tolist() == train.tolist()
+    with pytest.raises(DataError, match="bootstrap parts for 2 members, 3 were asked"):
+        member_rows(train, parts, [[0], [1]], members=3)
+
+
+def test_member_path_choice():
+    cpu, gpu = torch.device("cpu"), torch.device("cuda")
+    ens = dataclasses.replace(FAST, members=10)
+    assert choose_member_path(ens, cpu) == "sequential"
+    assert choose_member_path(ens, gpu) == "batched"
+    assert choose_member_path(dataclasses.replace(ens, member_path="batched"), cpu) == "batched"
+    assert choose_member_path(FAST, gpu) == "sequential"  # one network: nothing to batch
+
+
+def test_augment_flips_with_negated_steering():
+    x = torch.zeros((6, 66, 200, 3), dtype=torch.uint8)
+    x[:, :, :10] = 200  # bright on the left
+    y = torch.linspace(-0.5, 0.5, 6)
+    ax, ay = augment_batch(x, y, torch.Generator().manual_seed(0))
+    assert ax.dtype == torch.uint8 and ax.shape == x.shape
+    flipped = ay == -y
+    assert torch.all(flipped | (ay == y)) and flipped.any() and (~flipped).any()
+    left, right = ax[:, :, :30].float().mean((1, 2, 3)), ax[:, :, 170:].float().mean((1, 2, 3))
+    assert torch.all((right > left) == flipped)
+    again = augment_batch(x, y, torch.Generator().manual_seed(0))
+    assert torch.equal(again[0], ax)
+
+
+def test_training_set_errors(tmp_path):
+    with pytest.raises(DataError, match="not found"):
+        TrainingSet.open(tmp_path / "nope")
+    (tmp_path / "half").mkdir()
+    with pytest.raises(DataError, match=r"frames\.npy missing"):
+        TrainingSet.open(tmp_path / "half")
+    empty = write_training_set(
+        tmp_path / "empty",
+        np.zeros((0, 66, 200, 3), np.uint8),
+        np.zeros(0),
+        [],
+        np.zeros(0),
+        np.zeros(0),
+        [],
+    )
+    with pytest.raises(DataError, match="empty"):
+        TrainingSet.open(empty)
+
+
+# --- training --------------------------------------------------------------------------------
+
+
+def test_tiny_set_overfits(tmp_path):
+    data = TrainingSet.open(make_synthetic_set(tmp_path / "d", n=32, tracks=1, members=1))
+    assert float(np.var(data.labels)) > 0.2
+    cfg = TrainConfig(epochs=40, batch_size=8, lr=3e-3, val_fraction=0.0, threads=1, progress=False)
+    result = train_novice(data, cfg, seed=0)
+    assert result.metrics["ensemble_train_mse"] < 0.05  # label variance > 0.2
+    hist = result.metrics["members"][0]
+    assert hist["train_loss"][-1] < hist["train_loss"][0] and len(hist["train_loss"]) == 40
+
+
+def test_same_seed_same_weights_and_members_differ(tiny):
+    cfg = dataclasses.replace(FAST, members=2)
+    a = train_novice(tiny, cfg, seed=3).checkpoint
+    b = train_novice(tiny, cfg, seed=3).checkpoint
+    c = train_novice(tiny, cfg, seed=4).checkpoint
+    for name in a.steer:
+        assert torch.equal(a.steer[name], b.steer[name])
+    assert any(not torch.equal(a.steer[n], c.steer[n]) for n in a.steer)
+    assert not torch.equal(a.steer["fc1.weight"][0], a.steer["fc1.weight"][1])
+    split = split_by_track(tiny.track_ids, tiny.steps, cfg.val_fraction, 3)
+    rows = member_rows(split.train, tiny.parts, tiny.bootstrap_members, 2)
+    assert not np.array_equal(rows[0], rows[1])  # bootstrap: each member its own rows
+    metrics = a.card["metrics"]
+    assert metrics["member_path"] == "sequential" and len(metrics["members"]) == 2
+    assert metrics["split"]["by"] == "track" and metrics["split"]["val"] > 0
+    assert not set(tiny.track_ids[split.val]) & set(tiny.track_ids[split.train])
+
+
+def test_batched_path_equals_sequential_without_dropout(tiny):
+    """Stacked Adam on a summed loss = each member on its own (dropout off to compare)."""
+    cfg = dataclasses.replace(FAST, epochs=1, channels_last=False)
+    rows = [np.arange(0, 32), np.arange(8, 40)]
+    val = np.arange(40, 48)
+    reader = BatchReader(tiny.frames, tiny.labels, torch.device("cpu"))
+    seq = []
+    for m in range(2):
+        rng = seed_torch(0, 0, m)
+        net = PilotNet()
+        net.dropout.p = 0.0
+        seq.append((net, rng))
+    init = stack_states([n.state_dict() for n, _ in seq])
+    for m, (net, rng) in enumerate(seq):
+        fit_network(net, reader, rows[m], val, cfg, rng, cfg.epochs)
+    stacked = StackedNet.from_stacked(init)
+    stacked.dropout.p = 0.0
+    hists = fit_stacked(stacked, reader, rows, val, cfg, [seed_torch(0, 0, m) for m in range(2)], 1)
+    want = stack_states([n.state_dict() for n, _ in seq])
+    for name, t in stacked.stacked_state().items():
+        torch.testing.assert_close(t, want[name], atol=2e-5, rtol=1e-4)
+    assert len(hists) == 2 and hists[0].val_loss
+
+
+def test_batched_path_trains_members(tiny):
+    cfg = dataclasses.replace(FAST, members=3, member_path="batched")
+    result = train_novice(tiny, cfg, seed=0)
+    assert result.metrics["member_path"] == "batched"
+    assert all(np.isfinite(h["val_loss"]).all() for h in result.metrics["members"])
+    assert result.checkpoint.members == 3
+
+
+def test_warm_start_and_safety_head(tiny):
+    base = train_novice(
+        tiny,
+        dataclasses.replace(FAST, members=2, safety_head=True, safety_epochs=1),
+        seed=0,
+        tau=0.05,
+    )
+    assert base.checkpoint.safety is not None
+    assert 0.0 <= base.metrics["safety"]["train_unsafe_fraction"] <= 1.0
+    frozen = dataclasses.replace(FAST, members=2, lr=1e-12, epochs=1)
+    warm = train_novice(tiny, frozen, seed=5, init=base.checkpoint).checkpoint
+    for name, t in base.checkpoint.steer.items():
+        torch.testing.assert_close(warm.steer[name], t, atol=1e-6, rtol=0)
+    assert warm.card["init"]["weights_sha256"] is None  # in memory: not saved yet
+    with pytest.raises(CheckpointError, match="3 members"):
+        single = Checkpoint(stack_states([PilotNet().state_dict()] * 3), None, {})
+        train_novice(tiny, frozen, seed=0, init=single)
+
+
+# --- the command -----------------------------------------------------------------------------
+
+
+def test_cli_writes_checkpoint_and_card(tiny, tmp_path, capsys):
+    out = tmp_path / "iter_01" / "novice.safetensors"
+    rc = train_cli(
+        [
+            "--data",
+            str(tiny.root),
+            "--out",
+            str(out),
+            "--members",
+            "2",
+            "--seed",
+            "7",
+            "--set",
+            "train.epochs=1",
+            "--set",
+            "train.threads=1",
+            "--set",
+            "train.batch_size=16",
+            "--safety",
+        ]
+    )
+    assert rc == 0 and out.is_file() and card_path(out).is_file()
+    card = json.loads(card_path(out).read_text())
+    assert card["members"] == 2 and card["safety_head"] and card["seed"] == 7
+    assert card["dataset"]["sha256"] == tiny.sha256 and card["dataset"]["n"] == 48
+    assert card["config"]["train"]["members"] == 2 and card["config"]["rules"]["tau"] == 0.8
+    assert card["parameter_count"] == {"member": 72684, "total": 3 * 72684}
+    assert len(card["metrics"]["members"][0]["train_loss"]) == 1
+    assert card["rgdagger_version"]
+    novice = load_novice(out)
+    assert novice.members == 2 and novice.has_safety
+    warm = tmp_path / "iter_02" / "novice.safetensors"
+    rc = train_cli(
+        [
+            "--data",
+            str(tiny.root),
+            "--out",
+            str(warm),
+            "--members",
+            "2",
+            "--init",
+            str(out),
+            "--set",
+            "train.epochs=1",
+            "--set",
+            "train.threads=1",
+        ]
+    )
+    assert rc == 0
+    assert load_checkpoint(warm).card["init"]["weights_sha256"] == card["weights_sha256"]
+
+
+def test_cli_random_init(tmp_path):
+    out = tmp_path / "init.safetensors"
+    assert train_cli(["--random-init", "--members", "3", "--out", str(out)]) == 0
+    assert load_novice(out).members == 3
+
+
+def test_cli_errors_are_one_line(tmp_path, capsys):
+    rc = train_cli(["--data", str(tmp_path / "missing"), "--out", str(tmp_path / "x.safetensors")])
+    assert rc == 2 and "error:" in capsys.readouterr().err
+    bad = tmp_path / "bad.safetensors"
+    bad.write_bytes(b"\x80\x04junk")
+    card_path(bad).write_text("{}")
+    data = make_synthetic_set(tmp_path / "d", n=16, tracks=2)
+    rc = train_cli(
+        ["--data", str(data), "--out", str(tmp_path / "y.safetensors"), "--init", str(bad)]
+    )
+    err = capsys.readouterr().err
+    assert rc == 2 and "pickle" in err
+    rc = train_cli(["--data", str(data), "--out", str(tmp_path / "y.pt")])
+    assert rc == 2 and ".safetensors" in capsys.readouterr().err

@@ -1,0 +1,122 @@
+"""``python -m rgdagger.train --data DIR --out FILE``: train the novice, write its checkpoint."""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import logging
+from collections.abc import Sequence
+from pathlib import Path
+
+from rgdagger.cli import add_common_args, run_main
+from rgdagger.errors import ConfigError
+
+log = logging.getLogger("rgdagger.train")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="rgdagger-train",
+        description="Train the novice (Fig. 3.3 network, or an ensemble) on a built training set.",
+    )
+    p.add_argument(
+        "--data", metavar="DIR", type=Path, help="training set directory (datasets build)"
+    )
+    p.add_argument(
+        "--out",
+        metavar="FILE",
+        type=Path,
+        required=True,
+        help="checkpoint to write (X.safetensors; the card goes to X.json)",
+    )
+    p.add_argument("--members", type=int, default=None, help="ensemble members (train.members)")
+    p.add_argument(
+        "--init",
+        metavar="FILE",
+        type=Path,
+        default=None,
+        help="warm start from this checkpoint (the previous iteration's)",
+    )
+    p.add_argument("--seed", type=int, default=None, help="seed (the config's seed)")
+    p.add_argument("--safety", action="store_true", help="also train the SafeDAgger classifier")
+    p.add_argument(
+        "--random-init",
+        action="store_true",
+        help="write a randomly initialised checkpoint (no --data needed)",
+    )
+    add_common_args(p)
+    return p
+
+
+def train_main(argv: Sequence[str] | None = None) -> int:
+    """The command without the error plumbing (raises RgDaggerError on user errors)."""
+    from rgdagger.config import config_dict, load_config
+
+    args = build_parser().parse_args(argv)
+    cfg = load_config(args.config, args.overrides)
+    train_changes = {}
+    if args.members is not None:
+        train_changes["members"] = args.members
+    if args.safety:
+        train_changes["safety_head"] = True
+    if args.init is not None:
+        train_changes["warm_start"] = True
+    try:
+        cfg = dataclasses.replace(
+            cfg,
+            seed=cfg.seed if args.seed is None else args.seed,
+            train=dataclasses.replace(cfg.train, **train_changes),
+        )
+    except ValueError as exc:
+        raise ConfigError(str(exc)) from None
+    if args.out.suffix != ".safetensors":
+        raise ConfigError(f"--out {args.out}: the checkpoint name must end in .safetensors")
+
+    if args.random_init:
+        from rgdagger.train.novice import init_novice
+
+        out = init_novice(
+            cfg.train.members,
+            cfg.seed,
+            args.out,
+            safety=cfg.train.safety_head,
+            config=config_dict(cfg),
+        )
+        log.info("wrote randomly initialised %s (%d members)", out, cfg.train.members)
+        return 0
+    if args.data is None:
+        raise ConfigError("--data DIR is required (or --random-init)")
+    if cfg.train.warm_start and args.init is None:
+        raise ConfigError("train.warm_start is set but no --init FILE was given")
+
+    from rgdagger.train.checkpoint import load_checkpoint, save_checkpoint
+    from rgdagger.train.data import TrainingSet
+    from rgdagger.train.trainer import train_novice
+
+    data = TrainingSet.open(args.data)
+    init = load_checkpoint(args.init) if args.init is not None else None
+    result = train_novice(
+        data, cfg.train, seed=cfg.seed, tau=cfg.rules.tau, init=init, config=config_dict(cfg)
+    )
+    save_checkpoint(args.out, result.checkpoint)
+    m = result.metrics
+    val = m["ensemble_val_mse"]
+    log.info(
+        "wrote %s: %d member(s), train MSE %.4f, val MSE %s, %.0f member-samples/s (%s)",
+        args.out,
+        cfg.train.members,
+        m["ensemble_train_mse"],
+        "n/a" if val is None else f"{val:.4f}",
+        m["member_samples_per_second"],
+        m["member_path"],
+    )
+    return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Console-script entry: one ``error:`` line and exit 2 on user errors."""
+    return run_main(train_main, argv)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

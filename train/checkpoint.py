@@ -1,0 +1,211 @@
+"""Novice checkpoints: ``X.safetensors`` (stacked member weights) plus ``X.json`` (the card).
+
+Tensors: ``steer.<name>`` of shape (members, *shape) and, when the SafeDAgger classifier
+exists, ``safety.<name>`` of shape (1, *shape), with the parameter names of one PilotNet.
+The card records the format version, the config, the training set's hash, metrics, the
+parameter count, the member count, whether a safety head exists, the tool version and the
+sha256 of the weights file (checked on load, so a card never pairs with other weights).
+
+Nothing here unpickles: ``torch.load`` is never called, and a file that is not safetensors
+(a pickle, a ``torch.save`` archive, anything else) is refused with a CheckpointError.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from rgdagger.errors import CheckpointError
+from rgdagger.train.ensemble import member_shapes
+from rgdagger.train.model import PARAM_NAMES
+
+CARD_FORMAT = "rgdagger.novice"
+CARD_VERSION = 1
+"""Major version of the card; a reader refuses a newer one."""
+
+MAX_HEADER = 16 * 1024 * 1024
+
+
+@dataclass(frozen=True)
+class Checkpoint:
+    """A checkpoint in memory: canonical stacked states and the card."""
+
+    steer: dict[str, torch.Tensor]
+    safety: dict[str, torch.Tensor] | None
+    card: dict[str, Any]
+
+    @property
+    def members(self) -> int:
+        return int(self.steer[PARAM_NAMES[0]].shape[0])
+
+
+def card_path(weights: str | Path) -> Path:
+    """The card next to ``X.safetensors`` is ``X.json``."""
+    return Path(weights).with_suffix(".json")
+
+
+def weights_path(path: str | Path) -> Path:
+    """Accept ``X.safetensors`` or its card ``X.json``; return the weights path."""
+    path = Path(path)
+    return path.with_suffix(".safetensors") if path.suffix == ".json" else path
+
+
+def _atomic_write(path: Path, data: bytes) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    umask = os.umask(0)
+    os.umask(umask)
+    try:
+        os.fchmod(fd, 0o666 & ~umask)
+        with os.fdopen(fd, "wb") as fh:
+            fh.write(data)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def encode(ckpt: Checkpoint) -> tuple[bytes, bytes]:
+    """(safetensors bytes, card JSON bytes); the card gets the weights' sha256."""
+    from safetensors.torch import save
+
+    tensors = {f"steer.{k}": v.contiguous() for k, v in ckpt.steer.items()}
+    if ckpt.safety is not None:
+        tensors.update({f"safety.{k}": v.contiguous() for k, v in ckpt.safety.items()})
+    # one metadata key: safetensors orders metadata by a hash map, and the same weights
+    # must give the same bytes (and sha256)
+    weights = save(tensors, metadata={"format": f"{CARD_FORMAT}/{CARD_VERSION}"})
+    card = dict(ckpt.card)
+    card.update(
+        format=CARD_FORMAT,
+        format_version=CARD_VERSION,
+        members=ckpt.members,
+        safety_head=ckpt.safety is not None,
+        weights_sha256=hashlib.sha256(weights).hexdigest(),
+    )
+    return weights, (json.dumps(card, indent=2, sort_keys=True) + "\n").encode()
+
+
+def save_checkpoint(path: str | Path, ckpt: Checkpoint) -> Path:
+    """Write ``path`` (.safetensors) and its card atomically (temp name, then rename)."""
+    path = Path(path)
+    if path.suffix != ".safetensors":
+        raise CheckpointError(f"{path}: a checkpoint path must end in .safetensors")
+    weights, card = encode(ckpt)
+    _atomic_write(path, weights)
+    _atomic_write(card_path(path), card)
+    return path
+
+
+def check_safetensors(data: bytes, where: str) -> None:
+    """Refuse anything that is not a safetensors file, naming pickles explicitly."""
+    n = int.from_bytes(data[:8], "little") if len(data) >= 8 else 0
+    if 2 <= n <= min(MAX_HEADER, len(data) - 8) and data[8:9] == b"{":
+        try:
+            json.loads(data[8 : 8 + n])
+            return
+        except (json.JSONDecodeError, UnicodeDecodeError):
+            pass
+    if data[:1] == b"\x80" or data[:1] in (b"(", b"}", b"]", b"c"):
+        raise CheckpointError(
+            f"{where}: this is a Python pickle; refusing to unpickle it "
+            "(checkpoints must be safetensors: unpickling runs arbitrary code)"
+        )
+    if data[:4] == b"PK\x03\x04":
+        raise CheckpointError(
+            f"{where}: this is a zip archive (a torch.save file, which holds a pickle); "
+            "refusing to load it (checkpoints must be safetensors)"
+        )
+    raise CheckpointError(f"{where}: not a safetensors file (no valid header)")
+
+
+def decode(weights: bytes, card_bytes: bytes, where: str = "checkpoint") -> Checkpoint:
+    """Parse and validate a checkpoint from its two byte strings (e.g. log attachments)."""
+    from safetensors.torch import load
+
+    check_safetensors(weights, where)
+    try:
+        card = json.loads(card_bytes)
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise CheckpointError(f"{where}: the card is not valid JSON: {exc}") from None
+    if not isinstance(card, dict) or card.get("format") != CARD_FORMAT:
+        raise CheckpointError(f"{where}: the card is not an rgdagger novice card")
+    version = card.get("format_version")
+    if not isinstance(version, int) or version > CARD_VERSION:
+        raise CheckpointError(
+            f"{where}: card format_version {version!r} is newer than this reader ({CARD_VERSION})"
+        )
+    digest = hashlib.sha256(weights).hexdigest()
+    if card.get("weights_sha256") != digest:
+        raise CheckpointError(
+            f"{where}: the card's weights_sha256 does not match the weights file "
+            f"({card.get('weights_sha256')} != {digest})"
+        )
+    try:
+        tensors = load(weights)
+    except Exception as exc:  # safetensors raises its own error type for damaged files
+        raise CheckpointError(f"{where}: damaged safetensors file: {exc}") from None
+    steer = _group(tensors, "steer", where)
+    safety = _group(tensors, "safety", where) if card.get("safety_head") else None
+    if steer is None:
+        raise CheckpointError(f"{where}: no steer.* tensors")
+    if card.get("safety_head") and safety is None:
+        raise CheckpointError(f"{where}: the card says safety_head but no safety.* tensors")
+    ckpt = Checkpoint(steer=steer, safety=safety, card=card)
+    if card.get("members") != ckpt.members:
+        raise CheckpointError(
+            f"{where}: the card says {card.get('members')} members, the weights hold {ckpt.members}"
+        )
+    return ckpt
+
+
+def _group(
+    tensors: dict[str, torch.Tensor], prefix: str, where: str
+) -> dict[str, torch.Tensor] | None:
+    names = {k[len(prefix) + 1 :] for k in tensors if k.startswith(prefix + ".")}
+    if not names:
+        return None
+    if names != set(PARAM_NAMES):
+        extra, missing = sorted(names - set(PARAM_NAMES)), sorted(set(PARAM_NAMES) - names)
+        raise CheckpointError(
+            f"{where}: {prefix} tensors do not match the Fig. 3.3 network "
+            f"(missing {missing}, unexpected {extra})"
+        )
+    shapes = member_shapes()
+    out = {}
+    m = None
+    for name in PARAM_NAMES:
+        t = tensors[f"{prefix}.{name}"]
+        m = t.shape[0] if m is None else m
+        if tuple(t.shape) != (m, *shapes[name]) or t.dtype != torch.float32:
+            raise CheckpointError(
+                f"{where}: {prefix}.{name} has shape {tuple(t.shape)} {t.dtype}, "
+                f"expected ({m}, {', '.join(map(str, shapes[name]))}) float32"
+            )
+        out[name] = t
+    return out
+
+
+def read_bytes(path: str | Path) -> tuple[bytes, bytes]:
+    """The two files of a checkpoint as bytes (to attach to a log, or to decode)."""
+    path = weights_path(path)
+    card = card_path(path)
+    for p in (path, card):
+        if not p.is_file():
+            raise CheckpointError(f"{p}: checkpoint file not found")
+    return path.read_bytes(), card.read_bytes()
+
+
+def load_checkpoint(path: str | Path) -> Checkpoint:
+    """Read and validate ``X.safetensors`` with its card ``X.json``."""
+    weights, card = read_bytes(path)
+    return decode(weights, card, where=str(weights_path(path)))
