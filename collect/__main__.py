@@ -1,0 +1,86 @@
+"""``rgdagger-collect``: drive one DAgger iteration and write its MCAP log.
+
+    rgdagger-collect --config configs/quick.toml --iteration 0 --out runs/x/base/drive.mcap
+    rgdagger-collect --config configs/quick.toml --algo rg --iteration 3 \\
+        --novice runs/x/rg/iter_02/novice.safetensors --out runs/x/rg/iter_03/drive.mcap
+
+Iteration 0 drives the base track with the expert alone (shared by every algorithm);
+iteration N >= 1 drives the training tracks with the given novice and the algorithm's rule.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+from rgdagger.cli import add_common_args, run_main
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The command's arguments (its config comes from --config/--set)."""
+    from rgdagger.collect.rules import RULES
+
+    parser = argparse.ArgumentParser(
+        prog="rgdagger-collect",
+        description=__doc__.split("\n\n")[0],
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog=__doc__.split("\n\n", 1)[1],
+    )
+    parser.add_argument(
+        "--algo",
+        default="bc",
+        metavar="NAME",
+        help=f"decision rule: {', '.join(RULES)} (default bc)",
+    )
+    parser.add_argument(
+        "--iteration",
+        type=int,
+        required=True,
+        metavar="N",
+        help="DAgger iteration: 0 = base track, expert only",
+    )
+    parser.add_argument(
+        "--novice",
+        type=Path,
+        default=None,
+        metavar="CHECKPOINT",
+        help="the previous iteration's novice (.safetensors + .json card)",
+    )
+    parser.add_argument(
+        "--out",
+        type=Path,
+        required=True,
+        metavar="FILE.mcap",
+        help="the log to write (FILE.mcap.partial until complete)",
+    )
+    parser.add_argument("--seed", type=int, default=None, help="override the config's seed")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    add_common_args(parser)
+    return parser
+
+
+def collect_main(argv: Sequence[str] | None = None) -> int:
+    """Parse, load the config, drive, print the one-line summary."""
+    args = build_parser().parse_args(argv)
+    from rgdagger.collect.rules import make_rule
+    from rgdagger.collect.session import DriveJob, run_drive
+    from rgdagger.config import load_config
+
+    overrides = list(args.overrides) + ([f"seed={args.seed}"] if args.seed is not None else [])
+    cfg = load_config(args.config, overrides)
+    make_rule(args.algo, cfg.rules)  # unknown names fail before anything is driven
+    job = DriveJob(args.algo, args.iteration, "train", args.novice)
+    summary = run_drive(cfg, job, args.out, progress=not args.no_progress and sys.stderr.isatty())
+    print(f"{args.out}: {summary.line()}")
+    return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point: user errors as one line, tracebacks only with --debug."""
+    return run_main(collect_main, argv)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,229 @@
+"""One drive: tracks laid end to end, a decision rule picking who steers at every step.
+
+The loop is the only place where simulator, camera, novice, expert, rule and log meet:
+
+    frame = camera(state)           what the novice sees (and the log keeps)
+    novice = novice(frame)          mean, variance, P(unsafe)
+    decision = rule(signals, novice, query_expert, rng)
+    applied = expert if decision.expert_controls else novice
+    log(step record, frame); sim.step(applied)
+
+Everything it needs comes in as objects, so another expert (a live human, a remote one) or
+another novice plugs in without touching the loop.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from typing import Protocol
+
+import numpy as np
+
+from rgdagger.collect.camera import NET_HEIGHT, NET_WIDTH, Camera
+from rgdagger.collect.experts import Expert, ExpertView
+from rgdagger.collect.rules import Rule, RuleContext
+from rgdagger.collect.sim import Simulator
+from rgdagger.collect.track import Track
+from rgdagger.config import Config
+from rgdagger.datasets.log import DriveEvent, LogWriter, StepRecord
+
+
+class NoviceLike(Protocol):
+    """What the loop needs of a novice: one frame in, mean/variance/P(unsafe) out."""
+
+    def predict(self, frame: np.ndarray): ...  # -> NoviceOutput
+
+
+@dataclass
+class DriveSummary:
+    """Counts of one drive: the one-line summary a collection prints."""
+
+    steps: int = 0
+    dt: float = 0.2
+    expert_steps: int = 0
+    queried_steps: int = 0
+    falls: int = 0
+    switches: int = 0
+    tracks: int = 0
+    wall_seconds: float = 0.0
+    per_track: list[dict] = field(default_factory=list)
+
+    @property
+    def t_full(self) -> float:
+        """Seconds with the expert in full control."""
+        return self.expert_steps * self.dt
+
+    @property
+    def t_limited(self) -> float:
+        """Seconds the expert was queried (with or without control)."""
+        return self.queried_steps * self.dt
+
+    def line(self) -> str:
+        """The one-line summary."""
+        return (
+            f"{self.steps} steps on {self.tracks} track(s) ({self.steps * self.dt:.0f} s): "
+            f"t_full {self.t_full:.1f} s, t_limited {self.t_limited:.1f} s, "
+            f"falls {self.falls}, control switches {self.switches}"
+        )
+
+
+ProgressHook = Callable[[DriveSummary], None]
+
+
+def drive(
+    tracks: Sequence[tuple[Track, float]],
+    *,
+    cfg: Config,
+    rule: Rule,
+    expert: Expert,
+    novice: NoviceLike | None,
+    iteration: int,
+    rng: np.random.Generator,
+    expert_rng: np.random.Generator,
+    writer: LogWriter | None = None,
+    camera: Camera | None = None,
+    on_step: ProgressHook | None = None,
+    clock: Callable[[], float] = time.time,
+    pace: Callable[[float], None] | None = None,
+) -> DriveSummary:
+    """Drive ``tracks`` ((track, drive seconds) pairs) end to end; log every step.
+
+    ``rng`` feeds the rule's draws, ``expert_rng`` the (simulated) expert; both are consumed
+    in step order, so the same seeds give the same drive. The expert is asked (``act(view,
+    True)``: it is engaged this step) only when the rule queries it. ``pace`` (real-time
+    sleep for a live human) is called once per step with the step's sim time.
+    """
+    camera = camera or Camera(cfg.camera)
+    frame_buf = np.empty((cfg.camera.height, cfg.camera.width, 3), np.uint8)
+    net_size = frame_buf.shape[:2] == (NET_HEIGHT, NET_WIDTH)
+    dt = cfg.sim.dt
+    summary = DriveSummary(dt=dt)
+    t0_wall = time.perf_counter()
+    step = 0
+    sim_offset = 0.0
+    for track_index, (track, seconds) in enumerate(tracks):
+        sim = Simulator(track, cfg.sim, cfg.signals, duration_s=seconds)
+        obs = sim.reset()
+        state, proj, signals = obs.state, obs.projection, obs.signals
+        expert.reset(track, expert_rng)
+        if writer is not None:
+            writer.begin_track(track, track_index, sim_offset)
+        expert_in_control = False
+        track_steps = track_falls = track_expert = 0
+        while True:
+            sim_time = sim_offset + track_steps * dt
+            frame = camera.render(
+                track, state.x, state.y, state.yaw, out=frame_buf, hint=proj.index
+            )
+            out = (
+                novice.predict(frame if net_size else camera.to_network_input(frame))
+                if novice is not None
+                else None
+            )
+            view = sim.expert_view()
+            asked: list[float] = []
+
+            def query_expert(view: ExpertView = view, asked: list[float] = asked) -> float:
+                if not asked:
+                    asked.append(float(expert.act(view, True)))
+                return asked[0]
+
+            ctx = RuleContext(
+                iteration=iteration,
+                signals=signals,
+                novice_mean=None if out is None else float(out.mean),
+                novice_var=None if out is None or out.var is None else float(out.var),
+                novice_p_unsafe=None
+                if out is None or out.p_unsafe is None
+                else float(out.p_unsafe),
+                expert_in_control=expert_in_control,
+            )
+            decision = rule.decide(ctx, query_expert, rng)
+            if decision.expert_controls:
+                applied = decision.expert_steer
+            elif ctx.novice_mean is not None:
+                applied = ctx.novice_mean
+            else:
+                raise RuntimeError(f"rule {rule.name!r} gave control to a missing novice")
+            applied = min(1.0, max(-1.0, float(applied)))
+            result = sim.step(applied)
+            if decision.expert_controls != expert_in_control and track_steps > 0:
+                summary.switches += 1
+            inputs = decision.inputs
+            if writer is not None:
+                writer.write_step(
+                    StepRecord(
+                        track_index=track_index,
+                        track_id=track.track_id,
+                        step=step,
+                        track_step=track_steps,
+                        sim_time=sim_time,
+                        controller=decision.controller,
+                        expert_queried=decision.expert_queried,
+                        expert_steer=decision.expert_steer,
+                        novice_mean=ctx.novice_mean,
+                        novice_var=ctx.novice_var,
+                        novice_p_unsafe=ctx.novice_p_unsafe,
+                        applied_steer=applied,
+                        boundary_distance=signals.boundary_distance,
+                        lateral_offset=signals.lateral_offset,
+                        heading_error=signals.heading_error,
+                        signal_lane=signals.signal_lane,
+                        signal_orient=signals.signal_orient,
+                        rule_z=inputs.z,
+                        rule_beta=inputs.beta,
+                        rule_discrepancy=inputs.discrepancy,
+                        rule_doubt=inputs.doubt,
+                        rule_p=inputs.p,
+                        rule_safety=inputs.safety,
+                        x=state.x,
+                        y=state.y,
+                        yaw=state.yaw,
+                        speed=state.speed,
+                        fall=result.fall,
+                        wall_time=clock(),
+                    ),
+                    frame,
+                )
+                if result.fall:
+                    writer.write_event(
+                        DriveEvent(
+                            "reset",
+                            sim_time + dt,
+                            track_index,
+                            step,
+                            "back on the centreline, parallel to the road",
+                        )
+                    )
+            expert_in_control = decision.expert_controls
+            summary.steps += 1
+            summary.expert_steps += decision.expert_controls
+            summary.queried_steps += decision.expert_queried
+            summary.falls += result.fall
+            track_falls += result.fall
+            track_expert += decision.expert_controls
+            track_steps += 1
+            step += 1
+            if pace is not None:
+                pace(sim_time)
+            if on_step is not None:
+                on_step(summary)
+            state, proj, signals = result.state, result.projection, result.signals
+            if result.done:
+                break
+        sim_offset += track_steps * dt
+        if writer is not None:
+            writer.end_track(sim_offset)
+        summary.tracks += 1
+        summary.per_track.append(
+            {
+                "track_id": track.track_id,
+                "steps": track_steps,
+                "falls": track_falls,
+                "expert_steps": track_expert,
+            }
+        )
+    summary.wall_seconds = time.perf_counter() - t0_wall
+    return summary

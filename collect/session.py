@@ -1,0 +1,213 @@
+"""One collection or test drive, from config to a finished MCAP log.
+
+What an iteration drives (thesis 3.2-3.4): iteration 0 the base track with the expert alone;
+iteration N >= 1 the training tracks with the previous novice and a decision rule; a test
+drive the held-out test tracks with the novice alone (the expert only labels).
+"""
+
+from __future__ import annotations
+
+import zlib
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+
+from rgdagger.collect.camera import Camera
+from rgdagger.collect.experts import make_expert
+from rgdagger.collect.rollout import DriveSummary, drive
+from rgdagger.collect.rules import NoviceOnly, Rule, check_novice, make_rule
+from rgdagger.collect.track import Track
+from rgdagger.collect.tracks import make_track
+from rgdagger.config import Config, config_dict
+from rgdagger.errors import CheckpointError, ConfigError
+
+DriveKind = Literal["train", "test"]
+BASE_ALGORITHM = "base"
+"""Algorithm name of iteration 0: the expert-only drive every algorithm shares."""
+
+
+def rule_rng(
+    seed: int, algorithm: str, iteration: int, kind: DriveKind = "train"
+) -> np.random.Generator:
+    """The decision rule's random stream of one drive; offline re-scoring rebuilds it."""
+    code = zlib.crc32(f"{algorithm}/{kind}".encode())
+    return np.random.default_rng(np.random.SeedSequence([seed, code, iteration, 1]))
+
+
+def expert_rng(
+    seed: int, algorithm: str, iteration: int, kind: DriveKind = "train"
+) -> np.random.Generator:
+    """The (simulated) expert's random stream of one drive (noise of a simulated human)."""
+    code = zlib.crc32(f"{algorithm}/{kind}".encode())
+    return np.random.default_rng(np.random.SeedSequence([seed, code, iteration, 2]))
+
+
+def iteration_tracks(cfg: Config, iteration: int) -> list[tuple[Track, float]]:
+    """(track, drive seconds) of a collection iteration.
+
+    Iteration 0: the base track. Iteration N >= 1: the training tracks, the same ones every
+    iteration as in the thesis (Fig. 3.2), unless ``tracks.fresh_each_iteration``.
+    """
+    if not isinstance(iteration, int) or iteration < 0:
+        raise ConfigError(f"iteration must be an integer >= 0, got {iteration!r}")
+    t = cfg.tracks
+    if iteration == 0:
+        return [(make_track("base", 0, t.base_seconds, cfg.sim, t, cfg.seed), t.base_seconds)]
+    first = (iteration - 1) * t.train_tracks if t.fresh_each_iteration else 0
+    return [
+        (make_track("train", first + k, t.train_seconds, cfg.sim, t, cfg.seed), t.train_seconds)
+        for k in range(t.train_tracks)
+    ]
+
+
+def held_out_tracks(cfg: Config) -> list[tuple[Track, float]]:
+    """(track, drive seconds) of the held-out test drive."""
+    t = cfg.tracks
+    return [
+        (make_track("test", k, t.test_seconds, cfg.sim, t, cfg.seed), t.test_seconds)
+        for k in range(t.test_tracks)
+    ]
+
+
+@dataclass(frozen=True)
+class DriveJob:
+    """What to drive: an algorithm's iteration (collection) or a model's test drive."""
+
+    algorithm: str
+    iteration: int
+    kind: DriveKind = "train"
+    novice: Path | None = None
+
+    def rule(self, cfg: Config) -> Rule:
+        """The decision rule: the expert alone at iteration 0, the novice alone in a test."""
+        if self.kind == "test":
+            return NoviceOnly()
+        if self.iteration == 0:
+            return make_rule("bc", cfg.rules)
+        return make_rule(self.algorithm, cfg.rules)
+
+    @property
+    def logged_algorithm(self) -> str:
+        """Algorithm name in the log's metadata (iteration 0 collections are 'base')."""
+        if self.kind == "train" and self.iteration == 0:
+            return BASE_ALGORITHM
+        return self.algorithm
+
+
+def _load_novice(path: Path | None):
+    if path is None:
+        return None
+    from rgdagger.train.novice import load_novice
+
+    path = Path(path)
+    if not path.exists():
+        raise CheckpointError(f"{path}: novice checkpoint not found")
+    return load_novice(path)
+
+
+def run_drive(
+    cfg: Config,
+    job: DriveJob,
+    out: str | Path,
+    *,
+    progress: bool = True,
+    expert=None,
+    camera: Camera | None = None,
+    pace=None,
+) -> DriveSummary:
+    """Drive ``job`` and write its log to ``out`` (``out.partial`` until complete).
+
+    ``expert`` replaces the configured one (a live human, a remote expert).
+    """
+    from rgdagger.datasets.log import LogWriter
+    from rgdagger.datasets.records import RunMetadata, TrackInfo
+
+    if job.kind == "train" and job.iteration >= 1 and job.novice is None:
+        raise ConfigError(
+            f"iteration {job.iteration} of {job.algorithm!r} needs the previous novice: "
+            f"pass --novice CHECKPOINT"
+        )
+    if job.kind == "test" and job.novice is None:
+        raise ConfigError("a test drive needs a novice: pass --novice CHECKPOINT")
+    rule = job.rule(cfg)
+    novice = _load_novice(job.novice)
+    if novice is not None:
+        members = int(getattr(novice, "members", 1))
+        check_novice(
+            rule,
+            has_novice=True,
+            has_variance=members > 1,
+            has_p_unsafe=bool(getattr(novice, "has_safety", False)),
+            where=str(job.novice),
+        )
+    elif rule.needs_novice:
+        check_novice(rule, has_novice=False, has_variance=False, has_p_unsafe=False)
+    tracks = held_out_tracks(cfg) if job.kind == "test" else iteration_tracks(cfg, job.iteration)
+    expert = expert if expert is not None else make_expert(cfg.expert, cfg.sim)
+    meta = RunMetadata(
+        algorithm=job.logged_algorithm,
+        iteration=job.iteration,
+        seed=cfg.seed,
+        dt=cfg.sim.dt,
+        config=config_dict(cfg),
+        tracks=tuple(TrackInfo.of(t) for t, _ in tracks),
+    )
+    total = sum(max(1, round(sec / cfg.sim.dt)) for _, sec in tracks)
+    bar = _progress(total, f"{job.kind} {job.logged_algorithm} iter {job.iteration}", progress)
+    out = Path(out)
+    writer = LogWriter(out, meta, cfg.log, novice=job.novice)
+    try:
+        summary = drive(
+            tracks,
+            cfg=cfg,
+            rule=rule,
+            expert=expert,
+            novice=novice,
+            iteration=job.iteration,
+            rng=rule_rng(cfg.seed, job.logged_algorithm, job.iteration, job.kind),
+            expert_rng=expert_rng(cfg.seed, job.logged_algorithm, job.iteration, job.kind),
+            writer=writer,
+            camera=camera,
+            on_step=bar,
+            pace=pace,
+        )
+    except BaseException:
+        writer.abort()
+        raise
+    finally:
+        bar.close()
+    writer.close()
+    return summary
+
+
+class _progress:
+    """A tqdm bar with the live expert share and falls (quiet when disabled or not a TTY)."""
+
+    def __init__(self, total: int, desc: str, enabled: bool) -> None:
+        from tqdm import tqdm
+
+        self._bar = tqdm(
+            total=total,
+            desc=desc,
+            unit="step",
+            disable=not enabled,
+            dynamic_ncols=True,
+            leave=False,
+        )
+        self._n = 0
+
+    def __call__(self, summary: DriveSummary) -> None:
+        self._n += 1
+        if self._n % 25 == 0:
+            self._bar.update(25)
+            self._bar.set_postfix(
+                expert=f"{summary.expert_steps / max(summary.steps, 1):.0%}",
+                falls=summary.falls,
+                refresh=False,
+            )
+
+    def close(self) -> None:
+        self._bar.update(self._n % 25)
+        self._bar.close()

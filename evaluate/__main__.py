@@ -1,0 +1,326 @@
+"""``python -m rgdagger.evaluate COMMAND``: test drives, reports, re-scoring, Rerun replay.
+
+Subcommands live in ``COMMANDS`` (name -> Subcommand(help, add_arguments, run)); a command is
+added by adding an entry: ``add_arguments(parser)`` declares its options (the common --debug,
+--config and --set are added for every command), ``run(args) -> int`` does the work.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+import warnings
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import NamedTuple
+from urllib.parse import quote
+
+from rgdagger.cli import add_common_args, run_main
+
+os.environ.setdefault("RERUN_ANALYTICS", "off")
+
+
+class Subcommand(NamedTuple):
+    help: str
+    add_arguments: Callable[[argparse.ArgumentParser], None]
+    run: Callable[[argparse.Namespace], int]
+    config: bool = True
+    """Whether the command takes --config FILE / --set KEY=VALUE."""
+
+
+# --- replay -----------------------------------------------------------------------------------
+def _replay_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "logs", nargs="+", metavar="LOG",
+        help="MCAP logs (.mcap, .mcap.partial) or folders searched for them",
+    )  # fmt: skip
+    p.add_argument(
+        "--rrd", metavar="OUT", type=Path, default=None,
+        help="write .rrd: a file for one log or --session, else a folder (one file per log); "
+        "default without --spawn/--serve: LOG's name with .rrd next to each log "
+        "(session.rrd next to the first log with --session)",
+    )  # fmt: skip
+    p.add_argument(
+        "--session", action="store_true",
+        help="one recording for all logs, each under iter_NN/<stem> (a tab per log)",
+    )  # fmt: skip
+    p.add_argument("--spawn", action="store_true", help="open a native Rerun viewer and stream")
+    p.add_argument("--viewer-port", type=int, default=9876, help="port of the spawned viewer")
+    p.add_argument(
+        "--serve", action="store_true",
+        help="serve the recordings over gRPC and a web viewer until Ctrl-C",
+    )  # fmt: skip
+    p.add_argument(
+        "--bind", default="127.0.0.1",
+        help="address --serve listens on (default localhost only; 0.0.0.0 for all interfaces)",
+    )  # fmt: skip
+    p.add_argument("--grpc-port", type=int, default=9876, help="gRPC port of --serve")
+    p.add_argument("--web-port", type=int, default=9090, help="web viewer port of --serve")
+    p.add_argument(
+        "--server-memory-limit", default="1GiB",
+        help="how much the --serve server buffers for late viewers (e.g. 4GiB, 50%%)",
+    )  # fmt: skip
+    p.add_argument(
+        "--window", type=float, default=30.0, metavar="SECONDS",
+        help="history the plots show behind the time cursor (0: the whole log)",
+    )  # fmt: skip
+    p.add_argument(
+        "--strict", action="store_true",
+        help="refuse damaged or incomplete logs (default: replay what is readable, warn)",
+    )  # fmt: skip
+    p.add_argument("--batch-steps", type=int, default=512, help="steps per columnar chunk")
+    p.add_argument("--quiet", action="store_true", help="no per-log summary lines")
+
+
+def _replay_run(args: argparse.Namespace) -> int:
+    from rgdagger.errors import ConfigError
+    from rgdagger.evaluate import replay
+
+    if args.batch_steps < 1:
+        raise ConfigError(f"--batch-steps must be >= 1, got {args.batch_steps}")
+    if args.window < 0:
+        raise ConfigError(f"--window must be >= 0 s, got {args.window}")
+    if args.spawn and args.serve and args.viewer_port == args.grpc_port:
+        raise ConfigError(
+            f"--spawn and --serve both want port {args.grpc_port}: give the viewer another "
+            f"with --viewer-port"
+        )
+    logs = replay.find_logs(args.logs)
+    report = None if args.quiet else (lambda s: print(s.summary(), file=sys.stderr))
+    options = dict(
+        session=args.session, strict=args.strict, window_s=args.window or None,
+        batch_steps=args.batch_steps, progress=report,
+    )  # fmt: skip
+    server = None
+    try:
+        if args.serve:
+            server = replay.start_server(
+                args.bind, args.grpc_port, args.web_port, args.server_memory_limit
+            )
+        live = args.spawn or server is not None
+        sinks = replay.Sinks(
+            rrd=args.rrd, spawn=args.spawn, viewer_port=args.viewer_port,
+            grpc_url=server.grpc_url if server is not None else None,
+        )  # fmt: skip
+        if args.rrd is not None or live:
+            stats = replay.replay_logs(logs, sinks, **options)
+        elif args.session:
+            out = logs[0].with_name("session.rrd")
+            stats = replay.replay_logs(logs, replay.Sinks(rrd=out), **options)
+        else:  # default: LOG.rrd next to each log
+            stats = []
+            for log in logs:
+                out = log.with_name(f"{replay.log_stem(log)}.rrd")
+                stats += replay.replay_logs([log], replay.Sinks(rrd=out), **options)
+        if server is not None:
+            viewer = f"{server.web_url}/?url={quote(server.grpc_url, safe='')}"
+            print(
+                f"serving {len(stats)} log(s): open {viewer} in a browser, or run "
+                f"`rerun {server.grpc_url}`; Ctrl-C stops the server",
+                file=sys.stderr,
+            )
+            serve_until_interrupted(server)
+    finally:
+        if server is not None:
+            server.stop()
+    return 0
+
+
+def serve_until_interrupted(server) -> None:
+    """Block while the server runs; Ctrl-C ends serving normally."""
+    try:
+        while server.process.poll() is None:
+            time.sleep(0.5)
+    except KeyboardInterrupt:
+        print("stopped serving", file=sys.stderr)
+
+
+# --- drive ------------------------------------------------------------------------------------
+def _drive_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--novice",
+        type=Path,
+        required=True,
+        metavar="CHECKPOINT",
+        help="the model to test (.safetensors + .json card)",
+    )
+    p.add_argument(
+        "--algo",
+        default="bc",
+        metavar="NAME",
+        help="algorithm the model belongs to (recorded in the log)",
+    )
+    p.add_argument(
+        "--iteration",
+        type=int,
+        required=True,
+        metavar="N",
+        help="the model's DAgger iteration (recorded in the log)",
+    )
+    p.add_argument("--out", type=Path, required=True, metavar="FILE.mcap", help="test-drive log")
+    p.add_argument("--seed", type=int, default=None, help="override the config's seed")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def _drive_run(args: argparse.Namespace) -> int:
+    from rgdagger.collect.session import DriveJob, run_drive
+    from rgdagger.config import load_config
+
+    overrides = list(args.overrides) + ([f"seed={args.seed}"] if args.seed is not None else [])
+    cfg = load_config(args.config, overrides)
+    job = DriveJob(args.algo, args.iteration, "test", args.novice)
+    summary = run_drive(cfg, job, args.out, progress=not args.no_progress and sys.stderr.isatty())
+    km = summary.steps * cfg.sim.dt * cfg.sim.speed_ms / 1000.0
+    print(
+        f"{args.out}: test drive of {args.algo} iteration {args.iteration}: "
+        f"{summary.steps} steps ({km:.2f} km), falls {summary.falls}"
+    )
+    return 0
+
+
+# --- report -----------------------------------------------------------------------------------
+def _report_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("logs", nargs="+", metavar="LOG", help="drive and test logs, or folders")
+    p.add_argument("--out", type=Path, required=True, metavar="DIR", help="report folder")
+
+
+def _report_run(args: argparse.Namespace) -> int:
+    from rgdagger.config import config_dict, load_config
+    from rgdagger.datasets.index import index_logs
+    from rgdagger.evaluate.replay import find_logs
+    from rgdagger.evaluate.report import write_report
+    from rgdagger.evaluate.reporting import split_index
+
+    cfg = load_config(args.config, args.overrides)
+    logs = find_logs(args.logs)
+    index = index_logs(logs)
+    train, test = split_index(index.frame)
+    seeds = sorted(set(index.frame["seed"].unique().to_list()))
+    path = write_report(args.out, train, test, config_dict(cfg), seeds)
+    print(f"{path}: {len(logs)} logs, {index.frame.height} steps, seeds {seeds}")
+    return 0
+
+
+# --- rescore ----------------------------------------------------------------------------------
+def _rescore_args(p: argparse.ArgumentParser) -> None:
+    from rgdagger.collect.rules import RULES
+
+    p.add_argument("logs", nargs="+", metavar="LOG", help="logs (or folders) to re-score")
+    p.add_argument(
+        "--rule",
+        default=None,
+        metavar="NAME",
+        help=f"apply this rule ({', '.join(RULES)}) with the config's [rules]",
+    )
+    p.add_argument(
+        "--draws",
+        choices=("seed", "logged"),
+        default="seed",
+        help="the rule's z: rebuilt from the drive's seed, or the logged rule_z",
+    )
+    p.add_argument(
+        "--checkpoint",
+        type=Path,
+        default=None,
+        metavar="CKPT",
+        help="also score this novice on the logged frames against expert labels",
+    )
+    p.add_argument(
+        "--attached", action="store_true", help="also score each log's own attached novice"
+    )
+    p.add_argument(
+        "--out",
+        type=Path,
+        default=None,
+        metavar="DIR",
+        help="write rescore.md and rescore.csv here",
+    )
+
+
+def _rescore_run(args: argparse.Namespace) -> int:
+    from rgdagger.config import load_config
+    from rgdagger.errors import ConfigError
+    from rgdagger.evaluate.replay import find_logs
+    from rgdagger.evaluate.reporting import rescore_logs
+
+    if args.rule is None and args.checkpoint is None and not args.attached:
+        raise ConfigError("rescore: give --rule NAME, --checkpoint CKPT and/or --attached")
+    cfg = load_config(args.config, args.overrides)
+    from rgdagger.evaluate.reporting import table_markdown
+
+    table = rescore_logs(
+        find_logs(args.logs),
+        cfg,
+        rule=args.rule,
+        draws=args.draws,
+        checkpoint=args.checkpoint,
+        attached=args.attached,
+        out=args.out,
+    )
+    print(table_markdown(table.with_columns(pl_basename(table))), end="")
+    return 0
+
+
+def pl_basename(table):
+    """The file column shortened to its last two path parts, for the terminal."""
+    import polars as pl
+
+    return pl.col("file").map_elements(
+        lambda f: "/".join(Path(f).parts[-2:]), return_dtype=pl.String
+    )
+
+
+COMMANDS: dict[str, Subcommand] = {
+    "drive": Subcommand(
+        "drive a model on the held-out test track(s); log it", _drive_args, _drive_run
+    ),
+    "report": Subcommand(
+        "tables (Markdown, CSV), plots and report.md from logs", _report_args, _report_run
+    ),
+    "rescore": Subcommand(
+        "what another rule or novice would have done on logged drives", _rescore_args, _rescore_run
+    ),
+    "replay": Subcommand(
+        "replay logs into Rerun (.rrd file, spawned viewer or served over gRPC/web)",
+        _replay_args,
+        _replay_run,
+        config=False,
+    ),
+}
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="python -m rgdagger.evaluate", description=__doc__.splitlines()[0]
+    )
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    for name, cmd in COMMANDS.items():
+        p = sub.add_parser(name, help=cmd.help, description=cmd.help)
+        add_common_args(p, config=cmd.config)
+        cmd.add_arguments(p)
+        p.set_defaults(_run=cmd.run)
+    return parser
+
+
+def _show_warning(message, category, filename, lineno, file=None, line=None) -> None:
+    print(f"warning: {message}", file=sys.stderr)
+
+
+def _main(argv: Sequence[str] | None) -> int:
+    args = build_parser().parse_args(argv)
+    with warnings.catch_warnings():
+        warnings.simplefilter("always")
+        if not args.debug:
+            warnings.showwarning = _show_warning
+        return int(args._run(args) or 0)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point (console script ``rgdagger-evaluate``)."""
+    return run_main(_main, argv)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

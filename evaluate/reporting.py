@@ -1,0 +1,125 @@
+"""The I/O edge of evaluation: logs in, report tables and re-scoring tables out."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+import polars as pl
+
+from rgdagger.collect.session import BASE_ALGORITHM, rule_rng
+from rgdagger.config import Config
+from rgdagger.errors import DataError
+
+
+def split_index(frame: pl.DataFrame) -> tuple[pl.DataFrame, pl.DataFrame]:
+    """(training drives, test drives) of an index; the shared base drive is given to every
+    algorithm found in the index (iteration 0 is the same expert drive for all of them)."""
+    train = frame.filter(pl.col("kind") == "train")
+    test = frame.filter(pl.col("kind") == "test")
+    algos = sorted(set(frame["algorithm"].unique().to_list()) - {BASE_ALGORITHM})
+    base = train.filter(pl.col("algorithm") == BASE_ALGORITHM)
+    rest = train.filter(pl.col("algorithm") != BASE_ALGORITHM)
+    if base.height and algos:
+        copies = [base.with_columns(pl.lit(a).alias("algorithm")) for a in algos]
+        train = pl.concat([*copies, rest], how="vertical")
+    return train, test
+
+
+def table_markdown(table: pl.DataFrame) -> str:
+    """A polars frame as a Markdown table (floats with three decimals)."""
+    cols = table.columns
+    lines = ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
+    for row in table.iter_rows():
+        cells = [f"{v:.3f}" if isinstance(v, float) else ("" if v is None else str(v))
+                 for v in row]  # fmt: skip
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def _atomic_write(path: Path, text: str) -> None:
+    tmp = path.with_name(f".{path.name}.partial")
+    tmp.write_text(text)
+    tmp.replace(path)
+
+
+def rescore_logs(
+    logs: Sequence[Path],
+    cfg: Config,
+    *,
+    rule: str | None = None,
+    draws: str = "seed",
+    checkpoint: Path | None = None,
+    attached: bool = False,
+    out: Path | None = None,
+) -> pl.DataFrame:
+    """One row per log: logged expert time and switches, and what ``rule`` (with ``cfg.rules``)
+    and/or a novice would have done. Writes rescore.md/.csv to ``out`` when given."""
+    from rgdagger.collect.rules import make_rule
+    from rgdagger.datasets.index import file_kind
+    from rgdagger.datasets.log import LogReader
+    from rgdagger.evaluate.rescore import novice_error, rescore_rule, switches_of, track_starts_of
+
+    chosen = make_rule(rule, cfg.rules) if rule is not None else None
+    fixed = None
+    if checkpoint is not None:
+        from rgdagger.train.novice import load_novice
+
+        fixed = load_novice(checkpoint)
+    rows = []
+    for path in logs:
+        reader = LogReader(path)
+        meta = reader.metadata
+        steps = reader.steps_frame()
+        if steps.height == 0:
+            raise DataError(f"{path}: the log has no steps")
+        dt = float(meta.dt)
+        kind = file_kind([t.kind for t in meta.tracks])
+        starts = track_starts_of(steps)
+        logged = (steps["controller"] == "expert").to_numpy()
+        row = {
+            "file": str(path), "algorithm": meta.algorithm, "iteration": meta.iteration,
+            "seed": meta.seed, "kind": kind, "steps": steps.height,
+            "logged_t_full": float(logged.sum() * dt),
+            "logged_t_limited": float(steps["expert_queried"].sum() * dt),
+            "logged_switches": switches_of(logged, starts),
+        }  # fmt: skip
+        if chosen is not None:
+            z = None
+            if draws == "logged":
+                if steps["rule_z"].null_count():
+                    raise DataError(f"{path}: rule_z is not logged at every step; use --draws seed")
+                z = steps["rule_z"].to_numpy()
+            rng = rule_rng(meta.seed, meta.algorithm, meta.iteration, kind)
+            res = rescore_rule(steps, chosen, meta.iteration, rng, dt, z=z, where=str(path))
+            row |= {
+                "rule": chosen.name, "t_full": res.t_full, "t_limited": res.t_limited,
+                "switches": res.switches, "labels": res.labels, "agreement": res.agreement,
+            }  # fmt: skip
+        for label, novice in (("checkpoint", fixed), ("attached", None if not attached else 1)):
+            if novice is None:
+                continue
+            if label == "attached":
+                att = reader.novice_checkpoint()
+                if att is None:
+                    raise DataError(f"{path}: no novice attached (an iteration-0 drive)")
+                from rgdagger.train.novice import load_novice_bytes
+
+                novice = load_novice_bytes(att.weights, att.card)
+            frames = np.stack([f for _, f in reader.iter_frames(steps["step"].to_list())])
+            pred = novice.predict_batch(frames).mean
+            labels = steps["expert_steer"].to_numpy().astype(np.float64)
+            err = novice_error(pred, labels)
+            row |= {f"{label}_mse": err["mse"], f"{label}_mae": err["mae"],
+                    f"{label}_labelled": err["labelled"]}  # fmt: skip
+        rows.append(row)
+        reader.close()
+    table = pl.DataFrame(rows)
+    if out is not None:
+        out.mkdir(parents=True, exist_ok=True)
+        _atomic_write(out / "rescore.md", table_markdown(table))
+        tmp = out / ".rescore.csv.partial"
+        table.write_csv(tmp)
+        tmp.replace(out / "rescore.csv")
+    return table

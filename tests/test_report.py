@@ -1,0 +1,253 @@
+"""Report tables, plots and report.md from a synthetic step index with known numbers."""
+
+from __future__ import annotations
+
+import math
+import re
+import struct
+from pathlib import Path
+
+import polars as pl
+import pytest
+
+from rgdagger.errors import DataError
+from rgdagger.evaluate import plots
+from rgdagger.evaluate import report as r
+from rgdagger.evaluate.metrics import eval_metrics, train_metrics
+
+DT = 0.2
+SPEED = 20.0 / 3.6
+T975_2 = 4.302652729749  # t(0.975, 2)
+
+
+def drive(
+    algorithm: str,
+    seed: int,
+    iteration: int,
+    kind: str,
+    controller: str,
+    queried: str,
+    falls: int = 0,
+) -> pl.DataFrame:
+    """One single-track drive; the first `falls` steps are falls."""
+    n = len(controller)
+    q = [c == "1" for c in queried]
+    return pl.DataFrame(
+        {
+            "track_index": [0] * n,
+            "step": list(range(n)),
+            "controller": ["expert" if c == "E" else "novice" for c in controller],
+            "expert_queried": q,
+            "expert_steer": [0.5 if x else None for x in q],
+            "novice_mean": [0.25] * n,
+            "fall": [i < falls for i in range(n)],
+            "speed": [SPEED] * n,
+            "dt": [DT] * n,
+            "file": [f"{algorithm}/s{seed}/i{iteration}/{kind}.mcap"] * n,
+            "file_sha256": [f"{seed:064d}"] * n,
+            "algorithm": [algorithm] * n,
+            "iteration": [iteration] * n,
+            "seed": [seed] * n,
+            "kind": [kind] * n,
+        },
+        schema_overrides={"expert_steer": pl.Float64, "iteration": pl.Int32, "seed": pl.Int64},
+    )
+
+
+def synthetic_index(seeds: tuple[int, ...]) -> pl.DataFrame:
+    """bc: expert drives all 10 steps. rg: seed + iteration expert steps of 10, queried only
+    then. Test drives of 20 steps: bc falls 10 - iteration, rg falls seed + iteration."""
+    frames = []
+    for s in seeds:
+        for i in range(3):
+            frames.append(drive("bc", s, i, "train", "E" * 10, "1" * 10))
+            e = 10 if i == 0 else s + i
+            frames.append(
+                drive("rg", s, i, "train", "N" * (10 - e) + "E" * e, "0" * (10 - e) + "1" * e)
+            )
+            frames.append(drive("bc", s, i, "test", "N" * 20, "1" * 20, falls=10 - i))
+            frames.append(drive("rg", s, i, "test", "N" * 20, "0" * 20, falls=s + i))
+    return pl.concat(frames)
+
+
+@pytest.fixture(scope="module")
+def three_seeds() -> tuple[pl.DataFrame, pl.DataFrame]:
+    index = synthetic_index((1, 2, 3))
+    return train_metrics(index), eval_metrics(index)
+
+
+def test_format_number():
+    assert r.format_number(3000.0000000002) == "3000"
+    assert r.format_number(46.4213) == "46.42"
+    assert r.format_number(0.0012, 2) == "1.2e-03"
+    assert r.format_number(0.0) == "0"
+    assert r.format_number(None) == r.MISSING
+    assert r.format_number(float("nan")) == r.MISSING
+    assert r.format_mean(2.0, 1.0) == "2 ± 1"
+    assert r.format_mean(2.5, None) == "2.50"
+    assert r.format_mean(1392.0, 3.61) == "1392.00 ± 3.61"
+    assert r.format_interval(2.0, 0.5) == "[1.50, 2.50]"
+    assert r.format_interval(2.0, None) == r.MISSING
+
+
+def test_markdown_table():
+    text = r.markdown_table(["a", "b|c"], [["x", "1"], ["y", "2"]])
+    assert text.splitlines() == ["| a | b\\|c |", "| :--- | ---: |", "| x | 1 |", "| y | 2 |"]
+    with pytest.raises(ValueError, match="2 cells"):
+        r.markdown_table(["a", "b"], [["x"]])
+
+
+def test_table_4_1_numbers(three_seeds):
+    train, _ = three_seeds
+    table = r.total_expert_time_table(train)
+    frame = table.frame
+    assert frame.get_column("mode").to_list() == ["t_limited", "t_full"]
+    # bc: 2 iterations (base left out) x 10 steps x 0.2 s = 4 s, every seed
+    assert frame.get_column("bc").to_list() == pytest.approx([4.0, 4.0])
+    assert frame.get_column("bc_std").to_list() == pytest.approx([0.0, 0.0])
+    # rg, seed s: 0.2 * ((s + 1) + (s + 2)) -> 1.0, 1.4, 1.8: mean 1.4, std 0.4
+    assert frame.get_column("rg").to_list() == pytest.approx([1.4, 1.4])
+    assert frame.get_column("rg_std").to_list() == pytest.approx([0.4, 0.4])
+    assert frame.get_column("rg_ci95")[1] == pytest.approx(T975_2 * 0.4 / math.sqrt(3))
+    md = table.markdown
+    assert md.splitlines()[0] == "| Mode | Behavior Cloning | RG-DAgger |"
+    assert "| t_full | 4 ± 0 | 1.40 ± 0.40 |" in md
+    assert "t_full 95% CI" in md and "[0.41, 2.39]" in md
+    assert "3 seeds" in table.caption and "iteration(s) 0 left out" in table.caption
+
+
+def test_table_4_1_with_base_included(three_seeds):
+    train, _ = three_seeds
+    frame = r.total_expert_time_table(train, exclude_iterations=()).frame
+    assert frame.get_column("bc").to_list() == pytest.approx([6.0, 6.0])
+    assert frame.get_column("rg").to_list() == pytest.approx([3.4, 3.4])
+
+
+def test_one_seed_has_no_spread_or_interval():
+    index = synthetic_index((2,))
+    table = r.total_expert_time_table(train_metrics(index))
+    assert table.frame.get_column("rg").to_list() == pytest.approx([1.4, 1.4])
+    assert table.frame.get_column("rg_std").null_count() == 2
+    assert table.frame.get_column("rg_ci95").null_count() == 2
+    assert "CI" not in table.markdown and "±" not in table.markdown
+    assert "one seed" in table.caption
+    falls = r.falls_summary_table(eval_metrics(index))
+    assert falls.markdown.splitlines()[0] == (
+        "| DAgger variant | Mean (Average) | Standard deviation |"
+    )
+
+
+def test_table_4_2_numbers(three_seeds):
+    train, _ = three_seeds
+    table = r.expert_time_per_iteration_table(train)
+    frame = table.frame
+    assert frame.get_column("iteration").to_list() == [0, 1, 2]
+    assert frame.get_column("bc_t_full").to_list() == pytest.approx([2.0, 2.0, 2.0])
+    # rg at iteration 1: 0.2 * (s + 1) -> 0.4, 0.6, 0.8
+    assert frame.get_column("rg_t_full").to_list() == pytest.approx([2.0, 0.6, 0.8])
+    assert frame.get_column("rg_t_limited").to_list() == pytest.approx([2.0, 0.6, 0.8])
+    assert frame.get_column("rg_t_full_std")[1] == pytest.approx(0.2)
+    assert "rg_t_full_ci95" in frame.columns
+    assert "| 1 | 2 ± 0 | 2 ± 0 | 0.60 ± 0.20 | 0.60 ± 0.20 |" in table.markdown
+
+
+def test_table_4_3_numbers(three_seeds):
+    _, test = three_seeds
+    table = r.falls_summary_table(test)
+    rows = {row["algorithm"]: row for row in table.frame.iter_rows(named=True)}
+    # rg, seed s: models 1, 2 fall s + 1, s + 2 -> mean s + 1.5, std sqrt(0.5)
+    rg = rows["rg"]
+    assert rg["models"] == 2 and rg["n_seeds"] == 3
+    assert rg["mean_falls"] == pytest.approx(3.5)
+    assert rg["std_falls"] == pytest.approx(math.sqrt(0.5))
+    assert rg["mean_falls_std_over_seeds"] == pytest.approx(1.0)
+    assert rg["mean_falls_ci95"] == pytest.approx(T975_2 / math.sqrt(3))
+    assert rg["total_falls"] == pytest.approx(7.0)
+    # bc: models fall 9, 8 in every seed
+    assert rows["bc"]["mean_falls"] == pytest.approx(8.5)
+    assert rows["bc"]["mean_falls_std_over_seeds"] == pytest.approx(0.0)
+    assert "| RG-DAgger | 3.50 | 0.71 | 1 | [1.02, 5.98] | 3 |" in table.markdown
+
+
+def test_falls_per_model_and_test_drive_tables(three_seeds):
+    _, test = three_seeds
+    frame = r.falls_per_model_table(test).frame
+    assert frame.get_column("iteration").to_list() == [0, 1, 2]
+    assert frame.get_column("bc").to_list() == pytest.approx([10.0, 9.0, 8.0])
+    assert frame.get_column("rg").to_list() == pytest.approx([2.0, 3.0, 4.0])  # mean of s + i
+    drives = r.eval_drives_table(test).frame
+    bc0 = drives.filter((pl.col("algorithm") == "bc") & (pl.col("iteration") == 0)).row(
+        0, named=True
+    )
+    assert bc0["novice_mse_mean"] == pytest.approx(0.0625)  # (0.25 - 0.5) ** 2
+    assert bc0["falls_per_km_mean"] == pytest.approx(10 / (20 * DT * SPEED / 1000))
+    rg0 = drives.filter((pl.col("algorithm") == "rg") & (pl.col("iteration") == 0)).row(
+        0, named=True
+    )
+    assert rg0["novice_mse_mean"] is None  # rg's test drives were never labelled
+
+
+def test_control_switches_table(three_seeds):
+    train, _ = three_seeds
+    rows = {
+        row["algorithm"]: row for row in r.control_switches_table(train).frame.iter_rows(named=True)
+    }
+    assert rows["bc"]["switches_mean"] == 0 and rows["bc"]["mean_takeover_s_mean"] is None
+    # rg: one takeover per iteration, none handed back (the run ends with the track)
+    assert rows["rg"]["takeovers_mean"] == 2 and rows["rg"]["handbacks_mean"] == 0
+    assert rows["rg"]["mean_takeover_s_mean"] == pytest.approx((0.5 + 0.7 + 0.9) / 3)
+
+
+def png_size(path: Path) -> tuple[int, int]:
+    data = path.read_bytes()
+    assert data[:8] == b"\x89PNG\r\n\x1a\n"
+    return struct.unpack(">II", data[16:24])
+
+
+def test_write_report(tmp_path):
+    index = synthetic_index((1, 2, 3))
+    config = {"rules": {"beta0": 0.75}, "seed": 1}
+    out = r.write_report(tmp_path / "rep", index, index, config, seeds=[1, 2, 3])
+    assert out == tmp_path / "rep" / "report.md"
+    text = out.read_text()
+    assert "Seeds: 1, 2, 3 (3 seeds)." in text and "Seeds found" not in text
+    assert '"beta0": 0.75' in text
+    links = re.findall(r"\]\(([^)]+)\)", text)
+    assert len(links) >= 2 * 7 + 4 + 2
+    for link in links:
+        assert (out.parent / link).is_file(), link
+    for key, name in plots.FIGURE_FILES.items():
+        png = out.parent / "plots" / name
+        assert f"plots/{name}" in text, key
+        assert png.stat().st_size > 5000
+        assert png_size(png) == (
+            round(plots.FIGSIZE[0] * plots.DPI),
+            round(plots.FIGSIZE[1] * plots.DPI),
+        )
+    csv = pl.read_csv(out.parent / "tables" / "table_4_1_total_expert_time.csv")
+    assert csv.get_column("rg").to_list() == pytest.approx([1.4, 1.4])
+    sources = pl.read_csv(out.parent / "tables" / "sources.csv")
+    assert sources.height == 2 * 2 * 3 * 3  # algorithms x kinds x iterations x seeds
+    leftovers = [p for p in out.parent.rglob("*") if p.name.startswith(".")]
+    assert leftovers == []
+
+
+def test_write_report_one_side_and_errors(tmp_path):
+    index = synthetic_index((1,))
+    train_only = index.filter(pl.col("kind") == "train")
+    out = r.write_report(tmp_path, train_only, train_only, {}, seeds=[7])
+    text = out.read_text()
+    assert "Seeds found in the logs: 1." in text
+    assert "Table 4.1" in text and "Table 4.3" not in text
+    assert (tmp_path / "plots" / plots.FIGURE_FILES["fig_4_2"]).is_file()
+    assert not (tmp_path / "plots" / plots.FIGURE_FILES["fig_4_3"]).exists()
+    with pytest.raises(DataError, match="no training drives and no test drives"):
+        r.write_report(tmp_path / "x", index.clear(), index.clear(), {}, seeds=[])
+
+
+def test_plot_one_seed_and_empty(tmp_path):
+    index = synthetic_index((1,))
+    path = plots.plot_falls_per_model(eval_metrics(index), tmp_path / "f.png")
+    assert png_size(path) == (800, 450)
+    empty = plots.plot_total_falls(eval_metrics(index.clear()), tmp_path / "e.png")
+    assert empty.stat().st_size > 0

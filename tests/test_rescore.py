@@ -1,0 +1,138 @@
+"""Offline re-scoring and the evaluate commands (drive, report, rescore) on tiny real logs."""
+
+from __future__ import annotations
+
+import csv
+
+import numpy as np
+import polars as pl
+import pytest
+
+from rgdagger.collect.rules import make_rule
+from rgdagger.collect.session import DriveJob, rule_rng, run_drive
+from rgdagger.config import load_config
+from rgdagger.datasets.log import LogReader
+from rgdagger.errors import DataError
+from rgdagger.evaluate.__main__ import main as evaluate_cli
+from rgdagger.evaluate.reporting import rescore_logs, split_index
+from rgdagger.evaluate.rescore import novice_error, rescore_rule, switches_of
+
+TINY = ["tracks.train_tracks=2", "tracks.train_seconds=8", "tracks.test_seconds=6"]
+
+
+@pytest.fixture(scope="module")
+def logs(tmp_path_factory):
+    from rgdagger.train.novice import init_novice
+
+    root = tmp_path_factory.mktemp("logs")
+    cfg = load_config(overrides=TINY)
+    ckpt = init_novice(members=1, seed=3, out=root / "n.safetensors")
+    out = {}
+    for algo in ("vanilla", "rg"):
+        out[algo] = root / f"{algo}.mcap"
+        run_drive(cfg, DriveJob(algo, 2, "train", ckpt), out[algo], progress=False)
+    out["test"] = root / "test.mcap"
+    run_drive(cfg, DriveJob("vanilla", 2, "test", ckpt), out["test"], progress=False)
+    out["ckpt"] = ckpt
+    return out
+
+
+def test_switches_by_hand():
+    controls = np.array([0, 1, 1, 0, 0, 1, 1, 0], dtype=bool)
+    starts = np.array([1, 0, 0, 0, 1, 0, 0, 0], dtype=bool)
+    # changes at 1, 3 (track 0) and 5, 7 (track 1); the change into step 4 is a track start
+    assert switches_of(controls, starts) == 4
+    assert switches_of(controls[:1], starts[:1]) == 0
+
+
+def test_novice_error_by_hand():
+    err = novice_error(np.array([0.1, 0.5, -0.2]), np.array([0.0, np.nan, 0.2]))
+    assert err["labelled"] == 2
+    assert err["mse"] == pytest.approx((0.01 + 0.16) / 2)
+    assert err["mae"] == pytest.approx((0.1 + 0.4) / 2)
+    with pytest.raises(DataError, match="no step"):
+        novice_error(np.zeros(2), np.full(2, np.nan))
+
+
+def test_vanilla_rescored_with_its_own_seed_reproduces_the_log(logs):
+    reader = LogReader(logs["vanilla"])
+    steps, meta = reader.steps_frame(), reader.metadata
+    rule = make_rule("vanilla", load_config().rules)
+    res = rescore_rule(steps, rule, meta.iteration, rule_rng(meta.seed, "vanilla", 2), meta.dt)
+    logged = (steps["controller"] == "expert").to_numpy()
+    assert np.array_equal(res.controls, logged) and res.agreement == 1.0
+    assert res.t_full == pytest.approx(logged.sum() * meta.dt)
+    # another seed gives another sequence
+    other = rescore_rule(steps, rule, meta.iteration, np.random.default_rng(99), meta.dt)
+    assert other.agreement < 1.0
+    # a larger beta0 hands the expert more time on the same states
+    greedy = make_rule("vanilla", load_config(overrides=["rules.beta0=1.0", "rules.lam=1.0"]).rules)
+    assert rescore_rule(
+        steps, greedy, 2, np.random.default_rng(0), meta.dt
+    ).t_full == pytest.approx(steps.height * meta.dt)
+
+
+def test_rg_log_cannot_be_rescored_by_a_rule_that_needs_every_label(logs):
+    with pytest.raises(DataError, match="no logged expert label"):
+        rescore_logs([logs["rg"]], load_config(), rule="vanilla")
+    # ... but RG itself only queries where it controls: re-scoring RG on a Vanilla log works
+    table = rescore_logs([logs["vanilla"]], load_config(), rule="rg")
+    assert table["t_limited"][0] == table["t_full"][0]
+
+
+def test_rescore_command_writes_tables_and_scores_the_attached_novice(logs, tmp_path, capsys):
+    rc = evaluate_cli(["rescore", str(logs["vanilla"]), str(logs["test"]), "--rule", "vanilla",
+                       "--attached", "--out", str(tmp_path)])  # fmt: skip
+    assert rc == 0
+    rows = list(csv.DictReader((tmp_path / "rescore.csv").open()))
+    assert [r["algorithm"] for r in rows] == ["vanilla", "vanilla"]
+    assert float(rows[0]["agreement"]) == 1.0
+    reader = LogReader(logs["test"])
+    steps = reader.steps_frame()
+    from rgdagger.train.novice import load_novice
+
+    pred = (
+        load_novice(logs["ckpt"]).predict_batch(np.stack([f for _, f in reader.iter_frames()])).mean
+    )
+    mse = float(np.mean((pred - steps["expert_steer"].to_numpy()) ** 2))
+    assert float(rows[1]["attached_mse"]) == pytest.approx(mse, rel=1e-5)
+    assert "| vanilla |" in capsys.readouterr().out
+    rc = evaluate_cli(["rescore", str(logs["vanilla"])])
+    assert rc == 2 and "--rule NAME" in capsys.readouterr().err
+
+
+def test_report_command_on_real_logs(logs, tmp_path, capsys):
+    rc = evaluate_cli(["report", str(logs["vanilla"]), str(logs["rg"]), str(logs["test"]),
+                       "--out", str(tmp_path / "rep")])  # fmt: skip
+    assert rc == 0, capsys.readouterr().err
+    report = (tmp_path / "rep" / "report.md").read_text()
+    assert "RG-DAgger" in report and "Vanilla DAgger" in report
+    t41 = list(
+        csv.DictReader((tmp_path / "rep" / "tables" / "table_4_1_total_expert_time.csv").open())
+    )
+    got = {r["mode"]: r for r in t41} if "mode" in t41[0] else None
+    rg = LogReader(logs["rg"]).steps_frame()
+    expected_rg_full = float((rg["controller"] == "expert").sum() * 0.2)
+    assert got is not None
+    assert float(got["t_full"]["rg"]) == pytest.approx(expected_rg_full)
+
+
+def test_split_index_gives_the_base_drive_to_every_algorithm():
+    frame = pl.DataFrame({
+        "algorithm": ["base", "rg", "vanilla", "rg"], "kind": ["train", "train", "train", "test"],
+        "iteration": [0, 1, 1, 1],
+    })  # fmt: skip
+    train, test = split_index(frame)
+    assert sorted(train.filter(pl.col("iteration") == 0)["algorithm"].to_list()) == [
+        "rg",
+        "vanilla",
+    ]
+    assert test.height == 1
+
+
+def test_drive_command_errors(tmp_path, capsys):
+    rc = evaluate_cli(["drive", "--novice", str(tmp_path / "none.safetensors"), "--iteration", "1",
+                       "--out", str(tmp_path / "t.mcap")])  # fmt: skip
+    assert rc == 2 and "not found" in capsys.readouterr().err
+    rc = evaluate_cli(["report", str(tmp_path), "--out", str(tmp_path / "r")])
+    assert rc == 2 and "no" in capsys.readouterr().err.lower()
