@@ -8,7 +8,13 @@ STAMP  := $(VENV)/.installed-stamp
 export RERUN_ANALYTICS := off
 export PYTHONHASHSEED := 0
 
-.PHONY: setup test lint demo bench clean
+CONFIG ?= configs/quick.toml
+RUNS   ?= runs
+ALGO   ?= rg
+N      ?= 1
+EXPERIMENT = $(MAKE) --no-print-directory -f experiment.mk CONFIG=$(CONFIG) RUNS=$(RUNS) PY=$(PY)
+
+.PHONY: setup test lint demo bench clean experiment iter report replay look
 
 setup: $(STAMP)
 
@@ -25,8 +31,30 @@ lint: $(STAMP)
 test: $(STAMP) lint
 	$(VENV)/bin/pytest
 
+# The quick experiment, end to end: every algorithm, its report and its Rerun replays.
 demo: $(STAMP)
-	$(PY) -m rgdagger.collect.demo --out out/demo
+	$(EXPERIMENT) -j2 CONFIG=configs/quick.toml experiment report replay
+	@echo
+	@echo "report:  $(RUNS)/quick/report/report.md (tables in report/tables, plots in report/plots)"
+	@echo "replay:  rerun $(RUNS)/quick/replay/rg_seed0.rrd"
+
+# Every algorithm, iteration and seed of CONFIG, then its report.
+experiment: $(STAMP)
+	$(EXPERIMENT) -j2 experiment report
+
+# One iteration of one algorithm (and everything it needs): make iter ALGO=rg N=3
+iter: $(STAMP)
+	$(EXPERIMENT) -j2 iter-$(ALGO)-$(N)
+
+report: $(STAMP)
+	$(EXPERIMENT) report
+
+replay: $(STAMP)
+	$(EXPERIMENT) replay
+
+# A look at the simulator: driver-view contact sheet and top-down maps.
+look: $(STAMP)
+	$(PY) -m rgdagger.collect.demo --out out/look
 
 bench: $(STAMP)
 	$(PY) -m bench

@@ -153,6 +153,7 @@ def run_drive(
         dt=cfg.sim.dt,
         config=config_dict(cfg),
         tracks=tuple(TrackInfo.of(t) for t, _ in tracks),
+        kind=job.kind,
     )
     total = sum(max(1, round(sec / cfg.sim.dt)) for _, sec in tracks)
     bar = _progress(total, f"{job.kind} {job.logged_algorithm} iter {job.iteration}", progress)

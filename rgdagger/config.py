@@ -14,8 +14,41 @@ from rgdagger import configlib
 from rgdagger.collect.camera_config import CameraConfig
 from rgdagger.collect.config import ExpertConfig, SignalsConfig, SimConfig, TracksConfig
 from rgdagger.collect.rules_config import RulesConfig
+from rgdagger.datasets.build import BuildConfig
 from rgdagger.datasets.config import LogConfig
+from rgdagger.datasets.select import SelectConfig
 from rgdagger.train.config import TrainConfig
+
+
+@dataclass(frozen=True)
+class ExperimentConfig:
+    """The experiment `make experiment` runs: algorithms x iterations x seeds."""
+
+    algorithms: tuple[str, ...] = ("bc", "vanilla", "ensemble", "rg")
+    """Algorithms to compare (decision-rule names)."""
+    iterations: int = 10
+    """DAgger iterations after the base iteration 0."""
+    seeds: tuple[int, ...] = (0,)
+    """Master seeds: the whole experiment runs once per seed."""
+    ensemble_members: int = 10
+    """Members of the ensemble novice (Ensemble DAgger, RG-doubt) and bootstrap draws."""
+    runs_dir: str = "runs"
+    """Where runs go: <runs_dir>/<config file stem>/seed_<s>/..."""
+
+    def __post_init__(self) -> None:
+        from rgdagger.collect.rules import RULES
+
+        unknown = [a for a in self.algorithms if a not in RULES]
+        if unknown or not self.algorithms:
+            raise ValueError(
+                f"experiment.algorithms: unknown {unknown} (known: {', '.join(RULES)})"
+            )
+        if not isinstance(self.iterations, int) or self.iterations < 0:
+            raise ValueError(f"experiment.iterations must be >= 0, got {self.iterations!r}")
+        if not self.seeds or len(set(self.seeds)) != len(self.seeds):
+            raise ValueError(f"experiment.seeds must be distinct and non-empty: {self.seeds}")
+        if not isinstance(self.ensemble_members, int) or self.ensemble_members < 2:
+            raise ValueError("experiment.ensemble_members must be an integer >= 2")
 
 
 @dataclass(frozen=True)
@@ -38,8 +71,14 @@ class Config:
     """Decision-rule hyperparameters."""
     log: LogConfig = field(default_factory=LogConfig)
     """MCAP logging."""
+    select: SelectConfig = field(default_factory=SelectConfig)
+    """User filters on top of each algorithm's named selection (datasets build)."""
+    build: BuildConfig = field(default_factory=BuildConfig)
+    """How training sets are built (bootstrap parts, decoding threads)."""
     train: TrainConfig = field(default_factory=TrainConfig)
     """Novice training."""
+    experiment: ExperimentConfig = field(default_factory=ExperimentConfig)
+    """What `make experiment` runs."""
 
 
 def load_config(

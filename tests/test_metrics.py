@@ -336,8 +336,9 @@ def test_switches_match_the_reader_flags():
     from rgdagger.datasets.synthetic import arc_track, synthetic_steps
 
     tracks = [arc_track(i, seed=4) for i in range(3)]
-    frame = steps_to_frame(list(synthetic_steps(tracks, 40, seed=4)), 0.2)
-    frame = frame.filter(~pl.col("step").is_in([15, 16, 61]))  # gaps, as in a damaged log
+    # gaps, as in a damaged log: the reader derives its flags from the steps it could read
+    kept = [s for s in synthetic_steps(tracks, 40, seed=4) if s.step not in (15, 16, 61)]
+    frame = steps_to_frame(kept, 0.2)
     index = frame.with_columns(
         file=pl.lit("x.mcap"),
         algorithm=pl.lit("rg"),

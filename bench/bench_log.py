@@ -1,0 +1,296 @@
+"""Session-log benchmark: write/read throughput, bytes per step, and logging overhead.
+
+    .venv/bin/python -m bench.bench_log [--quick]
+
+- write: steps/s of ``LogWriter.write_step`` with an RGB frame (JPEG encode, protobuf, chunk
+  compression, file write) at 66x200 and 480x640;
+- read: steps/s of opening a log (every step record decoded, no image) and of decoding frames;
+- bytes per step on disk;
+- overhead: a collection-like loop (a fixed 0.5 ms of CPU work per step standing in for
+  simulate + render, then build the step record and write it with its frame) against the same
+  loop without logging; the target is at most 1.15 at 66x200. When the collect stage exists,
+  the same ratio with ``Camera.render`` as the work, and for the real ``drive()`` loop.
+
+Frames are camera renders when ``rgdagger.collect.camera`` is importable (realistic JPEG
+sizes), else textured synthetic frames. Medians of several repeats, ratios from one run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import sys
+import tempfile
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+
+from rgdagger.datasets.config import LogConfig
+from rgdagger.datasets.log import LogReader, LogWriter
+from rgdagger.datasets.records import RunMetadata, StepRecord, TrackInfo
+from rgdagger.datasets.synthetic import arc_track
+
+DT = 0.2
+WORK_S = 0.5e-3
+
+
+def _camera(height: int, width: int):
+    try:
+        from rgdagger.collect.camera import Camera
+        from rgdagger.collect.camera_config import CameraConfig
+    except ImportError:
+        return None
+    return Camera(CameraConfig(height=height, width=width))
+
+
+def _frames(track, shape: tuple[int, int], n: int) -> tuple[list[np.ndarray], str]:
+    """``n`` frames along the track: camera renders if available, else textured synthetics."""
+    cam = _camera(*shape)
+    idx = np.linspace(0, len(track.points) - 1, n).astype(int)
+    if cam is not None:
+        frames = [cam.render(track, *track.points[i], track.heading[i]).copy() for i in idx]
+        return frames, "camera renders"
+    rng = np.random.default_rng(0)
+    h, w = shape
+    base = np.zeros((h, w, 3), np.float32)
+    base[: h // 3] = (150, 190, 235)
+    base[h // 3 :] = (80, 130, 60)
+    frames = []
+    for k in range(n):
+        f = base + rng.normal(0, 12, (h, w, 3))
+        c = w // 2 + int(20 * np.sin(k / 5))
+        f[h // 2 :, max(c - w // 6, 0) : c + w // 6] = 95
+        frames.append(np.clip(f, 0, 255).astype(np.uint8))
+    return frames, "synthetic textured frames"
+
+
+def _template(track) -> dict:
+    return dict(
+        track_index=0, track_id=track.track_id, step=0, track_step=0, sim_time=0.0,
+        controller="novice", expert_queried=True, expert_steer=0.1, novice_mean=0.05,
+        novice_var=0.01, novice_p_unsafe=None, applied_steer=0.05, boundary_distance=1.2,
+        lateral_offset=0.3, heading_error=0.02, signal_lane=0.0, signal_orient=0.0, rule_z=0.4,
+        rule_beta=None, rule_discrepancy=0.0025, rule_doubt=0.01, rule_p=0.0, rule_safety=None,
+        x=1.0, y=2.0, yaw=0.1, speed=5.56, fall=False, wall_time=1.7e9,
+    )  # fmt: skip
+
+
+def _meta(track) -> RunMetadata:
+    return RunMetadata("rg", 1, 0, DT, {"bench": True}, (TrackInfo.of(track),))
+
+
+def _busy(seconds: float) -> None:
+    """Fixed per-step work: numpy arithmetic until this thread has used ``seconds`` of CPU
+    (CPU time, not wall time: the same work however loaded the shared machine is)."""
+    end = time.thread_time() + seconds
+    a = np.ones(64)
+    while time.thread_time() < end:
+        a = a * 1.000001
+
+
+_BIG = np.ones(200_000)
+
+
+def _busy_numpy(seconds: float) -> None:
+    """Like ``_busy`` but on a 1.6 MB array, which evicts the writer's code and tables from
+    the caches between steps, as rendering does."""
+    end = time.thread_time() + seconds
+    while time.thread_time() < end:
+        np.multiply(_BIG, 1.000001, out=_BIG)
+
+
+def _loop(
+    n: int, track, frames, work: Callable[[int], np.ndarray | None], path: Path | None,
+    timer: Callable[[], float] = time.perf_counter,
+) -> float:  # fmt: skip
+    """A collection-like loop; logs every step to ``path`` when given. Returns the seconds of
+    the step loop (opening and closing the file are timed by ``_open_close``)."""
+    tpl = _template(track)
+    writer = LogWriter(path, _meta(track), LogConfig()) if path is not None else None
+    if writer is not None:
+        writer.begin_track(track, 0, 0.0)
+    start = timer()
+    for i in range(n):
+        frame = work(i)
+        if frame is None:
+            frame = frames[i % len(frames)]
+        if writer is not None:
+            tpl["step"] = tpl["track_step"] = i
+            tpl["sim_time"] = i * DT
+            tpl["controller"] = "expert" if (i // 25) % 2 else "novice"
+            writer.write_step(StepRecord(**tpl), frame)
+    elapsed = timer() - start
+    if writer is not None:
+        writer.close()
+    return elapsed
+
+
+def _open_close(track, path: Path) -> float:
+    """Seconds to open a log, write a track's road and close it (summary, fsync, rename)."""
+    start = time.perf_counter()
+    with LogWriter(path, _meta(track), LogConfig()) as writer:
+        writer.begin_track(track, 0, 0.0)
+    return time.perf_counter() - start
+
+
+def _median(fn: Callable[[], float], repeats: int) -> float:
+    return statistics.median(fn() for _ in range(repeats))
+
+
+def main(quick: bool = False) -> list[dict]:
+    repeats = 3 if quick else 5
+    track = arc_track(0, 0, n_points=2000)
+    rows: list[dict] = []
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "bench.mcap"
+        for shape, n in (((66, 200), 200 if quick else 1000), ((480, 640), 40 if quick else 200)):
+            label = f"{shape[0]}x{shape[1]}"
+            frames, source = _frames(track, shape, 50)
+
+            def write(n=n, frames=frames) -> float:
+                return _loop(n, track, frames, lambda i: None, path)
+
+            t_write = _median(write, repeats)
+            size = path.stat().st_size
+
+            def open_read() -> float:
+                t0 = time.perf_counter()
+                with LogReader(path) as r:
+                    r.steps_frame()
+                return time.perf_counter() - t0
+
+            def decode(n=n) -> float:
+                with LogReader(path) as r:
+                    t0 = time.perf_counter()
+                    for _ in r.iter_frames():
+                        pass
+                    return time.perf_counter() - t0
+
+            t_open = _median(open_read, repeats)
+            t_fixed = _median(lambda: _open_close(track, Path(tmp) / "oc.mcap"), repeats)
+            t_decode = _median(decode, repeats)
+            rows += [
+                {"bench": "log", "metric": f"write {label} JPEG", "value": n / t_write,
+                 "unit": "steps/s", "ratio": None, "bound": source},
+                {"bench": "log", "metric": f"read steps {label} (open + steps_frame)",
+                 "value": n / t_open, "unit": "steps/s", "ratio": None, "bound": ""},
+                {"bench": "log", "metric": f"read frames {label} (decode to RGB)",
+                 "value": n / t_decode, "unit": "frames/s", "ratio": None, "bound": ""},
+                {"bench": "log", "metric": f"bytes per step {label} JPEG q90",
+                 "value": size / n, "unit": "B", "ratio": None, "bound": ""},
+                {"bench": "log", "metric": "open + road + close (once per file)",
+                 "value": t_fixed * 1e3, "unit": "ms", "ratio": None,
+                 "bound": f"{len(track.points)}-point road"},
+            ]  # fmt: skip
+
+        # logging overhead at 66x200: the same loop with and without the writer, interleaved,
+        # timed in CPU time of this thread (robust on a shared machine) and in wall time
+        frames, source = _frames(track, (66, 200), 50)
+        n = 300 if quick else 1500
+        # (name, per-step work, timer): fixed work timed in this thread's CPU time (robust on
+        # a shared machine), the camera in wall time
+        works = [
+            ("0.5 ms CPU of small numpy ops", lambda i: _busy(WORK_S), time.thread_time),
+            ("0.5 ms CPU of 1.6 MB numpy ops (cache-heavy)", lambda i: _busy_numpy(WORK_S),
+             time.thread_time),
+        ]  # fmt: skip
+        cam = _camera(66, 200)
+        if cam is not None:
+            out = np.empty((66, 200, 3), np.uint8)
+            pts, hdg = track.points, track.heading
+
+            def render(i: int) -> np.ndarray:
+                k = (i * 2) % len(pts)
+                return cam.render(track, pts[k, 0], pts[k, 1], hdg[k], out=out, hint=k)
+
+            works.append(("Camera.render only", render, time.perf_counter))
+        for name, work, timer in works:
+            base, logged = [], []
+            for _ in range(repeats):
+                base.append(_loop(n, track, frames, work, None, timer))
+                logged.append(_loop(n, track, frames, work, path, timer))
+            b, lg = statistics.median(base), statistics.median(logged)
+            rows.append(
+                {"bench": "log", "metric": f"loop overhead 66x200, work = {name}",
+                 "value": (lg - b) / n * 1e6, "unit": "us/step", "ratio": lg / b,
+                 "bound": f"same loop without logging ({b / n * 1e3:.3f} ms/step); "
+                          "target <= 1.15"}
+            )  # fmt: skip
+        rows += _real_loop_rows(Path(tmp), repeats)
+    _print(rows)
+    return rows
+
+
+def _real_loop_rows(tmp: Path, repeats: int) -> list[dict]:
+    """The actual collection loop (``rgdagger.collect.rollout.drive``: simulator, camera,
+    a randomly initialised PilotNet novice, pure-pursuit expert, RG-DAgger rule) on two
+    training tracks, with and without the log writer. Skipped if those modules are missing."""
+    try:
+        from rgdagger.collect.camera import Camera
+        from rgdagger.collect.experts import make_expert
+        from rgdagger.collect.rollout import drive
+        from rgdagger.collect.rules import make_rule
+        from rgdagger.collect.session import expert_rng, iteration_tracks, rule_rng
+        from rgdagger.config import config_dict, load_config
+        from rgdagger.train.novice import init_novice, load_novice
+    except ImportError as exc:
+        print(f"(real collect loop skipped: {exc})")
+        return []
+    cfg = load_config()
+    tracks = iteration_tracks(cfg, 1)[:2]
+    novice_path = init_novice(1, seed=0, out=tmp / "novice.safetensors")
+    novice = load_novice(novice_path)
+    camera = Camera(cfg.camera)
+    meta = RunMetadata("rg", 1, cfg.seed, cfg.sim.dt, config_dict(cfg),
+                       tuple(TrackInfo.of(t) for t, _ in tracks))  # fmt: skip
+
+    def run(log: bool) -> tuple[float, int]:
+        writer = LogWriter(tmp / "real.mcap", meta, cfg.log, novice=novice_path) if log else None
+        start = time.perf_counter()
+        summary = drive(
+            tracks, cfg=cfg, rule=make_rule("rg", cfg.rules),
+            expert=make_expert(cfg.expert, cfg.sim), novice=novice, iteration=1,
+            rng=rule_rng(cfg.seed, "rg", 1), expert_rng=expert_rng(cfg.seed, "rg", 1),
+            writer=writer, camera=camera,
+        )  # fmt: skip
+        elapsed = time.perf_counter() - start
+        if writer is not None:
+            writer.close()
+        return elapsed, summary.steps
+
+    run(False)  # warm up (scenes, torch)
+    base, logged = [], []
+    for _ in range(repeats):
+        t, steps = run(False)
+        base.append(t)
+        logged.append(run(True)[0])
+    b, lg = statistics.median(base), statistics.median(logged)
+    return [
+        {"bench": "log", "metric": "real collect loop overhead (drive(), 66x200, rg, PilotNet)",
+         "value": (lg - b) / steps * 1e6, "unit": "us/step", "ratio": lg / b,
+         "bound": f"drive() without a writer ({b / steps * 1e3:.3f} ms/step, {steps} steps); "
+                  "target <= 1.15"}
+    ]  # fmt: skip
+
+
+def _print(rows: list[dict]) -> None:
+    cols = ["bench", "metric", "value", "unit", "ratio", "bound"]
+
+    def fmt(v) -> str:
+        if isinstance(v, float):
+            return f"{v:,.3g}" if abs(v) < 1000 else f"{v:,.0f}"
+        return "" if v is None else str(v)
+
+    print("| " + " | ".join(cols) + " |")
+    print("|" + "---|" * len(cols))
+    for r in rows:
+        print("| " + " | ".join(fmt(r.get(c)) for c in cols) + " |")
+
+
+if __name__ == "__main__":
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true")
+    main(parser.parse_args().quick)
+    sys.exit(0)

@@ -1,0 +1,349 @@
+"""``python -m rgdagger.datasets COMMAND``: inspect and repair logs (info, recover).
+
+Subcommands live in ``COMMANDS`` (name -> Subcommand(help, add_arguments, run)); a stage adds
+its own (e.g. index, build) by adding an entry.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import warnings
+from collections.abc import Callable, Sequence
+from typing import NamedTuple
+
+from rgdagger.cli import add_common_args, run_main
+from rgdagger.errors import RgDaggerError
+
+
+class Subcommand(NamedTuple):
+    help: str
+    add_arguments: Callable[[argparse.ArgumentParser], None]
+    run: Callable[[argparse.Namespace], int]
+
+
+# --- info --------------------------------------------------------------------------------------
+def _info_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("files", nargs="+", metavar="FILE", help="MCAP logs (.mcap or .mcap.partial)")
+    p.add_argument("--json", action="store_true", help="print one JSON object per file")
+    p.add_argument(
+        "--strict",
+        action="store_true",
+        help="treat .partial files like complete ones (damage is an error, not a warning)",
+    )
+
+
+def _info_run(args: argparse.Namespace) -> int:
+    from rgdagger.datasets.info import format_summary, summarize
+    from rgdagger.datasets.log import LogReader
+
+    failed = 0
+    for i, name in enumerate(args.files):
+        try:
+            with LogReader(name, allow_damaged=False if args.strict else None) as reader:
+                summary = summarize(reader)
+        except RgDaggerError as exc:
+            if args.debug:
+                raise
+            print(f"error: {exc}", file=sys.stderr)
+            failed += 1
+            continue
+        if args.json:
+            print(json.dumps(summary, sort_keys=True))
+        else:
+            print(("\n" if i else "") + format_summary(summary))
+    return 2 if failed else 0
+
+
+# --- recover -----------------------------------------------------------------------------------
+def _recover_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "file", metavar="FILE", help="incomplete or damaged log, e.g. drive.mcap.partial"
+    )
+    p.add_argument(
+        "-o", "--output", default=None,
+        help="where to write (default: FILE without .partial, or STEM.recovered.mcap)",
+    )  # fmt: skip
+    p.add_argument("--force", action="store_true", help="overwrite an existing output")
+
+
+def _recover_run(args: argparse.Namespace) -> int:
+    from rgdagger.datasets.recover import recover
+
+    result = recover(args.file, args.output, force=args.force)
+    print(result.summary())
+    return 0
+
+
+# --- index / select / build (helper "datasets") -----------------------------------------------
+def _cache_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--cache-dir", default=None, metavar="DIR",
+        help="index cache (default: $RGDAGGER_CACHE_DIR/index or ~/.cache/rgdagger/index)",
+    )  # fmt: skip
+    p.add_argument("--no-cache", action="store_true", help="neither read nor write the cache")
+
+
+def _index_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("logs", nargs="+", metavar="LOG", help="MCAP logs")
+    p.add_argument("--out", default=None, metavar="FILE.parquet", help="write the index here")
+    _cache_args(p)
+
+
+def _index_run(args: argparse.Namespace) -> int:
+    from rgdagger.datasets.index import index_logs, write_index
+
+    index = index_logs(args.logs, cache_dir=args.cache_dir, use_cache=not args.no_cache)
+    for s in index.logs:
+        state = "cached" if s.cached else "indexed"
+        print(f"{s.file}: {s.steps} steps, {s.algorithm} iteration {s.iteration} ({s.kind}), "
+              f"{state}, sha256 {s.sha256[:12]}")  # fmt: skip
+    if args.out:
+        print(f"wrote {write_index(index, args.out)} ({len(index)} rows)")
+    else:
+        print(index.frame)
+    return 0
+
+
+def _filter_args(p: argparse.ArgumentParser) -> None:
+    from rgdagger.datasets.select import SELECTIONS
+
+    p.add_argument(
+        "--select",
+        dest="selection",
+        required=True,
+        choices=list(SELECTIONS),
+        help="named selection (the algorithm): which labelled steps are kept",
+    )
+    g = p.add_argument_group("filters (override the config's [select] table)")
+    g.add_argument(
+        "--upto",
+        type=int,
+        default=None,
+        metavar="N",
+        help="aggregate iterations 0..N (default: the newest in the logs)",
+    )
+    g.add_argument("--iterations", default=None, metavar="LIST", help="only these, e.g. 0,2-4")
+    g.add_argument("--tracks", default=None, metavar="ID,...", help="only these track ids")
+    g.add_argument("--controller", default=None, choices=["any", "expert", "novice"])
+    g.add_argument(
+        "--time",
+        action="append",
+        default=None,
+        metavar="START:END",
+        help="sim-time window [START, END) in s (repeatable: any of them)",
+    )
+    g.add_argument(
+        "--track-time",
+        action="append",
+        default=None,
+        metavar="START:END",
+        help="window of time since the track start, s (repeatable)",
+    )
+    g.add_argument(
+        "--range",
+        dest="ranges",
+        action="append",
+        default=None,
+        metavar="COL=LOW:HIGH",
+        help="inclusive range of a column, e.g. signal_lane=0.3: (repeatable)",
+    )
+    g.add_argument(
+        "--drop-after-takeover",
+        type=int,
+        default=None,
+        metavar="K",
+        help="drop the first K expert steps of each takeover (reaction lag)",
+    )
+    g.add_argument(
+        "--add-before-takeover",
+        type=int,
+        default=None,
+        metavar="N",
+        help="add the N queried steps before each takeover",
+    )
+    g.add_argument("--falls", default=None, choices=["keep", "exclude", "only"])
+    g.add_argument(
+        "--dedup",
+        action="store_true",
+        default=None,
+        help="drop near-identical consecutive rows (same pose and label cells)",
+    )
+    g.add_argument(
+        "--where",
+        default=None,
+        metavar="SQL",
+        help='extra condition, a polars SQL expression, e.g. "signal_lane > 0.3 AND NOT fall"',
+    )
+    p.add_argument(
+        "--config",
+        default=None,
+        metavar="FILE",
+        help="TOML with [select] and [build] tables (other tables are ignored)",
+    )
+    p.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override, e.g. --set select.falls=exclude (repeatable)",
+    )
+    _cache_args(p)
+
+
+def _config_tables(args: argparse.Namespace) -> dict:
+    from rgdagger import configlib
+    from rgdagger.errors import ConfigError
+
+    data = configlib.read_toml(args.config) if args.config else {}
+    tables = {k: dict(data.get(k, {})) for k in ("select", "build")}
+    for text in args.overrides:
+        key, value = configlib.parse_override(text)
+        section, _, rest = key.partition(".")
+        if section not in tables or not rest:
+            raise ConfigError(f"--set {text!r}: keys start with select. or build.")
+        configlib._set_dotted(tables[section], rest, value)
+    return tables
+
+
+def _select_config(args: argparse.Namespace, table: dict):
+    from rgdagger.datasets import select as sel
+
+    flags = {
+        "upto": args.upto,
+        "iterations": sel.parse_int_list(args.iterations) if args.iterations is not None else None,
+        "tracks": tuple(t for t in args.tracks.split(",") if t) if args.tracks else None,
+        "controller": args.controller,
+        "time": tuple(sel.parse_window(w) for w in args.time) if args.time else None,
+        "track_time": tuple(sel.parse_window(w) for w in args.track_time)
+        if args.track_time
+        else None,
+        "ranges": dict(sel.parse_range(r) for r in args.ranges) if args.ranges else None,
+        "drop_after_takeover": args.drop_after_takeover,
+        "add_before_takeover": args.add_before_takeover,
+        "falls": args.falls,
+        "dedup": args.dedup,
+        "where": args.where,
+    }
+    merged = dict(table, **{k: v for k, v in flags.items() if v is not None})
+    return sel.config_from_mapping(merged, "select")
+
+
+def _select_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("logs", nargs="+", metavar="LOG", help="MCAP logs")
+    _filter_args(p)
+    p.add_argument("--out", default=None, metavar="FILE.parquet", help="write the selected rows")
+
+
+def _select_run(args: argparse.Namespace) -> int:
+    from rgdagger.datasets.index import LogIndex, index_logs, write_index
+    from rgdagger.datasets.select import select
+
+    cfg = _select_config(args, _config_tables(args)["select"])
+    index = index_logs(args.logs, cache_dir=args.cache_dir, use_cache=not args.no_cache)
+    result = select(index.frame, args.selection, cfg)
+    print(result.report())
+    if args.out:
+        print(f"wrote {write_index(LogIndex(result.frame, index.logs), args.out)}")
+    return 0
+
+
+def _build_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--logs", nargs="+", required=True, metavar="LOG", help="MCAP logs")
+    p.add_argument("--out", required=True, metavar="DIR", help="training set directory")
+    _filter_args(p)
+    g = p.add_argument_group("build (override the config's [build] table)")
+    g.add_argument("--members", type=int, default=None, metavar="K", help="bootstrap members")
+    g.add_argument("--parts", type=int, default=None, metavar="K", help="bootstrap parts")
+    g.add_argument("--seed", type=int, default=None, help="bootstrap seed")
+    g.add_argument("--threads", type=int, default=None, help="decoding threads (default 2)")
+    g.add_argument(
+        "--reuse",
+        default=None,
+        metavar="DIR",
+        help="copy already decoded frames from this set (default: --out if a set)",
+    )
+    g.add_argument("--no-reuse", action="store_true", help="decode every frame")
+    g.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def _build_run(args: argparse.Namespace) -> int:
+    from rgdagger import configlib
+    from rgdagger.datasets.build import BuildConfig, build_dataset
+
+    tables = _config_tables(args)
+    cfg = _select_config(args, tables["select"])
+    flags = {"members": args.members, "parts": args.parts, "seed": args.seed,
+             "threads": args.threads}  # fmt: skip
+    build_table = dict(tables["build"], **{k: v for k, v in flags.items() if v is not None})
+    build_cfg = configlib.from_dict(BuildConfig, build_table, "build")
+    reuse = False if args.no_reuse else (args.reuse if args.reuse is not None else True)
+    result = build_dataset(
+        args.logs, args.out, args.selection, cfg, build_cfg, reuse=reuse,
+        cache_dir=args.cache_dir, use_cache=not args.no_cache,
+        progress=not args.no_progress and sys.stderr.isatty(),
+    )  # fmt: skip
+    print(result.summary())
+    return 0
+
+
+COMMANDS: dict[str, Subcommand] = {
+    "info": Subcommand(
+        "channels, tracks, duration, expert/novice split, falls, metadata", _info_args, _info_run
+    ),
+    "recover": Subcommand(
+        "rewrite a crashed .partial (or damaged) log as a complete indexed file",
+        _recover_args,
+        _recover_run,
+    ),
+    "index": Subcommand(
+        "logs -> one Parquet table, a row per step (cached)", _index_args, _index_run
+    ),
+    "select": Subcommand(
+        "count (and optionally write) the steps a selection keeps, filter by filter",
+        _select_args,
+        _select_run,
+    ),
+    "build": Subcommand(
+        "decode the selected frames into a training set (frames.npy, manifest, dataset.json)",
+        _build_args,
+        _build_run,
+    ),
+}
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="python -m rgdagger.datasets", description=__doc__.splitlines()[0]
+    )
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    for name, cmd in COMMANDS.items():
+        p = sub.add_parser(name, help=cmd.help, description=cmd.help)
+        add_common_args(p, config=False)
+        cmd.add_arguments(p)
+        p.set_defaults(_run=cmd.run)
+    return parser
+
+
+def _show_warning(message, category, filename, lineno, file=None, line=None) -> None:
+    print(f"warning: {message}", file=sys.stderr)
+
+
+def _main(argv: Sequence[str] | None) -> int:
+    args = build_parser().parse_args(argv)
+    with warnings.catch_warnings():
+        warnings.simplefilter("always")
+        if not args.debug:
+            warnings.showwarning = _show_warning
+        return int(args._run(args) or 0)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point (console script ``rgdagger-datasets``)."""
+    return run_main(_main, argv)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,668 @@
+"""Build: index + select + decode the chosen frames once into a training set directory.
+
+Output (``rgdagger.train.data.TrainingSet`` reads it):
+
+- ``frames.npy``: (N, 66, 200, 3) uint8 RGB, C-contiguous, memory-mappable; larger logged
+  frames are cropped and resized like the camera's ``to_network_input``.
+- ``manifest.parquet``: a row per frame: ``label`` (float32, the expert's steering),
+  ``track_id``, ``iteration`` (i32), ``step`` (i64), ``controller``, ``source_file``,
+  ``source_sha256``, ``part`` (i16, bootstrap part), provenance columns and every column a
+  filter read.
+- ``dataset.json``: ``{"version": 1, "n", "sha256" (of manifest.parquet then frames.npy),
+  "bootstrap": {"parts", "members", ...}, "selection" (named rule, filters, every stage as
+  polars expression text, rows per stage), "config", "sources" (every log, with its hash)}``.
+
+Incremental: frames already decoded in a previous set (``reuse``; by default the output
+directory itself when it holds a set) are copied by (source sha256, step) instead of decoded,
+so iteration i's build decodes only iteration i's log, and gives the same bytes as a full
+rebuild. Decoding runs on a thread pool (OpenCV releases the GIL; one OpenCV thread each). The
+directory is built as ``OUT.partial-XXXX`` and renamed into place when complete.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures
+import contextlib
+import hashlib
+import json
+import math
+import os
+import shutil
+import tempfile
+import warnings
+from collections.abc import Sequence
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import polars as pl
+
+from rgdagger import __version__, configlib
+from rgdagger.datasets.bootstrap import Bootstrap, make_bootstrap
+from rgdagger.datasets.index import LogSummary, index_logs
+from rgdagger.datasets.select import (
+    SelectConfig,
+    SelectionResult,
+    apply_selection,
+    plan_selection,
+)
+from rgdagger.errors import DataError
+
+DATASET_VERSION = 1
+FRAME_SHAPE = (66, 200, 3)
+FILES = ("frames.npy", "manifest.parquet", "dataset.json")
+MANIFEST_BASE: tuple[str, ...] = (
+    "label",
+    "track_id",
+    "iteration",
+    "step",
+    "controller",
+    "source_file",
+    "source_sha256",
+    "part",
+    "track_index",
+    "track_step",
+    "sim_time",
+    "algorithm",
+    "expert_queried",
+    "takeover",
+    "fall",
+)
+"""Manifest columns always written (then the columns the selection's filters read)."""
+_CHUNKS_PER_TASK = 8
+
+
+class BuildWarning(UserWarning):
+    """A build went on although something looks off (e.g. logs of another algorithm)."""
+
+
+@dataclass(frozen=True)
+class BuildConfig:
+    """How a training set is built (the selection is SelectConfig)."""
+
+    members: int = 10
+    """Bootstrap members recorded for an ensemble (thesis: 10); a single network ignores them."""
+    parts: int = 10
+    """Bootstrap parts K the data is split into (thesis: one per member)."""
+    member_fraction: float = 0.8
+    """Share of the data each member trains on (thesis: 80%)."""
+    part_probability: float = 0.5
+    """Chance a member takes a part on each pass (thesis: 50%)."""
+    seed: int = 0
+    """Seed of the bootstrap parts and draws."""
+    threads: int = 2
+    """Decoding threads (one OpenCV thread each)."""
+    fsync: bool = False
+    """Also fsync frames.npy before the rename (survives power loss, not only a killed
+    process; slower), as log.fsync does for the logs."""
+
+    def __post_init__(self) -> None:
+        if self.members < 0:
+            raise ValueError(f"build.members must be >= 0, got {self.members!r}")
+        if self.parts < 1:
+            raise ValueError(f"build.parts must be >= 1, got {self.parts!r}")
+        if not 0 < self.member_fraction <= 1:
+            raise ValueError(
+                f"build.member_fraction must be in (0, 1], got {self.member_fraction!r}"
+            )
+        if not 0 < self.part_probability <= 1:
+            raise ValueError(
+                f"build.part_probability must be in (0, 1], got {self.part_probability!r}"
+            )
+        if self.threads < 1:
+            raise ValueError(f"build.threads must be >= 1, got {self.threads!r}")
+
+
+@dataclass(frozen=True)
+class BuildResult:
+    """What a build wrote and how."""
+
+    out: Path
+    n: int
+    sha256: str
+    decoded: int
+    """Frames decoded from the logs."""
+    reused: int
+    """Frames copied from the previous set."""
+    selection: SelectionResult
+    bootstrap: Bootstrap
+    manifest: pl.DataFrame = field(repr=False)
+
+    def summary(self) -> str:
+        """Frames by iteration and controller, label histogram, stage counts."""
+        return format_summary(self)
+
+
+# --- helpers -------------------------------------------------------------------------------
+def _json_safe(value: Any) -> Any:
+    """inf/nan -> strings so dataset.json is strict JSON."""
+    if isinstance(value, float) and not math.isfinite(value):
+        return "nan" if math.isnan(value) else ("inf" if value > 0 else "-inf")
+    if isinstance(value, dict):
+        return {k: _json_safe(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_json_safe(v) for v in value]
+    return value
+
+
+def dataset_sha256(root: str | os.PathLike) -> str:
+    """Recompute a built set's ``sha256``: of manifest.parquet's bytes, then frames.npy's."""
+    h = hashlib.sha256()
+    for name in ("manifest.parquet", "frames.npy"):
+        with open(Path(root) / name, "rb") as fh:
+            while block := fh.read(1 << 22):
+                h.update(block)
+    return h.hexdigest()
+
+
+def _crop_for(summary_config: dict[str, Any] | None, shape: tuple[int, int]):
+    """The camera's network crop when the log's config describes a camera of this frame size,
+    else None (to_network_input's default centred band)."""
+    if not summary_config:
+        return None
+    cam = summary_config.get("camera")
+    if not isinstance(cam, dict) or (cam.get("height"), cam.get("width")) != shape:
+        return None
+    try:
+        from rgdagger.collect.camera import network_crop
+        from rgdagger.collect.camera_config import CameraConfig
+
+        return network_crop(configlib.from_dict(CameraConfig, cam, "camera"))
+    except Exception:  # an older or foreign camera section: fall back to the centred band
+        return None
+
+
+def _decode_into(out: np.ndarray, row: int, buf, crop_of) -> None:
+    """Decode one JPEG/PNG frame into ``out[row]`` as RGB 66x200 (cropped/resized if larger)."""
+    import cv2
+
+    bgr = cv2.imdecode(np.frombuffer(buf, dtype=np.uint8), cv2.IMREAD_COLOR)
+    if bgr is None:
+        raise DataError(f"the frame of manifest row {row} does not decode")
+    if bgr.shape != FRAME_SHAPE:
+        from rgdagger.collect.camera import to_network_input
+
+        bgr = to_network_input(bgr, crop_of(bgr.shape[:2]))
+    cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB, dst=out[row])
+
+
+class _ChunkFrames:
+    """One log's camera frames read straight from its chunks with mcapio's scanner.
+
+    No step record is parsed: ``LogReader`` parses every message when it opens, which costs
+    more than decoding a 66x200 JPEG. The index has already validated the file (metadata,
+    schema version, damage); a chunk that fails its CRC is skipped (the index left its steps
+    out). Only the chunks whose time span holds a wanted frame are decompressed, in parallel
+    tasks of a few chunks each (zstd, CRC and imdecode release the GIL).
+    """
+
+    def __init__(self, path: str) -> None:
+        import mmap
+
+        from rgdagger.datasets import mcapio
+        from rgdagger.datasets.records import METADATA_NAME, RunMetadata
+
+        self.path = path
+        self._fh = open(path, "rb")  # noqa: SIM115
+        try:
+            self.buf = mmap.mmap(self._fh.fileno(), 0, access=mmap.ACCESS_READ)
+            self.scan = mcapio.scan(self.buf)
+        except (OSError, ValueError) as exc:
+            self._fh.close()
+            raise DataError(f"{path}: cannot read the log's frames: {exc}") from None
+        records = [m for m in self.scan.metadata if m.name == METADATA_NAME]
+        self.config = (
+            dict(RunMetadata.from_mcap(records[0].metadata, path).config) if records else {}
+        )
+        self._crops: dict[tuple[int, int], Any] = {}
+
+    def crop_of(self, shape: tuple[int, int]):
+        if shape not in self._crops:
+            self._crops[shape] = _crop_for(self.config, shape)
+        return self._crops[shape]
+
+    def tasks(
+        self, steps: np.ndarray, sim_times: np.ndarray, rows: np.ndarray, chunks_per_task: int
+    ) -> list[tuple[list, dict[int, int]]]:
+        """(chunks, {step: output row}) work items covering every wanted frame."""
+        t = np.round(sim_times * 1e9).astype(np.int64)
+        order = np.argsort(t, kind="stable")
+        t_sorted = t[order]
+        chunks = self.scan.chunks
+        starts = np.array([c.start_time for c in chunks], dtype=np.int64)
+        ends = np.array([c.end_time for c in chunks], dtype=np.int64)
+        lo = np.searchsorted(t_sorted, starts, "left")
+        hi = np.searchsorted(t_sorted, ends, "right")
+        needed = [i for i in range(len(chunks)) if hi[i] > lo[i]]
+        out = []
+        for a in range(0, len(needed), chunks_per_task):
+            group = needed[a : a + chunks_per_task]
+            wanted: dict[int, int] = {}
+            for i in group:
+                sel = order[lo[i] : hi[i]]
+                wanted.update(zip(steps[sel].tolist(), rows[sel].tolist(), strict=True))
+            out.append(([chunks[i] for i in group], wanted))
+        return out
+
+    def decode(self, refs: list, wanted: dict[int, int], out: _FramesFile) -> list[int]:
+        """Decode the wanted frames found in ``refs`` and write them to ``out``; the rows."""
+        from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
+
+        from rgdagger.datasets import mcapio
+        from rgdagger.datasets.log import TOPIC_CAMERA
+
+        field_no = CompressedImage.DESCRIPTOR.fields_by_name["data"].number
+        channels = dict(self.scan.channels)
+        schemas = dict(self.scan.schemas)
+        buf = np.empty((len(wanted), *FRAME_SHAPE), dtype=np.uint8)
+        filled: list[int] = []
+        for ref in refs:
+            try:
+                data = mcapio.read_chunk(self.buf, ref)
+                msgs = mcapio.parse_chunk_records(data, schemas, channels)
+            except mcapio.ChunkCorrupt:
+                continue
+            view = memoryview(data)
+            for cid, seq, _log, _pub, start, end in msgs:
+                row = wanted.get(seq)
+                if row is None:
+                    continue
+                channel = channels.get(cid)
+                if channel is None or channel.topic != TOPIC_CAMERA:
+                    continue
+                span = mcapio.proto_field_span(data, start, end, field_no)
+                if span is None:
+                    continue
+                try:
+                    _decode_into(buf, len(filled), view[span[0] : span[1]], self.crop_of)
+                except DataError as exc:
+                    raise DataError(f"{self.path}: step {seq}: {exc}") from None
+                filled.append(row)
+        rows = np.asarray(filled, dtype=np.int64)
+        order = np.argsort(rows, kind="stable")
+        out.write_rows(rows[order], buf[: rows.size][order] if rows.size else buf[:0])
+        return filled
+
+    def close(self) -> None:
+        self.buf.close()
+        self._fh.close()
+
+
+def _init_thread() -> None:
+    import cv2
+
+    cv2.setNumThreads(1)
+
+
+class _FramesFile:
+    """The output ``frames.npy`` written with positioned writes (``os.pwrite`` releases the GIL
+    and, unlike stores into a fresh shared memory map, costs no page fault per 4 KiB)."""
+
+    def __init__(self, path: Path, n: int) -> None:
+        self.path = path
+        self.n = n
+        header = np.lib.format.open_memmap(path, mode="w+", dtype=np.uint8, shape=(n, *FRAME_SHAPE))
+        self.offset = int(header.offset)
+        del header
+        self.row_bytes = int(np.prod(FRAME_SHAPE))
+        self._fd = os.open(path, os.O_RDWR)
+        with contextlib.suppress(OSError, AttributeError):  # reserve the blocks where possible
+            os.posix_fallocate(self._fd, 0, self.offset + n * self.row_bytes)
+
+    def header(self) -> bytes:
+        return os.pread(self._fd, self.offset, 0)
+
+    def write_rows(self, rows: np.ndarray, data: np.ndarray) -> None:
+        """Write ``data[i]`` to row ``rows[i]``; ``rows`` ascending (runs go in one call)."""
+        if rows.size == 0:
+            return
+        breaks = np.flatnonzero(np.diff(rows) != 1) + 1
+        for a, b in zip(np.r_[0, breaks], np.r_[breaks, rows.size], strict=True):
+            chunk = np.ascontiguousarray(data[a:b])
+            pos = self.offset + int(rows[a]) * self.row_bytes
+            view = memoryview(chunk).cast("B")
+            while view.nbytes:
+                written = os.pwrite(self._fd, view, pos)
+                view, pos = view[written:], pos + written
+
+    def read_rows(self, a: int, b: int) -> bytes:
+        size = (b - a) * self.row_bytes
+        data = os.pread(self._fd, size, self.offset + a * self.row_bytes)
+        if len(data) != size:
+            raise DataError(f"{self.path}: short read of rows {a}-{b}")
+        return data
+
+    def close(self, fsync: bool) -> None:
+        if self._fd >= 0:
+            try:
+                if fsync:
+                    os.fsync(self._fd)
+            finally:
+                os.close(self._fd)
+                self._fd = -1
+
+
+def _previous_frames(reuse: Path | None) -> tuple[np.ndarray | None, dict[tuple[str, int], int]]:
+    """The previous set's frames and (source_sha256, step) -> row, or (None, {})."""
+    if reuse is None:
+        return None, {}
+    if not (reuse / "dataset.json").is_file():
+        raise DataError(f"--reuse {reuse}: not a training set (no dataset.json)")
+    try:
+        frames = np.load(reuse / "frames.npy", mmap_mode="r", allow_pickle=False)
+        prev = pl.read_parquet(reuse / "manifest.parquet", columns=["source_sha256", "step"])
+    except (OSError, ValueError, pl.exceptions.PolarsError) as exc:
+        raise DataError(f"--reuse {reuse}: cannot read the previous set: {exc}") from None
+    if (
+        frames.dtype != np.uint8
+        or frames.shape[1:] != FRAME_SHAPE
+        or frames.shape[0] != prev.height
+    ):
+        raise DataError(
+            f"--reuse {reuse}: frames.npy {frames.dtype} {frames.shape} does not match its "
+            f"manifest ({prev.height} rows of {FRAME_SHAPE})"
+        )
+    keys = zip(prev["source_sha256"].to_list(), prev["step"].to_list(), strict=True)
+    return frames, {k: i for i, k in enumerate(keys)}
+
+
+def _manifest(result: SelectionResult, parts: np.ndarray) -> pl.DataFrame:
+    frame = result.frame.rename({"file": "source_file", "file_sha256": "source_sha256"})
+    used = [
+        c
+        for c in result.selection.columns_used()
+        if c not in ("file", "file_sha256") and c not in MANIFEST_BASE
+    ]
+    return frame.with_columns(part=pl.Series(parts, dtype=pl.Int16)).select(
+        pl.col("label").cast(pl.Float32),
+        pl.col("track_id").cast(pl.String),
+        pl.col("iteration").cast(pl.Int32),
+        pl.col("step").cast(pl.Int64),
+        pl.col("controller").cast(pl.String),
+        *[pl.col(c) for c in MANIFEST_BASE[5:]],
+        *[pl.col(c) for c in used],
+    )
+
+
+# --- the build -----------------------------------------------------------------------------
+def _check_out(out: Path) -> None:
+    if out.exists() and not (out / "dataset.json").is_file():
+        raise DataError(
+            f"{out}: exists and is not a training set (no dataset.json); refusing to replace it"
+        )
+
+
+def build_dataset(
+    logs: Sequence[str | os.PathLike],
+    out: str | os.PathLike,
+    select_name: str,
+    select_cfg: SelectConfig | None = None,
+    build_cfg: BuildConfig | None = None,
+    *,
+    reuse: str | os.PathLike | bool | None = True,
+    cache_dir: str | os.PathLike | None = None,
+    use_cache: bool = True,
+    progress: bool = False,
+    extra: Sequence[tuple[str, pl.Expr]] = (),
+) -> BuildResult:
+    """Index ``logs``, select with ``select_name`` + ``select_cfg``, write the set to ``out``.
+
+    ``reuse``: a previous set's directory whose decoded frames are copied; True (default) uses
+    ``out`` when it already holds a set; False or None decodes everything.
+    """
+    out = Path(out)
+    select_cfg = select_cfg or SelectConfig()
+    build_cfg = build_cfg or BuildConfig()
+    _check_out(out)
+    index = index_logs(logs, cache_dir=cache_dir, use_cache=use_cache)
+    newest = max(s.iteration for s in index.logs)
+    selection = plan_selection(select_name, select_cfg, newest_iteration=newest, extra=extra)
+    result = apply_selection(index.frame, selection)
+    _warn_algorithms(index.logs, select_name)
+    n = result.frame.height
+    boot = make_bootstrap(
+        n, build_cfg.parts, build_cfg.members, build_cfg.seed,
+        build_cfg.member_fraction, build_cfg.part_probability,
+    )  # fmt: skip
+    manifest = _manifest(result, boot.row_parts)
+
+    if reuse is True:
+        reuse_dir = out if (out / "dataset.json").is_file() else None
+    elif reuse in (False, None):
+        reuse_dir = None
+    else:
+        reuse_dir = Path(reuse)  # type: ignore[arg-type]
+    prev_frames, prev_rows = _previous_frames(reuse_dir)
+
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f"{out.name}.partial-", dir=out.parent))
+    try:
+        manifest.write_parquet(tmp / "manifest.parquet", compression="zstd", statistics=False)
+        frames = _FramesFile(tmp / "frames.npy", n)
+        try:
+            hasher = _FrameHasher((tmp / "manifest.parquet").read_bytes() + frames.header(), frames)
+            try:
+                shas = manifest["source_sha256"].to_list()
+                steps = manifest["step"].to_list()
+                src = np.fromiter(
+                    (prev_rows.get(k, -1) for k in zip(shas, steps, strict=True)), np.int64, count=n
+                )
+                reused_rows = np.flatnonzero(src >= 0)
+                if prev_frames is not None:
+                    for a in range(0, reused_rows.size, 1024):
+                        rows = reused_rows[a : a + 1024]
+                        frames.write_rows(rows, prev_frames[src[rows]])
+                        hasher.mark(rows)
+                todo = np.flatnonzero(src < 0)
+                files = {s.sha256: s.file for s in index.logs}
+                decoded = _decode_rows(
+                    frames, manifest, todo, files, build_cfg.threads, progress, hasher.mark
+                )
+                sha = hasher.hexdigest()
+            except BaseException:
+                hasher.cancel()
+                raise
+        finally:
+            frames.close(fsync=build_cfg.fsync)
+        used = {s.sha256 for s in index.logs} & set(manifest["source_sha256"].unique().to_list())
+        info = {
+            "version": DATASET_VERSION,
+            "n": n,
+            "sha256": sha,
+            "frame_shape": list(FRAME_SHAPE),
+            "bootstrap": boot.as_dict(),
+            "selection": {
+                **selection.describe(),
+                "counts": [
+                    {"name": c.name, "mode": c.mode, "before": c.before, "after": c.after}
+                    for c in result.counts
+                ],
+                "indexed": result.total,
+            },
+            "config": {
+                "select": configlib.to_dict(select_cfg),
+                "build": configlib.to_dict(build_cfg),
+            },
+            "sources": [dict(s.as_source(), used=s.sha256 in used) for s in index.logs],
+            "tool_version": __version__,
+        }
+        text = json.dumps(_json_safe(info), indent=2, sort_keys=True, allow_nan=False)
+        (tmp / "dataset.json").write_text(text + "\n")
+        _replace_dir(tmp, out)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return BuildResult(out, n, sha, decoded, int(reused_rows.size), result, boot, manifest)
+
+
+def _warn_algorithms(logs: Sequence[LogSummary], name: str) -> None:
+    other = [s for s in logs if s.iteration > 0 and s.kind == "train" and s.algorithm != name]
+    if other:
+        names = ", ".join(f"{s.file} ({s.algorithm})" for s in other)
+        warnings.warn(
+            f"selection {name!r} over logs collected by another algorithm: {names}",
+            BuildWarning,
+            stacklevel=3,
+        )
+
+
+class _FrameHasher:
+    """sha256 of ``manifest.parquet`` then ``frames.npy``, computed while the frames decode.
+
+    The manifest is written before decoding, so the digest is the plain sha256 of the two
+    files' bytes in that order; a background thread hashes blocks of rows as soon as all of a
+    block's rows are marked filled (hashlib releases the GIL, so it overlaps the decoding).
+    """
+
+    def __init__(self, prefix: bytes, frames: _FramesFile, block_rows: int = 64) -> None:
+        import threading
+
+        self._h = hashlib.sha256(prefix)
+        self._frames = frames
+        self._block = block_rows
+        n = frames.n
+        self._need = np.bincount(np.arange(n) // block_rows) if n else np.zeros(0, np.int64)
+        self._have = np.zeros_like(self._need)
+        self._cond = threading.Condition()
+        self._stop = False
+        self._thread = threading.Thread(target=self._run, name="frame-hasher", daemon=True)
+        self._thread.start()
+
+    def mark(self, rows: np.ndarray | Sequence[int]) -> None:
+        """Rows that hold their final bytes."""
+        rows = np.asarray(rows, dtype=np.int64)
+        if rows.size:
+            with self._cond:
+                np.add.at(self._have, rows // self._block, 1)
+                self._cond.notify()
+
+    def _run(self) -> None:
+        for b in range(self._need.size):
+            with self._cond:
+                while self._have[b] < self._need[b] and not self._stop:
+                    self._cond.wait()
+                if self._stop:
+                    return
+            a = b * self._block
+            self._h.update(self._frames.read_rows(a, min(a + self._block, self._frames.n)))
+
+    def hexdigest(self) -> str:
+        self._thread.join()
+        return self._h.hexdigest()
+
+    def cancel(self) -> None:
+        with self._cond:
+            self._stop = True
+            self._cond.notify()
+        self._thread.join()
+
+
+def _decode_rows(
+    frames: _FramesFile,
+    manifest: pl.DataFrame,
+    todo: np.ndarray,
+    files: dict[str, str],
+    threads: int,
+    progress: bool,
+    on_filled=None,
+) -> int:
+    """Decode the frames of manifest rows ``todo`` into ``frames``, log by log, in parallel
+    tasks; DataError naming the log and steps when a wanted frame is not found."""
+    if todo.size == 0:
+        return 0
+    from tqdm import tqdm
+
+    sha_col = manifest["source_sha256"].to_numpy()[todo]
+    step_col = manifest["step"].to_numpy()[todo]
+    time_col = manifest["sim_time"].to_numpy()[todo]
+    done = 0
+    with (
+        ThreadPoolExecutor(max_workers=threads, initializer=_init_thread) as pool,
+        tqdm(total=int(todo.size), unit="frame", desc="decoding", disable=not progress) as bar,
+    ):
+        for sha in dict.fromkeys(sha_col.tolist()):
+            sel = sha_col == sha
+            rows, steps = todo[sel], step_col[sel]
+            source = _ChunkFrames(files[sha])
+            futures: list[concurrent.futures.Future] = []
+            try:
+                tasks = source.tasks(steps, time_col[sel], rows, _CHUNKS_PER_TASK)
+                futures = [pool.submit(source.decode, refs, w, frames) for refs, w in tasks]
+                filled: set[int] = set()
+                for f in futures:
+                    got = f.result()
+                    filled.update(got)
+                    bar.update(len(got))
+                    if on_filled is not None:
+                        on_filled(got)
+            finally:
+                for f in futures:
+                    f.cancel()
+                concurrent.futures.wait(futures)
+                source.close()
+            missing = [int(s) for r, s in zip(rows, steps, strict=True) if int(r) not in filled]
+            if missing:
+                raise DataError(
+                    f"{files[sha]}: no readable camera frame for {len(missing)} selected step(s) "
+                    f"({', '.join(map(str, missing[:5]))}{', ...' if len(missing) > 5 else ''})"
+                )
+            done += len(filled)
+    return done
+
+
+def _replace_dir(tmp: Path, out: Path) -> None:
+    """Move the finished ``tmp`` to ``out``; an older set there is removed after the swap."""
+    if out.exists():
+        old = Path(tempfile.mkdtemp(prefix=f"{out.name}.old-", dir=out.parent))
+        os.replace(out, old / out.name)
+        os.replace(tmp, out)
+        shutil.rmtree(old, ignore_errors=True)
+    else:
+        os.replace(tmp, out)
+
+
+# --- summary -------------------------------------------------------------------------------
+def label_histogram(labels: np.ndarray, bins: int = 10, width: int = 30) -> list[str]:
+    """Text histogram of the labels over [-1, 1]."""
+    counts, edges = np.histogram(np.clip(labels, -1, 1), bins=bins, range=(-1.0, 1.0))
+    top = max(int(counts.max()), 1)
+    return [
+        f"  [{lo:+.1f}, {hi:+.1f}{']' if i == bins - 1 else ')'} {c:>7} "
+        + "#" * round(width * c / top)
+        for i, (lo, hi, c) in enumerate(zip(edges[:-1], edges[1:], counts, strict=True))
+    ]
+
+
+def format_summary(r: BuildResult) -> str:
+    m = r.manifest
+    table = (
+        m.group_by("iteration", "controller")
+        .len()
+        .pivot(on="controller", index="iteration", values="len")
+        .fill_null(0)
+        .sort("iteration")
+    )
+    ctrl = [c for c in ("expert", "novice") if c in table.columns]
+    lines = [
+        f"wrote {r.out}: {r.n} frames ({r.decoded} decoded, {r.reused} reused), "
+        f"sha256 {r.sha256[:16]}",
+        "selection:",
+        *("  " + line for line in r.selection.report().splitlines()),
+        "frames by iteration and controller:",
+        "  iteration " + " ".join(f"{c:>8}" for c in ctrl) + "    total",
+    ]
+    for row in table.iter_rows(named=True):
+        vals = [int(row[c]) for c in ctrl]
+        lines.append(
+            f"  {row['iteration']:>9} " + " ".join(f"{v:>8}" for v in vals) + f" {sum(vals):>8}"
+        )
+    lines.append("label histogram:")
+    lines += label_histogram(m["label"].to_numpy())
+    b = r.bootstrap
+    lines.append(
+        f"bootstrap: {b.parts} parts, {len(b.members)} members "
+        f"(each ≥{b.fraction:.0%} of the rows, parts taken with p={b.probability})"
+    )
+    return "\n".join(lines)

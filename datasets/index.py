@@ -1,0 +1,363 @@
+"""Index: MCAP logs -> one polars frame, a row per step, no image decoded.
+
+Each log's rows are the reader's ``steps_frame()`` columns plus per-file columns (``file``,
+``file_sha256``, ``algorithm``, ``iteration``, ``seed``, ``kind``, ``schema_version``) and a
+few derived ones (``track_kind``, ``track_time``, ``has_frame``). The per-log part is cached as
+Parquet keyed by the log's sha256 (plus :data:`INDEX_VERSION`), so re-indexing an unchanged log
+opens nothing but the cache; the sha256 itself is memoised by (path, size, mtime, inode), so an
+unchanged file is not even re-hashed.
+
+``kind`` ("train" for collection drives, "test" for test drives): the log metadata has no such
+field, so it is derived from the kinds of the tracks the metadata lists (all "test" -> "test",
+else "train"; a file with no track list falls back to the track ids' prefix).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import json
+import os
+import tempfile
+import warnings
+from collections.abc import Iterable, Sequence
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import polars as pl
+
+from rgdagger.errors import DataError, LogError
+
+INDEX_VERSION = 1
+"""Layout version of a cached per-log index; part of the cache key."""
+
+FILE_COLUMNS: tuple[str, ...] = (
+    "file",
+    "file_sha256",
+    "algorithm",
+    "iteration",
+    "seed",
+    "kind",
+    "schema_version",
+)
+"""Per-file columns, first in every index frame."""
+DERIVED_COLUMNS: tuple[str, ...] = ("track_kind", "track_time", "has_frame")
+"""Columns the index adds to the reader's: the track's kind, time since the track start (s),
+and whether the step has a camera frame."""
+
+_HASH_BLOCK = 1 << 20
+
+
+class IndexWarning(UserWarning):
+    """A log was indexed although it is damaged (only its good chunks were used)."""
+
+
+@dataclass(frozen=True)
+class LogSummary:
+    """What the index knows of one log file (recorded as a source in dataset.json)."""
+
+    file: str
+    sha256: str
+    algorithm: str
+    iteration: int
+    seed: int
+    kind: str
+    schema_version: str
+    tool_version: str
+    novice_sha256: str
+    dt: float
+    steps: int
+    frames: int
+    problems: tuple[str, ...] = ()
+    """Damage the reader found (empty for a clean file); the good chunks were used."""
+    cached: bool = False
+    """The rows came from the cache (the MCAP was not opened)."""
+
+    def as_source(self) -> dict[str, Any]:
+        """The JSON form recorded in dataset.json (no ``cached``: it is not provenance)."""
+        out = asdict(self)
+        out.pop("cached")
+        out["problems"] = list(self.problems)
+        return out
+
+
+@dataclass(frozen=True)
+class LogIndex:
+    """The index of several logs: one frame, and the summary of each log in input order."""
+
+    frame: pl.DataFrame
+    logs: tuple[LogSummary, ...]
+
+    def __len__(self) -> int:
+        return self.frame.height
+
+
+# --- hashing and cache ---------------------------------------------------------------------
+def file_sha256(path: str | os.PathLike) -> str:
+    """sha256 (hex) of a file's bytes."""
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        while block := fh.read(_HASH_BLOCK):
+            h.update(block)
+    return h.hexdigest()
+
+
+def default_cache_dir() -> Path:
+    """``$RGDAGGER_CACHE_DIR/index``, else ``$XDG_CACHE_HOME/rgdagger/index``, else
+    ``~/.cache/rgdagger/index``. Entries are keyed by content hash, so one cache serves every
+    run on the machine."""
+    root = os.environ.get("RGDAGGER_CACHE_DIR")
+    if root:
+        return Path(root) / "index"
+    xdg = os.environ.get("XDG_CACHE_HOME")
+    base = Path(xdg) if xdg else Path.home() / ".cache"
+    return base / "rgdagger" / "index"
+
+
+def _write_atomic(path: Path, data: bytes) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            fh.write(data)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+class IndexCache:
+    """Parquet per log, named by sha256 and INDEX_VERSION, plus a JSON sidecar (the summary).
+
+    The sidecar is written after the Parquet file and both atomically (temporary name, then
+    rename), so a present sidecar means a complete entry. ``stat/`` memoises path -> sha256 by
+    (size, mtime_ns, inode), as git does, so an unchanged log is not re-hashed.
+    """
+
+    def __init__(self, root: str | os.PathLike) -> None:
+        self.root = Path(root)
+
+    def _stem(self, sha: str) -> Path:
+        return self.root / f"{sha}.v{INDEX_VERSION}"
+
+    def load(self, sha: str) -> tuple[pl.DataFrame, dict[str, Any]] | None:
+        stem = self._stem(sha)
+        side, table = (
+            stem.with_suffix(stem.suffix + ".json"),
+            stem.with_suffix(stem.suffix + ".parquet"),
+        )
+        try:
+            info = json.loads(side.read_text())
+            frame = pl.read_parquet(table)
+        except (OSError, ValueError, pl.exceptions.PolarsError):
+            return None
+        return frame, info
+
+    def store(self, sha: str, frame: pl.DataFrame, info: dict[str, Any]) -> None:
+        stem = self._stem(sha)
+        table = stem.with_suffix(stem.suffix + ".parquet")
+        side = stem.with_suffix(stem.suffix + ".json")
+        table.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=table.name + ".", suffix=".tmp", dir=table.parent)
+        os.close(fd)
+        try:
+            frame.write_parquet(tmp, compression="zstd", statistics=False)
+            os.replace(tmp, table)
+        except BaseException:
+            Path(tmp).unlink(missing_ok=True)
+            raise
+        _write_atomic(side, json.dumps(info, sort_keys=True).encode())
+
+    def _stat_path(self, path: Path) -> Path:
+        key = hashlib.sha1(str(path.resolve()).encode()).hexdigest()
+        return self.root / "stat" / f"{key}.json"
+
+    def sha256(self, path: Path) -> str:
+        """The file's sha256, from the stat memo when size, mtime and inode are unchanged."""
+        st = path.stat()
+        stamp = [st.st_size, st.st_mtime_ns, st.st_ino]
+        memo = self._stat_path(path)
+        try:
+            entry = json.loads(memo.read_text())
+            if entry.get("stamp") == stamp and isinstance(entry.get("sha256"), str):
+                return entry["sha256"]
+        except (OSError, ValueError):
+            pass
+        sha = file_sha256(path)
+        with contextlib.suppress(OSError):  # a read-only cache still indexes, without the memo
+            _write_atomic(memo, json.dumps({"stamp": stamp, "sha256": sha}).encode())
+        return sha
+
+
+# --- one log -------------------------------------------------------------------------------
+def file_kind(track_kinds: Sequence[str], track_ids: Iterable[str] = ()) -> str:
+    """'test' when every track of the drive is a test track, else 'train'."""
+    kinds = list(track_kinds) or [tid.split("-", 1)[0] for tid in track_ids]
+    return "test" if kinds and all(k == "test" for k in kinds) else "train"
+
+
+def _read_log(path: Path, sha: str) -> tuple[pl.DataFrame, dict[str, Any]]:
+    """Open the MCAP: (content columns, summary fields). Damage -> good chunks, recorded."""
+    from rgdagger.datasets.log import LogReader, LogWarning
+
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always", LogWarning)
+        with LogReader(path, allow_damaged=True) as reader:
+            meta = reader.metadata
+            steps = reader.steps_frame()
+            frame_steps = reader.frame_steps()
+            problems = tuple(reader.report.problems)
+    for w in caught:
+        if not issubclass(w.category, LogWarning):
+            warnings.warn_explicit(w.message, w.category, w.filename, w.lineno)
+    track_kinds = {t.track_id: t.kind for t in meta.tracks}
+    ids = steps["track_id"].unique().to_list() if steps.height else []
+    kind = file_kind([t.kind for t in meta.tracks], ids)
+    has_frame = pl.Series(
+        np.isin(steps["step"].to_numpy(), np.asarray(frame_steps, dtype=np.int64)),
+        dtype=pl.Boolean,
+    )
+    frame = steps.with_columns(
+        track_kind=pl.col("track_id").replace_strict(
+            track_kinds,
+            default=pl.col("track_id").str.split("-").list.first(),
+            return_dtype=pl.String,
+        ),
+        track_time=pl.col("track_step").cast(pl.Float64) * pl.col("dt"),
+        has_frame=has_frame,
+    ).select(
+        pl.lit(sha).alias("file_sha256"),
+        pl.lit(meta.algorithm).alias("algorithm"),
+        pl.lit(int(meta.iteration), dtype=pl.Int32).alias("iteration"),
+        pl.lit(int(meta.seed), dtype=pl.Int64).alias("seed"),
+        pl.lit(kind).alias("kind"),
+        pl.lit(meta.schema_version).alias("schema_version"),
+        pl.all(),
+    )
+    info = {
+        "sha256": sha,
+        "algorithm": meta.algorithm,
+        "iteration": int(meta.iteration),
+        "seed": int(meta.seed),
+        "kind": kind,
+        "schema_version": meta.schema_version,
+        "tool_version": meta.tool_version,
+        "novice_sha256": meta.novice_sha256,
+        "dt": float(meta.dt),
+        "steps": steps.height,
+        "frames": len(frame_steps),
+        "problems": list(problems),
+    }
+    return frame, info
+
+
+def index_log(
+    path: str | os.PathLike,
+    *,
+    cache_dir: str | os.PathLike | None = None,
+    use_cache: bool = True,
+) -> tuple[pl.DataFrame, LogSummary]:
+    """Index one log: (rows, summary). A damaged log gives its good chunks' rows and an
+    IndexWarning (every time, cached or not)."""
+    path = Path(path)
+    if not path.is_file():
+        raise LogError(f"{path}: no such log file")
+    cache = IndexCache(cache_dir if cache_dir is not None else default_cache_dir())
+    sha = cache.sha256(path) if use_cache else file_sha256(path)
+    hit = cache.load(sha) if use_cache else None
+    if hit is not None:
+        frame, info = hit
+        cached = True
+    else:
+        frame, info = _read_log(path, sha)
+        cached = False
+        if use_cache:
+            try:
+                cache.store(sha, frame, info)
+            except OSError as exc:
+                warnings.warn(
+                    f"{path}: index cache not written ({exc})", IndexWarning, stacklevel=2
+                )
+    summary = LogSummary(
+        file=str(path),
+        sha256=sha,
+        algorithm=info["algorithm"],
+        iteration=int(info["iteration"]),
+        seed=int(info["seed"]),
+        kind=info["kind"],
+        schema_version=info["schema_version"],
+        tool_version=info["tool_version"],
+        novice_sha256=info["novice_sha256"],
+        dt=float(info["dt"]),
+        steps=int(info["steps"]),
+        frames=int(info["frames"]),
+        problems=tuple(info["problems"]),
+        cached=cached,
+    )
+    if summary.problems:
+        warnings.warn(
+            f"{path}: damaged log, indexed its good chunks only ({summary.steps} steps): "
+            + "; ".join(summary.problems),
+            IndexWarning,
+            stacklevel=2,
+        )
+    return frame.select(pl.lit(str(path)).alias("file"), pl.all()), summary
+
+
+def check_same_schema(logs: Sequence[LogSummary]) -> None:
+    """DataError when the logs are of different schema versions (their columns may differ)."""
+    versions = sorted({s.schema_version for s in logs})
+    if len(versions) > 1:
+        by = "; ".join(
+            f"{v}: " + ", ".join(s.file for s in logs if s.schema_version == v) for v in versions
+        )
+        raise DataError(
+            f"logs of different schema versions ({by}); index or build logs of one schema "
+            f"version at a time (re-collect or convert the older ones)"
+        )
+
+
+def index_logs(
+    paths: Sequence[str | os.PathLike],
+    *,
+    cache_dir: str | os.PathLike | None = None,
+    use_cache: bool = True,
+) -> LogIndex:
+    """Index several logs into one frame (rows in input order, then step order)."""
+    if not paths:
+        raise DataError("no logs given to index")
+    seen: dict[str, str] = {}
+    frames, logs = [], []
+    for p in paths:
+        frame, summary = index_log(p, cache_dir=cache_dir, use_cache=use_cache)
+        if summary.sha256 in seen:
+            raise DataError(
+                f"{p}: same content (sha256 {summary.sha256[:12]}) as {seen[summary.sha256]}; "
+                f"a log given twice would count its steps twice"
+            )
+        seen[summary.sha256] = str(p)
+        frames.append(frame)
+        logs.append(summary)
+    check_same_schema(logs)
+    try:
+        frame = pl.concat(frames, how="vertical")
+    except pl.exceptions.PolarsError as exc:  # same version yet other columns: a bug upstream
+        raise DataError(f"the logs' step tables do not line up: {exc}") from None
+    return LogIndex(frame, tuple(logs))
+
+
+def write_index(index: LogIndex, out: str | os.PathLike) -> Path:
+    """Write the index frame as Parquet (atomically)."""
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=out.name + ".", suffix=".tmp", dir=out.parent)
+    os.close(fd)
+    try:
+        index.frame.write_parquet(tmp, compression="zstd")
+        os.replace(tmp, out)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return out

@@ -1,0 +1,107 @@
+"""What a log holds, in numbers: channels, tracks, duration, expert/novice split, falls."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import polars as pl
+
+from rgdagger.datasets.log import LogReader
+
+
+def summarize(reader: LogReader) -> dict[str, Any]:
+    """Plain-data summary of one log (what ``info`` prints; JSON-able)."""
+    meta = reader.metadata
+    df = reader.steps_frame()
+    dt = meta.dt
+    n = df.height
+    expert = int((df["controller"] == "expert").sum()) if n else 0
+    queried = int(df["expert_queried"].sum()) if n else 0
+    per_track = (
+        df.group_by("track_index", "track_id", maintain_order=True)
+        .agg(
+            steps=pl.len(),
+            expert_steps=(pl.col("controller") == "expert").sum(),
+            falls=pl.col("fall").sum(),
+            takeovers=pl.col("takeover").sum(),
+        )
+        .to_dicts()
+        if n
+        else []
+    )
+    roads = {r.track_index: r for r in reader.tracks()}
+    for row in per_track:
+        road = roads.get(row["track_index"])
+        row["length_m"] = round(road.to_track().length, 1) if road is not None else None
+        row["seconds"] = round(row["steps"] * dt, 3)
+    atts = reader.attachments()
+    report = reader.report
+    return {
+        "file": reader.name,
+        "complete": report.complete,
+        "problems": list(report.problems),
+        "schema_version": meta.schema_version,
+        "tool_version": meta.tool_version,
+        "algorithm": meta.algorithm,
+        "iteration": meta.iteration,
+        "seed": meta.seed,
+        "dt": dt,
+        "novice_sha256": meta.novice_sha256,
+        "attachments": {name: len(a.data) for name, a in atts.items()},
+        "steps": n,
+        "sim_seconds": round(n * dt, 3),
+        "sim_span": [df["sim_time"][0], df["sim_time"][-1]] if n else None,
+        "wall_seconds": round(df["wall_time"][-1] - df["wall_time"][0], 3) if n else 0.0,
+        "expert_steps": expert,
+        "novice_steps": n - expert,
+        "expert_queried_steps": queried,
+        "t_full_s": round(expert * dt, 3),
+        "t_limited_s": round(queried * dt, 3),
+        "falls": int(df["fall"].sum()) if n else 0,
+        "takeovers": int(df["takeover"].sum()) if n else 0,
+        "handbacks": int(df["handback"].sum()) if n else 0,
+        "events": len(reader.events()),
+        "tracks": per_track,
+        "planned_tracks": [t.track_id for t in meta.tracks],
+        "channels": [c.__dict__ for c in reader.channels()],
+    }
+
+
+def _pct(part: int, whole: int) -> str:
+    return f"{100.0 * part / whole:.1f}%" if whole else "-"
+
+
+def format_summary(s: dict[str, Any]) -> str:
+    """The human-readable ``info`` text of ``summarize``'s output."""
+    state = "complete" if s["complete"] else "INCOMPLETE: " + "; ".join(s["problems"])
+    novice = s["novice_sha256"][:16] + "..." if s["novice_sha256"] else "none (expert only)"
+    files = ", ".join(f"{name} {size} B" for name, size in s["attachments"].items())
+    attached = f"  (attached: {files})" if files else ""
+    lines = [
+        f"{s['file']}",
+        f"  status      {state}",
+        f"  written by  rgdagger {s['tool_version']}, schema {s['schema_version']}",
+        f"  run         algorithm {s['algorithm']}, iteration {s['iteration']}, seed {s['seed']}",
+        f"  novice      {novice}{attached}",
+        f"  duration    {s['sim_seconds']:.1f} s sim ({s['steps']} steps at dt {s['dt']} s), "
+        f"{s['wall_seconds']:.1f} s wall",
+        f"  control     expert {s['expert_steps']} steps ({s['t_full_s']:.1f} s, "
+        f"{_pct(s['expert_steps'], s['steps'])}), novice {s['novice_steps']} steps "
+        f"({_pct(s['novice_steps'], s['steps'])}); expert queried {s['expert_queried_steps']} "
+        f"steps (t_limited {s['t_limited_s']:.1f} s)",
+        f"  falls       {s['falls']}; takeovers {s['takeovers']}, handbacks {s['handbacks']}",
+        f"  tracks      {len(s['tracks'])} driven"
+        + (f" of {len(s['planned_tracks'])} planned" if s["planned_tracks"] else ""),
+    ]
+    for t in s["tracks"]:
+        length = f"{t['length_m']} m, " if t["length_m"] is not None else ""
+        lines.append(
+            f"    [{t['track_index']}] {t['track_id']}: {length}{t['steps']} steps "
+            f"({t['seconds']:.1f} s), expert {t['expert_steps']}, falls {t['falls']}, "
+            f"takeovers {t['takeovers']}"
+        )
+    lines.append("  channels")
+    width = max((len(c["topic"]) for c in s["channels"]), default=0)
+    for c in s["channels"]:
+        lines.append(f"    {c['topic']:<{width}}  {c['count']:>7}  {c['schema']}")
+    return "\n".join(lines)

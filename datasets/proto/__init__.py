@@ -1,0 +1,1 @@
+"""Versioned protobuf schemas of the session log (.proto sources and generated modules)."""

@@ -1,0 +1,263 @@
+"""Build: frames decoded once, provenance per row, incremental == full byte for byte, atomic
+output, bootstrap parts (thesis 3.5), the command line."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import struct
+from pathlib import Path
+
+import numpy as np
+import polars as pl
+import pytest
+
+import rgdagger.datasets.build as build_mod
+from rgdagger.collect.camera import to_network_input
+from rgdagger.datasets.__main__ import main as datasets_main
+from rgdagger.datasets.bootstrap import assign_parts, draw_member, make_bootstrap
+from rgdagger.datasets.build import BuildConfig, BuildWarning, build_dataset, dataset_sha256
+from rgdagger.datasets.index import IndexWarning, index_logs
+from rgdagger.datasets.log import LogReader
+from rgdagger.datasets.select import SelectConfig, select
+from rgdagger.datasets.synthetic import write_synthetic_log
+from rgdagger.errors import DataError
+from rgdagger.train.data import TrainingSet, member_rows
+
+
+@pytest.fixture(scope="module")
+def logs(tmp_path_factory) -> list[Path]:
+    d = tmp_path_factory.mktemp("logs")
+    shape = {0: (1, 20), 1: (2, 15), 2: (2, 15)}
+    return [
+        write_synthetic_log(d / f"iter_{i:02d}.mcap", n_tracks=n, steps_per_track=k, seed=i + 1,
+                            iteration=i)
+        for i, (n, k) in shape.items()
+    ]  # fmt: skip
+
+
+@pytest.fixture
+def cache(tmp_path) -> Path:
+    return tmp_path / "cache"
+
+
+def _files(d: Path) -> dict[str, bytes]:
+    return {n: (d / n).read_bytes() for n in ("frames.npy", "manifest.parquet", "dataset.json")}
+
+
+def test_build_writes_a_training_set_with_provenance(logs, tmp_path, cache):
+    res = build_dataset(logs, tmp_path / "ds", "rg", SelectConfig(drop_after_takeover=1),
+                        cache_dir=cache)  # fmt: skip
+    expected = select(index_logs(logs, cache_dir=cache).frame, "rg",
+                      SelectConfig(drop_after_takeover=1)).frame  # fmt: skip
+    assert res.n == expected.height > 0 and res.decoded == res.n and res.reused == 0
+    frames = np.load(tmp_path / "ds" / "frames.npy", mmap_mode="r")
+    assert frames.dtype == np.uint8 and frames.shape == (res.n, 66, 200, 3)
+    assert frames.flags["C_CONTIGUOUS"]
+    m = pl.read_parquet(tmp_path / "ds" / "manifest.parquet")
+    for col, dtype in {"label": pl.Float32, "track_id": pl.String, "iteration": pl.Int32,
+                       "step": pl.Int64, "controller": pl.String, "source_file": pl.String,
+                       "source_sha256": pl.String, "part": pl.Int16}.items():  # fmt: skip
+        assert m[col].dtype == dtype, col
+    assert "steps_since_takeover" in m.columns  # a field a filter used
+    assert (m["controller"] == "expert").all()
+    # every row points at its log and step: the frame and label are that step's
+    readers = {str(p): LogReader(p) for p in logs}
+    for i, row in enumerate(m.iter_rows(named=True)):
+        path = row["source_file"]
+        assert row["source_sha256"] == hashlib.sha256(Path(path).read_bytes()).hexdigest()
+        reader = readers[path]
+        np.testing.assert_array_equal(frames[i], reader.frame(row["step"]))
+        rec = reader.steps()[row["step"]]
+        assert np.float32(rec.expert_steer) == row["label"] and rec.track_id == row["track_id"]
+    for r in readers.values():
+        r.close()
+    info = json.loads((tmp_path / "ds" / "dataset.json").read_text())
+    assert info["version"] == 1 and info["n"] == res.n
+    digest = hashlib.sha256(
+        (tmp_path / "ds" / "manifest.parquet").read_bytes()
+        + (tmp_path / "ds" / "frames.npy").read_bytes()
+    ).hexdigest()
+    assert info["sha256"] == digest == res.sha256 == dataset_sha256(tmp_path / "ds")
+    assert info["bootstrap"]["parts"] == 10 and len(info["bootstrap"]["members"]) == 10
+    assert info["selection"]["name"] == "rg" and info["selection"]["stages"]
+    assert info["selection"]["counts"][-1]["after"] == res.n
+    assert info["config"]["select"]["drop_after_takeover"] == 1
+    assert [s["file"] for s in info["sources"]] == [str(p) for p in logs]
+    assert all(s["sha256"] and s["used"] for s in info["sources"])
+    # the trainer's reader accepts it
+    ts = TrainingSet.open(tmp_path / "ds")
+    assert len(ts) == res.n and ts.bootstrap_members == info["bootstrap"]["members"]
+    rows = member_rows(np.arange(res.n), ts.parts, ts.bootstrap_members, 10)
+    assert all(len(r) > 0 for r in rows)
+    assert not list(tmp_path.glob("ds.partial-*")) and not list(tmp_path.glob("ds.old-*"))
+
+
+def test_summary_tabulates_iterations_controllers_and_labels(logs, tmp_path, cache):
+    res = build_dataset(logs, tmp_path / "ds", "rg", SelectConfig(add_before_takeover=2),
+                        cache_dir=cache)  # fmt: skip
+    text = res.summary()
+    assert f"{res.n} frames" in text and "label histogram" in text
+    m = res.manifest
+    for it in (0, 1, 2):
+        n_it = m.filter(pl.col("iteration") == it).height
+        assert any(line.split()[:1] == [str(it)] and line.split()[-1] == str(n_it)
+                   for line in text.splitlines())  # fmt: skip
+
+
+def test_incremental_build_equals_full_rebuild_byte_for_byte(logs, tmp_path, cache):
+    prev = build_dataset(logs[:2], tmp_path / "d1", "rg", cache_dir=cache)
+    inc = build_dataset(logs, tmp_path / "d2", "rg", reuse=tmp_path / "d1", cache_dir=cache)
+    full = build_dataset(logs, tmp_path / "full", "rg", reuse=False, cache_dir=cache)
+    new_rows = inc.manifest.filter(pl.col("source_file") == str(logs[2])).height
+    assert inc.reused == prev.n and inc.decoded == new_rows and full.decoded == full.n
+    assert _files(tmp_path / "d2") == _files(tmp_path / "full")
+    # rebuilding in place reuses the set already there (the default) and changes nothing
+    again = build_dataset(logs, tmp_path / "full", "rg", cache_dir=cache)
+    assert again.decoded == 0 and again.reused == full.n
+    assert _files(tmp_path / "full") == _files(tmp_path / "d2")
+
+
+def test_reuse_is_keyed_by_source_hash_and_step(logs, tmp_path, cache):
+    prev = build_dataset(logs[:1], tmp_path / "d1", "vanilla", cache_dir=cache)
+    # another selection over the same log: only the rows the old set lacks are decoded
+    res = build_dataset(logs[:1], tmp_path / "d2", "bc", SelectConfig(controller="expert"),
+                        reuse=tmp_path / "d1", cache_dir=cache)  # fmt: skip
+    assert res.decoded == 0 and res.reused == res.n <= prev.n
+    with pytest.raises(DataError, match="not a training set"):
+        build_dataset(logs[:1], tmp_path / "d3", "rg", reuse=tmp_path, cache_dir=cache)
+
+
+def test_larger_frames_are_cropped_and_resized_like_the_camera(tmp_path, cache):
+    big = write_synthetic_log(tmp_path / "big.mcap", n_tracks=1, steps_per_track=8,
+                              frame_shape=(132, 400), iteration=0)  # fmt: skip
+    res = build_dataset([big], tmp_path / "ds", "bc", cache_dir=cache)
+    frames = np.load(tmp_path / "ds" / "frames.npy")
+    with LogReader(big) as r:
+        for i, step in enumerate(res.manifest["step"]):
+            np.testing.assert_array_equal(frames[i], to_network_input(r.frame(step)))
+
+
+def test_failed_build_leaves_the_previous_set_and_no_partial(logs, tmp_path, cache, monkeypatch):
+    build_dataset(logs[:1], tmp_path / "ds", "rg", cache_dir=cache)
+    before = _files(tmp_path / "ds")
+
+    def boom(self, refs, wanted, frames):
+        raise RuntimeError("disk full")
+
+    monkeypatch.setattr(build_mod._ChunkFrames, "decode", boom)
+    with pytest.raises(RuntimeError, match="disk full"):
+        build_dataset(logs, tmp_path / "ds", "rg", cache_dir=cache, reuse=False)
+    assert _files(tmp_path / "ds") == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["cache", "ds"]
+
+
+def test_refuses_to_replace_a_directory_that_is_not_a_set(logs, tmp_path, cache):
+    (tmp_path / "mine").mkdir()
+    (tmp_path / "mine" / "notes.txt").write_text("keep me")
+    with pytest.raises(DataError, match="not a training set"):
+        build_dataset(logs[:1], tmp_path / "mine", "rg", cache_dir=cache)
+    assert (tmp_path / "mine" / "notes.txt").read_text() == "keep me"
+
+
+def test_no_match_error_names_the_filter(logs, tmp_path, cache):
+    with pytest.raises(DataError, match=r"filter 'controller=novice' removed the last"):
+        build_dataset(
+            logs, tmp_path / "ds", "rg", SelectConfig(controller="novice"), cache_dir=cache
+        )
+    assert not (tmp_path / "ds").exists()
+
+
+def test_damaged_log_builds_from_its_good_chunks(logs, tmp_path, cache):
+    with LogReader(logs[0]) as r:
+        offset = r.scan.chunks[1].offset
+    data = bytearray(logs[0].read_bytes())
+    (crc,) = struct.unpack_from("<I", data, offset + 33)
+    struct.pack_into("<I", data, offset + 33, crc ^ 0xDEADBEEF)
+    bad = tmp_path / "bad.mcap"
+    bad.write_bytes(bytes(data))
+    with pytest.warns(IndexWarning, match="damaged log"):
+        res = build_dataset([bad], tmp_path / "ds", "bc", cache_dir=cache)
+    with pytest.warns(UserWarning), LogReader(bad, allow_damaged=True) as r:
+        queried = [s.step for s in r.steps() if s.expert_queried]
+    assert res.manifest["step"].to_list() == queried
+    assert len(queried) < 20 and not set(queried) & set(range(5, 10))
+    info = json.loads((tmp_path / "ds" / "dataset.json").read_text())
+    assert info["sources"][0]["problems"]
+
+
+def test_logs_of_another_algorithm_warn(logs, tmp_path, cache):
+    with pytest.warns(BuildWarning, match="another algorithm"):
+        build_dataset(logs[:2], tmp_path / "ds", "vanilla", cache_dir=cache)
+
+
+# --- bootstrap (thesis 3.5) ------------------------------------------------------------------
+def test_parts_are_balanced_and_seeded():
+    parts = assign_parts(103, 10, np.random.default_rng(0))
+    sizes = np.bincount(parts, minlength=10)
+    assert sizes.min() == 10 and sizes.max() == 11 and parts.dtype == np.int16
+    a, b = make_bootstrap(103, 10, 10, seed=4), make_bootstrap(103, 10, 10, seed=4)
+    assert a.members == b.members and np.array_equal(a.row_parts, b.row_parts)
+    assert make_bootstrap(103, 10, 10, seed=5).members != a.members
+
+
+def test_members_draw_parts_with_replacement_until_80_percent():
+    boot = make_bootstrap(1000, 10, 50, seed=0)
+    assert all(len(m) == 8 for m in boot.members)  # equal parts: 8 draws = 80%
+    assert any(len(set(m)) < len(m) for m in boot.members)  # with replacement
+    assert len({m for m in boot.members}) > 40  # different mixes
+    # each part is about as likely as any other
+    counts = np.bincount(np.concatenate([np.array(m) for m in boot.members]), minlength=10)
+    assert counts.min() > 20
+    sizes = np.array([5, 5, 5, 5])
+    rng = np.random.default_rng(1)
+    for _ in range(20):
+        drawn = draw_member(sizes, 0.8, 0.5, rng)
+        assert 14 <= sizes[list(drawn)].sum() <= 17  # 16 rows = 80% to within half a part
+    assert make_bootstrap(10, 3, 0, seed=0).members == ()
+    with pytest.raises(ValueError, match="parts"):
+        make_bootstrap(10, 0, 3, seed=0)
+
+
+def test_build_records_bootstrap_options(logs, tmp_path, cache):
+    res = build_dataset(logs[:1], tmp_path / "ds", "bc", build_cfg=BuildConfig(members=3, parts=4,
+                        seed=7), cache_dir=cache)  # fmt: skip
+    info = json.loads((tmp_path / "ds" / "dataset.json").read_text())
+    assert info["bootstrap"]["parts"] == 4 and len(info["bootstrap"]["members"]) == 3
+    assert info["bootstrap"]["seed"] == 7
+    assert set(res.manifest["part"].unique().to_list()) == {0, 1, 2, 3}
+    with pytest.raises(ValueError, match=r"build\.parts"):
+        BuildConfig(parts=0)
+
+
+# --- command line ----------------------------------------------------------------------------
+def test_command_line_build_index_select(logs, tmp_path, cache, capsys):
+    cfg = tmp_path / "run.toml"
+    cfg.write_text('[select]\nfalls = "exclude"\n[build]\nmembers = 4\n[sim]\nspeed_kmh = 20\n')
+    argv = ["build", "--logs", *map(str, logs), "--select", "rg", "--out", str(tmp_path / "ds"),
+            "--cache-dir", str(cache), "--config", str(cfg), "--range", "signal_lane=0.2:",
+            "--parts", "5", "--no-progress"]  # fmt: skip
+    assert datasets_main(argv) == 0
+    out = capsys.readouterr().out
+    assert "frames by iteration and controller" in out and "falls excluded" in out
+    info = json.loads((tmp_path / "ds" / "dataset.json").read_text())
+    assert info["config"]["select"]["falls"] == "exclude"
+    assert info["config"]["select"]["ranges"] == {"signal_lane": [0.2, "inf"]}
+    assert info["bootstrap"]["parts"] == 5 and len(info["bootstrap"]["members"]) == 4
+
+    assert datasets_main(["index", *map(str, logs), "--cache-dir", str(cache),
+                          "--out", str(tmp_path / "ix.parquet")]) == 0  # fmt: skip
+    assert pl.read_parquet(tmp_path / "ix.parquet").height == 20 + 30 + 30
+    assert "cached" in capsys.readouterr().out
+
+    assert datasets_main(["select", *map(str, logs), "--select", "vanilla", "--cache-dir",
+                          str(cache), "--set", "select.controller=novice"]) == 0  # fmt: skip
+    assert "after controller=novice" in capsys.readouterr().out
+
+    bad = ["build", "--logs", str(logs[0]), "--select", "rg", "--out", str(tmp_path / "x"),
+           "--cache-dir", str(cache), "--where", "controller = 'nobody'"]  # fmt: skip
+    assert datasets_main(bad) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: no step matches: filter \"where controller = 'nobody'\"")
+    assert datasets_main([*bad[:-2], "--set", "select.colour=red"]) == 2
+    assert "unknown key colour" in capsys.readouterr().err
