@@ -2,31 +2,28 @@
 
 The loop is the only place where simulator, camera, novice, expert, rule and log meet:
 
-    frame = camera(state)           what the novice sees (and the log keeps)
+    frame = world.render()          what the novice sees (and the log keeps)
     novice = novice(frame)          mean, variance, P(unsafe)
     decision = rule(signals, novice, query_expert, rng)
     applied = expert if decision.expert_controls else novice
-    log(step record, frame); sim.step(applied)
+    log(step record, frame); world.step(applied)
 
-Everything it needs comes in as objects, so another expert (a live human, a remote one) or
-another novice plugs in without touching the loop.
+Everything it needs comes in as objects, so another world (a remote simulator, CarRacing),
+another expert (a live human, a remote one) or another novice plugs in without touching it.
 """
 
 from __future__ import annotations
 
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from typing import Protocol
 
 import numpy as np
 
-from rgdagger.collect.camera import NET_HEIGHT, NET_WIDTH, Camera
 from rgdagger.collect.experts import Expert, ExpertView
 from rgdagger.collect.rules import Rule, RuleContext
-from rgdagger.collect.sim import Simulator
-from rgdagger.collect.track import Track
-from rgdagger.config import Config
+from rgdagger.collect.world import World
 from rgdagger.datasets.log import DriveEvent, LogWriter, StepRecord
 
 
@@ -73,9 +70,9 @@ ProgressHook = Callable[[DriveSummary], None]
 
 
 def drive(
-    tracks: Sequence[tuple[Track, float]],
+    worlds: Iterable[World],
     *,
-    cfg: Config,
+    dt: float,
     rule: Rule,
     expert: Expert,
     novice: NoviceLike | None,
@@ -83,30 +80,26 @@ def drive(
     rng: np.random.Generator,
     expert_rng: np.random.Generator,
     writer: LogWriter | None = None,
-    camera: Camera | None = None,
     on_step: ProgressHook | None = None,
     clock: Callable[[], float] = time.time,
     pace: Callable[[float], None] | None = None,
 ) -> DriveSummary:
-    """Drive ``tracks`` ((track, drive seconds) pairs) end to end; log every step.
+    """Drive ``worlds`` (one per track, e.g. :class:`SimWorld`) end to end; log every step.
 
+    ``dt`` is the control period (tracks are laid end to end on the log's clock).
     ``rng`` feeds the rule's draws, ``expert_rng`` the (simulated) expert; both are consumed
     in step order, so the same seeds give the same drive. The expert is asked (``act(view,
     True)``: it is engaged this step) only when the rule queries it. ``pace`` (real-time
     sleep for a live human) is called once per step with the step's sim time.
     """
-    camera = camera or Camera(cfg.camera)
-    frame_buf = np.empty((cfg.camera.height, cfg.camera.width, 3), np.uint8)
-    net_size = frame_buf.shape[:2] == (NET_HEIGHT, NET_WIDTH)
-    dt = cfg.sim.dt
     summary = DriveSummary(dt=dt)
     t0_wall = time.perf_counter()
     step = 0
     sim_offset = 0.0
-    for track_index, (track, seconds) in enumerate(tracks):
-        sim = Simulator(track, cfg.sim, cfg.signals, duration_s=seconds)
-        obs = sim.reset()
-        state, proj, signals = obs.state, obs.projection, obs.signals
+    for track_index, world in enumerate(worlds):
+        track = world.track
+        obs = world.reset()
+        state, signals = obs.state, obs.signals
         expert.reset(track, expert_rng)
         if writer is not None:
             writer.begin_track(track, track_index, sim_offset)
@@ -114,15 +107,9 @@ def drive(
         track_steps = track_falls = track_expert = 0
         while True:
             sim_time = sim_offset + track_steps * dt
-            frame = camera.render(
-                track, state.x, state.y, state.yaw, out=frame_buf, hint=proj.index
-            )
-            out = (
-                novice.predict(frame if net_size else camera.to_network_input(frame))
-                if novice is not None
-                else None
-            )
-            view = sim.expert_view()
+            frame = world.render()
+            out = novice.predict(world.network_input(frame)) if novice is not None else None
+            view = world.expert_view()
             asked: list[float] = []
 
             def query_expert(view: ExpertView = view, asked: list[float] = asked) -> float:
@@ -148,7 +135,7 @@ def drive(
             else:
                 raise RuntimeError(f"rule {rule.name!r} gave control to a missing novice")
             applied = min(1.0, max(-1.0, float(applied)))
-            result = sim.step(applied)
+            result = world.step(applied)
             if decision.expert_controls != expert_in_control and track_steps > 0:
                 summary.switches += 1
             inputs = decision.inputs
@@ -210,7 +197,7 @@ def drive(
                 pace(sim_time)
             if on_step is not None:
                 on_step(summary)
-            state, proj, signals = result.state, result.projection, result.signals
+            state, signals = result.state, result.signals
             if result.done:
                 break
         sim_offset += track_steps * dt

@@ -20,6 +20,7 @@ from rgdagger.collect.rollout import DriveSummary, drive
 from rgdagger.collect.rules import NoviceOnly, Rule, check_novice, make_rule
 from rgdagger.collect.track import Track
 from rgdagger.collect.tracks import make_track
+from rgdagger.collect.world import SimWorld
 from rgdagger.config import Config, config_dict
 from rgdagger.errors import CheckpointError, ConfigError
 
@@ -160,9 +161,13 @@ def run_drive(
     out = Path(out)
     writer = LogWriter(out, meta, cfg.log, novice=job.novice)
     try:
+        camera = camera or Camera(cfg.camera)
+        worlds = (
+            SimWorld(track, cfg.sim, cfg.signals, camera, seconds) for track, seconds in tracks
+        )
         summary = drive(
-            tracks,
-            cfg=cfg,
+            worlds,
+            dt=cfg.sim.dt,
             rule=rule,
             expert=expert,
             novice=novice,
@@ -170,7 +175,6 @@ def run_drive(
             rng=rule_rng(cfg.seed, job.logged_algorithm, job.iteration, job.kind),
             expert_rng=expert_rng(cfg.seed, job.logged_algorithm, job.iteration, job.kind),
             writer=writer,
-            camera=camera,
             on_step=bar,
             pace=pace,
         )

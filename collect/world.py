@@ -1,0 +1,85 @@
+"""What the collection loop drives: a world that renders, steps and shows the expert its state.
+
+The built-in :class:`SimWorld` is our simulator plus its camera. Other worlds (a remote
+simulator over TCP, Gymnasium's CarRacing) implement the same few methods, and the loop,
+the rules and the log do not change.
+"""
+
+from __future__ import annotations
+
+from typing import Protocol, runtime_checkable
+
+import numpy as np
+
+from rgdagger.collect.camera import NET_HEIGHT, NET_WIDTH, Camera, to_network_input
+from rgdagger.collect.config import SignalsConfig, SimConfig
+from rgdagger.collect.experts import ExpertView
+from rgdagger.collect.sim import Observation, Simulator, StepOutcome
+from rgdagger.collect.track import Track
+
+
+@runtime_checkable
+class World(Protocol):
+    """One track's drive, as the loop sees it."""
+
+    track: Track
+    """The road (logged to /map/road; its id and seed name the track)."""
+
+    def reset(self) -> Observation:
+        """Start the drive; the car's state, projection and signals."""
+        ...
+
+    def render(self) -> np.ndarray:
+        """The driver view now, RGB uint8 (H, W, 3) at the world's camera size."""
+        ...
+
+    def network_input(self, frame: np.ndarray) -> np.ndarray:
+        """``frame`` as the novice's (66, 200, 3) input."""
+        ...
+
+    def step(self, steer: float) -> StepOutcome:
+        """Apply the steering for one control period."""
+        ...
+
+    def expert_view(self) -> ExpertView:
+        """The privileged state an expert acts on now."""
+        ...
+
+
+class SimWorld:
+    """Our simulator on ``track`` for ``duration_s``, seen through ``camera``."""
+
+    def __init__(
+        self,
+        track: Track,
+        sim: SimConfig,
+        signals: SignalsConfig,
+        camera: Camera,
+        duration_s: float,
+    ) -> None:
+        self.track = track
+        self.sim = Simulator(track, sim, signals, duration_s=duration_s)
+        self.camera = camera
+        self._buf = np.empty((camera.cfg.height, camera.cfg.width, 3), np.uint8)
+        self._net = self._buf.shape[:2] == (NET_HEIGHT, NET_WIDTH)
+
+    def reset(self) -> Observation:
+        return self.sim.reset()
+
+    def render(self) -> np.ndarray:
+        st, proj = self.sim.state, self.sim.projection
+        return self.camera.render(self.track, st.x, st.y, st.yaw, out=self._buf, hint=proj.index)
+
+    def network_input(self, frame: np.ndarray) -> np.ndarray:
+        return frame if self._net else self.camera.to_network_input(frame)
+
+    def step(self, steer: float) -> StepOutcome:
+        return self.sim.step(steer)
+
+    def expert_view(self) -> ExpertView:
+        return self.sim.expert_view()
+
+
+def generic_network_input(frame: np.ndarray) -> np.ndarray:
+    """Any frame as (66, 200, 3): the centred 200:66 band, resized (for outside worlds)."""
+    return to_network_input(frame)
