@@ -17,6 +17,19 @@ from pathlib import Path
 
 from rgdagger.cli import add_common_args, run_main
 
+WORLDS = {
+    "sim": None,
+    "carracing": "rgdagger.collect.carracing:carracing_worlds",
+}
+"""--world name -> 'module:factory' (a session.WorldFactory); None: the built-in simulator."""
+
+
+def _load(ref: str):
+    import importlib
+
+    module, _, name = ref.partition(":")
+    return getattr(importlib.import_module(module), name)
+
 
 def build_parser() -> argparse.ArgumentParser:
     """The command's arguments (its config comes from --config/--set)."""
@@ -56,6 +69,20 @@ def build_parser() -> argparse.ArgumentParser:
         help="the log to write (FILE.mcap.partial until complete)",
     )
     parser.add_argument("--seed", type=int, default=None, help="override the config's seed")
+    parser.add_argument(
+        "--world",
+        choices=sorted(WORLDS),
+        default="sim",
+        help="what is driven: the built-in simulator, or Gymnasium's CarRacing-v3",
+    )
+    parser.add_argument(
+        "--expert",
+        dest="expert_source",
+        choices=["config", "live"],
+        default="config",
+        help="config: the config's expert (AI or simulated human); live: a human "
+        "at the keyboard or gamepad in a window, paced in real time",
+    )
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     add_common_args(parser)
     return parser
@@ -72,7 +99,22 @@ def collect_main(argv: Sequence[str] | None = None) -> int:
     cfg = load_config(args.config, overrides)
     make_rule(args.algo, cfg.rules)  # unknown names fail before anything is driven
     job = DriveJob(args.algo, args.iteration, "train", args.novice)
-    summary = run_drive(cfg, job, args.out, progress=not args.no_progress and sys.stderr.isatty())
+    hooks: dict = {}
+    if WORLDS[args.world] is not None:
+        hooks["worlds"] = _load(WORLDS[args.world])
+    live = None
+    if args.expert_source == "live":
+        from rgdagger.collect.human import LiveSession
+
+        live = LiveSession(cfg)
+        hooks |= {"expert": live.expert, "pace": live.pace, "rule_wrapper": live.wrap_rule}
+    try:
+        summary = run_drive(
+            cfg, job, args.out, progress=not args.no_progress and sys.stderr.isatty(), **hooks
+        )
+    finally:
+        if live is not None:
+            live.close()
     print(f"{args.out}: {summary.line()}")
     return 0
 

@@ -8,6 +8,7 @@ drive the held-out test tracks with the novice alone (the expert only labels).
 from __future__ import annotations
 
 import zlib
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
@@ -15,12 +16,12 @@ from typing import Literal
 import numpy as np
 
 from rgdagger.collect.camera import Camera
-from rgdagger.collect.experts import make_expert
+from rgdagger.collect.experts import Expert, make_expert
 from rgdagger.collect.rollout import DriveSummary, drive
 from rgdagger.collect.rules import NoviceOnly, Rule, check_novice, make_rule
 from rgdagger.collect.track import Track
 from rgdagger.collect.tracks import make_track
-from rgdagger.collect.world import SimWorld
+from rgdagger.collect.world import SimWorld, World
 from rgdagger.config import Config, config_dict
 from rgdagger.errors import CheckpointError, ConfigError
 
@@ -97,6 +98,19 @@ class DriveJob:
         return self.algorithm
 
 
+WorldFactory = Callable[[Config, list[tuple[Track, float]], "Camera | None"], Iterable[World]]
+"""(config, planned (track, seconds) pairs, camera) -> the worlds to drive, one per track."""
+
+
+def sim_worlds(
+    cfg: Config, tracks: list[tuple[Track, float]], camera: Camera | None = None
+) -> Iterator[SimWorld]:
+    """The built-in simulator on each planned track (one camera shared by all)."""
+    camera = camera or Camera(cfg.camera)
+    for track, seconds in tracks:
+        yield SimWorld(track, cfg.sim, cfg.signals, camera, seconds)
+
+
 def _load_novice(path: Path | None):
     if path is None:
         return None
@@ -114,13 +128,18 @@ def run_drive(
     out: str | Path,
     *,
     progress: bool = True,
-    expert=None,
+    expert: Expert | None = None,
     camera: Camera | None = None,
-    pace=None,
+    pace: Callable[[float], None] | None = None,
+    worlds: WorldFactory | None = None,
+    rule_wrapper: Callable[[Rule], Rule] | None = None,
 ) -> DriveSummary:
     """Drive ``job`` and write its log to ``out`` (``out.partial`` until complete).
 
-    ``expert`` replaces the configured one (a live human, a remote expert).
+    Hooks for the doors beyond the built-in simulator: ``expert`` replaces the configured
+    one (a live human, a remote expert), ``pace`` is called once per step (real-time pacing),
+    ``worlds`` builds the worlds to drive from the planned tracks (an outside simulator;
+    default: :class:`SimWorld`), ``rule_wrapper`` wraps the rule (e.g. a human's take-over key).
     """
     from rgdagger.datasets.log import LogWriter
     from rgdagger.datasets.records import RunMetadata, TrackInfo
@@ -133,6 +152,8 @@ def run_drive(
     if job.kind == "test" and job.novice is None:
         raise ConfigError("a test drive needs a novice: pass --novice CHECKPOINT")
     rule = job.rule(cfg)
+    if rule_wrapper is not None:
+        rule = rule_wrapper(rule)
     novice = _load_novice(job.novice)
     if novice is not None:
         members = int(getattr(novice, "members", 1))
@@ -161,12 +182,9 @@ def run_drive(
     out = Path(out)
     writer = LogWriter(out, meta, cfg.log, novice=job.novice)
     try:
-        camera = camera or Camera(cfg.camera)
-        worlds = (
-            SimWorld(track, cfg.sim, cfg.signals, camera, seconds) for track, seconds in tracks
-        )
+        make_worlds = worlds or sim_worlds
         summary = drive(
-            worlds,
+            make_worlds(cfg, tracks, camera),
             dt=cfg.sim.dt,
             rule=rule,
             expert=expert,
