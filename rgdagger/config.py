@@ -28,8 +28,8 @@ class ExperimentConfig:
     """Algorithms to compare (decision-rule names)."""
     iterations: int = 10
     """DAgger iterations after the base iteration 0."""
-    seeds: tuple[int, ...] = (0,)
-    """Master seeds: the whole experiment runs once per seed."""
+    seeds: tuple[int, ...] = ()
+    """Master seeds: the whole experiment runs once per seed (empty: just the top-level seed)."""
     ensemble_members: int = 10
     """Members of the ensemble novice (Ensemble DAgger, RG-doubt) and bootstrap draws."""
     runs_dir: str = "runs"
@@ -45,8 +45,8 @@ class ExperimentConfig:
             )
         if not isinstance(self.iterations, int) or self.iterations < 0:
             raise ValueError(f"experiment.iterations must be >= 0, got {self.iterations!r}")
-        if not self.seeds or len(set(self.seeds)) != len(self.seeds):
-            raise ValueError(f"experiment.seeds must be distinct and non-empty: {self.seeds}")
+        if len(set(self.seeds)) != len(self.seeds):
+            raise ValueError(f"experiment.seeds must be distinct: {self.seeds}")
         if not isinstance(self.ensemble_members, int) or self.ensemble_members < 2:
             raise ValueError("experiment.ensemble_members must be an integer >= 2")
 
@@ -79,6 +79,11 @@ class Config:
     """Novice training."""
     experiment: ExperimentConfig = field(default_factory=ExperimentConfig)
     """What `make experiment` runs."""
+
+    @property
+    def seeds(self) -> tuple[int, ...]:
+        """The seeds an experiment runs: experiment.seeds, or the top-level seed alone."""
+        return self.experiment.seeds or (self.seed,)
 
 
 def load_config(

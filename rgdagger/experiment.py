@@ -84,7 +84,7 @@ def plan(cfg: Config, config_path: str) -> Plan:
     aliases: dict[str, list[str]] = {"experiment": [], "drives": []}
     members = exp.ensemble_members
     quiet = "--no-progress"
-    for seed in exp.seeds:
+    for seed in cfg.seeds:
         r = f"{root}/seed_{seed}"
         common = f"--config {conf} --seed {seed}"
         base_drive = f"{r}/base/drive.mcap"
@@ -164,7 +164,7 @@ def plan(cfg: Config, config_path: str) -> Plan:
     aliases["report"] = [report]
     replays = []
     for algo in exp.algorithms:
-        seed = exp.seeds[0]
+        seed = cfg.seeds[0]
         logs = [f"{root}/seed_{seed}/base/drive.mcap"] + [
             f"{root}/seed_{seed}/{algo}/iter_{i:02d}/drive.mcap"
             for i in range(1, exp.iterations + 1)

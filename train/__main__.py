@@ -87,7 +87,7 @@ def train_main(argv: Sequence[str] | None = None) -> int:
     if args.data is None:
         raise ConfigError("--data DIR is required (or --random-init)")
     if cfg.train.warm_start and args.init is None:
-        raise ConfigError("train.warm_start is set but no --init FILE was given")
+        log.info("train.warm_start is set but no --init was given (a base model): from scratch")
 
     from rgdagger.train.checkpoint import load_checkpoint, save_checkpoint
     from rgdagger.train.data import TrainingSet

@@ -27,7 +27,7 @@ class TrainConfig:
     member_path: Literal["auto", "sequential", "batched"] = "auto"
     """How ensemble members train: auto picks by device (sequential on CPU, batched on GPU)."""
     warm_start: bool = False
-    """Initialise from the previous iteration's checkpoint."""
+    """Initialise each iteration's novice from the previous one (the Makefile passes --init)."""
     augment: bool = False
     """Brightness, shadow, flip and shift augmentations (off for thesis fidelity)."""
     device: str = "auto"
@@ -41,12 +41,16 @@ class TrainConfig:
     this many contiguous steps stand in for tracks."""
     safety_head: bool = False
     """Also train the SafeDAgger safety classifier (P(novice error² > rules.tau))."""
+    warm_epochs: int = 0
+    """Maximum epochs when warm-started from the previous iteration (0: same as epochs)."""
     safety_epochs: int = 10
     """Maximum epochs of the safety classifier (same early stopping)."""
     progress: bool = True
     """Show a progress bar with the loss (on a terminal)."""
 
     def __post_init__(self) -> None:
+        if not isinstance(self.warm_epochs, int) or self.warm_epochs < 0:
+            raise ValueError(f"train.warm_epochs must be an integer >= 0, got {self.warm_epochs!r}")
         for name in ("epochs", "batch_size", "members", "val_block_steps", "safety_epochs"):
             v = getattr(self, name)
             if not isinstance(v, int) or v < 1:

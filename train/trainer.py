@@ -16,7 +16,7 @@ import logging
 import math
 import os
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -385,6 +385,8 @@ def train_novice(
         raise DataError(f"{data.root}: no training frames left after the validation split")
     rows = member_rows(split.train, data.parts, data.bootstrap_members, cfg.members)
     warm = _init_members(init, cfg.members)
+    if warm and cfg.warm_epochs:
+        cfg = replace(cfg, epochs=cfg.warm_epochs)
     reader = BatchReader(data.frames, data.labels, device)
     log.info(
         "training %d member(s) on %d frames (%d val, split by %s), %s path on %s, %d threads",

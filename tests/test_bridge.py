@@ -1,0 +1,500 @@
+"""The TCP bridge: framing and codecs, a remote world, full sessions against the reference
+client, bad clients, equivalence with the in-process log, and the command line."""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import socket
+import struct
+import subprocess
+import sys
+import threading
+
+import numpy as np
+import pytest
+
+from rgdagger.collect import bridge_protocol as bp
+from rgdagger.collect.bridge import (
+    DEFAULT_HOST,
+    BridgeConnection,
+    BridgeServer,
+    MessageStream,
+    ReferenceSimulator,
+    RemoteWorld,
+    build_parser,
+)
+from rgdagger.collect.bridge import main as bridge_cli
+from rgdagger.collect.bridge_protocol import (
+    BridgeError,
+    Bye,
+    Command,
+    ErrorMsg,
+    Hello,
+    ImageInfo,
+    Message,
+    MsgType,
+    ObservationMsg,
+    ProtocolError,
+    RemoteError,
+    RoadPose,
+    TrackRequest,
+    TrackStart,
+    Welcome,
+    decode_message,
+    encode_message,
+)
+from rgdagger.collect.geometry import TrackGeometry
+from rgdagger.collect.session import DriveJob, iteration_tracks, run_drive
+from rgdagger.collect.signals import compute_signals
+from rgdagger.collect.vehicle import VehicleState
+from rgdagger.config import load_config
+from rgdagger.datasets.log import LogReader
+
+TINY = ["tracks.train_tracks=2", "tracks.train_seconds=4"]
+
+
+@pytest.fixture(scope="module")
+def cfg():
+    return load_config(overrides=[*TINY, "log.image_format=png"])
+
+
+@pytest.fixture(scope="module")
+def novice(tmp_path_factory):
+    from rgdagger.train.novice import init_novice
+
+    return init_novice(members=1, seed=0, out=tmp_path_factory.mktemp("ckpt") / "n.safetensors")
+
+
+@pytest.fixture(scope="module")
+def track(cfg):
+    return iteration_tracks(cfg, 1)[0][0]
+
+
+def _round(msg: Message) -> Message:
+    return decode_message(encode_message(msg.type, msg.header, msg.payload))
+
+
+def _obs(**kw) -> ObservationMsg:
+    base = dict(
+        track_index=0,
+        step=0,
+        time=0.0,
+        state=VehicleState(1.0, 2.0, 0.5, 5.5),
+        image=ImageInfo("rgb", 2, 1),
+        payload=bytes(6),
+    )
+    return ObservationMsg(**(base | kw))
+
+
+# ------------------------------------------------------------------------- framing and codec
+
+
+def test_frame_layout_is_length_type_header_payload():
+    data = encode_message(MsgType.BYE, {"a": 1}, b"xy")
+    head = b'{"a":1}'
+    assert data == struct.pack(">IBI", 5 + len(head) + 2, 7, len(head)) + head + b"xy"
+    msg = decode_message(data)
+    assert (msg.type, msg.header, msg.payload) == (MsgType.BYE, {"a": 1}, b"xy")
+
+
+def test_every_message_round_trips(track):
+    st = VehicleState(1.25, -3.5, 0.1, 5.555555555555556)
+    messages = [
+        Hello("1.0", "vbs3", True),
+        Welcome("1.0", "rgdagger/0.1.0", 1 << 20, 2.5),
+        TrackStart(1, track.track_id),
+        Command(0, 3, -0.25, "expert"),
+        Command(0, 4, 1.0, None),
+        Bye("complete", {"steps": 3}),
+        ErrorMsg("timeout", "late"),
+        _obs(
+            step=3,
+            time=0.6000000000000001,
+            state=st,
+            fall=True,
+            done=False,
+            signals={"boundary_distance": -0.1, "signal_lane": 1.0},
+            road=RoadPose(3.5, 7, 0.2),
+            expert_steer=0.5,
+            steer=-1.0,
+            fall_state=st,
+            image=ImageInfo("png", 200, 66),
+            payload=b"\x89PNG\r\n\x1a\nrest",
+        ),
+    ]
+    for m in messages:
+        assert type(m).from_message(_round(m.to_message())) == m
+    req = TrackRequest.from_message(_round(TrackRequest(2, track, 4.0, 0.2).to_message()))
+    assert (req.track_index, req.seconds, req.dt, req.track.track_id) == (
+        2,
+        4.0,
+        0.2,
+        track.track_id,
+    )
+    # floats cross as exact decimal reprs: the same road, bit for bit
+    assert np.array_equal(req.track.points, track.points)
+    assert np.array_equal(req.track.heading, track.heading)
+    assert (req.track.width, req.track.spacing, req.track.seed) == (
+        track.width,
+        track.spacing,
+        track.seed,
+    )
+    back = TrackStart.from_message(_round(TrackStart(0, track.track_id, track).to_message()))
+    assert np.array_equal(back.track.points, track.points)
+
+
+def _raw(msg_type: int, header: bytes, payload: bytes = b"") -> bytes:
+    return (
+        struct.pack(">IBI", 5 + len(header) + len(payload), msg_type, len(header))
+        + header
+        + payload
+    )
+
+
+@pytest.mark.parametrize(
+    ("data", "code"),
+    [
+        (struct.pack(">I", 3) + b"abc", "bad_length"),  # N below 5
+        (struct.pack(">IBI", 6, 7, 50) + b"x", "bad_length"),  # header longer than the body
+        (_raw(7, b"{}")[:-1], "bad_length"),  # truncated
+        (_raw(99, b"{}"), "bad_type"),
+        (_raw(7, b"{not json"), "bad_json"),
+        (_raw(7, b"[1, 2]"), "bad_json"),  # not an object
+        (_raw(7, b'{"x": NaN}'), "bad_json"),
+        (_raw(7, b'{"x": "\xff"}'), "bad_json"),  # not UTF-8
+        (struct.pack(">I", 2**31) + b"\x07", "too_large"),
+    ],
+)
+def test_framing_rejects(data, code):
+    with pytest.raises(ProtocolError) as err:
+        decode_message(data, max_message_bytes=1 << 20)
+    assert err.value.code == code
+
+
+def test_versions_minor_accepted_major_rejected():
+    assert Hello.from_message(Hello("1.7").to_message()).protocol == "1.7"
+    with pytest.raises(ProtocolError) as err:
+        Hello.from_message(Hello("2.0").to_message())
+    assert err.value.code == "unsupported_version" and "2.0" in str(err.value)
+    for bad in ("1", "one.two", 1.0):
+        with pytest.raises(ProtocolError, match=r"MAJOR\.MINOR"):
+            Hello.from_message(Message(MsgType.HELLO, {"protocol": bad}))
+    with pytest.raises(ProtocolError, match="'protocol' is missing"):
+        Hello.from_message(Message(MsgType.HELLO, {}))
+
+
+@pytest.mark.parametrize(
+    ("header_change", "payload", "match"),
+    [
+        ({"state": None}, bytes(6), "'state' must be a JSON object"),
+        ({"state": {"x": 1, "y": 2, "yaw": "a", "speed": 1}}, bytes(6), "'yaw' must be a number"),
+        ({"step": -1}, bytes(6), "'step' must be >= 0"),
+        ({"step": 1.5}, bytes(6), "'step' must be an integer"),
+        ({"fall": 1}, bytes(6), "'fall' must be true or false"),
+        ({"expert_steer": 1.5}, bytes(6), "'expert_steer' must be in"),
+        ({"signals": {"signal_lane": 2.0}}, bytes(6), "'signal_lane' must be in"),
+        ({}, bytes(5), "the payload has 5"),  # rgb 2x1 needs 6 bytes
+        ({"image": None}, b"", "'image' is missing"),
+        ({"image": {"format": "gif", "width": 2, "height": 1}}, bytes(6), "'format' must be"),
+    ],
+)
+def test_observation_rejects(header_change, payload, match):
+    msg = _obs().to_message()
+    header = msg.header | header_change
+    with pytest.raises(ProtocolError, match=match) as err:
+        ObservationMsg.from_message(Message(MsgType.OBSERVATION, header, payload))
+    assert err.value.code == "bad_message"
+
+
+def test_other_messages_reject_bad_fields():
+    with pytest.raises(ProtocolError, match="'steer' must be in"):
+        Command.from_message(Message(MsgType.COMMAND, {"track_index": 0, "step": 0, "steer": 2}))
+    with pytest.raises(ProtocolError, match="'controller' must be one of"):
+        Command.from_message(Command(0, 0, 0.0, "robot").to_message())
+    with pytest.raises(ProtocolError) as err:
+        Command.from_message(Bye().to_message())
+    assert err.value.code == "unexpected_message"
+    with pytest.raises(ProtocolError, match="'centre' is missing"):
+        TrackStart.from_message(
+            Message(MsgType.TRACK, {"track_index": 0, "track_id": "t", "road": {"width": 3.0}})
+        )
+
+
+def test_road_from_edges_is_resampled_to_the_centre():
+    x = np.array([0.0, 1.0, 1.5, 4.0, 10.0])  # uneven samples of a straight road along x
+    road = {"left": [[v, 1.5] for v in x], "right": [[v, -1.5] for v in x], "theme": "city"}
+    start = TrackStart.from_message(
+        Message(MsgType.TRACK, {"track_index": 0, "track_id": "vbs-1", "road": road})
+    )
+    t = start.track
+    assert t.width == pytest.approx(3.0) and t.spacing == bp.RESAMPLE_SPACING_M
+    assert len(t.points) == 21 and np.allclose(t.points[:, 0], np.arange(21) * 0.5)
+    assert np.allclose(t.points[:, 1], 0.0) and np.allclose(t.heading, 0.0)
+    assert (t.track_id, t.theme, t.kind) == ("vbs-1", "city", "train")
+
+
+# ----------------------------------------------------------------- a remote world, in memory
+
+
+def test_remote_world_fills_in_what_the_simulator_leaves_out(cfg, track):
+    a, b = socket.socketpair()
+    toolkit = MessageStream(a, timeout_s=5)
+    sim = MessageStream(b, timeout_s=5)
+    conn = BridgeConnection(toolkit, Hello(), "test")
+    world = RemoteWorld(conn, 0, track, 0.4, cfg.sim.dt, cfg.signals)
+    x, y = track.points[10] + track.normals[10] * 0.7  # 0.7 m left of the centreline
+    frame = np.arange(66 * 200 * 3, dtype=np.uint8).reshape(66, 200, 3)
+    info = ImageInfo("rgb", 200, 66)
+    sim.send(
+        _obs(
+            state=VehicleState(x, y, track.heading[10] + 0.5, 5.0),
+            image=info,
+            payload=frame.tobytes(),
+        ).to_message()
+    )
+    first = world.reset()
+    want = TrackGeometry(track).project(x, y, None, track.heading[10] + 0.5)
+    assert first.projection == want
+    assert first.signals == compute_signals(want, track.width, cfg.signals)
+    assert first.signals.signal_orient == 0.4  # 28.6 deg heading error
+    assert np.array_equal(world.render(), frame)
+    assert world.network_input(world.render()).shape == (66, 200, 3)
+    # a command goes out with the step it answers; the sent signals win over computed ones
+    conn.controller = "novice"
+    done = _obs(
+        step=1,
+        time=0.2,
+        state=VehicleState(x, y, 0.0, 5.0),
+        done=True,
+        image=None,
+        payload=b"",
+        signals={"signal_lane": 0.25},
+        road=RoadPose(5.0, 10, 0.0),
+    )
+    sim.send(done.to_message())
+    out_box = {}
+    t = threading.Thread(target=lambda: out_box.setdefault("o", world.step(-0.5)))
+    t.start()
+    t.join(5)
+    assert Command.from_message(sim.recv()) == Command(0, 0, -0.5, "novice")
+    out = out_box["o"]
+    assert out.done and out.steer == -0.5 and out.signals.signal_lane == 0.25
+    assert out.projection.s == 5.0 and world.expert_view().applied_steer == -0.5
+    # the planned drive time ends the track even if the simulator does not say done
+    world2 = RemoteWorld(conn, 1, track, 0.2, cfg.sim.dt, cfg.signals)
+    sim.send(_obs(track_index=1, state=VehicleState(x, y, 0.0, 5.0)).to_message())
+    world2.reset()
+    sim.send(_obs(track_index=1, step=1, state=VehicleState(x, y, 0.0, 5.0)).to_message())
+    assert world2.step(0.0).done
+    # an observation for another step is refused
+    world3 = RemoteWorld(conn, 2, track, 1.0, cfg.sim.dt, cfg.signals)
+    sim.send(_obs(track_index=2, step=4).to_message())
+    with pytest.raises(ProtocolError, match="expected track 2 step 0"):
+        world3.reset()
+    toolkit.close()
+    sim.close()
+
+
+# -------------------------------------------------------------------------- full sessions
+
+
+def _serve(server, cfg, job, out):
+    box: dict = {}
+
+    def run():
+        try:
+            box["summary"] = server.drive(cfg, job, out, accept_timeout_s=30)
+        except BaseException as exc:  # surfaced by the test
+            box["error"] = exc
+
+    thread = threading.Thread(target=run, daemon=True)
+    thread.start()
+    return thread, box
+
+
+def _steps(path):
+    return LogReader(path).steps_frame().drop("wall_time")
+
+
+@pytest.mark.parametrize(
+    ("algo", "frame_format", "send_expert"), [("rg", "png", False), ("vanilla", "rgb", True)]
+)
+def test_bridge_log_equals_in_process_log(tmp_path, cfg, novice, algo, frame_format, send_expert):
+    job = DriveJob(algo, 1, "train", novice)
+    local = run_drive(cfg, job, tmp_path / "local.mcap", progress=False)
+    with BridgeServer(timeout_s=10) as server:
+        thread, box = _serve(server, cfg, job, tmp_path / "bridge.mcap")
+        client = ReferenceSimulator(cfg, frame_format=frame_format, send_expert=send_expert)
+        report = client.run(*server.address, timeout_s=30)
+        thread.join(30)
+    assert "error" not in box, box.get("error")
+    remote = box["summary"]
+    assert (remote.steps, remote.falls, remote.switches) == (
+        local.steps,
+        local.falls,
+        local.switches,
+    )
+    assert report.steps == local.steps and report.bye.summary["steps"] == local.steps
+    a, b = _steps(tmp_path / "local.mcap"), _steps(tmp_path / "bridge.mcap")
+    assert a.height == 40 and a.equals(b)
+    assert (a["controller"] == "novice").any()  # the novice drove: it saw the same pixels
+    ra, rb = LogReader(tmp_path / "local.mcap"), LogReader(tmp_path / "bridge.mcap")
+    assert ra.events() == rb.events()
+    for ta, tb in zip(ra.tracks(), rb.tracks(), strict=True):
+        assert ta.track_id == tb.track_id and np.array_equal(ta.centre, tb.centre)
+    for step in (0, 17, 39):
+        assert np.array_equal(ra.frame(step), rb.frame(step))
+    assert rb.metadata.algorithm == algo and rb.novice_checkpoint() is not None
+
+
+def _bad_client(address, send: bytes, *, close_after: bool = True) -> str:
+    """Connect, send raw bytes, return the ERROR code the server replies with."""
+    with socket.create_connection(address, timeout=5) as sock:
+        stream = MessageStream(sock, timeout_s=5)
+        sock.sendall(send)
+        with pytest.raises(RemoteError) as err:
+            while True:  # skip WELCOME / TRACK_REQUEST until the error arrives
+                stream.recv()
+        return err.value.code
+
+
+def _hello() -> bytes:
+    m = Hello("1.0", "bad").to_message()
+    return encode_message(m.type, m.header)
+
+
+def test_bad_clients_get_an_error_and_the_next_is_served(tmp_path, cfg, novice):
+    job = DriveJob("rg", 1, "train", novice)
+    with BridgeServer(timeout_s=1.0) as server:
+        thread, box = _serve(server, cfg, job, tmp_path / "drive.mcap")
+        addr = server.address
+        codes = [
+            _bad_client(addr, _raw(42, b"{}")),  # malformed: unknown type
+            _bad_client(addr, _raw(1, b"{oops")),  # malformed: bad JSON
+            _bad_client(addr, struct.pack(">I", 1 << 30)),  # oversized
+            _bad_client(addr, b""),  # slow: says nothing
+            _bad_client(addr, _raw(1, b"{}")[:6]),  # slow: half a message
+            _bad_client(addr, encode_message(MsgType.HELLO, {"protocol": "2.0"})),
+            _bad_client(addr, encode_message(MsgType.COMMAND, {})),  # wrong first message
+            # mid-drive: a fine handshake, then the wrong track
+            _bad_client(
+                addr,
+                _hello() + encode_message(MsgType.TRACK, {"track_index": 0, "track_id": "other"}),
+            ),
+        ]
+        assert codes == [
+            "bad_type",
+            "bad_json",
+            "too_large",
+            "timeout",
+            "timeout",
+            "unsupported_version",
+            "unexpected_message",
+            "track_mismatch",
+        ]
+        # a simulator with another control period fails on its side and says so
+        other = load_config(overrides=[*TINY, "sim.control_hz=10"])
+        with pytest.raises(ProtocolError, match=r"sim\.dt"):
+            ReferenceSimulator(other).run(*addr, timeout_s=30)
+        report = ReferenceSimulator(cfg, frame_format="jpeg").run(*addr, timeout_s=30)
+        thread.join(30)
+    assert "error" not in box, box.get("error")
+    assert report.steps == box["summary"].steps == 40
+    assert [d.code for d in server.dropped][-2:] == ["track_mismatch", "bad_message"]
+    assert len(server.dropped) == 9
+    assert LogReader(tmp_path / "drive.mcap").steps_frame().height == 40
+    assert not (tmp_path / "drive.mcap.partial").exists()
+
+
+def test_server_binds_to_loopback_by_default():
+    with BridgeServer() as server:
+        host, port = server.address
+    assert host == DEFAULT_HOST == "127.0.0.1" and port > 0
+    serve = build_parser().parse_args(["serve", "--iteration", "0", "--out", "x.mcap"])
+    client = build_parser().parse_args(["client"])
+    assert serve.bind == client.host == "127.0.0.1" and serve.port == client.port
+    with pytest.raises(ValueError, match="timeout_s"):
+        BridgeServer(timeout_s=0)
+
+
+def test_cli_serve_and_client(tmp_path, capsys):
+    out = tmp_path / "base.mcap"
+    tiny = ["--set", "tracks.base_seconds=2", "--set", "tracks.train_seconds=2"]
+    env = dict(os.environ, RERUN_ANALYTICS="off")
+    cmd = [
+        sys.executable,
+        "-m",
+        "rgdagger.collect.bridge",
+        "serve",
+        "--iteration",
+        "0",
+        "--out",
+        str(out),
+        "--port",
+        "0",
+        "--accept-timeout",
+        "60",
+        "--no-progress",
+        *tiny,
+    ]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+    try:
+        line = proc.stdout.readline()
+        assert line.startswith("listening on 127.0.0.1:"), line + proc.stderr.read()
+        port = line.split(":")[1].split()[0]
+        assert bridge_cli(["client", "--port", port, "--frame-format", "jpeg", *tiny]) == 0
+        rest, err = proc.communicate(timeout=60)
+    finally:
+        proc.kill()
+    assert proc.returncode == 0, err
+    assert "10 steps on 1 track(s)" in rest
+    assert "drove 1 track(s), 10 steps" in capsys.readouterr().out
+    assert LogReader(out).metadata.algorithm == "base"
+    # errors are one line and exit 2
+    with socket.create_server(("127.0.0.1", 0)) as s:
+        free = s.getsockname()[1]
+    assert bridge_cli(["client", "--port", str(free), "--timeout", "2"]) == 2
+    assert "error: cannot connect to the toolkit" in capsys.readouterr().err
+    assert bridge_cli(["serve", "--iteration", "1", "--algo", "nope", "--out", "x.mcap"]) == 2
+    assert "error:" in capsys.readouterr().err
+    # a missing novice is reported before the server waits for anyone
+    assert bridge_cli(["serve", "--iteration", "1", "--algo", "rg", "--out", "x.mcap"]) == 2
+    assert "needs a novice" in capsys.readouterr().err
+
+
+def test_error_reply_reaches_a_client_that_keeps_sending():
+    """An oversized message's ERROR is not lost to a TCP reset from unread bytes."""
+    with BridgeServer(timeout_s=2, max_message_bytes=1024) as server:
+
+        def accept():
+            with contextlib.suppress(BridgeError):
+                server.accept(0.8)
+
+        t = threading.Thread(target=accept, daemon=True)
+        t.start()
+        code = _bad_client(server.address, struct.pack(">I", 4096) + bytes(4096))
+        t.join(5)
+    assert code == "too_large"
+    assert [d.code for d in server.dropped] == ["too_large"]
+
+
+def test_frames_are_checked_before_decoding():
+    from rgdagger.collect.bridge import decode_image
+    from rgdagger.datasets.imagecodec import FrameEncoder
+
+    frame = np.random.default_rng(0).integers(0, 256, (66, 200, 3), dtype=np.uint8)
+    for fmt in ("png", "jpeg"):
+        data = FrameEncoder(fmt).encode(frame)
+        assert bp.encoded_image_size(data) == (200, 66)
+        assert decode_image(ImageInfo(fmt, 200, 66), data).shape == (66, 200, 3)
+        with pytest.raises(ProtocolError, match=r"image says 640x480, the \w+ data is 200x66"):
+            decode_image(ImageInfo(fmt, 640, 480), data)
+    png = FrameEncoder("png").encode(frame)
+    assert np.array_equal(decode_image(ImageInfo("png", 200, 66), png), frame)  # lossless
+    with pytest.raises(ProtocolError, match="the payload is jpeg"):
+        decode_image(ImageInfo("png", 200, 66), FrameEncoder("jpeg").encode(frame))
+    assert bp.encoded_image_size(b"\xff\xd8\xff") is None and bp.encoded_image_size(b"GIF") is None
+    huge = _obs(image=ImageInfo("jpeg", 100_000, 100_000), payload=b"\xff\xd8").to_message()
+    with pytest.raises(ProtocolError, match="exceeds"):
+        ObservationMsg.from_message(huge)
