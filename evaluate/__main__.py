@@ -191,7 +191,7 @@ def _report_run(args: argparse.Namespace) -> int:
     from rgdagger.datasets.index import index_logs
     from rgdagger.evaluate.replay import find_logs
     from rgdagger.evaluate.report import write_report
-    from rgdagger.evaluate.reporting import split_index
+    from rgdagger.evaluate.reporting import split_index, write_drive_maps
 
     cfg = load_config(args.config, args.overrides)
     logs = find_logs(args.logs)
@@ -199,7 +199,11 @@ def _report_run(args: argparse.Namespace) -> int:
     train, test = split_index(index.frame)
     seeds = sorted(set(index.frame["seed"].unique().to_list()))
     path = write_report(args.out, train, test, config_dict(cfg), seeds)
-    print(f"{path}: {len(logs)} logs, {index.frame.height} steps, seeds {seeds}")
+    maps = write_drive_maps(logs, args.out / "maps")
+    print(
+        f"{path}: {len(logs)} logs, {index.frame.height} steps, seeds {seeds}, "
+        f"{len(maps)} drive maps in {args.out / 'maps'}"
+    )
     return 0
 
 

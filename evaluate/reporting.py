@@ -27,6 +27,38 @@ def split_index(frame: pl.DataFrame) -> tuple[pl.DataFrame, pl.DataFrame]:
     return train, test
 
 
+def write_drive_maps(logs: Sequence[Path], out_dir: Path) -> list[Path]:
+    """A top-down map per algorithm of its newest training drive's first track: the road,
+    the path coloured by who drove, the falls (``out_dir/<algo>_iter_NN.png``)."""
+    from rgdagger.collect.pictures import plot_track_topdown
+    from rgdagger.datasets.log import LogReader
+
+    newest: dict[str, tuple[int, Path]] = {}
+    for path in logs:
+        reader = LogReader(path)
+        meta = reader.metadata
+        reader.close()
+        if meta.kind != "train" or meta.algorithm == BASE_ALGORITHM:
+            continue
+        if meta.iteration >= newest.get(meta.algorithm, (-1, path))[0]:
+            newest[meta.algorithm] = (meta.iteration, Path(path))
+    written = []
+    for algo, (iteration, path) in sorted(newest.items()):
+        reader = LogReader(path)
+        steps = reader.steps_frame().filter(pl.col("track_index") == 0)
+        road = next(r for r in reader.tracks() if r.track_index == 0)
+        falls = steps.filter(pl.col("fall")).select("x", "y").to_numpy()
+        out = out_dir / f"{algo}_iter_{iteration:02d}.png"
+        plot_track_topdown(
+            road.to_track(), steps.select("x", "y").to_numpy(), steps["controller"].to_numpy(),
+            out, falls_xy=falls if len(falls) else None,
+            title=f"{algo}, iteration {iteration}: {road.track_id}",
+        )  # fmt: skip
+        written.append(out)
+        reader.close()
+    return written
+
+
 def table_markdown(table: pl.DataFrame) -> str:
     """A polars frame as a Markdown table (floats with three decimals)."""
     cols = table.columns
