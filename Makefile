@@ -21,7 +21,7 @@ setup: $(STAMP)
 $(STAMP): pyproject.toml constraints.txt
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --upgrade --quiet pip
-	$(PY) -m pip install --quiet -c constraints.txt -e '.[dev,human]'
+	$(PY) -m pip install --quiet -c constraints.txt -e '.[dev,human,carracing]'
 	touch $(STAMP)
 
 lint: $(STAMP)

@@ -257,8 +257,8 @@ class CarRacingWorld:
     """One CarRacing-v3 episode (track from ``seed``) driven for ``duration_s`` seconds.
 
     Implements the :class:`~rgdagger.collect.world.World` protocol; see the module docstring
-    for units, signs and frames. ``track_id`` and ``kind`` name the road in the log (the
-    planned track's, so the log's metadata and its /map/road agree); ``cfg`` is the run's
+    for units, signs and frames. ``track_id`` and ``kind`` name the road in the log (pass
+    the planned track's: the log writer checks the id against its metadata); ``cfg`` is the run's
     :class:`~rgdagger.config.Config` (sim: speed, control rate, steering scale; signals;
     tracks.end_margin_m: road beyond the distance the drive needs).
     """

@@ -180,11 +180,11 @@ def run_drive(
     total = sum(max(1, round(sec / cfg.sim.dt)) for _, sec in tracks)
     bar = _progress(total, f"{job.kind} {job.logged_algorithm} iter {job.iteration}", progress)
     out = Path(out)
+    world_iter = (worlds or sim_worlds)(cfg, tracks, camera)  # fails before any file is made
     writer = LogWriter(out, meta, cfg.log, novice=job.novice)
     try:
-        make_worlds = worlds or sim_worlds
         summary = drive(
-            make_worlds(cfg, tracks, camera),
+            world_iter,
             dt=cfg.sim.dt,
             rule=rule,
             expert=expert,

@@ -171,7 +171,8 @@ def test_constants_match_the_installed_carracing(world):
     front, rear = car_dynamics.WHEELPOS[0][1], car_dynamics.WHEELPOS[2][1]
     assert pytest.approx((front - rear) * car_dynamics.SIZE) == WHEELBASE
     joint = world.env.unwrapped.car.wheels[0].joint
-    assert pytest.approx(joint.upperLimit) == STEER_LOCK == -joint.lowerLimit
+    assert pytest.approx(joint.upperLimit) == STEER_LOCK
+    assert pytest.approx(-joint.lowerLimit) == STEER_LOCK
 
 
 @needs_box2d

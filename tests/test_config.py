@@ -71,3 +71,31 @@ def test_field_docstrings_are_the_help():
     keys = [k for k, _, _ in rows]
     assert "sim.speed_kmh" in keys and "rules.beta0" in keys
     assert all(doc for _, _, doc in rows), [k for k, _, d in rows if not d]
+
+
+def test_resolved_config_round_trips_through_toml(tmp_path, capsys):
+    from rgdagger.__main__ import main as rgdagger_cli
+
+    root = __import__("pathlib").Path(__file__).resolve().parents[1]
+    assert rgdagger_cli(["config", "--config", str(root / "configs/quick.toml")]) == 0
+    resolved = tmp_path / "resolved.toml"
+    resolved.write_text(capsys.readouterr().out)
+    assert load_config(resolved) == load_config(root / "configs/quick.toml")
+
+
+def test_config_reference_in_docs_is_current():
+    from rgdagger.__main__ import reference_markdown
+
+    root = __import__("pathlib").Path(__file__).resolve().parents[1]
+    assert (root / "docs/CONFIG.md").read_text() == reference_markdown(), (
+        "docs/CONFIG.md is stale: run `python -m rgdagger config --reference > docs/CONFIG.md`"
+    )
+
+
+def test_shipped_configs_load():
+    root = __import__("pathlib").Path(__file__).resolve().parents[1]
+    quick = load_config(root / "configs/quick.toml")
+    thesis = load_config(root / "configs/thesis.toml")
+    assert len(quick.experiment.algorithms) == 7 and quick.seeds == (0,)
+    assert thesis.tracks.base_seconds == 1200 and thesis.experiment.iterations == 10
+    assert thesis.experiment.ensemble_members == 10
