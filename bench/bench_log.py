@@ -232,7 +232,7 @@ def _real_loop_rows(tmp: Path, repeats: int) -> list[dict]:
         from rgdagger.collect.experts import make_expert
         from rgdagger.collect.rollout import drive
         from rgdagger.collect.rules import make_rule
-        from rgdagger.collect.session import expert_rng, iteration_tracks, rule_rng
+        from rgdagger.collect.session import expert_rng, iteration_tracks, rule_rng, sim_worlds
         from rgdagger.config import config_dict, load_config
         from rgdagger.train.novice import init_novice, load_novice
     except ImportError as exc:
@@ -250,10 +250,10 @@ def _real_loop_rows(tmp: Path, repeats: int) -> list[dict]:
         writer = LogWriter(tmp / "real.mcap", meta, cfg.log, novice=novice_path) if log else None
         start = time.perf_counter()
         summary = drive(
-            tracks, cfg=cfg, rule=make_rule("rg", cfg.rules),
+            sim_worlds(cfg, tracks, camera), dt=cfg.sim.dt, rule=make_rule("rg", cfg.rules),
             expert=make_expert(cfg.expert, cfg.sim), novice=novice, iteration=1,
             rng=rule_rng(cfg.seed, "rg", 1), expert_rng=expert_rng(cfg.seed, "rg", 1),
-            writer=writer, camera=camera,
+            writer=writer,
         )  # fmt: skip
         elapsed = time.perf_counter() - start
         if writer is not None:
