@@ -58,7 +58,7 @@ from rgdagger.collect.config import SimConfig
 from rgdagger.collect.experts import ExpertView
 from rgdagger.collect.geometry import Projection, TrackGeometry, wrap_angle
 from rgdagger.collect.signals import Signals, compute_signals
-from rgdagger.collect.sim import DoneReason, Observation, StepOutcome
+from rgdagger.collect.sim import Observation, StepOutcome, done_reason
 from rgdagger.collect.track import Track, TrackKind
 from rgdagger.collect.vehicle import VehicleState, check_steer
 from rgdagger.config import Config
@@ -378,25 +378,12 @@ class CarRacingWorld:
         self._step += 1
         self._state, self._projection, self._signals = state, proj, sig
         self._applied = steer
-        reason: DoneReason | None = None
-        if self._step >= self._max_steps:
-            reason = "time"
-        elif proj.s >= self._end_s:
-            reason = "road_end"
+        reason = done_reason(self._step, self._max_steps, proj.s, self._end_s)
         self._done = reason is not None
         return StepOutcome(
-            state,
-            proj,
-            sig,
-            fall_state is not None,
-            self._done,
-            self.time,
-            self._step,
-            steer,
-            fall_state,
-            fall_proj,
-            reason,
-        )
+            state, proj, sig, fall_state is not None, self._done, self.time, self._step, steer,
+            fall_state, fall_proj, reason,
+        )  # fmt: skip
 
     def put_back(self, s: float) -> None:
         """Put the car on the centreline at arclength ``s``, parallel to the road, at the

@@ -62,6 +62,16 @@ class StepOutcome:
     """Why the drive ended: 'time' or 'road_end' (None while it goes on)."""
 
 
+def done_reason(step: int, max_steps: float, s: float, end_s: float) -> DoneReason | None:
+    """Why a drive ends after ``step`` steps at arclength ``s``: its time, the road's end, or
+    not yet (None)."""
+    if step >= max_steps:
+        return "time"
+    if s >= end_s:
+        return "road_end"
+    return None
+
+
 class Simulator:
     """A drive on ``track``: ``reset()``, then ``step(steer)`` until ``done``."""
 
@@ -131,25 +141,12 @@ class Simulator:
         self._step += 1
         self._state, self._projection, self._signals = state, proj, sig
         self._applied = steer
-        reason: DoneReason | None = None
-        if self._step >= self._max_steps:
-            reason = "time"
-        elif proj.s >= self._end_s:
-            reason = "road_end"
+        reason = done_reason(self._step, self._max_steps, proj.s, self._end_s)
         self._done = reason is not None
         return StepOutcome(
-            state,
-            proj,
-            sig,
-            fall_state is not None,
-            self._done,
-            self.time,
-            self._step,
-            steer,
-            fall_state,
-            fall_proj,
-            reason,
-        )
+            state, proj, sig, fall_state is not None, self._done, self.time, self._step, steer,
+            fall_state, fall_proj, reason,
+        )  # fmt: skip
 
     def _on_centreline(self, s: float, heading: float) -> Projection:
         index = min(round(s / self.track.spacing), len(self.track.points) - 1)

@@ -9,18 +9,10 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-import warnings
-from collections.abc import Callable, Sequence
-from typing import NamedTuple
+from collections.abc import Sequence
 
-from rgdagger.cli import add_common_args, run_main
+from rgdagger.cli import Subcommand, run_main, run_subcommand, subcommand_parser
 from rgdagger.errors import RgDaggerError
-
-
-class Subcommand(NamedTuple):
-    help: str
-    add_arguments: Callable[[argparse.ArgumentParser], None]
-    run: Callable[[argparse.Namespace], int]
 
 
 # --- info --------------------------------------------------------------------------------------
@@ -315,29 +307,12 @@ COMMANDS: dict[str, Subcommand] = {
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
-        prog="python -m rgdagger.datasets", description=__doc__.splitlines()[0]
-    )
-    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
-    for name, cmd in COMMANDS.items():
-        p = sub.add_parser(name, help=cmd.help, description=cmd.help)
-        add_common_args(p, config=False)
-        cmd.add_arguments(p)
-        p.set_defaults(_run=cmd.run)
-    return parser
-
-
-def _show_warning(message, category, filename, lineno, file=None, line=None) -> None:
-    print(f"warning: {message}", file=sys.stderr)
+    """The command's parser: one sub-parser per entry of COMMANDS."""
+    return subcommand_parser("python -m rgdagger.datasets", __doc__.splitlines()[0], COMMANDS)
 
 
 def _main(argv: Sequence[str] | None) -> int:
-    args = build_parser().parse_args(argv)
-    with warnings.catch_warnings():
-        warnings.simplefilter("always")
-        if not args.debug:
-            warnings.showwarning = _show_warning
-        return int(args._run(args) or 0)
+    return run_subcommand(build_parser(), argv)
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -11,23 +11,13 @@ import argparse
 import os
 import sys
 import time
-import warnings
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from pathlib import Path
-from typing import NamedTuple
 from urllib.parse import quote
 
-from rgdagger.cli import add_common_args, run_main
+from rgdagger.cli import Subcommand, run_main, run_subcommand, subcommand_parser
 
 os.environ.setdefault("RERUN_ANALYTICS", "off")
-
-
-class Subcommand(NamedTuple):
-    help: str
-    add_arguments: Callable[[argparse.ArgumentParser], None]
-    run: Callable[[argparse.Namespace], int]
-    config: bool = True
-    """Whether the command takes --config FILE / --set KEY=VALUE."""
 
 
 # --- replay -----------------------------------------------------------------------------------
@@ -278,13 +268,16 @@ def pl_basename(table):
 
 COMMANDS: dict[str, Subcommand] = {
     "drive": Subcommand(
-        "drive a model on the held-out test track(s); log it", _drive_args, _drive_run
+        "drive a model on the held-out test track(s); log it", _drive_args, _drive_run, True
     ),
     "report": Subcommand(
-        "tables (Markdown, CSV), plots and report.md from logs", _report_args, _report_run
+        "tables (Markdown, CSV), plots and report.md from logs", _report_args, _report_run, True
     ),
     "rescore": Subcommand(
-        "what another rule or novice would have done on logged drives", _rescore_args, _rescore_run
+        "what another rule or novice would have done on logged drives",
+        _rescore_args,
+        _rescore_run,
+        True,
     ),
     "replay": Subcommand(
         "replay logs into Rerun (.rrd file, spawned viewer or served over gRPC/web)",
@@ -296,29 +289,12 @@ COMMANDS: dict[str, Subcommand] = {
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
-        prog="python -m rgdagger.evaluate", description=__doc__.splitlines()[0]
-    )
-    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
-    for name, cmd in COMMANDS.items():
-        p = sub.add_parser(name, help=cmd.help, description=cmd.help)
-        add_common_args(p, config=cmd.config)
-        cmd.add_arguments(p)
-        p.set_defaults(_run=cmd.run)
-    return parser
-
-
-def _show_warning(message, category, filename, lineno, file=None, line=None) -> None:
-    print(f"warning: {message}", file=sys.stderr)
+    """The command's parser: one sub-parser per entry of COMMANDS."""
+    return subcommand_parser("python -m rgdagger.evaluate", __doc__.splitlines()[0], COMMANDS)
 
 
 def _main(argv: Sequence[str] | None) -> int:
-    args = build_parser().parse_args(argv)
-    with warnings.catch_warnings():
-        warnings.simplefilter("always")
-        if not args.debug:
-            warnings.showwarning = _show_warning
-        return int(args._run(args) or 0)
+    return run_subcommand(build_parser(), argv)
 
 
 def main(argv: Sequence[str] | None = None) -> int:

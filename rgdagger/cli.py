@@ -5,7 +5,9 @@ from __future__ import annotations
 import argparse
 import logging
 import sys
+import warnings
 from collections.abc import Callable, Sequence
+from typing import NamedTuple
 
 from rgdagger.errors import RgDaggerError
 
@@ -61,3 +63,41 @@ def run_main(
             file=sys.stderr,
         )
         return 1
+
+
+class Subcommand(NamedTuple):
+    """One ``tool COMMAND``: its help line, its arguments and what it runs."""
+
+    help: str
+    add_arguments: Callable[[argparse.ArgumentParser], None]
+    run: Callable[[argparse.Namespace], int]
+    config: bool = False
+    """Whether the command takes --config FILE / --set KEY=VALUE."""
+
+
+def subcommand_parser(
+    prog: str, description: str, commands: dict[str, Subcommand]
+) -> argparse.ArgumentParser:
+    """A parser with one sub-parser per command (each with --debug, and --config/--set)."""
+    parser = argparse.ArgumentParser(prog=prog, description=description)
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    for name, cmd in commands.items():
+        p = sub.add_parser(name, help=cmd.help, description=cmd.help)
+        add_common_args(p, config=cmd.config)
+        cmd.add_arguments(p)
+        p.set_defaults(_run=cmd.run)
+    return parser
+
+
+def _show_warning(message, category, filename, lineno, file=None, line=None) -> None:
+    print(f"warning: {message}", file=sys.stderr)
+
+
+def run_subcommand(parser: argparse.ArgumentParser, argv: Sequence[str] | None) -> int:
+    """Parse and run the chosen command; warnings print as one ``warning:`` line."""
+    args = parser.parse_args(argv)
+    with warnings.catch_warnings():
+        warnings.simplefilter("always")
+        if not args.debug:
+            warnings.showwarning = _show_warning
+        return int(args._run(args) or 0)
