@@ -58,7 +58,7 @@ from rgdagger.collect.config import SimConfig
 from rgdagger.collect.experts import ExpertView
 from rgdagger.collect.geometry import Projection, TrackGeometry, wrap_angle
 from rgdagger.collect.signals import Signals, compute_signals
-from rgdagger.collect.sim import Observation, StepOutcome, done_reason
+from rgdagger.collect.sim import DriveReadout, Observation, StepOutcome, done_reason
 from rgdagger.collect.track import Track, TrackKind
 from rgdagger.collect.vehicle import VehicleState, check_steer
 from rgdagger.config import Config
@@ -253,7 +253,7 @@ class SpeedHold:
 # --------------------------------------------------------------------------- the world
 
 
-class CarRacingWorld:
+class CarRacingWorld(DriveReadout):
     """One CarRacing-v3 episode (track from ``seed``) driven for ``duration_s`` seconds.
 
     Implements the :class:`~rgdagger.collect.world.World` protocol; see the module docstring
@@ -443,30 +443,6 @@ class CarRacingWorld:
         return carracing_network_input(frame)
 
     # ------------------------------------------------------------------------- reading
-
-    @property
-    def state(self) -> VehicleState:
-        """The car now."""
-        if self._state is None:
-            raise RuntimeError("call reset() first")
-        return self._state
-
-    @property
-    def projection(self) -> Projection:
-        """The car relative to the road now."""
-        if self._projection is None:
-            raise RuntimeError("call reset() first")
-        return self._projection
-
-    @property
-    def time(self) -> float:
-        """Seconds since reset."""
-        return self._step * self.dt
-
-    @property
-    def done(self) -> bool:
-        """The drive time is used (or the road has ended)."""
-        return self._done
 
     def expert_view(self) -> ExpertView:
         """The privileged state an expert acts on now."""

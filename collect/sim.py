@@ -72,7 +72,55 @@ def done_reason(step: int, max_steps: float, s: float, end_s: float) -> DoneReas
     return None
 
 
-class Simulator:
+class DriveReadout:
+    """What a drive shows of itself now (shared by the simulator and outside worlds): set
+    ``_state``, ``_projection``, ``_signals``, ``_step``, ``_done`` and ``dt``."""
+
+    _state: VehicleState | None
+    _projection: Projection | None
+    _signals: Signals | None
+    _step: int
+    _done: bool
+    dt: float
+
+    @property
+    def state(self) -> VehicleState:
+        """The car now."""
+        if self._state is None:
+            raise RuntimeError("call reset() first")
+        return self._state
+
+    @property
+    def projection(self) -> Projection:
+        """The car relative to the road now."""
+        if self._projection is None:
+            raise RuntimeError("call reset() first")
+        return self._projection
+
+    @property
+    def signals(self) -> Signals:
+        """Safety signals now."""
+        if self._signals is None:
+            raise RuntimeError("call reset() first")
+        return self._signals
+
+    @property
+    def time(self) -> float:
+        """Seconds since reset (step count times the control period, no drift)."""
+        return self._step * self.dt
+
+    @property
+    def step_index(self) -> int:
+        """Steps taken since reset."""
+        return self._step
+
+    @property
+    def done(self) -> bool:
+        """The drive time is used or the road has ended."""
+        return self._done
+
+
+class Simulator(DriveReadout):
     """A drive on ``track``: ``reset()``, then ``step(steer)`` until ``done``."""
 
     def __init__(
@@ -151,44 +199,6 @@ class Simulator:
     def _on_centreline(self, s: float, heading: float) -> Projection:
         index = min(round(s / self.track.spacing), len(self.track.points) - 1)
         return Projection(index, s, 0.0, heading, 0.0, self._half_width)
-
-    # --------------------------------------------------------------------------- reading
-
-    @property
-    def state(self) -> VehicleState:
-        """The car now."""
-        if self._state is None:
-            raise RuntimeError("call reset() first")
-        return self._state
-
-    @property
-    def projection(self) -> Projection:
-        """The car relative to the road now."""
-        if self._projection is None:
-            raise RuntimeError("call reset() first")
-        return self._projection
-
-    @property
-    def signals(self) -> Signals:
-        """Safety signals now."""
-        if self._signals is None:
-            raise RuntimeError("call reset() first")
-        return self._signals
-
-    @property
-    def time(self) -> float:
-        """Seconds since reset (step count times the control period, no drift)."""
-        return self._step * self.dt
-
-    @property
-    def step_index(self) -> int:
-        """Steps taken since reset."""
-        return self._step
-
-    @property
-    def done(self) -> bool:
-        """The drive time is used or the road has ended."""
-        return self._done
 
     def expert_view(self) -> ExpertView:
         """The privileged state an expert acts on at the current step."""
