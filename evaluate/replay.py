@@ -879,13 +879,23 @@ class Server:
         return f"http://{_url_host(host)}:{self.web_port}"
 
     def stop(self) -> None:
-        if self.process.poll() is None:
-            self.process.terminate()
+        """Stop the server and every process it started (its whole process group)."""
+        import signal
+
+        group = self.process.pid
+        for sig in (signal.SIGTERM, signal.SIGKILL):
             try:
-                self.process.wait(timeout=5)
-            except subprocess.TimeoutExpired:
-                self.process.kill()
-                self.process.wait()
+                os.killpg(group, sig)
+            except (ProcessLookupError, PermissionError):
+                break
+            deadline = time.monotonic() + 5.0
+            while time.monotonic() < deadline:
+                self.process.poll()  # reap the script
+                try:
+                    os.killpg(group, 0)
+                except ProcessLookupError:
+                    return
+                time.sleep(0.05)
 
 
 def _url_host(host: str) -> str:
@@ -900,8 +910,11 @@ def start_server(bind: str = "127.0.0.1", grpc_port: int = 9876, web_port: int =
         "--web-viewer-port", str(web_port), "--server-memory-limit", memory_limit,
     ]  # fmt: skip
     env = {**os.environ, "RERUN_ANALYTICS": "off"}
+    # its own process group: the `rerun` script starts the viewer binary as a child, and
+    # stopping the group stops both (stopping the script alone left the server running)
     proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
-                            stderr=subprocess.DEVNULL, env=env)  # fmt: skip
+                            stderr=subprocess.DEVNULL, env=env,
+                            start_new_session=True)  # fmt: skip
     server = Server(proc, bind, grpc_port, web_port)
     host = "127.0.0.1" if bind in ("0.0.0.0", "::", "") else bind
     try:

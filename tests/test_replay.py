@@ -384,3 +384,8 @@ def test_cli_serve_binds_localhost_and_spawn_streams(tmp_path: Path, monkeypatch
         assert _verify(out).returncode == 0
     finally:
         server.stop()
+    # stopping stops the whole process group (the viewer binary under the `rerun` script)
+    with pytest.raises(ProcessLookupError):
+        os.killpg(server.process.pid, 0)
+    with socket.socket() as probe:
+        assert probe.connect_ex(("127.0.0.1", server.grpc_port)) != 0
