@@ -13,7 +13,7 @@ from rgdagger.errors import CheckpointError, DataError
 from rgdagger.train.__main__ import main as train_cli
 from rgdagger.train.checkpoint import Checkpoint, card_path, load_checkpoint
 from rgdagger.train.config import TrainConfig
-from rgdagger.train.data import TrainingSet, member_rows, split_by_track
+from rgdagger.train.data import TrainingSet, member_rows, split_by_blocks
 from rgdagger.train.ensemble import StackedNet, stack_states
 from rgdagger.train.model import PilotNet
 from rgdagger.train.novice import load_novice
@@ -41,23 +41,34 @@ def tiny(tmp_path_factory) -> TrainingSet:
 # --- pure pieces -----------------------------------------------------------------------------
 
 
-def test_split_holds_out_whole_tracks_within_budget():
-    ids = np.array(["a"] * 10 + ["b"] * 10 + ["c"] * 10 + ["d"] * 10 + ["big"] * 60)
-    steps = np.arange(100)
-    split = split_by_track(ids, steps, val_fraction=0.25, seed=0)
-    assert split.by == "track"
-    assert len(split.val_groups) == 2 and "big" not in split.val_groups  # 20 <= 25 < 30
-    assert len(split.val) == 20 and len(split.train) == 80
-    assert not set(ids[split.train]) & set(ids[split.val])
-    assert sorted(np.concatenate([split.train, split.val]).tolist()) == list(range(100))
-    again = split_by_track(ids, steps, 0.25, seed=0)  # seeded
-    assert np.array_equal(again.val, split.val) and again.val_groups == split.val_groups
-    assert len(split_by_track(ids, steps, 0.0, seed=0).val) == 0
+def test_split_holds_out_blocks_of_every_iteration():
+    # iteration 0: one 1000-step base track; iterations 1 and 2: the same two tracks, 20 steps
+    ids = np.array(["base"] * 1000 + ["a"] * 20 + ["b"] * 20 + ["a"] * 20 + ["b"] * 20)
+    steps = np.concatenate([np.arange(1000), np.arange(20), np.arange(20, 40)] * 1
+                           + [np.arange(20), np.arange(20, 40)])  # fmt: skip
+    iters = np.array([0] * 1000 + [1] * 40 + [2] * 40)
+    split = split_by_blocks(ids, steps, iters, val_fraction=0.25, seed=0, block_steps=10)
+    assert split.by == "block"
+    val_iters = iters[split.val]
+    # every iteration loses at most its own quarter, and keeps at least three quarters
+    for it, n in ((0, 1000), (1, 40), (2, 40)):
+        held = int((val_iters == it).sum())
+        assert 0 < held <= n // 4, (it, held)
+    # blocks are whole: a held-out block of 10 steps is entirely held out
+    for key in split.val_groups:
+        it, rest = key.split("/")
+        track, block = rest.split("#")
+        rows = (iters == int(it)) & (ids == track) & (steps // 10 == int(block))
+        assert set(np.flatnonzero(rows)) <= set(split.val.tolist())
+    assert sorted(np.concatenate([split.train, split.val]).tolist()) == list(range(len(ids)))
+    again = split_by_blocks(ids, steps, iters, 0.25, seed=0, block_steps=10)  # seeded
+    assert np.array_equal(again.val, split.val)
+    assert len(split_by_blocks(ids, steps, iters, 0.0, seed=0).val) == 0
 
 
-def test_split_of_one_track_uses_step_blocks():
+def test_split_of_one_track_is_contiguous_blocks():
     ids = np.array(["base"] * 1000)
-    split = split_by_track(ids, np.arange(1000), val_fraction=0.15, seed=1, block_steps=100)
+    split = split_by_blocks(ids, np.arange(1000), np.zeros(1000), 0.15, seed=1, block_steps=100)
     assert split.by == "block" and len(split.val) == 100  # one block of 100 fits 150
     val_steps = np.sort(split.val)
     assert val_steps[-1] - val_steps[0] == 99  # contiguous
@@ -138,13 +149,15 @@ def test_same_seed_same_weights_and_members_differ(tiny):
         assert torch.equal(a.steer[name], b.steer[name])
     assert any(not torch.equal(a.steer[n], c.steer[n]) for n in a.steer)
     assert not torch.equal(a.steer["fc1.weight"][0], a.steer["fc1.weight"][1])
-    split = split_by_track(tiny.track_ids, tiny.steps, cfg.val_fraction, 3)
+    split = split_by_blocks(
+        tiny.track_ids, tiny.steps, tiny.row_iterations, cfg.val_fraction, 3, cfg.val_block_steps
+    )
     rows = member_rows(split.train, tiny.parts, tiny.bootstrap_members, 2)
     assert not np.array_equal(rows[0], rows[1])  # bootstrap: each member its own rows
     metrics = a.card["metrics"]
     assert metrics["member_path"] == "sequential" and len(metrics["members"]) == 2
-    assert metrics["split"]["by"] == "track" and metrics["split"]["val"] > 0
-    assert not set(tiny.track_ids[split.val]) & set(tiny.track_ids[split.train])
+    assert metrics["split"]["by"] == "block" and metrics["split"]["val"] > 0
+    assert not set(split.val.tolist()) & set(split.train.tolist())
 
 
 def test_batched_path_equals_sequential_without_dropout(tiny):

@@ -42,6 +42,15 @@ class TrainingSet:
     """(N,) int64 bootstrap part of each row."""
     info: dict[str, Any]
     """dataset.json."""
+    iterations: np.ndarray | None = None
+    """(N,) int64 DAgger iteration of each row (None: all from one)."""
+
+    @property
+    def row_iterations(self) -> np.ndarray:
+        """(N,) the iteration of each row (zeros when the manifest has none)."""
+        if self.iterations is None:
+            return np.zeros(len(self.labels), dtype=np.int64)
+        return self.iterations
 
     def __len__(self) -> int:
         return int(self.labels.shape[0])
@@ -115,6 +124,9 @@ class TrainingSet:
             steps=manifest["step"].cast(pl.Int64).to_numpy(),
             parts=parts,
             info=info,
+            iterations=manifest["iteration"].cast(pl.Int64).to_numpy()
+            if "iteration" in manifest.columns
+            else None,
         )
 
 
@@ -125,51 +137,53 @@ class Split:
     train: np.ndarray
     val: np.ndarray
     by: str
-    """'track' (whole tracks held out), 'block' (blocks of steps within tracks) or 'none'."""
+    """'block' (blocks of steps within each track and iteration) or 'none'."""
     val_groups: tuple[str, ...]
 
 
-def split_by_track(
+def split_by_blocks(
     track_ids: np.ndarray,
     steps: np.ndarray,
+    iterations: np.ndarray,
     val_fraction: float,
     seed: int,
     block_steps: int = 100,
 ) -> Split:
-    """Hold out whole tracks (never single frames, which leak) for about ``val_fraction``.
+    """Hold out contiguous blocks of steps, about ``val_fraction`` of every iteration's rows.
 
-    Tracks are taken in a seeded random order while they fit in the frame budget
-    (``val_fraction`` of the frames); a track larger than the budget is skipped. When no
-    track fits (one long track, as at iteration 0) contiguous blocks of ``block_steps``
-    steps stand in for tracks, which leaks only at block edges.
+    A group is ``block_steps`` consecutive steps of one track in one iteration, so no frame's
+    near-twin sits on the other side (frames leak only at block edges). Groups are drawn in a
+    seeded order per iteration while they fit that iteration's budget, so the newest DAgger
+    data stays ~85% in training. Holding out whole tracks instead would, with the thesis's
+    ten training tracks driven again every iteration, drop every iteration's data of the
+    held-out tracks, and the small per-iteration sets all fit the budget, so none of D_i
+    would reach training.
     """
     n = len(track_ids)
     all_rows = np.arange(n)
     if val_fraction <= 0 or n < 2:
         return Split(all_rows, all_rows[:0], "none", ())
-    budget = val_fraction * n
-    for by, keys in (
-        ("track", track_ids.astype(str)),
-        ("block", _block_keys(track_ids, steps, block_steps)),
-    ):
-        groups, inverse, counts = np.unique(keys, return_inverse=True, return_counts=True)
-        if len(groups) < 2:
-            continue
-        order = np.random.default_rng(np.random.SeedSequence([seed, 7])).permutation(len(groups))
-        chosen, total = [], 0
-        for g in order:
-            if total + counts[g] <= budget and len(chosen) < len(groups) - 1:
-                chosen.append(g)
-                total += counts[g]
-        if chosen:
-            val_mask = np.isin(inverse, chosen)
-            return Split(all_rows[~val_mask], all_rows[val_mask], by, tuple(sorted(groups[chosen])))
-    return Split(all_rows, all_rows[:0], "none", ())
-
-
-def _block_keys(track_ids: np.ndarray, steps: np.ndarray, block_steps: int) -> np.ndarray:
     blocks = (np.asarray(steps, dtype=np.int64) // max(1, block_steps)).astype(str)
-    return np.char.add(np.char.add(track_ids.astype(str), "#"), blocks)
+    iters = np.asarray(iterations, dtype=np.int64)
+    keys = np.char.add(np.char.add(np.char.add(iters.astype(str), "/"), track_ids.astype(str)),
+                       np.char.add("#", blocks))  # fmt: skip
+    groups, inverse, counts = np.unique(keys, return_inverse=True, return_counts=True)
+    group_iter = np.zeros(len(groups), dtype=np.int64)
+    group_iter[inverse] = iters
+    rng = np.random.default_rng(np.random.SeedSequence([seed, 7]))
+    chosen: list[int] = []
+    for it in np.unique(group_iter):
+        members = np.flatnonzero(group_iter == it)
+        budget = val_fraction * counts[members].sum()
+        total = 0
+        for g in rng.permutation(members):
+            if total + counts[g] <= budget and len(chosen) < len(groups) - 1:
+                chosen.append(int(g))
+                total += counts[g]
+    if not chosen:
+        return Split(all_rows, all_rows[:0], "none", ())
+    val_mask = np.isin(inverse, chosen)
+    return Split(all_rows[~val_mask], all_rows[val_mask], "block", tuple(sorted(groups[chosen])))
 
 
 def member_rows(

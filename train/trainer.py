@@ -1,4 +1,4 @@
-"""Training the novice: Adam + MSE, a validation split by track, early stopping, warm start.
+"""Training the novice: Adam + MSE, a validation split by step blocks, early stopping, warm start.
 
 The loop is written out top to bottom (nanoGPT style). A batch is a sorted set of row
 indices: the memory-mapped frames are read in file order, converted to a tensor without a
@@ -28,7 +28,7 @@ import rgdagger
 from rgdagger.errors import CheckpointError, DataError
 from rgdagger.train.checkpoint import Checkpoint
 from rgdagger.train.config import TrainConfig
-from rgdagger.train.data import Split, TrainingSet, member_rows, split_by_track
+from rgdagger.train.data import Split, TrainingSet, member_rows, split_by_blocks
 from rgdagger.train.ensemble import StackedNet, stack_states
 from rgdagger.train.model import PARAM_NAMES, PilotNet, parameter_count
 
@@ -378,9 +378,10 @@ def train_novice(
     device = resolve_device(cfg.device)
     threads = configure_threads(cfg.threads)
     path = choose_member_path(cfg, device)
-    split: Split = split_by_track(
-        data.track_ids, data.steps, cfg.val_fraction, seed, cfg.val_block_steps
-    )
+    split: Split = split_by_blocks(
+        data.track_ids, data.steps, data.row_iterations, cfg.val_fraction, seed,
+        cfg.val_block_steps,
+    )  # fmt: skip
     if len(split.train) == 0:
         raise DataError(f"{data.root}: no training frames left after the validation split")
     rows = member_rows(split.train, data.parts, data.bootstrap_members, cfg.members)
