@@ -144,6 +144,8 @@ def run_drive(
     from rgdagger.datasets.log import LogWriter
     from rgdagger.datasets.records import RunMetadata, TrackInfo
 
+    if Path(out).is_dir():
+        raise ConfigError(f"--out {out}: is a folder; give the log's file name (e.g. drive.mcap)")
     if job.kind == "train" and job.iteration >= 1 and job.novice is None:
         raise ConfigError(
             f"iteration {job.iteration} of {job.algorithm!r} needs the previous novice: "

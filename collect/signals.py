@@ -1,6 +1,7 @@
 """RG-DAgger's safety signals (thesis section 3.6, Table 3.1), from the true road geometry.
 
-signalLane: ten circular layers around the car's centre, at radii (k+1) * span / 10
+signalLane: ten circular layers around the car's reference point (the rear-axle midpoint), at
+radii (k+1) * span / 10
 (k = 0 innermost), where span is half the road width by default (``lane_span``) or the road
 width (the thesis's literal reading). The innermost layer that reaches the road boundary
 (radius >= the distance to the nearer edge) gives ``lane_probs[k]``; when no layer reaches

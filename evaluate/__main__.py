@@ -155,11 +155,13 @@ def _drive_args(p: argparse.ArgumentParser) -> None:
 
 
 def _drive_run(args: argparse.Namespace) -> int:
+    from rgdagger.collect.rules import make_rule
     from rgdagger.collect.session import DriveJob, run_drive
     from rgdagger.config import load_config
 
     overrides = list(args.overrides) + ([f"seed={args.seed}"] if args.seed is not None else [])
     cfg = load_config(args.config, overrides)
+    make_rule(args.algo, cfg.rules)  # an unknown algorithm name fails before driving
     job = DriveJob(args.algo, args.iteration, "test", args.novice)
     summary = run_drive(cfg, job, args.out, progress=not args.no_progress and sys.stderr.isatty())
     km = summary.steps * cfg.sim.dt * cfg.sim.speed_ms / 1000.0
@@ -184,7 +186,7 @@ def _report_run(args: argparse.Namespace) -> int:
     from rgdagger.evaluate.reporting import split_index, write_drive_maps
 
     cfg = load_config(args.config, args.overrides)
-    logs = find_logs(args.logs)
+    logs = find_logs(args.logs, include_partial=False)
     index = index_logs(logs)
     train, test = split_index(index.frame)
     seeds = sorted(set(index.frame["seed"].unique().to_list()))
@@ -245,7 +247,7 @@ def _rescore_run(args: argparse.Namespace) -> int:
     from rgdagger.evaluate.reporting import table_markdown
 
     table = rescore_logs(
-        find_logs(args.logs),
+        find_logs(args.logs, include_partial=False),
         cfg,
         rule=args.rule,
         draws=args.draws,

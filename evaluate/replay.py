@@ -152,10 +152,11 @@ def controller_runs(labels: np.ndarray) -> list[tuple[int, int]]:
     return [(int(a), int(b)) for a, b in zip(starts, ends, strict=True)]
 
 
-def find_logs(paths: Iterable[str | os.PathLike]) -> list[Path]:
-    """The logs named: files as given, folders searched recursively for *.mcap (and
-    *.mcap.partial left by a crash when no complete file of that name exists), in order.
-    LogError when a path does not exist or nothing is found."""
+def find_logs(paths: Iterable[str | os.PathLike], *, include_partial: bool = True) -> list[Path]:
+    """The logs named: files as given, folders searched recursively for *.mcap (and, with
+    ``include_partial``, *.mcap.partial left by a crash when no complete file of that name
+    exists), in order. LogError when a path does not exist or nothing is found. Reports and
+    re-scoring leave partial drives out: half a drive would understate falls and t_full."""
     out: list[Path] = []
     names = [Path(p) for p in paths]
     for path in names:
@@ -164,7 +165,7 @@ def find_logs(paths: Iterable[str | os.PathLike]) -> list[Path]:
             complete = set(found)
             found += [
                 p for p in sorted(path.rglob("*.mcap.partial"))
-                if p.with_name(p.name[: -len(".partial")]) not in complete
+                if include_partial and p.with_name(p.name[: -len(".partial")]) not in complete
             ]  # fmt: skip
             out += sorted(found)
         elif path.is_file():

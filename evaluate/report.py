@@ -492,6 +492,8 @@ def write_report(
     index holding both works for both). `config` and `seeds` are recorded in the report.
     Raises DataError when neither index has a drive.
     """
+    if Path(out_dir).exists() and not Path(out_dir).is_dir():
+        raise DataError(f"{out_dir}: the report folder is an existing file")
     out_dir = Path(out_dir)
     train = train_metrics(train_index)
     test = eval_metrics(test_index)

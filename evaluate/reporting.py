@@ -59,6 +59,20 @@ def write_drive_maps(logs: Sequence[Path], out_dir: Path) -> list[Path]:
     return written
 
 
+def _predict_log(novice, reader, steps: list[int], chunk: int = 256) -> np.ndarray:
+    """The novice's steering on a log's frames, streamed in chunks (any logged frame size
+    is cropped and resized to the network's input first)."""
+    from rgdagger.collect.camera import NET_HEIGHT, NET_WIDTH, to_network_input
+
+    out = []
+    for start in range(0, len(steps), chunk):
+        frames = [f for _, f in reader.iter_frames(steps[start : start + chunk])]
+        frames = [f if f.shape[:2] == (NET_HEIGHT, NET_WIDTH) else to_network_input(f)
+                  for f in frames]  # fmt: skip
+        out.append(np.asarray(novice.predict_batch(np.stack(frames)).mean))
+    return np.concatenate(out) if out else np.zeros(0)
+
+
 def table_markdown(table: pl.DataFrame) -> str:
     """A polars frame as a Markdown table (floats with three decimals)."""
     cols = table.columns
@@ -139,8 +153,7 @@ def rescore_logs(
                 from rgdagger.train.novice import load_novice_bytes
 
                 novice = load_novice_bytes(att.weights, att.card)
-            frames = np.stack([f for _, f in reader.iter_frames(steps["step"].to_list())])
-            pred = novice.predict_batch(frames).mean
+            pred = _predict_log(novice, reader, steps["step"].to_list())
             labels = steps["expert_steer"].to_numpy().astype(np.float64)
             err = novice_error(pred, labels)
             row |= {f"{label}_mse": err["mse"], f"{label}_mae": err["mae"],

@@ -38,10 +38,10 @@ VARIANT_OF = {"ensemble": "ensemble", "rg_doubt": "ensemble", "safe": "safe"}
 """Novice variant an algorithm needs (default: one network)."""
 STAMP_SECTIONS = {
     "drive": ("seed", "sim", "tracks", "camera", "signals", "expert", "rules", "log"),
-    "data": ("select", "build"),
-    "train": ("train", "rules"),
+    "data": ("select", "build", "experiment.ensemble_members"),
+    "train": ("train", "rules", "experiment.ensemble_members"),
 }
-"""Which config sections each kind of target depends on."""
+"""Which config sections (or dotted keys) each kind of target depends on."""
 
 
 def variant(algorithm: str) -> str:
@@ -102,7 +102,8 @@ def plan(cfg: Config, config_path: str) -> Plan:
         ) -> str:
             target = f"{out_dir}/dataset.json"
             cmd = (f"{PY} -m rgdagger.datasets build {common} --logs {' '.join(logs)} "
-                   f"--select {select} --members {members} --out {out_dir} {quiet}"
+                   f"--select {select} --members {members} --parts {members} "
+                   f"--out {out_dir} {quiet}"
                    + (f" --reuse {reuse}" if reuse else ""))  # fmt: skip
             deps = (*logs, stamps["data"]) + ((f"{reuse}/dataset.json",) if reuse else ())
             targets.append(Target(target, deps, cmd, folder=str(Path(out_dir).parent)))
@@ -202,8 +203,15 @@ def render_makefile(p: Plan) -> str:
 def section_fingerprints(cfg: Config) -> dict[str, str]:
     """Stamp name -> canonical JSON of the config sections it covers."""
     data = config_dict(cfg)
+
+    def value(dotted: str):
+        node = data
+        for part in dotted.split("."):
+            node = node.get(part) if isinstance(node, dict) else None
+        return node
+
     return {
-        name: json.dumps({k: data.get(k) for k in keys}, sort_keys=True, indent=1)
+        name: json.dumps({k: value(k) for k in keys}, sort_keys=True, indent=1)
         for name, keys in STAMP_SECTIONS.items()
     }
 

@@ -141,3 +141,9 @@ def test_bad_job_errors(tiny_cfg, tmp_path):
         run_drive(tiny_cfg, DriveJob("rg", 1, "test"), tmp_path / "x.mcap", progress=False)
     with pytest.raises(ConfigError, match="iteration must be"):
         iteration_tracks(tiny_cfg, -1)
+
+
+def test_out_folder_is_refused_before_driving(tmp_path, tiny_cfg):
+    with pytest.raises(ConfigError, match="is a folder"):
+        run_drive(tiny_cfg, DriveJob("rg", 0), tmp_path, progress=False)
+    assert not list(tmp_path.iterdir())

@@ -133,3 +133,18 @@ def test_a_changed_training_setting_retrains_but_does_not_redrive_the_base(run):
     finally:
         cfg.write_text(text)
         make(cfg, runs, "experiment", dry=True)
+
+
+def test_section_fingerprints_follow_what_each_target_reads():
+    from rgdagger.experiment import section_fingerprints
+
+    base = section_fingerprints(load_config())
+    for override, changed in (
+        ("experiment.ensemble_members=5", {"data", "train"}),
+        ("train.epochs=3", {"train"}),
+        ("sim.speed_kmh=25", {"drive"}),
+        ("select.falls=exclude", {"data"}),
+        ("experiment.iterations=3", set()),
+    ):
+        other = section_fingerprints(load_config(overrides=[override]))
+        assert {k for k in base if base[k] != other[k]} == changed, override

@@ -136,3 +136,43 @@ def test_drive_command_errors(tmp_path, capsys):
     assert rc == 2 and "not found" in capsys.readouterr().err
     rc = evaluate_cli(["report", str(tmp_path), "--out", str(tmp_path / "r")])
     assert rc == 2 and "no" in capsys.readouterr().err.lower()
+
+
+def test_bad_outputs_and_names_fail_before_work(logs, tmp_path, capsys):
+    report_file = tmp_path / "report.md"
+    report_file.write_text("not a folder")
+    rc = evaluate_cli(["report", str(logs["vanilla"]), "--out", str(report_file)])
+    assert rc == 2 and "existing file" in capsys.readouterr().err
+    rc = evaluate_cli(["drive", "--novice", str(logs["ckpt"]), "--algo", "rgg", "--iteration", "1",
+                       "--out", str(tmp_path / "t.mcap")])  # fmt: skip
+    assert rc == 2 and "unknown decision rule 'rgg'" in capsys.readouterr().err
+    assert not (tmp_path / "t.mcap").exists()
+
+
+def test_reports_leave_partial_drives_out(logs, tmp_path):
+    from rgdagger.evaluate.replay import find_logs
+
+    folder = tmp_path / "run"
+    folder.mkdir()
+    (folder / "a.mcap").write_bytes(logs["vanilla"].read_bytes())
+    (folder / "b.mcap.partial").write_bytes(logs["rg"].read_bytes()[:5000])
+    assert [p.name for p in find_logs([folder])] == ["a.mcap", "b.mcap.partial"]
+    assert [p.name for p in find_logs([folder], include_partial=False)] == ["a.mcap"]
+
+
+def test_rescore_crops_large_frames(tmp_path):
+    from rgdagger.train.novice import init_novice, load_novice
+
+    cfg = load_config(overrides=[*TINY, "camera.width=400", "camera.height=132"])
+    ckpt = init_novice(members=1, seed=3, out=tmp_path / "n.safetensors")
+    out = tmp_path / "big.mcap"
+    run_drive(cfg, DriveJob("vanilla", 1, "test", ckpt), out, progress=False)
+    table = rescore_logs([out], cfg, checkpoint=ckpt)
+    reader = LogReader(out)
+    from rgdagger.collect.camera import Camera
+
+    cam = Camera(cfg.camera)
+    frames = np.stack([cam.to_network_input(f) for _, f in reader.iter_frames()])
+    pred = load_novice(ckpt).predict_batch(frames).mean
+    labels = reader.steps_frame()["expert_steer"].to_numpy()
+    assert table["checkpoint_mse"][0] == pytest.approx(float(np.mean((pred - labels) ** 2)))
