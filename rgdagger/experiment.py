@@ -127,7 +127,9 @@ def plan(cfg: Config, config_path: str) -> Plan:
             v: novice(f"{r}/base/novice_{v}.safetensors", base_data, v, None)
             for v in sorted({variant(a) for a in exp.algorithms})
         }
-        for algo in exp.algorithms:
+        # the ensemble chains first: they are the critical path (each iteration trains ten
+        # members and needs the previous model), so `make -j2` should start them early
+        for algo in sorted(exp.algorithms, key=lambda a: variant(a) != "ensemble"):
             v = variant(algo)
             prev_novice, prev_data = base_novice[v], f"{r}/base/data"
             logs = [base_drive]
