@@ -17,20 +17,9 @@ import os
 import sys
 from pathlib import Path
 
+from bench import markdown
+
 HERE = Path(__file__).resolve().parent
-
-
-def _fmt(value: object) -> str:
-    if isinstance(value, float):
-        return f"{value:,.3g}" if abs(value) < 1000 else f"{value:,.0f}"
-    return "" if value is None else str(value)
-
-
-def markdown(rows: list[dict]) -> str:
-    cols = ["bench", "metric", "value", "unit", "ratio", "bound"]
-    lines = ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
-    lines += ["| " + " | ".join(_fmt(r.get(c)) for c in cols) + " |" for r in rows]
-    return "\n".join(lines)
 
 
 def main(argv: list[str] | None = None) -> int:

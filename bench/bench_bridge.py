@@ -18,6 +18,7 @@ import time
 
 import numpy as np
 
+from bench import markdown
 from rgdagger.collect.bridge import BridgeServer, ReferenceSimulator
 from rgdagger.collect.experts import make_expert
 from rgdagger.collect.rollout import drive
@@ -100,18 +101,8 @@ def main(quick: bool = False) -> list[dict]:
                  "value": rate, "unit": "steps/s", "ratio": rate / base,
                  "bound": "in-process, same size"}
             )  # fmt: skip
-    print(_markdown(rows))
+    print(markdown(rows))
     return rows
-
-
-def _markdown(rows: list[dict]) -> str:
-    lines = ["| bench | metric | value | unit | ratio | bound |", "|---|---|---|---|---|---|"]
-    for r in rows:
-        lines.append(
-            f"| {r['bench']} | {r['metric']} | {r['value']:,.4g} | {r['unit']} | "
-            f"{r['ratio']:.3g} | {r['bound']} |"
-        )
-    return "\n".join(lines)
 
 
 if __name__ == "__main__":

@@ -17,6 +17,7 @@ import time
 
 import numpy as np
 
+from bench import markdown
 from rgdagger.collect.experts import make_expert
 
 
@@ -88,18 +89,8 @@ def main(quick: bool = False) -> list[dict]:
     setup = _median(lambda: CarRacingWorld(1, seconds, cfg).close(), repeats)
     row("world setup (episode + track)", setup * 1e3, "ms", setup * hz, "control periods")
     world.close()
-    print(_markdown(rows))
+    print(markdown(rows))
     return rows
-
-
-def _markdown(rows: list[dict]) -> str:
-    lines = ["| bench | metric | value | unit | ratio | bound |", "|---|---|---|---|---|---|"]
-    for r in rows:
-        lines.append(
-            f"| {r['bench']} | {r['metric']} | {r['value']:,.4g} | {r['unit']} | "
-            f"{r['ratio']:.3g} | {r['bound']} |"
-        )
-    return "\n".join(lines)
 
 
 if __name__ == "__main__":

@@ -104,7 +104,7 @@ def main(quick: bool = False) -> list[dict]:
         rows += _case(root, "vga", 200 if quick else 600, (480, 640), repeats)
     finally:
         shutil.rmtree(root, ignore_errors=True)
-    from bench.__main__ import markdown
+    from bench import markdown
 
     print(markdown(rows))
     return rows

@@ -27,6 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
+from bench import markdown
 from rgdagger.datasets.config import LogConfig
 from rgdagger.datasets.log import LogReader, LogWriter
 from rgdagger.datasets.records import RunMetadata, StepRecord, TrackInfo
@@ -219,7 +220,7 @@ def main(quick: bool = False) -> list[dict]:
                           "target <= 1.15"}
             )  # fmt: skip
         rows += _real_loop_rows(Path(tmp), repeats)
-    _print(rows)
+    print(markdown(rows))
     return rows
 
 
@@ -273,20 +274,6 @@ def _real_loop_rows(tmp: Path, repeats: int) -> list[dict]:
          "bound": f"drive() without a writer ({b / steps * 1e3:.3f} ms/step, {steps} steps); "
                   "target <= 1.15"}
     ]  # fmt: skip
-
-
-def _print(rows: list[dict]) -> None:
-    cols = ["bench", "metric", "value", "unit", "ratio", "bound"]
-
-    def fmt(v) -> str:
-        if isinstance(v, float):
-            return f"{v:,.3g}" if abs(v) < 1000 else f"{v:,.0f}"
-        return "" if v is None else str(v)
-
-    print("| " + " | ".join(cols) + " |")
-    print("|" + "---|" * len(cols))
-    for r in rows:
-        print("| " + " | ".join(fmt(r.get(c)) for c in cols) + " |")
 
 
 if __name__ == "__main__":

@@ -16,6 +16,7 @@ from collections.abc import Callable
 
 import numpy as np
 
+from bench import markdown
 from rgdagger.collect.config import ExpertConfig, SignalsConfig, SimConfig, TracksConfig
 from rgdagger.collect.experts import make_expert
 from rgdagger.collect.geometry import TrackGeometry
@@ -33,16 +34,6 @@ def _median_time(fn: Callable[[], object], repeats: int) -> float:
         fn()
         times.append(time.perf_counter() - t0)
     return statistics.median(times)
-
-
-def _markdown(rows: list[dict]) -> str:
-    lines = ["| bench | metric | value | unit | ratio | bound |", "|---|---|---|---|---|---|"]
-    for r in rows:
-        lines.append(
-            f"| {r['bench']} | {r['metric']} | {r['value']:,.4g} | {r['unit']} | "
-            f"{r['ratio']:.3g} | {r['bound']} |"
-        )
-    return "\n".join(lines)
 
 
 def main(quick: bool = False) -> list[dict]:
@@ -173,7 +164,7 @@ def main(quick: bool = False) -> list[dict]:
         / m
     )
     row("compute_signals", 1.0 / sig_s, "calls/s", sig_s / step_s, "share of a sim step")
-    print(_markdown(rows))
+    print(markdown(rows))
     return rows
 
 

@@ -58,7 +58,7 @@ from rgdagger.collect.config import SimConfig
 from rgdagger.collect.experts import ExpertView
 from rgdagger.collect.geometry import Projection, TrackGeometry, wrap_angle
 from rgdagger.collect.signals import Signals, compute_signals
-from rgdagger.collect.sim import DriveReadout, Observation, StepOutcome, done_reason
+from rgdagger.collect.sim import DriveReadout, Observation, StepOutcome
 from rgdagger.collect.track import Track, TrackKind
 from rgdagger.collect.vehicle import VehicleState, check_steer
 from rgdagger.config import Config
@@ -375,15 +375,7 @@ class CarRacingWorld(DriveReadout):
             proj = self._on_centreline(proj.s)
             state = self._read_state()
         sig = compute_signals(proj, self.track.width, self.cfg.signals)
-        self._step += 1
-        self._state, self._projection, self._signals = state, proj, sig
-        self._applied = steer
-        reason = done_reason(self._step, self._max_steps, proj.s, self._end_s)
-        self._done = reason is not None
-        return StepOutcome(
-            state, proj, sig, fall_state is not None, self._done, self.time, self._step, steer,
-            fall_state, fall_proj, reason,
-        )  # fmt: skip
+        return self._commit(state, proj, sig, steer, fall_state, fall_proj)
 
     def put_back(self, s: float) -> None:
         """Put the car on the centreline at arclength ``s``, parallel to the road, at the

@@ -81,7 +81,25 @@ class DriveReadout:
     _signals: Signals | None
     _step: int
     _done: bool
+    _applied: float
+    _max_steps: float
+    _end_s: float
     dt: float
+
+    def _commit(
+        self, state: VehicleState, proj: Projection, sig: Signals, steer: float,
+        fall_state: VehicleState | None, fall_proj: Projection | None,
+    ) -> StepOutcome:  # fmt: skip
+        """Make one control step's result the drive's state and report it."""
+        self._step += 1
+        self._state, self._projection, self._signals = state, proj, sig
+        self._applied = steer
+        reason = done_reason(self._step, self._max_steps, proj.s, self._end_s)
+        self._done = reason is not None
+        return StepOutcome(
+            state, proj, sig, fall_state is not None, self._done, self.time, self._step, steer,
+            fall_state, fall_proj, reason,
+        )  # fmt: skip
 
     @property
     def state(self) -> VehicleState:
@@ -186,15 +204,7 @@ class Simulator(DriveReadout):
             state = VehicleState(x, y, heading, state.speed)
             proj = self._on_centreline(proj.s, heading)
         sig = compute_signals(proj, self.track.width, self.signals_cfg)
-        self._step += 1
-        self._state, self._projection, self._signals = state, proj, sig
-        self._applied = steer
-        reason = done_reason(self._step, self._max_steps, proj.s, self._end_s)
-        self._done = reason is not None
-        return StepOutcome(
-            state, proj, sig, fall_state is not None, self._done, self.time, self._step, steer,
-            fall_state, fall_proj, reason,
-        )  # fmt: skip
+        return self._commit(state, proj, sig, steer, fall_state, fall_proj)
 
     def _on_centreline(self, s: float, heading: float) -> Projection:
         index = min(round(s / self.track.spacing), len(self.track.points) - 1)
