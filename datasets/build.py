@@ -191,8 +191,8 @@ def _decode_into(out: np.ndarray, row: int, buf, crop_of) -> None:
 class _ChunkFrames:
     """One log's camera frames read straight from its chunks with mcapio's scanner.
 
-    No step record is parsed: ``LogReader`` parses every message when it opens, which costs
-    more than decoding a 66x200 JPEG. The index has already validated the file (metadata,
+    No step record is decoded (``LogReader`` decodes all of them when it opens; the build
+    needs only the frames). The index has already validated the file (metadata,
     schema version, damage); a chunk that fails its CRC is skipped (the index left its steps
     out). Only the chunks whose time span holds a wanted frame are decompressed, in parallel
     tasks of a few chunks each (zstd, CRC and imdecode release the GIL).
@@ -247,42 +247,47 @@ class _ChunkFrames:
         return out
 
     def decode(self, refs: list, wanted: dict[int, int], out: _FramesFile) -> list[int]:
-        """Decode the wanted frames found in ``refs`` and write them to ``out``; the rows."""
-        from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
-
+        """Decode the wanted frames found in ``refs`` and write them to ``out``; the rows.
+        The chunks' records and image messages are located column-wise (numpy), as the log
+        reader does; a chunk that does not read is skipped (the index left its steps out)."""
         from rgdagger.datasets import mcapio
-        from rgdagger.datasets.log import TOPIC_CAMERA
+        from rgdagger.datasets.log import TOPIC_CAMERA, decode_images
 
-        field_no = CompressedImage.DESCRIPTOR.fields_by_name["data"].number
+        datas = []
+        for ref in refs:
+            with contextlib.suppress(mcapio.ChunkCorrupt):
+                datas.append(mcapio.read_chunk(self.buf, ref))
+        joined = b"".join(datas)
+        recs = mcapio.chunk_record_table(joined, np.cumsum([0] + [len(d) for d in datas]))
         channels = dict(self.scan.channels)
-        schemas = dict(self.scan.schemas)
+        for row in np.flatnonzero(recs.opcode == mcapio.Opcode.CHANNEL).tolist():
+            with contextlib.suppress(Exception):
+                mcapio.add_definition(joined, mcapio.Opcode.CHANNEL, int(recs.start[row]),
+                                      int(recs.end[row]), {}, channels)  # fmt: skip
+        camera = [cid for cid, c in channels.items() if c.topic == TOPIC_CAMERA]
+        keys = np.fromiter(wanted, dtype=np.int64, count=len(wanted))
+        rows = np.flatnonzero(
+            (recs.opcode == mcapio.Opcode.MESSAGE)
+            & np.isin(recs.channel, camera)
+            & np.isin(recs.sequence, keys)
+        )
+        image, data_field, _ = decode_images(joined, recs.start[rows], recs.end[rows])
         buf = np.empty((len(wanted), *FRAME_SHAPE), dtype=np.uint8)
         filled: list[int] = []
-        for ref in refs:
-            try:
-                data = mcapio.read_chunk(self.buf, ref)
-                msgs = mcapio.parse_chunk_records(data, schemas, channels)
-            except mcapio.ChunkCorrupt:
-                continue
-            view = memoryview(data)
-            for cid, seq, _log, _pub, start, end in msgs:
-                row = wanted.get(seq)
-                if row is None:
-                    continue
-                channel = channels.get(cid)
-                if channel is None or channel.topic != TOPIC_CAMERA:
-                    continue
-                span = mcapio.proto_field_span(data, start, end, field_no)
-                if span is None:
-                    continue
+        if data_field is not None:
+            view = memoryview(joined)
+            ok = image.ok & data_field.present
+            for seq, a, b in zip(recs.sequence[rows][ok].tolist(),
+                                 data_field.value[ok].tolist(), data_field.end[ok].tolist(),
+                                 strict=True):  # fmt: skip
                 try:
-                    _decode_into(buf, len(filled), view[span[0] : span[1]], self.crop_of)
+                    _decode_into(buf, len(filled), view[a:b], self.crop_of)
                 except DataError as exc:
                     raise DataError(f"{self.path}: step {seq}: {exc}") from None
-                filled.append(row)
-        rows = np.asarray(filled, dtype=np.int64)
-        order = np.argsort(rows, kind="stable")
-        out.write_rows(rows[order], buf[: rows.size][order] if rows.size else buf[:0])
+                filled.append(wanted[seq])
+        rows_out = np.asarray(filled, dtype=np.int64)
+        order = np.argsort(rows_out, kind="stable")
+        out.write_rows(rows_out[order], buf[: rows_out.size][order] if rows_out.size else buf[:0])
         return filled
 
     def close(self) -> None:

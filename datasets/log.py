@@ -37,7 +37,7 @@ from mcap_protobuf.schema import build_file_descriptor_set
 
 from rgdagger import __version__
 from rgdagger.collect.track import Track
-from rgdagger.datasets import mcapio
+from rgdagger.datasets import mcapio, wire
 from rgdagger.datasets.config import LogConfig
 from rgdagger.datasets.imagecodec import FrameEncoder, decode_frame
 from rgdagger.datasets.proto import rgdagger_log_v1_pb2 as pb
@@ -54,6 +54,7 @@ from rgdagger.datasets.records import (
     NoviceCheckpoint,
     RoadRecord,
     RunMetadata,
+    StepColumns,
     StepRecord,
     TrackInfo,
     check_schema_version,
@@ -61,8 +62,8 @@ from rgdagger.datasets.records import (
     event_to_proto_bytes,
     road_from_proto,
     road_to_proto_bytes,
-    step_from_proto,
     step_to_proto_bytes,
+    steps_from_wire,
     yaw_quaternion,
 )
 from rgdagger.errors import LogError
@@ -506,6 +507,37 @@ class _Frame:
     format: str
 
 
+_DECODE_BATCH_BYTES = 32 << 20
+"""Chunks are decoded together until their data reaches this size (bounds the extra memory)."""
+_FRAME_COLUMNS = 5  # step, chunk, start, end, format code
+
+
+def decode_images(joined, starts, ends):
+    """Decode ``foxglove.CompressedImage`` messages column-wise, without touching the image
+    bytes: (wire columns with ``ok`` updated, the ``data`` field, the ``format`` field); a
+    field of the wrong wire type marks its message malformed."""
+    image = wire.decode_columns(joined, starts, ends)
+    data_field, format_field = image.get(_IMAGE_DATA), image.get(_IMAGE_FORMAT)
+    for fld in (data_field, format_field):
+        if fld is not None and fld.wire_type != wire.LENGTH:
+            image.ok &= ~fld.present
+            image.problem[fld.present] = f"image field {fld.number} of wire type {fld.wire_type}"
+            if fld is data_field:
+                data_field = None
+            else:
+                format_field = None
+    return image, data_field, format_field
+
+
+def _frame_table(parts: list[np.ndarray]) -> np.ndarray:
+    """The frame locations sorted by step, one row per step (the last frame of a step wins)."""
+    table = np.concatenate(parts) if parts else np.zeros((0, _FRAME_COLUMNS), dtype=np.int64)
+    table = table[np.argsort(table[:, 0], kind="stable")]
+    if len(table) > 1:
+        table = table[np.r_[table[1:, 0] != table[:-1, 0], True]]
+    return table
+
+
 class LogReader:
     """Reads a session log from a path or a binary stream.
 
@@ -566,79 +598,152 @@ class LogReader:
         problems: list[str] = []
         if sc.problem:
             problems.append(sc.problem)
-        topic_of = {}
-        counts: dict[int, int] = {}
-        steps: list[StepRecord] = []
-        events: list[DriveEvent] = []
-        roads: list[RoadRecord] = []
-        frames: dict[int, _Frame] = {}
-        bad = 0
+        self._counts: dict[int, int] = {}
+        self._events: list[DriveEvent] = []
+        self._roads: list[RoadRecord] = []
+        self._frame_parts: list[np.ndarray] = []
+        self._formats: list[str] = [""]
         self._good_chunks: list[int] = []
-        step_parse = pb.StepRecord.FromString
-        event_parse = pb.DriveEvent.FromString
+        self._bad_chunks = 0
+        step_parts: list[StepColumns] = []
+        batch: list[tuple[int, bytes]] = []
+        batch_bytes = 0
         for ref in sc.chunks:
             try:
                 data = mcapio.read_chunk(self._buf, ref)
-                msgs = mcapio.parse_chunk_records(data, sc.schemas, sc.channels)
-                c_steps, c_events, c_roads, c_frames, c_counts = [], [], [], {}, {}
-                for cid, seq, _log, _pub, s, e in msgs:
-                    topic = topic_of.get(cid)
-                    if topic is None:
-                        channel = sc.channels.get(cid)
-                        if channel is None:
-                            raise mcapio.ChunkCorrupt(f"message on undefined channel {cid}")
-                        self._check_channels({cid: channel})
-                        topic = topic_of[cid] = channel.topic
-                    c_counts[cid] = c_counts.get(cid, 0) + 1
-                    if topic == TOPIC_STEP:
-                        c_steps.append(step_from_proto(step_parse(data[s:e])))
-                    elif topic == TOPIC_CAMERA:
-                        span = mcapio.proto_field_span(data, s, e, _IMAGE_DATA)
-                        fmt_span = mcapio.proto_field_span(data, s, e, _IMAGE_FORMAT)
-                        fmt = data[fmt_span[0] : fmt_span[1]].decode() if fmt_span else ""
-                        if span is not None:
-                            c_frames[seq] = _Frame(ref.number, span[0], span[1], fmt)
-                    elif topic == TOPIC_EVENT:
-                        c_events.append(event_from_proto(event_parse(data[s:e])))
-                    elif topic == TOPIC_ROAD:
-                        c_roads.append(road_from_proto(SceneUpdate.FromString(data[s:e])))
-            except (mcapio.ChunkCorrupt, DecodeError, ValueError, KeyError, IndexError) as exc:
-                bad += 1
+            except mcapio.ChunkCorrupt as exc:
                 problems.append(f"chunk {ref.number} at byte {ref.offset} is corrupted: {exc}")
+                self._bad_chunks += 1
                 continue
-            self._good_chunks.append(ref.number)
-            steps += c_steps
-            events += c_events
-            roads += c_roads
-            frames.update(c_frames)
-            for cid, n in c_counts.items():
-                counts[cid] = counts.get(cid, 0) + n
+            batch.append((ref.number, data))
+            batch_bytes += len(data)
+            if batch_bytes >= _DECODE_BATCH_BYTES:
+                step_parts.append(self._decode_batch(batch, problems))
+                batch, batch_bytes = [], 0
+        if batch:
+            step_parts.append(self._decode_batch(batch, problems))
+        self._step_columns = StepColumns.concat(step_parts)
+        self._step_records: list[StepRecord] | None = None
+        self._frame_table = _frame_table(self._frame_parts)
+        del self._frame_parts
         for att in sc.attachments:
             if not att.crc_ok:
                 problems.append(f"attachment {att.name!r} at byte {att.offset} fails its CRC")
-        self._steps = steps
-        self._events = events
-        self._roads = roads
-        self._frames = frames
-        self._counts = counts
         complete = sc.footer and not problems
         self.report = ReadReport(
             file_size=sc.size,
             bytes_read=sc.end,
             complete=complete,
             chunks=len(sc.chunks),
-            chunks_bad=bad,
+            chunks_bad=self._bad_chunks,
             problems=tuple(problems),
         )
         if problems:
             self._damaged(problems)
 
+    def _decode_batch(self, batch: list[tuple[int, bytes]], problems: list[str]) -> StepColumns:
+        """Decode the records, step records and frame locations of several chunks at once
+        (numpy, column-wise: see ``mcapio.chunk_record_table`` and ``wire``). A chunk holding
+        anything that does not decode is dropped whole and reported in ``problems``."""
+        sc = self._scan
+        bounds = np.cumsum([0] + [len(data) for _, data in batch])
+        joined = b"".join(data for _, data in batch)
+        recs = mcapio.chunk_record_table(joined, bounds)
+        bad = dict(recs.bad)
+        # channels and schemas defined inside chunks (other writers do this), in file order
+        for row in np.flatnonzero(
+            (recs.opcode == mcapio.Opcode.CHANNEL) | (recs.opcode == mcapio.Opcode.SCHEMA)
+        ).tolist():
+            try:
+                mcapio.add_definition(joined, int(recs.opcode[row]), int(recs.start[row]),
+                                      int(recs.end[row]), sc.schemas, sc.channels)  # fmt: skip
+            except Exception as exc:
+                bad.setdefault(int(recs.chunk[row]), f"malformed definition record ({exc})")
+        is_msg = recs.opcode == mcapio.Opcode.MESSAGE
+        topic = np.full(len(recs.chunk), "", dtype=object)
+        for cid in np.unique(recs.channel[is_msg]).tolist():
+            rows = is_msg & (recs.channel == cid)
+            channel = sc.channels.get(cid)
+            if channel is None:
+                for i in np.unique(recs.chunk[rows]).tolist():
+                    bad.setdefault(i, f"message on undefined channel {cid}")
+                continue
+            self._check_channels({cid: channel})
+            topic[rows] = channel.topic
+
+        def decode_each(what: str, parse, fn) -> list[tuple[int, Any]]:
+            out = []
+            for row in np.flatnonzero(topic == what).tolist():
+                try:
+                    out.append(
+                        (int(recs.chunk[row]), fn(parse(joined[recs.start[row] : recs.end[row]])))
+                    )
+                except (DecodeError, ValueError, KeyError, IndexError) as exc:
+                    bad.setdefault(
+                        int(recs.chunk[row]), f"a {what} message does not decode ({exc})"
+                    )
+            return out
+
+        events = decode_each(TOPIC_EVENT, pb.DriveEvent.FromString, event_from_proto)
+        roads = decode_each(TOPIC_ROAD, SceneUpdate.FromString, road_from_proto)
+        s_rows = np.flatnonzero(topic == TOPIC_STEP)
+        step_wire = wire.decode_columns(joined, recs.start[s_rows], recs.end[s_rows])
+        steps, s_ok, s_why = steps_from_wire(step_wire, joined)
+        f_rows = np.flatnonzero(topic == TOPIC_CAMERA)
+        image, data_field, format_field = decode_images(
+            joined, recs.start[f_rows], recs.end[f_rows]
+        )
+        f_ok = image.ok
+        for rows, ok, why, what in ((s_rows, s_ok, s_why, "step record"),
+                                    (f_rows, f_ok, image.problem, "camera frame")):  # fmt: skip
+            for r in np.flatnonzero(~ok).tolist():
+                bad.setdefault(
+                    int(recs.chunk[rows[r]]), f"a {what} does not decode ({why[r] or 'bad'})"
+                )
+        for i, (number, _) in enumerate(batch):
+            if i in bad:
+                ref = sc.chunks[number]
+                problems.append(f"chunk {number} at byte {ref.offset} is corrupted: {bad[i]}")
+                self._bad_chunks += 1
+            else:
+                self._good_chunks.append(number)
+        bad_list = list(bad)
+        good_msg = is_msg & ~np.isin(recs.chunk, bad_list) & (topic != "")
+        for cid, count in zip(*np.unique(recs.channel[good_msg], return_counts=True), strict=True):
+            self._counts[int(cid)] = self._counts.get(int(cid), 0) + int(count)
+        self._events += [ev for i, ev in events if i not in bad]
+        self._roads += [road for i, road in roads if i not in bad]
+        if data_field is not None:
+            owner = recs.chunk[f_rows]
+            good = data_field.present & f_ok & ~np.isin(owner, bad_list)
+            fmt = np.zeros(len(f_rows), dtype=np.int64)
+            if format_field is not None:
+                codes, payloads = wire.unique_payloads(joined, format_field)
+                known = np.array(
+                    [self._format_code(p.decode("utf-8", "replace")) for p in payloads] + [0]
+                )
+                fmt = known[codes]  # code -1 (no format field) -> the last entry, ""
+            base = bounds[owner]
+            numbers = np.array([number for number, _ in batch], dtype=np.int64)
+            table = np.stack([recs.sequence[f_rows], numbers[owner],
+                              data_field.value.astype(np.int64) - base, data_field.end - base,
+                              fmt], axis=1)  # fmt: skip
+            self._frame_parts.append(table[good])
+        if not bad:
+            return steps
+        return steps.take(~np.isin(recs.chunk[s_rows], bad_list))
+
+    def _format_code(self, text: str) -> int:
+        if text not in self._formats:
+            self._formats.append(text)
+        return self._formats.index(text)
+
     def _what_was_read(self) -> str:
-        steps = self._steps
+        times = self._step_columns.values["sim_time"]
         r = self.report
-        span = f" ({steps[0].sim_time:.1f}-{steps[-1].sim_time:.1f} s)" if steps else ""
+        span = f" ({times[0]:.1f}-{times[-1]:.1f} s)" if len(times) else ""
         return (
-            f"{len(steps)} steps{span} in {r.chunks - r.chunks_bad} of {r.chunks} chunks "
+            f"{len(times)} steps{span} in {r.chunks - r.chunks_bad} of {r.chunks} chunks "
             f"(bytes 0-{r.bytes_read} of {r.file_size})"
         )
 
@@ -701,14 +806,23 @@ class LogReader:
 
     # -- access --------------------------------------------------------------------------------
     def __len__(self) -> int:
-        return len(self._steps)
+        return len(self._step_columns)
 
     def __iter__(self) -> Iterator[StepRecord]:
-        return iter(self._steps)
+        return iter(self._records())
+
+    def _records(self) -> list[StepRecord]:
+        if self._step_records is None:
+            self._step_records = self._step_columns.records()
+        return self._step_records
 
     def steps(self) -> list[StepRecord]:
-        """All step records, in order."""
-        return list(self._steps)
+        """All step records, in order (built on first use: tables need only the columns)."""
+        return list(self._records())
+
+    def step_columns(self) -> StepColumns:
+        """All step records as columns (numpy arrays), as decoded."""
+        return self._step_columns
 
     def events(self) -> list[DriveEvent]:
         """All events, in order."""
@@ -764,7 +878,7 @@ class LogReader:
     # -- frames --------------------------------------------------------------------------------
     def frame_steps(self) -> list[int]:
         """Steps that have a camera frame, ascending."""
-        return sorted(self._frames)
+        return self._frame_table[:, 0].tolist()
 
     def _chunk_data(self, number: int) -> bytes:
         data = self._cache.get(number)
@@ -780,10 +894,12 @@ class LogReader:
         return data
 
     def _locate(self, step: int) -> _Frame:
-        loc = self._frames.get(step)
-        if loc is None:
+        table = self._frame_table
+        row = int(np.searchsorted(table[:, 0], step))
+        if row == len(table) or table[row, 0] != step:
             raise LogError(f"{self.name}: no camera frame for step {step}")
-        return loc
+        _, chunk, start, end, fmt = table[row].tolist()
+        return _Frame(chunk, start, end, self._formats[fmt])
 
     def frame_bytes(self, step: int) -> memoryview:
         """The encoded frame of ``step`` as stored (JPEG/PNG), without a copy."""
@@ -811,7 +927,7 @@ class LogReader:
         """One row per step (no image decoded): the StepRecord fields, then ``takeover`` and
         ``handback`` (the controller changed to expert / novice at this step, not at a
         track's first step) and ``dt`` (control period, s). Missing values are null."""
-        return steps_to_frame(self._steps, self.metadata.dt)
+        return steps_to_frame(self._step_columns, self.metadata.dt)
 
     # -- lifetime ------------------------------------------------------------------------------
     def raw_good_chunks(self) -> Iterator[tuple[mcapio.ChunkRef, bytes]]:
@@ -855,13 +971,21 @@ STEPS_SCHEMA: dict[str, str] = {
 """Column -> polars dtype name of ``steps_frame`` (before takeover/handback/dt)."""
 
 
-def steps_to_frame(steps: list[StepRecord], dt: float) -> pl.DataFrame:
-    """The steps table of ``LogReader.steps_frame``."""
+def steps_to_frame(steps: StepColumns | list[StepRecord], dt: float) -> pl.DataFrame:
+    """The steps table of ``LogReader.steps_frame`` (from columns, or from records)."""
     import polars as pl
 
-    schema = {name: getattr(pl, STEPS_SCHEMA[name]) for name in STEP_FIELDS}
-    columns = {name: [getattr(r, name) for r in steps] for name in STEP_FIELDS}
-    df = pl.DataFrame(columns, schema=schema)
+    cols = steps if isinstance(steps, StepColumns) else StepColumns.from_records(steps)
+    series = []
+    for name in STEP_FIELDS:
+        dtype = getattr(pl, STEPS_SCHEMA[name])
+        values = cols.values[name]
+        col = pl.Series(name, values.tolist() if values.dtype == object else values, dtype)
+        mask = cols.present.get(name)
+        if mask is not None and not mask.all():
+            col = col.scatter(np.flatnonzero(~mask), None)
+        series.append(col)
+    df = pl.DataFrame(series)
     same_track = pl.col("track_index").shift(1) == pl.col("track_index")
     consecutive = (pl.col("step") - pl.col("step").shift(1)) == 1
     prev = pl.col("controller").shift(1)

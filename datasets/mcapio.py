@@ -20,11 +20,13 @@ import contextlib
 import io
 import os
 import struct
+import threading
 import zlib
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from typing import BinaryIO
 
+import numpy as np
 import zstandard
 from mcap.data_stream import ReadDataStream, RecordBuilder
 from mcap.opcode import Opcode
@@ -446,6 +448,9 @@ def scan(buf) -> Scan:
         opcode, length = _RECORD_HEAD.unpack_from(buf, pos)
         body = pos + _RECORD_HEAD.size
         end = body + length
+        if opcode in _SKIPPED and end <= size:  # message indexes: most records, none needed
+            result.end = pos = end
+            continue
         if end > size:
             result.problem = (
                 f"file ends inside a {_record_name(opcode)} record "
@@ -494,14 +499,25 @@ def scan(buf) -> Scan:
         pos = end
 
 
+_SKIPPED = frozenset({int(Opcode.MESSAGE_INDEX)})
+_local = threading.local()
+
+
+def _zstd() -> zstandard.ZstdDecompressor:
+    """This thread's decompressor (making one per chunk costs as much as decompressing it;
+    one must not be shared between threads)."""
+    dctx = getattr(_local, "zstd", None)
+    if dctx is None:
+        dctx = _local.zstd = zstandard.ZstdDecompressor()
+    return dctx
+
+
 def read_chunk(buf, ref: ChunkRef) -> bytes:
     """Decompress one chunk and check its CRC; raises ChunkCorrupt with the reason."""
     raw = bytes(buf[ref.data_start : ref.data_end])
     try:
         if ref.compression == "zstd":
-            data = zstandard.ZstdDecompressor().decompress(
-                raw, max_output_size=ref.uncompressed_size
-            )
+            data = _zstd().decompress(raw, max_output_size=ref.uncompressed_size)
         elif ref.compression == "lz4":
             import lz4.frame
 
@@ -555,13 +571,100 @@ def parse_chunk_records(data: bytes, schemas: dict, channels: dict) -> list[tupl
                 raise ChunkCorrupt(f"message record at byte {start - 9} is too short")
             cid, seq, log_time, publish_time = unpack(data, start)
             out.append((cid, seq, log_time, publish_time, start + _MESSAGE_FIXED, end))
-        elif opcode == Opcode.CHANNEL:
-            channel = _parse(Channel, data, start, end)
-            channels.setdefault(channel.id, channel)
-        elif opcode == Opcode.SCHEMA:
-            schema = _parse(Schema, data, start, end)
-            schemas.setdefault(schema.id, schema)
+        elif opcode in (Opcode.CHANNEL, Opcode.SCHEMA):
+            add_definition(data, opcode, start, end, schemas, channels)
     return out
+
+
+def add_definition(data, opcode: int, start: int, end: int, schemas: dict, channels: dict) -> None:
+    """Parse the channel or schema record body ``data[start:end]`` into ``channels`` or
+    ``schemas`` (a definition seen before is kept, as the first one wins)."""
+    if opcode == Opcode.CHANNEL:
+        channel = _parse(Channel, data, start, end)
+        channels.setdefault(channel.id, channel)
+    else:
+        schema = _parse(Schema, data, start, end)
+        schemas.setdefault(schema.id, schema)
+
+
+@dataclass
+class ChunkRecords:
+    """The records of several decompressed chunks laid end to end (see
+    :func:`chunk_record_table`), in file order; message fields decoded for message records."""
+
+    chunk: np.ndarray
+    """Index (into the chunk list given) of the chunk each record is in."""
+    opcode: np.ndarray
+    start: np.ndarray
+    """Offset of the record body (for messages: of the message data) in the joined buffer."""
+    end: np.ndarray
+    channel: np.ndarray
+    """Channel id (messages only; 0 elsewhere)."""
+    sequence: np.ndarray
+    log_time: np.ndarray
+    bad: dict[int, str]
+    """Chunk index -> why its records do not parse (its rows are left out)."""
+
+
+def chunk_record_table(joined, bounds) -> ChunkRecords:
+    """Walk the records of every chunk in ``joined`` at once (``bounds``: the n+1 offsets where
+    the chunks start and the last ends), one record of each chunk per numpy round, instead of
+    one Python iteration per record. A chunk whose records overrun it is reported in ``bad``."""
+    data = np.frombuffer(joined, dtype=np.uint8)
+    bounds = np.asarray(bounds, dtype=np.int64)
+    ends = bounds[1:]
+    pos = bounds[:-1].copy()
+    bad: dict[int, str] = {}
+    rows: list[tuple[np.ndarray, ...]] = []
+    active = np.flatnonzero(pos < ends)
+    while active.size:
+        p, e = pos[active], ends[active]
+        head_ok = p + 9 <= e
+        for i in active[~head_ok].tolist():
+            bad.setdefault(i, f"record header overruns the chunk at byte {int(pos[i] - bounds[i])}")
+        p, e, active = p[head_ok], e[head_ok], active[head_ok]
+        window = data[p[:, None] + np.arange(9)]
+        opcode = window[:, 0]
+        length = window[:, 1:9].copy().view("<u8").ravel()
+        body_ok = length <= (e - p - 9).astype(np.uint64)
+        for i in active[~body_ok].tolist():
+            bad.setdefault(i, f"record at byte {int(pos[i] - bounds[i])} overruns the chunk")
+        p, opcode, length, active = p[body_ok], opcode[body_ok], length[body_ok], active[body_ok]
+        body = p + 9
+        end = body + length.astype(np.int64)
+        rows.append((active, opcode, body, end))
+        pos[active] = end
+        active = active[end < ends[active]]
+    if rows:
+        chunk, opcode, start, end = (np.concatenate(c) for c in zip(*rows, strict=True))
+    else:
+        chunk = opcode = start = end = np.zeros(0, dtype=np.int64)
+    order = np.argsort(start, kind="stable")
+    chunk, opcode, start, end = (
+        chunk[order],
+        opcode[order].astype(np.int64),
+        start[order],
+        end[order],
+    )
+    is_msg = opcode == Opcode.MESSAGE
+    short = is_msg & (end - start < _MESSAGE_FIXED)
+    for i, at in zip(chunk[short].tolist(), start[short].tolist(), strict=True):
+        bad.setdefault(i, f"message record at byte {at - 9 - int(bounds[i])} is too short")
+    if bad:
+        keep = ~np.isin(chunk, list(bad))
+        chunk, opcode, start, end, is_msg = (a[keep] for a in (chunk, opcode, start, end, is_msg))
+    n = len(chunk)
+    channel = np.zeros(n, dtype=np.int64)
+    sequence = np.zeros(n, dtype=np.int64)
+    log_time = np.zeros(n, dtype=np.int64)
+    m = np.flatnonzero(is_msg)
+    if m.size:
+        head = data[start[m, None] + np.arange(14)]
+        channel[m] = head[:, 0:2].copy().view("<u2").ravel()
+        sequence[m] = head[:, 2:6].copy().view("<u4").ravel()
+        log_time[m] = head[:, 6:14].copy().view("<u8").ravel().view(np.int64)
+        start[m] += _MESSAGE_FIXED
+    return ChunkRecords(chunk, opcode, start, end, channel, sequence, log_time, bad)
 
 
 def proto_field_span(data, start: int, end: int, number: int) -> tuple[int, int] | None:

@@ -1,0 +1,227 @@
+"""Column-wise protobuf decoding: many small messages of one type, decoded in lockstep.
+
+A session log holds one ``StepRecord`` message per step. Decoding them one by one through the
+protobuf runtime and then reading every field back costs about 30 Python attribute reads per
+step; the index needs every field of every step as a column, so that dominated opening a log.
+:func:`decode_columns` instead walks the wire format of *all* messages at once with numpy: at
+each round, every message that still has bytes left decodes its next field (tag varint, then
+the value by wire type), so the number of rounds is the number of fields in the longest
+message, not the number of messages. It follows the protobuf rules a reader must: fields in
+any order, the last occurrence of a scalar field wins, unknown fields are skipped, absent
+fields are reported as absent (the caller applies defaults). Packed repeated fields and
+groups are not used by the log schema and are refused as malformed.
+
+Pure: bytes and offsets in, arrays out. A message that does not parse (a truncated varint, a
+field that overruns its message, a deprecated group wire type) does not raise; it is marked in
+``WireColumns.ok`` so the caller can drop exactly the chunks that hold it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+VARINT, FIXED64, LENGTH, FIXED32 = 0, 1, 2, 5
+"""Protobuf wire types (3 and 4, the deprecated groups, are refused)."""
+_MAX_VARINT = 10
+_SHIFTS = (np.arange(_MAX_VARINT, dtype=np.uint64) * np.uint64(7)).astype(np.uint64)
+
+
+@dataclass
+class WireField:
+    """One field number across all messages: its wire type, where it is present, its value.
+
+    ``value``: the varint (uint64), or the raw fixed64/fixed32 bits (uint64; view as
+    float64/float32 with :meth:`as_float64`), or for length-delimited fields the offset of the
+    payload's first byte; ``end`` the payload's end offset (length-delimited only).
+    """
+
+    number: int
+    wire_type: int
+    present: np.ndarray
+    value: np.ndarray
+    end: np.ndarray | None = None
+
+    def as_float64(self) -> np.ndarray:
+        """The fixed64 bits as doubles (absent entries are 0.0, the proto3 default)."""
+        if self.wire_type != FIXED64:
+            raise ValueError(f"field {self.number} has wire type {self.wire_type}, not fixed64")
+        return self.value.view(np.float64)
+
+    def as_int64(self) -> np.ndarray:
+        """The varint as a signed 64-bit integer (two's complement, as protobuf encodes int64,
+        int32 and enums)."""
+        if self.wire_type != VARINT:
+            raise ValueError(f"field {self.number} has wire type {self.wire_type}, not varint")
+        return self.value.view(np.int64)
+
+
+@dataclass
+class WireColumns:
+    """The result of :func:`decode_columns`: one :class:`WireField` per field number seen."""
+
+    fields: dict[int, WireField]
+    ok: np.ndarray
+    """False for a message that is malformed (its fields are unreliable)."""
+    problem: np.ndarray
+    """Why a message is malformed ('' when ok)."""
+
+    def get(self, number: int) -> WireField | None:
+        return self.fields.get(number)
+
+
+def _varints(data: np.ndarray, pos: np.ndarray, end: np.ndarray):
+    """(value, position after, ok) of the varints starting at ``pos`` (each within its own
+    message, which ends at ``end``). One- and two-byte varints (tags, small integers) take a
+    fast path; only the rest gather a ten-byte window."""
+    b0 = data[pos]
+    value = b0.astype(np.uint64)
+    length = np.ones(pos.size, dtype=np.int64)
+    ok = np.ones(pos.size, dtype=bool)
+    long = np.flatnonzero(b0 >= 0x80)
+    if long.size:
+        b1 = data[pos[long] + 1]
+        two = b1 < 0x80
+        rows = long[two]
+        value[rows] = (b0[rows] & 0x7F).astype(np.uint64) | (b1[two].astype(np.uint64) << 7)
+        length[rows] = 2
+        rest = long[~two]
+        if rest.size:
+            window = data[pos[rest, None] + np.arange(_MAX_VARINT)]  # data is padded
+            more = window >= 0x80
+            n = np.argmin(more, axis=1) + 1  # first byte without the continuation bit
+            ok[rest] = ~more.all(axis=1)
+            keep = np.arange(_MAX_VARINT) < n[:, None]
+            parts = (window & 0x7F).astype(np.uint64) << _SHIFTS
+            value[rest] = np.bitwise_or.reduce(np.where(keep, parts, np.uint64(0)), axis=1)
+            length[rest] = n
+    after = pos + length
+    ok &= after <= end
+    return value, after, ok
+
+
+def _fixed(data: np.ndarray, pos: np.ndarray, width: int) -> np.ndarray:
+    """Little-endian fixed64/fixed32 values at ``pos`` as uint64."""
+    window = data[pos[:, None] + np.arange(width)]  # (n, width) contiguous uint8
+    return window.view("<u8" if width == 8 else "<u4").ravel().astype(np.uint64)
+
+
+def decode_columns(buf, starts, ends) -> WireColumns:
+    """Decode the messages ``buf[starts[i]:ends[i]]`` field by field into columns.
+
+    ``buf``: bytes-like; ``starts``/``ends``: integer offsets of each message. A field number
+    seen with two different wire types takes the type of the first message that has it (in
+    decoding order) and marks the messages with the other type malformed.
+    """
+    starts = np.asarray(starts, dtype=np.int64)
+    ends = np.asarray(ends, dtype=np.int64)
+    n = len(starts)
+    raw = np.frombuffer(buf, dtype=np.uint8)
+    data = np.concatenate([raw, np.zeros(_MAX_VARINT + 8, dtype=np.uint8)])
+    if n and (starts.min() < 0 or ends.max() > len(raw) or (ends < starts).any()):
+        raise ValueError("message offsets outside the buffer")
+    ok = np.ones(n, dtype=bool)
+    problem = np.full(n, "", dtype=object)
+    fields: dict[int, WireField] = {}
+    pos = starts.copy()
+
+    def fail(rows: np.ndarray, why: str) -> None:
+        fresh = rows[ok[rows]]
+        ok[fresh] = False
+        problem[fresh] = why
+
+    active = np.flatnonzero(pos < ends)
+    while active.size:
+        p, e = pos[active], ends[active]
+        key, p, good = _varints(data, p, e)
+        wire = (key & np.uint64(7)).astype(np.int64)
+        number = (key >> np.uint64(3)).astype(np.int64)
+        value = np.zeros(active.size, dtype=np.uint64)
+        stop = np.zeros(active.size, dtype=np.int64)
+        good &= ((wire == VARINT) | (wire == FIXED64) | (wire == LENGTH) | (wire == FIXED32)) & (
+            number > 0
+        )
+        is_var = good & (wire == VARINT)
+        if is_var.any():
+            v, q, g = _varints(data, p[is_var], e[is_var])
+            value[is_var], p[is_var] = v, q
+            good[np.flatnonzero(is_var)[~g]] = False
+        for wtype, width in ((FIXED64, 8), (FIXED32, 4)):
+            sel = good & (wire == wtype)
+            if sel.any():
+                value[sel] = _fixed(data, p[sel], width)
+                p[sel] += width
+        is_len = good & (wire == LENGTH)
+        if is_len.any():
+            size, q, g = _varints(data, p[is_len], e[is_len])
+            g &= size <= np.uint64(2**62)
+            value[is_len] = q
+            stop[is_len] = q + size.astype(np.int64)
+            p[is_len] = stop[is_len]
+            good[np.flatnonzero(is_len)[~g]] = False
+        good &= p <= e
+        if (~good).any():
+            fail(active[~good], "truncated or malformed field")
+        nums = number[good]
+        small = nums.size and nums.max() < 1 << 16  # field numbers of real schemas
+        for num in np.flatnonzero(np.bincount(nums)) if small else np.unique(nums):
+            sel = good & (number == num)
+            rows = active[sel]
+            first_type = int(wire[sel][0])  # of the first message that has it
+            col = fields.get(int(num))
+            if col is None:
+                col = fields[int(num)] = WireField(
+                    int(num), first_type, np.zeros(n, dtype=bool),
+                    np.zeros(n, dtype=np.uint64),
+                    np.zeros(n, dtype=np.int64) if first_type == LENGTH else None,
+                )  # fmt: skip
+            mismatch = wire[sel] != col.wire_type
+            if mismatch.any():
+                fail(rows[mismatch], f"field {int(num)} with two wire types")
+                rows, sel = rows[~mismatch], np.flatnonzero(sel)[~mismatch]
+            col.present[rows] = True
+            col.value[rows] = value[sel]
+            if col.end is not None:
+                col.end[rows] = stop[sel]
+        pos[active] = np.where(good, p, e)  # a malformed message stops here
+        active = active[good & (p < e)]
+    return WireColumns(fields, ok, problem)
+
+
+_SHORT_STRING = 64
+
+
+def unique_payloads(buf, field: WireField) -> tuple[np.ndarray, list[bytes]]:
+    """The payloads of a length-delimited field as (code per message, distinct payloads):
+    ``payloads[code[i]]`` is message i's bytes, code -1 where the field is absent. Short
+    payloads (names, formats: the usual case) are grouped with numpy, not one by one."""
+    if field.wire_type != LENGTH or field.end is None:
+        raise ValueError(f"field {field.number} is not length-delimited")
+    codes = np.full(field.present.size, -1, dtype=np.int64)
+    rows = np.flatnonzero(field.present)
+    if not rows.size:
+        return codes, []
+    start = field.value[rows].astype(np.int64)
+    length = field.end[rows] - start
+    width = int(length.max())
+    if width > _SHORT_STRING:
+        seen: dict[bytes, int] = {}
+        view = memoryview(buf)
+        for row, a, b in zip(rows.tolist(), start.tolist(), field.end[rows].tolist(), strict=True):
+            codes[row] = seen.setdefault(bytes(view[a:b]), len(seen))
+        return codes, list(seen)
+    data = np.frombuffer(buf, dtype=np.uint8)
+    cols = np.arange(width)
+    inside = cols < length[:, None]
+    window = np.where(inside, data[np.minimum(start[:, None] + cols, data.size - 1)], 0)
+    key = np.concatenate([window, length[:, None].astype("<u8").view(np.uint8)], axis=1)
+    if (key == key[0]).all():
+        codes[rows] = 0
+        first = np.zeros(1, dtype=np.int64)
+    else:
+        flat = np.ascontiguousarray(key).view(np.dtype((np.void, key.shape[1]))).ravel()
+        _, first, inverse = np.unique(flat, return_index=True, return_inverse=True)
+        codes[rows] = inverse.ravel()
+    payloads = [bytes(window[i, : length[i]]) for i in first.tolist()]
+    return codes, payloads
