@@ -75,20 +75,22 @@ def _varints(data: np.ndarray, pos: np.ndarray, end: np.ndarray):
     """(value, position after, ok) of the varints starting at ``pos`` (each within its own
     message, which ends at ``end``). One- and two-byte varints (tags, small integers) take a
     fast path; only the rest gather a ten-byte window."""
-    b0 = data[pos]
+    last = data.size - 1
+    b0 = data[pos]  # pos < end <= data.size
     value = b0.astype(np.uint64)
     length = np.ones(pos.size, dtype=np.int64)
     ok = np.ones(pos.size, dtype=bool)
     long = np.flatnonzero(b0 >= 0x80)
     if long.size:
-        b1 = data[pos[long] + 1]
+        b1 = data[np.minimum(pos[long] + 1, last)]
         two = b1 < 0x80
         rows = long[two]
         value[rows] = (b0[rows] & 0x7F).astype(np.uint64) | (b1[two].astype(np.uint64) << 7)
         length[rows] = 2
         rest = long[~two]
         if rest.size:
-            window = data[pos[rest, None] + np.arange(_MAX_VARINT)]  # data is padded
+            # bytes past the buffer read as its last byte: such a varint overruns anyway
+            window = data[np.minimum(pos[rest, None] + np.arange(_MAX_VARINT), last)]
             more = window >= 0x80
             n = np.argmin(more, axis=1) + 1  # first byte without the continuation bit
             ok[rest] = ~more.all(axis=1)
@@ -103,7 +105,7 @@ def _varints(data: np.ndarray, pos: np.ndarray, end: np.ndarray):
 
 def _fixed(data: np.ndarray, pos: np.ndarray, width: int) -> np.ndarray:
     """Little-endian fixed64/fixed32 values at ``pos`` as uint64."""
-    window = data[pos[:, None] + np.arange(width)]  # (n, width) contiguous uint8
+    window = data[np.minimum(pos[:, None] + np.arange(width), data.size - 1)]  # (n, width)
     return window.view("<u8" if width == 8 else "<u4").ravel().astype(np.uint64)
 
 
@@ -117,9 +119,8 @@ def decode_columns(buf, starts, ends) -> WireColumns:
     starts = np.asarray(starts, dtype=np.int64)
     ends = np.asarray(ends, dtype=np.int64)
     n = len(starts)
-    raw = np.frombuffer(buf, dtype=np.uint8)
-    data = np.concatenate([raw, np.zeros(_MAX_VARINT + 8, dtype=np.uint8)])
-    if n and (starts.min() < 0 or ends.max() > len(raw) or (ends < starts).any()):
+    data = np.frombuffer(buf, dtype=np.uint8)
+    if n and (starts.min() < 0 or ends.max() > data.size or (ends < starts).any()):
         raise ValueError("message offsets outside the buffer")
     ok = np.ones(n, dtype=bool)
     problem = np.full(n, "", dtype=object)

@@ -186,6 +186,60 @@ def test_corrupted_chunk_data_is_an_error(good, tmp_path):
         LogReader(bad)
 
 
+def _rewrite_with(good: Path, out: Path, edit) -> Path:
+    """Copy ``good`` message by message into a new file (same chunks, valid CRCs), with
+    ``edit(topic, seq, data) -> data`` applied to every message."""
+    from rgdagger.datasets import mcapio
+
+    with LogReader(good) as r, open(out, "wb") as fh:
+        scan = r.scan
+        w = mcapio.McapFileWriter(fh, library=scan.header.library)
+        for sid, schema in sorted(scan.schemas.items()):
+            w.add_schema(schema.name, schema.encoding, schema.data, id=sid)
+        for cid, ch in sorted(scan.channels.items()):
+            w.add_channel(ch.topic, ch.message_encoding, ch.schema_id, ch.metadata, id=cid)
+        for record in scan.metadata:
+            w.add_metadata(record.name, record.metadata)
+        for _ref, data in r.raw_good_chunks():
+            for cid, seq, t, pub, s, e in mcapio.parse_chunk_records(data, {}, {}):
+                w.add_message(cid, seq, t, pub, edit(scan.channels[cid].topic, seq, data[s:e]))
+            w.flush_chunk()
+        w.finish()
+    return out
+
+
+@pytest.mark.parametrize(
+    ("topic", "tail", "what"),
+    [
+        (log.TOPIC_STEP, b"\x2b", "a step record does not decode"),  # field 5, group wire type
+        (log.TOPIC_STEP, b"\x30\x07", "unknown controller code 7"),
+        (log.TOPIC_CAMERA, b"\x12\x7f", "a camera frame does not decode"),  # data overruns
+    ],
+)
+def test_a_message_that_does_not_decode_drops_its_chunk(good, good_steps, tmp_path, topic, tail,
+                                                        what):  # fmt: skip
+    bad_step = 2 * STEPS_PER_CHUNK + 1  # in chunk 2; the CRC of the rewritten chunk is valid
+    bad = _rewrite_with(
+        good, tmp_path / "bad.mcap",
+        lambda t, seq, data: data + tail if (t, seq) == (topic, bad_step) else data,
+    )  # fmt: skip
+    with pytest.raises(LogError, match=rf"chunk 2 at byte \d+ is corrupted: .*{what}"):
+        LogReader(bad)
+    with pytest.warns(LogWarning, match="chunk 2"):
+        r = LogReader(bad, allow_damaged=True)
+    lost = set(range(2 * STEPS_PER_CHUNK, 3 * STEPS_PER_CHUNK))
+    assert r.steps() == [s for s in good_steps if s.step not in lost]
+    assert r.frame_steps() == [s.step for s in good_steps if s.step not in lost]
+    assert r.report.chunks_bad == 1
+
+
+def test_a_faithful_rewrite_reads_the_same(good, good_steps, tmp_path):
+    same = _rewrite_with(good, tmp_path / "same.mcap", lambda t, seq, data: data)
+    with LogReader(same) as r:
+        assert r.steps() == good_steps
+        assert r.report.complete
+
+
 # --- a writer killed mid-drive -----------------------------------------------------------------
 
 CHILD = textwrap.dedent(
