@@ -649,27 +649,9 @@ class LogReader:
         bounds = np.cumsum([0] + [len(data) for _, data in batch])
         joined = b"".join(data for _, data in batch)
         recs = mcapio.chunk_record_table(joined, bounds)
-        bad = dict(recs.bad)
-        # channels and schemas defined inside chunks (other writers do this), in file order
-        for row in np.flatnonzero(
-            (recs.opcode == mcapio.Opcode.CHANNEL) | (recs.opcode == mcapio.Opcode.SCHEMA)
-        ).tolist():
-            try:
-                mcapio.add_definition(joined, int(recs.opcode[row]), int(recs.start[row]),
-                                      int(recs.end[row]), sc.schemas, sc.channels)  # fmt: skip
-            except Exception as exc:
-                bad.setdefault(int(recs.chunk[row]), f"malformed definition record ({exc})")
+        bad = dict(recs.bad)  # batch index of a chunk -> why it is dropped
+        topic = self._topics(joined, recs, bad)
         is_msg = recs.opcode == mcapio.Opcode.MESSAGE
-        topic = np.full(len(recs.chunk), "", dtype=object)
-        for cid in np.unique(recs.channel[is_msg]).tolist():
-            rows = is_msg & (recs.channel == cid)
-            channel = sc.channels.get(cid)
-            if channel is None:
-                for i in np.unique(recs.chunk[rows]).tolist():
-                    bad.setdefault(i, f"message on undefined channel {cid}")
-                continue
-            self._check_channels({cid: channel})
-            topic[rows] = channel.topic
 
         def decode_each(what: str, parse, fn) -> list[tuple[int, Any]]:
             out = []
@@ -714,24 +696,53 @@ class LogReader:
         self._events += [ev for i, ev in events if i not in bad]
         self._roads += [road for i, road in roads if i not in bad]
         if data_field is not None:
+            numbers = np.array([number for number, _ in batch], dtype=np.int64)
             owner = recs.chunk[f_rows]
             good = data_field.present & f_ok & ~np.isin(owner, bad_list)
-            fmt = np.zeros(len(f_rows), dtype=np.int64)
-            if format_field is not None:
-                codes, payloads = wire.unique_payloads(joined, format_field)
-                known = np.array(
-                    [self._format_code(p.decode("utf-8", "replace")) for p in payloads] + [0]
-                )
-                fmt = known[codes]  # code -1 (no format field) -> the last entry, ""
-            base = bounds[owner]
-            numbers = np.array([number for number, _ in batch], dtype=np.int64)
-            table = np.stack([recs.sequence[f_rows], numbers[owner],
-                              data_field.value.astype(np.int64) - base, data_field.end - base,
-                              fmt], axis=1)  # fmt: skip
-            self._frame_parts.append(table[good])
+            self._frame_parts.append(
+                self._frame_locations(joined, recs.sequence[f_rows], numbers[owner],
+                                      bounds[owner], data_field, format_field)[good]
+            )  # fmt: skip
         if not bad:
             return steps
         return steps.take(~np.isin(recs.chunk[s_rows], bad_list))
+
+    def _topics(self, joined, recs: mcapio.ChunkRecords, bad: dict[int, str]) -> np.ndarray:
+        """The topic of every record ('' for non-messages); channels and schemas defined inside
+        chunks (other writers do this) are added first, in file order; a chunk with a message
+        on an undefined channel is marked bad."""
+        sc = self._scan
+        defs = (recs.opcode == mcapio.Opcode.CHANNEL) | (recs.opcode == mcapio.Opcode.SCHEMA)
+        for row in np.flatnonzero(defs).tolist():
+            try:
+                mcapio.add_definition(joined, int(recs.opcode[row]), int(recs.start[row]),
+                                      int(recs.end[row]), sc.schemas, sc.channels)  # fmt: skip
+            except Exception as exc:
+                bad.setdefault(int(recs.chunk[row]), f"malformed definition record ({exc})")
+        is_msg = recs.opcode == mcapio.Opcode.MESSAGE
+        topic = np.full(len(recs.chunk), "", dtype=object)
+        for cid in np.unique(recs.channel[is_msg]).tolist():
+            rows = is_msg & (recs.channel == cid)
+            channel = sc.channels.get(cid)
+            if channel is None:
+                for i in np.unique(recs.chunk[rows]).tolist():
+                    bad.setdefault(i, f"message on undefined channel {cid}")
+                continue
+            self._check_channels({cid: channel})
+            topic[rows] = channel.topic
+        return topic
+
+    def _frame_locations(self, joined, seq, chunk, base, data_field, format_field) -> np.ndarray:
+        """Rows (step, chunk number, data start, data end, format code) of image messages;
+        offsets made relative to their chunk's data (``base``)."""
+        fmt = np.zeros(len(seq), dtype=np.int64)
+        if format_field is not None:
+            codes, payloads = wire.unique_payloads(joined, format_field)
+            texts = [p.decode("utf-8", "replace") for p in payloads]
+            known = np.array([*(self._format_code(t) for t in texts), 0])
+            fmt = known[codes]  # code -1 (no format field) -> the last entry, ""
+        start = data_field.value.astype(np.int64) - base
+        return np.stack([seq, chunk, start, data_field.end - base, fmt], axis=1)
 
     def _format_code(self, text: str) -> int:
         if text not in self._formats:
