@@ -71,7 +71,9 @@ MANIFEST_BASE: tuple[str, ...] = (
     "fall",
 )
 """Manifest columns always written (then the columns the selection's filters read)."""
-_CHUNKS_PER_TASK = 8
+_CHUNKS_PER_TASK = 64
+"""Chunks per decoding task (~320 frames at 5 Hz and 1 s chunks): enough that the column-wise
+record walk costs a few µs per frame, few enough that two threads share the work evenly."""
 
 
 class BuildWarning(UserWarning):
@@ -286,8 +288,11 @@ class _ChunkFrames:
                     raise DataError(f"{self.path}: step {seq}: {exc}") from None
                 filled.append(wanted[seq])
         rows_out = np.asarray(filled, dtype=np.int64)
-        order = np.argsort(rows_out, kind="stable")
-        out.write_rows(rows_out[order], buf[: rows_out.size][order] if rows_out.size else buf[:0])
+        if rows_out.size > 1 and (np.diff(rows_out) < 0).any():  # usually in order: no copy
+            order = np.argsort(rows_out, kind="stable")
+            out.write_rows(rows_out[order], buf[: rows_out.size][order])
+        else:
+            out.write_rows(rows_out, buf[: rows_out.size])
         return filled
 
     def close(self) -> None:
