@@ -29,6 +29,7 @@ import math
 import os
 import shutil
 import tempfile
+import threading
 import warnings
 from collections.abc import Sequence
 from concurrent.futures import ThreadPoolExecutor
@@ -177,17 +178,22 @@ def _crop_for(summary_config: dict[str, Any] | None, shape: tuple[int, int]):
 
 
 def _decode_into(out: np.ndarray, row: int, buf, crop_of) -> None:
-    """Decode one JPEG/PNG frame into ``out[row]`` as RGB 66x200 (cropped/resized if larger)."""
+    """Decode one JPEG/PNG frame into ``out[row]`` as RGB 66x200 (cropped/resized if larger).
+    OpenCV >= 4.11 decodes straight to RGB (no colour conversion pass); older ones convert."""
     import cv2
 
-    bgr = cv2.imdecode(np.frombuffer(buf, dtype=np.uint8), cv2.IMREAD_COLOR)
-    if bgr is None:
+    rgb_flag = getattr(cv2, "IMREAD_COLOR_RGB", None)
+    img = cv2.imdecode(np.frombuffer(buf, dtype=np.uint8), rgb_flag or cv2.IMREAD_COLOR)
+    if img is None:
         raise DataError(f"the frame of manifest row {row} does not decode")
-    if bgr.shape != FRAME_SHAPE:
+    if img.shape != FRAME_SHAPE:
         from rgdagger.collect.camera import to_network_input
 
-        bgr = to_network_input(bgr, crop_of(bgr.shape[:2]))
-    cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB, dst=out[row])
+        img = to_network_input(img, crop_of(img.shape[:2]))
+    if rgb_flag is None:
+        cv2.cvtColor(img, cv2.COLOR_BGR2RGB, dst=out[row])
+    else:
+        out[row] = img
 
 
 class _ChunkFrames:
@@ -274,7 +280,7 @@ class _ChunkFrames:
             & np.isin(recs.sequence, keys)
         )
         image, data_field, _ = decode_images(joined, recs.start[rows], recs.end[rows])
-        buf = np.empty((len(wanted), *FRAME_SHAPE), dtype=np.uint8)
+        buf = _task_buffer(len(wanted))
         filled: list[int] = []
         if data_field is not None:
             view = memoryview(joined)
@@ -298,6 +304,19 @@ class _ChunkFrames:
     def close(self) -> None:
         self.buf.close()
         self._fh.close()
+
+
+_local = threading.local()
+
+
+def _task_buffer(rows: int) -> np.ndarray:
+    """This thread's decode buffer with at least ``rows`` frames, reused across tasks: a fresh
+    array per task costs a page fault per 4 KiB, and page faults of threads in one process
+    queue on the same lock, which kept two decoding threads from running in parallel."""
+    buf = getattr(_local, "frames", None)
+    if buf is None or len(buf) < rows:
+        buf = _local.frames = np.empty((max(rows, 1), *FRAME_SHAPE), dtype=np.uint8)
+    return buf[:rows]
 
 
 def _init_thread() -> None:
