@@ -4,6 +4,8 @@ The bound of ``build`` is a bare loop of ``cv2.imdecode`` over the very JPEG byt
 decodes (taken out of the log beforehand), on one thread, measured in the same run; the build
 itself runs end to end (index from the cache, selection, reading the MCAP, decoding on two
 threads, writing frames.npy, manifest and dataset.json, hashing). Target: >= 0.8 of the loop.
+A third row times the set's sha256 alone (read back and hashed), the largest work the build
+does besides decoding.
 The index is timed cold (no cache: the MCAP is parsed) and cached (Parquet read back).
 """
 
@@ -19,7 +21,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from rgdagger.datasets.build import build_dataset
+from rgdagger.datasets.build import build_dataset, dataset_sha256
 from rgdagger.datasets.index import index_logs
 from rgdagger.datasets.log import LogReader
 from rgdagger.datasets.select import select
@@ -76,6 +78,9 @@ def _case(root: Path, name: str, steps: int, shape: tuple[int, int], repeats: in
             t_pool.append(_median_time(lambda: _bare_pool(bufs, pool, 2), 1))
             t_build.append(build())
     t_bare, t_pool, t_build = map(statistics.median, (t_bare, t_pool, t_build))
+    kept = root / f"ds-{name}-kept"
+    build_dataset([log], kept, "vanilla", reuse=False, cache_dir=cache)
+    t_hash = _median_time(lambda: dataset_sha256(kept), repeats)  # what the build must also do
     t_cold = _median_time(lambda: index_logs([log], use_cache=False), repeats)
     t_warm = _median_time(lambda: index_logs([log], cache_dir=cache), repeats)
     bare_fps, pool_fps, build_fps = n / t_bare, n / t_pool, n / t_build
@@ -87,6 +92,9 @@ def _case(root: Path, name: str, steps: int, shape: tuple[int, int], repeats: in
         {"bench": f"datasets.build {size}", "metric": "frames/s vs 2-thread bare decode",
          "value": build_fps, "unit": "frames/s", "ratio": build_fps / pool_fps,
          "bound": f"bare cv2.imdecode, 2 threads ({pool_fps:,.0f}/s)"},
+        {"bench": f"datasets.build {size}", "metric": "sha256 of the set (its contract), per frame",
+         "value": t_hash / n * 1e6, "unit": "µs/frame", "ratio": t_hash / t_bare,
+         "bound": "x the bare decode of the same frames (work the second core must absorb)"},
         {"bench": f"datasets.index {size}", "metric": "steps/s cold (MCAP parsed)",
          "value": steps / t_cold, "unit": "steps/s", "ratio": steps / t_cold / 50_000,
          "bound": "target 50,000 steps/s"},
