@@ -285,9 +285,13 @@ class _ChunkFrames:
         if data_field is not None:
             view = memoryview(joined)
             ok = image.ok & data_field.present
-            for seq, a, b in zip(recs.sequence[rows][ok].tolist(),
-                                 data_field.value[ok].tolist(), data_field.end[ok].tolist(),
-                                 strict=True):  # fmt: skip
+            spans = {  # a step logged with two frames: the last one, as LogReader does
+                seq: (a, b)
+                for seq, a, b in zip(recs.sequence[rows][ok].tolist(),
+                                     data_field.value[ok].tolist(), data_field.end[ok].tolist(),
+                                     strict=True)
+            }  # fmt: skip
+            for seq, (a, b) in spans.items():
                 try:
                     _decode_into(buf, len(filled), view[a:b], self.crop_of)
                 except DataError as exc:

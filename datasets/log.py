@@ -47,6 +47,7 @@ from rgdagger.datasets.records import (
     SCHEMA_MAJOR,
     SCHEMA_VERSION,
     STEP_FIELDS,
+    STEP_WIRE_SCHEMA,
     Attachment,
     Controller,
     DriveEvent,
@@ -110,6 +111,7 @@ AUTOMATIC_EVENTS = frozenset({"track_start", "track_end", "fall", "takeover", "h
 """Events the writer derives itself (from begin_track/end_track and the step records)."""
 _IMAGE_DATA = CompressedImage.DESCRIPTOR.fields_by_name["data"].number
 _IMAGE_FORMAT = CompressedImage.DESCRIPTOR.fields_by_name["format"].number
+_IMAGE_SCHEMA = wire.schema_of(CompressedImage.DESCRIPTOR)
 _CHUNK_SLACK_NS = 1_000  # tolerance for sim clocks accumulated in floating point
 
 
@@ -514,18 +516,19 @@ _FRAME_COLUMNS = 5  # step, chunk, start, end, format code
 
 def decode_images(joined, starts, ends):
     """Decode ``foxglove.CompressedImage`` messages column-wise, without touching the image
-    bytes: (wire columns with ``ok`` updated, the ``data`` field, the ``format`` field); a
-    field of the wrong wire type marks its message malformed."""
-    image = wire.decode_columns(joined, starts, ends)
+    bytes: (wire columns, the ``data`` field, the ``format`` field). A field of the wrong
+    wire type, or a format that is not UTF-8, marks its message malformed."""
+    image = wire.decode_columns(joined, starts, ends, _IMAGE_SCHEMA)
     data_field, format_field = image.get(_IMAGE_DATA), image.get(_IMAGE_FORMAT)
-    for fld in (data_field, format_field):
-        if fld is not None and fld.wire_type != wire.LENGTH:
-            image.ok &= ~fld.present
-            image.problem[fld.present] = f"image field {fld.number} of wire type {fld.wire_type}"
-            if fld is data_field:
-                data_field = None
-            else:
-                format_field = None
+    if format_field is not None:
+        codes, payloads = wire.unique_payloads(joined, format_field)
+        for code, raw in enumerate(payloads):
+            try:
+                raw.decode("utf-8")
+            except UnicodeDecodeError:
+                rows = np.flatnonzero((codes == code) & image.ok)
+                image.ok[rows] = False
+                image.problem[rows] = "image format is not UTF-8"
     return image, data_field, format_field
 
 
@@ -669,7 +672,9 @@ class LogReader:
         events = decode_each(TOPIC_EVENT, pb.DriveEvent.FromString, event_from_proto)
         roads = decode_each(TOPIC_ROAD, SceneUpdate.FromString, road_from_proto)
         s_rows = np.flatnonzero(topic == TOPIC_STEP)
-        step_wire = wire.decode_columns(joined, recs.start[s_rows], recs.end[s_rows])
+        step_wire = wire.decode_columns(
+            joined, recs.start[s_rows], recs.end[s_rows], STEP_WIRE_SCHEMA
+        )
         steps, s_ok, s_why = steps_from_wire(step_wire, joined)
         f_rows = np.flatnonzero(topic == TOPIC_CAMERA)
         image, data_field, format_field = decode_images(
@@ -738,7 +743,7 @@ class LogReader:
         fmt = np.zeros(len(seq), dtype=np.int64)
         if format_field is not None:
             codes, payloads = wire.unique_payloads(joined, format_field)
-            texts = [p.decode("utf-8", "replace") for p in payloads]
+            texts = [p.decode("utf-8") for p in payloads]  # checked by decode_images
             known = np.array([*(self._format_code(t) for t in texts), 0])
             fmt = known[codes]  # code -1 (no format field) -> the last entry, ""
         start = data_field.value.astype(np.int64) - base

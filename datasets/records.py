@@ -158,8 +158,9 @@ def step_from_proto(msg: pb.StepRecord) -> StepRecord:
 
 
 # --- step records as columns ------------------------------------------------------------------
-_WIRE_OF_TYPE = {1: 1, 9: 2}  # double -> fixed64, string -> length-delimited; the rest varint
 _STEP_PROTO_FIELDS = {f.name: f for f in pb.StepRecord.DESCRIPTOR.fields}
+STEP_WIRE_SCHEMA = wire.schema_of(pb.StepRecord.DESCRIPTOR)
+"""Field number -> wire type of StepRecord, for :func:`rgdagger.datasets.wire.decode_columns`."""
 
 
 @dataclass(frozen=True)
@@ -235,10 +236,11 @@ _STEP_DTYPES: dict[str, Any] = {
 
 def steps_from_wire(cols: wire.WireColumns, buf) -> tuple[StepColumns, np.ndarray, np.ndarray]:
     """StepColumns of ``rgdagger.log.v1.StepRecord`` messages decoded column-wise by
-    :func:`rgdagger.datasets.wire.decode_columns`; also (ok, problem) per message, with the
-    rows that are not valid records marked (bad wire data, wrong wire types, bad UTF-8, an
-    unknown controller code). Values follow protobuf's rules: proto3 defaults for absent
-    plain fields, uint32 and enums truncated to 32 bits."""
+    :func:`rgdagger.datasets.wire.decode_columns` with :data:`STEP_WIRE_SCHEMA`; also (ok,
+    problem) per message, with the rows that are not valid records marked (bad wire data,
+    wrong wire types, bad UTF-8, an unknown controller code, a uint64 beyond int64). Values
+    follow protobuf's rules: proto3 defaults for absent plain fields, uint32 and enums
+    truncated to 32 bits."""
     ok = cols.ok.copy()
     problem = cols.problem.copy()
     n = ok.size
@@ -253,10 +255,9 @@ def steps_from_wire(cols: wire.WireColumns, buf) -> tuple[StepColumns, np.ndarra
     for name in STEP_FIELDS:
         fd = _STEP_PROTO_FIELDS[name]
         col = cols.get(fd.number)
-        expected = _WIRE_OF_TYPE.get(fd.type, 0)
-        if col is not None and col.wire_type != expected:
+        if col is not None and col.wire_type != STEP_WIRE_SCHEMA[fd.number]:  # decoded without
             fail(np.flatnonzero(col.present), f"field {name} has wire type {col.wire_type}")
-            col = None
+            col = None  # the schema: the type was taken from the data
         has = col.present if col is not None else np.zeros(n, dtype=bool)
         if fd.type == 1:  # double
             out = col.as_float64().copy() if col is not None else np.zeros(n)
@@ -291,7 +292,10 @@ def steps_from_wire(cols: wire.WireColumns, buf) -> tuple[StepColumns, np.ndarra
                     dtype=object,
                 )
                 out = names[np.where(known, code, 0)]
-            else:  # uint64
+            else:  # uint64, kept as int64 (a step index never gets near 2^63)
+                beyond = has & (raw >= np.uint64(2**63))
+                if beyond.any():
+                    fail(np.flatnonzero(beyond), f"field {name} is beyond the int64 range")
                 out = raw.view(np.int64)
         if name in OPTIONAL_STEP_FIELDS:
             present[name] = has

@@ -76,7 +76,7 @@ def _varints(data: np.ndarray, pos: np.ndarray, end: np.ndarray):
     message, which ends at ``end``). One- and two-byte varints (tags, small integers) take a
     fast path; only the rest gather a ten-byte window."""
     last = data.size - 1
-    b0 = data[pos]  # pos < end <= data.size
+    b0 = data[np.minimum(pos, last)]  # past the end only in a message that overruns
     value = b0.astype(np.uint64)
     length = np.ones(pos.size, dtype=np.int64)
     ok = np.ones(pos.size, dtype=bool)
@@ -109,12 +109,28 @@ def _fixed(data: np.ndarray, pos: np.ndarray, width: int) -> np.ndarray:
     return window.view("<u8" if width == 8 else "<u4").ravel().astype(np.uint64)
 
 
-def decode_columns(buf, starts, ends) -> WireColumns:
+_WIRE_OF_FIELD_TYPE = {
+    1: FIXED64, 6: FIXED64, 16: FIXED64,  # double, fixed64, sfixed64
+    2: FIXED32, 7: FIXED32, 15: FIXED32,  # float, fixed32, sfixed32
+    9: LENGTH, 11: LENGTH, 12: LENGTH,  # string, message, bytes
+}  # fmt: skip
+_MAX_TAG = np.uint64(2**32 - 1)
+
+
+def schema_of(descriptor) -> dict[int, int]:
+    """Field number -> wire type of a protobuf message descriptor (non-packed fields)."""
+    return {f.number: _WIRE_OF_FIELD_TYPE.get(f.type, VARINT) for f in descriptor.fields}
+
+
+def decode_columns(buf, starts, ends, schema: dict[int, int] | None = None) -> WireColumns:
     """Decode the messages ``buf[starts[i]:ends[i]]`` field by field into columns.
 
-    ``buf``: bytes-like; ``starts``/``ends``: integer offsets of each message. A field number
-    seen with two different wire types takes the type of the first message that has it (in
-    decoding order) and marks the messages with the other type malformed.
+    ``buf``: bytes-like; ``starts``/``ends``: integer offsets of each message. ``schema``
+    (field number -> wire type, see :func:`schema_of`): only those fields are kept, a message
+    that sends one of them with another wire type is malformed (stricter than protobuf, which
+    would treat it as an unknown field), and any other field is skipped. Without a schema every
+    field is kept, with the wire type of the first message that has it; messages that send it
+    otherwise are malformed.
     """
     starts = np.asarray(starts, dtype=np.int64)
     ends = np.asarray(ends, dtype=np.int64)
@@ -125,6 +141,12 @@ def decode_columns(buf, starts, ends) -> WireColumns:
     ok = np.ones(n, dtype=bool)
     problem = np.full(n, "", dtype=object)
     fields: dict[int, WireField] = {}
+    if schema is not None:
+        for num, wtype in schema.items():
+            fields[num] = WireField(
+                num, wtype, np.zeros(n, dtype=bool), np.zeros(n, dtype=np.uint64),
+                np.zeros(n, dtype=np.int64) if wtype == LENGTH else None,
+            )  # fmt: skip
     pos = starts.copy()
 
     def fail(rows: np.ndarray, why: str) -> None:
@@ -135,14 +157,16 @@ def decode_columns(buf, starts, ends) -> WireColumns:
     active = np.flatnonzero(pos < ends)
     while active.size:
         p, e = pos[active], ends[active]
+        start = p
         key, p, good = _varints(data, p, e)
         wire = (key & np.uint64(7)).astype(np.int64)
         number = (key >> np.uint64(3)).astype(np.int64)
+        # as protobuf: a tag is at most 5 bytes and 32 bits, its field number > 0, its wire
+        # type not a (deprecated) group, and a value follows it inside the message
+        good &= (p - start <= 5) & (key <= _MAX_TAG) & (number > 0) & (p < e)
+        good &= (wire == VARINT) | (wire == FIXED64) | (wire == LENGTH) | (wire == FIXED32)
         value = np.zeros(active.size, dtype=np.uint64)
         stop = np.zeros(active.size, dtype=np.int64)
-        good &= ((wire == VARINT) | (wire == FIXED64) | (wire == LENGTH) | (wire == FIXED32)) & (
-            number > 0
-        )
         is_var = good & (wire == VARINT)
         if is_var.any():
             v, q, g = _varints(data, p[is_var], e[is_var])
@@ -167,26 +191,30 @@ def decode_columns(buf, starts, ends) -> WireColumns:
         nums = number[good]
         small = nums.size and nums.max() < 1 << 16  # field numbers of real schemas
         for num in np.flatnonzero(np.bincount(nums)) if small else np.unique(nums):
-            sel = good & (number == num)
-            rows = active[sel]
-            first_type = int(wire[sel][0])  # of the first message that has it
+            sel = np.flatnonzero(good & (number == num))
             col = fields.get(int(num))
             if col is None:
+                if schema is not None:
+                    continue  # not in the schema: skipped, whatever its wire type
+                first = int(wire[sel[0]])  # of the first message that has it
                 col = fields[int(num)] = WireField(
-                    int(num), first_type, np.zeros(n, dtype=bool),
-                    np.zeros(n, dtype=np.uint64),
-                    np.zeros(n, dtype=np.int64) if first_type == LENGTH else None,
+                    int(num), first, np.zeros(n, dtype=bool), np.zeros(n, dtype=np.uint64),
+                    np.zeros(n, dtype=np.int64) if first == LENGTH else None,
                 )  # fmt: skip
             mismatch = wire[sel] != col.wire_type
             if mismatch.any():
-                fail(rows[mismatch], f"field {int(num)} with two wire types")
-                rows, sel = rows[~mismatch], np.flatnonzero(sel)[~mismatch]
+                fail(active[sel[mismatch]], f"field {int(num)} of wire type "
+                     f"{int(wire[sel[mismatch][0]])}, expected {col.wire_type}")  # fmt: skip
+                sel = sel[~mismatch]
+            rows = active[sel]
             col.present[rows] = True
             col.value[rows] = value[sel]
             if col.end is not None:
                 col.end[rows] = stop[sel]
         pos[active] = np.where(good, p, e)  # a malformed message stops here
         active = active[good & (p < e)]
+    if schema is not None:
+        fields = {k: f for k, f in fields.items() if f.present.any()}
     return WireColumns(fields, ok, problem)
 
 

@@ -209,19 +209,23 @@ def _rewrite_with(good: Path, out: Path, edit) -> Path:
 
 
 @pytest.mark.parametrize(
-    ("topic", "tail", "what"),
+    ("topic", "head", "tail", "what"),
     [
-        (log.TOPIC_STEP, b"\x2b", "a step record does not decode"),  # field 5, group wire type
-        (log.TOPIC_STEP, b"\x30\x07", "unknown controller code 7"),
-        (log.TOPIC_CAMERA, b"\x12\x7f", "a camera frame does not decode"),  # data overruns
+        (log.TOPIC_STEP, b"", b"\x2b", "a step record does not decode"),  # group wire type
+        (log.TOPIC_STEP, b"", b"\x30\x07", "unknown controller code 7"),
+        (log.TOPIC_CAMERA, b"", b"\x12\x7f", "a camera frame does not decode"),  # overruns
+        # a schema field with the wrong wire type early in a message (field 5 as a varint, field
+        # 2 of the image as a varint): that chunk only, not every chunk decoded with it
+        (log.TOPIC_STEP, b"\x28\x00", b"", "field 5 of wire type 0"),
+        (log.TOPIC_CAMERA, b"\x10\x00", b"", "field 2 of wire type 0"),
     ],
 )
-def test_a_message_that_does_not_decode_drops_its_chunk(good, good_steps, tmp_path, topic, tail,
-                                                        what):  # fmt: skip
+def test_a_message_that_does_not_decode_drops_its_chunk(good, good_steps, tmp_path, topic, head,
+                                                        tail, what):  # fmt: skip
     bad_step = 2 * STEPS_PER_CHUNK + 1  # in chunk 2; the CRC of the rewritten chunk is valid
     bad = _rewrite_with(
         good, tmp_path / "bad.mcap",
-        lambda t, seq, data: data + tail if (t, seq) == (topic, bad_step) else data,
+        lambda t, seq, data: head + data + tail if (t, seq) == (topic, bad_step) else data,
     )  # fmt: skip
     with pytest.raises(LogError, match=rf"chunk 2 at byte \d+ is corrupted: .*{what}"):
         LogReader(bad)

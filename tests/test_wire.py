@@ -8,11 +8,13 @@ import random
 
 import numpy as np
 import pytest
+from google.protobuf.message import DecodeError
 
 from rgdagger.datasets import mcapio, wire
 from rgdagger.datasets.proto import rgdagger_log_v1_pb2 as pb
 from rgdagger.datasets.records import (
     OPTIONAL_STEP_FIELDS,
+    STEP_WIRE_SCHEMA,
     StepColumns,
     StepRecord,
     step_from_proto,
@@ -88,7 +90,9 @@ def test_random_step_records_decode_as_the_protobuf_runtime_does():
     records = [_random_record(rng, i) for i in range(400)]
     blobs = [step_to_proto_bytes(r) for r in records]
     buf, starts, ends = _joined(blobs)
-    cols, ok, problem = steps_from_wire(wire.decode_columns(buf, starts, ends), buf)
+    cols, ok, problem = steps_from_wire(
+        wire.decode_columns(buf, starts, ends, STEP_WIRE_SCHEMA), buf
+    )
     assert ok.all(), set(problem)
     expected = [step_from_proto(pb.StepRecord.FromString(b)) for b in blobs]
     got = cols.records()
@@ -131,6 +135,9 @@ def test_wire_rules_order_repeats_unknown_fields_and_defaults():
         (_tag(2, 2) + _varint(50) + b"abc", "truncated"),  # length beyond the message
         (_tag(5, 3), "truncated"),  # deprecated group wire type
         (b"\x00", "truncated"),  # field number 0
+        (b"\x08", "truncated"),  # a tag with no value after it
+        (b"\x88\x80\x80\x80\x80\x00\x05", "truncated"),  # a six-byte tag (protobuf: <= 5)
+        (_varint(2**32 << 3) + b"\x05", "truncated"),  # a tag beyond 32 bits
     ],
 )
 def test_malformed_messages_are_marked_and_the_others_still_decode(message, why):
@@ -140,13 +147,22 @@ def test_malformed_messages_are_marked_and_the_others_still_decode(message, why)
     assert cols.ok.tolist() == [True, False, True]
     assert why in cols.problem[1]
     assert cols.get(23).as_float64()[[0, 2]].tolist() == [1.5, 1.5]
+    with pytest.raises(DecodeError):  # the protobuf runtime refuses it too
+        pb.StepRecord.FromString(message)
+
+
+@pytest.mark.parametrize("tail", [b"\x08", b"\x12", b"\x30\x01\x08"])
+def test_a_message_cut_at_the_very_end_of_the_buffer_is_marked_not_raised(tail):
+    buf, starts, ends = _joined([_double(23, 1.5), tail])
+    cols = wire.decode_columns(buf, starts, ends)
+    assert cols.ok.tolist() == [True, False]
 
 
 def test_one_field_number_with_two_wire_types_is_malformed():
     buf, starts, ends = _joined([_double(23, 1.0), _tag(23, 0) + _varint(1)])
     cols = wire.decode_columns(buf, starts, ends)
     assert cols.ok.tolist() == [True, False]
-    assert "two wire types" in cols.problem[1]
+    assert "field 23 of wire type 0, expected 1" in cols.problem[1]
 
 
 def test_step_records_with_bad_values_are_refused_per_message():
@@ -154,12 +170,33 @@ def test_step_records_with_bad_values_are_refused_per_message():
     unknown_controller = good + _tag(6, 0) + _varint(7)
     bad_utf8 = good + _tag(2, 2) + _varint(2) + b"\xff\xfe"
     wrong_type = good + _tag(5, 0) + _varint(1)  # sim_time as a varint
-    buf, starts, ends = _joined([good, unknown_controller, bad_utf8, wrong_type])
-    _, ok, problem = steps_from_wire(wire.decode_columns(buf, starts, ends), buf)
-    assert ok.tolist() == [True, False, False, False]
+    beyond_int64 = good + _tag(3, 0) + _varint(2**63)
+    buf, starts, ends = _joined([good, unknown_controller, bad_utf8, wrong_type, beyond_int64])
+    _, ok, problem = steps_from_wire(wire.decode_columns(buf, starts, ends, STEP_WIRE_SCHEMA), buf)
+    assert ok.tolist() == [True, False, False, False, False]
     assert "controller code 7" in problem[1]
     assert "not UTF-8" in problem[2]
     assert "wire type" in problem[3]
+    assert "beyond the int64 range" in problem[4]
+
+
+def test_with_a_schema_one_bad_message_does_not_poison_the_others():
+    # the first message sends field 5 (a double) as a varint: only it is malformed
+    good = [_double(5, float(i)) for i in range(3)]
+    buf, starts, ends = _joined([_tag(5, 0) + _varint(1), *good])
+    cols = wire.decode_columns(buf, starts, ends, {5: wire.FIXED64})
+    assert cols.ok.tolist() == [False, True, True, True]
+    assert cols.get(5).as_float64()[1:].tolist() == [0.0, 1.0, 2.0]
+    # a field outside the schema may come with any wire type: it is skipped
+    unknown = [_tag(40, 0) + _varint(1), _tag(40, 2) + _varint(1) + b"x"]
+    buf, starts, ends = _joined(unknown)
+    cols = wire.decode_columns(buf, starts, ends, {5: wire.FIXED64})
+    assert cols.ok.all() and cols.get(40) is None
+
+
+def test_schema_of_maps_field_types_to_wire_types():
+    schema = wire.schema_of(pb.StepRecord.DESCRIPTOR)
+    assert schema[5] == wire.FIXED64 and schema[2] == wire.LENGTH and schema[3] == wire.VARINT
 
 
 @pytest.mark.parametrize("long", [False, True])
