@@ -11,23 +11,12 @@ the same run. Needs the extra gymnasium[box2d]; without it the bench returns no 
 from __future__ import annotations
 
 import importlib.util
-import statistics
 import sys
-import time
 
 import numpy as np
 
-from bench import markdown
+from bench import markdown, median_time, row
 from rgdagger.collect.experts import make_expert
-
-
-def _median(fn, repeats: int) -> float:
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times)
 
 
 def _drive_rate(world, expert, steps: int, repeats: int, render: bool = True) -> float:
@@ -41,7 +30,7 @@ def _drive_rate(world, expert, steps: int, repeats: int, render: bool = True) ->
                 world.network_input(world.render())
             world.step(expert.act(world.expert_view(), True))
 
-    return steps / _median(run, repeats)
+    return steps / median_time(run, repeats)
 
 
 def main(quick: bool = False) -> list[dict]:
@@ -62,32 +51,23 @@ def main(quick: bool = False) -> list[dict]:
     expert = make_expert(cfg.expert, cfg.sim)
     rows: list[dict] = []
 
-    def row(metric: str, value: float, unit: str, ratio: float, bound: str) -> None:
-        rows.append(
-            {
-                "bench": "carracing",
-                "metric": metric,
-                "value": value,
-                "unit": unit,
-                "ratio": ratio,
-                "bound": bound,
-            }
-        )
+    def add(metric: str, value: float, unit: str, ratio: float, bound: str) -> None:
+        rows.append(row("carracing", metric, value, unit, ratio, bound))
 
     full = _drive_rate(world, expert, steps, repeats)
     physics = _drive_rate(world, expert, steps, repeats, render=False)
     world.reset()
-    render_s = _median(world.render, 5 * repeats)
+    render_s = median_time(world.render, 5 * repeats)
     track, _ = iteration_tracks(cfg, 1)[0]
     sim = SimWorld(track, cfg.sim, cfg.signals, Camera(cfg.camera), seconds)
     builtin = _drive_rate(sim, expert, steps, repeats)
-    row("step with render + expert", full, "steps/s", full / hz, f"real time at {hz:g} Hz")
-    row("step, same, vs built-in", full, "steps/s", full / builtin,
+    add("step with render + expert", full, "steps/s", full / hz, f"real time at {hz:g} Hz")
+    add("step, same, vs built-in", full, "steps/s", full / builtin,
         f"SimWorld 66x200 {builtin:,.0f} steps/s")  # fmt: skip
-    row("step without render", physics, "steps/s", physics / hz, f"real time at {hz:g} Hz")
-    row("render (96x96 -> 66x200)", render_s * 1e3, "ms", render_s * full, "share of a step")
-    setup = _median(lambda: CarRacingWorld(1, seconds, cfg).close(), repeats)
-    row("world setup (episode + track)", setup * 1e3, "ms", setup * hz, "control periods")
+    add("step without render", physics, "steps/s", physics / hz, f"real time at {hz:g} Hz")
+    add("render (96x96 -> 66x200)", render_s * 1e3, "ms", render_s * full, "share of a step")
+    setup = median_time(lambda: CarRacingWorld(1, seconds, cfg).close(), repeats)
+    add("world setup (episode + track)", setup * 1e3, "ms", setup * hz, "control periods")
     world.close()
     print(markdown(rows))
     return rows

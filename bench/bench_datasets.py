@@ -21,20 +21,12 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from bench import median_time
 from rgdagger.datasets.build import build_dataset, dataset_sha256
 from rgdagger.datasets.index import index_logs
 from rgdagger.datasets.log import LogReader
 from rgdagger.datasets.select import select
 from rgdagger.datasets.synthetic import write_synthetic_log
-
-
-def _median_time(fn, repeats: int) -> float:
-    times = []
-    for _ in range(repeats):
-        t = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t)
-    return statistics.median(times)
 
 
 def _bare_loop(bufs: list[np.ndarray]) -> None:
@@ -74,15 +66,15 @@ def _case(root: Path, name: str, steps: int, shape: tuple[int, int], repeats: in
     t_bare, t_pool, t_build = [], [], []
     with ThreadPoolExecutor(2) as pool:
         for _ in range(repeats):  # interleaved, so that load from elsewhere hits all three
-            t_bare.append(_median_time(lambda: _bare_loop(bufs), 1))
-            t_pool.append(_median_time(lambda: _bare_pool(bufs, pool, 2), 1))
+            t_bare.append(median_time(lambda: _bare_loop(bufs), 1))
+            t_pool.append(median_time(lambda: _bare_pool(bufs, pool, 2), 1))
             t_build.append(build())
     t_bare, t_pool, t_build = map(statistics.median, (t_bare, t_pool, t_build))
     kept = root / f"ds-{name}-kept"
     build_dataset([log], kept, "vanilla", reuse=False, cache_dir=cache)
-    t_hash = _median_time(lambda: dataset_sha256(kept), repeats)  # what the build must also do
-    t_cold = _median_time(lambda: index_logs([log], use_cache=False), repeats)
-    t_warm = _median_time(lambda: index_logs([log], cache_dir=cache), repeats)
+    t_hash = median_time(lambda: dataset_sha256(kept), repeats)  # what the build must also do
+    t_cold = median_time(lambda: index_logs([log], use_cache=False), repeats)
+    t_warm = median_time(lambda: index_logs([log], cache_dir=cache), repeats)
     bare_fps, pool_fps, build_fps = n / t_bare, n / t_pool, n / t_build
     size = f"{shape[0]}x{shape[1]}"
     return [

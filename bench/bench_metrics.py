@@ -7,12 +7,10 @@ over the same index (the floor of any per-drive metric) and against a per-step P
 
 from __future__ import annotations
 
-import statistics
-import time
-
 import numpy as np
 import polars as pl
 
+from bench import median_time
 from rgdagger.evaluate.metrics import eval_metrics, train_metrics
 
 ALGORITHMS = ("bc", "vanilla", "ensemble", "rg", "safe", "hg", "rg_doubt")
@@ -75,27 +73,18 @@ def python_loop_t_full(index: pl.DataFrame) -> dict[tuple, list[float]]:
     return out
 
 
-def _median_time(fn, repeats: int) -> float:
-    times = []
-    for _ in range(repeats):
-        t = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t)
-    return statistics.median(times)
-
-
 def main(quick: bool = False) -> list[dict]:
     seeds = 1 if quick else 3
     repeats = 3 if quick else 5
     index = synthetic_index(seeds)
     rows_n = index.height
     keys = ["algorithm", "seed", "iteration", "kind"]
-    t_floor = _median_time(lambda: index.group_by(keys).agg(pl.col("dt").sum()), repeats)
-    t_train = _median_time(lambda: train_metrics(index), repeats)
-    t_test = _median_time(lambda: eval_metrics(index), repeats)
+    t_floor = median_time(lambda: index.group_by(keys).agg(pl.col("dt").sum()), repeats)
+    t_train = median_time(lambda: train_metrics(index), repeats)
+    t_test = median_time(lambda: eval_metrics(index), repeats)
     floor = "x one group-by sum of dt per drive over the whole index"
     small = index.head(200_000)
-    t_loop = _median_time(lambda: python_loop_t_full(small), 1) * rows_n / small.height
+    t_loop = median_time(lambda: python_loop_t_full(small), 1) * rows_n / small.height
     rows = [
         {
             "bench": "metrics",

@@ -11,11 +11,11 @@ from __future__ import annotations
 
 import os
 
+from bench import median_time
+
 os.environ.setdefault("RERUN_ANALYTICS", "off")
 
-import statistics
 import tempfile
-import time
 from pathlib import Path
 
 import rerun as rr
@@ -23,15 +23,6 @@ import rerun as rr
 from rgdagger.datasets.log import LogReader
 from rgdagger.datasets.synthetic import write_synthetic_log
 from rgdagger.evaluate.replay import Sinks, replay_logs
-
-
-def _median_time(fn, repeats: int) -> float:
-    times = []
-    for _ in range(repeats):
-        t = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t)
-    return statistics.median(times)
 
 
 def read_only(log: Path) -> int:
@@ -74,9 +65,9 @@ def main(quick: bool = False) -> list[dict]:
         )  # fmt: skip
         out = tmp_path / "test.rrd"
         read_only(log)  # warm the page cache
-        t_read = _median_time(lambda: read_only(log), repeats)
-        t_replay = _median_time(lambda: replay_logs([log], Sinks(rrd=out)), repeats)
-        t_rows = _median_time(lambda: rowwise_partial(log, tmp_path / "rows.rrd"), 1)
+        t_read = median_time(lambda: read_only(log), repeats)
+        t_replay = median_time(lambda: replay_logs([log], Sinks(rrd=out)), repeats)
+        t_rows = median_time(lambda: rowwise_partial(log, tmp_path / "rows.rrd"), 1)
         mcap_mb = log.stat().st_size / 1e6
         rrd_mb = out.stat().st_size / 1e6
     bound = "x reading the log alone (open + steps table + every frame's bytes)"

@@ -8,11 +8,9 @@ dominated by rendering and the novice, so the rules only matter for offline re-s
 
 from __future__ import annotations
 
-import statistics
-import time
-
 import numpy as np
 
+from bench import median_time
 from rgdagger.collect.rules import (
     RULES,
     LoggedSignals,
@@ -46,15 +44,6 @@ def _contexts(n: int, seed: int = 0) -> list[RuleContext]:
     ]
 
 
-def _median_time(fn, repeats: int) -> float:
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times)
-
-
 def main(quick: bool = False) -> list[dict]:
     n = 2_000 if quick else 20_000
     repeats = 3 if quick else 7
@@ -69,7 +58,7 @@ def main(quick: bool = False) -> list[dict]:
             rng.random()
             query()
 
-    base = _median_time(bare, repeats)
+    base = median_time(bare, repeats)
     rows = [
         {
             "bench": "rules",
@@ -89,7 +78,7 @@ def main(quick: bool = False) -> list[dict]:
             for c in contexts:
                 decide(c, query, rng)
 
-        t = _median_time(run, repeats)
+        t = median_time(run, repeats)
         rows.append(
             {
                 "bench": "rules",
@@ -104,7 +93,7 @@ def main(quick: bool = False) -> list[dict]:
     def build() -> None:
         _contexts(n)
 
-    t_ctx = _median_time(build, repeats)
+    t_ctx = median_time(build, repeats)
     rows.append(
         {
             "bench": "rules",
@@ -119,7 +108,7 @@ def main(quick: bool = False) -> list[dict]:
     zs = np.random.default_rng(1).random(n)
     for name in ("vanilla", "hg"):
         rule = make_rule(name)
-        t = _median_time(
+        t = median_time(
             lambda rule=rule: replay_rule(rule, contexts, labels, ReplayedDraws(zs)), repeats
         )
         rows.append(
@@ -144,7 +133,7 @@ def main(quick: bool = False) -> list[dict]:
     steps = StepArrays.from_columns({k: np.asarray(v) for k, v in columns.items()}, 3)
     for name in ("vanilla", "ensemble", "hg"):
         rule = make_rule(name)
-        t = _median_time(lambda rule=rule: replay_arrays(rule, steps, labels, z=zs), repeats)
+        t = median_time(lambda rule=rule: replay_arrays(rule, steps, labels, z=zs), repeats)
         rows.append(
             {
                 "bench": "rules",

@@ -9,14 +9,11 @@ step's ratio is its cost against that budget.
 
 from __future__ import annotations
 
-import statistics
 import sys
-import time
-from collections.abc import Callable
 
 import numpy as np
 
-from bench import markdown
+from bench import markdown, median_time, row
 from rgdagger.collect.config import ExpertConfig, SignalsConfig, SimConfig, TracksConfig
 from rgdagger.collect.experts import make_expert
 from rgdagger.collect.geometry import TrackGeometry
@@ -27,34 +24,16 @@ from rgdagger.collect.tracks import make_track
 STEP_BUDGET_S = 0.5e-3
 
 
-def _median_time(fn: Callable[[], object], repeats: int) -> float:
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times)
-
-
 def main(quick: bool = False) -> list[dict]:
     repeats = 3 if quick else 7
     sim_cfg, tracks, signals = SimConfig(), TracksConfig(), SignalsConfig()
     rows: list[dict] = []
 
-    def row(metric: str, value: float, unit: str, ratio: float, bound: str) -> None:
-        rows.append(
-            {
-                "bench": "sim",
-                "metric": metric,
-                "value": value,
-                "unit": unit,
-                "ratio": ratio,
-                "bound": bound,
-            }
-        )
+    def add(metric: str, value: float, unit: str, ratio: float, bound: str) -> None:
+        rows.append(row("sim", metric, value, unit, ratio, bound))
 
-    gen_s = _median_time(lambda: make_track("base", 0, 1200, sim_cfg, tracks, 0), repeats)
-    row("generate base track (1200 s, 6.7 km)", gen_s * 1e3, "ms", gen_s / 1.0, "1 s")
+    gen_s = median_time(lambda: make_track("base", 0, 1200, sim_cfg, tracks, 0), repeats)
+    add("generate base track (1200 s, 6.7 km)", gen_s * 1e3, "ms", gen_s / 1.0, "1 s")
 
     track = make_track("test", 0, 900, sim_cfg, tracks, 0)
     n_steps = 1000 if quick else 4000
@@ -74,8 +53,8 @@ def main(quick: bool = False) -> list[dict]:
         for a in actions:
             sim.step(a)
 
-    step_s = _median_time(steps, repeats) / n_steps
-    row(
+    step_s = median_time(steps, repeats) / n_steps
+    add(
         "sim step (physics + geometry + signals)",
         1.0 / step_s,
         "steps/s",
@@ -89,8 +68,8 @@ def main(quick: bool = False) -> list[dict]:
         for _ in range(n_steps):
             sim.step(expert.act(sim.expert_view(), True))
 
-    both_s = _median_time(expert_steps, repeats) / n_steps
-    row(
+    both_s = median_time(expert_steps, repeats) / n_steps
+    add(
         "sim step + AI expert act",
         1.0 / both_s,
         "steps/s",
@@ -106,8 +85,8 @@ def main(quick: bool = False) -> list[dict]:
         for _ in range(n_steps):
             sim.step(human.act(sim.expert_view(), True))
 
-    human_s = _median_time(human_steps, repeats) / n_steps
-    row(
+    human_s = median_time(human_steps, repeats) / n_steps
+    add(
         "sim step + simulated human act",
         1.0 / human_s,
         "steps/s",
@@ -131,24 +110,24 @@ def main(quick: bool = False) -> list[dict]:
         for x, y in qs[: m // 10]:
             geom.project(x, y, None, 0.0)
 
-    hinted_s = _median_time(hinted, repeats) / m
-    grid_s = _median_time(grid, repeats) / (m // 10)
-    many_s = _median_time(lambda: geom.project_many(q, np.zeros(m)), repeats) / m
-    row(
+    hinted_s = median_time(hinted, repeats) / m
+    grid_s = median_time(grid, repeats) / (m // 10)
+    many_s = median_time(lambda: geom.project_many(q, np.zeros(m)), repeats) / m
+    add(
         "project, hinted walk (single)",
         1.0 / hinted_s,
         "queries/s",
         hinted_s / step_s,
         "share of a sim step",
     )
-    row(
+    add(
         "project, no hint: grid (single)",
         1.0 / grid_s,
         "queries/s",
         grid_s / hinted_s,
         "x hinted query cost",
     )
-    row(
+    add(
         f"project_many ({m} points)",
         1.0 / many_s,
         "queries/s",
@@ -158,12 +137,12 @@ def main(quick: bool = False) -> list[dict]:
 
     proj = geom.project(*qs[0], hints[0], 0.1)
     sig_s = (
-        _median_time(
+        median_time(
             lambda: [compute_signals(proj, track.width, signals) for _ in range(m)], repeats
         )
         / m
     )
-    row("compute_signals", 1.0 / sig_s, "calls/s", sig_s / step_s, "share of a sim step")
+    add("compute_signals", 1.0 / sig_s, "calls/s", sig_s / step_s, "share of a sim step")
     print(markdown(rows))
     return rows
 
