@@ -268,10 +268,7 @@ class _ChunkFrames:
         joined = b"".join(datas)
         recs = mcapio.chunk_record_table(joined, np.cumsum([0] + [len(d) for d in datas]))
         channels = dict(self.scan.channels)
-        for row in np.flatnonzero(recs.opcode == mcapio.Opcode.CHANNEL).tolist():
-            with contextlib.suppress(Exception):
-                mcapio.add_definition(joined, mcapio.Opcode.CHANNEL, int(recs.start[row]),
-                                      int(recs.end[row]), {}, channels)  # fmt: skip
+        mcapio.add_definitions(joined, recs, {}, channels)  # the index reported bad ones
         camera = [cid for cid, c in channels.items() if c.topic == TOPIC_CAMERA]
         keys = np.fromiter(wanted, dtype=np.int64, count=len(wanted))
         rows = np.flatnonzero(

@@ -516,20 +516,23 @@ _FRAME_COLUMNS = 5  # step, chunk, start, end, format code
 
 def decode_images(joined, starts, ends):
     """Decode ``foxglove.CompressedImage`` messages column-wise, without touching the image
-    bytes: (wire columns, the ``data`` field, the ``format`` field). A field of the wrong
-    wire type, or a format that is not UTF-8, marks its message malformed."""
+    bytes: (wire columns, the ``data`` field, the formats as (code per message, -1 where
+    absent; the distinct format strings)). A field of the wrong wire type, or a format that is
+    not UTF-8, marks its message malformed."""
     image = wire.decode_columns(joined, starts, ends, _IMAGE_SCHEMA)
-    data_field, format_field = image.get(_IMAGE_DATA), image.get(_IMAGE_FORMAT)
+    codes, texts = np.full(len(image.ok), -1, dtype=np.int64), []
+    format_field = image.get(_IMAGE_FORMAT)
     if format_field is not None:
         codes, payloads = wire.unique_payloads(joined, format_field)
         for code, raw in enumerate(payloads):
             try:
-                raw.decode("utf-8")
+                texts.append(raw.decode("utf-8"))
             except UnicodeDecodeError:
+                texts.append("")
                 rows = np.flatnonzero((codes == code) & image.ok)
                 image.ok[rows] = False
                 image.problem[rows] = "image format is not UTF-8"
-    return image, data_field, format_field
+    return image, image.get(_IMAGE_DATA), (codes, texts)
 
 
 def _frame_table(parts: list[np.ndarray]) -> np.ndarray:
@@ -677,9 +680,7 @@ class LogReader:
         )
         steps, s_ok, s_why = steps_from_wire(step_wire, joined)
         f_rows = np.flatnonzero(topic == TOPIC_CAMERA)
-        image, data_field, format_field = decode_images(
-            joined, recs.start[f_rows], recs.end[f_rows]
-        )
+        image, data_field, formats = decode_images(joined, recs.start[f_rows], recs.end[f_rows])
         f_ok = image.ok
         for rows, ok, why, what in ((s_rows, s_ok, s_why, "step record"),
                                     (f_rows, f_ok, image.problem, "camera frame")):  # fmt: skip
@@ -705,8 +706,8 @@ class LogReader:
             owner = recs.chunk[f_rows]
             good = data_field.present & f_ok & ~np.isin(owner, bad_list)
             self._frame_parts.append(
-                self._frame_locations(joined, recs.sequence[f_rows], numbers[owner],
-                                      bounds[owner], data_field, format_field)[good]
+                self._frame_locations(recs.sequence[f_rows], numbers[owner], bounds[owner],
+                                      data_field, formats)[good]
             )  # fmt: skip
         if not bad:
             return steps
@@ -717,13 +718,8 @@ class LogReader:
         chunks (other writers do this) are added first, in file order; a chunk with a message
         on an undefined channel is marked bad."""
         sc = self._scan
-        defs = (recs.opcode == mcapio.Opcode.CHANNEL) | (recs.opcode == mcapio.Opcode.SCHEMA)
-        for row in np.flatnonzero(defs).tolist():
-            try:
-                mcapio.add_definition(joined, int(recs.opcode[row]), int(recs.start[row]),
-                                      int(recs.end[row]), sc.schemas, sc.channels)  # fmt: skip
-            except Exception as exc:
-                bad.setdefault(int(recs.chunk[row]), f"malformed definition record ({exc})")
+        for i, why in mcapio.add_definitions(joined, recs, sc.schemas, sc.channels).items():
+            bad.setdefault(i, why)
         is_msg = recs.opcode == mcapio.Opcode.MESSAGE
         topic = np.full(len(recs.chunk), "", dtype=object)
         for cid in np.unique(recs.channel[is_msg]).tolist():
@@ -737,15 +733,12 @@ class LogReader:
             topic[rows] = channel.topic
         return topic
 
-    def _frame_locations(self, joined, seq, chunk, base, data_field, format_field) -> np.ndarray:
+    def _frame_locations(self, seq, chunk, base, data_field, formats) -> np.ndarray:
         """Rows (step, chunk number, data start, data end, format code) of image messages;
         offsets made relative to their chunk's data (``base``)."""
-        fmt = np.zeros(len(seq), dtype=np.int64)
-        if format_field is not None:
-            codes, payloads = wire.unique_payloads(joined, format_field)
-            texts = [p.decode("utf-8") for p in payloads]  # checked by decode_images
-            known = np.array([*(self._format_code(t) for t in texts), 0])
-            fmt = known[codes]  # code -1 (no format field) -> the last entry, ""
+        codes, texts = formats
+        known = np.array([*(self._format_code(t) for t in texts), 0])
+        fmt = known[codes]  # code -1 (no format field) -> the last entry, ""
         start = data_field.value.astype(np.int64) - base
         return np.stack([seq, chunk, start, data_field.end - base, fmt], axis=1)
 

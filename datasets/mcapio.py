@@ -576,6 +576,20 @@ def parse_chunk_records(data: bytes, schemas: dict, channels: dict) -> list[tupl
     return out
 
 
+def add_definitions(joined, recs: ChunkRecords, schemas: dict, channels: dict) -> dict[int, str]:
+    """Add the channel and schema records found inside chunks (other writers put them there)
+    to ``schemas``/``channels``, in file order; chunk index -> why a definition did not parse."""
+    bad: dict[int, str] = {}
+    defs = (recs.opcode == Opcode.CHANNEL) | (recs.opcode == Opcode.SCHEMA)
+    for row in np.flatnonzero(defs).tolist():
+        try:
+            add_definition(joined, int(recs.opcode[row]), int(recs.start[row]),
+                           int(recs.end[row]), schemas, channels)  # fmt: skip
+        except Exception as exc:
+            bad.setdefault(int(recs.chunk[row]), f"malformed definition record ({exc})")
+    return bad
+
+
 def add_definition(data, opcode: int, start: int, end: int, schemas: dict, channels: dict) -> None:
     """Parse the channel or schema record body ``data[start:end]`` into ``channels`` or
     ``schemas`` (a definition seen before is kept, as the first one wins)."""
