@@ -1,4 +1,4 @@
-"""``python -m rgdagger.datasets COMMAND``: inspect and repair logs (info, recover).
+"""``python -m rgdagger.datasets COMMAND``: inspect, repair, index, select, build, verify.
 
 Subcommands live in ``COMMANDS`` (name -> Subcommand(help, add_arguments, run)); a stage adds
 its own (e.g. index, build) by adding an entry.
@@ -258,6 +258,10 @@ def _build_args(p: argparse.ArgumentParser) -> None:
         help="copy already decoded frames from this set (default: --out if a set)",
     )
     g.add_argument("--no-reuse", action="store_true", help="decode every frame")
+    g.add_argument(
+        "--hash-frames", action="store_true", default=None,
+        help="also record frames_sha256, the sha256 of frames.npy (~40%% slower at 66x200)",
+    )  # fmt: skip
     g.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
@@ -268,7 +272,7 @@ def _build_run(args: argparse.Namespace) -> int:
     tables = _config_tables(args)
     cfg = _select_config(args, tables["select"])
     flags = {"members": args.members, "parts": args.parts, "seed": args.seed,
-             "threads": args.threads}  # fmt: skip
+             "threads": args.threads, "hash_frames": args.hash_frames}  # fmt: skip
     build_table = dict(tables["build"], **{k: v for k, v in flags.items() if v is not None})
     build_cfg = configlib.from_dict(BuildConfig, build_table, "build")
     reuse = False if args.no_reuse else (args.reuse if args.reuse is not None else True)
@@ -279,6 +283,41 @@ def _build_run(args: argparse.Namespace) -> int:
     )  # fmt: skip
     print(result.summary())
     return 0
+
+
+# --- verify ------------------------------------------------------------------------------------
+def _verify_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("sets", nargs="+", metavar="DIR", help="training set directories")
+    p.add_argument(
+        "--decode", action="store_true",
+        help="also re-decode every frame from its log and compare (the logs must be readable)",
+    )  # fmt: skip
+    p.add_argument(
+        "--logs", nargs="*", default=(), metavar="LOG",
+        help="where the source logs are now, if moved (matched by sha256); implies --decode",
+    )  # fmt: skip
+    p.add_argument("--threads", type=int, default=2, help="decoding threads (default 2)")
+
+
+def _verify_run(args: argparse.Namespace) -> int:
+    from rgdagger.datasets.verify import verify_dataset
+
+    failed = 0
+    for i, root in enumerate(args.sets):
+        try:
+            report = verify_dataset(
+                root, decode=args.decode or bool(args.logs), logs=args.logs,
+                threads=args.threads, progress=sys.stderr.isatty(),
+            )  # fmt: skip
+        except RgDaggerError as exc:
+            if args.debug:
+                raise
+            print(f"error: {exc}", file=sys.stderr)
+            failed += 1
+            continue
+        print(("\n" if i else "") + report.table())
+        failed += not report.ok
+    return 2 if failed else 0
 
 
 COMMANDS: dict[str, Subcommand] = {
@@ -302,6 +341,11 @@ COMMANDS: dict[str, Subcommand] = {
         "decode the selected frames into a training set (frames.npy, manifest, dataset.json)",
         _build_args,
         _build_run,
+    ),
+    "verify": Subcommand(
+        "check a built set: shape, fingerprint, frames_sha256, and (--decode) frames = logs",
+        _verify_args,
+        _verify_run,
     ),
 }
 

@@ -8,9 +8,17 @@ Output (``rgdagger.train.data.TrainingSet`` reads it):
   ``track_id``, ``iteration`` (i32), ``step`` (i64), ``controller``, ``source_file``,
   ``source_sha256``, ``part`` (i16, bootstrap part), provenance columns and every column a
   filter read.
-- ``dataset.json``: ``{"version": 1, "n", "sha256" (of manifest.parquet then frames.npy),
+- ``dataset.json``: ``{"version": 2, "n", "fingerprint", "decoder", "frames_sha256",
   "bootstrap": {"parts", "members", ...}, "selection" (named rule, filters, every stage as
   polars expression text, rows per stage), "config", "sources" (every log, with its hash)}``.
+
+Identity: ``fingerprint`` is the sha256 of what determines the frames: manifest.parquet (every
+row's source log sha256 and step), the frames.npy header, and the ``decoder`` record (OpenCV
+and rgdagger versions, frame shape). It is the dataset's name in a checkpoint card, and it
+costs nothing at build time. The sha256 of frames.npy's own bytes costs about 40% of a 66x200
+build (two cores hash and decode), so it is opt-in: ``build.hash_frames = true`` records it
+as ``frames_sha256`` (equal to ``sha256sum frames.npy``). ``verify_dataset`` checks either,
+and with the logs at hand re-decodes the frames and compares them byte for byte.
 
 Incremental: frames already decoded in a previous set (``reuse``; by default the output
 directory itself when it holds a set) are copied by (source sha256, step) instead of decoded,
@@ -23,6 +31,7 @@ from __future__ import annotations
 
 import concurrent.futures
 import contextlib
+import errno
 import hashlib
 import json
 import math
@@ -51,7 +60,9 @@ from rgdagger.datasets.select import (
 )
 from rgdagger.errors import DataError
 
-DATASET_VERSION = 1
+DATASET_VERSION = 2
+"""2: ``fingerprint`` + ``decoder`` (+ optional ``frames_sha256``); 1 had ``sha256`` of
+manifest.parquet then frames.npy."""
 FRAME_SHAPE = (66, 200, 3)
 FILES = ("frames.npy", "manifest.parquet", "dataset.json")
 MANIFEST_BASE: tuple[str, ...] = (
@@ -100,6 +111,9 @@ class BuildConfig:
     fsync: bool = False
     """Also fsync frames.npy before the rename (survives power loss, not only a killed
     process; slower), as log.fsync does for the logs."""
+    hash_frames: bool = False
+    """Also record frames_sha256, the sha256 of frames.npy's bytes, for archiving or moving a
+    set between machines (one sha256 pass: about 25 µs per 66x200 frame of CPU)."""
 
     def __post_init__(self) -> None:
         if self.members < 0:
@@ -124,7 +138,10 @@ class BuildResult:
 
     out: Path
     n: int
-    sha256: str
+    fingerprint: str
+    """What determines the frames (see the module docstring); the set's name in a card."""
+    frames_sha256: str | None
+    """sha256 of frames.npy when ``build.hash_frames``, else None."""
     decoded: int
     """Frames decoded from the logs."""
     reused: int
@@ -150,13 +167,29 @@ def _json_safe(value: Any) -> Any:
     return value
 
 
-def dataset_sha256(root: str | os.PathLike) -> str:
-    """Recompute a built set's ``sha256``: of manifest.parquet's bytes, then frames.npy's."""
+def decoder_identity() -> dict[str, Any]:
+    """What turns a logged JPEG into a frame's bytes: a set's frames are reused by a later
+    build only when this matches (another libjpeg/OpenCV may round differently)."""
+    import cv2
+
+    return {"opencv": cv2.__version__, "rgdagger": __version__, "frame_shape": list(FRAME_SHAPE)}
+
+
+def dataset_fingerprint(manifest: bytes, header: bytes, decoder: dict[str, Any]) -> str:
+    """sha256 of manifest.parquet's bytes, frames.npy's header, then the decoder record as
+    sorted compact JSON: the set's identity (the manifest names every row's log and step)."""
+    h = hashlib.sha256(manifest)
+    h.update(header)
+    h.update(json.dumps(decoder, sort_keys=True, separators=(",", ":")).encode())
+    return h.hexdigest()
+
+
+def file_sha256(path: str | os.PathLike) -> str:
+    """sha256 of a file's bytes, read in 4 MiB blocks."""
     h = hashlib.sha256()
-    for name in ("manifest.parquet", "frames.npy"):
-        with open(Path(root) / name, "rb") as fh:
-            while block := fh.read(1 << 22):
-                h.update(block)
+    with open(path, "rb") as fh:
+        while block := fh.read(1 << 22):
+            h.update(block)
     return h.hexdigest()
 
 
@@ -328,7 +361,8 @@ def _init_thread() -> None:
 
 class _FramesFile:
     """The output ``frames.npy`` written with positioned writes (``os.pwrite`` releases the GIL
-    and, unlike stores into a fresh shared memory map, costs no page fault per 4 KiB)."""
+    and, unlike stores into a fresh shared memory map, costs no page fault per 4 KiB). Its
+    blocks are reserved up front, so a full disk is an error before any decoding."""
 
     def __init__(self, path: Path, n: int) -> None:
         self.path = path
@@ -338,8 +372,18 @@ class _FramesFile:
         del header
         self.row_bytes = int(np.prod(FRAME_SHAPE))
         self._fd = os.open(path, os.O_RDWR)
-        with contextlib.suppress(OSError, AttributeError):  # reserve the blocks where possible
-            os.posix_fallocate(self._fd, 0, self.offset + n * self.row_bytes)
+        size = self.offset + n * self.row_bytes
+        try:
+            os.posix_fallocate(self._fd, 0, size)
+        except AttributeError:  # no posix_fallocate here: a full disk shows when writing
+            pass
+        except OSError as exc:
+            if exc.errno == errno.ENOSPC:
+                os.close(self._fd)
+                raise DataError(
+                    f"{path.parent}: no room for frames.npy ({size / 2**20:,.0f} MiB)"
+                ) from None
+            # another errno: the file system cannot reserve blocks; writing still works
 
     def header(self) -> bytes:
         return os.pread(self._fd, self.offset, 0)
@@ -374,12 +418,27 @@ class _FramesFile:
                 self._fd = -1
 
 
-def _previous_frames(reuse: Path | None) -> tuple[np.ndarray | None, dict[tuple[str, int], int]]:
-    """The previous set's frames and (source_sha256, step) -> row, or (None, {})."""
+def _previous_frames(
+    reuse: Path | None, decoder: dict[str, Any]
+) -> tuple[np.ndarray | None, dict[tuple[str, int], int]]:
+    """The previous set's frames and (source_sha256, step) -> row, or (None, {}); also
+    (None, {}) with a BuildWarning when another decoder made them."""
     if reuse is None:
         return None, {}
     if not (reuse / "dataset.json").is_file():
         raise DataError(f"--reuse {reuse}: not a training set (no dataset.json)")
+    try:
+        theirs = json.loads((reuse / "dataset.json").read_text()).get("decoder")
+    except (OSError, ValueError, AttributeError) as exc:
+        raise DataError(f"--reuse {reuse}: cannot read dataset.json: {exc}") from None
+    if theirs != decoder:
+        warnings.warn(
+            f"--reuse {reuse}: its frames were decoded by {theirs or 'an unrecorded decoder'}, "
+            f"not {decoder}; decoding every frame again",
+            BuildWarning,
+            stacklevel=3,
+        )
+        return None, {}
     try:
         frames = np.load(reuse / "frames.npy", mmap_mode="r", allow_pickle=False)
         prev = pl.read_parquet(reuse / "manifest.parquet", columns=["source_sha256", "step"])
@@ -464,15 +523,20 @@ def build_dataset(
         reuse_dir = None
     else:
         reuse_dir = Path(reuse)  # type: ignore[arg-type]
-    prev_frames, prev_rows = _previous_frames(reuse_dir)
+    decoder = decoder_identity()
+    prev_frames, prev_rows = _previous_frames(reuse_dir, decoder)
 
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f"{out.name}.partial-", dir=out.parent))
     try:
         manifest.write_parquet(tmp / "manifest.parquet", compression="zstd", statistics=False)
         frames = _FramesFile(tmp / "frames.npy", n)
+        fingerprint = dataset_fingerprint(
+            (tmp / "manifest.parquet").read_bytes(), frames.header(), decoder
+        )
         try:
-            hasher = _FrameHasher((tmp / "manifest.parquet").read_bytes() + frames.header(), frames)
+            hasher = _FrameHasher(frames.header(), frames) if build_cfg.hash_frames else None
+            mark = hasher.mark if hasher is not None else None
             try:
                 shas = manifest["source_sha256"].to_list()
                 steps = manifest["step"].to_list()
@@ -484,15 +548,17 @@ def build_dataset(
                     for a in range(0, reused_rows.size, 1024):
                         rows = reused_rows[a : a + 1024]
                         frames.write_rows(rows, prev_frames[src[rows]])
-                        hasher.mark(rows)
+                        if mark is not None:
+                            mark(rows)
                 todo = np.flatnonzero(src < 0)
                 files = {s.sha256: s.file for s in index.logs}
                 decoded = _decode_rows(
-                    frames, manifest, todo, files, build_cfg.threads, progress, hasher.mark
+                    frames, manifest, todo, files, build_cfg.threads, progress, mark
                 )
-                sha = hasher.hexdigest()
+                frames_sha = hasher.hexdigest() if hasher is not None else None
             except BaseException:
-                hasher.cancel()
+                if hasher is not None:
+                    hasher.cancel()
                 raise
         finally:
             frames.close(fsync=build_cfg.fsync)
@@ -500,7 +566,9 @@ def build_dataset(
         info = {
             "version": DATASET_VERSION,
             "n": n,
-            "sha256": sha,
+            "fingerprint": fingerprint,
+            "decoder": decoder,
+            "frames_sha256": frames_sha,
             "frame_shape": list(FRAME_SHAPE),
             "bootstrap": boot.as_dict(),
             "selection": {
@@ -524,7 +592,9 @@ def build_dataset(
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
-    return BuildResult(out, n, sha, decoded, int(reused_rows.size), result, boot, manifest)
+    return BuildResult(
+        out, n, fingerprint, frames_sha, decoded, int(reused_rows.size), result, boot, manifest
+    )
 
 
 def _warn_algorithms(logs: Sequence[LogSummary], name: str) -> None:
@@ -539,12 +609,9 @@ def _warn_algorithms(logs: Sequence[LogSummary], name: str) -> None:
 
 
 class _FrameHasher:
-    """sha256 of ``manifest.parquet`` then ``frames.npy``, computed while the frames decode.
-
-    The manifest is written before decoding, so the digest is the plain sha256 of the two
-    files' bytes in that order; a background thread hashes blocks of rows as soon as all of a
-    block's rows are marked filled (hashlib releases the GIL, so it overlaps the decoding).
-    """
+    """sha256 of ``frames.npy`` (its header ``prefix``, then the rows), computed while the
+    frames decode: a background thread hashes blocks of rows as soon as all of a block's rows
+    are marked filled (hashlib releases the GIL, so it overlaps the decoding)."""
 
     def __init__(self, prefix: bytes, frames: _FramesFile, block_rows: int = 64) -> None:
         import threading
@@ -677,7 +744,7 @@ def format_summary(r: BuildResult) -> str:
     ctrl = [c for c in ("expert", "novice") if c in table.columns]
     lines = [
         f"wrote {r.out}: {r.n} frames ({r.decoded} decoded, {r.reused} reused), "
-        f"sha256 {r.sha256[:16]}",
+        f"fingerprint {r.fingerprint[:16]}",
         "selection:",
         *("  " + line for line in r.selection.report().splitlines()),
         "frames by iteration and controller:",

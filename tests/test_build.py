@@ -12,15 +12,17 @@ import numpy as np
 import polars as pl
 import pytest
 
+import rgdagger
 import rgdagger.datasets.build as build_mod
 from rgdagger.collect.camera import to_network_input
 from rgdagger.datasets.__main__ import main as datasets_main
 from rgdagger.datasets.bootstrap import assign_parts, draw_member, make_bootstrap
-from rgdagger.datasets.build import BuildConfig, BuildWarning, build_dataset, dataset_sha256
+from rgdagger.datasets.build import BuildConfig, BuildWarning, build_dataset
 from rgdagger.datasets.index import IndexWarning, index_logs
 from rgdagger.datasets.log import LogReader
 from rgdagger.datasets.select import SelectConfig, select
 from rgdagger.datasets.synthetic import write_synthetic_log
+from rgdagger.datasets.verify import verify_dataset
 from rgdagger.errors import DataError
 from rgdagger.train.data import TrainingSet, member_rows
 
@@ -73,12 +75,20 @@ def test_build_writes_a_training_set_with_provenance(logs, tmp_path, cache):
     for r in readers.values():
         r.close()
     info = json.loads((tmp_path / "ds" / "dataset.json").read_text())
-    assert info["version"] == 1 and info["n"] == res.n
+    assert info["version"] == 2 and info["n"] == res.n
+    # the fingerprint, by hand: sha256 of manifest bytes, frames.npy header, decoder JSON
+    frames_bytes = (tmp_path / "ds" / "frames.npy").read_bytes()
+    header = frames_bytes[: len(frames_bytes) - res.n * 66 * 200 * 3]
+    import cv2
+
+    decoder = {"opencv": cv2.__version__, "rgdagger": rgdagger.__version__,
+               "frame_shape": [66, 200, 3]}  # fmt: skip
     digest = hashlib.sha256(
-        (tmp_path / "ds" / "manifest.parquet").read_bytes()
-        + (tmp_path / "ds" / "frames.npy").read_bytes()
-    ).hexdigest()
-    assert info["sha256"] == digest == res.sha256 == dataset_sha256(tmp_path / "ds")
+        (tmp_path / "ds" / "manifest.parquet").read_bytes() + header
+        + json.dumps(decoder, sort_keys=True, separators=(",", ":")).encode()
+    ).hexdigest()  # fmt: skip
+    assert info["decoder"] == decoder and info["fingerprint"] == digest == res.fingerprint
+    assert info["frames_sha256"] is None and res.frames_sha256 is None  # opt-in
     assert info["bootstrap"]["parts"] == 10 and len(info["bootstrap"]["members"]) == 10
     assert info["selection"]["name"] == "rg" and info["selection"]["stages"]
     assert info["selection"]["counts"][-1]["after"] == res.n
@@ -118,6 +128,79 @@ def test_incremental_build_equals_full_rebuild_byte_for_byte(logs, tmp_path, cac
     assert _files(tmp_path / "full") == _files(tmp_path / "d2")
 
 
+def test_hash_frames_records_the_sha256_of_frames_npy(logs, tmp_path, cache):
+    plain = build_dataset(logs, tmp_path / "a", "rg", cache_dir=cache)
+    hashed = build_dataset(logs, tmp_path / "b", "rg", build_cfg=BuildConfig(hash_frames=True),
+                           reuse=tmp_path / "a", cache_dir=cache)  # fmt: skip
+    want = hashlib.sha256((tmp_path / "b" / "frames.npy").read_bytes()).hexdigest()
+    assert hashed.frames_sha256 == want  # equal to `sha256sum frames.npy`, reused rows too
+    assert json.loads((tmp_path / "b" / "dataset.json").read_text())["frames_sha256"] == want
+    # the fingerprint does not depend on how the frames were produced or hashed
+    assert hashed.reused == plain.n and hashed.fingerprint == plain.fingerprint
+
+
+def test_frames_of_another_decoder_are_not_reused(logs, tmp_path, cache):
+    build_dataset(logs[:2], tmp_path / "d1", "rg", cache_dir=cache)
+    info_path = tmp_path / "d1" / "dataset.json"
+    info = json.loads(info_path.read_text())
+    info["decoder"]["opencv"] = "3.0.0"
+    info_path.write_text(json.dumps(info))
+    with pytest.warns(BuildWarning, match="decoded by .*3.0.0.*decoding every frame again"):
+        res = build_dataset(logs, tmp_path / "d2", "rg", reuse=tmp_path / "d1", cache_dir=cache)
+    assert res.reused == 0 and res.decoded == res.n
+
+
+def test_verify_passes_a_fresh_set_and_names_each_kind_of_damage(logs, tmp_path, cache):
+    root = tmp_path / "ds"
+    build_dataset(logs, root, "rg", build_cfg=BuildConfig(hash_frames=True), cache_dir=cache)
+    report = verify_dataset(root, decode=True)
+    assert report.ok and [c.ok for c in report.checks] == [True, True, True, True]
+    assert [c.name for c in report.checks] == ["shape", "fingerprint", "frames_sha256",
+                                               "frames = logs"]  # fmt: skip
+    # one flipped pixel in row 3: frames_sha256 and the re-decode catch it, the fingerprint
+    # (which names the inputs) does not
+    frames = np.load(root / "frames.npy", mmap_mode="r+")
+    frames[3, 10, 10, 0] ^= 0xFF
+    frames.flush()
+    del frames
+    by_name = {c.name: c for c in verify_dataset(root, decode=True).checks}
+    assert by_name["fingerprint"].ok and not by_name["frames_sha256"].ok
+    assert not by_name["frames = logs"].ok and "1 row(s) differ" in by_name["frames = logs"].detail
+    assert "(3)" in by_name["frames = logs"].detail
+    # an edited manifest changes the fingerprint
+    m = pl.read_parquet(root / "manifest.parquet")
+    m.with_columns(pl.col("label") * 0).write_parquet(root / "manifest.parquet")
+    assert not {c.name: c for c in verify_dataset(root).checks}["fingerprint"].ok
+    # logs moved away: the re-decode is skipped and says why; --logs finds them by hash
+    moved = tmp_path / "moved"
+    moved.mkdir()
+    for p in logs:
+        (moved / p.name).write_bytes(p.read_bytes())
+    info = json.loads((root / "dataset.json").read_text())
+    for src in info["sources"]:
+        src["file"] = str(tmp_path / "gone" / Path(src["file"]).name)
+    (root / "dataset.json").write_text(json.dumps(info))
+    skipped = {c.name: c for c in verify_dataset(root, decode=True).checks}["frames = logs"]
+    assert skipped.ok is None and "not found" in skipped.detail
+    found = verify_dataset(root, decode=True, logs=sorted(moved.iterdir()))
+    assert {c.name: c for c in found.checks}["frames = logs"].ok is False  # still row 3
+
+
+def test_verify_reports_a_truncated_frames_file(logs, tmp_path, cache):
+    root = tmp_path / "ds"
+    res = build_dataset(logs, root, "rg", cache_dir=cache)
+    data = (root / "frames.npy").read_bytes()
+    (root / "frames.npy").write_bytes(data[: len(data) - 66 * 200 * 3])
+    report = verify_dataset(root)
+    assert not report.ok and [c.name for c in report.checks] == ["shape"]
+    need = len(data)
+    assert report.checks[0].detail == (
+        f"frames.npy holds {need - 39600} bytes; its header (uint8 ({res.n}, 66, 200, 3)) "
+        f"needs {need} (truncated or padded)"
+    )
+    assert "| shape | FAILED |" in report.table()
+
+
 def test_reuse_is_keyed_by_source_hash_and_step(logs, tmp_path, cache):
     prev = build_dataset(logs[:1], tmp_path / "d1", "vanilla", cache_dir=cache)
     # another selection over the same log: only the rows the old set lacks are decoded
@@ -150,6 +233,32 @@ def test_failed_build_leaves_the_previous_set_and_no_partial(logs, tmp_path, cac
         build_dataset(logs, tmp_path / "ds", "rg", cache_dir=cache, reuse=False)
     assert _files(tmp_path / "ds") == before
     assert sorted(p.name for p in tmp_path.iterdir()) == ["cache", "ds"]
+
+
+def test_a_full_disk_is_an_error_before_decoding(logs, tmp_path, cache, monkeypatch):
+    import errno
+    import os
+
+    build_dataset(logs[:1], tmp_path / "ds", "rg", cache_dir=cache)
+    before = _files(tmp_path / "ds")
+
+    def full(fd, offset, size):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    def never(*args):
+        raise AssertionError("decoded although the disk is full")
+
+    monkeypatch.setattr(os, "posix_fallocate", full)
+    monkeypatch.setattr(build_mod._ChunkFrames, "decode", never)
+    with pytest.raises(DataError, match=r"ds\.partial-\w+: no room for frames\.npy \(\d+ MiB\)"):
+        build_dataset(logs, tmp_path / "ds", "rg", cache_dir=cache, reuse=False)
+    assert _files(tmp_path / "ds") == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["cache", "ds"]
+    # a file system that cannot reserve blocks at all still builds
+    monkeypatch.undo()
+    monkeypatch.setattr(os, "posix_fallocate", lambda *a: (_ for _ in ()).throw(
+        OSError(errno.EOPNOTSUPP, "Operation not supported")))  # fmt: skip
+    assert build_dataset(logs[:1], tmp_path / "d2", "rg", cache_dir=cache).n > 0
 
 
 def test_refuses_to_replace_a_directory_that_is_not_a_set(logs, tmp_path, cache):
@@ -253,6 +362,27 @@ def test_command_line_build_index_select(logs, tmp_path, cache, capsys):
     assert datasets_main(["select", *map(str, logs), "--select", "vanilla", "--cache-dir",
                           str(cache), "--set", "select.controller=novice"]) == 0  # fmt: skip
     assert "after controller=novice" in capsys.readouterr().out
+
+    assert datasets_main(["verify", str(tmp_path / "ds"), "--decode"]) == 0
+    out = capsys.readouterr().out
+    assert "| fingerprint | ok |" in out and "| frames = logs | ok |" in out
+    assert "| frames_sha256 | skipped | not recorded" in out
+    hashed = ["build", "--logs", *map(str, logs), "--select", "rg", "--out", str(tmp_path / "h"),
+              "--cache-dir", str(cache), "--hash-frames", "--no-progress"]  # fmt: skip
+    assert datasets_main(hashed) == 0
+    capsys.readouterr()
+    assert datasets_main(["verify", str(tmp_path / "h")]) == 0
+    assert "| frames_sha256 | ok |" in capsys.readouterr().out
+    manifest = tmp_path / "ds" / "manifest.parquet"
+    pl.read_parquet(manifest).with_columns(pl.col("label") + 1).write_parquet(manifest)
+    assert datasets_main(["verify", str(tmp_path / "ds")]) == 2
+    assert "| fingerprint | FAILED | recorded " in capsys.readouterr().out
+    # a set that does not read, and a directory that is no set: errors, and the next goes on
+    manifest.write_bytes(manifest.read_bytes() + b"x")
+    assert datasets_main(["verify", str(tmp_path / "ds"), str(tmp_path)]) == 2
+    err = capsys.readouterr().err.splitlines()
+    assert err[0].startswith(f"error: {manifest}: cannot read: ")
+    assert err[1] == f"error: {tmp_path}: not a training set (no dataset.json)"
 
     bad = ["build", "--logs", str(logs[0]), "--select", "rg", "--out", str(tmp_path / "x"),
            "--cache-dir", str(cache), "--where", "controller = 'nobody'"]  # fmt: skip

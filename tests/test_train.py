@@ -238,7 +238,7 @@ def test_cli_writes_checkpoint_and_card(tiny, tmp_path, capsys):
     assert rc == 0 and out.is_file() and card_path(out).is_file()
     card = json.loads(card_path(out).read_text())
     assert card["members"] == 2 and card["safety_head"] and card["seed"] == 7
-    assert card["dataset"]["sha256"] == tiny.sha256 and card["dataset"]["n"] == 48
+    assert card["dataset"]["fingerprint"] == tiny.fingerprint and card["dataset"]["n"] == 48
     assert card["config"]["train"]["members"] == 2 and card["config"]["rules"]["tau"] == 0.8
     assert card["parameter_count"] == {"member": 72684, "total": 3 * 72684}
     assert len(card["metrics"]["members"][0]["train_loss"]) == 1

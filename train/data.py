@@ -2,7 +2,7 @@
 
 A training set is a directory with ``frames.npy`` (N, 66, 200, 3) uint8, memory-mapped so
 that a batch reads only its own frames; ``manifest.parquet`` (a row per frame: ``label``,
-``track_id``, ``step``, ``part``, provenance) and ``dataset.json`` (version, n, sha256 and the
+``track_id``, ``step``, ``part``, provenance) and ``dataset.json`` (version, n, fingerprint and the
 bootstrap: ``{"parts": K, "members": [[part ids...], ...]}``).
 """
 
@@ -18,8 +18,8 @@ import numpy as np
 from rgdagger.errors import DataError
 from rgdagger.train.model import INPUT_SHAPE
 
-DATASET_VERSION = 1
-"""Major version of dataset.json this reader understands."""
+DATASET_VERSION = 2
+"""Newest dataset.json version this reader understands (1 named a set by ``sha256``)."""
 
 MANIFEST_COLUMNS = ("label", "track_id", "step", "part")
 """Manifest columns the trainer reads (the file has more: provenance)."""
@@ -56,8 +56,9 @@ class TrainingSet:
         return int(self.labels.shape[0])
 
     @property
-    def sha256(self) -> str | None:
-        return self.info.get("sha256")
+    def fingerprint(self) -> str | None:
+        """The set's identity (version 1 sets: their ``sha256``)."""
+        return self.info.get("fingerprint") or self.info.get("sha256")
 
     @property
     def bootstrap_members(self) -> list[list[int]]:

@@ -74,6 +74,8 @@ def write_training_set(
     """Write a set in the built-set format (frames.npy, manifest.parquet, dataset.json)."""
     import polars as pl
 
+    from rgdagger.datasets.build import dataset_fingerprint
+
     root = Path(root)
     root.mkdir(parents=True, exist_ok=True)
     n = len(labels)
@@ -91,14 +93,18 @@ def write_training_set(
         }
     )
     manifest.write_parquet(root / "manifest.parquet")
-    digest = hashlib.sha256()
-    for name in ("manifest.parquet", "frames.npy"):
-        digest.update((root / name).read_bytes())
+    frames_file = (root / "frames.npy").read_bytes()
+    header = frames_file[: len(frames_file) - n * int(np.prod(INPUT_SHAPE))]
+    decoder = {"synthetic": "rgdagger.train.synthetic"}  # frames made here, not decoded
     k = int(np.max(parts)) + 1 if n else 0
     info = {
-        "version": 1,
+        "version": 2,
         "n": n,
-        "sha256": digest.hexdigest(),
+        "fingerprint": dataset_fingerprint(
+            (root / "manifest.parquet").read_bytes(), header, decoder
+        ),
+        "decoder": decoder,
+        "frames_sha256": hashlib.sha256(frames_file).hexdigest(),
         "bootstrap": {"parts": k, "members": bootstrap},
         "selection": {"synthetic": True},
         "config": {},

@@ -516,7 +516,7 @@ def train_novice(
         "config": config if config is not None else {"train": asdict(cfg)},
         "dataset": {
             "path": str(data.root),
-            "sha256": data.sha256,
+            "fingerprint": data.fingerprint,
             "n": len(data),
             "version": data.info.get("version"),
         },
