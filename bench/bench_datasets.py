@@ -3,9 +3,9 @@
 The bound of ``build`` is a bare loop of ``cv2.imdecode`` over the very JPEG bytes the build
 decodes (taken out of the log beforehand), on one thread, measured in the same run; the build
 itself runs end to end (index from the cache, selection, reading the MCAP, decoding on two
-threads, writing frames.npy, manifest and dataset.json, hashing). Target: >= 0.8 of the loop.
-A third row times the set's sha256 alone (read back and hashed), the largest work the build
-does besides decoding.
+threads, writing frames.npy, manifest and dataset.json with the set's fingerprint). Target:
+>= 0.8 of the loop. A third row builds with ``build.hash_frames`` (the opt-in sha256 of
+frames.npy), the largest work a build can do besides decoding.
 The index is timed cold (no cache: the MCAP is parsed) and cached (Parquet read back).
 """
 
@@ -22,7 +22,7 @@ import cv2
 import numpy as np
 
 from bench import median_time
-from rgdagger.datasets.build import build_dataset, dataset_sha256
+from rgdagger.datasets.build import BuildConfig, build_dataset
 from rgdagger.datasets.index import index_logs
 from rgdagger.datasets.log import LogReader
 from rgdagger.datasets.select import select
@@ -48,11 +48,11 @@ def _case(root: Path, name: str, steps: int, shape: tuple[int, int], repeats: in
     index_logs([log], cache_dir=cache)  # warm the cache for the build runs
     runs = iter(range(10**6))
 
-    def build() -> float:
+    def build(cfg: BuildConfig | None = None) -> float:
         """Seconds of one full build into a fresh directory (no old set to replace)."""
         out = root / f"ds-{name}-{next(runs)}"
         t = time.perf_counter()
-        build_dataset([log], out, "vanilla", reuse=False, cache_dir=cache)
+        build_dataset([log], out, "vanilla", build_cfg=cfg, reuse=False, cache_dir=cache)
         dt = time.perf_counter() - t
         shutil.rmtree(out)
         return dt
@@ -63,19 +63,18 @@ def _case(root: Path, name: str, steps: int, shape: tuple[int, int], repeats: in
     with LogReader(log) as r:
         bufs = [np.frombuffer(bytes(r.frame_bytes(s)), np.uint8) for s in picked]
     cv2.setNumThreads(1)
-    t_bare, t_pool, t_build = [], [], []
+    t_bare, t_pool, t_build, t_hashed = [], [], [], []
+    hashed = BuildConfig(hash_frames=True)
     with ThreadPoolExecutor(2) as pool:
-        for _ in range(repeats):  # interleaved, so that load from elsewhere hits all three
+        for _ in range(repeats):  # interleaved, so that load from elsewhere hits all four
             t_bare.append(median_time(lambda: _bare_loop(bufs), 1))
             t_pool.append(median_time(lambda: _bare_pool(bufs, pool, 2), 1))
             t_build.append(build())
-    t_bare, t_pool, t_build = map(statistics.median, (t_bare, t_pool, t_build))
-    kept = root / f"ds-{name}-kept"
-    build_dataset([log], kept, "vanilla", reuse=False, cache_dir=cache)
-    t_hash = median_time(lambda: dataset_sha256(kept), repeats)  # what the build must also do
+            t_hashed.append(build(hashed))
+    t_bare, t_pool, t_build, t_hashed = map(statistics.median, (t_bare, t_pool, t_build, t_hashed))
     t_cold = median_time(lambda: index_logs([log], use_cache=False), repeats)
     t_warm = median_time(lambda: index_logs([log], cache_dir=cache), repeats)
-    bare_fps, pool_fps, build_fps = n / t_bare, n / t_pool, n / t_build
+    bare_fps, pool_fps, build_fps, hashed_fps = n / t_bare, n / t_pool, n / t_build, n / t_hashed
     size = f"{shape[0]}x{shape[1]}"
     return [
         {"bench": f"datasets.build {size}", "metric": "frames/s (2 threads, end to end)",
@@ -84,9 +83,9 @@ def _case(root: Path, name: str, steps: int, shape: tuple[int, int], repeats: in
         {"bench": f"datasets.build {size}", "metric": "frames/s vs 2-thread bare decode",
          "value": build_fps, "unit": "frames/s", "ratio": build_fps / pool_fps,
          "bound": f"bare cv2.imdecode, 2 threads ({pool_fps:,.0f}/s)"},
-        {"bench": f"datasets.build {size}", "metric": "sha256 of the set (its contract), per frame",
-         "value": t_hash / n * 1e6, "unit": "µs/frame", "ratio": t_hash / t_bare,
-         "bound": "x the bare decode of the same frames (work the second core must absorb)"},
+        {"bench": f"datasets.build {size}", "metric": "frames/s with build.hash_frames",
+         "value": hashed_fps, "unit": "frames/s", "ratio": hashed_fps / bare_fps,
+         "bound": f"bare cv2.imdecode loop, 1 thread ({bare_fps:,.0f}/s)"},
         {"bench": f"datasets.index {size}", "metric": "steps/s cold (MCAP parsed)",
          "value": steps / t_cold, "unit": "steps/s", "ratio": steps / t_cold / 50_000,
          "bound": "target 50,000 steps/s"},
