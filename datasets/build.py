@@ -15,15 +15,18 @@ Output (``rgdagger.train.data.TrainingSet`` reads it):
 Identity: ``fingerprint`` is the sha256 of what determines the frames: manifest.parquet (every
 row's source log sha256 and step), the frames.npy header, and the ``decoder`` record (OpenCV
 and rgdagger versions, frame shape). It is the dataset's name in a checkpoint card, and it
-costs nothing at build time. The sha256 of frames.npy's own bytes costs about 40% of a 66x200
-build (two cores hash and decode), so it is opt-in: ``build.hash_frames = true`` records it
-as ``frames_sha256`` (equal to ``sha256sum frames.npy``). ``verify_dataset`` checks either,
-and with the logs at hand re-decodes the frames and compares them byte for byte.
+costs nothing at build time. The sha256 of frames.npy's own bytes adds about a quarter to a
+66x200 build (two cores hash and decode), so it is opt-in: ``build.hash_frames = true``
+records it as ``frames_sha256`` (equal to ``sha256sum frames.npy``). ``verify_dataset``
+checks either, and with the logs at hand re-decodes the frames and compares them byte for
+byte.
 
 Incremental: frames already decoded in a previous set (``reuse``; by default the output
 directory itself when it holds a set) are copied by (source sha256, step) instead of decoded,
 so iteration i's build decodes only iteration i's log, and gives the same bytes as a full
-rebuild. Decoding runs on a thread pool (OpenCV releases the GIL; one OpenCV thread each). The
+rebuild. Decoding runs on a thread pool (OpenCV releases the GIL; one OpenCV thread each), and
+each decoded frame goes to frames.npy by ``pwritev`` straight from OpenCV's array: no staging
+buffer, whose fresh pages (a new one per build and thread) cost more than the copy. The
 directory is built as ``OUT.partial-XXXX`` and renamed into place when complete.
 """
 
@@ -46,6 +49,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import cv2 as _cv2
 import numpy as np
 import polars as pl
 
@@ -83,6 +87,11 @@ MANIFEST_BASE: tuple[str, ...] = (
     "fall",
 )
 """Manifest columns always written (then the columns the selection's filters read)."""
+_IMREAD_RGB: int | None = getattr(_cv2, "IMREAD_COLOR_RGB", None)
+"""OpenCV >= 4.11 decodes JPEG straight to RGB; older ones decode BGR and convert."""
+_WRITE_BATCH = 32
+"""Decoded frames per ``pwritev``: few enough that the thread's heap recycles their memory
+(fresh pages cost a fault per 4 KiB), enough that the syscall costs < 0.1 µs per frame."""
 _CHUNKS_PER_TASK = 64
 """Chunks per decoding task (~320 frames at 5 Hz and 1 s chunks): enough that the column-wise
 record walk costs a few µs per frame, few enough that two threads share the work evenly."""
@@ -170,9 +179,7 @@ def _json_safe(value: Any) -> Any:
 def decoder_identity() -> dict[str, Any]:
     """What turns a logged JPEG into a frame's bytes: a set's frames are reused by a later
     build only when this matches (another libjpeg/OpenCV may round differently)."""
-    import cv2
-
-    return {"opencv": cv2.__version__, "rgdagger": __version__, "frame_shape": list(FRAME_SHAPE)}
+    return {"opencv": _cv2.__version__, "rgdagger": __version__, "frame_shape": list(FRAME_SHAPE)}
 
 
 def dataset_fingerprint(manifest: bytes, header: bytes, decoder: dict[str, Any]) -> str:
@@ -210,23 +217,22 @@ def _crop_for(summary_config: dict[str, Any] | None, shape: tuple[int, int]):
         return None
 
 
-def _decode_into(out: np.ndarray, row: int, buf, crop_of) -> None:
-    """Decode one JPEG/PNG frame into ``out[row]`` as RGB 66x200 (cropped/resized if larger).
-    OpenCV >= 4.11 decodes straight to RGB (no colour conversion pass); older ones convert."""
-    import cv2
+def _decode_frame(buf) -> np.ndarray | None:
+    """Decode one JPEG/PNG frame as RGB, or None when it does not decode. OpenCV >= 4.11
+    decodes straight to RGB (no colour conversion pass); older ones convert."""
+    if _IMREAD_RGB is not None:
+        return _cv2.imdecode(np.frombuffer(buf, dtype=np.uint8), _IMREAD_RGB)
+    img = _cv2.imdecode(np.frombuffer(buf, dtype=np.uint8), _cv2.IMREAD_COLOR)
+    return None if img is None else _cv2.cvtColor(img, _cv2.COLOR_BGR2RGB)
 
-    rgb_flag = getattr(cv2, "IMREAD_COLOR_RGB", None)
-    img = cv2.imdecode(np.frombuffer(buf, dtype=np.uint8), rgb_flag or cv2.IMREAD_COLOR)
-    if img is None:
-        raise DataError(f"the frame of manifest row {row} does not decode")
+
+def _network_frame(img: np.ndarray, crop_of) -> np.ndarray:
+    """A decoded frame as one contiguous 66x200 RGB row (cropped and resized if larger)."""
     if img.shape != FRAME_SHAPE:
         from rgdagger.collect.camera import to_network_input
 
         img = to_network_input(img, crop_of(img.shape[:2]))
-    if rgb_flag is None:
-        cv2.cvtColor(img, cv2.COLOR_BGR2RGB, dst=out[row])
-    else:
-        out[row] = img
+    return img if img.flags.c_contiguous else np.ascontiguousarray(img)
 
 
 class _ChunkFrames:
@@ -310,7 +316,6 @@ class _ChunkFrames:
             & np.isin(recs.sequence, keys)
         )
         image, data_field, _ = decode_images(joined, recs.start[rows], recs.end[rows])
-        buf = _task_buffer(len(wanted))
         filled: list[int] = []
         if data_field is not None:
             view = memoryview(joined)
@@ -321,18 +326,22 @@ class _ChunkFrames:
                                      data_field.value[ok].tolist(), data_field.end[ok].tolist(),
                                      strict=True)
             }  # fmt: skip
+            batch_rows: list[int] = []
+            batch: list[np.ndarray] = []
             for seq, (a, b) in spans.items():
-                try:
-                    _decode_into(buf, len(filled), view[a:b], self.crop_of)
-                except DataError as exc:
-                    raise DataError(f"{self.path}: step {seq}: {exc}") from None
-                filled.append(wanted[seq])
-        rows_out = np.asarray(filled, dtype=np.int64)
-        if rows_out.size > 1 and (np.diff(rows_out) < 0).any():  # usually in order: no copy
-            order = np.argsort(rows_out, kind="stable")
-            out.write_rows(rows_out[order], buf[: rows_out.size][order])
-        else:
-            out.write_rows(rows_out, buf[: rows_out.size])
+                img = _decode_frame(view[a:b])
+                if img is None:
+                    raise DataError(f"{self.path}: step {seq}: the frame does not decode")
+                if img.shape != FRAME_SHAPE or not img.flags.c_contiguous:
+                    img = _network_frame(img, self.crop_of)
+                batch_rows.append(wanted[seq])
+                batch.append(img)
+                if len(batch) == _WRITE_BATCH:
+                    out.write_frames(batch_rows, batch)
+                    filled += batch_rows
+                    batch_rows, batch = [], []
+            out.write_frames(batch_rows, batch)
+            filled += batch_rows
         return filled
 
     def close(self) -> None:
@@ -340,23 +349,8 @@ class _ChunkFrames:
         self._fh.close()
 
 
-_local = threading.local()
-
-
-def _task_buffer(rows: int) -> np.ndarray:
-    """This thread's decode buffer with at least ``rows`` frames, reused across tasks: a fresh
-    array per task costs a page fault per 4 KiB, and page faults of threads in one process
-    queue on the same lock, which kept two decoding threads from running in parallel."""
-    buf = getattr(_local, "frames", None)
-    if buf is None or len(buf) < rows:
-        buf = _local.frames = np.empty((max(rows, 1), *FRAME_SHAPE), dtype=np.uint8)
-    return buf[:rows]
-
-
 def _init_thread() -> None:
-    import cv2
-
-    cv2.setNumThreads(1)
+    _cv2.setNumThreads(1)
 
 
 class _FramesFile:
@@ -401,6 +395,20 @@ class _FramesFile:
                 written = os.pwrite(self._fd, view, pos)
                 view, pos = view[written:], pos + written
 
+    def write_frames(self, rows: Sequence[int], frames: Sequence[np.ndarray]) -> None:
+        """Write ``frames[i]`` (one C-contiguous frame each) to row ``rows[i]``: each run of
+        consecutive rows in one ``pwritev``, straight from the decoder's arrays (no copy into
+        a staging buffer)."""
+        order = sorted(range(len(rows)), key=rows.__getitem__)
+        a = 0
+        while a < len(order):
+            b = a + 1
+            while b < len(order) and rows[order[b]] == rows[order[b - 1]] + 1:
+                b += 1
+            pos = self.offset + int(rows[order[a]]) * self.row_bytes
+            _pwritev_all(self._fd, [frames[i] for i in order[a:b]], pos)
+            a = b
+
     def read_rows(self, a: int, b: int) -> bytes:
         size = (b - a) * self.row_bytes
         data = os.pread(self._fd, size, self.offset + a * self.row_bytes)
@@ -416,6 +424,18 @@ class _FramesFile:
             finally:
                 os.close(self._fd)
                 self._fd = -1
+
+
+def _pwritev_all(fd: int, buffers: list[np.ndarray], pos: int) -> None:
+    """Write ``buffers`` back to back at ``pos``; a short write (or a system without
+    ``pwritev``) finishes with plain ``pwrite`` calls."""
+    done = os.pwritev(fd, buffers, pos) if hasattr(os, "pwritev") else 0
+    total = sum(b.nbytes for b in buffers)
+    if done < total:
+        rest = memoryview(b"".join(buffers))[done:]
+        while rest.nbytes:
+            written = os.pwrite(fd, rest, pos + done)
+            rest, done = rest[written:], done + written
 
 
 def _previous_frames(
@@ -614,8 +634,6 @@ class _FrameHasher:
     are marked filled (hashlib releases the GIL, so it overlaps the decoding)."""
 
     def __init__(self, prefix: bytes, frames: _FramesFile, block_rows: int = 64) -> None:
-        import threading
-
         self._h = hashlib.sha256(prefix)
         self._frames = frames
         self._block = block_rows

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
 import struct
 from pathlib import Path
 
@@ -233,6 +234,57 @@ def test_failed_build_leaves_the_previous_set_and_no_partial(logs, tmp_path, cac
         build_dataset(logs, tmp_path / "ds", "rg", cache_dir=cache, reuse=False)
     assert _files(tmp_path / "ds") == before
     assert sorted(p.name for p in tmp_path.iterdir()) == ["cache", "ds"]
+
+
+def test_a_frame_that_does_not_decode_names_its_log_and_step(tmp_path, cache, monkeypatch):
+    import rgdagger.datasets.synthetic as synthetic
+
+    clean = write_synthetic_log(tmp_path / "clean.mcap", n_tracks=1, steps_per_track=20)
+    bad_step = select(index_logs([clean]).frame, "rg").frame["step"][-1]
+    real = synthetic.synthetic_frame
+    junk = b"\xff\xd8\xff\xe0" + bytes(64)  # a JPEG's first bytes, then nothing decodable
+    monkeypatch.setattr(
+        synthetic, "synthetic_frame", lambda k, shape: junk if k == bad_step else real(k, shape)
+    )
+    log = write_synthetic_log(tmp_path / "junk.mcap", n_tracks=1, steps_per_track=20)
+    with pytest.raises(DataError, match=rf"junk\.mcap: step {bad_step}: the frame does not decode"):
+        build_dataset([log], tmp_path / "ds", "rg", cache_dir=cache)
+    assert not (tmp_path / "ds").exists()
+    assert not list(tmp_path.glob("ds.partial-*"))
+
+
+def test_opencv_without_rgb_decoding_gives_the_same_frames(logs, tmp_path, cache, monkeypatch):
+    a = build_dataset(logs[:1], tmp_path / "a", "bc", cache_dir=cache)
+    monkeypatch.setattr(build_mod, "_IMREAD_RGB", None)  # OpenCV < 4.11: BGR, then converted
+    b = build_dataset(logs[:1], tmp_path / "b", "bc", cache_dir=cache)
+    assert a.n == b.n > 0
+    assert (tmp_path / "a/frames.npy").read_bytes() == (tmp_path / "b/frames.npy").read_bytes()
+
+
+def test_frames_file_writes_rows_in_any_order_as_runs(tmp_path, monkeypatch):
+    frames = build_mod._FramesFile(tmp_path / "frames.npy", 8)
+    calls = []
+    real = os.pwritev
+    monkeypatch.setattr(
+        os, "pwritev", lambda fd, bufs, pos: calls.append(len(bufs)) or real(fd, bufs, pos)
+    )
+    rows = [5, 3, 4, 0, 7]
+    imgs = [np.full(build_mod.FRAME_SHAPE, r + 1, np.uint8) for r in rows]
+    frames.write_frames(rows, imgs)
+    frames.close(fsync=False)
+    got = np.load(tmp_path / "frames.npy")
+    assert [int(got[r, 0, 0, 0]) for r in range(8)] == [1, 0, 0, 4, 5, 6, 0, 8]
+    assert calls == [1, 3, 1]  # rows 0 | 3, 4, 5 | 7
+
+
+def test_a_short_pwritev_is_finished_with_pwrite(tmp_path, monkeypatch):
+    frames = build_mod._FramesFile(tmp_path / "frames.npy", 2)
+    real = os.pwritev
+    monkeypatch.setattr(os, "pwritev", lambda fd, bufs, pos: real(fd, [bufs[0][:1]], pos))
+    frames.write_frames([0, 1], [np.full(build_mod.FRAME_SHAPE, v, np.uint8) for v in (7, 9)])
+    frames.close(fsync=False)
+    got = np.load(tmp_path / "frames.npy")
+    assert (got[0] == 7).all() and (got[1] == 9).all()
 
 
 def test_a_full_disk_is_an_error_before_decoding(logs, tmp_path, cache, monkeypatch):
