@@ -15,6 +15,24 @@ from rgdagger.cli import Subcommand, run_main, run_subcommand, subcommand_parser
 from rgdagger.errors import RgDaggerError
 
 
+def _for_each(args: argparse.Namespace, names: Sequence[str], report, sep: str = "\n") -> int:
+    """Print ``report(name)`` -> (text, ok) for each name, ``sep`` between them. One name's
+    error is printed and counted and the rest still run; exit 2 if any failed or was not ok."""
+    failed = 0
+    for i, name in enumerate(names):
+        try:
+            text, ok = report(name)
+        except RgDaggerError as exc:
+            if args.debug:
+                raise
+            print(f"error: {exc}", file=sys.stderr)
+            failed += 1
+            continue
+        print((sep if i else "") + text)
+        failed += not ok
+    return 2 if failed else 0
+
+
 # --- info --------------------------------------------------------------------------------------
 def _info_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("files", nargs="+", metavar="FILE", help="MCAP logs (.mcap or .mcap.partial)")
@@ -30,22 +48,13 @@ def _info_run(args: argparse.Namespace) -> int:
     from rgdagger.datasets.info import format_summary, summarize
     from rgdagger.datasets.log import LogReader
 
-    failed = 0
-    for i, name in enumerate(args.files):
-        try:
-            with LogReader(name, allow_damaged=False if args.strict else None) as reader:
-                summary = summarize(reader)
-        except RgDaggerError as exc:
-            if args.debug:
-                raise
-            print(f"error: {exc}", file=sys.stderr)
-            failed += 1
-            continue
-        if args.json:
-            print(json.dumps(summary, sort_keys=True))
-        else:
-            print(("\n" if i else "") + format_summary(summary))
-    return 2 if failed else 0
+    def report(name: str) -> tuple[str, bool]:
+        with LogReader(name, allow_damaged=False if args.strict else None) as reader:
+            summary = summarize(reader)
+        text = json.dumps(summary, sort_keys=True) if args.json else format_summary(summary)
+        return text, True
+
+    return _for_each(args, args.files, report, sep="" if args.json else "\n")
 
 
 # --- recover -----------------------------------------------------------------------------------
@@ -302,22 +311,14 @@ def _verify_args(p: argparse.ArgumentParser) -> None:
 def _verify_run(args: argparse.Namespace) -> int:
     from rgdagger.datasets.verify import verify_dataset
 
-    failed = 0
-    for i, root in enumerate(args.sets):
-        try:
-            report = verify_dataset(
-                root, decode=args.decode or bool(args.logs), logs=args.logs,
-                threads=args.threads, progress=sys.stderr.isatty(),
-            )  # fmt: skip
-        except RgDaggerError as exc:
-            if args.debug:
-                raise
-            print(f"error: {exc}", file=sys.stderr)
-            failed += 1
-            continue
-        print(("\n" if i else "") + report.table())
-        failed += not report.ok
-    return 2 if failed else 0
+    def report(root: str) -> tuple[str, bool]:
+        checked = verify_dataset(
+            root, decode=args.decode or bool(args.logs), logs=args.logs,
+            threads=args.threads, progress=sys.stderr.isatty(),
+        )  # fmt: skip
+        return checked.table(), checked.ok
+
+    return _for_each(args, args.sets, report)
 
 
 COMMANDS: dict[str, Subcommand] = {
