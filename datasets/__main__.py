@@ -15,6 +15,14 @@ from rgdagger.cli import Subcommand, run_main, run_subcommand, subcommand_parser
 from rgdagger.errors import RgDaggerError
 
 
+def _positive_int(text: str) -> int:
+    """argparse type: an integer >= 1."""
+    value = int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
+    return value
+
+
 def _for_each(args: argparse.Namespace, names: Sequence[str], report, sep: str = "\n") -> int:
     """Print ``report(name)`` -> (text, ok) for each name, ``sep`` between them. One name's
     error is printed and counted and the rest still run; exit 2 if any failed or was not ok."""
@@ -269,7 +277,7 @@ def _build_args(p: argparse.ArgumentParser) -> None:
     g.add_argument("--no-reuse", action="store_true", help="decode every frame")
     g.add_argument(
         "--hash-frames", action="store_true", default=None,
-        help="also record frames_sha256, the sha256 of frames.npy (~40%% slower at 66x200)",
+        help="also record frames_sha256, the sha256 of frames.npy (about +25%% time at 66x200)",
     )  # fmt: skip
     g.add_argument("--no-progress", action="store_true", help="no progress bar")
 
@@ -296,16 +304,17 @@ def _build_run(args: argparse.Namespace) -> int:
 
 # --- verify ------------------------------------------------------------------------------------
 def _verify_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("sets", nargs="+", metavar="DIR", help="training set directories")
+    p.add_argument("sets", nargs="+", metavar="DIR", help="training set directories (first)")
     p.add_argument(
         "--decode", action="store_true",
         help="also re-decode every frame from its log and compare (the logs must be readable)",
     )  # fmt: skip
     p.add_argument(
-        "--logs", nargs="*", default=(), metavar="LOG",
-        help="where the source logs are now, if moved (matched by sha256); implies --decode",
+        "--logs", nargs="+", default=(), metavar="LOG",
+        help="where the source logs are now, if moved (matched by sha256); implies --decode; "
+        "give the DIRs before it",
     )  # fmt: skip
-    p.add_argument("--threads", type=int, default=2, help="decoding threads (default 2)")
+    p.add_argument("--threads", type=_positive_int, default=2, help="decoding threads (default 2)")
 
 
 def _verify_run(args: argparse.Namespace) -> int:

@@ -354,8 +354,8 @@ def _init_thread() -> None:
 
 
 class _FramesFile:
-    """The output ``frames.npy`` written with positioned writes (``os.pwrite`` releases the GIL
-    and, unlike stores into a fresh shared memory map, costs no page fault per 4 KiB). Its
+    """The output ``frames.npy`` written with positioned writes (``os.pwritev`` releases the
+    GIL and, unlike stores into a fresh shared memory map, costs no page fault per 4 KiB). Its
     blocks are reserved up front, so a full disk is an error before any decoding."""
 
     def __init__(self, path: Path, n: int) -> None:
@@ -372,41 +372,33 @@ class _FramesFile:
         except AttributeError:  # no posix_fallocate here: a full disk shows when writing
             pass
         except OSError as exc:
-            if exc.errno == errno.ENOSPC:
+            if exc.errno not in _CANNOT_RESERVE:  # full disk, quota, file too large, ...
                 os.close(self._fd)
+                full = exc.errno in (errno.ENOSPC, errno.EDQUOT)
+                why = "no room for" if full else "cannot reserve"
                 raise DataError(
-                    f"{path.parent}: no room for frames.npy ({size / 2**20:,.0f} MiB)"
+                    f"{path.parent}: {why} frames.npy ({size / 2**20:,.0f} MiB): {exc.strerror}"
                 ) from None
-            # another errno: the file system cannot reserve blocks; writing still works
 
     def header(self) -> bytes:
         return os.pread(self._fd, self.offset, 0)
 
-    def write_rows(self, rows: np.ndarray, data: np.ndarray) -> None:
-        """Write ``data[i]`` to row ``rows[i]``; ``rows`` ascending (runs go in one call)."""
-        if rows.size == 0:
-            return
-        breaks = np.flatnonzero(np.diff(rows) != 1) + 1
-        for a, b in zip(np.r_[0, breaks], np.r_[breaks, rows.size], strict=True):
-            chunk = np.ascontiguousarray(data[a:b])
-            pos = self.offset + int(rows[a]) * self.row_bytes
-            view = memoryview(chunk).cast("B")
-            while view.nbytes:
-                written = os.pwrite(self._fd, view, pos)
-                view, pos = view[written:], pos + written
-
     def write_frames(self, rows: Sequence[int], frames: Sequence[np.ndarray]) -> None:
         """Write ``frames[i]`` (one C-contiguous frame each) to row ``rows[i]``: each run of
-        consecutive rows in one ``pwritev``, straight from the decoder's arrays (no copy into
-        a staging buffer)."""
+        consecutive rows in one ``pwritev``, straight from the given arrays (no copy into a
+        staging buffer). DataError naming the file when the write fails."""
         order = sorted(range(len(rows)), key=rows.__getitem__)
         a = 0
         while a < len(order):
             b = a + 1
-            while b < len(order) and rows[order[b]] == rows[order[b - 1]] + 1:
+            while b < len(order) and b - a < _IOV_MAX and rows[order[b]] == rows[order[b - 1]] + 1:
                 b += 1
             pos = self.offset + int(rows[order[a]]) * self.row_bytes
-            _pwritev_all(self._fd, [frames[i] for i in order[a:b]], pos)
+            try:
+                _pwritev_all(self._fd, [frames[i] for i in order[a:b]], pos)
+            except OSError as exc:
+                why = exc.strerror or exc
+                raise DataError(f"{self.path}: cannot write frames: {why}") from None
             a = b
 
     def read_rows(self, a: int, b: int) -> bytes:
@@ -424,6 +416,13 @@ class _FramesFile:
             finally:
                 os.close(self._fd)
                 self._fd = -1
+
+
+_CANNOT_RESERVE = {errno.EOPNOTSUPP, errno.ENOTSUP, errno.ENOSYS, errno.EINVAL}
+"""posix_fallocate errnos that mean "this file system does not reserve blocks" (writing still
+works); any other is an error before decoding."""
+_IOV_MAX = 512
+"""Buffers per ``pwritev`` (Linux allows 1024)."""
 
 
 def _pwritev_all(fd: int, buffers: list[np.ndarray], pos: int) -> None:
@@ -551,12 +550,11 @@ def build_dataset(
     try:
         manifest.write_parquet(tmp / "manifest.parquet", compression="zstd", statistics=False)
         frames = _FramesFile(tmp / "frames.npy", n)
-        fingerprint = dataset_fingerprint(
-            (tmp / "manifest.parquet").read_bytes(), frames.header(), decoder
-        )
         try:
+            fingerprint = dataset_fingerprint(
+                (tmp / "manifest.parquet").read_bytes(), frames.header(), decoder
+            )
             hasher = _FrameHasher(frames.header(), frames) if build_cfg.hash_frames else None
-            mark = hasher.mark if hasher is not None else None
             try:
                 shas = manifest["source_sha256"].to_list()
                 steps = manifest["step"].to_list()
@@ -567,13 +565,13 @@ def build_dataset(
                 if prev_frames is not None:
                     for a in range(0, reused_rows.size, 1024):
                         rows = reused_rows[a : a + 1024]
-                        frames.write_rows(rows, prev_frames[src[rows]])
-                        if mark is not None:
-                            mark(rows)
+                        frames.write_frames(rows.tolist(), list(prev_frames[src[rows]]))
+                        if hasher is not None:
+                            hasher.mark(rows)
                 todo = np.flatnonzero(src < 0)
                 files = {s.sha256: s.file for s in index.logs}
                 decoded = _decode_rows(
-                    frames, manifest, todo, files, build_cfg.threads, progress, mark
+                    frames, manifest, todo, files, build_cfg.threads, progress, hasher
                 )
                 frames_sha = hasher.hexdigest() if hasher is not None else None
             except BaseException:
@@ -635,6 +633,8 @@ class _FrameHasher:
 
     def __init__(self, prefix: bytes, frames: _FramesFile, block_rows: int = 64) -> None:
         self._h = hashlib.sha256(prefix)
+        self._prefix = prefix
+        self._stale = False
         self._frames = frames
         self._block = block_rows
         n = frames.n
@@ -663,8 +663,17 @@ class _FrameHasher:
             a = b * self._block
             self._h.update(self._frames.read_rows(a, min(a + self._block, self._frames.n)))
 
+    def restart(self) -> None:
+        """Rows already hashed were written again: hash the whole file at the end instead."""
+        self._stale = True
+
     def hexdigest(self) -> str:
         self._thread.join()
+        if self._stale:
+            h = hashlib.sha256(self._prefix)
+            for a in range(0, self._frames.n, self._block):
+                h.update(self._frames.read_rows(a, min(a + self._block, self._frames.n)))
+            return h.hexdigest()
         return self._h.hexdigest()
 
     def cancel(self) -> None:
@@ -681,10 +690,14 @@ def _decode_rows(
     files: dict[str, str],
     threads: int,
     progress: bool,
-    on_filled=None,
+    hasher: _FrameHasher | None = None,
 ) -> int:
     """Decode the frames of manifest rows ``todo`` into ``frames``, log by log, in parallel
-    tasks; DataError naming the log and steps when a wanted frame is not found."""
+    tasks; DataError naming the log and steps when a wanted frame is not found.
+
+    A step whose frame is logged twice may be found by two tasks (their chunks' time spans
+    both hold it); such rows are decoded once more in a single task, where the last copy in
+    the file wins, as in ``LogReader``, and ``hasher`` then hashes the finished file."""
     if todo.size == 0:
         return 0
     from tqdm import tqdm
@@ -699,19 +712,29 @@ def _decode_rows(
     ):
         for sha in dict.fromkeys(sha_col.tolist()):
             sel = sha_col == sha
-            rows, steps = todo[sel], step_col[sel]
+            rows, steps, times = todo[sel], step_col[sel], time_col[sel]
             source = _ChunkFrames(files[sha])
             futures: list[concurrent.futures.Future] = []
+            filled: set[int] = set()
+            twice: set[int] = set()
             try:
-                tasks = source.tasks(steps, time_col[sel], rows, _CHUNKS_PER_TASK)
+                tasks = source.tasks(steps, times, rows, _CHUNKS_PER_TASK)
                 futures = [pool.submit(source.decode, refs, w, frames) for refs, w in tasks]
-                filled: set[int] = set()
                 for f in futures:
                     got = f.result()
+                    twice.update(filled.intersection(got))
+                    bar.update(len(got) - len(filled.intersection(got)))
                     filled.update(got)
-                    bar.update(len(got))
-                    if on_filled is not None:
-                        on_filled(got)
+                    if hasher is not None:
+                        hasher.mark(got)
+                if twice:  # every chunk that may hold them, in file order, in one task
+                    again = np.isin(rows, np.fromiter(twice, np.int64, len(twice)))
+                    ((refs, wanted),) = source.tasks(
+                        steps[again], times[again], rows[again], len(source.scan.chunks)
+                    )
+                    source.decode(refs, wanted, frames)
+                    if hasher is not None:
+                        hasher.restart()
             finally:
                 for f in futures:
                     f.cancel()

@@ -42,11 +42,21 @@ class VerifyReport:
         """No check failed (skipped ones do not count)."""
         return all(c.ok is not False for c in self.checks)
 
+    @property
+    def bytes_checked(self) -> bool:
+        """Some check read frames.npy's bytes (frames_sha256 or the re-decode), not only its
+        header: without one, a set whose frames were overwritten still verifies."""
+        reading = ("frames_sha256", "frames = logs")
+        return any(c.ok is True for c in self.checks if c.name in reading)
+
     def table(self) -> str:
-        """Markdown table: check, result, detail."""
+        """Markdown table: check, result, detail (and a note when no check read the frames)."""
         mark = {True: "ok", False: "FAILED", None: "skipped"}
         rows = [f"| {c.name} | {mark[c.ok]} | {c.detail} |" for c in self.checks]
-        return "\n".join([f"{self.root}:", "| check | result | detail |", "|---|---|---|", *rows])
+        lines = [f"{self.root}:", "| check | result | detail |", "|---|---|---|", *rows]
+        if self.ok and not self.bytes_checked:
+            lines.append("note: no check read the frames themselves (pass --decode)")
+        return "\n".join(lines)
 
 
 def _info(root: Path) -> dict[str, Any]:
@@ -108,11 +118,13 @@ def _identity(root: Path, info: dict[str, Any], header: bytes) -> Check:
             while block := fh.read(1 << 22):
                 h.update(block)
         got, want, what = h.hexdigest(), info.get("sha256"), "sha256 (version 1)"
+        covers = "manifest.parquet and frames.npy"
     else:
         got = dataset_fingerprint(manifest, header, info.get("decoder") or {})
         want, what = info.get("fingerprint"), "fingerprint"
+        covers = "manifest, header and decoder"
     if got == want:
-        return Check(what, True, f"{got[:16]}... matches manifest, header and decoder")
+        return Check(what, True, f"{got[:16]}... matches {covers}")
     return Check(what, False, f"recorded {str(want)[:16]}..., recomputed {got[:16]}...")
 
 
@@ -128,13 +140,17 @@ def _frames_hash(root: Path, info: dict[str, Any]) -> Check:
     return Check("frames_sha256", False, f"recorded {want[:16]}..., frames.npy has {got[:16]}...")
 
 
-def _log_files(info: dict[str, Any], logs: Sequence[str | os.PathLike]) -> dict[str, str]:
-    """source sha256 -> a readable file with those bytes: ``logs`` first, then the paths
-    dataset.json recorded."""
+def _log_files(
+    info: dict[str, Any], logs: Sequence[str | os.PathLike], wanted: set[str]
+) -> dict[str, str]:
+    """source sha256 -> a readable file with those bytes, for the ``wanted`` hashes: ``logs``
+    first, then the paths dataset.json recorded; stops hashing once all are found."""
     from rgdagger.datasets.build import file_sha256
 
     found: dict[str, str] = {}
     for path in [*map(str, logs), *(s.get("file", "") for s in info.get("sources", []))]:
+        if wanted <= found.keys():
+            break
         if path and os.path.isfile(path):
             found.setdefault(file_sha256(path), path)
     return found
@@ -153,18 +169,23 @@ def _redecode(
     manifest = pl.read_parquet(
         root / "manifest.parquet", columns=["source_sha256", "step", "sim_time"]
     )
-    files = _log_files(info, logs)
-    missing = sorted(set(manifest["source_sha256"].unique().to_list()) - set(files))
-    if missing:
+    wanted = set(manifest["source_sha256"].unique().to_list())
+    files = _log_files(info, logs, wanted)
+    missing = sorted(wanted - set(files))
+    if missing:  # asked for and not done: a failure, not a skip
         return Check(
-            "frames = logs", None,
-            f"{len(missing)} source log(s) not found (sha256 {missing[0][:12]}...); pass --logs",
+            "frames = logs", False,
+            f"cannot re-decode: {len(missing)} source log(s) not found "
+            f"(sha256 {missing[0][:12]}...); pass --logs",
         )  # fmt: skip
-    tmp = Path(tempfile.mkdtemp(prefix="verify-"))
+    # next to the set (its disk, not a RAM-backed /tmp), removed afterwards
+    tmp = Path(tempfile.mkdtemp(prefix=f".{root.name}.verify-", dir=root.parent))
     try:
         fresh = _FramesFile(tmp / "frames.npy", manifest.height)
         try:
             _decode_rows(fresh, manifest, np.arange(manifest.height), files, threads, progress)
+        except DataError as exc:  # e.g. a step the log does not hold: this check fails
+            return Check("frames = logs", False, f"cannot re-decode: {exc}")
         finally:
             fresh.close(fsync=False)
         again = np.load(tmp / "frames.npy", mmap_mode="r")
@@ -195,6 +216,8 @@ def verify_dataset(
     progress: bool = False,
 ) -> VerifyReport:
     """Check the set at ``root``; DataError only when it is not a readable set at all."""
+    if threads < 1:
+        raise ValueError(f"threads must be >= 1, got {threads!r}")
     root = Path(root)
     info = _info(root)
     try:

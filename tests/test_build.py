@@ -172,7 +172,8 @@ def test_verify_passes_a_fresh_set_and_names_each_kind_of_damage(logs, tmp_path,
     m = pl.read_parquet(root / "manifest.parquet")
     m.with_columns(pl.col("label") * 0).write_parquet(root / "manifest.parquet")
     assert not {c.name: c for c in verify_dataset(root).checks}["fingerprint"].ok
-    # logs moved away: the re-decode is skipped and says why; --logs finds them by hash
+    # logs moved away: the re-decode asked for cannot run, a failure that says why; --logs
+    # finds them by hash
     moved = tmp_path / "moved"
     moved.mkdir()
     for p in logs:
@@ -181,10 +182,38 @@ def test_verify_passes_a_fresh_set_and_names_each_kind_of_damage(logs, tmp_path,
     for src in info["sources"]:
         src["file"] = str(tmp_path / "gone" / Path(src["file"]).name)
     (root / "dataset.json").write_text(json.dumps(info))
-    skipped = {c.name: c for c in verify_dataset(root, decode=True).checks}["frames = logs"]
-    assert skipped.ok is None and "not found" in skipped.detail
+    not_run = {c.name: c for c in verify_dataset(root, decode=True).checks}["frames = logs"]
+    assert not_run.ok is False and "3 source log(s) not found" in not_run.detail
     found = verify_dataset(root, decode=True, logs=sorted(moved.iterdir()))
     assert {c.name: c for c in found.checks}["frames = logs"].ok is False  # still row 3
+
+
+def test_verify_says_when_no_check_read_the_frames(logs, tmp_path, cache):
+    root = tmp_path / "ds"
+    build_dataset(logs[:1], root, "bc", cache_dir=cache)  # no frames_sha256 recorded
+    frames = np.load(root / "frames.npy", mmap_mode="r+")
+    frames[:] = 0  # overwritten: the fingerprint names the inputs, not these bytes
+    frames.flush()
+    del frames
+    quick = verify_dataset(root)
+    assert quick.ok and not quick.bytes_checked
+    assert quick.table().endswith("note: no check read the frames themselves (pass --decode)")
+    full = verify_dataset(root, decode=True)
+    assert not full.ok and "note:" not in full.table()
+
+
+def test_verify_decode_of_a_step_the_log_lacks_is_a_failed_check(logs, tmp_path, cache):
+    root = tmp_path / "ds"
+    build_dataset(logs[:1], root, "bc", cache_dir=cache)
+    m = pl.read_parquet(root / "manifest.parquet")
+    m.with_columns(pl.col("step") + 10_000).write_parquet(root / "manifest.parquet")
+    checks = {c.name: c for c in verify_dataset(root, decode=True).checks}
+    assert checks["fingerprint"].ok is False  # the table is kept, every check reported
+    assert checks["frames = logs"].ok is False
+    assert "no readable camera frame" in checks["frames = logs"].detail
+    assert not list(tmp_path.glob(".ds.verify-*"))  # its scratch copy is gone
+    with pytest.raises(ValueError, match="threads must be >= 1"):
+        verify_dataset(root, decode=True, threads=0)
 
 
 def test_verify_reports_a_truncated_frames_file(logs, tmp_path, cache):
@@ -311,6 +340,53 @@ def test_a_full_disk_is_an_error_before_decoding(logs, tmp_path, cache, monkeypa
     monkeypatch.setattr(os, "posix_fallocate", lambda *a: (_ for _ in ()).throw(
         OSError(errno.EOPNOTSUPP, "Operation not supported")))  # fmt: skip
     assert build_dataset(logs[:1], tmp_path / "d2", "rg", cache_dir=cache).n > 0
+    # ... and when its disk then fills up, the failed write names the file, and nothing is left
+    monkeypatch.setattr(os, "pwritev", lambda *a: (_ for _ in ()).throw(
+        OSError(errno.ENOSPC, "No space left on device")))  # fmt: skip
+    with pytest.raises(DataError, match=r"d3\.partial-\w+/frames\.npy: cannot write frames: No "):
+        build_dataset(logs[:1], tmp_path / "d3", "rg", cache_dir=cache)
+    assert not list(tmp_path.glob("d3*"))
+    # a quota is a full disk too; a file too large cannot be reserved
+    for code, says in ((errno.EDQUOT, "no room for"), (errno.EFBIG, "cannot reserve")):
+        monkeypatch.setattr(os, "posix_fallocate", lambda *a, c=code: (_ for _ in ()).throw(
+            OSError(c, os.strerror(c))))  # fmt: skip
+        with pytest.raises(DataError, match=f"{says} frames.npy"):
+            build_dataset(logs[:1], tmp_path / "d4", "rg", cache_dir=cache)
+
+
+def test_a_frame_logged_twice_is_decoded_once_the_last_copy_wins(tmp_path, cache, monkeypatch):
+    """The second copy sits in the last chunk, so another decoding task than the first's
+    finds it too; the row must be the last copy, as LogReader gives, and frames_sha256 must
+    be the file's."""
+    import rgdagger.datasets.synthetic as synthetic
+    from rgdagger.datasets.log import LogWriter
+
+    tracks = [synthetic.arc_track(i, 1) for i in range(3)]
+    first = next(r for r in synthetic.synthetic_steps(tracks, 300, 0.2, 1, iteration=0)
+                 if r.expert_queried)  # fmt: skip
+    t_ns = round(first.sim_time * 1e9)
+    close = LogWriter.__exit__
+
+    def exit_with_a_second_copy(self, *exc):
+        self._img.timestamp.seconds, self._img.timestamp.nanos = divmod(t_ns, 10**9)
+        self._img.data = self._encoder.encode(synthetic.synthetic_frame(999))
+        self._mcap.add_message(self._cam_id, first.step, t_ns, 0, self._img.SerializeToString())
+        return close(self, *exc)
+
+    monkeypatch.setattr(LogWriter, "__exit__", exit_with_a_second_copy)
+    log = write_synthetic_log(tmp_path / "dup.mcap", n_tracks=3, steps_per_track=300, seed=1,
+                              iteration=0, algorithm="vanilla")  # fmt: skip
+    monkeypatch.undo()
+    with LogReader(log) as r:
+        want = r.frame(first.step)
+    assert np.abs(want.astype(int) - synthetic.synthetic_frame(999)).mean() < 5  # the 2nd copy
+    res = build_dataset([log], tmp_path / "ds", "vanilla", cache_dir=cache,
+                        build_cfg=BuildConfig(hash_frames=True, threads=2))  # fmt: skip
+    row = res.manifest["step"].to_list().index(first.step)
+    frames = np.load(tmp_path / "ds" / "frames.npy")
+    assert np.array_equal(frames[row], want)
+    assert res.frames_sha256 == build_mod.file_sha256(tmp_path / "ds" / "frames.npy")
+    assert verify_dataset(tmp_path / "ds", decode=True).ok
 
 
 def test_refuses_to_replace_a_directory_that_is_not_a_set(logs, tmp_path, cache):
@@ -435,6 +511,9 @@ def test_command_line_build_index_select(logs, tmp_path, cache, capsys):
     err = capsys.readouterr().err.splitlines()
     assert err[0].startswith(f"error: {manifest}: cannot read: ")
     assert err[1] == f"error: {tmp_path}: not a training set (no dataset.json)"
+    with pytest.raises(SystemExit) as exit_:
+        datasets_main(["verify", str(tmp_path / "h"), "--threads", "0"])
+    assert exit_.value.code == 2 and "must be >= 1, got 0" in capsys.readouterr().err
 
     bad = ["build", "--logs", str(logs[0]), "--select", "rg", "--out", str(tmp_path / "x"),
            "--cache-dir", str(cache), "--where", "controller = 'nobody'"]  # fmt: skip

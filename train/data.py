@@ -86,7 +86,7 @@ class TrainingSet:
         if not isinstance(version, int) or version > DATASET_VERSION or version < 1:
             raise DataError(
                 f"{paths['dataset.json']}: unsupported version {version!r} "
-                f"(this reader knows {DATASET_VERSION})"
+                f"(this reader knows 1..{DATASET_VERSION})"
             )
         try:
             frames = np.load(paths["frames.npy"], mmap_mode="r", allow_pickle=False)

@@ -95,7 +95,9 @@ def write_training_set(
     manifest.write_parquet(root / "manifest.parquet")
     frames_file = (root / "frames.npy").read_bytes()
     header = frames_file[: len(frames_file) - n * int(np.prod(INPUT_SHAPE))]
-    decoder = {"synthetic": "rgdagger.train.synthetic"}  # frames made here, not decoded
+    frames_sha = hashlib.sha256(frames_file).hexdigest()
+    # frames made here, not decoded from logs: their hash is the recipe the fingerprint names
+    decoder = {"synthetic": "rgdagger.train.synthetic", "frames_sha256": frames_sha}
     k = int(np.max(parts)) + 1 if n else 0
     info = {
         "version": 2,
@@ -104,7 +106,7 @@ def write_training_set(
             (root / "manifest.parquet").read_bytes(), header, decoder
         ),
         "decoder": decoder,
-        "frames_sha256": hashlib.sha256(frames_file).hexdigest(),
+        "frames_sha256": frames_sha,
         "bootstrap": {"parts": k, "members": bootstrap},
         "selection": {"synthetic": True},
         "config": {},
