@@ -55,7 +55,7 @@ import polars as pl
 
 from rgdagger import __version__, configlib
 from rgdagger.datasets.bootstrap import Bootstrap, make_bootstrap
-from rgdagger.datasets.index import LogSummary, index_logs
+from rgdagger.datasets.index import LogSummary, file_sha256, index_logs
 from rgdagger.datasets.select import (
     SelectConfig,
     SelectionResult,
@@ -191,15 +191,6 @@ def dataset_fingerprint(manifest: bytes, header: bytes, decoder: dict[str, Any])
     return h.hexdigest()
 
 
-def file_sha256(path: str | os.PathLike) -> str:
-    """sha256 of a file's bytes, read in 4 MiB blocks."""
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        while block := fh.read(1 << 22):
-            h.update(block)
-    return h.hexdigest()
-
-
 def _crop_for(summary_config: dict[str, Any] | None, shape: tuple[int, int]):
     """The camera's network crop when the log's config describes a camera of this frame size,
     else None (to_network_input's default centred band)."""
@@ -332,10 +323,8 @@ class _ChunkFrames:
                 img = _decode_frame(view[a:b])
                 if img is None:
                     raise DataError(f"{self.path}: step {seq}: the frame does not decode")
-                if img.shape != FRAME_SHAPE or not img.flags.c_contiguous:
-                    img = _network_frame(img, self.crop_of)
                 batch_rows.append(wanted[seq])
-                batch.append(img)
+                batch.append(_network_frame(img, self.crop_of))
                 if len(batch) == _WRITE_BATCH:
                     out.write_frames(batch_rows, batch)
                     filled += batch_rows
@@ -551,10 +540,11 @@ def build_dataset(
         manifest.write_parquet(tmp / "manifest.parquet", compression="zstd", statistics=False)
         frames = _FramesFile(tmp / "frames.npy", n)
         try:
+            header = frames.header()
             fingerprint = dataset_fingerprint(
-                (tmp / "manifest.parquet").read_bytes(), frames.header(), decoder
+                (tmp / "manifest.parquet").read_bytes(), header, decoder
             )
-            hasher = _FrameHasher(frames.header(), frames) if build_cfg.hash_frames else None
+            hasher = _FrameHasher(header, frames) if build_cfg.hash_frames else None
             try:
                 shas = manifest["source_sha256"].to_list()
                 steps = manifest["step"].to_list()
@@ -633,7 +623,6 @@ class _FrameHasher:
 
     def __init__(self, prefix: bytes, frames: _FramesFile, block_rows: int = 64) -> None:
         self._h = hashlib.sha256(prefix)
-        self._prefix = prefix
         self._stale = False
         self._frames = frames
         self._block = block_rows
@@ -669,11 +658,8 @@ class _FrameHasher:
 
     def hexdigest(self) -> str:
         self._thread.join()
-        if self._stale:
-            h = hashlib.sha256(self._prefix)
-            for a in range(0, self._frames.n, self._block):
-                h.update(self._frames.read_rows(a, min(a + self._block, self._frames.n)))
-            return h.hexdigest()
+        if self._stale:  # the header prefix is the file's own: hash the finished file
+            return file_sha256(self._frames.path)
         return self._h.hexdigest()
 
     def cancel(self) -> None:
@@ -722,8 +708,9 @@ def _decode_rows(
                 futures = [pool.submit(source.decode, refs, w, frames) for refs, w in tasks]
                 for f in futures:
                     got = f.result()
-                    twice.update(filled.intersection(got))
-                    bar.update(len(got) - len(filled.intersection(got)))
+                    seen = filled.intersection(got)
+                    twice |= seen
+                    bar.update(len(got) - len(seen))
                     filled.update(got)
                     if hasher is not None:
                         hasher.mark(got)

@@ -95,12 +95,13 @@ class LogIndex:
 
 
 # --- hashing and cache ---------------------------------------------------------------------
-def file_sha256(path: str | os.PathLike) -> str:
-    """sha256 (hex) of a file's bytes."""
+def file_sha256(*paths: str | os.PathLike) -> str:
+    """sha256 (hex) of the files' bytes, back to back (usually one file)."""
     h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        while block := fh.read(_HASH_BLOCK):
-            h.update(block)
+    for path in paths:
+        with open(path, "rb") as fh:
+            while block := fh.read(_HASH_BLOCK):
+                h.update(block)
     return h.hexdigest()
 
 

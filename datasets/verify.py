@@ -20,6 +20,7 @@ from typing import Any
 import numpy as np
 import polars as pl
 
+from rgdagger.datasets.index import file_sha256
 from rgdagger.errors import DataError
 
 
@@ -109,17 +110,12 @@ def _frames(root: Path, n: int) -> tuple[np.ndarray | None, Check]:
 def _identity(root: Path, info: dict[str, Any], header: bytes) -> Check:
     from rgdagger.datasets.build import dataset_fingerprint
 
-    manifest = (root / "manifest.parquet").read_bytes()
     if info["version"] == 1:  # sha256 of manifest.parquet then frames.npy
-        import hashlib
-
-        h = hashlib.sha256(manifest)
-        with open(root / "frames.npy", "rb") as fh:
-            while block := fh.read(1 << 22):
-                h.update(block)
-        got, want, what = h.hexdigest(), info.get("sha256"), "sha256 (version 1)"
+        got = file_sha256(root / "manifest.parquet", root / "frames.npy")
+        want, what = info.get("sha256"), "sha256 (version 1)"
         covers = "manifest.parquet and frames.npy"
     else:
+        manifest = (root / "manifest.parquet").read_bytes()
         got = dataset_fingerprint(manifest, header, info.get("decoder") or {})
         want, what = info.get("fingerprint"), "fingerprint"
         covers = "manifest, header and decoder"
@@ -129,7 +125,6 @@ def _identity(root: Path, info: dict[str, Any], header: bytes) -> Check:
 
 
 def _frames_hash(root: Path, info: dict[str, Any]) -> Check:
-    from rgdagger.datasets.build import file_sha256
 
     want = info.get("frames_sha256")
     if not want:
@@ -145,7 +140,6 @@ def _log_files(
 ) -> dict[str, str]:
     """source sha256 -> a readable file with those bytes, for the ``wanted`` hashes: ``logs``
     first, then the paths dataset.json recorded; stops hashing once all are found."""
-    from rgdagger.datasets.build import file_sha256
 
     found: dict[str, str] = {}
     for path in [*map(str, logs), *(s.get("file", "") for s in info.get("sources", []))]:

@@ -383,9 +383,10 @@ def test_a_frame_logged_twice_is_decoded_once_the_last_copy_wins(tmp_path, cache
     res = build_dataset([log], tmp_path / "ds", "vanilla", cache_dir=cache,
                         build_cfg=BuildConfig(hash_frames=True, threads=2))  # fmt: skip
     row = res.manifest["step"].to_list().index(first.step)
+    written = (tmp_path / "ds" / "frames.npy").read_bytes()
     frames = np.load(tmp_path / "ds" / "frames.npy")
     assert np.array_equal(frames[row], want)
-    assert res.frames_sha256 == build_mod.file_sha256(tmp_path / "ds" / "frames.npy")
+    assert res.frames_sha256 == hashlib.sha256(written).hexdigest()
     assert verify_dataset(tmp_path / "ds", decode=True).ok
 
 
