@@ -6,14 +6,13 @@ interrupted run never leaves a half-written picture under its final name.
 
 from __future__ import annotations
 
-import os
-import tempfile
 from collections.abc import Sequence
 from pathlib import Path
 
 import cv2
 import numpy as np
 
+from rgdagger.atomic import atomic_write, write_bytes_atomic
 from rgdagger.collect.track import Track
 
 CONTROLLER_COLOURS = {"expert": "#1f77b4", "novice": "#ff7f0e"}
@@ -73,14 +72,6 @@ def contact_sheet(
     return sheet
 
 
-def _atomic_target(path: str | Path, suffix: str) -> tuple[Path, str]:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=suffix, dir=path.parent)
-    os.close(fd)
-    return path, tmp
-
-
 def save_png(path: str | Path, image: np.ndarray) -> Path:
     """Write an RGB (H, W, 3) or grey (H, W) uint8 image as PNG, atomically."""
     if image.dtype != np.uint8 or image.ndim not in (2, 3):
@@ -89,15 +80,7 @@ def save_png(path: str | Path, image: np.ndarray) -> Path:
     ok, buf = cv2.imencode(".png", data)
     if not ok:
         raise OSError(f"save_png: could not encode {path}")
-    path, tmp = _atomic_target(path, ".png.tmp")
-    try:
-        with open(tmp, "wb") as fh:
-            fh.write(buf.tobytes())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return path
+    return write_bytes_atomic(path, buf.tobytes())
 
 
 def plot_track_topdown(
@@ -159,11 +142,6 @@ def plot_track_topdown(
     ax.legend(handles=handles, loc="best", fontsize=8)
     ax.grid(True, lw=0.3, alpha=0.5)
     fig.tight_layout()
-    path, tmp = _atomic_target(out_path, ".png.tmp")
-    try:
+    with atomic_write(out_path) as tmp:
         fig.savefig(tmp, format="png")
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return path
+    return Path(out_path)

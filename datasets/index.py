@@ -18,7 +18,6 @@ import contextlib
 import hashlib
 import json
 import os
-import tempfile
 import warnings
 from collections.abc import Iterable, Sequence
 from dataclasses import asdict, dataclass
@@ -28,6 +27,7 @@ from typing import Any
 import numpy as np
 import polars as pl
 
+from rgdagger.atomic import atomic_write, write_bytes_atomic
 from rgdagger.errors import DataError, LogError
 
 INDEX_VERSION = 1
@@ -117,18 +117,6 @@ def default_cache_dir() -> Path:
     return base / "rgdagger" / "index"
 
 
-def _write_atomic(path: Path, data: bytes) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
 class IndexCache:
     """Parquet per log, named by sha256 and INDEX_VERSION, plus a JSON sidecar (the summary).
 
@@ -160,16 +148,9 @@ class IndexCache:
         stem = self._stem(sha)
         table = stem.with_suffix(stem.suffix + ".parquet")
         side = stem.with_suffix(stem.suffix + ".json")
-        table.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=table.name + ".", suffix=".tmp", dir=table.parent)
-        os.close(fd)
-        try:
+        with atomic_write(table) as tmp:
             frame.write_parquet(tmp, compression="zstd", statistics=False)
-            os.replace(tmp, table)
-        except BaseException:
-            Path(tmp).unlink(missing_ok=True)
-            raise
-        _write_atomic(side, json.dumps(info, sort_keys=True).encode())
+        write_bytes_atomic(side, json.dumps(info, sort_keys=True).encode())
 
     def _stat_path(self, path: Path) -> Path:
         key = hashlib.sha1(str(path.resolve()).encode()).hexdigest()
@@ -188,7 +169,7 @@ class IndexCache:
             pass
         sha = file_sha256(path)
         with contextlib.suppress(OSError):  # a read-only cache still indexes, without the memo
-            _write_atomic(memo, json.dumps({"stamp": stamp, "sha256": sha}).encode())
+            write_bytes_atomic(memo, json.dumps({"stamp": stamp, "sha256": sha}).encode())
         return sha
 
 
@@ -352,13 +333,6 @@ def index_logs(
 def write_index(index: LogIndex, out: str | os.PathLike) -> Path:
     """Write the index frame as Parquet (atomically)."""
     out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=out.name + ".", suffix=".tmp", dir=out.parent)
-    os.close(fd)
-    try:
+    with atomic_write(out) as tmp:
         index.frame.write_parquet(tmp, compression="zstd")
-        os.replace(tmp, out)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
     return out

@@ -10,7 +10,6 @@ standard deviation over seeds. Every figure is `FIGSIZE` inches at `DPI` (so
 
 from __future__ import annotations
 
-import os
 from collections.abc import Collection
 from pathlib import Path
 
@@ -21,6 +20,7 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 
+from rgdagger.atomic import atomic_write
 from rgdagger.evaluate.metrics import (
     ALGORITHM_NAMES,
     BASE_ITERATIONS,
@@ -70,13 +70,8 @@ def _new_figure() -> tuple[Figure, object]:
 def _save(fig: Figure, path: Path) -> Path:
     """Save as PNG via a temporary name beside `path`, then rename (no half-written file)."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    try:
+    with atomic_write(path) as tmp:
         fig.savefig(tmp, format="png", dpi=DPI)
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
     return path
 
 

@@ -24,13 +24,13 @@ from __future__ import annotations
 
 import json
 import math
-import os
 from collections.abc import Callable, Collection, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
 import polars as pl
 
+from rgdagger.atomic import atomic_write
 from rgdagger.errors import DataError
 from rgdagger.evaluate import plots
 from rgdagger.evaluate.metrics import (
@@ -417,15 +417,10 @@ def sources_table(*indexes: pl.DataFrame) -> Table:
 # --- writing ---------------------------------------------------------------------------------
 
 
-def _atomic_write(path: Path, write: Callable[[Path], None]) -> Path:
+def _atomic_write(path: Path, write: Callable[[Path], object]) -> Path:
     """Write through `write(tmp)` to a temporary name beside `path`, then rename it."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    try:
+    with atomic_write(path) as tmp:
         write(tmp)
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
     return path
 
 

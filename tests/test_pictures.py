@@ -6,7 +6,7 @@ import cv2
 import numpy as np
 import pytest
 
-from rgdagger.collect import pictures
+from rgdagger import atomic
 from rgdagger.collect.pictures import contact_sheet, plot_track_topdown, save_png
 from rgdagger.collect.track import Track
 
@@ -52,7 +52,7 @@ def test_save_png_failure_leaves_no_file(tmp_path, monkeypatch):
     def broken_replace(src, dst):
         raise OSError("disk full")
 
-    monkeypatch.setattr(pictures.os, "replace", broken_replace)
+    monkeypatch.setattr(atomic.os, "replace", broken_replace)
     with pytest.raises(OSError, match="disk full"):
         save_png(tmp_path / "b.png", np.zeros((4, 4, 3), np.uint8))
     assert list(tmp_path.iterdir()) == []
