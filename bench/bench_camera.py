@@ -16,9 +16,9 @@ import cv2
 import numpy as np
 
 from rgdagger.collect.camera import Camera
-from rgdagger.collect.camera_config import CameraConfig
 from rgdagger.collect.themes import theme_textures
-from rgdagger.collect.track import Track
+from rgdagger.config.collect import CameraConfig
+from rgdagger.datasets.track import Track
 
 STEP_BUDGET_MS = 0.5  # 2,000 steps per second
 

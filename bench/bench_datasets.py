@@ -22,7 +22,8 @@ import cv2
 import numpy as np
 
 from bench import median_time
-from rgdagger.datasets.build import BuildConfig, build_dataset
+from rgdagger.config.datasets import BuildConfig
+from rgdagger.datasets.build import build_dataset
 from rgdagger.datasets.index import index_logs
 from rgdagger.datasets.log import LogReader
 from rgdagger.datasets.select import select

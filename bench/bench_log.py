@@ -28,7 +28,7 @@ from pathlib import Path
 import numpy as np
 
 from bench import markdown
-from rgdagger.datasets.config import LogConfig
+from rgdagger.config.datasets import LogConfig
 from rgdagger.datasets.log import LogReader, LogWriter
 from rgdagger.datasets.records import RunMetadata, StepRecord, TrackInfo
 from rgdagger.datasets.synthetic import arc_track
@@ -40,7 +40,7 @@ WORK_S = 0.5e-3
 def _camera(height: int, width: int):
     try:
         from rgdagger.collect.camera import Camera
-        from rgdagger.collect.camera_config import CameraConfig
+        from rgdagger.config.collect import CameraConfig
     except ImportError:
         return None
     return Camera(CameraConfig(height=height, width=width))

@@ -14,12 +14,12 @@ import sys
 import numpy as np
 
 from bench import markdown, median_time, row
-from rgdagger.collect.config import ExpertConfig, SignalsConfig, SimConfig, TracksConfig
 from rgdagger.collect.experts import make_expert
 from rgdagger.collect.geometry import TrackGeometry
 from rgdagger.collect.signals import compute_signals
 from rgdagger.collect.sim import Simulator
 from rgdagger.collect.tracks import make_track
+from rgdagger.config.collect import ExpertConfig, SignalsConfig, SimConfig, TracksConfig
 
 STEP_BUDGET_S = 0.5e-3
 

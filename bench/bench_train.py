@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from rgdagger.train.config import TrainConfig
+from rgdagger.config.train import TrainConfig
 from rgdagger.train.data import TrainingSet
 from rgdagger.train.ensemble import EnsembleNovice, StackedNet, stack_states
 from rgdagger.train.model import PilotNet

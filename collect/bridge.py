@@ -75,16 +75,16 @@ from rgdagger.collect.experts import ExpertView
 from rgdagger.collect.geometry import Projection, TrackGeometry
 from rgdagger.collect.signals import Signals, lane_span_m, signal_lane, signal_orient
 from rgdagger.collect.sim import Observation, StepOutcome
-from rgdagger.collect.track import Track
 from rgdagger.collect.world import generic_network_input
+from rgdagger.datasets.track import Track
 
 if TYPE_CHECKING:
     from rgdagger.collect.camera import Camera
-    from rgdagger.collect.config import SignalsConfig
     from rgdagger.collect.rollout import DriveSummary
     from rgdagger.collect.rules import Decision, Rule
     from rgdagger.collect.session import DriveJob
     from rgdagger.config import Config
+    from rgdagger.config.collect import SignalsConfig
 
 log = logging.getLogger("rgdagger.bridge")
 

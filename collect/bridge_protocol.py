@@ -83,8 +83,8 @@ from typing import Any
 
 import numpy as np
 
-from rgdagger.collect.track import Track
 from rgdagger.collect.vehicle import VehicleState
+from rgdagger.datasets.track import Track
 from rgdagger.errors import RgDaggerError
 
 PROTOCOL_VERSION = "1.0"

@@ -30,11 +30,9 @@ import cv2
 import numpy as np
 
 from rgdagger.collect import themes as th
-from rgdagger.collect.camera_config import CameraConfig
-from rgdagger.collect.track import Track
-
-NET_HEIGHT, NET_WIDTH = 66, 200
-"""The novice network's input size."""
+from rgdagger.config.collect import CameraConfig
+from rgdagger.datasets.network_input import network_crop, to_network_input
+from rgdagger.datasets.track import Track
 
 _SHIFT = 4  # fixed-point fraction bits of the polygon vertices handed to OpenCV
 _ONE = 1 << _SHIFT
@@ -464,7 +462,7 @@ class Camera:
         self._scenes: OrderedDict[int, _Scene] = OrderedDict()
         self._mask = np.zeros((cfg.height, cfg.width), np.uint8)
         self._asphalt = np.zeros((cfg.height - self._view.r_ground, cfg.width, 3), np.uint8)
-        self.crop = network_crop(cfg)
+        self.crop = network_crop(cfg.height, cfg.width)
         """(top, bottom, left, right) pixel box that ``to_network_input`` resizes to 66x200."""
 
     # --- scenes and the nearest road point
@@ -830,37 +828,3 @@ class Camera:
 
 
 _QUAD = _layout([np.arange(4)])
-
-
-def network_crop(cfg: CameraConfig) -> tuple[int, int, int, int]:
-    """(top, bottom, left, right) box of a ``cfg`` frame that a 66x200 camera with the same
-    field of view and pitch would see: the full width and a band of rows around the optical
-    centre (the sky and the bonnet-side rows outside it are cropped away)."""
-    w, h = cfg.width, cfg.height
-    if (h, w) == (NET_HEIGHT, NET_WIDTH):
-        return 0, h, 0, w
-    rows = w * NET_HEIGHT / NET_WIDTH  # same pixels per radian as the 66x200 view
-    if rows <= h:
-        top = (h - rows) / 2
-        return round(top), round(top + rows), 0, w
-    cols = h * NET_WIDTH / NET_HEIGHT  # frame too wide: keep the height, crop the sides
-    left = (w - cols) / 2
-    return 0, h, round(left), round(left + cols)
-
-
-def to_network_input(
-    frame: np.ndarray, crop: tuple[int, int, int, int] | None = None
-) -> np.ndarray:
-    """Crop (default: the centred 200:66 band) and resize a frame to (66, 200, 3) uint8."""
-    if frame.ndim != 3 or frame.shape[2] != 3 or frame.dtype != np.uint8:
-        raise ValueError(f"expected an (H, W, 3) uint8 frame, got {frame.shape} {frame.dtype}")
-    h, w = frame.shape[:2]
-    if (h, w) == (NET_HEIGHT, NET_WIDTH) and crop is None:
-        return frame
-    if crop is None:
-        crop = network_crop(CameraConfig(width=w, height=h))
-    top, bottom, left, right = crop
-    part = frame[top:bottom, left:right]
-    if part.shape[:2] == (NET_HEIGHT, NET_WIDTH):
-        return np.ascontiguousarray(part)
-    return cv2.resize(part, (NET_WIDTH, NET_HEIGHT), interpolation=cv2.INTER_AREA)

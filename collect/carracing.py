@@ -53,15 +53,15 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from rgdagger.collect.camera import NET_HEIGHT, NET_WIDTH
-from rgdagger.collect.config import SimConfig
 from rgdagger.collect.experts import ExpertView
 from rgdagger.collect.geometry import Projection, TrackGeometry, wrap_angle
 from rgdagger.collect.signals import Signals, compute_signals
 from rgdagger.collect.sim import DriveReadout, Observation, StepOutcome
-from rgdagger.collect.track import Track, TrackKind
 from rgdagger.collect.vehicle import VehicleState, check_steer
 from rgdagger.config import Config
+from rgdagger.config.collect import SimConfig
+from rgdagger.datasets.network_input import INPUT_SHAPE
+from rgdagger.datasets.track import Track, TrackKind
 from rgdagger.errors import ConfigError
 
 ENV_ID = "CarRacing-v3"
@@ -307,7 +307,7 @@ class CarRacingWorld(DriveReadout):
         self._half_width = self.track.width / 2.0
         self._end_s = self.track.length - 1e-6
         self._fresh = True
-        self._frame = np.empty((NET_HEIGHT, NET_WIDTH, 3), np.uint8)
+        self._frame = np.empty(INPUT_SHAPE, np.uint8)
         self.observation: np.ndarray | None = None
         """CarRacing's last 96x96 RGB frame (indicator bar included), set by render()."""
         self._state: VehicleState | None = None
@@ -448,14 +448,17 @@ def carracing_network_input(frame: np.ndarray, out: np.ndarray | None = None) ->
     indicator bar (bottom 12 rows) and is resized; a (66, 200, 3) frame passes through."""
     if frame.dtype != np.uint8 or frame.ndim != 3 or frame.shape[2] != 3:
         raise ValueError(f"expected an (H, W, 3) uint8 frame, got {frame.shape} {frame.dtype}")
-    if frame.shape[:2] == (NET_HEIGHT, NET_WIDTH):
+    if frame.shape[:2] == INPUT_SHAPE[:2]:
         return frame
     if frame.shape[:2] != (96, 96):
         raise ValueError(
             f"expected CarRacing's 96x96 observation or a (66, 200, 3) frame, got {frame.shape}"
         )
     return cv2.resize(
-        frame[: 96 - BAR_ROWS], (NET_WIDTH, NET_HEIGHT), dst=out, interpolation=cv2.INTER_LINEAR
+        frame[: 96 - BAR_ROWS],
+        (INPUT_SHAPE[1], INPUT_SHAPE[0]),
+        dst=out,
+        interpolation=cv2.INTER_LINEAR,
     )
 
 

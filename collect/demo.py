@@ -31,12 +31,12 @@ def demo_main(argv: Sequence[str] | None = None) -> int:
 
     from rgdagger import configlib
     from rgdagger.collect.camera import Camera
-    from rgdagger.collect.camera_config import CameraConfig
     from rgdagger.collect.experts import make_expert
     from rgdagger.collect.pictures import contact_sheet, plot_track_topdown, save_png
     from rgdagger.collect.sim import Simulator
     from rgdagger.collect.tracks import make_track
     from rgdagger.config import load_config
+    from rgdagger.config.collect import CameraConfig
 
     overrides = list(args.overrides) + ([f"seed={args.seed}"] if args.seed is not None else [])
     cfg = load_config(args.config, overrides)

@@ -18,10 +18,10 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 
-from rgdagger.collect.config import ExpertConfig, SimConfig
 from rgdagger.collect.geometry import Projection, TrackGeometry
-from rgdagger.collect.track import Track
 from rgdagger.collect.vehicle import VehicleState
+from rgdagger.config.collect import ExpertConfig, SimConfig
+from rgdagger.datasets.track import Track
 
 
 @dataclass(frozen=True, slots=True)

@@ -21,7 +21,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from rgdagger.collect.track import Track
+from rgdagger.datasets.track import Track
 
 _TWO_PI = 2.0 * math.pi
 _NEIGHBOURS = np.array([(dx, dy) for dx in (-1, 0, 1) for dy in (-1, 0, 1)], dtype=np.int64)

@@ -20,11 +20,12 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from rgdagger.collect.camera import NET_HEIGHT, NET_WIDTH, Camera
+from rgdagger.collect.camera import Camera
 from rgdagger.collect.experts import make_expert
 from rgdagger.collect.sim import Simulator
 from rgdagger.collect.tracks import drive_seconds, make_track
 from rgdagger.config import Config
+from rgdagger.datasets.network_input import INPUT_SHAPE
 
 ENV_ID = "rgdagger/Driving-v0"
 FALL_PENALTY = 10.0
@@ -52,7 +53,7 @@ class DrivingEnv(gym.Env):
         self.track_index = track_index
         self.duration_s = duration_s or drive_seconds(kind, self.cfg.tracks)
         self.render_mode = render_mode
-        self.observation_space = spaces.Box(0, 255, (NET_HEIGHT, NET_WIDTH, 3), np.uint8)
+        self.observation_space = spaces.Box(0, 255, INPUT_SHAPE, np.uint8)
         self.action_space = spaces.Box(-1.0, 1.0, (1,), np.float32)
         self._camera = Camera(self.cfg.camera)
         self._expert = make_expert(self.cfg.expert, self.cfg.sim)

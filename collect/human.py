@@ -47,9 +47,9 @@ import pygame
 from rgdagger.collect.camera import Camera
 from rgdagger.collect.experts import ExpertView
 from rgdagger.collect.rules import Decision, Rule, RuleContext, UniformSource
-from rgdagger.collect.track import Track
 from rgdagger.collect.vehicle import VehicleState, bicycle_step
 from rgdagger.config import Config
+from rgdagger.datasets.track import Track
 from rgdagger.errors import RgDaggerError
 
 __all__ = [

@@ -13,7 +13,7 @@ import cv2
 import numpy as np
 
 from rgdagger.atomic import atomic_write, write_bytes_atomic
-from rgdagger.collect.track import Track
+from rgdagger.datasets.track import Track
 
 CONTROLLER_COLOURS = {"expert": "#1f77b4", "novice": "#ff7f0e"}
 """Path colours by who had control (matplotlib colour strings)."""

@@ -40,7 +40,7 @@ from typing import ClassVar, Literal, Protocol
 
 import numpy as np
 
-from rgdagger.collect.rules_config import RulesConfig
+from rgdagger.config.collect import RulesConfig
 from rgdagger.errors import ConfigError, DataError, RgDaggerError
 
 LabelSteps = Literal["queried", "expert_controlled"]

@@ -19,10 +19,10 @@ from rgdagger.collect.camera import Camera
 from rgdagger.collect.experts import Expert, make_expert
 from rgdagger.collect.rollout import DriveSummary, drive
 from rgdagger.collect.rules import NoviceOnly, Rule, check_novice, make_rule
-from rgdagger.collect.track import Track
 from rgdagger.collect.tracks import make_track
 from rgdagger.collect.world import SimWorld, World
 from rgdagger.config import Config, config_dict
+from rgdagger.datasets.track import Track
 from rgdagger.errors import CheckpointError, ConfigError
 
 DriveKind = Literal["train", "test"]

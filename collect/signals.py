@@ -25,8 +25,8 @@ from functools import lru_cache
 
 import numpy as np
 
-from rgdagger.collect.config import SignalsConfig
 from rgdagger.collect.geometry import Projection
+from rgdagger.config.collect import SignalsConfig
 
 EDGE_TOLERANCE = 1e-9
 """Metres (lane) or degrees (orientation) within which a value counts as on an edge."""

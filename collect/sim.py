@@ -13,12 +13,12 @@ import math
 from dataclasses import dataclass
 from typing import Literal
 
-from rgdagger.collect.config import SignalsConfig, SimConfig
 from rgdagger.collect.experts import ExpertView
 from rgdagger.collect.geometry import Projection, TrackGeometry
 from rgdagger.collect.signals import Signals, compute_signals
-from rgdagger.collect.track import Track
 from rgdagger.collect.vehicle import VehicleState, bicycle_step, check_steer
+from rgdagger.config.collect import SignalsConfig, SimConfig
+from rgdagger.datasets.track import Track
 
 DoneReason = Literal["time", "road_end"]
 

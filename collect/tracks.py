@@ -30,9 +30,9 @@ import math
 
 import numpy as np
 
-from rgdagger.collect.config import SimConfig, TracksConfig
 from rgdagger.collect.geometry import far_clearance, wrap_angles
-from rgdagger.collect.track import Track, TrackKind
+from rgdagger.config.collect import SimConfig, TracksConfig
+from rgdagger.datasets.track import Track, TrackKind
 
 KIND_CODE: dict[str, int] = {"base": 0, "train": 1, "test": 2}
 """Seed-stream code of each track kind."""

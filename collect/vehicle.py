@@ -11,8 +11,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from rgdagger.collect.config import SimConfig
 from rgdagger.collect.geometry import wrap_angle
+from rgdagger.config.collect import SimConfig
 
 
 @dataclass(frozen=True, slots=True)

@@ -11,11 +11,12 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 
-from rgdagger.collect.camera import NET_HEIGHT, NET_WIDTH, Camera, to_network_input
-from rgdagger.collect.config import SignalsConfig, SimConfig
+from rgdagger.collect.camera import Camera
 from rgdagger.collect.experts import ExpertView
 from rgdagger.collect.sim import Observation, Simulator, StepOutcome
-from rgdagger.collect.track import Track
+from rgdagger.config.collect import SignalsConfig, SimConfig
+from rgdagger.datasets.network_input import INPUT_SHAPE, to_network_input
+from rgdagger.datasets.track import Track
 
 
 @runtime_checkable
@@ -61,7 +62,7 @@ class SimWorld:
         self.sim = Simulator(track, sim, signals, duration_s=duration_s)
         self.camera = camera
         self._buf = np.empty((camera.cfg.height, camera.cfg.width, 3), np.uint8)
-        self._net = self._buf.shape[:2] == (NET_HEIGHT, NET_WIDTH)
+        self._net = self._buf.shape == INPUT_SHAPE
 
     def reset(self) -> Observation:
         return self.sim.reset()

@@ -284,7 +284,8 @@ def _build_args(p: argparse.ArgumentParser) -> None:
 
 def _build_run(args: argparse.Namespace) -> int:
     from rgdagger import configlib
-    from rgdagger.datasets.build import BuildConfig, build_dataset
+    from rgdagger.config.datasets import BuildConfig
+    from rgdagger.datasets.build import build_dataset
 
     tables = _config_tables(args)
     cfg = _select_config(args, tables["select"])

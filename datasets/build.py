@@ -54,10 +54,11 @@ import numpy as np
 import polars as pl
 
 from rgdagger import __version__, configlib
+from rgdagger.config.datasets import BuildConfig, SelectConfig
 from rgdagger.datasets.bootstrap import Bootstrap, make_bootstrap
 from rgdagger.datasets.index import LogSummary, file_sha256, index_logs
+from rgdagger.datasets.network_input import INPUT_SHAPE, to_network_input
 from rgdagger.datasets.select import (
-    SelectConfig,
     SelectionResult,
     apply_selection,
     plan_selection,
@@ -67,7 +68,6 @@ from rgdagger.errors import DataError
 DATASET_VERSION = 2
 """2: ``fingerprint`` + ``decoder`` (+ optional ``frames_sha256``); 1 had ``sha256`` of
 manifest.parquet then frames.npy."""
-FRAME_SHAPE = (66, 200, 3)
 FILES = ("frames.npy", "manifest.parquet", "dataset.json")
 MANIFEST_BASE: tuple[str, ...] = (
     "label",
@@ -99,46 +99,6 @@ record walk costs a few µs per frame, few enough that two threads share the wor
 
 class BuildWarning(UserWarning):
     """A build went on although something looks off (e.g. logs of another algorithm)."""
-
-
-@dataclass(frozen=True)
-class BuildConfig:
-    """How a training set is built (the selection is SelectConfig)."""
-
-    members: int = 10
-    """Bootstrap members recorded for an ensemble (thesis: 10); a single network ignores them."""
-    parts: int = 10
-    """Bootstrap parts K the data is split into (thesis: one per member)."""
-    member_fraction: float = 0.8
-    """Share of the data each member trains on (thesis: 80%)."""
-    part_probability: float = 0.5
-    """Chance a member takes a part on each pass (thesis: 50%)."""
-    seed: int = 0
-    """Seed of the bootstrap parts and draws."""
-    threads: int = 2
-    """Decoding threads (one OpenCV thread each)."""
-    fsync: bool = False
-    """Also fsync frames.npy before the rename (survives power loss, not only a killed
-    process; slower), as log.fsync does for the logs."""
-    hash_frames: bool = False
-    """Also record frames_sha256, the sha256 of frames.npy's bytes, for archiving or moving a
-    set between machines (one sha256 pass: about 25 µs per 66x200 frame of CPU)."""
-
-    def __post_init__(self) -> None:
-        if self.members < 0:
-            raise ValueError(f"build.members must be >= 0, got {self.members!r}")
-        if self.parts < 1:
-            raise ValueError(f"build.parts must be >= 1, got {self.parts!r}")
-        if not 0 < self.member_fraction <= 1:
-            raise ValueError(
-                f"build.member_fraction must be in (0, 1], got {self.member_fraction!r}"
-            )
-        if not 0 < self.part_probability <= 1:
-            raise ValueError(
-                f"build.part_probability must be in (0, 1], got {self.part_probability!r}"
-            )
-        if self.threads < 1:
-            raise ValueError(f"build.threads must be >= 1, got {self.threads!r}")
 
 
 @dataclass(frozen=True)
@@ -179,7 +139,7 @@ def _json_safe(value: Any) -> Any:
 def decoder_identity() -> dict[str, Any]:
     """What turns a logged JPEG into a frame's bytes: a set's frames are reused by a later
     build only when this matches (another libjpeg/OpenCV may round differently)."""
-    return {"opencv": _cv2.__version__, "rgdagger": __version__, "frame_shape": list(FRAME_SHAPE)}
+    return {"opencv": _cv2.__version__, "rgdagger": __version__, "frame_shape": list(INPUT_SHAPE)}
 
 
 def dataset_fingerprint(manifest: bytes, header: bytes, decoder: dict[str, Any]) -> str:
@@ -191,23 +151,6 @@ def dataset_fingerprint(manifest: bytes, header: bytes, decoder: dict[str, Any])
     return h.hexdigest()
 
 
-def _crop_for(summary_config: dict[str, Any] | None, shape: tuple[int, int]):
-    """The camera's network crop when the log's config describes a camera of this frame size,
-    else None (to_network_input's default centred band)."""
-    if not summary_config:
-        return None
-    cam = summary_config.get("camera")
-    if not isinstance(cam, dict) or (cam.get("height"), cam.get("width")) != shape:
-        return None
-    try:
-        from rgdagger.collect.camera import network_crop
-        from rgdagger.collect.camera_config import CameraConfig
-
-        return network_crop(configlib.from_dict(CameraConfig, cam, "camera"))
-    except Exception:  # an older or foreign camera section: fall back to the centred band
-        return None
-
-
 def _decode_frame(buf) -> np.ndarray | None:
     """Decode one JPEG/PNG frame as RGB, or None when it does not decode. OpenCV >= 4.11
     decodes straight to RGB (no colour conversion pass); older ones convert."""
@@ -217,12 +160,11 @@ def _decode_frame(buf) -> np.ndarray | None:
     return None if img is None else _cv2.cvtColor(img, _cv2.COLOR_BGR2RGB)
 
 
-def _network_frame(img: np.ndarray, crop_of) -> np.ndarray:
-    """A decoded frame as one contiguous 66x200 RGB row (cropped and resized if larger)."""
-    if img.shape != FRAME_SHAPE:
-        from rgdagger.collect.camera import to_network_input
-
-        img = to_network_input(img, crop_of(img.shape[:2]))
+def _network_frame(img: np.ndarray) -> np.ndarray:
+    """A decoded frame as one contiguous network-input row (cropped and resized if larger: the
+    crop depends on the frame size alone, as the camera's does)."""
+    if img.shape != INPUT_SHAPE:
+        img = to_network_input(img)
     return img if img.flags.c_contiguous else np.ascontiguousarray(img)
 
 
@@ -254,12 +196,6 @@ class _ChunkFrames:
         self.config = (
             dict(RunMetadata.from_mcap(records[0].metadata, path).config) if records else {}
         )
-        self._crops: dict[tuple[int, int], Any] = {}
-
-    def crop_of(self, shape: tuple[int, int]):
-        if shape not in self._crops:
-            self._crops[shape] = _crop_for(self.config, shape)
-        return self._crops[shape]
 
     def tasks(
         self, steps: np.ndarray, sim_times: np.ndarray, rows: np.ndarray, chunks_per_task: int
@@ -324,7 +260,7 @@ class _ChunkFrames:
                 if img is None:
                     raise DataError(f"{self.path}: step {seq}: the frame does not decode")
                 batch_rows.append(wanted[seq])
-                batch.append(_network_frame(img, self.crop_of))
+                batch.append(_network_frame(img))
                 if len(batch) == _WRITE_BATCH:
                     out.write_frames(batch_rows, batch)
                     filled += batch_rows
@@ -350,10 +286,10 @@ class _FramesFile:
     def __init__(self, path: Path, n: int) -> None:
         self.path = path
         self.n = n
-        header = np.lib.format.open_memmap(path, mode="w+", dtype=np.uint8, shape=(n, *FRAME_SHAPE))
+        header = np.lib.format.open_memmap(path, mode="w+", dtype=np.uint8, shape=(n, *INPUT_SHAPE))
         self.offset = int(header.offset)
         del header
-        self.row_bytes = int(np.prod(FRAME_SHAPE))
+        self.row_bytes = int(np.prod(INPUT_SHAPE))
         self._fd = os.open(path, os.O_RDWR)
         size = self.offset + n * self.row_bytes
         try:
@@ -454,12 +390,12 @@ def _previous_frames(
         raise DataError(f"--reuse {reuse}: cannot read the previous set: {exc}") from None
     if (
         frames.dtype != np.uint8
-        or frames.shape[1:] != FRAME_SHAPE
+        or frames.shape[1:] != INPUT_SHAPE
         or frames.shape[0] != prev.height
     ):
         raise DataError(
             f"--reuse {reuse}: frames.npy {frames.dtype} {frames.shape} does not match its "
-            f"manifest ({prev.height} rows of {FRAME_SHAPE})"
+            f"manifest ({prev.height} rows of {INPUT_SHAPE})"
         )
     keys = zip(prev["source_sha256"].to_list(), prev["step"].to_list(), strict=True)
     return frames, {k: i for i, k in enumerate(keys)}
@@ -577,7 +513,7 @@ def build_dataset(
             "fingerprint": fingerprint,
             "decoder": decoder,
             "frames_sha256": frames_sha,
-            "frame_shape": list(FRAME_SHAPE),
+            "frame_shape": list(INPUT_SHAPE),
             "bootstrap": boot.as_dict(),
             "selection": {
                 **selection.describe(),

@@ -36,9 +36,8 @@ from google.protobuf.message import DecodeError
 from mcap_protobuf.schema import build_file_descriptor_set
 
 from rgdagger import __version__
-from rgdagger.collect.track import Track
+from rgdagger.config.datasets import LogConfig
 from rgdagger.datasets import mcapio, wire
-from rgdagger.datasets.config import LogConfig
 from rgdagger.datasets.imagecodec import FrameEncoder, decode_frame
 from rgdagger.datasets.proto import rgdagger_log_v1_pb2 as pb
 from rgdagger.datasets.records import (
@@ -67,6 +66,7 @@ from rgdagger.datasets.records import (
     steps_from_wire,
     yaw_quaternion,
 )
+from rgdagger.datasets.track import Track
 from rgdagger.errors import LogError
 
 if TYPE_CHECKING:

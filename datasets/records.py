@@ -24,9 +24,9 @@ from foxglove_schemas_protobuf.SceneEntityDeletion_pb2 import SceneEntityDeletio
 from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
 
 from rgdagger import __version__
-from rgdagger.collect.track import Track
 from rgdagger.datasets import wire
 from rgdagger.datasets.proto import rgdagger_log_v1_pb2 as pb
+from rgdagger.datasets.track import Track
 from rgdagger.errors import CheckpointError, LogError
 
 SCHEMA_VERSION = "1.0"

@@ -24,13 +24,14 @@ from __future__ import annotations
 import math
 import re
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any, Literal
 
 import numpy as np
 import polars as pl
 
 from rgdagger.collect.rules import RULES, LabelSteps
+from rgdagger.config.datasets import SelectConfig
 from rgdagger.errors import DataError
 
 Mode = Literal["keep", "add"]
@@ -78,71 +79,6 @@ def get_selection(name: str) -> NamedSelection:
         return SELECTIONS[name]
     except KeyError:
         raise DataError(f"unknown selection {name!r}; known: {', '.join(SELECTIONS)}") from None
-
-
-# --- user filters --------------------------------------------------------------------------
-@dataclass(frozen=True)
-class SelectConfig:
-    """User filters, applied after the algorithm's named selection (all must hold)."""
-
-    upto: int | None = None
-    """Aggregate iterations 0..upto (D <- D ∪ D_i); default: the newest iteration in the logs."""
-    iterations: tuple[int, ...] = ()
-    """Keep only these iterations (empty: all up to `upto`); naming them can drop the base."""
-    tracks: tuple[str, ...] = ()
-    """Keep only these track ids (empty: all)."""
-    controller: Literal["any", "expert", "novice"] = "any"
-    """Keep only steps this controller drove."""
-    time: tuple[tuple[float, float], ...] = ()
-    """Sim-time windows [start, end) in s (tracks laid end to end); a step in any is kept."""
-    track_time: tuple[tuple[float, float], ...] = ()
-    """Windows [start, end) of time since the track's start, s; a step in any is kept."""
-    ranges: dict[str, tuple[float, float]] = field(default_factory=dict)
-    """Column -> [low, high] (inclusive; inf/-inf for open ends), e.g. signal_lane = [0.3, 1]."""
-    drop_after_takeover: int = 0
-    """Drop the first k expert-controlled steps of each takeover (the takeover step counts):
-    the expert's reaction lag (thesis 3.5)."""
-    add_before_takeover: int = 0
-    """Add the n steps before each takeover (the lead-up to a mistake) where the expert was
-    queried (they need its label)."""
-    falls: Literal["keep", "exclude", "only"] = "keep"
-    """Steps where the car left the road: keep them, exclude them, or keep only them."""
-    dedup: bool = False
-    """Drop a row whose pose and label fall in the same cells as the previous selected row's
-    (same track): near-identical consecutive frames, e.g. a stopped car."""
-    dedup_position_m: float = 0.05
-    """De-duplication cell size of x and y, m."""
-    dedup_yaw_rad: float = 0.01
-    """De-duplication cell size of yaw, rad."""
-    dedup_steer: float = 0.01
-    """De-duplication cell size of the label."""
-    where: str = ""
-    """An extra condition as a polars SQL expression, e.g. "signal_lane > 0.3 AND NOT fall"."""
-
-    def __post_init__(self) -> None:
-        for name in ("drop_after_takeover", "add_before_takeover"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int) or v < 0:
-                raise ValueError(f"select.{name} must be an integer >= 0, got {v!r}")
-        if self.upto is not None and self.upto < 0:
-            raise ValueError(f"select.upto must be >= 0, got {self.upto!r}")
-        if self.controller not in ("any", "expert", "novice"):
-            raise ValueError(
-                f"select.controller must be any, expert or novice, got {self.controller!r}"
-            )
-        if self.falls not in ("keep", "exclude", "only"):
-            raise ValueError(f"select.falls must be keep, exclude or only, got {self.falls!r}")
-        for name in ("time", "track_time"):
-            for lo, hi in getattr(self, name):
-                if not (lo < hi) or math.isnan(lo) or math.isnan(hi):
-                    raise ValueError(f"select.{name}: window [{lo}, {hi}) is empty")
-        for col, (lo, hi) in self.ranges.items():
-            if not (lo <= hi):
-                raise ValueError(f"select.ranges.{col}: [{lo}, {hi}] is empty")
-        for name in ("dedup_position_m", "dedup_yaw_rad", "dedup_steer"):
-            v = getattr(self, name)
-            if not (math.isfinite(v) and v > 0):
-                raise ValueError(f"select.{name} must be positive, got {v!r}")
 
 
 # --- stages --------------------------------------------------------------------------------

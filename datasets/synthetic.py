@@ -13,8 +13,8 @@ from pathlib import Path
 
 import numpy as np
 
-from rgdagger.collect.track import Track
-from rgdagger.datasets.config import LogConfig
+from rgdagger.config.datasets import LogConfig
+from rgdagger.datasets.network_input import INPUT_SHAPE
 from rgdagger.datasets.records import (
     DriveEvent,
     NoviceCheckpoint,
@@ -22,6 +22,7 @@ from rgdagger.datasets.records import (
     StepRecord,
     TrackInfo,
 )
+from rgdagger.datasets.track import Track
 
 
 def arc_track(index: int, seed: int, n_points: int = 120, width: float = 3.1) -> Track:
@@ -36,7 +37,7 @@ def arc_track(index: int, seed: int, n_points: int = 120, width: float = 3.1) ->
                  width, ("fields", "city", "desert")[index % 3])  # fmt: skip
 
 
-def synthetic_frame(step: int, shape: tuple[int, int] = (66, 200)) -> np.ndarray:
+def synthetic_frame(step: int, shape: tuple[int, int] = INPUT_SHAPE[:2]) -> np.ndarray:
     """An RGB frame whose content depends on the step (a sky/road gradient with a stripe)."""
     h, w = shape
     frame = np.empty((h, w, 3), np.uint8)
@@ -100,7 +101,7 @@ def fake_checkpoint(seed: int = 0, n_bytes: int = 256) -> NoviceCheckpoint:
 
 def write_synthetic_log(
     path: str | os.PathLike, *, n_tracks: int = 2, steps_per_track: int = 20,
-    frame_shape: tuple[int, int] = (66, 200), seed: int = 0, iteration: int = 1,
+    frame_shape: tuple[int, int] = INPUT_SHAPE[:2], seed: int = 0, iteration: int = 1,
     cfg: LogConfig | None = None, clock: Callable[[], float] = lambda: 1.7e9,
     algorithm: str = "rg",
 ) -> Path:  # fmt: skip

@@ -79,7 +79,7 @@ def _info(root: Path) -> dict[str, Any]:
 
 
 def _frames(root: Path, n: int) -> tuple[np.ndarray | None, Check]:
-    from rgdagger.datasets.build import FRAME_SHAPE
+    from rgdagger.datasets.network_input import INPUT_SHAPE
 
     path = root / "frames.npy"
     try:
@@ -99,12 +99,12 @@ def _frames(root: Path, n: int) -> tuple[np.ndarray | None, Check]:
         frames = np.load(path, mmap_mode="r", allow_pickle=False)
     except (OSError, ValueError) as exc:
         return None, Check("shape", False, f"frames.npy does not open: {exc}")
-    want = (n, *FRAME_SHAPE)
+    want = (n, *INPUT_SHAPE)
     if frames.dtype != np.uint8 or frames.shape != want:
         return None, Check(
             "shape", False, f"frames.npy is {frames.dtype} {frames.shape}, expected uint8 {want}"
         )
-    return frames, Check("shape", True, f"{n} frames of {FRAME_SHAPE}, as the manifest says")
+    return frames, Check("shape", True, f"{n} frames of {INPUT_SHAPE}, as the manifest says")
 
 
 def _identity(root: Path, info: dict[str, Any], header: bytes) -> Check:

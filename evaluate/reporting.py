@@ -10,6 +10,7 @@ import polars as pl
 
 from rgdagger.collect.session import BASE_ALGORITHM, rule_rng
 from rgdagger.config import Config
+from rgdagger.datasets.network_input import to_network_input
 from rgdagger.errors import DataError
 
 
@@ -62,13 +63,10 @@ def write_drive_maps(logs: Sequence[Path], out_dir: Path) -> list[Path]:
 def _predict_log(novice, reader, steps: list[int], chunk: int = 256) -> np.ndarray:
     """The novice's steering on a log's frames, streamed in chunks (any logged frame size
     is cropped and resized to the network's input first)."""
-    from rgdagger.collect.camera import NET_HEIGHT, NET_WIDTH, to_network_input
-
     out = []
     for start in range(0, len(steps), chunk):
         frames = [f for _, f in reader.iter_frames(steps[start : start + chunk])]
-        frames = [f if f.shape[:2] == (NET_HEIGHT, NET_WIDTH) else to_network_input(f)
-                  for f in frames]  # fmt: skip
+        frames = [to_network_input(f) for f in frames]
         out.append(np.asarray(novice.predict_batch(np.stack(frames)).mean))
     return np.concatenate(out) if out else np.zeros(0)
 

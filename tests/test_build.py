@@ -15,13 +15,14 @@ import pytest
 
 import rgdagger
 import rgdagger.datasets.build as build_mod
-from rgdagger.collect.camera import to_network_input
+from rgdagger.config.datasets import BuildConfig, SelectConfig
 from rgdagger.datasets.__main__ import main as datasets_main
 from rgdagger.datasets.bootstrap import assign_parts, draw_member, make_bootstrap
-from rgdagger.datasets.build import BuildConfig, BuildWarning, build_dataset
+from rgdagger.datasets.build import BuildWarning, build_dataset
 from rgdagger.datasets.index import IndexWarning, index_logs
 from rgdagger.datasets.log import LogReader
-from rgdagger.datasets.select import SelectConfig, select
+from rgdagger.datasets.network_input import INPUT_SHAPE, to_network_input
+from rgdagger.datasets.select import select
 from rgdagger.datasets.synthetic import write_synthetic_log
 from rgdagger.datasets.verify import verify_dataset
 from rgdagger.errors import DataError
@@ -298,7 +299,7 @@ def test_frames_file_writes_rows_in_any_order_as_runs(tmp_path, monkeypatch):
         os, "pwritev", lambda fd, bufs, pos: calls.append(len(bufs)) or real(fd, bufs, pos)
     )
     rows = [5, 3, 4, 0, 7]
-    imgs = [np.full(build_mod.FRAME_SHAPE, r + 1, np.uint8) for r in rows]
+    imgs = [np.full(INPUT_SHAPE, r + 1, np.uint8) for r in rows]
     frames.write_frames(rows, imgs)
     frames.close(fsync=False)
     got = np.load(tmp_path / "frames.npy")
@@ -310,7 +311,7 @@ def test_a_short_pwritev_is_finished_with_pwrite(tmp_path, monkeypatch):
     frames = build_mod._FramesFile(tmp_path / "frames.npy", 2)
     real = os.pwritev
     monkeypatch.setattr(os, "pwritev", lambda fd, bufs, pos: real(fd, [bufs[0][:1]], pos))
-    frames.write_frames([0, 1], [np.full(build_mod.FRAME_SHAPE, v, np.uint8) for v in (7, 9)])
+    frames.write_frames([0, 1], [np.full(INPUT_SHAPE, v, np.uint8) for v in (7, 9)])
     frames.close(fsync=False)
     got = np.load(tmp_path / "frames.npy")
     assert (got[0] == 7).all() and (got[1] == 9).all()

@@ -8,9 +8,10 @@ import numpy as np
 import pytest
 
 from rgdagger.collect import camera as cam_mod
-from rgdagger.collect.camera import Camera, network_crop, to_network_input
-from rgdagger.collect.camera_config import CameraConfig
-from rgdagger.collect.track import Track
+from rgdagger.collect.camera import Camera
+from rgdagger.config.collect import CameraConfig
+from rgdagger.datasets.network_input import network_crop, to_network_input
+from rgdagger.datasets.track import Track
 from rgdagger.errors import ConfigError
 
 SPACING = 0.5
@@ -76,7 +77,7 @@ def test_large_thesis_size_and_network_input():
     net = big.to_network_input(frame)
     assert net.shape == (66, 200, 3) and net.dtype == np.uint8
     # The derived crop is the 200:66 band around the optical centre, full width.
-    top, bottom, left, right = network_crop(big.cfg)
+    top, bottom, left, right = network_crop(big.cfg.height, big.cfg.width)
     assert (left, right) == (0, 640)
     assert abs((bottom - top) - 640 * 66 / 200) <= 1 and abs((top + bottom) / 2 - 240) <= 1
 

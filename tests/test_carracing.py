@@ -21,9 +21,9 @@ from rgdagger.collect.carracing import (
     track_from_tiles,
     wheel_angle,
 )
-from rgdagger.collect.config import SimConfig
 from rgdagger.collect.geometry import wrap_angles
 from rgdagger.config import load_config
+from rgdagger.config.collect import SimConfig
 
 
 def _have_box2d() -> bool:

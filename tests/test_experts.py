@@ -7,7 +7,6 @@ import math
 import numpy as np
 import pytest
 
-from rgdagger.collect.config import ExpertConfig, SignalsConfig, SimConfig, TracksConfig
 from rgdagger.collect.experts import (
     Expert,
     ExpertView,
@@ -17,9 +16,10 @@ from rgdagger.collect.experts import (
 )
 from rgdagger.collect.geometry import TrackGeometry
 from rgdagger.collect.sim import Simulator
-from rgdagger.collect.track import Track
 from rgdagger.collect.tracks import drive_seconds, make_track
 from rgdagger.collect.vehicle import VehicleState
+from rgdagger.config.collect import ExpertConfig, SignalsConfig, SimConfig, TracksConfig
+from rgdagger.datasets.track import Track
 
 SIM, TRACKS, SIGNALS = SimConfig(), TracksConfig(), SignalsConfig()
 SHORT_S = 60.0

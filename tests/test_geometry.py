@@ -7,10 +7,10 @@ import math
 import numpy as np
 import pytest
 
-from rgdagger.collect.config import SimConfig, TracksConfig
 from rgdagger.collect.geometry import TrackGeometry, wrap_angle, wrap_angles
-from rgdagger.collect.track import Track
 from rgdagger.collect.tracks import make_track
+from rgdagger.config.collect import SimConfig, TracksConfig
+from rgdagger.datasets.track import Track
 
 WIDTH = 3.1
 

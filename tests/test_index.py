@@ -12,7 +12,6 @@ import pytest
 
 import rgdagger.datasets.index as index_mod
 import rgdagger.datasets.log as log
-from rgdagger.collect.track import Track
 from rgdagger.datasets.index import (
     FILE_COLUMNS,
     IndexWarning,
@@ -30,6 +29,7 @@ from rgdagger.datasets.synthetic import (
     synthetic_steps,
     write_synthetic_log,
 )
+from rgdagger.datasets.track import Track
 from rgdagger.errors import DataError, LogError
 
 STEPS_PER_CHUNK = 5  # dt 0.2 s, chunk_seconds 1.0

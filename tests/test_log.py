@@ -13,7 +13,7 @@ import pytest
 from mcap.reader import make_reader
 from mcap_protobuf.decoder import DecoderFactory
 
-from rgdagger.datasets.config import LogConfig
+from rgdagger.config.datasets import LogConfig
 from rgdagger.datasets.imagecodec import FrameEncoder
 from rgdagger.datasets.log import (
     TOPIC_CAMERA,

@@ -249,7 +249,7 @@ def test_a_faithful_rewrite_reads_the_same(good, good_steps, tmp_path):
 CHILD = textwrap.dedent(
     """
     import sys, time
-    from rgdagger.datasets.config import LogConfig
+    from rgdagger.config.datasets import LogConfig
     from rgdagger.datasets.log import LogWriter
     from rgdagger.datasets.records import RunMetadata, TrackInfo
     from rgdagger.datasets.synthetic import (arc_track, fake_checkpoint, synthetic_frame,

@@ -8,7 +8,7 @@ import pytest
 
 from rgdagger import atomic
 from rgdagger.collect.pictures import contact_sheet, plot_track_topdown, save_png
-from rgdagger.collect.track import Track
+from rgdagger.datasets.track import Track
 
 
 def frames(n: int, h: int = 66, w: int = 200) -> list[np.ndarray]:

@@ -16,7 +16,7 @@ import pytest
 import rerun as rr
 from rerun.chunk import RrdReader
 
-from rgdagger.datasets.config import LogConfig
+from rgdagger.config.datasets import LogConfig
 from rgdagger.datasets.log import LogReader
 from rgdagger.datasets.synthetic import write_synthetic_log
 from rgdagger.errors import LogError

@@ -32,7 +32,7 @@ from rgdagger.collect.rules import (
     replay_rule,
     tally,
 )
-from rgdagger.collect.rules_config import RulesConfig
+from rgdagger.config.collect import RulesConfig
 from rgdagger.errors import ConfigError, DataError, RgDaggerError
 
 

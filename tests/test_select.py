@@ -24,11 +24,11 @@ import polars as pl
 import pytest
 
 from rgdagger.collect.rules import RULES
+from rgdagger.config.datasets import SelectConfig
 from rgdagger.datasets.select import (
     SELECTIONS,
     SINCE_TAKEOVER,
     TO_TAKEOVER,
-    SelectConfig,
     config_from_mapping,
     parse_int_list,
     parse_range,

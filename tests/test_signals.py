@@ -7,7 +7,6 @@ import math
 import numpy as np
 import pytest
 
-from rgdagger.collect.config import SignalsConfig
 from rgdagger.collect.geometry import Projection
 from rgdagger.collect.signals import (
     Signals,
@@ -18,6 +17,7 @@ from rgdagger.collect.signals import (
     signal_orient,
     signal_orient_array,
 )
+from rgdagger.config.collect import SignalsConfig
 
 CFG = SignalsConfig()
 W = 3.1

@@ -7,11 +7,11 @@ import math
 import numpy as np
 import pytest
 
-from rgdagger.collect.config import ExpertConfig, SignalsConfig, SimConfig, TracksConfig
 from rgdagger.collect.experts import make_expert
 from rgdagger.collect.sim import Simulator
-from rgdagger.collect.track import Track
 from rgdagger.collect.tracks import make_track
+from rgdagger.config.collect import ExpertConfig, SignalsConfig, SimConfig, TracksConfig
+from rgdagger.datasets.track import Track
 
 SIM, SIGNALS, TRACKS = SimConfig(), SignalsConfig(), TracksConfig()
 

@@ -7,7 +7,6 @@ import math
 import numpy as np
 import pytest
 
-from rgdagger.collect.config import SimConfig, TracksConfig
 from rgdagger.collect.geometry import far_clearance
 from rgdagger.collect.tracks import (
     KIND_CODE,
@@ -17,6 +16,7 @@ from rgdagger.collect.tracks import (
     track_length_m,
     track_seed,
 )
+from rgdagger.config.collect import SimConfig, TracksConfig
 
 SIM = SimConfig()
 TRACKS = TracksConfig()

@@ -9,10 +9,10 @@ import numpy as np
 import pytest
 import torch
 
+from rgdagger.config.train import TrainConfig
 from rgdagger.errors import CheckpointError, DataError
 from rgdagger.train.__main__ import main as train_cli
 from rgdagger.train.checkpoint import Checkpoint, card_path, load_checkpoint
-from rgdagger.train.config import TrainConfig
 from rgdagger.train.data import TrainingSet, member_rows, split_by_blocks
 from rgdagger.train.ensemble import StackedNet, stack_states
 from rgdagger.train.model import PilotNet

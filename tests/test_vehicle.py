@@ -6,8 +6,8 @@ import math
 
 import pytest
 
-from rgdagger.collect.config import SimConfig
 from rgdagger.collect.vehicle import VehicleState, bicycle_step, check_steer, wheel_angle
+from rgdagger.config.collect import SimConfig
 
 SIM = SimConfig()
 

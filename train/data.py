@@ -15,8 +15,8 @@ from typing import Any
 
 import numpy as np
 
+from rgdagger.datasets.network_input import INPUT_SHAPE
 from rgdagger.errors import DataError
-from rgdagger.train.model import INPUT_SHAPE
 
 DATASET_VERSION = 2
 """Newest dataset.json version this reader understands (1 named a set by ``sha256``)."""

@@ -21,11 +21,11 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
+from rgdagger.datasets.network_input import INPUT_SHAPE
 from rgdagger.train.model import (
     CONV_LAYERS,
     DROPOUT,
     FC_LAYERS,
-    INPUT_SHAPE,
     PARAM_NAMES,
     PilotNet,
     normalise,

@@ -12,9 +12,6 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
-INPUT_SHAPE = (66, 200, 3)
-"""(height, width, channels) of a network input frame (RGB uint8)."""
-
 CONV_LAYERS = (  # (in_channels, out_channels, kernel, stride)
     (3, 12, 5, 2),
     (12, 18, 5, 2),

@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-from rgdagger.train.model import INPUT_SHAPE
+from rgdagger.datasets.network_input import INPUT_SHAPE
 
 BAR_WIDTH = 8
 

@@ -25,9 +25,9 @@ from torch.nn import functional as F
 from tqdm.auto import tqdm
 
 import rgdagger
+from rgdagger.config.train import TrainConfig
 from rgdagger.errors import CheckpointError, DataError
 from rgdagger.train.checkpoint import Checkpoint
-from rgdagger.train.config import TrainConfig
 from rgdagger.train.data import Split, TrainingSet, member_rows, split_by_blocks
 from rgdagger.train.ensemble import StackedNet, stack_states
 from rgdagger.train.model import PARAM_NAMES, PilotNet, parameter_count

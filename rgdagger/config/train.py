@@ -8,7 +8,7 @@ from typing import Literal
 
 @dataclass(frozen=True)
 class TrainConfig:
-    """Adam + MSE on a built training set, with a validation split by track."""
+    """Adam + MSE on a built training set, with a validation split by blocks of steps."""
 
     epochs: int = 30
     """Maximum epochs."""
@@ -19,7 +19,8 @@ class TrainConfig:
     weight_decay: float = 0.0
     """Adam weight decay."""
     val_fraction: float = 0.15
-    """Fraction of tracks (not frames) held out for validation."""
+    """Fraction of each iteration's rows held out for validation, as whole blocks of 100 consecutive
+    steps of one track (not single frames, whose near-twins would leak)."""
     patience: int = 5
     """Early stopping: epochs without validation improvement."""
     members: int = 1

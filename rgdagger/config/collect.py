@@ -1,4 +1,4 @@
-"""Config sections of the simulator: vehicle, tracks, safety signals and the expert.
+"""Config sections of collection: vehicle, tracks, camera, safety signals, expert, decision rules.
 
 Defaults are the thesis's (chapter 3, Table 3.1) where it gives a value.
 """
@@ -200,3 +200,84 @@ class ExpertConfig:
             value = getattr(self, name)
             if not (math.isfinite(value) and value >= 0):
                 raise ValueError(f"expert.{name} must be >= 0, got {value!r}")
+
+
+@dataclass(frozen=True)
+class CameraConfig:
+    """A forward pinhole camera; frames are rendered at (height, width) on the CPU."""
+
+    width: int = 200
+    """Rendered width in pixels (the network takes 200)."""
+    height: int = 66
+    """Rendered height in pixels (the network takes 66)."""
+    fov_deg: float = 70.0
+    """Horizontal field of view."""
+    mount_height_m: float = 1.3
+    """Camera height above the road."""
+    pitch_deg: float = 8.0
+    """Downward tilt of the camera."""
+    view_distance_m: float = 60.0
+    """How far ahead road is drawn; distance haze hides the road's end there."""
+    texture_filter: Literal["auto", "nearest", "linear"] = "auto"
+    """Ground texture sampling: 'auto' is nearest below 320 px width (fast) and linear above."""
+    markings_center: bool = True
+    """Draw the dashed centre line where the theme has one."""
+    roadside_objects: bool = True
+    """Draw the theme's kerbs, posts and buildings."""
+
+    def __post_init__(self) -> None:
+        for name in ("width", "height"):
+            v = getattr(self, name)
+            if not isinstance(v, int) or not 16 <= v <= 4096:
+                raise ValueError(f"camera.{name} must be an integer in [16, 4096], got {v!r}")
+        if not 10.0 <= self.fov_deg <= 150.0:
+            raise ValueError(f"camera.fov_deg must be in [10, 150], got {self.fov_deg}")
+        if self.mount_height_m <= 0 or self.view_distance_m <= 0:
+            raise ValueError("camera.mount_height_m and view_distance_m must be positive")
+        if not 0.5 <= self.pitch_deg <= 45.0:
+            raise ValueError(f"camera.pitch_deg must be in [0.5, 45], got {self.pitch_deg}")
+        half_v = math.degrees(
+            math.atan(math.tan(math.radians(self.fov_deg / 2)) * self.height / self.width)
+        )
+        if self.pitch_deg + half_v >= 89.0:
+            raise ValueError(
+                f"camera.pitch_deg = {self.pitch_deg} with a vertical half-FOV of {half_v:.1f} "
+                "deg looks straight down"
+            )
+
+
+@dataclass(frozen=True)
+class RulesConfig:
+    """Hyperparameters of every decision rule; a rule reads only its own."""
+
+    beta0: float = 0.75
+    """Vanilla DAgger: β0, the expert's share at iteration 0."""
+    lam: float = 0.91
+    """Vanilla DAgger: decay, β_i = λ^i β0 (0.91 reproduces the thesis's t_full of 1387 s)."""
+    tau: float = 0.8
+    """Ensemble/Safe DAgger: discrepancy threshold on ‖mean − a_exp‖²."""
+    chi: float = 0.02
+    """Ensemble DAgger: doubt threshold on the ensemble variance."""
+    hg_offset_m: float = 0.9
+    """HG-DAgger: the expert takes over when |lateral offset| exceeds this."""
+    hg_heading_deg: float = 25.0
+    """HG-DAgger: ... or when |heading error| exceeds this."""
+    hg_release: float = 0.5
+    """HG-DAgger: hands back when both are below this fraction of their thresholds."""
+    safe_threshold: float = 0.5
+    """SafeDAgger: expert drives when the classifier's P(unsafe) exceeds this."""
+    doubt_scale: float = 0.02
+    """RG-doubt: variance at which the RG probability is left unscaled (familiar below)."""
+    doubt_floor: float = 0.0
+    """RG-doubt: smallest familiarity factor; the share of the RG probability kept even in the
+    most familiar states (0: a state the novice is sure of never hands control over)."""
+
+    def __post_init__(self) -> None:
+        for name in ("beta0", "lam", "hg_release", "safe_threshold", "doubt_floor"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and 0.0 <= v <= 1.0):
+                raise ValueError(f"rules.{name} must be in [0, 1], got {v!r}")
+        for name in ("tau", "chi", "hg_offset_m", "hg_heading_deg", "doubt_scale"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v > 0):
+                raise ValueError(f"rules.{name} must be positive, got {v!r}")

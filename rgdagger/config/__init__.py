@@ -1,7 +1,9 @@
 """The one config of a run: every stage's section, read from TOML with ``--set`` overrides.
 
-A command reads the sections it needs; every output records the whole resolved config, so
-any file can be traced to the settings and seed that made it.
+The sections live in this shared package (``collect``, ``datasets``, ``train``), not in the
+stages, so that every stage and the experiment planner read one schema without importing each
+other (docs/ARCHITECTURE.md). A command reads the sections it needs; every output records the
+whole resolved config, so any file can be traced to the settings and seed that made it.
 """
 
 from __future__ import annotations
@@ -11,13 +13,17 @@ from pathlib import Path
 from typing import Any
 
 from rgdagger import configlib
-from rgdagger.collect.camera_config import CameraConfig
-from rgdagger.collect.config import ExpertConfig, SignalsConfig, SimConfig, TracksConfig
-from rgdagger.collect.rules_config import RulesConfig
-from rgdagger.datasets.build import BuildConfig
-from rgdagger.datasets.config import LogConfig
-from rgdagger.datasets.select import SelectConfig
-from rgdagger.train.config import TrainConfig
+from rgdagger.algorithms import ALGORITHMS
+from rgdagger.config.collect import (
+    CameraConfig,
+    ExpertConfig,
+    RulesConfig,
+    SignalsConfig,
+    SimConfig,
+    TracksConfig,
+)
+from rgdagger.config.datasets import BuildConfig, LogConfig, SelectConfig
+from rgdagger.config.train import TrainConfig
 
 
 @dataclass(frozen=True)
@@ -36,12 +42,10 @@ class ExperimentConfig:
     """Where runs go: <runs_dir>/<config file stem>/seed_<s>/..."""
 
     def __post_init__(self) -> None:
-        from rgdagger.collect.rules import RULES
-
-        unknown = [a for a in self.algorithms if a not in RULES]
+        unknown = [a for a in self.algorithms if a not in ALGORITHMS]
         if unknown or not self.algorithms:
             raise ValueError(
-                f"experiment.algorithms: unknown {unknown} (known: {', '.join(RULES)})"
+                f"experiment.algorithms: unknown {unknown} (known: {', '.join(ALGORITHMS)})"
             )
         if not isinstance(self.iterations, int) or self.iterations < 0:
             raise ValueError(f"experiment.iterations must be >= 0, got {self.iterations!r}")

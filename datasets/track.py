@@ -1,6 +1,7 @@
 """A road: a seeded, uniformly sampled centreline with its width and visual theme.
 
-This module holds the data; generation lives in ``tracks.py`` and queries in ``geometry.py``.
+The log contract owns this description (a log records the road it was driven on); generation
+lives in ``rgdagger.collect.tracks`` and queries in ``rgdagger.collect.geometry``.
 """
 
 from __future__ import annotations
