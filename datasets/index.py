@@ -301,6 +301,33 @@ def check_same_schema(logs: Sequence[LogSummary]) -> None:
         )
 
 
+def find_logs(paths: Iterable[str | os.PathLike], *, include_partial: bool = True) -> list[Path]:
+    """The logs named: files as given, folders searched recursively for *.mcap (and, with
+    ``include_partial``, *.mcap.partial left by a crash when no complete file of that name
+    exists), in order. LogError when a path does not exist or nothing is found. Reports and
+    re-scoring leave partial drives out: half a drive would understate falls and t_full."""
+    out: list[Path] = []
+    names = [Path(p) for p in paths]
+    for path in names:
+        if path.is_dir():
+            found = sorted(path.rglob("*.mcap"))
+            complete = set(found)
+            found += [
+                p for p in sorted(path.rglob("*.mcap.partial"))
+                if include_partial and p.with_name(p.name[: -len(".partial")]) not in complete
+            ]  # fmt: skip
+            out += sorted(found)
+        elif path.is_file():
+            out.append(path)
+        else:
+            raise LogError(f"{path}: no such log file or folder")
+    if not out:
+        where = ", ".join(str(p) for p in names) or "(no paths given)"
+        raise LogError(f"no logs found in {where}: expected .mcap files or folders holding them")
+    seen: set[Path] = set()
+    return [p for p in out if not (p.resolve() in seen or seen.add(p.resolve()))]
+
+
 def index_logs(
     paths: Sequence[str | os.PathLike],
     *,

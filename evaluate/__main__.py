@@ -65,6 +65,7 @@ def _replay_args(p: argparse.ArgumentParser) -> None:
 
 
 def _replay_run(args: argparse.Namespace) -> int:
+    from rgdagger.datasets.index import find_logs
     from rgdagger.errors import ConfigError
     from rgdagger.evaluate import replay
 
@@ -77,7 +78,7 @@ def _replay_run(args: argparse.Namespace) -> int:
             f"--spawn and --serve both want port {args.grpc_port}: give the viewer another "
             f"with --viewer-port"
         )
-    logs = replay.find_logs(args.logs)
+    logs = find_logs(args.logs)
     report = None if args.quiet else (lambda s: print(s.summary(), file=sys.stderr))
     options = dict(
         session=args.session, strict=args.strict, window_s=args.window or None,
@@ -180,10 +181,9 @@ def _report_args(p: argparse.ArgumentParser) -> None:
 
 def _report_run(args: argparse.Namespace) -> int:
     from rgdagger.config import config_dict, load_config
-    from rgdagger.datasets.index import index_logs
-    from rgdagger.evaluate.replay import find_logs
-    from rgdagger.evaluate.report import write_report
-    from rgdagger.evaluate.reporting import split_index, write_drive_maps
+    from rgdagger.datasets.index import find_logs, index_logs
+    from rgdagger.evaluate.logs import split_index, write_drive_maps
+    from rgdagger.evaluate.tables import write_report
 
     cfg = load_config(args.config, args.overrides)
     logs = find_logs(args.logs, include_partial=False)
@@ -237,14 +237,14 @@ def _rescore_args(p: argparse.ArgumentParser) -> None:
 
 def _rescore_run(args: argparse.Namespace) -> int:
     from rgdagger.config import load_config
+    from rgdagger.datasets.index import find_logs
     from rgdagger.errors import ConfigError
-    from rgdagger.evaluate.replay import find_logs
-    from rgdagger.evaluate.reporting import rescore_logs
+    from rgdagger.evaluate.logs import rescore_logs
 
     if args.rule is None and args.checkpoint is None and not args.attached:
         raise ConfigError("rescore: give --rule NAME, --checkpoint CKPT and/or --attached")
     cfg = load_config(args.config, args.overrides)
-    from rgdagger.evaluate.reporting import table_markdown
+    from rgdagger.evaluate.tables import frame_markdown
 
     table = rescore_logs(
         find_logs(args.logs, include_partial=False),
@@ -255,7 +255,7 @@ def _rescore_run(args: argparse.Namespace) -> int:
         attached=args.attached,
         out=args.out,
     )
-    print(table_markdown(table.with_columns(pl_basename(table))), end="")
+    print(frame_markdown(table.with_columns(pl_basename(table))), end="")
     return 0
 
 

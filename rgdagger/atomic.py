@@ -49,3 +49,8 @@ def write_bytes_atomic(path: str | os.PathLike[str], data: bytes, *, fsync: bool
     with atomic_write(path, fsync=fsync) as tmp:
         tmp.write_bytes(data)
     return Path(path)
+
+
+def write_text_atomic(path: str | os.PathLike[str], text: str) -> Path:
+    """Write ``text`` (UTF-8) to ``path`` through :func:`atomic_write`; returns ``path``."""
+    return write_bytes_atomic(path, text.encode("utf-8"))

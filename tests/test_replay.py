@@ -17,6 +17,7 @@ import rerun as rr
 from rerun.chunk import RrdReader
 
 from rgdagger.config.datasets import LogConfig
+from rgdagger.datasets.index import find_logs
 from rgdagger.datasets.log import LogReader
 from rgdagger.datasets.synthetic import write_synthetic_log
 from rgdagger.errors import LogError
@@ -26,7 +27,6 @@ from rgdagger.evaluate.replay import (
     Sinks,
     change_rows,
     controller_runs,
-    find_logs,
     gap_rows,
     log_stem,
     media_type,

@@ -12,7 +12,7 @@ import pytest
 
 from rgdagger.errors import DataError
 from rgdagger.evaluate import plots
-from rgdagger.evaluate import report as r
+from rgdagger.evaluate import tables as r
 from rgdagger.evaluate.metrics import eval_metrics, train_metrics
 
 DT = 0.2

@@ -14,7 +14,7 @@ from rgdagger.config import load_config
 from rgdagger.datasets.log import LogReader
 from rgdagger.errors import DataError
 from rgdagger.evaluate.__main__ import main as evaluate_cli
-from rgdagger.evaluate.reporting import rescore_logs, split_index
+from rgdagger.evaluate.logs import rescore_logs, split_index
 from rgdagger.evaluate.rescore import novice_error, rescore_rule, switches_of
 
 TINY = ["tracks.train_tracks=2", "tracks.train_seconds=8", "tracks.test_seconds=6"]
@@ -150,7 +150,7 @@ def test_bad_outputs_and_names_fail_before_work(logs, tmp_path, capsys):
 
 
 def test_reports_leave_partial_drives_out(logs, tmp_path):
-    from rgdagger.evaluate.replay import find_logs
+    from rgdagger.datasets.index import find_logs
 
     folder = tmp_path / "run"
     folder.mkdir()

@@ -1,4 +1,5 @@
-"""The I/O edge of evaluation: logs in, report tables and re-scoring tables out."""
+"""Evaluation's I/O edge: logs in (the index split, drive maps, a novice's predictions on
+logged frames), re-scoring tables out. The tables themselves are built in ``tables``."""
 
 from __future__ import annotations
 
@@ -8,10 +9,17 @@ from pathlib import Path
 import numpy as np
 import polars as pl
 
+from rgdagger.atomic import atomic_write, write_text_atomic
+from rgdagger.collect.pictures import plot_track_topdown
+from rgdagger.collect.rules import make_rule
 from rgdagger.collect.session import BASE_ALGORITHM, rule_rng
 from rgdagger.config import Config
+from rgdagger.datasets.index import file_kind
+from rgdagger.datasets.log import LogReader
 from rgdagger.datasets.network_input import to_network_input
 from rgdagger.errors import DataError
+from rgdagger.evaluate.rescore import novice_error, rescore_rule, switches_of, track_starts_of
+from rgdagger.evaluate.tables import frame_markdown
 
 
 def split_index(frame: pl.DataFrame) -> tuple[pl.DataFrame, pl.DataFrame]:
@@ -31,9 +39,6 @@ def split_index(frame: pl.DataFrame) -> tuple[pl.DataFrame, pl.DataFrame]:
 def write_drive_maps(logs: Sequence[Path], out_dir: Path) -> list[Path]:
     """A top-down map per algorithm of its newest training drive's first track: the road,
     the path coloured by who drove, the falls (``out_dir/<algo>_iter_NN.png``)."""
-    from rgdagger.collect.pictures import plot_track_topdown
-    from rgdagger.datasets.log import LogReader
-
     newest: dict[str, tuple[int, Path]] = {}
     for path in logs:
         reader = LogReader(path)
@@ -71,23 +76,6 @@ def _predict_log(novice, reader, steps: list[int], chunk: int = 256) -> np.ndarr
     return np.concatenate(out) if out else np.zeros(0)
 
 
-def table_markdown(table: pl.DataFrame) -> str:
-    """A polars frame as a Markdown table (floats with three decimals)."""
-    cols = table.columns
-    lines = ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
-    for row in table.iter_rows():
-        cells = [f"{v:.3f}" if isinstance(v, float) else ("" if v is None else str(v))
-                 for v in row]  # fmt: skip
-        lines.append("| " + " | ".join(cells) + " |")
-    return "\n".join(lines) + "\n"
-
-
-def _atomic_write(path: Path, text: str) -> None:
-    tmp = path.with_name(f".{path.name}.partial")
-    tmp.write_text(text)
-    tmp.replace(path)
-
-
 def rescore_logs(
     logs: Sequence[Path],
     cfg: Config,
@@ -100,15 +88,11 @@ def rescore_logs(
 ) -> pl.DataFrame:
     """One row per log: logged expert time and switches, and what ``rule`` (with ``cfg.rules``)
     and/or a novice would have done. Writes rescore.md/.csv to ``out`` when given."""
-    from rgdagger.collect.rules import make_rule
-    from rgdagger.datasets.index import file_kind
-    from rgdagger.datasets.log import LogReader
-    from rgdagger.evaluate.rescore import novice_error, rescore_rule, switches_of, track_starts_of
 
     chosen = make_rule(rule, cfg.rules) if rule is not None else None
     fixed = None
     if checkpoint is not None:
-        from rgdagger.train.novice import load_novice
+        from rgdagger.train.novice import load_novice  # torch: only a novice needs it
 
         fixed = load_novice(checkpoint)
     rows = []
@@ -148,7 +132,7 @@ def rescore_logs(
                 att = reader.novice_checkpoint()
                 if att is None:
                     raise DataError(f"{path}: no novice attached (an iteration-0 drive)")
-                from rgdagger.train.novice import load_novice_bytes
+                from rgdagger.train.novice import load_novice_bytes  # torch, as above
 
                 novice = load_novice_bytes(att.weights, att.card)
             pred = _predict_log(novice, reader, steps["step"].to_list())
@@ -161,8 +145,7 @@ def rescore_logs(
     table = pl.DataFrame(rows)
     if out is not None:
         out.mkdir(parents=True, exist_ok=True)
-        _atomic_write(out / "rescore.md", table_markdown(table))
-        tmp = out / ".rescore.csv.partial"
-        table.write_csv(tmp)
-        tmp.replace(out / "rescore.csv")
+        write_text_atomic(out / "rescore.md", frame_markdown(table))
+        with atomic_write(out / "rescore.csv") as tmp:
+            table.write_csv(tmp)
     return table

@@ -30,7 +30,7 @@ from pathlib import Path
 
 import polars as pl
 
-from rgdagger.atomic import atomic_write
+from rgdagger.atomic import atomic_write, write_text_atomic
 from rgdagger.errors import DataError
 from rgdagger.evaluate import plots
 from rgdagger.evaluate.metrics import (
@@ -108,6 +108,17 @@ def markdown_table(
         *("| " + " | ".join(_escape(c) for c in r) + " |" for r in rows),
     ]
     return "\n".join(lines) + "\n"
+
+
+def frame_markdown(frame: pl.DataFrame, decimals: int = 3) -> str:
+    """A polars frame as a Markdown table: text left, numbers right, floats with ``decimals``
+    decimals, nulls empty (the re-scoring tables)."""
+    numeric = [dtype.is_numeric() for dtype in frame.dtypes]
+    rows = [
+        ["" if v is None else f"{v:.{decimals}f}" if isinstance(v, float) else str(v) for v in row]
+        for row in frame.iter_rows()
+    ]
+    return markdown_table(frame.columns, rows, ["r" if n else "l" for n in numeric])
 
 
 # --- tables ----------------------------------------------------------------------------------
@@ -417,25 +428,15 @@ def sources_table(*indexes: pl.DataFrame) -> Table:
 # --- writing ---------------------------------------------------------------------------------
 
 
-def _atomic_write(path: Path, write: Callable[[Path], object]) -> Path:
-    """Write through `write(tmp)` to a temporary name beside `path`, then rename it."""
-    with atomic_write(path) as tmp:
-        write(tmp)
-    return path
-
-
-def atomic_write_text(path: Path, text: str) -> Path:
-    """Write text so that `path` is either absent/old or complete, never half written."""
-    return _atomic_write(Path(path), lambda tmp: tmp.write_text(text, encoding="utf-8"))
-
-
 def write_table(table: Table, out_dir: Path) -> tuple[Path, Path]:
     """Write ``<name>.md`` (title, table, caption) and ``<name>.csv``; return both paths."""
     out_dir = Path(out_dir)
-    md = atomic_write_text(
+    md = write_text_atomic(
         out_dir / f"{table.name}.md", f"# {table.title}\n\n{table.markdown}\n{table.caption}\n"
     )
-    csv = _atomic_write(out_dir / f"{table.name}.csv", table.frame.write_csv)
+    csv = out_dir / f"{table.name}.csv"
+    with atomic_write(csv) as tmp:
+        table.frame.write_csv(tmp)
     return md, csv
 
 
@@ -499,8 +500,9 @@ def write_report(
     table_dir, plot_dir = out_dir / "tables", out_dir / "plots"
     for table in [*tables, sources]:
         write_table(table, table_dir)
-    _atomic_write(table_dir / "train_metrics.csv", train.write_csv)
-    _atomic_write(table_dir / "test_metrics.csv", test.write_csv)
+    for name, frame in (("train_metrics", train), ("test_metrics", test)):
+        with atomic_write(table_dir / f"{name}.csv") as tmp:
+            frame.write_csv(tmp)
     figures = plots.write_plots(train, test, plot_dir, exclude_iterations)
 
     data_seeds = sorted(
@@ -540,4 +542,4 @@ def write_report(
         "## Config\n",
         _config_block(config),
     ]
-    return atomic_write_text(out_dir / "report.md", "\n".join(lines))
+    return write_text_atomic(out_dir / "report.md", "\n".join(lines))
