@@ -67,7 +67,9 @@ def _replay_args(p: argparse.ArgumentParser) -> None:
 def _replay_run(args: argparse.Namespace) -> int:
     from rgdagger.datasets.index import find_logs
     from rgdagger.errors import ConfigError
-    from rgdagger.evaluate import replay
+    from rgdagger.evaluate import replay  # rerun: only replay needs it
+    from rgdagger.evaluate.entities import log_stem
+    from rgdagger.evaluate.viewer import start_server
 
     if args.batch_steps < 1:
         raise ConfigError(f"--batch-steps must be >= 1, got {args.batch_steps}")
@@ -87,7 +89,7 @@ def _replay_run(args: argparse.Namespace) -> int:
     server = None
     try:
         if args.serve:
-            server = replay.start_server(
+            server = start_server(
                 args.bind, args.grpc_port, args.web_port, args.server_memory_limit
             )
         live = args.spawn or server is not None
@@ -103,7 +105,7 @@ def _replay_run(args: argparse.Namespace) -> int:
         else:  # default: LOG.rrd next to each log
             stats = []
             for log in logs:
-                out = log.with_name(f"{replay.log_stem(log)}.rrd")
+                out = log.with_name(f"{log_stem(log)}.rrd")
                 stats += replay.replay_logs([log], replay.Sinks(rrd=out), **options)
         if server is not None:
             viewer = f"{server.web_url}/?url={quote(server.grpc_url, safe='')}"

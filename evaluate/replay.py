@@ -25,10 +25,6 @@ from __future__ import annotations
 
 import math
 import os
-import shutil
-import socket
-import subprocess
-import sys
 import time
 import uuid
 import warnings
@@ -46,191 +42,31 @@ import rerun.blueprint as rrb
 from rgdagger.datasets.log import LogReader, LogWarning
 from rgdagger.datasets.records import DriveEvent, RoadRecord
 from rgdagger.errors import LogError
-
-__all__ = [
-    "APPLICATION_ID",
-    "CONTROLLER_COLOURS",
-    "Entities",
-    "ReplayStats",
-    "Server",
-    "Sinks",
-    "change_rows",
-    "controller_runs",
-    "gap_rows",
-    "log_stem",
-    "media_type",
-    "open_recording",
-    "replay_blueprint",
-    "replay_log",
-    "replay_logs",
-    "rerun_cli",
-    "session_root",
-    "start_server",
-    "wait_for_port",
-]
-
-APPLICATION_ID = "rgdagger"
-"""Rerun application id of every replay (blueprints are per application)."""
-
-EXPERT_COLOUR = 0xE69F00FF
-"""Orange (Okabe-Ito): the expert, wherever a controller is drawn."""
-NOVICE_COLOUR = 0x56B4E9FF
-"""Sky blue (Okabe-Ito): the novice."""
-APPLIED_COLOUR = 0xF0F0F0FF
-FALL_COLOUR = 0xFF3B30FF
-QUERIED_COLOUR = 0xCC79A7FF
-NOT_QUERIED_COLOUR = 0x555555FF
-ROAD_EDGE_COLOUR = 0xDDDDDDFF
-ROAD_CENTRE_COLOUR = 0xF0E442FF
-CONTROLLER_COLOURS: dict[str, int] = {"expert": EXPERT_COLOUR, "novice": NOVICE_COLOUR}
-"""RGBA of each controller (path, car, state lane)."""
-
-_EVENT_STYLE: dict[str, tuple[str, int | None]] = {
-    "fall": ("WARN", FALL_COLOUR),
-    "reset": ("INFO", None),
-    "takeover": ("INFO", EXPERT_COLOUR),
-    "handback": ("INFO", NOVICE_COLOUR),
-    "track_start": ("DEBUG", None),
-    "track_end": ("DEBUG", None),
-}
-"""Event kind -> (TextLog level, colour)."""
-
-_MEDIA_TYPES = {"jpeg": "image/jpeg", "jpg": "image/jpeg", "png": "image/png"}
-CAR_ARROW_M = 4.0
-"""Length of the car's heading arrow on the map, m."""
-
-
-def _rgba(colours: Sequence[int]) -> np.ndarray:
-    """0xRRGGBBAA values as the uint32 array Rerun reads unambiguously."""
-    return np.asarray(colours, dtype=np.uint32)
-
-
-def media_type(frame_format: str) -> str | None:
-    """The MIME type of a logged frame format ('jpeg' -> 'image/jpeg'); None if unknown."""
-    return _MEDIA_TYPES.get(frame_format.lower())
-
-
-# =============================================================================================
-# pure helpers (no I/O)
-
-
-def gap_rows(valid: np.ndarray, carry: bool = False) -> tuple[np.ndarray, np.ndarray, bool]:
-    """Rows of a gapped series: (rows with a value, rows where a gap starts, carry).
-
-    A gap starts at a missing row whose previous row (``carry`` for the first) had a value; a
-    ``Clear`` logged there ends the plotted line, so missing values show as holes, not zeros.
-    ``carry`` out is whether the last row had a value (pass it to the next batch).
-    """
-    valid = np.asarray(valid, dtype=bool)
-    if valid.size == 0:
-        return np.empty(0, np.int64), np.empty(0, np.int64), carry
-    previous = np.empty_like(valid)
-    previous[0] = carry
-    previous[1:] = valid[:-1]
-    starts = ~valid & previous
-    return np.flatnonzero(valid), np.flatnonzero(starts), bool(valid[-1])
-
-
-def change_rows(labels: np.ndarray, previous: object = None) -> np.ndarray:
-    """Rows whose label differs from the row before (``previous`` for the first row)."""
-    labels = np.asarray(labels)
-    if labels.size == 0:
-        return np.empty(0, np.int64)
-    changed = np.empty(labels.shape, dtype=bool)
-    changed[0] = previous is None or labels[0] != previous
-    changed[1:] = labels[1:] != labels[:-1]
-    return np.flatnonzero(changed)
-
-
-def controller_runs(labels: np.ndarray) -> list[tuple[int, int]]:
-    """Maximal runs of equal labels as half-open (start, end) row ranges, in order."""
-    starts = change_rows(labels)
-    if not len(starts):
-        return []
-    ends = np.append(starts[1:], len(labels))
-    return [(int(a), int(b)) for a, b in zip(starts, ends, strict=True)]
-
-
-def log_stem(path: Path) -> str:
-    """A log's name without .mcap / .mcap.partial (drive.mcap -> drive)."""
-    name = path.name
-    for suffix in (".partial", ".mcap"):
-        if name.endswith(suffix):
-            name = name[: -len(suffix)]
-    return name or "log"
-
-
-def session_root(iteration: int, path: Path, taken: Sequence[str] = ()) -> str:
-    """Entity root of a log in a session recording: ``iter_NN/<stem>`` (e.g. ``iter_03/drive``
-    and ``iter_03/test``), with ``_2``, ``_3`` ... appended if ``taken`` already holds it."""
-    base = f"iter_{iteration:02d}/{rr.escape_entity_path_part(log_stem(path))}"
-    root, n = base, 1
-    while root in taken:
-        n += 1
-        root = f"{base}_{n}"
-    return root
-
-
-def _join(root: str, *parts: str) -> str:
-    path = "/".join(p.strip("/") for p in (root, *parts) if p.strip("/"))
-    return "/" + path
-
-
-@dataclass(frozen=True)
-class Entities:
-    """Entity paths of one log's replay under ``root`` ('' or '/' for the recording root)."""
-
-    root: str = ""
-
-    def __getitem__(self, sub: str) -> str:
-        return _join(self.root, sub)
-
-    @property
-    def base(self) -> str:
-        return _join(self.root)
-
-    camera = property(lambda self: self["camera"])
-    steering = property(lambda self: self["steering"])
-    signals = property(lambda self: self["signals"])
-    geometry = property(lambda self: self["geometry"])
-    rule = property(lambda self: self["rule"])
-    controller = property(lambda self: self["controller"])
-    events = property(lambda self: self["events"])
-    map = property(lambda self: self["map"])
-
-
-@dataclass(frozen=True)
-class Series:
-    """A scalar series: entity (under the root), source column, legend name, colour, scale."""
-
-    entity: str
-    column: str
-    name: str
-    colour: int
-    scale: float = 1.0
-    width: float = 1.5
-
-
-SERIES: tuple[Series, ...] = (
-    Series("steering/expert", "expert_steer", "expert", EXPERT_COLOUR, width=2.0),
-    Series("steering/novice", "novice_mean", "novice", NOVICE_COLOUR, width=2.0),
-    Series("steering/applied", "applied_steer", "applied", APPLIED_COLOUR, width=1.0),
-    Series("signals/signal_lane", "signal_lane", "signalLane", 0x009E73FF),
-    Series("signals/signal_orient", "signal_orient", "signalOrient", 0xD55E00FF),
-    Series("geometry/boundary_distance", "boundary_distance", "boundary distance (m)", 0x0072B2FF),
-    Series("geometry/heading_error_deg", "heading_error", "heading error (deg)", 0xCC79A7FF,
-           scale=180.0 / math.pi),
-    Series("rule/z", "rule_z", "z", 0xBBBBBBFF),
-    Series("rule/beta", "rule_beta", "beta", 0xE69F00FF),
-    Series("rule/p", "rule_p", "p", 0x009E73FF),
-    Series("rule/discrepancy", "rule_discrepancy", "discrepancy", 0xD55E00FF),
-    Series("rule/doubt", "rule_doubt", "doubt", 0x56B4E9FF),
-    Series("rule/safety", "rule_safety", "P(unsafe) (safety)", 0xCC79A7FF),
-    Series("rule/novice_var", "novice_var", "novice variance", 0x0072B2FF),
-    Series("rule/novice_p_unsafe", "novice_p_unsafe", "novice P(unsafe)", 0xF0E442FF),
-)  # fmt: skip
-"""Every scalar series of a replay; a column missing from the log is skipped."""
-
+from rgdagger.evaluate.entities import (
+    APPLICATION_ID,
+    APPLIED_COLOUR,
+    CAR_ARROW_M,
+    CONTROLLER_COLOURS,
+    EVENT_STYLE,
+    EXPERT_COLOUR,
+    FALL_COLOUR,
+    NOT_QUERIED_COLOUR,
+    NOVICE_COLOUR,
+    QUERIED_COLOUR,
+    ROAD_CENTRE_COLOUR,
+    ROAD_EDGE_COLOUR,
+    SERIES,
+    Entities,
+    change_rows,
+    controller_runs,
+    gap_rows,
+    log_stem,
+    media_type,
+    replay_blueprint,
+    rgba,
+    session_root,
+)
+from rgdagger.evaluate.viewer import spawn_viewer
 
 # =============================================================================================
 # replay of one log
@@ -328,14 +164,14 @@ class _LogReplay:
         rec.log(
             e["controller/in_control"],
             rr.StateConfiguration(values=["expert", "novice"], labels=["expert", "novice"],
-                                  colors=_rgba([EXPERT_COLOUR, NOVICE_COLOUR])),
+                                  colors=rgba([EXPERT_COLOUR, NOVICE_COLOUR])),
             static=True,
         )  # fmt: skip
         rec.log(
             e["controller/expert_queried"],
             rr.StateConfiguration(values=["queried", "not queried"],
                                   labels=["expert queried", "not queried"],
-                                  colors=_rgba([QUERIED_COLOUR, NOT_QUERIED_COLOUR])),
+                                  colors=rgba([QUERIED_COLOUR, NOT_QUERIED_COLOUR])),
             static=True,
         )  # fmt: skip
         # The map is y-up; the 2D view is y-down: mirror it once, here.
@@ -389,7 +225,7 @@ class _LogReplay:
             indexes=index,
             columns=rr.LineStrips2D.columns(
                 strips=strips,
-                colors=_rgba([ROAD_EDGE_COLOUR, ROAD_EDGE_COLOUR, ROAD_CENTRE_COLOUR]),
+                colors=rgba([ROAD_EDGE_COLOUR, ROAD_EDGE_COLOUR, ROAD_CENTRE_COLOUR]),
                 radii=[0.15, 0.15, 0.06],
                 labels=["", "", f"{road.track_id} ({road.theme})"],
             ).partition([3]),
@@ -405,7 +241,7 @@ class _LogReplay:
                 self.e["map/path"],
                 indexes=index,
                 columns=rr.LineStrips2D.columns(
-                    strips=strips, colors=_rgba(colours), radii=np.full(len(strips), 0.35)
+                    strips=strips, colors=rgba(colours), radii=np.full(len(strips), 0.35)
                 ).partition([len(strips)]),
             )
         falls = xy[fall.astype(bool)]
@@ -413,7 +249,7 @@ class _LogReplay:
             self.e["map/falls"],
             indexes=index,
             columns=rr.Points2D.columns(
-                positions=falls, colors=_rgba([FALL_COLOUR] * len(falls)),
+                positions=falls, colors=rgba([FALL_COLOUR] * len(falls)),
                 radii=np.full(len(falls), 1.0),
             ).partition([len(falls)]),
         )  # fmt: skip
@@ -529,7 +365,7 @@ class _LogReplay:
             chunk = events[start : start + self.batch]
             texts, levels, colours = [], [], []
             for ev in chunk:
-                level, colour = _EVENT_STYLE.get(ev.kind, ("INFO", None))
+                level, colour = EVENT_STYLE.get(ev.kind, ("INFO", None))
                 track = ids.get(ev.track_index, str(ev.track_index))
                 detail = f": {ev.detail}" if ev.detail else ""
                 texts.append(f"{ev.kind} (track {ev.track_index} {track}, step {ev.step}){detail}")
@@ -541,7 +377,7 @@ class _LogReplay:
                     rr.TimeColumn("step", sequence=[ev.step for ev in chunk]),
                     rr.TimeColumn("sim_time", duration=np.array([ev.sim_time for ev in chunk])),
                 ],
-                columns=rr.TextLog.columns(text=texts, level=levels, color=_rgba(colours)),
+                columns=rr.TextLog.columns(text=texts, level=levels, color=rgba(colours)),
             )
 
 
@@ -570,77 +406,6 @@ def replay_log(
     """Send one log to ``rec`` under the entity ``root`` (see the module docstring for the
     entities), ``batch_steps`` steps per ``send_columns`` chunk."""
     return _LogReplay(reader, rec, root, batch_steps).send()
-
-
-# =============================================================================================
-# blueprint
-
-
-def _window(window_s: float | None, dt: float) -> list[rr.VisibleTimeRange] | None:
-    if not window_s:
-        return None
-    back, ahead = window_s, window_s / 4
-    steps_back, steps_ahead = max(round(back / dt), 1), max(round(ahead / dt), 1)
-    return [
-        rr.VisibleTimeRange("sim_time", start=rr.TimeRangeBoundary.cursor_relative(seconds=-back),
-                            end=rr.TimeRangeBoundary.cursor_relative(seconds=ahead)),
-        rr.VisibleTimeRange("step", start=rr.TimeRangeBoundary.cursor_relative(seq=-steps_back),
-                            end=rr.TimeRangeBoundary.cursor_relative(seq=steps_ahead)),
-        rr.VisibleTimeRange("wall_time", start=rr.TimeRangeBoundary.cursor_relative(seconds=-back),
-                            end=rr.TimeRangeBoundary.cursor_relative(seconds=ahead)),
-    ]  # fmt: skip
-
-
-def _layout(root: str, name: str, window_s: float | None, dt: float) -> rrb.Container:
-    e = Entities(root)
-    window = _window(window_s, dt)
-    plots = rrb.Vertical(
-        rrb.TimeSeriesView(
-            origin=e.steering, name="steering: expert / novice / applied",
-            axis_y=rrb.ScalarAxis(range=(-1.05, 1.05), zoom_lock=True), time_ranges=window,
-        ),
-        rrb.Tabs(
-            rrb.TimeSeriesView(origin=e.signals, name="signals",
-                               axis_y=rrb.ScalarAxis(range=(-0.05, 1.05)), time_ranges=window),
-            rrb.TimeSeriesView(origin=e.geometry, name="boundary distance / heading error",
-                               time_ranges=window),
-            rrb.TimeSeriesView(origin=e.rule, name="rule inputs", time_ranges=window),
-            active_tab=0,
-        ),
-        rrb.StateTimelineView(origin=e.controller, name="controller", time_ranges=window),
-        rrb.Tabs(
-            rrb.TextLogView(origin=e.events, name="events"),
-            rrb.TextDocumentView(origin=e["log"], name="log"),
-            active_tab=0,
-        ),
-        row_shares=[3, 2.5, 1.2, 2],
-    )  # fmt: skip
-    views = rrb.Vertical(
-        rrb.Spatial2DView(origin=e.camera, name="camera"),
-        rrb.Spatial2DView(origin=e.base, contents=[f"{e.map}/**"], name="map (top-down)",
-                          background=[24, 24, 24]),
-        row_shares=[1, 1.5],
-    )  # fmt: skip
-    return rrb.Horizontal(views, plots, column_shares=[2, 3], name=name)
-
-
-def replay_blueprint(
-    roots: Sequence[str] = ("",), *, names: Sequence[str] | None = None,
-    window_s: float | None = 30.0, dt: float = 0.2,
-) -> rrb.Blueprint:  # fmt: skip
-    """The viewer layout: camera and top-down map on the left; steering, signals (tabs with
-    geometry and rule inputs), controller lanes and events on the right. One tab per root in a
-    session. ``window_s``: the plots follow the time cursor with that much history (None:
-    the whole log)."""
-    names = list(names) if names is not None else [r or "replay" for r in roots]
-    layouts = [_layout(r, n, window_s, dt) for r, n in zip(roots, names, strict=True)]
-    top = layouts[0] if len(layouts) == 1 else rrb.Tabs(*layouts, active_tab=0)
-    return rrb.Blueprint(
-        top,
-        rrb.TimePanel(timeline="sim_time", state="expanded"),
-        rrb.BlueprintPanel(state="collapsed"),
-        rrb.SelectionPanel(state="collapsed"),
-    )
 
 
 # =============================================================================================
@@ -715,7 +480,7 @@ def replay_logs(
         sinks.rrd.mkdir(parents=True, exist_ok=True)
     live: list[Callable[[], object]] = []
     if sinks.spawn:
-        _spawn_viewer(sinks.viewer_port)
+        spawn_viewer(sinks.viewer_port)
         url = f"rerun+http://127.0.0.1:{sinks.viewer_port}/proxy"
         live.append(lambda: rr.GrpcSink(url))
     if sinks.grpc_url is not None:
@@ -796,103 +561,3 @@ def _abandon(rec: rr.RecordingStream, partial: Path | None) -> None:
 
 def _open(path: Path, strict: bool) -> LogReader:
     return LogReader(path, allow_damaged=not strict)
-
-
-# --- live viewers ----------------------------------------------------------------------------
-
-
-def rerun_cli() -> str:
-    """Path of the ``rerun`` executable (next to this Python, else on PATH)."""
-    local = Path(sys.executable).with_name("rerun")
-    if local.is_file():
-        return str(local)
-    found = shutil.which("rerun")
-    if found is None:
-        raise LogError("the `rerun` viewer executable was not found (pip install rerun-sdk)")
-    return found
-
-
-def _spawn_viewer(port: int) -> None:
-    """Start a native viewer on ``port`` (reused if one is already listening)."""
-    rr.spawn(port=port, connect=False, executable_path=rerun_cli())
-
-
-def wait_for_port(host: str, port: int, timeout_s: float = 15.0,
-                  alive: Callable[[], bool] = lambda: True) -> None:  # fmt: skip
-    """Block until ``host:port`` accepts TCP connections (LogError after ``timeout_s``)."""
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if not alive():
-            raise LogError(f"the rerun server on {host}:{port} exited while starting")
-        try:
-            with socket.create_connection((host, port), timeout=0.5):
-                return
-        except OSError:
-            time.sleep(0.1)
-    raise LogError(f"the rerun server on {host}:{port} did not start within {timeout_s:.0f} s")
-
-
-@dataclass
-class Server:
-    """A ``rerun --serve-web`` process (gRPC proxy + web viewer) bound to ``bind``."""
-
-    process: subprocess.Popen
-    bind: str
-    grpc_port: int
-    web_port: int
-
-    @property
-    def grpc_url(self) -> str:
-        host = "127.0.0.1" if self.bind in ("0.0.0.0", "::", "") else self.bind
-        return f"rerun+http://{_url_host(host)}:{self.grpc_port}/proxy"
-
-    @property
-    def web_url(self) -> str:
-        host = "127.0.0.1" if self.bind in ("0.0.0.0", "::", "") else self.bind
-        return f"http://{_url_host(host)}:{self.web_port}"
-
-    def stop(self) -> None:
-        """Stop the server and every process it started (its whole process group)."""
-        import signal
-
-        group = self.process.pid
-        for sig in (signal.SIGTERM, signal.SIGKILL):
-            try:
-                os.killpg(group, sig)
-            except (ProcessLookupError, PermissionError):
-                break
-            deadline = time.monotonic() + 5.0
-            while time.monotonic() < deadline:
-                self.process.poll()  # reap the script
-                try:
-                    os.killpg(group, 0)
-                except ProcessLookupError:
-                    return
-                time.sleep(0.05)
-
-
-def _url_host(host: str) -> str:
-    return f"[{host}]" if ":" in host else host
-
-
-def start_server(bind: str = "127.0.0.1", grpc_port: int = 9876, web_port: int = 9090,
-                 memory_limit: str = "1GiB") -> Server:  # fmt: skip
-    """Start ``rerun --serve-web`` bound to ``bind`` (localhost by default) and wait for it."""
-    cmd = [
-        rerun_cli(), "--serve-web", "--bind", bind, "--port", str(grpc_port),
-        "--web-viewer-port", str(web_port), "--server-memory-limit", memory_limit,
-    ]  # fmt: skip
-    env = {**os.environ, "RERUN_ANALYTICS": "off"}
-    # its own process group: the `rerun` script starts the viewer binary as a child, and
-    # stopping the group stops both (stopping the script alone left the server running)
-    proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
-                            stderr=subprocess.DEVNULL, env=env,
-                            start_new_session=True)  # fmt: skip
-    server = Server(proc, bind, grpc_port, web_port)
-    host = "127.0.0.1" if bind in ("0.0.0.0", "::", "") else bind
-    try:
-        wait_for_port(host, grpc_port, alive=lambda: proc.poll() is None)
-    except BaseException:
-        server.stop()
-        raise
-    return server

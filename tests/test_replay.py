@@ -22,19 +22,18 @@ from rgdagger.datasets.log import LogReader
 from rgdagger.datasets.synthetic import write_synthetic_log
 from rgdagger.errors import LogError
 from rgdagger.evaluate import __main__ as cli
-from rgdagger.evaluate import replay
-from rgdagger.evaluate.replay import (
-    Sinks,
+from rgdagger.evaluate import replay, viewer
+from rgdagger.evaluate.entities import (
     change_rows,
     controller_runs,
     gap_rows,
     log_stem,
     media_type,
-    replay_logs,
     session_root,
 )
+from rgdagger.evaluate.replay import Sinks, replay_logs
 
-RERUN = str(Path(replay.rerun_cli()))
+RERUN = str(Path(viewer.rerun_cli()))
 ENV = {**os.environ, "RERUN_ANALYTICS": "off"}
 
 
@@ -373,9 +372,9 @@ def test_cli_serve_binds_localhost_and_spawn_streams(tmp_path: Path, monkeypatch
 
     # --spawn: the viewer is started, then the recording is streamed to it over gRPC (a served
     # proxy stands in for the native viewer, which cannot open a window here).
-    server = replay.start_server(grpc_port=_free_port(), web_port=_free_port())
+    server = viewer.start_server(grpc_port=_free_port(), web_port=_free_port())
     spawned = []
-    monkeypatch.setattr(replay, "_spawn_viewer", spawned.append)
+    monkeypatch.setattr(replay, "spawn_viewer", spawned.append)
     try:
         out = tmp_path / "both.rrd"
         args = ["replay", str(log), "--spawn", "--viewer-port", str(server.grpc_port)]
