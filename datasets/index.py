@@ -22,7 +22,7 @@ import warnings
 from collections.abc import Iterable, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 import polars as pl
@@ -174,7 +174,9 @@ class IndexCache:
 
 
 # --- one log -------------------------------------------------------------------------------
-def file_kind(track_kinds: Sequence[str], track_ids: Iterable[str] = ()) -> str:
+def file_kind(
+    track_kinds: Sequence[str], track_ids: Iterable[str] = ()
+) -> Literal["train", "test"]:
     """'test' when every track of the drive is a test track, else 'train'."""
     kinds = list(track_kinds) or [tid.split("-", 1)[0] for tid in track_ids]
     return "test" if kinds and all(k == "test" for k in kinds) else "train"
@@ -324,8 +326,10 @@ def find_logs(paths: Iterable[str | os.PathLike], *, include_partial: bool = Tru
     if not out:
         where = ", ".join(str(p) for p in names) or "(no paths given)"
         raise LogError(f"no logs found in {where}: expected .mcap files or folders holding them")
-    seen: set[Path] = set()
-    return [p for p in out if not (p.resolve() in seen or seen.add(p.resolve()))]
+    unique: dict[Path, Path] = {}
+    for p in out:
+        unique.setdefault(p.resolve(), p)
+    return list(unique.values())
 
 
 def index_logs(

@@ -110,7 +110,7 @@ def rescore_logs(
             "file": str(path), "algorithm": meta.algorithm, "iteration": meta.iteration,
             "seed": meta.seed, "kind": kind, "steps": steps.height,
             "logged_t_full": float(logged.sum() * dt),
-            "logged_t_limited": float(steps["expert_queried"].sum() * dt),
+            "logged_t_limited": float(steps["expert_queried"].sum()) * dt,
             "logged_switches": switches_of(logged, starts),
         }  # fmt: skip
         if chosen is not None:

@@ -520,8 +520,9 @@ def replay_logs(
         _finish(rec, partial, target)
         out = str(target) if target is not None else None
         stats = [replace(st, output=out) for st in stats]
-        for st in stats if progress else ():
-            progress(st)
+        if progress is not None:
+            for st in stats:
+                progress(st)
         return stats
     taken: set[str] = set()
     for path in paths:

@@ -157,7 +157,8 @@ def _excluded_note(exclude_iterations: Collection[int]) -> str:
 
 
 def _max_seeds(frame: pl.DataFrame) -> int:
-    return int(frame.get_column("n_seeds").max() or 0) if not frame.is_empty() else 0
+    most = frame.get_column("n_seeds").max() if not frame.is_empty() else None
+    return int(most) if isinstance(most, int | float) else 0
 
 
 def _wide(
