@@ -1,4 +1,5 @@
-"""Shared command-line plumbing: one error style, --debug, and the --config/--set pair."""
+"""Shared command-line plumbing: one error style, --debug, the --config/--set pair, and the
+arguments of a drive (--algo/--iteration/--novice/--out) shared by the commands that drive."""
 
 from __future__ import annotations
 
@@ -7,8 +8,10 @@ import logging
 import sys
 import warnings
 from collections.abc import Callable, Sequence
+from pathlib import Path
 from typing import NamedTuple
 
+from rgdagger.algorithms import ALGORITHMS
 from rgdagger.errors import RgDaggerError
 
 
@@ -29,6 +32,83 @@ def add_common_args(parser: argparse.ArgumentParser, *, config: bool = True) -> 
             default=[],
             help="override a config value, e.g. --set sim.speed_kmh=30 (repeatable)",
         )
+
+
+class _DriveHelp(NamedTuple):
+    algo: str
+    iteration: str
+    novice: str
+    out: str
+
+
+_DRIVE_HELP: dict[tuple[str, ...], _DriveHelp] = {
+    ("train",): _DriveHelp(
+        "decision rule: {names} (default bc)",
+        "DAgger iteration: 0 = base track, expert only",
+        "the previous iteration's novice",
+        "the log to write",
+    ),
+    ("test",): _DriveHelp(
+        "the algorithm the model belongs to, recorded in the log: {names} (default bc)",
+        "the model's DAgger iteration (recorded in the log)",
+        "the model to test",
+        "the test-drive log to write",
+    ),
+    ("train", "test"): _DriveHelp(
+        "decision rule: {names} (default bc; with --kind test: the algorithm the model belongs to)",
+        "DAgger iteration: 0 = base track, expert only (with --kind test: the model's)",
+        "the previous iteration's novice, or with --kind test the model to test",
+        "the log to write",
+    ),
+}
+"""Help texts of the drive arguments, by the kinds of drive a command makes."""
+
+
+def add_drive_args(
+    parser: argparse.ArgumentParser, *, kinds: tuple[str, ...] = ("train",), seed: bool = True
+) -> None:
+    """Add the arguments of one drive: --algo, --iteration, --novice, --out, --no-progress,
+    and --seed (``seed``) and --kind (when ``kinds`` has both).
+
+    ``kinds`` are the drives the command makes: ``("train",)`` a collection (iteration >= 1
+    needs --novice), ``("test",)`` a held-out test drive (--novice required), ``("train",
+    "test")`` either, chosen by --kind. ``args.kind`` is set in every case.
+    """
+    text = _DRIVE_HELP[kinds]
+    parser.add_argument(
+        "--algo",
+        default="bc",
+        metavar="NAME",
+        help=text.algo.format(names=", ".join(ALGORITHMS)),
+    )
+    parser.add_argument("--iteration", type=int, required=True, metavar="N", help=text.iteration)
+    parser.add_argument(
+        "--novice",
+        type=Path,
+        required=kinds == ("test",),
+        default=None,
+        metavar="CHECKPOINT",
+        help=f"{text.novice} (.safetensors + .json card)",
+    )
+    if len(kinds) > 1:
+        parser.add_argument(
+            "--kind",
+            choices=kinds,
+            default=kinds[0],
+            help="a collection (train) or a held-out test drive (test)",
+        )
+    else:
+        parser.set_defaults(kind=kinds[0])
+    parser.add_argument(
+        "--out",
+        type=Path,
+        required=True,
+        metavar="FILE.mcap",
+        help=f"{text.out} (FILE.mcap.partial until complete)",
+    )
+    if seed:
+        parser.add_argument("--seed", type=int, default=None, help="override the config's seed")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
 def run_main(
