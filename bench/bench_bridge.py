@@ -19,7 +19,8 @@ import time
 import numpy as np
 
 from bench import markdown
-from rgdagger.collect.bridge import BridgeServer, ReferenceSimulator
+from rgdagger.collect.bridge.client import ReferenceSimulator
+from rgdagger.collect.bridge.server import BridgeServer
 from rgdagger.collect.experts import make_expert
 from rgdagger.collect.rollout import drive
 from rgdagger.collect.rules import make_rule

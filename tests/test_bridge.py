@@ -14,42 +14,42 @@ import threading
 import numpy as np
 import pytest
 
-from rgdagger.collect import bridge_protocol as bp
-from rgdagger.collect.bridge import (
-    DEFAULT_HOST,
-    BridgeConnection,
-    BridgeServer,
-    MessageStream,
-    ReferenceSimulator,
-    RemoteWorld,
-    build_parser,
-)
-from rgdagger.collect.bridge import main as bridge_cli
-from rgdagger.collect.bridge_protocol import (
-    BridgeError,
+from rgdagger.collect.bridge.cli import build_parser
+from rgdagger.collect.bridge.cli import main as bridge_cli
+from rgdagger.collect.bridge.client import ReferenceSimulator
+from rgdagger.collect.bridge.images import decode_image, encoded_image_size
+from rgdagger.collect.bridge.messages import (
+    RESAMPLE_SPACING_M,
     Bye,
     Command,
     ErrorMsg,
     Hello,
     ImageInfo,
-    Message,
-    MsgType,
     ObservationMsg,
-    ProtocolError,
-    RemoteError,
     RoadPose,
     TrackRequest,
     TrackStart,
     Welcome,
+)
+from rgdagger.collect.bridge.protocol import (
+    BridgeError,
+    Message,
+    MsgType,
+    ProtocolError,
+    RemoteError,
     decode_message,
     encode_message,
 )
+from rgdagger.collect.bridge.server import BridgeConnection, BridgeServer, RemoteWorld
+from rgdagger.collect.bridge.transport import DEFAULT_HOST, MessageStream
 from rgdagger.collect.geometry import TrackGeometry
 from rgdagger.collect.session import DriveJob, iteration_tracks, run_drive
 from rgdagger.collect.signals import compute_signals
 from rgdagger.collect.vehicle import VehicleState
 from rgdagger.config import load_config
+from rgdagger.datasets.imagecodec import FrameEncoder
 from rgdagger.datasets.log import LogReader
+from rgdagger.train.novice import init_novice
 
 TINY = ["tracks.train_tracks=2", "tracks.train_seconds=4"]
 
@@ -61,8 +61,6 @@ def cfg():
 
 @pytest.fixture(scope="module")
 def novice(tmp_path_factory):
-    from rgdagger.train.novice import init_novice
-
     return init_novice(members=1, seed=0, out=tmp_path_factory.mktemp("ckpt") / "n.safetensors")
 
 
@@ -228,7 +226,7 @@ def test_road_from_edges_is_resampled_to_the_centre():
         Message(MsgType.TRACK, {"track_index": 0, "track_id": "vbs-1", "road": road})
     )
     t = start.track
-    assert t.width == pytest.approx(3.0) and t.spacing == bp.RESAMPLE_SPACING_M
+    assert t.width == pytest.approx(3.0) and t.spacing == RESAMPLE_SPACING_M
     assert len(t.points) == 21 and np.allclose(t.points[:, 0], np.arange(21) * 0.5)
     assert np.allclose(t.points[:, 1], 0.0) and np.allclose(t.heading, 0.0)
     assert (t.track_id, t.theme, t.kind) == ("vbs-1", "city", "train")
@@ -480,13 +478,10 @@ def test_error_reply_reaches_a_client_that_keeps_sending():
 
 
 def test_frames_are_checked_before_decoding():
-    from rgdagger.collect.bridge import decode_image
-    from rgdagger.datasets.imagecodec import FrameEncoder
-
     frame = np.random.default_rng(0).integers(0, 256, (66, 200, 3), dtype=np.uint8)
     for fmt in ("png", "jpeg"):
         data = FrameEncoder(fmt).encode(frame)
-        assert bp.encoded_image_size(data) == (200, 66)
+        assert encoded_image_size(data) == (200, 66)
         assert decode_image(ImageInfo(fmt, 200, 66), data).shape == (66, 200, 3)
         with pytest.raises(ProtocolError, match=r"image says 640x480, the \w+ data is 200x66"):
             decode_image(ImageInfo(fmt, 640, 480), data)
@@ -494,7 +489,7 @@ def test_frames_are_checked_before_decoding():
     assert np.array_equal(decode_image(ImageInfo("png", 200, 66), png), frame)  # lossless
     with pytest.raises(ProtocolError, match="the payload is jpeg"):
         decode_image(ImageInfo("png", 200, 66), FrameEncoder("jpeg").encode(frame))
-    assert bp.encoded_image_size(b"\xff\xd8\xff") is None and bp.encoded_image_size(b"GIF") is None
+    assert encoded_image_size(b"\xff\xd8\xff") is None and encoded_image_size(b"GIF") is None
     huge = _obs(image=ImageInfo("jpeg", 100_000, 100_000), payload=b"\xff\xd8").to_message()
     with pytest.raises(ProtocolError, match="exceeds"):
         ObservationMsg.from_message(huge)

@@ -1,11 +1,5 @@
-"""The TCP bridge: an outside simulator drives the unchanged collection loop over a socket.
-
-The thesis's simulator (VBS3) computed the RG-DAgger signals itself and sent them to the
-Python side over TCP (section 3.1). Here the toolkit is the server and the simulator the
-client; the protocol (framing, message types, fields, versioning) is documented in
-:mod:`rgdagger.collect.bridge_protocol`.
-
-Toolkit side::
+"""The toolkit's end of the bridge: a server that accepts simulators one at a time, and the
+remote world, expert and rule tap that let ``run_drive`` drive through the socket.
 
     server = BridgeServer()                      # 127.0.0.1, a free port; .address
     summary = server.drive(cfg, job, "drive.mcap")
@@ -16,207 +10,61 @@ Toolkit side::
 built-in simulator. A client that sends a malformed, oversized or late message gets an ERROR
 reply and is dropped (a half-written log stays ``.partial`` and is rewritten by the next
 client); the server goes on accepting.
-
-Simulator side: :class:`ReferenceSimulator` plays our own simulator (SimWorld + Camera)
-through the socket, the reference for any outside simulator. Commands::
-
-    python -m rgdagger.collect.bridge serve --config C.toml --algo rg --iteration 3 \\
-        --novice runs/x/rg/iter_02/novice.safetensors --out drive.mcap [--port 7447]
-    python -m rgdagger.collect.bridge client --config C.toml [--host 127.0.0.1] [--port 7447]
 """
 
 from __future__ import annotations
 
-import argparse
-import contextlib
-import ipaddress
 import logging
 import math
 import socket
-import sys
 import time
-from collections.abc import Callable, Iterator, Sequence
-from dataclasses import dataclass, field
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, TypeVar
+from typing import TypeVar
 
 import numpy as np
 
 from rgdagger import __version__
-from rgdagger.cli import add_common_args, run_main
-from rgdagger.collect.bridge_protocol import (
-    DEFAULT_MAX_MESSAGE_BYTES,
-    IMAGE_FORMATS,
-    LENGTH_BYTES,
-    PROTOCOL_VERSION,
-    BridgeError,
-    BridgeTimeout,
+from rgdagger.collect.bridge.images import decode_image
+from rgdagger.collect.bridge.messages import (
     Bye,
     Command,
-    ErrorMsg,
     Hello,
-    ImageInfo,
-    Message,
-    MsgType,
     ObservationMsg,
-    PeerClosed,
-    ProtocolError,
-    RemoteError,
-    RoadPose,
     TrackRequest,
     TrackStart,
     Welcome,
-    decode_body,
-    encode_message,
-    encoded_image_size,
-    read_length,
 )
+from rgdagger.collect.bridge.protocol import (
+    DEFAULT_MAX_MESSAGE_BYTES,
+    PROTOCOL_VERSION,
+    BridgeError,
+    BridgeTimeout,
+    MsgType,
+    ProtocolError,
+)
+from rgdagger.collect.bridge.transport import (
+    DEFAULT_HOST,
+    DEFAULT_TIMEOUT_S,
+    MessageStream,
+    error_reply,
+)
+from rgdagger.collect.camera import Camera
 from rgdagger.collect.experts import ExpertView
 from rgdagger.collect.geometry import Projection, TrackGeometry
+from rgdagger.collect.rollout import DriveSummary
+from rgdagger.collect.rules import Decision, Rule
+from rgdagger.collect.session import DriveJob, run_drive
 from rgdagger.collect.signals import Signals, lane_span_m, signal_lane, signal_orient
 from rgdagger.collect.sim import Observation, StepOutcome
 from rgdagger.collect.track import Track
 from rgdagger.collect.world import generic_network_input
-
-if TYPE_CHECKING:
-    from rgdagger.collect.camera import Camera
-    from rgdagger.collect.config import SignalsConfig
-    from rgdagger.collect.rollout import DriveSummary
-    from rgdagger.collect.rules import Decision, Rule
-    from rgdagger.collect.session import DriveJob
-    from rgdagger.config import Config
+from rgdagger.config import Config, SignalsConfig
 
 log = logging.getLogger("rgdagger.bridge")
 
-DEFAULT_HOST = "127.0.0.1"
-"""The server binds to loopback unless told otherwise (the protocol has no authentication)."""
-DEFAULT_PORT = 7447
-"""Port of the command-line server and client."""
-DEFAULT_TIMEOUT_S = 30.0
-"""Server: seconds one client message may take to arrive (from when it is awaited)."""
-DEFAULT_CLIENT_TIMEOUT_S = 120.0
-"""Client: the toolkit may load a novice or open a log before it answers."""
-LINGER_S = 0.5
-"""After an ERROR reply, how long the closing side drains the peer's unread bytes (so the
-reply is not lost to a TCP reset)."""
-
 T = TypeVar("T")
-
-
-# ============================================================================= stream
-
-
-class MessageStream:
-    """Framed messages over one connected socket, with a size limit and a deadline per
-    message (a client trickling bytes cannot hold a read past ``timeout_s``)."""
-
-    def __init__(
-        self,
-        sock: socket.socket,
-        *,
-        max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES,
-        timeout_s: float | None = DEFAULT_TIMEOUT_S,
-        peer: str = "peer",
-    ) -> None:
-        self.sock = sock
-        self.max_message_bytes = int(max_message_bytes)
-        self.timeout_s = timeout_s
-        self.peer = peer
-        self.closed = False
-        if sock.family in (socket.AF_INET, socket.AF_INET6):  # one small message per step
-            sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-
-    def send(self, msg: Message) -> None:
-        """Send one message (BridgeTimeout / PeerClosed when the socket fails)."""
-        data = encode_message(msg.type, msg.header, msg.payload)
-        self.sock.settimeout(self.timeout_s)
-        try:
-            self.sock.sendall(data)
-        except TimeoutError:
-            raise BridgeTimeout(f"{self.peer}: sending {msg.type.name} timed out") from None
-        except OSError as exc:
-            raise PeerClosed(
-                f"{self.peer}: connection lost sending {msg.type.name}: {exc}"
-            ) from None
-
-    def recv(self) -> Message:
-        """The next message; an ERROR from the peer is raised as :class:`RemoteError`."""
-        deadline = None if not self.timeout_s else time.monotonic() + self.timeout_s
-        n = read_length(self._read(LENGTH_BYTES, deadline, first=True), self.max_message_bytes)
-        msg = decode_body(self._read(n, deadline))
-        if msg.type == MsgType.ERROR:
-            raise ErrorMsg.from_message(msg).exception()
-        return msg
-
-    def _read(self, n: int, deadline: float | None, first: bool = False) -> memoryview:
-        buf = memoryview(bytearray(n))
-        got = 0
-        while got < n:
-            if deadline is not None:
-                left = deadline - time.monotonic()
-                if left <= 0.0:
-                    raise self._late()
-                self.sock.settimeout(left)
-            try:
-                k = self.sock.recv_into(buf[got:])
-            except TimeoutError:
-                raise self._late() from None
-            except OSError as exc:
-                raise PeerClosed(f"{self.peer}: connection lost: {exc}") from None
-            if k == 0:
-                if first and got == 0:
-                    raise PeerClosed(f"{self.peer} closed the connection")
-                raise ProtocolError(
-                    "bad_length", f"{self.peer}: the stream ended inside a message ({got}/{n})"
-                )
-            got += k
-        return buf
-
-    def _late(self) -> BridgeTimeout:
-        return BridgeTimeout(f"{self.peer}: no complete message within {self.timeout_s} s")
-
-    def fail(self, code: str, message: str) -> None:
-        """Reply ERROR (best effort) and close, draining the peer's unread bytes briefly."""
-        if self.closed:
-            return
-        with contextlib.suppress(BridgeError):
-            self.send(ErrorMsg(code, message).to_message())
-        self.close(linger=True)
-
-    def close(self, linger: bool = False) -> None:
-        """Close the socket (``linger``: half-close first and drain for up to LINGER_S)."""
-        if self.closed:
-            return
-        self.closed = True
-        if linger:
-            try:
-                self.sock.shutdown(socket.SHUT_WR)
-                end = time.monotonic() + LINGER_S
-                drained = 0
-                while drained < 4 * self.max_message_bytes:
-                    left = end - time.monotonic()
-                    if left <= 0:
-                        break
-                    self.sock.settimeout(left)
-                    chunk = self.sock.recv(65536)
-                    if not chunk:
-                        break
-                    drained += len(chunk)
-            except OSError:
-                pass
-        self.sock.close()
-
-
-def _reply_code(exc: BaseException) -> tuple[str, str] | None:
-    """The ERROR to send for ``exc`` (None: the peer is gone or sent the error itself)."""
-    if isinstance(exc, (PeerClosed, RemoteError)):
-        return None
-    if isinstance(exc, BridgeError):
-        return exc.code, str(exc)
-    return "internal", f"the toolkit failed: {type(exc).__name__}: {exc}"
-
-
-# ======================================================================= toolkit side
 
 
 class ControlTap:
@@ -398,46 +246,6 @@ class RemoteWorld:
         return self._projection, Signals(bd, lateral, herr, lane, orient)
 
 
-def decode_image(info: ImageInfo | None, payload: bytes, out: np.ndarray | None = None):
-    """The RGB uint8 (H, W, 3) frame of an observation (into ``out`` when it fits)."""
-    if info is None:
-        raise ProtocolError("bad_message", "the observation carries no camera frame")
-    shape = (info.height, info.width, 3)
-    if info.format == "rgb":
-        if out is None or out.shape != shape:
-            out = np.empty(shape, np.uint8)
-        out[...] = np.frombuffer(payload, np.uint8).reshape(shape)
-        return out
-    from rgdagger.datasets.imagecodec import decode_frame, sniff_format
-
-    found = sniff_format(payload)
-    if found != info.format:
-        raise ProtocolError(
-            "bad_message", f"image says {info.format}, the payload is {found or 'neither'}"
-        )
-    size = encoded_image_size(payload)
-    if size != (info.width, info.height):  # checked before decoding: no decompression bombs
-        raise ProtocolError(
-            "bad_message",
-            f"image says {info.width}x{info.height}, the {info.format} data is "
-            f"{'unreadable' if size is None else '{}x{}'.format(*size)}",
-        )
-    try:
-        frame = decode_frame(payload)
-    except ValueError as exc:
-        raise ProtocolError("bad_message", f"camera frame: {exc}") from None
-    if frame.shape != shape:
-        raise ProtocolError(
-            "bad_message",
-            f"image says {info.width}x{info.height}, the frame is "
-            f"{frame.shape[1]}x{frame.shape[0]}",
-        )
-    if out is None or out.shape != shape:
-        return frame
-    out[...] = frame
-    return out
-
-
 class BridgeConnection:
     """One accepted simulator, after the handshake: worlds, expert and rule tap for
     ``run_drive``."""
@@ -480,8 +288,6 @@ class BridgeConnection:
         self, cfg: Config, job: DriveJob, out: str | Path, *, progress: bool = False
     ) -> DriveSummary:
         """``run_drive`` over this connection; says BYE with the summary when done."""
-        from rgdagger.collect.session import run_drive
-
         summary = run_drive(
             cfg,
             job,
@@ -599,7 +405,7 @@ class BridgeServer:
             return BridgeConnection(stream, hello, peer)
 
     def _drop(self, stream: MessageStream, exc: BaseException) -> None:
-        reply = _reply_code(exc)
+        reply = error_reply(exc)
         code = reply[0] if reply else getattr(exc, "code", "closed")
         self.dropped.append(DroppedClient(stream.peer, code, str(exc)))
         log.warning("dropped %s: %s", stream.peer, exc)
@@ -622,7 +428,7 @@ class BridgeServer:
                 self._drop(conn.stream, exc)
                 continue
             except BaseException as exc:
-                reply = _reply_code(exc)
+                reply = error_reply(exc)
                 if reply is not None:
                     conn.stream.fail(*reply)
                 raise
@@ -653,371 +459,3 @@ class BridgeServer:
 
     def __exit__(self, *exc) -> None:
         self.close()
-
-
-# ===================================================================== simulator side
-
-
-@dataclass
-class ClientReport:
-    """What a reference client drove."""
-
-    tracks: int = 0
-    steps: int = 0
-    falls: int = 0
-    bye: Bye | None = None
-    track_ids: list[str] = field(default_factory=list)
-
-
-class ReferenceSimulator:
-    """Our simulator (SimWorld + Camera) as the simulator end of the bridge.
-
-    It drives the road each TRACK_REQUEST describes, reports it back in TRACK, and sends one
-    OBSERVATION per step with the frame (``frame_format``: raw rgb, the default, and png are
-    lossless, so the novice sees the same pixels as in-process; rgb is the fastest on a
-    local socket, jpeg the smallest), state, signals and road pose. With
-    ``send_expert`` it runs the config's expert itself and sends its action every step (as a
-    simulator with its own joystick would); its ``in_control`` is whether the expert drove
-    the previous step.
-    """
-
-    def __init__(
-        self,
-        cfg: Config,
-        *,
-        frame_format: str = "rgb",
-        send_expert: bool = False,
-        name: str = "rgdagger-reference",
-    ) -> None:
-        if frame_format not in IMAGE_FORMATS:
-            raise ValueError(f"frame format must be one of {IMAGE_FORMATS}, got {frame_format!r}")
-        from rgdagger.collect.camera import Camera
-        from rgdagger.collect.experts import make_expert
-
-        self.cfg = cfg
-        self.frame_format = frame_format
-        self.send_expert = send_expert
-        self.name = name
-        self.camera = Camera(cfg.camera)
-        self.expert = make_expert(cfg.expert, cfg.sim) if send_expert else None
-        self._encoder = None
-        if frame_format != "rgb":
-            from rgdagger.datasets.imagecodec import FrameEncoder
-
-            # on the wire speed beats size: the fastest PNG level
-            self._encoder = FrameEncoder(frame_format, cfg.log.jpeg_quality, png_compression=1)
-
-    def run(
-        self,
-        host: str = DEFAULT_HOST,
-        port: int = DEFAULT_PORT,
-        *,
-        timeout_s: float = DEFAULT_CLIENT_TIMEOUT_S,
-        max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES,
-    ) -> ClientReport:
-        """Connect, drive every track the toolkit asks for, return at its BYE."""
-        try:
-            sock = socket.create_connection((host, port), timeout=timeout_s)
-        except OSError as exc:
-            raise BridgeError(
-                "closed", f"cannot connect to the toolkit at {host}:{port}: {exc}"
-            ) from None
-        stream = MessageStream(
-            sock,
-            max_message_bytes=max_message_bytes,
-            timeout_s=timeout_s,
-            peer=f"toolkit {host}:{port}",
-        )
-        try:
-            return self._session(stream)
-        except BaseException as exc:
-            reply = _reply_code(exc)
-            if reply is not None:
-                stream.fail(*reply)
-            raise
-        finally:
-            stream.close()
-
-    def _session(self, stream: MessageStream) -> ClientReport:
-        from rgdagger.collect.world import SimWorld
-
-        cfg = self.cfg
-        stream.send(Hello(PROTOCOL_VERSION, self.name, self.send_expert).to_message())
-        Welcome.from_message(stream.recv())
-        report = ClientReport()
-        world: SimWorld | None = None
-        index = step = -1
-        done = True
-        controller: str | None = None
-        expert_rng = np.random.default_rng(cfg.seed)
-        while True:
-            msg = stream.recv()
-            if msg.type == MsgType.BYE:
-                report.bye = Bye.from_message(msg)
-                return report
-            if msg.type == MsgType.TRACK_REQUEST:
-                req = TrackRequest.from_message(msg)
-                if abs(req.dt - cfg.sim.dt) > 1e-12:
-                    raise ProtocolError(
-                        "bad_message",
-                        f"the toolkit steps every {req.dt} s, this simulator's sim.dt is "
-                        f"{cfg.sim.dt} s: give both sides the same config",
-                    )
-                world = SimWorld(req.track, cfg.sim, cfg.signals, self.camera, req.seconds)
-                index, step, controller = req.track_index, 0, None
-                stream.send(TrackStart(index, req.track.track_id, req.track).to_message())
-                world.reset()
-                if self.expert is not None:
-                    self.expert.reset(req.track, expert_rng)
-                stream.send(self._observation(world, index, False, False, 0.0, None, None))
-                done = False
-                report.tracks += 1
-                report.track_ids.append(req.track.track_id)
-                continue
-            cmd = Command.from_message(msg)
-            if world is None or done or cmd.track_index != index or cmd.step != step:
-                raise ProtocolError(
-                    "unexpected_message",
-                    f"COMMAND for track {cmd.track_index} step {cmd.step}, but the simulator "
-                    f"is {'done' if done else f'at track {index} step {step}'}",
-                )
-            controller = cmd.controller
-            out = world.step(cmd.steer)
-            step, done = out.step_index, out.done
-            report.steps += 1
-            report.falls += out.fall
-            stream.send(
-                self._observation(
-                    world,
-                    index,
-                    out.fall,
-                    done,
-                    out.steer,
-                    out.fall_state,
-                    out.done_reason,
-                    controller,
-                )
-            )
-
-    def _observation(
-        self, world, index, fall, done, steer, fall_state, reason, controller=None
-    ) -> Message:
-        sim = world.sim
-        st, proj, sig = sim.state, sim.projection, sim.signals
-        image, payload = None, b""
-        if not done:
-            frame = world.render()
-            payload = frame.tobytes() if self._encoder is None else self._encoder.encode(frame)
-            image = ImageInfo(self.frame_format, frame.shape[1], frame.shape[0])
-        expert_steer = None
-        if self.expert is not None and not done:
-            expert_steer = float(self.expert.act(world.expert_view(), controller == "expert"))
-        return ObservationMsg(
-            track_index=index,
-            step=sim.step_index,
-            time=sim.time,
-            state=st,
-            fall=bool(fall),
-            done=bool(done),
-            signals={
-                "boundary_distance": sig.boundary_distance,
-                "lateral_offset": sig.lateral_offset,
-                "heading_error": sig.heading_error,
-                "signal_lane": sig.signal_lane,
-                "signal_orient": sig.signal_orient,
-            },
-            road=RoadPose(proj.s, proj.index, proj.road_heading),
-            expert_steer=expert_steer,
-            steer=float(steer),
-            fall_state=fall_state,
-            done_reason=reason,
-            image=image,
-            payload=payload,
-        ).to_message()
-
-
-# =========================================================================== commands
-
-
-def _is_loopback(host: str) -> bool:
-    if host == "localhost":
-        return True
-    try:
-        return ipaddress.ip_address(host).is_loopback
-    except ValueError:
-        return False
-
-
-def _check_job(job: DriveJob) -> None:
-    """The novice a job needs is given and exists (run_drive checks again, later)."""
-    from rgdagger.errors import CheckpointError, ConfigError
-
-    if job.novice is None and (job.kind == "test" or job.iteration >= 1):
-        what = "a test drive" if job.kind == "test" else f"iteration {job.iteration}"
-        raise ConfigError(f"{what} needs a novice: pass --novice CHECKPOINT")
-    if job.novice is not None and not Path(job.novice).exists():
-        raise CheckpointError(f"{job.novice}: novice checkpoint not found")
-
-
-def build_parser() -> argparse.ArgumentParser:
-    """``serve`` (the toolkit end, writes the log) and ``client`` (the reference simulator)."""
-    from rgdagger.collect.rules import RULES
-
-    parser = argparse.ArgumentParser(
-        prog="python -m rgdagger.collect.bridge",
-        description="The TCP bridge between the toolkit and a simulator "
-        f"(protocol {PROTOCOL_VERSION}, see rgdagger.collect.bridge_protocol).",
-    )
-    sub = parser.add_subparsers(dest="command", required=True)
-    serve = sub.add_parser("serve", help="toolkit end: drive one iteration over the socket")
-    serve.add_argument(
-        "--algo",
-        default="bc",
-        metavar="NAME",
-        help=f"decision rule: {', '.join(RULES)} (default bc)",
-    )
-    serve.add_argument(
-        "--iteration",
-        type=int,
-        required=True,
-        metavar="N",
-        help="DAgger iteration: 0 = base track, expert only",
-    )
-    serve.add_argument(
-        "--novice",
-        type=Path,
-        default=None,
-        metavar="CKPT",
-        help="the previous iteration's novice (.safetensors + .json card)",
-    )
-    serve.add_argument(
-        "--kind",
-        choices=["train", "test"],
-        default="train",
-        help="a collection (train) or a held-out test drive (test)",
-    )
-    serve.add_argument(
-        "--out",
-        type=Path,
-        required=True,
-        metavar="FILE.mcap",
-        help="the log to write (FILE.mcap.partial until complete)",
-    )
-    serve.add_argument(
-        "--bind",
-        default=DEFAULT_HOST,
-        metavar="HOST",
-        help=f"address to listen on (default {DEFAULT_HOST}; the protocol has "
-        "no authentication, so open it wider only on a trusted network)",
-    )
-    serve.add_argument(
-        "--port",
-        type=int,
-        default=DEFAULT_PORT,
-        help=f"port to listen on (default {DEFAULT_PORT}; 0 picks a free one)",
-    )
-    serve.add_argument(
-        "--timeout",
-        type=float,
-        default=DEFAULT_TIMEOUT_S,
-        metavar="S",
-        help="seconds a simulator message may take before it is dropped",
-    )
-    serve.add_argument(
-        "--accept-timeout",
-        type=float,
-        default=None,
-        metavar="S",
-        help="give up when no simulator completes the drive within S seconds",
-    )
-    serve.add_argument(
-        "--max-message-mib",
-        type=float,
-        default=DEFAULT_MAX_MESSAGE_BYTES / 2**20,
-        metavar="MIB",
-        help="largest message accepted",
-    )
-    serve.add_argument("--no-progress", action="store_true", help="no progress bar")
-    add_common_args(serve)
-    client = sub.add_parser("client", help="the reference simulator: our simulator over TCP")
-    client.add_argument("--host", default=DEFAULT_HOST, help="the toolkit's address")
-    client.add_argument("--port", type=int, default=DEFAULT_PORT, help="the toolkit's port")
-    client.add_argument(
-        "--frame-format",
-        choices=IMAGE_FORMATS,
-        default="rgb",
-        help="camera frame encoding on the wire: rgb (raw, lossless, fastest; default), "
-        "png (lossless), jpeg (smallest, lossy: the novice then sees other pixels)",
-    )
-    client.add_argument(
-        "--send-expert",
-        action="store_true",
-        help="run the config's expert here and send its action every step",
-    )
-    client.add_argument(
-        "--timeout",
-        type=float,
-        default=DEFAULT_CLIENT_TIMEOUT_S,
-        metavar="S",
-        help="seconds to wait for the toolkit's next message",
-    )
-    add_common_args(client)
-    return parser
-
-
-def bridge_main(argv: Sequence[str] | None = None) -> int:
-    """Parse and run ``serve`` or ``client``."""
-    args = build_parser().parse_args(argv)
-    from rgdagger.config import load_config
-    from rgdagger.errors import ConfigError
-
-    cfg = load_config(args.config, args.overrides)
-    if args.timeout is not None and not args.timeout > 0:
-        raise ConfigError(f"--timeout must be positive, got {args.timeout}")
-    if args.command == "client":
-        client = ReferenceSimulator(
-            cfg, frame_format=args.frame_format, send_expert=args.send_expert
-        )
-        report = client.run(args.host, args.port, timeout_s=args.timeout)
-        print(
-            f"drove {report.tracks} track(s), {report.steps} steps, {report.falls} falls; "
-            f"toolkit said bye ({report.bye.reason if report.bye else '-'})"
-        )
-        return 0
-    from rgdagger.collect.rules import make_rule
-    from rgdagger.collect.session import DriveJob
-
-    make_rule(args.algo, cfg.rules)  # an unknown name fails before anyone connects
-    if args.max_message_mib * 2**20 < 1024:
-        raise ConfigError(f"--max-message-mib must be at least 0.001, got {args.max_message_mib}")
-    if not 0 <= args.port <= 65535:
-        raise ConfigError(f"--port must be in 0..65535, got {args.port}")
-    job = DriveJob(args.algo, args.iteration, args.kind, args.novice)
-    _check_job(job)  # before anyone connects, not after
-    if not _is_loopback(args.bind):
-        log.warning(
-            "listening on %s: any host that reaches it can drive (no authentication)", args.bind
-        )
-    with BridgeServer(
-        args.bind,
-        args.port,
-        max_message_bytes=int(args.max_message_mib * 2**20),
-        timeout_s=args.timeout,
-    ) as server:
-        host, port = server.address
-        print(f"listening on {host}:{port} (protocol {PROTOCOL_VERSION})", flush=True)
-        progress = not args.no_progress and sys.stderr.isatty()
-        summary = server.drive(
-            cfg, job, args.out, progress=progress, accept_timeout_s=args.accept_timeout
-        )
-    print(f"{args.out}: {summary.line()}")
-    return 0
-
-
-def main(argv: Sequence[str] | None = None) -> int:
-    """Entry point: user errors as one line, tracebacks only with --debug."""
-    return run_main(bridge_main, argv)
-
-
-if __name__ == "__main__":
-    sys.exit(main())

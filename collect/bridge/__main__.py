@@ -1,0 +1,7 @@
+"""``python -m rgdagger.collect.bridge``: the same as ``rgdagger-bridge``."""
+
+import sys
+
+from rgdagger.collect.bridge.cli import main
+
+sys.exit(main())

@@ -1,0 +1,211 @@
+"""``rgdagger-bridge``: ``serve`` (the toolkit end, writes the log) and ``client`` (the
+reference simulator). The protocol is described in ``docs/BRIDGE_PROTOCOL.md``.
+
+    rgdagger-bridge serve --config C.toml --algo rg --iteration 3 \\
+        --novice runs/x/rg/iter_02/novice.safetensors --out drive.mcap [--port 7447]
+    rgdagger-bridge client --config C.toml [--host 127.0.0.1] [--port 7447]
+"""
+
+from __future__ import annotations
+
+import argparse
+import ipaddress
+import logging
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+from rgdagger.cli import (
+    Subcommand,
+    add_drive_args,
+    run_main,
+    run_subcommand,
+    subcommand_parser,
+)
+from rgdagger.collect.bridge.client import ReferenceSimulator
+from rgdagger.collect.bridge.protocol import (
+    DEFAULT_MAX_MESSAGE_BYTES,
+    IMAGE_FORMATS,
+    PROTOCOL_VERSION,
+)
+from rgdagger.collect.bridge.server import BridgeServer
+from rgdagger.collect.bridge.transport import (
+    DEFAULT_CLIENT_TIMEOUT_S,
+    DEFAULT_HOST,
+    DEFAULT_PORT,
+    DEFAULT_TIMEOUT_S,
+)
+from rgdagger.collect.rules import make_rule
+from rgdagger.collect.session import DriveJob
+from rgdagger.config import Config, load_config
+from rgdagger.errors import CheckpointError, ConfigError
+
+log = logging.getLogger("rgdagger.bridge")
+
+
+def _is_loopback(host: str) -> bool:
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
+def _check_job(job: DriveJob) -> None:
+    """The novice a job needs is given and exists (run_drive checks again, later)."""
+    if job.novice is None and (job.kind == "test" or job.iteration >= 1):
+        what = "a test drive" if job.kind == "test" else f"iteration {job.iteration}"
+        raise ConfigError(f"{what} needs a novice: pass --novice CHECKPOINT")
+    if job.novice is not None and not Path(job.novice).exists():
+        raise CheckpointError(f"{job.novice}: novice checkpoint not found")
+
+
+def _config(args: argparse.Namespace) -> Config:
+    """The config of either command, once its --timeout is checked."""
+    cfg = load_config(args.config, args.overrides)
+    if not args.timeout > 0:
+        raise ConfigError(f"--timeout must be positive, got {args.timeout}")
+    return cfg
+
+
+# --- serve ------------------------------------------------------------------------------------
+def _serve_args(p: argparse.ArgumentParser) -> None:
+    add_drive_args(p, kinds=("train", "test"), seed=False)
+    p.add_argument(
+        "--bind",
+        default=DEFAULT_HOST,
+        metavar="HOST",
+        help=f"address to listen on (default {DEFAULT_HOST}; the protocol has "
+        "no authentication, so open it wider only on a trusted network)",
+    )
+    p.add_argument(
+        "--port",
+        type=int,
+        default=DEFAULT_PORT,
+        help=f"port to listen on (default {DEFAULT_PORT}; 0 picks a free one)",
+    )
+    p.add_argument(
+        "--timeout",
+        type=float,
+        default=DEFAULT_TIMEOUT_S,
+        metavar="S",
+        help="seconds a simulator message may take before it is dropped",
+    )
+    p.add_argument(
+        "--accept-timeout",
+        type=float,
+        default=None,
+        metavar="S",
+        help="give up when no simulator completes the drive within S seconds",
+    )
+    p.add_argument(
+        "--max-message-mib",
+        type=float,
+        default=DEFAULT_MAX_MESSAGE_BYTES / 2**20,
+        metavar="MIB",
+        help="largest message accepted",
+    )
+
+
+def _serve_run(args: argparse.Namespace) -> int:
+    cfg = _config(args)
+    make_rule(args.algo, cfg.rules)  # an unknown name fails before anyone connects
+    if args.max_message_mib * 2**20 < 1024:
+        raise ConfigError(f"--max-message-mib must be at least 0.001, got {args.max_message_mib}")
+    if not 0 <= args.port <= 65535:
+        raise ConfigError(f"--port must be in 0..65535, got {args.port}")
+    job = DriveJob(args.algo, args.iteration, args.kind, args.novice)
+    _check_job(job)  # before anyone connects, not after
+    if not _is_loopback(args.bind):
+        log.warning(
+            "listening on %s: any host that reaches it can drive (no authentication)", args.bind
+        )
+    with BridgeServer(
+        args.bind,
+        args.port,
+        max_message_bytes=int(args.max_message_mib * 2**20),
+        timeout_s=args.timeout,
+    ) as server:
+        host, port = server.address
+        print(f"listening on {host}:{port} (protocol {PROTOCOL_VERSION})", flush=True)
+        progress = not args.no_progress and sys.stderr.isatty()
+        summary = server.drive(
+            cfg, job, args.out, progress=progress, accept_timeout_s=args.accept_timeout
+        )
+    print(f"{args.out}: {summary.line()}")
+    return 0
+
+
+# --- client -----------------------------------------------------------------------------------
+def _client_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--host", default=DEFAULT_HOST, help="the toolkit's address")
+    p.add_argument("--port", type=int, default=DEFAULT_PORT, help="the toolkit's port")
+    p.add_argument(
+        "--frame-format",
+        choices=IMAGE_FORMATS,
+        default="rgb",
+        help="camera frame encoding on the wire: rgb (raw, lossless, fastest; default), "
+        "png (lossless), jpeg (smallest, lossy: the novice then sees other pixels)",
+    )
+    p.add_argument(
+        "--send-expert",
+        action="store_true",
+        help="run the config's expert here and send its action every step",
+    )
+    p.add_argument(
+        "--timeout",
+        type=float,
+        default=DEFAULT_CLIENT_TIMEOUT_S,
+        metavar="S",
+        help="seconds to wait for the toolkit's next message",
+    )
+
+
+def _client_run(args: argparse.Namespace) -> int:
+    cfg = _config(args)
+    client = ReferenceSimulator(cfg, frame_format=args.frame_format, send_expert=args.send_expert)
+    report = client.run(args.host, args.port, timeout_s=args.timeout)
+    print(
+        f"drove {report.tracks} track(s), {report.steps} steps, {report.falls} falls; "
+        f"toolkit said bye ({report.bye.reason if report.bye else '-'})"
+    )
+    return 0
+
+
+COMMANDS: dict[str, Subcommand] = {
+    "serve": Subcommand(
+        "toolkit end: drive one iteration (or a test drive) over the socket",
+        _serve_args,
+        _serve_run,
+        True,
+    ),
+    "client": Subcommand(
+        "the reference simulator: our simulator over TCP", _client_args, _client_run, True
+    ),
+}
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """``serve`` (the toolkit end, writes the log) and ``client`` (the reference simulator)."""
+    return subcommand_parser(
+        "rgdagger-bridge",
+        f"The TCP bridge between the toolkit and a simulator (protocol {PROTOCOL_VERSION}, "
+        "see docs/BRIDGE_PROTOCOL.md).",
+        COMMANDS,
+    )
+
+
+def bridge_main(argv: Sequence[str] | None = None) -> int:
+    """Parse and run ``serve`` or ``client``."""
+    return run_subcommand(build_parser(), argv)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point (console script ``rgdagger-bridge``): user errors as one line, tracebacks
+    only with --debug."""
+    return run_main(bridge_main, argv)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
