@@ -11,11 +11,14 @@ iteration N >= 1 drives the training tracks with the given novice and the algori
 from __future__ import annotations
 
 import argparse
+import importlib
 import sys
 from collections.abc import Sequence
-from pathlib import Path
 
-from rgdagger.cli import add_common_args, run_main
+from rgdagger.cli import add_common_args, add_drive_args, run_main
+from rgdagger.collect.rules import make_rule
+from rgdagger.collect.session import DriveJob, run_drive
+from rgdagger.config import load_config
 
 WORLDS = {
     "sim": None,
@@ -25,50 +28,20 @@ WORLDS = {
 
 
 def _load(ref: str):
-    import importlib
-
+    """The factory ``ref`` names, imported only when chosen (CarRacing needs Box2D)."""
     module, _, name = ref.partition(":")
     return getattr(importlib.import_module(module), name)
 
 
 def build_parser() -> argparse.ArgumentParser:
     """The command's arguments (its config comes from --config/--set)."""
-    from rgdagger.collect.rules import RULES
-
     parser = argparse.ArgumentParser(
         prog="rgdagger-collect",
         description=__doc__.split("\n\n")[0],
         formatter_class=argparse.RawDescriptionHelpFormatter,
         epilog=__doc__.split("\n\n", 1)[1],
     )
-    parser.add_argument(
-        "--algo",
-        default="bc",
-        metavar="NAME",
-        help=f"decision rule: {', '.join(RULES)} (default bc)",
-    )
-    parser.add_argument(
-        "--iteration",
-        type=int,
-        required=True,
-        metavar="N",
-        help="DAgger iteration: 0 = base track, expert only",
-    )
-    parser.add_argument(
-        "--novice",
-        type=Path,
-        default=None,
-        metavar="CHECKPOINT",
-        help="the previous iteration's novice (.safetensors + .json card)",
-    )
-    parser.add_argument(
-        "--out",
-        type=Path,
-        required=True,
-        metavar="FILE.mcap",
-        help="the log to write (FILE.mcap.partial until complete)",
-    )
-    parser.add_argument("--seed", type=int, default=None, help="override the config's seed")
+    add_drive_args(parser, kinds=("train",))
     parser.add_argument(
         "--world",
         choices=sorted(WORLDS),
@@ -83,7 +56,6 @@ def build_parser() -> argparse.ArgumentParser:
         help="config: the config's expert (AI or simulated human); live: a human "
         "at the keyboard or gamepad in a window, paced in real time",
     )
-    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     add_common_args(parser)
     return parser
 
@@ -91,20 +63,16 @@ def build_parser() -> argparse.ArgumentParser:
 def collect_main(argv: Sequence[str] | None = None) -> int:
     """Parse, load the config, drive, print the one-line summary."""
     args = build_parser().parse_args(argv)
-    from rgdagger.collect.rules import make_rule
-    from rgdagger.collect.session import DriveJob, run_drive
-    from rgdagger.config import load_config
-
     overrides = list(args.overrides) + ([f"seed={args.seed}"] if args.seed is not None else [])
     cfg = load_config(args.config, overrides)
     make_rule(args.algo, cfg.rules)  # unknown names fail before anything is driven
-    job = DriveJob(args.algo, args.iteration, "train", args.novice)
+    job = DriveJob(args.algo, args.iteration, args.kind, args.novice)
     hooks: dict = {}
     if WORLDS[args.world] is not None:
         hooks["worlds"] = _load(WORLDS[args.world])
     live = None
     if args.expert_source == "live":
-        from rgdagger.collect.human import LiveSession
+        from rgdagger.collect.human import LiveSession  # lazy: pygame-ce, an optional extra
 
         live = LiveSession(cfg)
         hooks |= {"expert": live.expert, "pace": live.pace, "rule_wrapper": live.wrap_rule}

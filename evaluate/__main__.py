@@ -15,7 +15,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from urllib.parse import quote
 
-from rgdagger.cli import Subcommand, run_main, run_subcommand, subcommand_parser
+from rgdagger.cli import Subcommand, add_drive_args, run_main, run_subcommand, subcommand_parser
 
 os.environ.setdefault("RERUN_ANALYTICS", "off")
 
@@ -129,29 +129,7 @@ def serve_until_interrupted(server) -> None:
 
 # --- drive ------------------------------------------------------------------------------------
 def _drive_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument(
-        "--novice",
-        type=Path,
-        required=True,
-        metavar="CHECKPOINT",
-        help="the model to test (.safetensors + .json card)",
-    )
-    p.add_argument(
-        "--algo",
-        default="bc",
-        metavar="NAME",
-        help="algorithm the model belongs to (recorded in the log)",
-    )
-    p.add_argument(
-        "--iteration",
-        type=int,
-        required=True,
-        metavar="N",
-        help="the model's DAgger iteration (recorded in the log)",
-    )
-    p.add_argument("--out", type=Path, required=True, metavar="FILE.mcap", help="test-drive log")
-    p.add_argument("--seed", type=int, default=None, help="override the config's seed")
-    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    add_drive_args(p, kinds=("test",))
 
 
 def _drive_run(args: argparse.Namespace) -> int:

@@ -15,13 +15,7 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
-from rgdagger.cli import (
-    Subcommand,
-    add_drive_args,
-    run_main,
-    run_subcommand,
-    subcommand_parser,
-)
+from rgdagger.cli import Subcommand, add_drive_args, run_main, run_subcommand, subcommand_parser
 from rgdagger.collect.bridge.client import ReferenceSimulator
 from rgdagger.collect.bridge.protocol import (
     DEFAULT_MAX_MESSAGE_BYTES,
