@@ -5,11 +5,14 @@ from __future__ import annotations
 
 import contextlib
 import os
+import re
 import socket
 import struct
 import subprocess
 import sys
 import threading
+from importlib.metadata import entry_points
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -32,6 +35,8 @@ from rgdagger.collect.bridge.messages import (
     Welcome,
 )
 from rgdagger.collect.bridge.protocol import (
+    ERROR_CODES,
+    PROTOCOL_VERSION,
     BridgeError,
     Message,
     MsgType,
@@ -493,3 +498,29 @@ def test_frames_are_checked_before_decoding():
     huge = _obs(image=ImageInfo("jpeg", 100_000, 100_000), payload=b"\xff\xd8").to_message()
     with pytest.raises(ProtocolError, match="exceeds"):
         ObservationMsg.from_message(huge)
+
+
+PROTOCOL_DOC = Path(__file__).resolve().parents[1] / "docs" / "BRIDGE_PROTOCOL.md"
+
+
+def test_protocol_doc_matches_the_code():
+    """docs/BRIDGE_PROTOCOL.md names this version, every message type with its code, every
+    ERROR code, and its HELLO bytes are what the encoder writes."""
+    text = PROTOCOL_DOC.read_text()
+    assert text.splitlines()[0] == f"# The TCP bridge protocol, version {PROTOCOL_VERSION}"
+    for t in MsgType:
+        assert re.search(rf"^\| {t.name} \| {int(t)} \|", text, re.M), t.name
+    for code in ERROR_CODES:
+        assert f"| `{code}` |" in text, code
+    data = encode_message(MsgType.HELLO, Hello("1.0", "vbs3", False).to_message().header)
+    shown = f"{data[:4].hex(' ')}  {data[4:5].hex()}  {data[5:9].hex(' ')}  {data[9:].decode()}"
+    assert shown in text
+
+
+def test_console_script_and_module_run_the_cli():
+    (script,) = [e for e in entry_points(group="console_scripts") if e.name == "rgdagger-bridge"]
+    assert script.load() is bridge_cli
+    proc = subprocess.run(
+        [sys.executable, "-m", "rgdagger.collect.bridge", "--help"], capture_output=True, text=True
+    )
+    assert proc.returncode == 0 and "serve" in proc.stdout and "client" in proc.stdout

@@ -91,7 +91,8 @@ def _serve_args(p: argparse.ArgumentParser) -> None:
         type=float,
         default=None,
         metavar="S",
-        help="give up when no simulator completes the drive within S seconds",
+        help="give up when no simulator completes the handshake within S seconds (the wait "
+        "starts again after a client is dropped mid-drive)",
     )
     p.add_argument(
         "--max-message-mib",

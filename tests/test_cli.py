@@ -1,0 +1,56 @@
+"""The shared drive arguments (rgdagger.cli.add_drive_args) of rgdagger-collect,
+``rgdagger-evaluate drive`` and ``rgdagger-bridge serve``."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import pytest
+
+from rgdagger.algorithms import ALGORITHMS
+from rgdagger.cli import add_drive_args
+from rgdagger.collect.__main__ import build_parser as collect_parser
+from rgdagger.collect.bridge.cli import build_parser as bridge_parser
+from rgdagger.evaluate.__main__ import build_parser as evaluate_parser
+
+DRIVE = ["--algo", "rg", "--iteration", "2", "--novice", "n.safetensors", "--out", "o.mcap"]
+
+
+def test_every_drive_command_reads_the_same_drive_arguments():
+    parsed = [
+        collect_parser().parse_args([*DRIVE, "--no-progress"]),
+        evaluate_parser().parse_args(["drive", *DRIVE, "--no-progress"]),
+        bridge_parser().parse_args(["serve", *DRIVE, "--no-progress"]),
+    ]
+    for args in parsed:
+        assert (args.algo, args.iteration, args.novice, args.out, args.no_progress) == (
+            "rg",
+            2,
+            Path("n.safetensors"),
+            Path("o.mcap"),
+            True,
+        )
+    assert [args.kind for args in parsed] == ["train", "test", "train"]
+    assert bridge_parser().parse_args(["serve", *DRIVE, "--kind", "test"]).kind == "test"
+    assert collect_parser().parse_args([*DRIVE, "--seed", "3"]).seed == 3
+    assert not hasattr(bridge_parser().parse_args(["serve", *DRIVE]), "seed")
+
+
+def test_only_a_test_drive_requires_its_novice():
+    base = ["--algo", "bc", "--iteration", "0", "--out", "o.mcap"]
+    assert collect_parser().parse_args(base).novice is None
+    assert bridge_parser().parse_args(["serve", *base]).novice is None
+    with pytest.raises(SystemExit):
+        evaluate_parser().parse_args(["drive", *base])
+
+
+@pytest.mark.parametrize("kinds", [("train",), ("test",), ("train", "test")])
+def test_drive_help_names_every_algorithm_and_kind(kinds):
+    parser = argparse.ArgumentParser()
+    add_drive_args(parser, kinds=kinds)
+    text = " ".join(parser.format_help().split())
+    assert ", ".join(ALGORITHMS) in text
+    assert ("--kind" in text) == (len(kinds) > 1)
+    assert ("the model to test" in text) == ("test" in kinds)
+    assert ("the previous iteration's novice" in text) == ("train" in kinds)
