@@ -323,41 +323,15 @@ class ObservationMsg:
     def from_message(cls, msg: Message) -> ObservationMsg:
         _expect(msg, MsgType.OBSERVATION)
         f = HeaderFields(msg.header, "OBSERVATION")
-        signals = {}
-        sf = f.obj("signals", optional=True)
-        if sf is not None:
-            for key in SIGNAL_KEYS:
-                if sf.has(key):
-                    lo, hi = _SIGNAL_RANGE.get(key, (-math.inf, math.inf))
-                    signals[key] = sf.number(key, lo=lo, hi=hi)
+        signals = _signals_of(f.obj("signals", optional=True))
         rf = f.obj("road", optional=True)
         road = None
         if rf is not None:
             road = RoadPose(rf.number("s"), rf.integer("index"), rf.number("road_heading"))
         ff = f.obj("fall_state", optional=True)
-        image = None
-        inf = f.obj("image", optional=True)
-        if inf is not None:
-            image = ImageInfo(
-                inf.string("format", choices=IMAGE_FORMATS),
-                inf.integer("width", lo=1),
-                inf.integer("height", lo=1),
-            )
-            if image.width * image.height > MAX_FRAME_PIXELS:
-                raise inf.fail("width", f"x height exceeds {MAX_FRAME_PIXELS} pixels")
+        image = _image_info(f.obj("image", optional=True))
         done = f.boolean("done")
-        if image is None and not done:
-            raise f.fail("image", "is missing (only a done observation may leave it out)")
-        if image is None and msg.payload:
-            raise f.fail("image", "is missing but the message carries a payload")
-        if image is not None and image.format == "rgb":
-            want = image.width * image.height * 3
-            if len(msg.payload) != want:
-                raise f.fail(
-                    "image",
-                    f"says rgb {image.width}x{image.height} ({want} bytes), "
-                    f"the payload has {len(msg.payload)}",
-                )
+        _check_payload(f, image, done, msg.payload)
         return cls(
             track_index=f.integer("track_index"),
             step=f.integer("step"),
@@ -374,6 +348,48 @@ class ObservationMsg:
             image=image,
             payload=msg.payload,
         )
+
+
+def _signals_of(sf: HeaderFields | None) -> dict[str, float]:
+    """The signals an observation sends (each optional, each range-checked)."""
+    signals: dict[str, float] = {}
+    if sf is not None:
+        for key in SIGNAL_KEYS:
+            if sf.has(key):
+                lo, hi = _SIGNAL_RANGE.get(key, (-math.inf, math.inf))
+                signals[key] = sf.number(key, lo=lo, hi=hi)
+    return signals
+
+
+def _image_info(inf: HeaderFields | None) -> ImageInfo | None:
+    """An observation's ``image`` header (None when left out); refuses oversized frames."""
+    if inf is None:
+        return None
+    image = ImageInfo(
+        inf.string("format", choices=IMAGE_FORMATS),
+        inf.integer("width", lo=1),
+        inf.integer("height", lo=1),
+    )
+    if image.width * image.height > MAX_FRAME_PIXELS:
+        raise inf.fail("width", f"x height exceeds {MAX_FRAME_PIXELS} pixels")
+    return image
+
+
+def _check_payload(f: HeaderFields, image: ImageInfo | None, done: bool, payload: bytes) -> None:
+    """Only a done observation may leave the image out, a payload needs an image, and a raw
+    rgb payload must be exactly width x height x 3 bytes."""
+    if image is None and not done:
+        raise f.fail("image", "is missing (only a done observation may leave it out)")
+    if image is None and payload:
+        raise f.fail("image", "is missing but the message carries a payload")
+    if image is not None and image.format == "rgb":
+        want = image.width * image.height * 3
+        if len(payload) != want:
+            raise f.fail(
+                "image",
+                f"says rgb {image.width}x{image.height} ({want} bytes), "
+                f"the payload has {len(payload)}",
+            )
 
 
 @dataclass(frozen=True)
