@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import json
 import pickle
 
@@ -12,11 +13,13 @@ from safetensors.torch import save
 
 from rgdagger.errors import CheckpointError
 from rgdagger.train.checkpoint import (
+    ARCHITECTURE,
     Checkpoint,
     card_path,
     check_safetensors,
     encode,
     load_checkpoint,
+    new_checkpoint,
     read_bytes,
     save_checkpoint,
 )
@@ -125,8 +128,6 @@ def test_card_problems_are_clear(tmp_path):
 
 
 def test_foreign_tensors_refused():
-    import hashlib
-
     weights = save({"steer.conv1.weight": torch.zeros(1, 12, 3, 5, 5)})
     card = {
         "format": "rgdagger.novice",
@@ -149,3 +150,17 @@ def test_init_novice_seeded(tmp_path):
     assert (
         novice.card["kind"] == "random-init" and novice.card["parameter_count"]["member"] == 72684
     )
+
+
+def test_random_and_trained_cards_come_from_one_builder(tmp_path):
+    steer = make_ckpt(members=2, safety=False).steer
+    trained = new_checkpoint(steer, None, kind="trained", seed=4, config={"a": 1}, tau=0.5)
+    card = trained.card
+    assert card["architecture"] == ARCHITECTURE and card["kind"] == "trained"
+    assert card["parameter_count"] == {"member": 72684, "total": 2 * 72684}
+    assert card["tau"] == 0.5 and card["dataset"] is None and card["metrics"] == {}
+    random = load_novice(init_novice(1, seed=0, out=tmp_path / "r.safetensors", safety=True)).card
+    assert random["architecture"] == ARCHITECTURE
+    assert random["parameter_count"] == {"member": 72684, "total": 2 * 72684}
+    assert "tau" not in random and "init" not in random  # trained-only fields
+    assert set(card) - {"tau"} <= set(random)  # the same fields; encode adds format, members

@@ -7,7 +7,14 @@ import pytest
 import torch
 
 from rgdagger.train.ensemble import EnsembleNovice, StackedNet, stack_states
-from rgdagger.train.model import PilotNet, layer_shapes, normalise, parameter_count
+from rgdagger.train.model import (
+    PARAM_NAMES,
+    PARAM_SHAPES,
+    PilotNet,
+    layer_shapes,
+    normalise,
+    parameter_count,
+)
 from rgdagger.train.novice import Novice
 
 torch.set_num_threads(1)
@@ -40,6 +47,20 @@ def test_parameter_count_by_hand():
     fc = (3 * 20 * 32 + 1) * 25 + (25 + 1) * 15 + (15 + 1) * 10 + (10 + 1) * 1
     assert fc == 48025 + 390 + 160 + 11
     assert parameter_count(PilotNet()) == conv + fc == 72684
+
+
+def test_parameter_names_come_from_the_model():
+    net = PilotNet()
+    assert PARAM_NAMES == tuple(net.state_dict()) == tuple(n for n, _ in net.named_parameters())
+    assert {n: tuple(p.shape) for n, p in net.named_parameters()} == PARAM_SHAPES
+    # the checkpoint's tensor names (a file format): weight and bias of each layer in order
+    layers = ("conv1", "conv2", "conv3", "conv4", "fc1", "fc2", "fc3", "out")
+    assert tuple(f"{layer}.{p}" for layer in layers for p in ("weight", "bias")) == PARAM_NAMES
+    torch.manual_seed(0)
+    a = torch.rand(3)
+    torch.manual_seed(0)
+    StackedNet(2).stacked_state()  # shapes known without building (and seeding) a PilotNet
+    assert torch.equal(torch.rand(3), a)
 
 
 def test_dropout_keep_08_and_tanh_output():

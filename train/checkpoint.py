@@ -14,17 +14,22 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
-import tempfile
+import math
+from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import torch
+from safetensors.torch import load, save
 
+from rgdagger import __version__
+from rgdagger.atomic import write_bytes_atomic
 from rgdagger.errors import CheckpointError
-from rgdagger.train.ensemble import member_shapes
-from rgdagger.train.model import PARAM_NAMES
+from rgdagger.train.model import PARAM_NAMES, PARAM_SHAPES
+
+ARCHITECTURE = "pilotnet-fig3.3"
+"""The card's name for the network of every member (``rgdagger.train.model``)."""
 
 CARD_FORMAT = "rgdagger.novice"
 CARD_VERSION = 1
@@ -46,6 +51,36 @@ class Checkpoint:
         return int(self.steer[PARAM_NAMES[0]].shape[0])
 
 
+def new_checkpoint(
+    steer: dict[str, torch.Tensor],
+    safety: dict[str, torch.Tensor] | None,
+    *,
+    kind: str,
+    seed: int,
+    config: Mapping[str, Any],
+    dataset: Mapping[str, Any] | None = None,
+    metrics: Mapping[str, Any] | None = None,
+    **extra: Any,
+) -> Checkpoint:
+    """A new checkpoint with its card: what made it (``kind``: 'random-init', 'trained'), the
+    seed, config, training set, metrics and parameter count, plus ``extra`` fields (a trained
+    card's ``tau`` and ``init``); ``encode`` adds the format, member count and weights hash."""
+    per = sum(math.prod(shape) for shape in PARAM_SHAPES.values())
+    networks = int(steer[PARAM_NAMES[0]].shape[0]) + int(safety is not None)
+    card = {
+        "rgdagger_version": __version__,
+        "architecture": ARCHITECTURE,
+        "kind": kind,
+        "seed": seed,
+        "config": dict(config),
+        "dataset": None if dataset is None else dict(dataset),
+        "parameter_count": {"member": per, "total": per * networks},
+        "metrics": dict(metrics or {}),
+        **extra,
+    }
+    return Checkpoint(steer=steer, safety=safety, card=card)
+
+
 def card_path(weights: str | Path) -> Path:
     """The card next to ``X.safetensors`` is ``X.json``."""
     return Path(weights).with_suffix(".json")
@@ -57,27 +92,8 @@ def weights_path(path: str | Path) -> Path:
     return path.with_suffix(".safetensors") if path.suffix == ".json" else path
 
 
-def _atomic_write(path: Path, data: bytes) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    umask = os.umask(0)
-    os.umask(umask)
-    try:
-        os.fchmod(fd, 0o666 & ~umask)
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
 def encode(ckpt: Checkpoint) -> tuple[bytes, bytes]:
     """(safetensors bytes, card JSON bytes); the card gets the weights' sha256."""
-    from safetensors.torch import save
-
     tensors = {f"steer.{k}": v.contiguous() for k, v in ckpt.steer.items()}
     if ckpt.safety is not None:
         tensors.update({f"safety.{k}": v.contiguous() for k, v in ckpt.safety.items()})
@@ -101,8 +117,8 @@ def save_checkpoint(path: str | Path, ckpt: Checkpoint) -> Path:
     if path.suffix != ".safetensors":
         raise CheckpointError(f"{path}: a checkpoint path must end in .safetensors")
     weights, card = encode(ckpt)
-    _atomic_write(path, weights)
-    _atomic_write(card_path(path), card)
+    write_bytes_atomic(path, weights, fsync=True)
+    write_bytes_atomic(card_path(path), card, fsync=True)
     return path
 
 
@@ -130,8 +146,6 @@ def check_safetensors(data: bytes, where: str) -> None:
 
 def decode(weights: bytes, card_bytes: bytes, where: str = "checkpoint") -> Checkpoint:
     """Parse and validate a checkpoint from its two byte strings (e.g. log attachments)."""
-    from safetensors.torch import load
-
     check_safetensors(weights, where)
     try:
         card = json.loads(card_bytes)
@@ -180,16 +194,15 @@ def _group(
             f"{where}: {prefix} tensors do not match the Fig. 3.3 network "
             f"(missing {missing}, unexpected {extra})"
         )
-    shapes = member_shapes()
     out = {}
     m = None
     for name in PARAM_NAMES:
         t = tensors[f"{prefix}.{name}"]
         m = t.shape[0] if m is None else m
-        if tuple(t.shape) != (m, *shapes[name]) or t.dtype != torch.float32:
+        if tuple(t.shape) != (m, *PARAM_SHAPES[name]) or t.dtype != torch.float32:
             raise CheckpointError(
                 f"{where}: {prefix}.{name} has shape {tuple(t.shape)} {t.dtype}, "
-                f"expected ({m}, {', '.join(map(str, shapes[name]))}) float32"
+                f"expected ({m}, {', '.join(map(str, PARAM_SHAPES[name]))}) float32"
             )
         out[name] = t
     return out

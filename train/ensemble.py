@@ -27,17 +27,14 @@ from rgdagger.train.model import (
     FC_LAYERS,
     INPUT_SHAPE,
     PARAM_NAMES,
+    PARAM_SHAPES,
     PilotNet,
     normalise,
 )
+from rgdagger.train.novice import NoviceBatch, NoviceOutput
 
 _CONVS = ("conv1", "conv2", "conv3", "conv4")
 _FCS = ("fc1", "fc2", "fc3", "out")
-
-
-def member_shapes() -> dict[str, tuple[int, ...]]:
-    """Name -> shape of one PilotNet's parameters."""
-    return {name: tuple(p.shape) for name, p in PilotNet().named_parameters()}
 
 
 class StackedNet(nn.Module):
@@ -77,14 +74,13 @@ class StackedNet(nn.Module):
 
     def load_stacked(self, state: Mapping[str, torch.Tensor]) -> None:
         """Copy a canonical stacked state in (shapes checked)."""
-        shapes = member_shapes()
         missing = [n for n in PARAM_NAMES if n not in state]
         if missing:
             raise KeyError(f"missing tensors: {', '.join(missing)}")
         with torch.no_grad():
             for name in PARAM_NAMES:
                 t = state[name]
-                want = (self.members, *shapes[name])
+                want = (self.members, *PARAM_SHAPES[name])
                 if tuple(t.shape) != want:
                     raise ValueError(f"{name}: shape {tuple(t.shape)}, expected {want}")
                 param = getattr(self, name.replace(".", "_"))
@@ -92,11 +88,10 @@ class StackedNet(nn.Module):
 
     def stacked_state(self) -> dict[str, torch.Tensor]:
         """Canonical stacked state (contiguous CPU tensors, detached)."""
-        shapes = member_shapes()
         out = {}
         for name in PARAM_NAMES:
             p = getattr(self, name.replace(".", "_")).detach()
-            out[name] = p.reshape(self.members, *shapes[name]).to("cpu").contiguous().clone()
+            out[name] = p.reshape(self.members, *PARAM_SHAPES[name]).to("cpu").contiguous().clone()
         return out
 
     def member(self, i: int) -> PilotNet:
@@ -154,11 +149,6 @@ def stack_states(states: Sequence[Mapping[str, torch.Tensor]]) -> dict[str, torc
     }
 
 
-def mean_var(steer: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """Ensemble mean and (population, ddof 0) variance over the member axis of (M, B)."""
-    return steer.mean(0), steer.var(0, correction=0)
-
-
 class EnsembleNovice:
     """A loaded novice: steering members (and the safety classifier) in one forward.
 
@@ -204,10 +194,8 @@ class EnsembleNovice:
         p = 1.0 / (1.0 + np.exp(-raw[self.members])) if self.has_safety else None
         return mean, var, p
 
-    def predict(self, frame: np.ndarray):
+    def predict(self, frame: np.ndarray) -> NoviceOutput:
         """One RGB uint8 (66, 200, 3) frame -> NoviceOutput(mean, var, p_unsafe)."""
-        from rgdagger.train.novice import NoviceOutput
-
         if frame.shape != INPUT_SHAPE or frame.dtype != np.uint8:
             raise ValueError(
                 f"novice input must be uint8 {INPUT_SHAPE}, got {frame.dtype} {frame.shape}"
@@ -220,10 +208,8 @@ class EnsembleNovice:
             float(mean), None if var is None else float(var), None if p is None else float(p)
         )
 
-    def predict_batch(self, frames: np.ndarray, chunk: int = 256):
+    def predict_batch(self, frames: np.ndarray, chunk: int = 256) -> NoviceBatch:
         """(B, 66, 200, 3) uint8 -> NoviceBatch of (B,) float32 arrays."""
-        from rgdagger.train.novice import NoviceBatch
-
         frames = np.asarray(frames)
         if frames.ndim != 4 or frames.shape[1:] != INPUT_SHAPE or frames.dtype != np.uint8:
             raise ValueError(

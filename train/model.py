@@ -29,14 +29,6 @@ FC_LAYERS = ((3 * 20 * 32, 25), (25, 15), (15, 10), (10, 1))
 DROPOUT = 0.2
 """Fig. 3.3: dropout with keep probability 0.8 after each hidden fully connected layer."""
 
-PARAM_NAMES = (
-    "conv1.weight", "conv1.bias", "conv2.weight", "conv2.bias",
-    "conv3.weight", "conv3.bias", "conv4.weight", "conv4.bias",
-    "fc1.weight", "fc1.bias", "fc2.weight", "fc2.bias",
-    "fc3.weight", "fc3.bias", "out.weight", "out.bias",
-)  # fmt: skip
-"""Parameter names of one network, in a fixed order (the checkpoint's tensor names)."""
-
 
 def normalise(frames: torch.Tensor) -> torch.Tensor:
     """uint8 (B, H, W, 3) -> float (B, 3, H, W) in [-1, 1], channels_last in memory."""
@@ -80,6 +72,19 @@ class PilotNet(nn.Module):
         return torch.tanh(self.forward(frames))
 
 
+def _parameter_shapes() -> dict[str, tuple[int, ...]]:
+    with torch.device("meta"):  # shapes only: no memory, and torch's generator is not drawn
+        net = PilotNet()
+    return {name: tuple(p.shape) for name, p in net.named_parameters()}
+
+
+PARAM_SHAPES = _parameter_shapes()
+"""Name -> shape of one network's parameters, in ``named_parameters`` order (the checkpoint's
+tensor names)."""
+PARAM_NAMES = tuple(PARAM_SHAPES)
+"""Parameter names of one network, in a fixed order."""
+
+
 def parameter_count(model: nn.Module) -> int:
     """Number of trainable scalars."""
     return sum(p.numel() for p in model.parameters() if p.requires_grad)
@@ -93,8 +98,3 @@ def layer_shapes(model: PilotNet, frames: torch.Tensor) -> list[tuple[int, ...]]
         x = F.relu(conv(x))
         shapes.append((x.shape[2], x.shape[3], x.shape[1]))
     return shapes
-
-
-def to_channels_last(model: nn.Module) -> nn.Module:
-    """Put 4-d weights in channels_last (measured faster on CPU for this network)."""
-    return model.to(memory_format=torch.channels_last)

@@ -50,6 +50,7 @@ class Novice(Protocol):
 
 def load_novice(path: str | Path, device: str = "cpu") -> EnsembleNovice:
     """Load ``X.safetensors`` (or its card ``X.json``; both must exist) as a Novice."""
+    # lazy: this module stays torch-free, and the ensemble module imports it (a cycle)
     from rgdagger.train.checkpoint import load_checkpoint
     from rgdagger.train.ensemble import EnsembleNovice
 
@@ -59,6 +60,7 @@ def load_novice(path: str | Path, device: str = "cpu") -> EnsembleNovice:
 
 def load_novice_bytes(weights: bytes, card: bytes, device: str = "cpu") -> EnsembleNovice:
     """Load a novice from the checkpoint's bytes (e.g. the attachments of a log)."""
+    # lazy: this module stays torch-free, and the ensemble module imports it (a cycle)
     from rgdagger.train.checkpoint import decode
     from rgdagger.train.ensemble import EnsembleNovice
 
@@ -74,12 +76,12 @@ def init_novice(
     config: dict[str, Any] | None = None,
 ) -> Path:
     """Write a randomly initialised checkpoint (PyTorch default init, seeded) to ``out``."""
+    # lazy: this module stays torch-free, and the ensemble module imports it (a cycle)
     import torch
 
-    import rgdagger
-    from rgdagger.train.checkpoint import Checkpoint, save_checkpoint
+    from rgdagger.train.checkpoint import new_checkpoint, save_checkpoint
     from rgdagger.train.ensemble import stack_states
-    from rgdagger.train.model import PilotNet, parameter_count
+    from rgdagger.train.model import PilotNet
 
     def nets(count: int, stream: int) -> dict[str, torch.Tensor]:
         states = []
@@ -88,16 +90,11 @@ def init_novice(
             states.append(PilotNet().state_dict())
         return stack_states(states)
 
-    per = parameter_count(PilotNet())
-    card = {
-        "rgdagger_version": rgdagger.__version__,
-        "architecture": "pilotnet-fig3.3",
-        "kind": "random-init",
-        "seed": seed,
-        "config": config or {},
-        "dataset": None,
-        "parameter_count": {"member": per, "total": per * (members + int(safety))},
-        "metrics": {},
-    }
-    ckpt = Checkpoint(steer=nets(members, 0), safety=nets(1, 1) if safety else None, card=card)
+    ckpt = new_checkpoint(
+        nets(members, 0),
+        nets(1, 1) if safety else None,
+        kind="random-init",
+        seed=seed,
+        config=config or {},
+    )
     return save_checkpoint(out, ckpt)
