@@ -1,4 +1,4 @@
-"""Reading a built training set, the validation split by track and the bootstrap members.
+"""Reading a built training set, the validation split by step blocks and the bootstrap members.
 
 A training set is a directory with ``frames.npy`` (N, 66, 200, 3) uint8, memory-mapped so
 that a batch reads only its own frames; ``manifest.parquet`` (a row per frame: ``label``,
@@ -14,6 +14,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import polars as pl
 
 from rgdagger.errors import DataError
 from rgdagger.train.model import INPUT_SHAPE
@@ -67,8 +68,6 @@ class TrainingSet:
     @classmethod
     def open(cls, root: str | Path) -> TrainingSet:
         """Open ``root``; every problem is a DataError naming the file and what is wrong."""
-        import polars as pl
-
         root = Path(root)
         if not root.is_dir():
             raise DataError(f"{root}: training set directory not found")

@@ -11,7 +11,9 @@ import json
 from pathlib import Path
 
 import numpy as np
+import polars as pl
 
+from rgdagger.datasets.build import dataset_fingerprint
 from rgdagger.train.model import INPUT_SHAPE
 
 BAR_WIDTH = 8
@@ -72,10 +74,6 @@ def write_training_set(
     bootstrap: list[list[int]],
 ) -> Path:
     """Write a set in the built-set format (frames.npy, manifest.parquet, dataset.json)."""
-    import polars as pl
-
-    from rgdagger.datasets.build import dataset_fingerprint
-
     root = Path(root)
     root.mkdir(parents=True, exist_ok=True)
     n = len(labels)
