@@ -4,8 +4,8 @@ Rows (medians of several repeats, ratios measured in the same run):
 - predict latency for 1 and 10 members: the stacked grouped forward (what EnsembleNovice
   uses) against vmap over functional_call and a Python loop over member networks;
 - one network's training samples/s: channels_last against the default layout (synthetic
-  in-memory loop), and the real loop (memory-mapped set, sorted batches, fit_network)
-  against that synthetic bound;
+  in-memory loop of a plain PilotNet), and the real loop (memory-mapped set, sorted batches,
+  the trainer's one loop ``fit`` with M = 1) against that synthetic bound;
 - a ten-member ensemble's member-samples/s by each path (sequential, batched) against the
   single network's samples/s.
 
@@ -33,8 +33,8 @@ from rgdagger.train.synthetic import make_synthetic_set
 from rgdagger.train.trainer import (
     BatchReader,
     configure_threads,
-    fit_network,
-    fit_stacked,
+    fit,
+    init_net,
     resolve_device,
     seed_torch,
 )
@@ -139,11 +139,10 @@ def synthetic_rate(
 
 
 def real_rate(data: TrainingSet, cfg: TrainConfig, rows: np.ndarray, device: torch.device) -> float:
-    """Samples/s of fit_network on the memory-mapped set (no validation)."""
+    """Samples/s of the trainer's loop on one network, the memory-mapped set (no validation)."""
     reader = BatchReader(data.frames, data.labels, device)
-    rng = seed_torch(0, 0, 0)
-    net = PilotNet().to(memory_format=torch.channels_last).to(device)
-    hist = fit_network(net, reader, rows, rows[:0], cfg, rng, cfg.epochs)
+    net, rngs = init_net(0, 0, [0], cfg, device)
+    (hist,) = fit(net, reader, [rows], rows[:0], cfg, rngs, cfg.epochs)
     return hist.samples / hist.seconds
 
 
@@ -156,14 +155,12 @@ def ensemble_rates(
     t0 = time.perf_counter()
     samples = 0
     for m in range(members):
-        rng = seed_torch(0, 0, m)
-        net = PilotNet().to(memory_format=torch.channels_last).to(device)
-        samples += fit_network(net, reader, boot[m], rows[:0], cfg, rng, cfg.epochs).samples
+        net, rngs = init_net(0, 0, [m], cfg, device)
+        (hist,) = fit(net, reader, boot[m : m + 1], rows[:0], cfg, rngs, cfg.epochs)
+        samples += hist.samples
     seq = samples / (time.perf_counter() - t0)
-    rngs = [seed_torch(0, 0, m) for m in range(members)]
-    stacked = StackedNet.from_members([PilotNet() for _ in range(members)])
-    stacked = stacked.to(memory_format=torch.channels_last).to(device)
-    hists = fit_stacked(stacked, reader, boot, rows[:0], cfg, rngs, cfg.epochs)
+    stacked, rngs = init_net(0, 0, range(members), cfg, device)
+    hists = fit(stacked, reader, boot, rows[:0], cfg, rngs, cfg.epochs)
     batched = sum(h.samples for h in hists) / hists[0].seconds
     return seq, batched
 
@@ -221,7 +218,7 @@ def main(quick: bool = False) -> list[dict]:
         row(tb, "synthetic loop, default layout", med("default"), "samples/s", 1.0, "itself"),
         row(
             tb,
-            "real loop (memmap, fit_network)",
+            "real loop (memmap, fit)",
             med("real"),
             "samples/s",
             ratio("real", "cl"),

@@ -1,4 +1,5 @@
-"""Training: split by track, bootstrap rows, overfitting, determinism, paths, warm start, CLI."""
+"""Training: split by blocks, bootstrap rows, overfitting, determinism, paths, augmentation,
+warm start, CLI."""
 
 from __future__ import annotations
 
@@ -10,11 +11,12 @@ import pytest
 import torch
 
 from rgdagger.errors import CheckpointError, DataError
+from rgdagger.train import trainer
 from rgdagger.train.__main__ import main as train_cli
 from rgdagger.train.checkpoint import Checkpoint, card_path, load_checkpoint
 from rgdagger.train.config import TrainConfig
 from rgdagger.train.data import TrainingSet, member_rows, split_by_blocks
-from rgdagger.train.ensemble import StackedNet, stack_states
+from rgdagger.train.ensemble import stack_states
 from rgdagger.train.model import PilotNet
 from rgdagger.train.novice import load_novice
 from rgdagger.train.synthetic import make_synthetic_set, write_training_set
@@ -22,9 +24,8 @@ from rgdagger.train.trainer import (
     BatchReader,
     augment_batch,
     choose_member_path,
-    fit_network,
-    fit_stacked,
-    seed_torch,
+    fit,
+    init_net,
     train_novice,
 )
 
@@ -160,28 +161,81 @@ def test_same_seed_same_weights_and_members_differ(tiny):
     assert not set(split.val.tolist()) & set(split.train.tolist())
 
 
-def test_batched_path_equals_sequential_without_dropout(tiny):
-    """Stacked Adam on a summed loss = each member on its own (dropout off to compare)."""
-    cfg = dataclasses.replace(FAST, epochs=1, channels_last=False)
+@pytest.mark.parametrize("augment", [False, True])
+def test_batched_path_equals_sequential_without_dropout(tiny, augment):
+    """Stacked Adam on a summed loss = each member on its own (dropout off to compare), with
+    augmentation too: each member augments its batches with its own generator."""
+    cfg = dataclasses.replace(FAST, epochs=1, channels_last=False, augment=augment)
     rows = [np.arange(0, 32), np.arange(8, 40)]
     val = np.arange(40, 48)
-    reader = BatchReader(tiny.frames, tiny.labels, torch.device("cpu"))
+    cpu = torch.device("cpu")
+    reader = BatchReader(tiny.frames, tiny.labels, cpu)
     seq = []
     for m in range(2):
-        rng = seed_torch(0, 0, m)
-        net = PilotNet()
+        net, rngs = init_net(0, 0, [m], cfg, cpu)
         net.dropout.p = 0.0
-        seq.append((net, rng))
-    init = stack_states([n.state_dict() for n, _ in seq])
-    for m, (net, rng) in enumerate(seq):
-        fit_network(net, reader, rows[m], val, cfg, rng, cfg.epochs)
-    stacked = StackedNet.from_stacked(init)
+        fit(net, reader, rows[m : m + 1], val, cfg, rngs, cfg.epochs)
+        seq.append(net.stacked_state())
+    stacked, rngs = init_net(0, 0, range(2), cfg, cpu)
     stacked.dropout.p = 0.0
-    hists = fit_stacked(stacked, reader, rows, val, cfg, [seed_torch(0, 0, m) for m in range(2)], 1)
-    want = stack_states([n.state_dict() for n, _ in seq])
+    hists = fit(stacked, reader, rows, val, cfg, rngs, 1)
     for name, t in stacked.stacked_state().items():
-        torch.testing.assert_close(t, want[name], atol=2e-5, rtol=1e-4)
+        want = torch.cat([s[name] for s in seq])
+        torch.testing.assert_close(t, want, atol=2e-5, rtol=1e-4)
     assert len(hists) == 2 and hists[0].val_loss
+
+
+def test_one_network_trains_like_plain_pilotnet(tiny):
+    """M = 1 of the one loop is Adam + MSE on the Fig. 3.3 network: a hand-written loop over
+    the same batches gives the same weights (dropout off)."""
+    cfg = dataclasses.replace(FAST, epochs=1, channels_last=False)
+    rows, cpu = np.arange(0, 36), torch.device("cpu")  # 36 = 4 full batches and one of 4
+    reader = BatchReader(tiny.frames, tiny.labels, cpu)
+    net, rngs = init_net(0, 0, [0], cfg, cpu)
+    ref = net.member(0)
+    net.dropout.p = ref.dropout.p = 0.0
+    fit(net, reader, [rows], rows[:0], cfg, rngs, 1)
+    _, (order_rng,) = init_net(0, 0, [0], cfg, cpu)  # the same seeded generator again
+    order_rng.integers(2**62)  # fit draws each member's augmentation seed first
+    order = order_rng.permutation(rows)
+    opt = torch.optim.Adam(ref.parameters(), lr=cfg.lr)
+    for i in range(0, len(order), cfg.batch_size):
+        x, y = reader.get(np.sort(order[i : i + cfg.batch_size]))
+        loss = torch.nn.functional.mse_loss(torch.tanh(ref(x)), y)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    got = net.stacked_state()
+    for name, t in ref.state_dict().items():
+        torch.testing.assert_close(got[name][0], t, atol=2e-6, rtol=1e-5)
+
+
+@pytest.mark.parametrize(
+    ("members", "path", "safety"),
+    [(1, "sequential", False), (2, "sequential", False), (2, "batched", False), (1, "auto", True)],
+)
+def test_augmentation_applied_on_every_path(tiny, monkeypatch, members, path, safety):
+    """train.augment reaches every steering batch, whichever path trains the members (the
+    batched loop once trained without it); the safety head's batches stay as they are."""
+    seen: list[int] = []
+
+    def spy(x, y, gen):
+        seen.append(len(y))
+        return augment_batch(x, y, gen)
+
+    monkeypatch.setattr(trainer, "augment_batch", spy)
+    cfg = dataclasses.replace(
+        FAST, members=members, member_path=path, safety_head=safety, safety_epochs=1
+    )
+    off = train_novice(tiny, cfg, seed=0, tau=0.05)
+    assert seen == []
+    on = train_novice(tiny, dataclasses.replace(cfg, augment=True), seed=0, tau=0.05)
+    steer_samples = sum(h["samples"] for h in on.metrics["members"])
+    assert steer_samples > 0 and sum(seen) == steer_samples
+    if safety:
+        assert on.metrics["safety"]["history"]["samples"] > 0  # trained, never augmented
+    steer_on, steer_off = on.checkpoint.steer, off.checkpoint.steer
+    assert any(not torch.equal(steer_on[k], steer_off[k]) for k in steer_on)
 
 
 def test_batched_path_trains_members(tiny):

@@ -1,10 +1,12 @@
 """Training the novice: Adam + MSE, a validation split by step blocks, early stopping, warm start.
 
-The loop is written out top to bottom (nanoGPT style). A batch is a sorted set of row
-indices: the memory-mapped frames are read in file order, converted to a tensor without a
-copy, and normalised inside the model. How ensemble members train is a detail chosen per
-device: one after another on a CPU (measured faster there), all together as one stacked
-network on a GPU (``TrainConfig.member_path`` overrides).
+One loop (``fit``, written out top to bottom, nanoGPT style) trains every network: a
+``StackedNet`` of M members, each on its own batches, with the loss and the augmentation in
+one place each. One network is M = 1, and so is the safety classifier. A batch is a sorted
+set of row indices: the memory-mapped frames are read in file order, converted to a tensor
+without a copy, and normalised inside the model. How ensemble members train is a detail
+chosen per device: one after another (M = 1 each) on a CPU (measured faster there), all
+together (M members) on a GPU (``TrainConfig.member_path`` overrides).
 
 After the steering members, the optional SafeDAgger classifier learns, from the same set,
 whether the trained ensemble's squared error on a frame exceeds tau.
@@ -16,6 +18,7 @@ import logging
 import math
 import os
 import time
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field, replace
 from typing import Any
 
@@ -24,13 +27,12 @@ import torch
 from torch.nn import functional as F
 from tqdm.auto import tqdm
 
-import rgdagger
 from rgdagger.errors import CheckpointError, DataError
-from rgdagger.train.checkpoint import Checkpoint
+from rgdagger.train.checkpoint import Checkpoint, new_checkpoint
 from rgdagger.train.config import TrainConfig
 from rgdagger.train.data import Split, TrainingSet, member_rows, split_by_blocks
 from rgdagger.train.ensemble import StackedNet, stack_states
-from rgdagger.train.model import PARAM_NAMES, PilotNet, parameter_count
+from rgdagger.train.model import PARAM_NAMES, PilotNet
 
 log = logging.getLogger(__name__)
 
@@ -80,6 +82,30 @@ def seed_torch(seed: int, stream: int, member: int) -> np.random.Generator:
     return np.random.default_rng(ss.spawn(1)[0])
 
 
+def init_net(
+    seed: int,
+    stream: int,
+    members: Sequence[int],
+    cfg: TrainConfig,
+    device: torch.device,
+    warm: Sequence[dict[str, torch.Tensor]] | None = None,
+) -> tuple[StackedNet, list[np.random.Generator]]:
+    """A stacked network of the given members, each seeded (PyTorch's default init, or
+    ``warm[k]``'s weights), and their batch-order generators. Torch's generator is left in
+    the last member's stream, which the training's dropout draws continue."""
+    states, rngs = [], []
+    for k, member in enumerate(members):
+        rngs.append(seed_torch(seed, stream, member))
+        net = PilotNet()  # drawn when warm-started too: the same dropout draws either way
+        if warm is not None:
+            net.load_state_dict(warm[k])
+        states.append(net.state_dict())
+    stacked = StackedNet.from_stacked(stack_states(states))
+    if cfg.channels_last:
+        stacked = stacked.to(memory_format=torch.channels_last)
+    return stacked.to(device), rngs
+
+
 # --- batches -------------------------------------------------------------------------------
 
 
@@ -99,6 +125,21 @@ class BatchReader:
             x = x.pin_memory().to(self.device, non_blocking=True)
             y = y.to(self.device, non_blocking=True)
         return x, y
+
+
+def member_batch(
+    reader: BatchReader, rows: np.ndarray, gens: Sequence[torch.Generator] | None
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """(M, B) row indices -> frames (M, B, 66, 200, 3) and targets (M, B): one batch per
+    member, each read in file order and, when ``gens`` are given, augmented with member m's
+    generator (the one place a training batch is augmented)."""
+    m, b = rows.shape
+    x, y = reader.get(np.sort(rows, axis=1).reshape(-1))
+    x, y = x.view(m, b, *x.shape[1:]), y.view(m, b)
+    if gens is None:
+        return x, y
+    pairs = [augment_batch(xk, yk, g) for xk, yk, g in zip(x, y, gens, strict=True)]
+    return torch.stack([p[0] for p in pairs]), torch.stack([p[1] for p in pairs])
 
 
 def augment_batch(
@@ -125,21 +166,32 @@ def augment_batch(
 
 
 def steer_loss(raw: torch.Tensor, y: torch.Tensor, pos_weight: torch.Tensor | None) -> torch.Tensor:
-    return F.mse_loss(torch.tanh(raw), y)
+    """MSE of the steering tanh(raw) per member: (M, B) -> (M,)."""
+    return F.mse_loss(torch.tanh(raw), y, reduction="none").mean(-1)
 
 
 def safety_loss(
     raw: torch.Tensor, y: torch.Tensor, pos_weight: torch.Tensor | None
 ) -> torch.Tensor:
-    return F.binary_cross_entropy_with_logits(raw, y, pos_weight=pos_weight)
+    """Binary cross-entropy of the logit raw per member: (M, B) -> (M,)."""
+    return F.binary_cross_entropy_with_logits(raw, y, pos_weight=pos_weight, reduction="none").mean(
+        -1
+    )
 
 
 LOSSES = {"mse": steer_loss, "bce": safety_loss}
 
 
+def augments(cfg: TrainConfig, loss: str) -> bool:
+    """Whether training batches are augmented: with ``train.augment``, for steering only (a
+    flipped frame's steering is the negated label; the safety label, whether the ensemble's
+    error on that exact frame exceeds tau, has no such rule)."""
+    return cfg.augment and loss == "mse"
+
+
 @torch.no_grad()
-def predict_raw(net: torch.nn.Module, reader: BatchReader, rows: np.ndarray) -> torch.Tensor:
-    """Pre-activations of ``net`` on ``rows`` in eval mode: (B,) or (M, B)."""
+def predict_raw(net: StackedNet, reader: BatchReader, rows: np.ndarray) -> torch.Tensor:
+    """Pre-activations (M, B) of every member on ``rows``, in eval mode."""
     was_training = net.training
     net.eval()
     outs = [net(reader.get(rows[i : i + EVAL_BATCH])[0]) for i in range(0, len(rows), EVAL_BATCH)]
@@ -148,19 +200,16 @@ def predict_raw(net: torch.nn.Module, reader: BatchReader, rows: np.ndarray) -> 
 
 
 def eval_loss(
-    net: torch.nn.Module,
+    net: StackedNet,
     reader: BatchReader,
     rows: np.ndarray,
     loss: str,
     pos_weight: torch.Tensor | None = None,
 ) -> torch.Tensor:
-    """Mean loss over ``rows``: a scalar for a PilotNet, (M,) for a StackedNet."""
+    """Mean loss of every member over ``rows``: (M,)."""
     raw = predict_raw(net, reader, rows)
     y = reader.targets[torch.from_numpy(rows)].to(raw.device)
-    fn = LOSSES[loss]
-    if raw.dim() == 1:
-        return fn(raw, y, pos_weight)
-    return torch.stack([fn(r, y, pos_weight) for r in raw])
+    return LOSSES[loss](raw, y.expand_as(raw), pos_weight)
 
 
 @dataclass
@@ -192,156 +241,113 @@ class EarlyStop:
         return False, self.since > self.patience
 
 
-def _clone_state(net: torch.nn.Module) -> dict[str, torch.Tensor]:
-    return {k: v.detach().clone() for k, v in net.state_dict().items()}
+class Keeper:
+    """Each member's history, early stopping and best weights.
+
+    A member whose patience has run out records no more epochs and keeps its best weights, as
+    if it had trained alone; the others go on. Without validation rows the last epoch is kept.
+    """
+
+    def __init__(self, net: StackedNet, patience: int) -> None:
+        self.hists = [History() for _ in range(net.members)]
+        self.stops = [EarlyStop(patience) for _ in range(net.members)]
+        self.active = [True] * net.members
+        self.best = net.stacked_state()
+
+    def record(
+        self, net: StackedNet, epoch: int, samples: int, train: list[float], val: list[float] | None
+    ) -> bool:
+        """Book one epoch of every active member; -> whether every member has stopped."""
+        snapshot = None
+        for k in (k for k, on in enumerate(self.active) if on):
+            h = self.hists[k]
+            h.samples += samples
+            h.train_loss.append(train[k])
+            improved, stop = True, False
+            if val is not None:
+                h.val_loss.append(val[k])
+                improved, stop = self.stops[k].update(val[k])
+            if improved:
+                snapshot = snapshot or net.stacked_state()
+                for name in PARAM_NAMES:
+                    self.best[name][k] = snapshot[name][k]
+                h.best_epoch, h.best_val_loss = epoch, None if val is None else val[k]
+            self.active[k] = not stop
+        return not any(self.active)
 
 
-# --- the loops -----------------------------------------------------------------------------
-
-
-def fit_network(
-    net: PilotNet,
-    reader: BatchReader,
-    train_rows: np.ndarray,
-    val_rows: np.ndarray,
-    cfg: TrainConfig,
-    rng: np.random.Generator,
-    epochs: int,
-    loss: str = "mse",
-    pos_weight: torch.Tensor | None = None,
-    desc: str = "train",
-) -> History:
-    """Train one network in place; it ends with its best-validation weights."""
-    hist = History()
-    loss_fn = LOSSES[loss]
-    opt = torch.optim.Adam(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
-    gen = torch.Generator().manual_seed(int(rng.integers(2**62)))
-    stop = EarlyStop(cfg.patience)
-    best = _clone_state(net)
-    bs = cfg.batch_size
-    steps = math.ceil(len(train_rows) / bs)
-    bar = tqdm(
-        total=epochs * steps,
+def progress_bar(total: int, desc: str, cfg: TrainConfig) -> tqdm:
+    return tqdm(
+        total=total,
         desc=desc,
         disable=None if cfg.progress else True,
         leave=False,
         dynamic_ncols=True,
     )
-    t0 = time.perf_counter()
-    for epoch in range(epochs):
-        net.train()
-        order = rng.permutation(train_rows)
-        total = torch.zeros((), device=reader.device)
-        for i in range(steps):
-            rows = np.sort(order[i * bs : (i + 1) * bs])
-            x, y = reader.get(rows)
-            if cfg.augment and loss == "mse":
-                x, y = augment_batch(x, y, gen)
-            batch_loss = loss_fn(net(x), y, pos_weight)
-            opt.zero_grad(set_to_none=True)
-            batch_loss.backward()
-            opt.step()
-            total += batch_loss.detach() * len(rows)
-            if i % 10 == 0:
-                bar.set_postfix(loss=f"{batch_loss.item():.4f}", refresh=False)
-            bar.update(1)
-        hist.samples += len(order)
-        hist.train_loss.append(float(total) / len(order))
-        if len(val_rows):
-            val = float(eval_loss(net, reader, val_rows, loss, pos_weight))
-            hist.val_loss.append(val)
-            bar.set_postfix(loss=f"{hist.train_loss[-1]:.4f}", val=f"{val:.4f}")
-            improved, done = stop.update(val)
-            if improved:
-                best, hist.best_epoch, hist.best_val_loss = _clone_state(net), epoch, val
-            if done:
-                break
-        else:  # nothing held out: keep the last epoch
-            best, hist.best_epoch = _clone_state(net), epoch
-    bar.close()
-    hist.seconds = time.perf_counter() - t0
-    net.load_state_dict(best)
-    net.eval()
-    return hist
 
 
-def fit_stacked(
+# --- the loop ------------------------------------------------------------------------------
+
+
+def fit(
     net: StackedNet,
     reader: BatchReader,
-    rows_per_member: list[np.ndarray],
+    rows: Sequence[np.ndarray],
     val_rows: np.ndarray,
     cfg: TrainConfig,
-    rngs: list[np.random.Generator],
+    rngs: Sequence[np.random.Generator],
     epochs: int,
+    loss: str = "mse",
+    pos_weight: torch.Tensor | None = None,
+    desc: str = "train",
 ) -> list[History]:
-    """Train all members together (one stacked network, each member on its own batches).
+    """Train every member of ``net`` in place (member m on ``rows[m]``, its batch order from
+    ``rngs[m]``); each ends with its best-validation weights.
 
-    Adam is elementwise, so this equals training the members apart, up to dropout draws.
+    A step trains every member on a batch of its own with the sum of their losses: Adam is
+    elementwise, so this equals training the members apart, up to dropout draws. Every epoch
+    each member sees the longest member's row count (a shorter one repeats its order from
+    its start).
     """
     m = net.members
-    hists = [History() for _ in range(m)]
+    if len(rows) != m or len(rngs) != m:
+        raise ValueError(f"{m} members, {len(rows)} row sets, {len(rngs)} generators")
+    # each member's augmentation seed, drawn even when off: the batch order is the same either way
+    seeds = [int(g.integers(2**62)) for g in rngs]
+    gens = [torch.Generator().manual_seed(s) for s in seeds] if augments(cfg, loss) else None
     opt = torch.optim.Adam(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
-    stops = [EarlyStop(cfg.patience) for _ in range(m)]
-    for g in rngs:  # same draws as fit_network (its augmentation seed), so batches match
-        g.integers(2**62)
-    best = net.stacked_state()
-    bs = cfg.batch_size
-    steps = math.ceil(max(len(r) for r in rows_per_member) / bs)
-    bar = tqdm(
-        total=epochs * steps,
-        desc=f"{m} members (batched)",
-        disable=None if cfg.progress else True,
-        leave=False,
-        dynamic_ncols=True,
-    )
+    keeper = Keeper(net, cfg.patience)
+    bs, n = cfg.batch_size, max(len(r) for r in rows)
+    steps = math.ceil(n / bs)
+    bar = progress_bar(epochs * steps, desc, cfg)
     t0 = time.perf_counter()
     for epoch in range(epochs):
         net.train()
-        orders = [
-            np.resize(g.permutation(r), steps * bs)
-            for g, r in zip(rngs, rows_per_member, strict=True)
-        ]
+        orders = np.stack([np.resize(g.permutation(r), n) for g, r in zip(rngs, rows, strict=True)])
         total = torch.zeros(m, device=reader.device)
         for i in range(steps):
-            rows = np.concatenate([np.sort(o[i * bs : (i + 1) * bs]) for o in orders])
-            x, y = reader.get(rows)
-            x, y = x.view(m, bs, *x.shape[1:]), y.view(m, bs)
-            per_member = ((torch.tanh(net.forward_members(x)) - y) ** 2).mean(1)
+            x, y = member_batch(reader, orders[:, i * bs : (i + 1) * bs], gens)
+            per_member = LOSSES[loss](net.forward_members(x), y, pos_weight)
             opt.zero_grad(set_to_none=True)
             per_member.sum().backward()
             opt.step()
-            total += per_member.detach()
+            total += per_member.detach() * y.shape[1]
             if i % 10 == 0:
                 bar.set_postfix(loss=f"{per_member.mean().item():.4f}", refresh=False)
             bar.update(1)
-        train = (total / steps).tolist()
-        vals = eval_loss(net, reader, val_rows, "mse").tolist() if len(val_rows) else [None] * m
-        snapshot = None
-        done = []
-        for k in range(m):
-            h = hists[k]
-            h.samples += steps * bs
-            h.train_loss.append(train[k])
-            if vals[k] is None:
-                improved, finished = True, False
-            else:
-                h.val_loss.append(vals[k])
-                improved, finished = stops[k].update(vals[k])
-            if improved:
-                snapshot = snapshot or net.stacked_state()
-                for name in PARAM_NAMES:
-                    best[name][k] = snapshot[name][k]
-                h.best_epoch, h.best_val_loss = epoch, vals[k]
-            done.append(finished or stops[k].since > cfg.patience)
-        if all(done):
+        train = (total / n).tolist()
+        val = eval_loss(net, reader, val_rows, loss, pos_weight).tolist() if len(val_rows) else None
+        if val is not None:
+            bar.set_postfix(loss=f"{np.mean(train):.4f}", val=f"{np.mean(val):.4f}")
+        if keeper.record(net, epoch, n, train, val):
             break
     bar.close()
     seconds = time.perf_counter() - t0
-    for h in hists:
+    for h in keeper.hists:
         h.seconds = seconds
-    net.load_stacked(best)
+    net.load_stacked(keeper.best)
     net.eval()
-    return hists
+    return keeper.hists
 
 
 # --- the whole job -------------------------------------------------------------------------
@@ -364,6 +370,75 @@ def _init_members(init: Checkpoint | None, members: int) -> list[dict[str, torch
     return [
         {k: v[0 if init.members == 1 else i] for k, v in init.steer.items()} for i in range(members)
     ]
+
+
+def train_steering(
+    reader: BatchReader,
+    rows: list[np.ndarray],
+    val_rows: np.ndarray,
+    cfg: TrainConfig,
+    seed: int,
+    warm: list[dict[str, torch.Tensor]] | None,
+    path: str,
+    device: torch.device,
+) -> tuple[dict[str, torch.Tensor], list[History]]:
+    """The steering members by ``path``: one stacked network of all of them ('batched'), or
+    one member after another ('sequential'); -> their stacked state and histories."""
+    if path == "batched":
+        net, rngs = init_net(seed, STEER_STREAM, range(cfg.members), cfg, device, warm)
+        desc = f"{cfg.members} members (batched)"
+        hists = fit(net, reader, rows, val_rows, cfg, rngs, cfg.epochs, desc=desc)
+        return net.stacked_state(), hists
+    states, hists = [], []
+    for m in range(cfg.members):
+        member_warm = None if warm is None else [warm[m]]
+        net, rngs = init_net(seed, STEER_STREAM, [m], cfg, device, member_warm)
+        desc = f"member {m + 1}/{cfg.members}"
+        hists += fit(net, reader, rows[m : m + 1], val_rows, cfg, rngs, cfg.epochs, desc=desc)
+        states.append(net.stacked_state())
+    return {k: torch.cat([s[k] for s in states]) for k in PARAM_NAMES}, hists
+
+
+def train_safety(
+    data: TrainingSet,
+    split: Split,
+    sq_err: torch.Tensor,
+    cfg: TrainConfig,
+    seed: int,
+    tau: float,
+    init: Checkpoint | None,
+    device: torch.device,
+) -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
+    """The SafeDAgger classifier on whether the ensemble's ``sq_err`` of a frame exceeds tau;
+    -> its stacked state (one member) and metrics."""
+    unsafe = (sq_err > tau).float().numpy()
+    pos = float(unsafe[split.train].sum())
+    neg = len(split.train) - pos
+    pos_weight = torch.tensor(min(neg / pos, 100.0) if pos else 1.0, device=device)
+    if pos == 0:
+        log.warning("safety head: no training frame has error² > tau=%s; it will learn 'safe'", tau)
+    warm = (
+        None if init is None or init.safety is None else [{k: v[0] for k, v in init.safety.items()}]
+    )
+    net, rngs = init_net(seed, SAFETY_STREAM, [0], cfg, device, warm)
+    reader = BatchReader(data.frames, unsafe, device)
+    (hist,) = fit(
+        net, reader, [split.train], split.val, cfg, rngs, cfg.safety_epochs,
+        loss="bce", pos_weight=pos_weight, desc="safety",
+    )  # fmt: skip
+    p = torch.sigmoid(predict_raw(net, reader, np.arange(len(data)))[0]).cpu().numpy()
+    val_true = unsafe[split.val] > 0.5
+    metrics = {
+        "tau": tau,
+        "train_unsafe_fraction": pos / max(len(split.train), 1),
+        "val_unsafe_fraction": float(unsafe[split.val].mean()) if len(split.val) else None,
+        "pos_weight": float(pos_weight),
+        "history": asdict(hist),
+        "val_accuracy": float(((p[split.val] > 0.5) == val_true).mean())
+        if len(split.val)
+        else None,
+    }
+    return net.stacked_state(), metrics
 
 
 def train_novice(
@@ -391,60 +466,14 @@ def train_novice(
     reader = BatchReader(data.frames, data.labels, device)
     log.info(
         "training %d member(s) on %d frames (%d val, split by %s), %s path on %s, %d threads",
-        cfg.members,
-        len(split.train),
-        len(split.val),
-        split.by,
-        path,
-        device,
-        threads,
-    )
-
-    def fresh(stream: int, member: int, state: dict[str, torch.Tensor] | None):
-        rng = seed_torch(seed, stream, member)
-        net = PilotNet()
-        if state is not None:
-            net.load_state_dict(state)
-        if cfg.channels_last:
-            net = net.to(memory_format=torch.channels_last)
-        return net.to(device), rng
+        cfg.members, len(split.train), len(split.val), split.by, path, device, threads,
+    )  # fmt: skip
 
     t0 = time.perf_counter()
-    if path == "sequential":
-        states, hists = [], []
-        for m in range(cfg.members):
-            net, rng = fresh(STEER_STREAM, m, warm[m] if warm else None)
-            hists.append(
-                fit_network(
-                    net,
-                    reader,
-                    rows[m],
-                    split.val,
-                    cfg,
-                    rng,
-                    cfg.epochs,
-                    desc=f"member {m + 1}/{cfg.members}",
-                )
-            )
-            states.append(net.state_dict())
-        steer = stack_states(states)
-    else:
-        inits, rngs = [], []
-        for m in range(cfg.members):
-            net, rng = fresh(STEER_STREAM, m, warm[m] if warm else None)
-            inits.append(net.state_dict())
-            rngs.append(rng)
-        stacked = StackedNet.from_stacked(stack_states(inits))
-        if cfg.channels_last:
-            stacked = stacked.to(memory_format=torch.channels_last)
-        stacked = stacked.to(device)
-        hists = fit_stacked(stacked, reader, rows, split.val, cfg, rngs, cfg.epochs)
-        steer = stacked.stacked_state()
+    steer, hists = train_steering(reader, rows, split.val, cfg, seed, warm, path, device)
     seconds = time.perf_counter() - t0
-
     ensemble = StackedNet.from_stacked(steer).to(device)
-    all_rows = np.arange(len(data))
-    mean = torch.tanh(predict_raw(ensemble, reader, all_rows)).mean(0).cpu()
+    mean = torch.tanh(predict_raw(ensemble, reader, np.arange(len(data)))).mean(0).cpu()
     sq_err = (mean - reader.targets) ** 2
     metrics: dict[str, Any] = {
         "member_path": path,
@@ -462,66 +491,19 @@ def train_novice(
         "ensemble_train_mse": float(sq_err[split.train].mean()),
         "ensemble_val_mse": float(sq_err[split.val].mean()) if len(split.val) else None,
     }
-
     safety = None
     if cfg.safety_head:
-        unsafe = (sq_err > tau).float().numpy()
-        pos = float(unsafe[split.train].sum())
-        neg = len(split.train) - pos
-        pos_weight = torch.tensor(min(neg / pos, 100.0) if pos else 1.0, device=device)
-        if pos == 0:
-            log.warning(
-                "safety head: no training frame has error² > tau=%s; it will learn 'safe'", tau
-            )
-        warm_safety = (
-            None
-            if init is None or init.safety is None
-            else {k: v[0] for k, v in init.safety.items()}
-        )
-        net, rng = fresh(SAFETY_STREAM, 0, warm_safety)
-        safety_reader = BatchReader(data.frames, unsafe, device)
-        sh = fit_network(
-            net,
-            safety_reader,
-            split.train,
-            split.val,
-            cfg,
-            rng,
-            cfg.safety_epochs,
-            loss="bce",
-            pos_weight=pos_weight,
-            desc="safety",
-        )
-        safety = stack_states([net.state_dict()])
-        p = torch.sigmoid(predict_raw(net, safety_reader, all_rows)).cpu().numpy()
-        predicted = p > 0.5
-        metrics["safety"] = {
-            "tau": tau,
-            "train_unsafe_fraction": pos / max(len(split.train), 1),
-            "val_unsafe_fraction": float(unsafe[split.val].mean()) if len(split.val) else None,
-            "pos_weight": float(pos_weight),
-            "history": asdict(sh),
-            "val_accuracy": float((predicted[split.val] == (unsafe[split.val] > 0.5)).mean())
-            if len(split.val)
-            else None,
-        }
-
-    per = parameter_count(PilotNet())
-    card = {
-        "rgdagger_version": rgdagger.__version__,
-        "architecture": "pilotnet-fig3.3",
-        "kind": "trained",
-        "seed": seed,
-        "tau": tau,
-        "config": config if config is not None else {"train": asdict(cfg)},
-        "dataset": {
-            "path": str(data.root),
-            "fingerprint": data.fingerprint,
-            "n": len(data),
-            "version": data.info.get("version"),
-        },
-        "init": None if init is None else {"weights_sha256": init.card.get("weights_sha256")},
-        "parameter_count": {"member": per, "total": per * (cfg.members + int(safety is not None))},
-        "metrics": metrics,
+        safety, metrics["safety"] = train_safety(data, split, sq_err, cfg, seed, tau, init, device)
+    dataset = {
+        "path": str(data.root),
+        "fingerprint": data.fingerprint,
+        "n": len(data),
+        "version": data.info.get("version"),
     }
-    return TrainResult(Checkpoint(steer=steer, safety=safety, card=card), metrics)
+    ckpt = new_checkpoint(
+        steer, safety, kind="trained", seed=seed,
+        config=config if config is not None else {"train": asdict(cfg)},
+        dataset=dataset, metrics=metrics, tau=tau,
+        init=None if init is None else {"weights_sha256": init.card.get("weights_sha256")},
+    )  # fmt: skip
+    return TrainResult(ckpt, metrics)
