@@ -114,7 +114,7 @@ def plan(cfg: Config, config_path: str) -> Plan:
         ) -> str:
             flags = {"single": "--members 1", "ensemble": f"--members {members}",
                      "safe": "--members 1 --safety"}[kind]  # fmt: skip
-            warm = f" --init {init}" if init and cfg.train.warm_start else ""
+            warm = f" --warm-start {init}" if init and cfg.train.warm_start else ""
             deps = (data_json, stamps["train"]) + ((init,) if warm else ())
             targets.append(Target(
                 out, deps,

@@ -308,7 +308,7 @@ def test_cli_writes_checkpoint_and_card(tiny, tmp_path, capsys):
             str(warm),
             "--members",
             "2",
-            "--init",
+            "--warm-start",
             str(out),
             "--set",
             "train.epochs=1",
@@ -334,7 +334,7 @@ def test_cli_errors_are_one_line(tmp_path, capsys):
     card_path(bad).write_text("{}")
     data = make_synthetic_set(tmp_path / "d", n=16, tracks=2)
     rc = train_cli(
-        ["--data", str(data), "--out", str(tmp_path / "y.safetensors"), "--init", str(bad)]
+        ["--data", str(data), "--out", str(tmp_path / "y.safetensors"), "--warm-start", str(bad)]
     )
     err = capsys.readouterr().err
     assert rc == 2 and "pickle" in err

@@ -9,7 +9,9 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from rgdagger.cli import add_common_args, run_main
+from rgdagger.config import config_dict, load_config
 from rgdagger.errors import ConfigError
+from rgdagger.train.novice import init_novice
 
 log = logging.getLogger("rgdagger.train")
 
@@ -31,11 +33,11 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--members", type=int, default=None, help="ensemble members (train.members)")
     p.add_argument(
-        "--init",
+        "--warm-start",
         metavar="FILE",
         type=Path,
         default=None,
-        help="warm start from this checkpoint (the previous iteration's)",
+        help="warm start from this checkpoint, the previous iteration's (sets train.warm_start)",
     )
     p.add_argument("--seed", type=int, default=None, help="seed (the config's seed)")
     p.add_argument("--safety", action="store_true", help="also train the SafeDAgger classifier")
@@ -50,8 +52,6 @@ def build_parser() -> argparse.ArgumentParser:
 
 def train_main(argv: Sequence[str] | None = None) -> int:
     """The command without the error plumbing (raises RgDaggerError on user errors)."""
-    from rgdagger.config import config_dict, load_config
-
     args = build_parser().parse_args(argv)
     cfg = load_config(args.config, args.overrides)
     train_changes = {}
@@ -59,7 +59,7 @@ def train_main(argv: Sequence[str] | None = None) -> int:
         train_changes["members"] = args.members
     if args.safety:
         train_changes["safety_head"] = True
-    if args.init is not None:
+    if args.warm_start is not None:
         train_changes["warm_start"] = True
     try:
         cfg = dataclasses.replace(
@@ -73,8 +73,6 @@ def train_main(argv: Sequence[str] | None = None) -> int:
         raise ConfigError(f"--out {args.out}: the checkpoint name must end in .safetensors")
 
     if args.random_init:
-        from rgdagger.train.novice import init_novice
-
         out = init_novice(
             cfg.train.members,
             cfg.seed,
@@ -86,15 +84,18 @@ def train_main(argv: Sequence[str] | None = None) -> int:
         return 0
     if args.data is None:
         raise ConfigError("--data DIR is required (or --random-init)")
-    if cfg.train.warm_start and args.init is None:
-        log.info("train.warm_start is set but no --init was given (a base model): from scratch")
+    if cfg.train.warm_start and args.warm_start is None:
+        log.info(
+            "train.warm_start is set but no --warm-start was given (a base model): from scratch"
+        )
 
+    # lazy: --help and argument errors answer without importing torch (seconds)
     from rgdagger.train.checkpoint import load_checkpoint, save_checkpoint
     from rgdagger.train.data import TrainingSet
     from rgdagger.train.trainer import train_novice
 
     data = TrainingSet.open(args.data)
-    init = load_checkpoint(args.init) if args.init is not None else None
+    init = load_checkpoint(args.warm_start) if args.warm_start is not None else None
     result = train_novice(
         data, cfg.train, seed=cfg.seed, tau=cfg.rules.tau, init=init, config=config_dict(cfg)
     )

@@ -364,7 +364,7 @@ def _init_members(init: Checkpoint | None, members: int) -> list[dict[str, torch
         return None
     if init.members not in (1, members):
         raise CheckpointError(
-            f"--init checkpoint has {init.members} members; cannot warm-start {members} "
+            f"--warm-start checkpoint has {init.members} members; cannot warm-start {members} "
             "(use a checkpoint with 1 or the same number of members)"
         )
     return [
