@@ -19,8 +19,8 @@ class TrainConfig:
     weight_decay: float = 0.0
     """Adam weight decay."""
     val_fraction: float = 0.15
-    """Fraction of each iteration's rows held out for validation, as whole blocks of 100 consecutive
-    steps of one track (not single frames, whose near-twins would leak)."""
+    """Fraction of each iteration's rows held out for validation, as whole blocks of
+    ``val_block_steps`` consecutive steps of one track (not single frames: near-twins leak)."""
     patience: int = 5
     """Early stopping: epochs without validation improvement."""
     members: int = 1
@@ -28,7 +28,8 @@ class TrainConfig:
     member_path: Literal["auto", "sequential", "batched"] = "auto"
     """How ensemble members train: auto picks by device (sequential on CPU, batched on GPU)."""
     warm_start: bool = False
-    """Initialise each iteration's novice from the previous one (the Makefile passes --init)."""
+    """Initialise each iteration's novice from the previous one (the experiment passes
+    --warm-start)."""
     augment: bool = False
     """Brightness, shadow, flip and shift augmentations (off for thesis fidelity)."""
     device: str = "auto"
@@ -38,8 +39,8 @@ class TrainConfig:
     channels_last: bool = True
     """channels_last memory layout for the convolutions (never slower here on CPU; 1.0-1.36x)."""
     val_block_steps: int = 100
-    """When no whole track fits the validation share (one long track, iteration 0), blocks of
-    this many contiguous steps stand in for tracks."""
+    """Length of a validation block: this many consecutive steps of one track in one iteration
+    are held out together."""
     safety_head: bool = False
     """Also train the SafeDAgger safety classifier (P(novice error² > rules.tau))."""
     warm_epochs: int = 0
