@@ -22,8 +22,9 @@ from typing import Protocol
 import numpy as np
 
 from rgdagger.collect.experts import Expert, ExpertView
-from rgdagger.collect.rules import Rule, RuleContext
+from rgdagger.collect.rules import Decision, Rule, RuleContext
 from rgdagger.collect.world import World
+from rgdagger.datasets.control import ExpertTime, control_switches, expert_time
 from rgdagger.datasets.log import DriveEvent, LogWriter, StepRecord
 
 
@@ -35,27 +36,63 @@ class NoviceLike(Protocol):
 
 @dataclass
 class DriveSummary:
-    """Counts of one drive: the one-line summary a collection prints."""
+    """Counts of one drive: the one-line summary a collection prints.
 
-    steps: int = 0
+    Who drove each step and whether the expert was asked are kept per step; expert time and
+    control switches are counted from them by the definitions of
+    ``rgdagger.datasets.control`` (the log's metrics and events count the same way).
+    """
+
     dt: float = 0.2
-    expert_steps: int = 0
-    queried_steps: int = 0
     falls: int = 0
-    switches: int = 0
     tracks: int = 0
     wall_seconds: float = 0.0
     per_track: list[dict] = field(default_factory=list)
+    expert: list[bool] = field(default_factory=list)
+    """Per step: the expert controlled."""
+    queried: list[bool] = field(default_factory=list)
+    """Per step: the expert was queried."""
+    track_index: list[int] = field(default_factory=list)
+    """Per step: its track (steps are numbered 0, 1, ... across the drive)."""
+
+    def add_step(self, track_index: int, decision: Decision, fall: bool) -> None:
+        """Count one step."""
+        self.expert.append(decision.expert_controls)
+        self.queried.append(decision.expert_queried)
+        self.track_index.append(track_index)
+        self.falls += fall
+
+    @property
+    def steps(self) -> int:
+        return len(self.expert)
+
+    @property
+    def expert_time(self) -> ExpertTime:
+        """t_full and t_limited of the steps so far."""
+        return expert_time(self.expert, self.queried, self.dt)
+
+    @property
+    def expert_steps(self) -> int:
+        return self.expert_time.expert_steps
+
+    @property
+    def queried_steps(self) -> int:
+        return self.expert_time.queried_steps
 
     @property
     def t_full(self) -> float:
         """Seconds with the expert in full control."""
-        return self.expert_steps * self.dt
+        return self.expert_time.t_full
 
     @property
     def t_limited(self) -> float:
         """Seconds the expert was queried (with or without control)."""
-        return self.queried_steps * self.dt
+        return self.expert_time.t_limited
+
+    @property
+    def switches(self) -> int:
+        """Control switches (takeovers and handbacks) so far."""
+        return control_switches(self.expert, self.track_index, range(self.steps)).total
 
     def line(self) -> str:
         """The one-line summary."""
@@ -104,7 +141,8 @@ def drive(
         if writer is not None:
             writer.begin_track(track, track_index, sim_offset)
         expert_in_control = False
-        track_steps = track_falls = track_expert = 0
+        first_step = step
+        track_steps = track_falls = 0
         while True:
             sim_time = sim_offset + track_steps * dt
             frame = world.render()
@@ -136,9 +174,6 @@ def drive(
                 raise RuntimeError(f"rule {rule.name!r} gave control to a missing novice")
             applied = min(1.0, max(-1.0, float(applied)))
             result = world.step(applied)
-            if decision.expert_controls != expert_in_control and track_steps > 0:
-                summary.switches += 1
-            inputs = decision.inputs
             if writer is not None:
                 writer.write_step(
                     StepRecord(
@@ -159,12 +194,12 @@ def drive(
                         heading_error=signals.heading_error,
                         signal_lane=signals.signal_lane,
                         signal_orient=signals.signal_orient,
-                        rule_z=inputs.z,
-                        rule_beta=inputs.beta,
-                        rule_discrepancy=inputs.discrepancy,
-                        rule_doubt=inputs.doubt,
-                        rule_p=inputs.p,
-                        rule_safety=inputs.safety,
+                        rule_z=decision.inputs.z,
+                        rule_beta=decision.inputs.beta,
+                        rule_discrepancy=decision.inputs.discrepancy,
+                        rule_doubt=decision.inputs.doubt,
+                        rule_p=decision.inputs.p,
+                        rule_safety=decision.inputs.safety,
                         x=state.x,
                         y=state.y,
                         yaw=state.yaw,
@@ -185,12 +220,8 @@ def drive(
                         )
                     )
             expert_in_control = decision.expert_controls
-            summary.steps += 1
-            summary.expert_steps += decision.expert_controls
-            summary.queried_steps += decision.expert_queried
-            summary.falls += result.fall
+            summary.add_step(track_index, decision, result.fall)
             track_falls += result.fall
-            track_expert += decision.expert_controls
             track_steps += 1
             step += 1
             if pace is not None:
@@ -209,7 +240,9 @@ def drive(
                 "track_id": track.track_id,
                 "steps": track_steps,
                 "falls": track_falls,
-                "expert_steps": track_expert,
+                "expert_steps": expert_time(
+                    summary.expert[first_step:], summary.queried[first_step:]
+                ).expert_steps,
             }
         )
     summary.wall_seconds = time.perf_counter() - t0_wall

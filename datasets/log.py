@@ -39,6 +39,7 @@ from rgdagger import __version__
 from rgdagger.collect.track import Track
 from rgdagger.datasets import mcapio, wire
 from rgdagger.datasets.config import LogConfig
+from rgdagger.datasets.control import control_switches
 from rgdagger.datasets.imagecodec import FrameEncoder, decode_frame
 from rgdagger.datasets.proto import rgdagger_log_v1_pb2 as pb
 from rgdagger.datasets.records import (
@@ -225,7 +226,7 @@ class LogWriter:
         self._track: Track | None = None
         self._track_index = -1
         self._track_steps = 0
-        self._prev_controller: str | None = None
+        self._prev_control: tuple[bool, int, int] | None = None  # expert, track, step
         self._last_sim_time = 0.0
         self._events = 0
         self._closed = False
@@ -318,7 +319,6 @@ class LogWriter:
         self._track_index = track_index
         self._tracks_begun += 1
         self._track_steps = 0
-        self._prev_controller = None
         self._last_sim_time = sim_time
         self._advance(t)
         self._mcap.add_message(self._channel[TOPIC_ROAD], track_index, t, pub, road)
@@ -390,15 +390,19 @@ class LogWriter:
         p.orientation.z, p.orientation.w = yaw_quaternion(rec.yaw)
         items = [(self._step_id, record), (self._pose_id, pose.SerializeToString())]
         events = []
-        controller = rec.controller
-        prev = self._prev_controller
-        if prev is not None and controller != prev:
-            kind = "takeover" if controller == "expert" else "handback"
-            events.append(self._event_bytes(kind, step, "", rec.sim_time))
+        expert = rec.controller == "expert"
+        prev = self._prev_control
+        if prev is not None and expert != prev[0]:  # a change of controller: is it a switch?
+            switch = control_switches(
+                [prev[0], expert], [prev[1], rec.track_index], [prev[2], step]
+            )
+            if switch.total:
+                kind = "takeover" if switch.takeovers else "handback"
+                events.append(self._event_bytes(kind, step, "", rec.sim_time))
         if rec.fall:
             detail = f"boundary_distance={rec.boundary_distance:.3f}"
             events.append(self._event_bytes("fall", step, detail, rec.sim_time))
-        self._prev_controller = controller
+        self._prev_control = (expert, rec.track_index, step)
         self._track_steps += 1
         self._next_step = step + 1
         self._last_sim_time = rec.sim_time

@@ -30,7 +30,8 @@ from typing import Any, Literal
 import numpy as np
 import polars as pl
 
-from rgdagger.collect.rules import RULES, LabelSteps
+from rgdagger.algorithms import ALGORITHMS, LabelSteps
+from rgdagger.datasets.control import control_switches
 from rgdagger.errors import DataError
 
 Mode = Literal["keep", "add"]
@@ -68,9 +69,9 @@ class NamedSelection:
 
 
 SELECTIONS: dict[str, NamedSelection] = {
-    name: NamedSelection(name, cls.label_steps) for name, cls in RULES.items()
+    name: NamedSelection(name, algo.label_steps) for name, algo in ALGORITHMS.items()
 }
-"""Selection name (the algorithm) -> NamedSelection, from ``rgdagger.collect.rules.RULES``."""
+"""Selection name (the algorithm) -> NamedSelection, from ``rgdagger.algorithms.ALGORITHMS``."""
 
 
 def get_selection(name: str) -> NamedSelection:
@@ -344,16 +345,26 @@ def plan_selection(
 
 
 def with_context(frame: pl.DataFrame) -> pl.DataFrame:
-    """Add the context columns (segment, steps since / to a takeover) over the whole log."""
-    new_segment = (
-        (pl.col("file_sha256") != pl.col("file_sha256").shift(1))
-        | (pl.col("track_index") != pl.col("track_index").shift(1))
-        | (pl.col("step") - pl.col("step").shift(1) != 1)
-    ).fill_null(True)
-    at = pl.when(pl.col("takeover")).then(pl.col("step"))
-    return frame.with_columns(new_segment.cum_sum().cast(pl.Int64).alias(SEGMENT)).with_columns(
-        (pl.col("step") - at.forward_fill().over(SEGMENT)).alias(SINCE_TAKEOVER),
-        (at.backward_fill().over(SEGMENT) - pl.col("step")).alias(TO_TAKEOVER),
+    """Add the context columns (segment, steps since / to a takeover) over the whole log.
+
+    A segment is a track of one file as ``rgdagger.datasets.control`` defines it (a gap in the
+    step numbers starts a new one), and so is a takeover; the rows are in the index's order.
+    """
+    track = frame.select(pl.struct("file_sha256", "track_index").rle_id()).to_series()
+    switches = control_switches(
+        (frame.get_column("controller") == "expert").to_numpy(),
+        track.to_numpy(),
+        frame.get_column("step").to_numpy(),
+    )
+    segment = pl.Series(SEGMENT, np.cumsum(switches.starts, dtype=np.int64))
+    at = pl.when(pl.col("_takeover")).then(pl.col("step"))
+    return (
+        frame.with_columns(segment, pl.Series("_takeover", switches.takeover))
+        .with_columns(
+            (pl.col("step") - at.forward_fill().over(SEGMENT)).alias(SINCE_TAKEOVER),
+            (at.backward_fill().over(SEGMENT) - pl.col("step")).alias(TO_TAKEOVER),
+        )
+        .drop("_takeover")
     )
 
 

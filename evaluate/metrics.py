@@ -13,8 +13,11 @@ Definitions (thesis section 3.7):
 - control switches: ``takeovers`` (novice -> expert) plus ``handbacks`` (expert -> novice),
   counted between consecutive steps (step numbers one apart) of the same track of the same
   file. The first step of a track is never a switch, whoever drives it, and neither is a
-  change across a gap in the step numbers. This is the reader's ``takeover``/``handback``
-  rule; here the flags are derived from the controller sequence.
+  change across a gap in the step numbers.
+
+Expert time and switches follow ``rgdagger.datasets.control`` (the one definition the writer's
+events, the collection summary and the re-scoring use too); here the flags are derived from
+the controller sequence.
 - ``mean_takeover_s``: the mean length in seconds of the expert-control runs that began with
   a takeover (``takeover_s / takeovers``); a run is cut at the end of its track. An
   expert run that opens a track (e.g. Behavior Cloning) or follows a step gap is not a
@@ -42,6 +45,7 @@ from functools import lru_cache
 
 import polars as pl
 
+from rgdagger.datasets.control import control_switches, expert_time
 from rgdagger.errors import DataError
 
 ALGORITHM_NAMES: dict[str, str] = {
@@ -256,31 +260,30 @@ def _in_step_order(steps: pl.DataFrame) -> pl.DataFrame:
     return steps.sort(["file", "step"]).with_columns(block)
 
 
-def _switch_columns() -> dict[str, pl.Expr]:
-    """Per-step flags over a frame in step order within contiguous files (``_block``).
+def _control_columns(steps: pl.DataFrame) -> pl.DataFrame:
+    """The steps (in step order within contiguous files, ``_block``) with per-step flags.
 
-    A track starts where the file or the track index changes, and a gap in the step numbers
-    (a damaged log) counts as a new start; a switch is a change of controller between
-    consecutive steps of one track (the reader's ``takeover``/``handback`` rule); a run is a
-    maximal stretch of one controller within a track. Expert steps outside a track's opening
-    run follow a takeover.
+    Expert time and switches by ``rgdagger.datasets.control``'s definitions, a track being a
+    run of one file and one track index with consecutive step numbers. A run is a maximal
+    stretch of one controller within a track; expert steps outside a track's opening run
+    follow a takeover (``_after_takeover``).
     """
-    same_track = (
-        (pl.col("_block") == pl.col("_block").shift(1))
-        & (pl.col("track_index") == pl.col("track_index").shift(1))
-        & (pl.col("step") - pl.col("step").shift(1) == 1)
-    ).fill_null(False)
-    is_expert = pl.col("controller") == "expert"
-    changed = (is_expert != is_expert.shift(1)).fill_null(True)
-    run_start = ~same_track | changed
-    opening = pl.when(run_start).then(~same_track).otherwise(None).forward_fill()
-    return {
-        "_expert": is_expert,
-        "_queried": pl.col("expert_queried").fill_null(False) | is_expert,
-        "_takeover": same_track & changed & is_expert,
-        "_handback": same_track & changed & ~is_expert,
-        "_after_takeover": is_expert & ~opening,
-    }
+    expert = (steps.get_column("controller") == "expert").to_numpy()
+    queried = steps.get_column("expert_queried").fill_null(False).to_numpy()
+    track = steps.select(pl.struct("_block", "track_index").rle_id()).to_series().to_numpy()
+    switches = control_switches(expert, track, steps.get_column("step").to_numpy())
+    time = expert_time(expert, queried)
+    steps = steps.with_columns(
+        pl.Series("_expert", time.full),
+        pl.Series("_queried", time.limited),
+        pl.Series("_start", switches.starts),
+        pl.Series("_takeover", switches.takeover),
+        pl.Series("_handback", switches.handback),
+    )
+    is_expert = pl.col("_expert")
+    run_start = pl.col("_start") | (is_expert != is_expert.shift(1)).fill_null(True)
+    opening = pl.when(run_start).then(pl.col("_start")).otherwise(None).forward_fill()
+    return steps.with_columns(_after_takeover=is_expert & ~opening)
 
 
 def train_metrics(index: pl.DataFrame) -> pl.DataFrame:
@@ -293,11 +296,10 @@ def train_metrics(index: pl.DataFrame) -> pl.DataFrame:
     what = f"{TRAIN_KIND} metrics"
     steps = _of_kind(index, TRAIN_KIND, TRAIN_COLUMNS)
     _check_controller(steps, what)
-    steps = _in_step_order(steps)
+    steps = _control_columns(_in_step_order(steps))
     dt = pl.col("dt").cast(pl.Float64)
     out = (
         steps.lazy()
-        .with_columns(**_switch_columns())
         .group_by(list(GROUP_KEYS))
         .agg(
             steps=pl.len().cast(pl.Int64),

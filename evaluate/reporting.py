@@ -105,7 +105,7 @@ def rescore_logs(
     from rgdagger.collect.rules import make_rule
     from rgdagger.datasets.index import file_kind
     from rgdagger.datasets.log import LogReader
-    from rgdagger.evaluate.rescore import novice_error, rescore_rule, switches_of, track_starts_of
+    from rgdagger.evaluate.rescore import logged_control, novice_error, rescore_rule
 
     chosen = make_rule(rule, cfg.rules) if rule is not None else None
     fixed = None
@@ -122,14 +122,12 @@ def rescore_logs(
             raise DataError(f"{path}: the log has no steps")
         dt = float(meta.dt)
         kind = file_kind([t.kind for t in meta.tracks])
-        starts = track_starts_of(steps)
-        logged = (steps["controller"] == "expert").to_numpy()
+        logged, switches = logged_control(steps, dt)
         row = {
             "file": str(path), "algorithm": meta.algorithm, "iteration": meta.iteration,
             "seed": meta.seed, "kind": kind, "steps": steps.height,
-            "logged_t_full": float(logged.sum() * dt),
-            "logged_t_limited": float(steps["expert_queried"].sum() * dt),
-            "logged_switches": switches_of(logged, starts),
+            "logged_t_full": logged.t_full, "logged_t_limited": logged.t_limited,
+            "logged_switches": switches.total,
         }  # fmt: skip
         if chosen is not None:
             z = None

@@ -3,10 +3,11 @@
 Two questions, answered from logs alone:
 
 - ``rescore_rule``: apply any decision rule with any hyperparameters to the logged states
-  and report the expert time and switches it would have had. Needs an expert label at every
-  step the rule queries, so BC, Vanilla, Ensemble and test logs work for every rule. With the
-  drive's own rule, settings and seed, it reproduces the logged controller sequence (the
-  rule's random stream is rebuilt from the seed).
+  and report the expert time and switches it would have had (counted as
+  ``rgdagger.datasets.control`` defines them; ``logged_control`` counts the log's own).
+  Needs an expert label at every step the rule queries, so BC, Vanilla, Ensemble and test
+  logs work for every rule. With the drive's own rule, settings and seed, it reproduces the
+  logged controller sequence (the rule's random stream is rebuilt from the seed).
 - ``novice_error``: any checkpoint (or the one attached to the log) on the logged frames
   against the expert's labels.
 
@@ -22,6 +23,13 @@ import numpy as np
 import polars as pl
 
 from rgdagger.collect.rules import Rule, RuleInputError, StepArrays, replay_arrays
+from rgdagger.datasets.control import (
+    ExpertTime,
+    Switches,
+    control_switches,
+    expert_time,
+    track_starts,
+)
 from rgdagger.errors import DataError
 
 
@@ -40,20 +48,17 @@ class RescoreResult:
     """(steps,) bool: the re-scored rule gives the expert control."""
 
 
-def switches_of(controls: np.ndarray, track_starts: np.ndarray) -> int:
-    """Control changes between consecutive steps of one track."""
-    if len(controls) < 2:
-        return 0
-    changed = controls[1:] != controls[:-1]
-    return int(np.count_nonzero(changed & ~track_starts[1:]))
+def _track_and_step(steps: pl.DataFrame) -> tuple[np.ndarray, np.ndarray]:
+    return steps["track_index"].to_numpy(), steps["step"].to_numpy()
 
 
-def track_starts_of(steps: pl.DataFrame) -> np.ndarray:
-    """(steps,) bool: the first step of each track."""
-    track = steps["track_index"].to_numpy()
-    starts = np.ones(len(track), dtype=bool)
-    starts[1:] = track[1:] != track[:-1]
-    return starts
+def logged_control(steps: pl.DataFrame, dt: float) -> tuple[ExpertTime, Switches]:
+    """Expert time and control switches of one log's steps as driven (the reader's
+    ``steps_frame()``), by the same definitions as a re-scored rule's."""
+    track, step = _track_and_step(steps)
+    expert = (steps["controller"] == "expert").to_numpy()
+    queried = steps["expert_queried"].fill_null(False).to_numpy()
+    return expert_time(expert, queried, dt), control_switches(expert, track, step)
 
 
 def rescore_rule(
@@ -63,7 +68,8 @@ def rescore_rule(
     """Apply ``rule`` to one log's steps (the reader's ``steps_frame()``)."""
     if steps.height == 0:
         raise DataError(f"{where}: no steps to re-score")
-    starts = track_starts_of(steps)
+    track, step = _track_and_step(steps)
+    starts = track_starts(track, step)
     arrays = StepArrays.from_columns(steps, iteration)
     try:
         out = replay_arrays(rule, arrays, steps["expert_steer"], rng, z=z, track_starts=starts)
@@ -78,11 +84,12 @@ def rescore_rule(
         ) from None
     controls = out.expert_controls.astype(bool)
     logged = (steps["controller"] == "expert").to_numpy()
+    time = expert_time(controls, out.expert_queried, dt)
     return RescoreResult(
         steps=steps.height,
-        t_full=float(controls.sum() * dt),
-        t_limited=float(out.expert_queried.sum() * dt),
-        switches=switches_of(controls, starts),
+        t_full=time.t_full,
+        t_limited=time.t_limited,
+        switches=control_switches(controls, track, step).total,
         labels=int(out.labels_kept.sum()),
         agreement=float(np.mean(controls == logged)),
         controls=controls,

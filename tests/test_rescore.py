@@ -15,7 +15,7 @@ from rgdagger.datasets.log import LogReader
 from rgdagger.errors import DataError
 from rgdagger.evaluate.__main__ import main as evaluate_cli
 from rgdagger.evaluate.reporting import rescore_logs, split_index
-from rgdagger.evaluate.rescore import novice_error, rescore_rule, switches_of
+from rgdagger.evaluate.rescore import novice_error, rescore_rule
 
 TINY = ["tracks.train_tracks=2", "tracks.train_seconds=8", "tracks.test_seconds=6"]
 
@@ -35,14 +35,6 @@ def logs(tmp_path_factory):
     run_drive(cfg, DriveJob("vanilla", 2, "test", ckpt), out["test"], progress=False)
     out["ckpt"] = ckpt
     return out
-
-
-def test_switches_by_hand():
-    controls = np.array([0, 1, 1, 0, 0, 1, 1, 0], dtype=bool)
-    starts = np.array([1, 0, 0, 0, 1, 0, 0, 0], dtype=bool)
-    # changes at 1, 3 (track 0) and 5, 7 (track 1); the change into step 4 is a track start
-    assert switches_of(controls, starts) == 4
-    assert switches_of(controls[:1], starts[:1]) == 0
 
 
 def test_novice_error_by_hand():
