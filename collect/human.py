@@ -356,7 +356,7 @@ class HumanOverride(Rule):
         self._session._on_decision(ctx, inner, decision, forced)
         return decision
 
-    def _arrays(self, steps, expert, z, starts):
+    def decide_arrays(self, steps, expert, z, starts):
         raise NotImplementedError(
             "a human's take-over key is not in the log's inputs: re-score the wrapped rule"
         )

@@ -25,6 +25,9 @@ Contracts every rule keeps:
   every step, all labelled by the expert) or ``"expert_controlled"`` (the others);
   ``rule.keeps_label(decision)`` applies it.
 
+What a rule is lives on it: ``Rule.spec``, its entry in :data:`rgdagger.algorithms.ALGORITHMS`,
+gives its ``name``, display ``title``, novice ``variant`` and ``label_steps``.
+
 Offline re-scoring (what another rule or other hyperparameters would have decided on the
 logged states; no re-simulation): :func:`replay_rule` over RuleContexts, or the vectorised
 :func:`replay_arrays` over step-record columns (:class:`StepArrays`), which gives the same
@@ -34,16 +37,16 @@ decisions; :func:`tally` counts expert time, kept labels and control switches.
 from __future__ import annotations
 
 import math
+from abc import ABC, abstractmethod
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field, replace
-from typing import ClassVar, Literal, Protocol
+from typing import Any, ClassVar, Literal, Protocol
 
 import numpy as np
 
+from rgdagger.algorithms import ALGORITHMS, TEST_DRIVE, Algorithm, LabelSteps, NoviceVariant
 from rgdagger.collect.rules_config import RulesConfig
 from rgdagger.errors import ConfigError, DataError, RgDaggerError
-
-LabelSteps = Literal["queried", "expert_controlled"]
 
 
 class RuleInputError(RgDaggerError, ValueError):
@@ -207,13 +210,32 @@ def _finite(name: str, value: float) -> float:
     return float(value)
 
 
-class Rule:
-    """Base of the decision rules: attributes the collection loop validates the novice against."""
+RuleArrays = tuple[np.ndarray, np.ndarray, dict[str, np.ndarray]]
+"""What :meth:`Rule.decide_arrays` returns: (expert controls, expert queried, inputs by
+:class:`RuleInputs` field name), one entry per step."""
+
+
+class Rule(ABC):
+    """Base of the decision rules: what the rule is (its ``spec``), what the collection loop
+    validates the novice against, and the two ways of deciding (per step, vectorised).
+
+    A concrete rule sets ``spec``, its entry in :data:`rgdagger.algorithms.ALGORITHMS` (or
+    :data:`~rgdagger.algorithms.TEST_DRIVE`); ``name``, ``title``, ``variant`` and
+    ``label_steps`` are read from it when the class is made.
+    """
 
     __slots__ = ()
+    spec: ClassVar[Algorithm]
+    """The algorithm this rule decides for: name, display title, novice variant, labels."""
     name: ClassVar[str]
+    """The config's and ``--algo``'s value (``spec.name``)."""
+    title: ClassVar[str]
+    """Display name in tables and plots (``spec.title``)."""
+    variant: ClassVar[NoviceVariant]
+    """The novice it drives with: single, ensemble or safe (``spec.variant``)."""
     label_steps: ClassVar[LabelSteps] = "expert_controlled"
-    """Which steps become training labels: all queried ones, or only the expert-controlled."""
+    """Which steps become training labels: all queried ones, or only the expert-controlled
+    (``spec.label_steps``; a rule without a spec, e.g. a test's, keeps the expert's)."""
     needs_novice: ClassVar[bool] = True
     """The novice drives at some steps, so every step needs its mean."""
     needs_novice_variance: ClassVar[bool] = False
@@ -223,20 +245,36 @@ class Rule:
     draws_per_step: ClassVar[int] = 0
     """Uniform draws taken from the rng at every step."""
 
+    def __init_subclass__(cls, **kwargs: Any) -> None:
+        super().__init_subclass__(**kwargs)
+        spec = cls.__dict__.get("spec")
+        if spec is not None:
+            cls.name, cls.title = spec.name, spec.title
+            cls.variant, cls.label_steps = spec.variant, spec.label_steps
+
     @classmethod
     def from_config(cls, cfg: RulesConfig) -> Rule:
         """The rule with its hyperparameters from the ``[rules]`` config section."""
         return cls()
 
+    @abstractmethod
     def decide(
         self, ctx: RuleContext, query_expert: Callable[[], float], rng: UniformSource
     ) -> Decision:
         """Who controls this step; calls ``query_expert`` at most once."""
-        raise NotImplementedError
 
-    def _arrays(self, steps: StepArrays, expert: np.ndarray, z: np.ndarray, starts: np.ndarray):
-        """Vectorised decide over logged steps: (controls, queried, inputs by RuleInputs name)."""
-        raise NotImplementedError
+    @abstractmethod
+    def decide_arrays(
+        self, steps: StepArrays, expert: np.ndarray, z: np.ndarray, starts: np.ndarray
+    ) -> RuleArrays:
+        """:meth:`decide` over logged steps at once, with the same decisions.
+
+        ``expert``: the expert's logged steering per step (NaN where it was not queried),
+        ``z``: the step's uniform draw (NaN for rules that draw none), ``starts``: the
+        first step of each track (True at step 0). Returns (controls, queried, inputs by
+        :class:`RuleInputs` field name). Call it through :func:`replay_arrays`, which checks
+        the columns and the labels the rule needs.
+        """
 
     def keeps_label(self, decision: Decision) -> bool:
         """Whether this step's expert label goes into the training data."""
@@ -265,8 +303,7 @@ class Rule:
 class BehaviorCloning(Rule):
     """The expert drives everything; every step is labelled."""
 
-    name: ClassVar[str] = "bc"
-    label_steps: ClassVar[LabelSteps] = "queried"
+    spec: ClassVar[Algorithm] = ALGORITHMS["bc"]
     needs_novice: ClassVar[bool] = False
 
     def decide(
@@ -275,7 +312,9 @@ class BehaviorCloning(Rule):
         """Expert in control, queried; no draws."""
         return Decision(True, True, _ask(query_expert), NO_INPUTS)
 
-    def _arrays(self, steps, expert, z, starts):
+    def decide_arrays(
+        self, steps: StepArrays, expert: np.ndarray, z: np.ndarray, starts: np.ndarray
+    ) -> RuleArrays:
         ones = np.ones(len(steps), dtype=bool)
         return ones, ones, {}
 
@@ -286,8 +325,7 @@ class VanillaDAgger(Rule):
 
     beta0: float = 0.75
     lam: float = 0.91
-    name: ClassVar[str] = "vanilla"
-    label_steps: ClassVar[LabelSteps] = "queried"
+    spec: ClassVar[Algorithm] = ALGORITHMS["vanilla"]
     draws_per_step: ClassVar[int] = 1
 
     @classmethod
@@ -308,7 +346,9 @@ class VanillaDAgger(Rule):
         steer = _ask(query_expert)
         return Decision(_hits(z, beta), True, steer, RuleInputs(z=z, beta=beta))
 
-    def _arrays(self, steps, expert, z, starts):
+    def decide_arrays(
+        self, steps: StepArrays, expert: np.ndarray, z: np.ndarray, starts: np.ndarray
+    ) -> RuleArrays:
         beta = self.lam ** steps.iteration.astype(np.float64) * self.beta0
         return _hits_arrays(z, beta), np.ones(len(steps), dtype=bool), {"z": z, "beta": beta}
 
@@ -319,7 +359,7 @@ class EnsembleDAgger(Rule):
 
     tau: float = 0.8
     chi: float = 0.02
-    name: ClassVar[str] = "ensemble"
+    spec: ClassVar[Algorithm] = ALGORITHMS["ensemble"]
     needs_novice_variance: ClassVar[bool] = True
 
     @classmethod
@@ -338,7 +378,9 @@ class EnsembleDAgger(Rule):
         controls = discrepancy > self.tau or var > self.chi
         return Decision(controls, True, steer, RuleInputs(discrepancy=discrepancy, doubt=var))
 
-    def _arrays(self, steps, expert, z, starts):
+    def decide_arrays(
+        self, steps: StepArrays, expert: np.ndarray, z: np.ndarray, starts: np.ndarray
+    ) -> RuleArrays:
         diff = steps.novice_mean - expert
         discrepancy = diff * diff
         var = steps.novice_var
@@ -360,7 +402,7 @@ class RGDAgger(Rule):
     "z ≤ a or z ≤ b" is "z ≤ max(a, b)", logged as ``p``. The expert is queried only then.
     """
 
-    name: ClassVar[str] = "rg"
+    spec: ClassVar[Algorithm] = ALGORITHMS["rg"]
     draws_per_step: ClassVar[int] = 1
 
     def decide(
@@ -374,7 +416,9 @@ class RGDAgger(Rule):
             return Decision(True, True, _ask(query_expert), RuleInputs(z=z, p=p))
         return Decision(False, False, None, RuleInputs(z=z, p=p))
 
-    def _arrays(self, steps, expert, z, starts):
+    def decide_arrays(
+        self, steps: StepArrays, expert: np.ndarray, z: np.ndarray, starts: np.ndarray
+    ) -> RuleArrays:
         p = _rg_probability_arrays(steps)
         controls = _hits_arrays(z, p)
         return controls, controls, {"z": z, "p": p}
@@ -389,7 +433,7 @@ class SafeDAgger(Rule):
     """
 
     threshold: float = 0.5
-    name: ClassVar[str] = "safe"
+    spec: ClassVar[Algorithm] = ALGORITHMS["safe"]
     needs_novice_p_unsafe: ClassVar[bool] = True
 
     @classmethod
@@ -411,7 +455,9 @@ class SafeDAgger(Rule):
             return Decision(True, True, _ask(query_expert), RuleInputs(safety=p_unsafe))
         return Decision(False, False, None, RuleInputs(safety=p_unsafe))
 
-    def _arrays(self, steps, expert, z, starts):
+    def decide_arrays(
+        self, steps: StepArrays, expert: np.ndarray, z: np.ndarray, starts: np.ndarray
+    ) -> RuleArrays:
         controls = steps.novice_p_unsafe > self.threshold
         return controls, controls, {"safety": steps.novice_p_unsafe}
 
@@ -429,7 +475,7 @@ class HGDAgger(Rule):
     heading_deg: float = 25.0
     release: float = 0.5
     heading_rad: float = field(init=False, repr=False)
-    name: ClassVar[str] = "hg"
+    spec: ClassVar[Algorithm] = ALGORITHMS["hg"]
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "heading_rad", math.radians(self.heading_deg))
@@ -456,7 +502,9 @@ class HGDAgger(Rule):
             return Decision(True, True, _ask(query_expert), NO_INPUTS)
         return Decision(False, False, None, NO_INPUTS)
 
-    def _arrays(self, steps, expert, z, starts):
+    def decide_arrays(
+        self, steps: StepArrays, expert: np.ndarray, z: np.ndarray, starts: np.ndarray
+    ) -> RuleArrays:
         offset = np.abs(_finite_column(steps, "lateral_offset"))
         heading = np.abs(_finite_column(steps, "heading_error"))
         takeover = (offset > self.offset_m) | (heading > self.heading_rad)
@@ -486,7 +534,7 @@ class RGDoubtDAgger(Rule):
 
     doubt_scale: float = 0.02
     floor: float = 0.0
-    name: ClassVar[str] = "rg_doubt"
+    spec: ClassVar[Algorithm] = ALGORITHMS["rg_doubt"]
     needs_novice_variance: ClassVar[bool] = True
     draws_per_step: ClassVar[int] = 1
 
@@ -511,7 +559,9 @@ class RGDoubtDAgger(Rule):
             return Decision(True, True, _ask(query_expert), inputs)
         return Decision(False, False, None, inputs)
 
-    def _arrays(self, steps, expert, z, starts):
+    def decide_arrays(
+        self, steps: StepArrays, expert: np.ndarray, z: np.ndarray, starts: np.ndarray
+    ) -> RuleArrays:
         var = steps.novice_var
         factor = np.maximum(self.floor, np.minimum(1.0, var / self.doubt_scale))
         p = _rg_probability_arrays(steps) * factor
@@ -523,8 +573,7 @@ class RGDoubtDAgger(Rule):
 class NoviceOnly(Rule):
     """Test drives: the novice always drives; the expert is queried every step for labels only."""
 
-    name: ClassVar[str] = "test"
-    label_steps: ClassVar[LabelSteps] = "queried"
+    spec: ClassVar[Algorithm] = TEST_DRIVE
 
     def decide(
         self, ctx: RuleContext, query_expert: Callable[[], float], rng: UniformSource
@@ -533,7 +582,9 @@ class NoviceOnly(Rule):
         self._mean(ctx)
         return Decision(False, True, _ask(query_expert), NO_INPUTS)
 
-    def _arrays(self, steps, expert, z, starts):
+    def decide_arrays(
+        self, steps: StepArrays, expert: np.ndarray, z: np.ndarray, starts: np.ndarray
+    ) -> RuleArrays:
         n = len(steps)
         return np.zeros(n, dtype=bool), np.ones(n, dtype=bool), {}
 
@@ -932,7 +983,7 @@ def replay_arrays(
         else:
             raise ValueError(f"rule {rule.name!r} draws z: pass rng or z")
     _check_novice_columns(rule, steps)
-    controls, queried, inputs = rule._arrays(steps, expert, draws, starts)
+    controls, queried, inputs = rule.decide_arrays(steps, expert, draws, starts)
     i = _first_bad(queried & np.isnan(expert))
     if i is not None:
         raise DataError(

@@ -258,6 +258,9 @@ class HandOver(Rule):
             return Decision(True, True, float(query_expert()), NO_INPUTS)
         return Decision(False, False, None, NO_INPUTS)
 
+    def decide_arrays(self, steps, expert, z, starts):
+        raise NotImplementedError("counts calls: no vectorised twin")
+
 
 @pytest.mark.parametrize("audio", ["dummy", "broken"])
 def test_rule_takeover_flashes_and_beeps(tmp_path, cfg, novice_ckpt, sessions, monkeypatch, audio):

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from rgdagger import configlib
+from rgdagger.algorithms import ALGORITHMS, TEST_DRIVE
 from rgdagger.collect.rules import (
     RULES,
     BehaviorCloning,
@@ -16,9 +17,11 @@ from rgdagger.collect.rules import (
     EnsembleDAgger,
     HGDAgger,
     LoggedSignals,
+    NoviceOnly,
     ReplayedDraws,
     RGDAgger,
     RGDoubtDAgger,
+    Rule,
     RuleContext,
     RuleInputError,
     RuleInputs,
@@ -127,6 +130,33 @@ def test_registry_names_and_make_rule_from_config():
     assert make_rule("vanilla") == VanillaDAgger(beta0=0.75, lam=0.91)  # Table 3.1 defaults
     for name, cls in RULES.items():
         assert cls.name == name and isinstance(make_rule(name), cls)
+
+
+def test_each_rule_carries_its_algorithm():
+    assert list(RULES) == list(ALGORITHMS)
+    for name, cls in RULES.items():
+        spec = ALGORITHMS[name]
+        assert cls.spec is spec and make_rule(name).spec is spec
+        assert (cls.name, cls.title, cls.variant, cls.label_steps) == (
+            spec.name, spec.title, spec.variant, spec.label_steps,
+        )  # fmt: skip
+    assert NoviceOnly.spec is TEST_DRIVE and NoviceOnly().label_steps == "queried"
+    assert (RULES["ensemble"].variant, RULES["rg_doubt"].variant) == ("ensemble", "ensemble")
+    assert (RULES["safe"].variant, RULES["rg"].variant) == ("safe", "single")
+
+
+def test_rule_is_abstract_over_decide_and_decide_arrays():
+    with pytest.raises(TypeError, match="abstract"):
+        Rule()  # type: ignore[abstract]
+
+    class OnlyScalar(Rule):
+        spec = ALGORITHMS["rg"]
+
+        def decide(self, ctx, query_expert, rng):
+            return Decision(False, False, None)
+
+    with pytest.raises(TypeError, match="decide_arrays"):
+        OnlyScalar()  # type: ignore[abstract]
 
 
 @pytest.mark.parametrize("name", ["dagger", "RG", "", None])
