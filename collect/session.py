@@ -15,6 +15,7 @@ from typing import Literal
 
 import numpy as np
 
+from rgdagger.algorithms import BASE
 from rgdagger.collect.camera import Camera
 from rgdagger.collect.experts import Expert, make_expert
 from rgdagger.collect.rollout import DriveSummary, drive
@@ -26,8 +27,6 @@ from rgdagger.config import Config, config_dict
 from rgdagger.errors import CheckpointError, ConfigError
 
 DriveKind = Literal["train", "test"]
-BASE_ALGORITHM = "base"
-"""Algorithm name of iteration 0: the expert-only drive every algorithm shares."""
 
 
 def rule_rng(
@@ -92,9 +91,9 @@ class DriveJob:
 
     @property
     def logged_algorithm(self) -> str:
-        """Algorithm name in the log's metadata (iteration 0 collections are 'base')."""
+        """Algorithm name in the log's metadata (iteration 0 collections are ``BASE``)."""
         if self.kind == "train" and self.iteration == 0:
-            return BASE_ALGORITHM
+            return BASE
         return self.algorithm
 
 

@@ -45,19 +45,9 @@ from functools import lru_cache
 
 import polars as pl
 
+from rgdagger.algorithms import ALGORITHMS
 from rgdagger.datasets.control import control_switches, expert_time
 from rgdagger.errors import DataError
-
-ALGORITHM_NAMES: dict[str, str] = {
-    "bc": "Behavior Cloning",
-    "vanilla": "Vanilla DAgger",
-    "ensemble": "Ensemble DAgger",
-    "rg": "RG-DAgger",
-    "safe": "SafeDAgger",
-    "hg": "HG-DAgger",
-    "rg_doubt": "RG-DAgger + doubt",
-}
-"""Display names of the algorithms, in the order tables and plots list them."""
 
 BASE_ITERATIONS: tuple[int, ...] = (0,)
 """Iterations left out of totals by default: the expert-only base track shared by all."""
@@ -110,13 +100,15 @@ TEST_VALUES: tuple[str, ...] = (
 
 def display_name(algorithm: str) -> str:
     """The thesis's name of an algorithm key (``rg`` -> ``RG-DAgger``); unknown keys as is."""
-    return ALGORITHM_NAMES.get(algorithm, algorithm)
+    spec = ALGORITHMS.get(algorithm)
+    return spec.title if spec is not None else algorithm
 
 
 def algorithm_order(algorithms: Collection[str]) -> list[str]:
-    """Algorithms in report order: the known ones as in `ALGORITHM_NAMES`, then others sorted."""
-    known = [a for a in ALGORITHM_NAMES if a in algorithms]
-    return known + sorted(set(algorithms) - set(ALGORITHM_NAMES))
+    """Algorithms in report order: the known ones as in ``rgdagger.algorithms.ALGORITHMS``,
+    then the others sorted."""
+    known = [a for a in ALGORITHMS if a in algorithms]
+    return known + sorted(set(algorithms) - set(ALGORITHMS))
 
 
 # --- Student t -------------------------------------------------------------------------------
@@ -358,7 +350,7 @@ def eval_metrics(index: pl.DataFrame) -> pl.DataFrame:
 
 
 def _sort_groups(frame: pl.DataFrame, keys: Sequence[str] = GROUP_KEYS) -> pl.DataFrame:
-    """Rows in report order: algorithms as in `ALGORITHM_NAMES`, then by the other keys."""
+    """Rows in report order: algorithms as in `algorithm_order`, then by the other keys."""
     if frame.is_empty():
         return frame
     if "algorithm" not in keys:

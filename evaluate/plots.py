@@ -20,9 +20,9 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 
+from rgdagger.algorithms import ALGORITHMS
 from rgdagger.atomic import atomic_write
 from rgdagger.evaluate.metrics import (
-    ALGORITHM_NAMES,
     BASE_ITERATIONS,
     aggregate_seeds,
     display_name,
@@ -56,7 +56,7 @@ _PALETTE = matplotlib.colormaps["tab10"].colors
 
 def algorithm_color(algorithm: str) -> tuple[float, float, float]:
     """A fixed colour per algorithm, the same in every figure."""
-    keys = list(ALGORITHM_NAMES)
+    keys = list(ALGORITHMS)
     i = keys.index(algorithm) if algorithm in keys else len(keys) + sum(map(ord, algorithm))
     return _PALETTE[i % len(_PALETTE)]
 

@@ -8,7 +8,8 @@ from pathlib import Path
 import numpy as np
 import polars as pl
 
-from rgdagger.collect.session import BASE_ALGORITHM, rule_rng
+from rgdagger.algorithms import BASE
+from rgdagger.collect.session import rule_rng
 from rgdagger.config import Config
 from rgdagger.errors import DataError
 
@@ -18,9 +19,9 @@ def split_index(frame: pl.DataFrame) -> tuple[pl.DataFrame, pl.DataFrame]:
     algorithm found in the index (iteration 0 is the same expert drive for all of them)."""
     train = frame.filter(pl.col("kind") == "train")
     test = frame.filter(pl.col("kind") == "test")
-    algos = sorted(set(frame["algorithm"].unique().to_list()) - {BASE_ALGORITHM})
-    base = train.filter(pl.col("algorithm") == BASE_ALGORITHM)
-    rest = train.filter(pl.col("algorithm") != BASE_ALGORITHM)
+    algos = sorted(set(frame["algorithm"].unique().to_list()) - {BASE})
+    base = train.filter(pl.col("algorithm") == BASE)
+    rest = train.filter(pl.col("algorithm") != BASE)
     if base.height and algos:
         copies = [base.with_columns(pl.lit(a).alias("algorithm")) for a in algos]
         train = pl.concat([*copies, rest], how="vertical")
@@ -38,7 +39,7 @@ def write_drive_maps(logs: Sequence[Path], out_dir: Path) -> list[Path]:
         reader = LogReader(path)
         meta = reader.metadata
         reader.close()
-        if meta.kind != "train" or meta.algorithm == BASE_ALGORITHM:
+        if meta.kind != "train" or meta.algorithm == BASE:
             continue
         if meta.iteration >= newest.get(meta.algorithm, (-1, path))[0]:
             newest[meta.algorithm] = (meta.iteration, Path(path))

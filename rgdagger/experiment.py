@@ -29,24 +29,19 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
+from rgdagger.algorithms import ALGORITHMS, BASE
+from rgdagger.atomic import atomic_write
 from rgdagger.cli import add_common_args, run_main
 from rgdagger.config import Config, config_dict, load_config
 from rgdagger.errors import ConfigError
 
 PY = "$(PY)"
-VARIANT_OF = {"ensemble": "ensemble", "rg_doubt": "ensemble", "safe": "safe"}
-"""Novice variant an algorithm needs (default: one network)."""
 STAMP_SECTIONS = {
     "drive": ("seed", "sim", "tracks", "camera", "signals", "expert", "rules", "log"),
     "data": ("select", "build", "experiment.ensemble_members"),
     "train": ("train", "rules", "experiment.ensemble_members"),
 }
 """Which config sections (or dotted keys) each kind of target depends on."""
-
-
-def variant(algorithm: str) -> str:
-    """The novice variant ``algorithm`` drives with: single, ensemble or safe."""
-    return VARIANT_OF.get(algorithm, "single")
 
 
 @dataclass(frozen=True)
@@ -87,7 +82,8 @@ def plan(cfg: Config, config_path: str) -> Plan:
     for seed in cfg.seeds:
         r = f"{root}/seed_{seed}"
         common = f"--config {conf} --seed {seed}"
-        base_drive = f"{r}/base/drive.mcap"
+        base = f"{r}/{BASE}"
+        base_drive = f"{base}/drive.mcap"
         targets.append(
             Target(
                 base_drive,
@@ -122,16 +118,16 @@ def plan(cfg: Config, config_path: str) -> Plan:
             ))  # fmt: skip
             return out
 
-        base_data = data(f"{r}/base/data", [base_drive], "bc", None)
+        base_data = data(f"{base}/data", [base_drive], "bc", None)
         base_novice = {
-            v: novice(f"{r}/base/novice_{v}.safetensors", base_data, v, None)
-            for v in sorted({variant(a) for a in exp.algorithms})
+            v: novice(f"{base}/novice_{v}.safetensors", base_data, v, None)
+            for v in sorted({ALGORITHMS[a].variant for a in exp.algorithms})
         }
         # the ensemble chains first: they are the critical path (each iteration trains ten
         # members and needs the previous model), so `make -j2` should start them early
-        for algo in sorted(exp.algorithms, key=lambda a: variant(a) != "ensemble"):
-            v = variant(algo)
-            prev_novice, prev_data = base_novice[v], f"{r}/base/data"
+        for algo in sorted(exp.algorithms, key=lambda a: ALGORITHMS[a].variant != "ensemble"):
+            v = ALGORITHMS[algo].variant
+            prev_novice, prev_data = base_novice[v], f"{base}/data"
             logs = [base_drive]
             for i in range(exp.iterations + 1):
                 d = f"{r}/{algo}/iter_{i:02d}"
@@ -168,7 +164,7 @@ def plan(cfg: Config, config_path: str) -> Plan:
     replays = []
     for algo in exp.algorithms:
         seed = cfg.seeds[0]
-        logs = [f"{root}/seed_{seed}/base/drive.mcap"] + [
+        logs = [f"{root}/seed_{seed}/{BASE}/drive.mcap"] + [
             f"{root}/seed_{seed}/{algo}/iter_{i:02d}/drive.mcap"
             for i in range(1, exp.iterations + 1)
         ]
@@ -222,10 +218,8 @@ def write_if_changed(path: Path, text: str) -> bool:
     """Write ``text`` atomically unless the file already holds it (keeps its mtime)."""
     if path.exists() and path.read_text() == text:
         return False
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.partial")
-    tmp.write_text(text)
-    tmp.replace(path)
+    with atomic_write(path) as tmp:
+        tmp.write_text(text)
     return True
 
 

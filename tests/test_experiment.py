@@ -13,9 +13,10 @@ from pathlib import Path
 
 import pytest
 
+from rgdagger.algorithms import ALGORITHMS
 from rgdagger.config import load_config
 from rgdagger.datasets.log import LogReader
-from rgdagger.experiment import plan, variant
+from rgdagger.experiment import plan
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY = """
@@ -70,7 +71,8 @@ def test_every_planned_file_exists(run):
                and not Path(t.path).exists()]  # fmt: skip
     assert not missing
     assert not list(Path(p.run_dir).rglob("*.partial*"))
-    assert variant("ensemble") == "ensemble" and variant("safe") == "safe"
+    assert not list(Path(p.run_dir).rglob(".*.tmp"))  # atomic_write's temporaries
+    assert ALGORITHMS["ensemble"].variant == "ensemble" and ALGORITHMS["safe"].variant == "safe"
 
 
 def test_report_numbers_agree_with_the_logs(run):
@@ -148,3 +150,18 @@ def test_section_fingerprints_follow_what_each_target_reads():
     ):
         other = section_fingerprints(load_config(overrides=[override]))
         assert {k for k in base if base[k] != other[k]} == changed, override
+
+
+def test_each_algorithm_trains_the_novice_variant_of_its_spec():
+    cfg = load_config(overrides=[f"experiment.algorithms={list(ALGORITHMS)}",
+                                 "experiment.iterations=1"])  # fmt: skip
+    p = plan(cfg, "configs/x.toml")
+    members = {"single": "--members 1", "ensemble": "--members 10", "safe": "--members 1 --safety"}
+    targets = {t.path: t for t in p.targets}
+    seed = f"{p.run_dir}/seed_0"
+    for name, algo in ALGORITHMS.items():
+        base = f"{seed}/base/novice_{algo.variant}.safetensors"
+        assert base in targets[f"{seed}/{name}/iter_00/test.mcap"].deps, name
+        command = targets[f"{seed}/{name}/iter_01/novice.safetensors"].command
+        assert command.endswith(members[algo.variant]) or f"{members[algo.variant]} " in command
+        assert ("--safety" in command) == (algo.variant == "safe"), name
