@@ -3,7 +3,8 @@
 The bound is the least a per-step Python rule can cost: a bare loop that draws one z from a
 numpy Generator and calls query_expert. A collection step runs at 5 Hz of sim time and is
 dominated by rendering and the novice, so the rules only matter for offline re-scoring, where
-``replay_arrays`` (numpy columns) replaces the per-step objects of ``replay_rule``.
+``replay_arrays`` (numpy columns) replaces the per-step objects of ``replay_rule`` (the
+tests' scalar reference replay, ``tests/rule_replay.py``).
 """
 
 from __future__ import annotations
@@ -11,16 +12,11 @@ from __future__ import annotations
 import numpy as np
 
 from bench import median_time
-from rgdagger.collect.rules import (
-    RULES,
-    LoggedSignals,
-    ReplayedDraws,
-    RuleContext,
-    StepArrays,
-    make_rule,
-    replay_arrays,
-    replay_rule,
-)
+from rgdagger.collect.rules import RULES, RuleContext, StepArrays, make_rule, replay_arrays
+
+# The scalar per-step replay is test support (the reference the tests pin replay_arrays to);
+# it lives in the tests, which `python -m bench` reaches from the repository root.
+from tests.rule_replay import LoggedSignals, ReplayedDraws, replay_rule
 
 
 def _contexts(n: int, seed: int = 0) -> list[RuleContext]:

@@ -15,8 +15,8 @@ Contracts every rule keeps:
   exactly one ``z = rng.random()`` per step, every step, whatever the signals say, before the
   expert is queried; the others (bc, ensemble, safe, hg) draw nothing. The same seed thus gives
   the same decisions, and a logged run is reproduced offline from the same seed, or exactly from
-  its logged ``rule_z`` column with :class:`ReplayedDraws`. Give the rule a Generator of its own
-  (not shared with the expert's noise), or the streams interleave.
+  its logged ``rule_z`` column. Give the rule a Generator of its own (not shared with the
+  expert's noise), or the streams interleave.
 - Comparisons: "z ≤ p" counts only for p > 0, so a probability of 0 never hands control over,
   and one of 1 always does (``Generator.random`` draws from [0, 1)). Thresholds on
   discrepancy, variance and P(unsafe) are strict: at exactly τ, χ or the threshold the novice
@@ -29,9 +29,11 @@ What a rule is lives on it: ``Rule.spec``, its entry in :data:`rgdagger.algorith
 gives its ``name``, display ``title``, novice ``variant`` and ``label_steps``.
 
 Offline re-scoring (what another rule or other hyperparameters would have decided on the
-logged states; no re-simulation): :func:`replay_rule` over RuleContexts, or the vectorised
-:func:`replay_arrays` over step-record columns (:class:`StepArrays`), which gives the same
-decisions; :func:`tally` counts expert time, kept labels and control switches.
+logged states; no re-simulation): :func:`replay_arrays` over step-record columns
+(:class:`StepArrays`), through each rule's vectorised :meth:`Rule.decide_arrays`, which gives
+the decisions ``decide`` gives step by step with ``expert_in_control`` threaded from them (the
+tests pin the two together with a scalar reference replay, ``tests/rule_replay.py``).
+Expert time and control switches are counted by ``rgdagger.datasets.control``.
 """
 
 from __future__ import annotations
@@ -39,7 +41,7 @@ from __future__ import annotations
 import math
 from abc import ABC, abstractmethod
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from typing import Any, ClassVar, Literal, Protocol
 
 import numpy as np
@@ -69,20 +71,9 @@ class SignalsLike(Protocol):
 
 
 class UniformSource(Protocol):
-    """Source of z ~ U(0, 1): a ``numpy.random.Generator``, or :class:`ReplayedDraws`."""
+    """Source of z ~ U(0, 1): a ``numpy.random.Generator``, or logged draws handed back."""
 
     def random(self) -> float: ...
-
-
-@dataclass(frozen=True, slots=True)
-class LoggedSignals:
-    """Signals read back from a log (same fields as ``Signals``), for offline re-scoring."""
-
-    boundary_distance: float
-    lateral_offset: float
-    heading_error: float
-    signal_lane: float
-    signal_orient: float
 
 
 def _check_optional(name: str, value: float | None, low: float, high: float) -> None:
@@ -630,169 +621,6 @@ def check_novice(
         raise ConfigError(f"{where}: rule {rule.name!r} needs {' and '.join(missing)}")
 
 
-class ReplayedDraws:
-    """A :class:`UniformSource` handing back logged z values in order (exact re-scoring)."""
-
-    __slots__ = ("_i", "_values")
-
-    def __init__(self, values: Sequence[float]) -> None:
-        self._values = [float(v) for v in values]
-        self._i = 0
-
-    def random(self) -> float:
-        if self._i >= len(self._values):
-            raise DataError(f"ran out of logged z values after {len(self._values)} draws")
-        z = self._values[self._i]
-        self._i += 1
-        return z
-
-    @property
-    def used(self) -> int:
-        """Draws handed out so far."""
-        return self._i
-
-
-class _LoggedExpert:
-    """query_expert for replay: the logged label of the current step."""
-
-    __slots__ = ("label", "step")
-
-    def __init__(self) -> None:
-        self.label: float | None = None
-        self.step = 0
-
-    def __call__(self) -> float:
-        if self.label is None:
-            raise DataError(
-                f"step {self.step} has no logged expert label, but the rule queries the expert "
-                "there; re-score a log whose expert was queried at every step (bc, vanilla, "
-                "ensemble)"
-            )
-        return self.label
-
-
-def replay_rule(
-    rule: Rule,
-    contexts: Sequence[RuleContext],
-    expert_actions: Sequence[float | None],
-    rng: UniformSource,
-    track_starts: Sequence[bool] | None = None,
-) -> list[Decision]:
-    """What ``rule`` would have decided on logged steps (offline re-scoring).
-
-    The states are the logged ones (no re-simulation). ``expert_in_control`` is threaded from
-    the replayed decisions themselves (reset to False at step 0 and at ``track_starts``), not
-    taken from the log. A step whose label is None raises DataError only if the rule queries
-    the expert there.
-    """
-    if len(expert_actions) != len(contexts):
-        raise DataError(f"replay: {len(contexts)} steps but {len(expert_actions)} expert actions")
-    if track_starts is not None and len(track_starts) != len(contexts):
-        raise DataError(f"replay: {len(contexts)} steps but {len(track_starts)} track starts")
-    expert = _LoggedExpert()
-    decisions: list[Decision] = []
-    in_control = False
-    for i, ctx in enumerate(contexts):
-        if i == 0 or (track_starts is not None and track_starts[i]):
-            in_control = False
-        if ctx.expert_in_control != in_control:
-            ctx = replace(ctx, expert_in_control=in_control)
-        label = expert_actions[i]
-        expert.label = None if label is None else float(label)
-        expert.step = i
-        decision = rule.decide(ctx, expert, rng)
-        in_control = decision.expert_controls
-        decisions.append(decision)
-    return decisions
-
-
-def contexts_from_columns(
-    columns: Mapping[str, Sequence[float | None]], iteration: int | Sequence[int]
-) -> list[RuleContext]:
-    """RuleContexts from step-record columns (a polars frame or a dict of lists).
-
-    Reads boundary_distance, lateral_offset, heading_error, signal_lane, signal_orient,
-    novice_mean, novice_var and, if present, novice_p_unsafe (else rule_safety); ``iteration``
-    is one value or a column. ``expert_in_control`` is left False: :func:`replay_rule` threads it.
-    """
-    names = (
-        "boundary_distance",
-        "lateral_offset",
-        "heading_error",
-        "signal_lane",
-        "signal_orient",
-        "novice_mean",
-        "novice_var",
-    )
-    try:
-        cols = [list(columns[n]) for n in names]
-    except KeyError as exc:
-        raise DataError(f"replay: the steps lack column {exc.args[0]!r}") from None
-    n = len(cols[0])
-    # The step record has no novice_p_unsafe; a SafeDAgger log keeps it as rule_safety.
-    p_name = next((c for c in ("novice_p_unsafe", "rule_safety") if c in columns), None)
-    p_unsafe = list(columns[p_name]) if p_name is not None else [None] * n
-    iters = [iteration] * n if isinstance(iteration, int) else list(iteration)
-    if any(len(c) != n for c in (*cols, p_unsafe, iters)):
-        raise DataError("replay: step columns differ in length")
-    return [
-        RuleContext(
-            iteration=int(it),
-            signals=LoggedSignals(bd, lat, head, lane, orient),
-            novice_mean=mean,
-            novice_var=var,
-            novice_p_unsafe=pu,
-        )
-        for (bd, lat, head, lane, orient, mean, var), pu, it in zip(
-            zip(*cols, strict=True), p_unsafe, iters, strict=True
-        )
-    ]
-
-
-@dataclass(frozen=True, slots=True)
-class ExpertTally:
-    """Counts over a run of decisions: expert time and control switches."""
-
-    steps: int
-    expert_steps: int
-    queried_steps: int
-    label_steps: int
-    takeovers: int
-    handbacks: int
-    dt: float
-
-    @property
-    def t_full(self) -> float:
-        """Seconds the expert had control."""
-        return self.expert_steps * self.dt
-
-    @property
-    def t_limited(self) -> float:
-        """Seconds the expert was queried (with or without control)."""
-        return self.queried_steps * self.dt
-
-
-def tally(
-    rule: Rule,
-    decisions: Sequence[Decision],
-    dt: float,
-    track_starts: Sequence[bool] | None = None,
-) -> ExpertTally:
-    """Expert time, kept labels and switches; a track's first step is never a switch."""
-    expert = queried = labels = takeovers = handbacks = 0
-    previous = False
-    for i, d in enumerate(decisions):
-        start = i == 0 or (track_starts is not None and bool(track_starts[i]))
-        expert += d.expert_controls
-        queried += d.expert_queried
-        labels += rule.keeps_label(d)
-        if not start and d.expert_controls != previous:
-            takeovers += d.expert_controls
-            handbacks += not d.expert_controls
-        previous = d.expert_controls
-    return ExpertTally(len(decisions), expert, queried, labels, takeovers, handbacks, dt)
-
-
 # ---------------------------------------------------------------- vectorised re-scoring
 
 _NAN = float("nan")
@@ -873,7 +701,7 @@ class ArrayDecisions:
         return len(self.expert_controls)
 
     def decisions(self) -> list[Decision]:
-        """The same decisions as :class:`Decision` objects (what :func:`replay_rule` returns)."""
+        """The same decisions as :class:`Decision` objects (what ``decide`` gives per step)."""
 
         def opt(a: np.ndarray) -> list[float | None]:
             return [None if math.isnan(v) else v for v in a.tolist()]
@@ -950,12 +778,14 @@ def replay_arrays(
     z: Sequence[float] | np.ndarray | None = None,
     track_starts: Sequence[bool] | np.ndarray | None = None,
 ) -> ArrayDecisions:
-    """Vectorised :func:`replay_rule`: the same decisions, from columns instead of objects.
+    """``rule`` applied to logged steps: its decisions, from columns instead of objects.
 
-    Draws: ``z`` if given (e.g. the logged rule_z column), else ``rng.random(len(steps))``,
-    which yields the same values as that many scalar draws, so a seed reproduces
-    :func:`replay_rule` and the collection loop exactly. A NaN expert label raises DataError
-    only at a step where the rule queries the expert.
+    The same decisions as ``rule.decide`` step by step, with ``expert_in_control`` threaded
+    from the replayed decisions (reset at step 0 and at ``track_starts``), not taken from the
+    log. Draws: ``z`` if given (e.g. the logged rule_z column), else
+    ``rng.random(len(steps))``, which yields the same values as that many scalar draws, so a
+    seed reproduces the collection loop exactly. A NaN expert label raises DataError only at
+    a step where the rule queries the expert.
     """
     n = len(steps)
     expert = _float_column(expert_steer)

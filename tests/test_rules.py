@@ -16,9 +16,7 @@ from rgdagger.collect.rules import (
     Decision,
     EnsembleDAgger,
     HGDAgger,
-    LoggedSignals,
     NoviceOnly,
-    ReplayedDraws,
     RGDAgger,
     RGDoubtDAgger,
     Rule,
@@ -29,14 +27,18 @@ from rgdagger.collect.rules import (
     StepArrays,
     VanillaDAgger,
     check_novice,
-    contexts_from_columns,
     make_rule,
     replay_arrays,
-    replay_rule,
-    tally,
 )
 from rgdagger.collect.rules_config import RulesConfig
 from rgdagger.errors import ConfigError, DataError, RgDaggerError
+from tests.rule_replay import (
+    LoggedSignals,
+    ReplayedDraws,
+    contexts_from_columns,
+    replay_rule,
+    tally,
+)
 
 
 @dataclass(frozen=True)
