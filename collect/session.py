@@ -14,6 +14,7 @@ from pathlib import Path
 from typing import Literal
 
 import numpy as np
+from tqdm import tqdm
 
 from rgdagger.algorithms import BASE
 from rgdagger.collect.camera import Camera
@@ -24,6 +25,8 @@ from rgdagger.collect.track import Track
 from rgdagger.collect.tracks import make_track
 from rgdagger.collect.world import SimWorld, World
 from rgdagger.config import Config, config_dict
+from rgdagger.datasets.log import LogWriter
+from rgdagger.datasets.records import RunMetadata, TrackInfo
 from rgdagger.errors import CheckpointError, ConfigError
 
 DriveKind = Literal["train", "test"]
@@ -113,7 +116,7 @@ def sim_worlds(
 def _load_novice(path: Path | None):
     if path is None:
         return None
-    from rgdagger.train.novice import load_novice
+    from rgdagger.train.novice import load_novice  # torch: only drives with a novice load it
 
     path = Path(path)
     if not path.exists():
@@ -140,9 +143,6 @@ def run_drive(
     ``worlds`` builds the worlds to drive from the planned tracks (an outside simulator;
     default: :class:`SimWorld`), ``rule_wrapper`` wraps the rule (e.g. a human's take-over key).
     """
-    from rgdagger.datasets.log import LogWriter
-    from rgdagger.datasets.records import RunMetadata, TrackInfo
-
     if Path(out).is_dir():
         raise ConfigError(f"--out {out}: is a folder; give the log's file name (e.g. drive.mcap)")
     if job.kind == "train" and job.iteration >= 1 and job.novice is None:
@@ -210,8 +210,6 @@ class _progress:
     """A tqdm bar with the live expert share and falls (quiet when disabled or not a TTY)."""
 
     def __init__(self, total: int, desc: str, enabled: bool) -> None:
-        from tqdm import tqdm
-
         self._bar = tqdm(
             total=total,
             desc=desc,

@@ -30,6 +30,7 @@ from typing import Any, Literal
 import numpy as np
 import polars as pl
 
+from rgdagger import configlib
 from rgdagger.algorithms import ALGORITHMS, LabelSteps
 from rgdagger.datasets.control import control_switches
 from rgdagger.errors import DataError
@@ -187,8 +188,6 @@ class Selection:
 
     def describe(self) -> dict[str, Any]:
         """The JSON form recorded in dataset.json."""
-        from rgdagger import configlib
-
         return {
             "name": self.name,
             "label_steps": SELECTIONS[self.name].label_steps,
@@ -487,6 +486,4 @@ def parse_range(text: str) -> tuple[str, tuple[float, float]]:
 
 def config_from_mapping(data: Mapping[str, Any], where: str = "select") -> SelectConfig:
     """A SelectConfig from a TOML table (strict: unknown keys and wrong types are errors)."""
-    from rgdagger import configlib
-
     return configlib.from_dict(SelectConfig, data, where)

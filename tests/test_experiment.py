@@ -16,7 +16,7 @@ import pytest
 from rgdagger.algorithms import ALGORITHMS
 from rgdagger.config import load_config
 from rgdagger.datasets.log import LogReader
-from rgdagger.experiment import plan
+from rgdagger.experiment import plan, section_fingerprints
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY = """
@@ -138,8 +138,6 @@ def test_a_changed_training_setting_retrains_but_does_not_redrive_the_base(run):
 
 
 def test_section_fingerprints_follow_what_each_target_reads():
-    from rgdagger.experiment import section_fingerprints
-
     base = section_fingerprints(load_config())
     for override, changed in (
         ("experiment.ensemble_members=5", {"data", "train"}),

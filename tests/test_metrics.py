@@ -7,6 +7,8 @@ import math
 import polars as pl
 import pytest
 
+from rgdagger.datasets.log import steps_to_frame
+from rgdagger.datasets.synthetic import arc_track, synthetic_steps
 from rgdagger.errors import DataError
 from rgdagger.evaluate import metrics as m
 
@@ -332,9 +334,6 @@ def test_step_gap_breaks_the_sequence():
 
 def test_switches_match_the_reader_flags():
     """Contract: the derived switches equal the sums of the reader's takeover/handback."""
-    from rgdagger.datasets.log import steps_to_frame
-    from rgdagger.datasets.synthetic import arc_track, synthetic_steps
-
     tracks = [arc_track(i, seed=4) for i in range(3)]
     # gaps, as in a damaged log: the reader derives its flags from the steps it could read
     kept = [s for s in synthetic_steps(tracks, 40, seed=4) if s.step not in (15, 16, 61)]

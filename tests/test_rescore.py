@@ -8,22 +8,23 @@ import numpy as np
 import polars as pl
 import pytest
 
+from rgdagger.collect.camera import Camera
 from rgdagger.collect.rules import make_rule
 from rgdagger.collect.session import DriveJob, rule_rng, run_drive
 from rgdagger.config import load_config
 from rgdagger.datasets.log import LogReader
 from rgdagger.errors import DataError
 from rgdagger.evaluate.__main__ import main as evaluate_cli
+from rgdagger.evaluate.replay import find_logs
 from rgdagger.evaluate.reporting import rescore_logs, split_index
 from rgdagger.evaluate.rescore import novice_error, rescore_rule
+from rgdagger.train.novice import init_novice, load_novice
 
 TINY = ["tracks.train_tracks=2", "tracks.train_seconds=8", "tracks.test_seconds=6"]
 
 
 @pytest.fixture(scope="module")
 def logs(tmp_path_factory):
-    from rgdagger.train.novice import init_novice
-
     root = tmp_path_factory.mktemp("logs")
     cfg = load_config(overrides=TINY)
     ckpt = init_novice(members=1, seed=3, out=root / "n.safetensors")
@@ -81,8 +82,6 @@ def test_rescore_command_writes_tables_and_scores_the_attached_novice(logs, tmp_
     assert float(rows[0]["agreement"]) == 1.0
     reader = LogReader(logs["test"])
     steps = reader.steps_frame()
-    from rgdagger.train.novice import load_novice
-
     pred = (
         load_novice(logs["ckpt"]).predict_batch(np.stack([f for _, f in reader.iter_frames()])).mean
     )
@@ -142,8 +141,6 @@ def test_bad_outputs_and_names_fail_before_work(logs, tmp_path, capsys):
 
 
 def test_reports_leave_partial_drives_out(logs, tmp_path):
-    from rgdagger.evaluate.replay import find_logs
-
     folder = tmp_path / "run"
     folder.mkdir()
     (folder / "a.mcap").write_bytes(logs["vanilla"].read_bytes())
@@ -153,16 +150,12 @@ def test_reports_leave_partial_drives_out(logs, tmp_path):
 
 
 def test_rescore_crops_large_frames(tmp_path):
-    from rgdagger.train.novice import init_novice, load_novice
-
     cfg = load_config(overrides=[*TINY, "camera.width=400", "camera.height=132"])
     ckpt = init_novice(members=1, seed=3, out=tmp_path / "n.safetensors")
     out = tmp_path / "big.mcap"
     run_drive(cfg, DriveJob("vanilla", 1, "test", ckpt), out, progress=False)
     table = rescore_logs([out], cfg, checkpoint=ckpt)
     reader = LogReader(out)
-    from rgdagger.collect.camera import Camera
-
     cam = Camera(cfg.camera)
     frames = np.stack([cam.to_network_input(f) for _, f in reader.iter_frames()])
     pred = load_novice(ckpt).predict_batch(frames).mean
