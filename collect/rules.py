@@ -673,7 +673,7 @@ class StepArrays:
         return cls(**arrays)
 
 
-def _float_column(values: Sequence[float | None]) -> np.ndarray:
+def _float_column(values: Sequence[float | None] | np.ndarray) -> np.ndarray:
     if isinstance(values, np.ndarray):
         return values.astype(np.float64, copy=False)
     try:

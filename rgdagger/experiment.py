@@ -28,6 +28,7 @@ import sys
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 from rgdagger.algorithms import ALGORITHMS, BASE
 from rgdagger.atomic import atomic_write
@@ -111,7 +112,7 @@ def plan(cfg: Config, config_path: str) -> Plan:
             flags = {"single": "--members 1", "ensemble": f"--members {members}",
                      "safe": "--members 1 --safety"}[kind]  # fmt: skip
             warm = f" --init {init}" if init and cfg.train.warm_start else ""
-            deps = (data_json, stamps["train"]) + ((init,) if warm else ())
+            deps = (data_json, stamps["train"]) + ((init,) if init and warm else ())
             targets.append(Target(
                 out, deps,
                 f"{PY} -m rgdagger.train {common} --data $(dir $<) --out $@ {flags}{warm}",
@@ -202,8 +203,8 @@ def section_fingerprints(cfg: Config) -> dict[str, str]:
     """Stamp name -> canonical JSON of the config sections it covers."""
     data = config_dict(cfg)
 
-    def value(dotted: str):
-        node = data
+    def value(dotted: str) -> Any:
+        node: Any = data
         for part in dotted.split("."):
             node = node.get(part) if isinstance(node, dict) else None
         return node
