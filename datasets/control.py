@@ -1,8 +1,8 @@
 """Who controlled, counted one way: control switches and expert time over a run of steps.
 
-The one definition of each, used by everything that counts them: the collection loop's
-summary, the log writer's ``takeover``/``handback`` events, the metrics, the offline
-re-scoring and the aggregator's takeover context. Pure numpy, no I/O; part of the log contract
+The one definition of each, for whatever counts them: the collection loop's summary, the log
+writer's ``takeover``/``handback`` events, the metrics, the offline re-scoring and the
+aggregator's takeover context use it. Pure numpy, no I/O; part of the log contract
 (``rgdagger.datasets``) because every stage may import it and it imports no stage.
 
 Tracks. Steps come in file order, one per control step, each with its track (the log's
