@@ -15,8 +15,8 @@ Contracts every rule keeps:
   exactly one ``z = rng.random()`` per step, every step, whatever the signals say, before the
   expert is queried; the others (bc, ensemble, safe, hg) draw nothing. The same seed thus gives
   the same decisions, and a logged run is reproduced offline from the same seed, or exactly from
-  its logged ``rule_z`` column with :class:`ReplayedDraws`. Give the rule a Generator of its own
-  (not shared with the expert's noise), or the streams interleave.
+  its logged ``rule_z`` column. Give the rule a Generator of its own (not shared with the
+  expert's noise), or the streams interleave.
 - Comparisons: "z ≤ p" counts only for p > 0, so a probability of 0 never hands control over,
   and one of 1 always does (``Generator.random`` draws from [0, 1)). Thresholds on
   discrepancy, variance and P(unsafe) are strict: at exactly τ, χ or the threshold the novice
@@ -25,25 +25,30 @@ Contracts every rule keeps:
   every step, all labelled by the expert) or ``"expert_controlled"`` (the others);
   ``rule.keeps_label(decision)`` applies it.
 
+What a rule is lives on it: ``Rule.spec``, its entry in :data:`rgdagger.algorithms.ALGORITHMS`,
+gives its ``name``, display ``title``, novice ``variant`` and ``label_steps``.
+
 Offline re-scoring (what another rule or other hyperparameters would have decided on the
-logged states; no re-simulation): :func:`replay_rule` over RuleContexts, or the vectorised
-:func:`replay_arrays` over step-record columns (:class:`StepArrays`), which gives the same
-decisions; :func:`tally` counts expert time, kept labels and control switches.
+logged states; no re-simulation): :func:`replay_arrays` over step-record columns
+(:class:`StepArrays`), through each rule's vectorised :meth:`Rule.decide_arrays`, which gives
+the decisions ``decide`` gives step by step with ``expert_in_control`` threaded from them (the
+tests pin the two together with a scalar reference replay, ``tests/rule_replay.py``).
+Expert time and control switches are counted by ``rgdagger.datasets.control``.
 """
 
 from __future__ import annotations
 
 import math
+from abc import ABC, abstractmethod
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass, field, replace
-from typing import ClassVar, Literal, Protocol
+from dataclasses import dataclass, field
+from typing import Any, ClassVar, Literal, Protocol
 
 import numpy as np
 
+from rgdagger.algorithms import ALGORITHMS, TEST_DRIVE, Algorithm, LabelSteps, NoviceVariant
 from rgdagger.config.collect import RulesConfig
 from rgdagger.errors import ConfigError, DataError, RgDaggerError
-
-LabelSteps = Literal["queried", "expert_controlled"]
 
 
 class RuleInputError(RgDaggerError, ValueError):
@@ -66,20 +71,9 @@ class SignalsLike(Protocol):
 
 
 class UniformSource(Protocol):
-    """Source of z ~ U(0, 1): a ``numpy.random.Generator``, or :class:`ReplayedDraws`."""
+    """Source of z ~ U(0, 1): a ``numpy.random.Generator``, or logged draws handed back."""
 
     def random(self) -> float: ...
-
-
-@dataclass(frozen=True, slots=True)
-class LoggedSignals:
-    """Signals read back from a log (same fields as ``Signals``), for offline re-scoring."""
-
-    boundary_distance: float
-    lateral_offset: float
-    heading_error: float
-    signal_lane: float
-    signal_orient: float
 
 
 def _check_optional(name: str, value: float | None, low: float, high: float) -> None:
@@ -207,13 +201,32 @@ def _finite(name: str, value: float) -> float:
     return float(value)
 
 
-class Rule:
-    """Base of the decision rules: attributes the collection loop validates the novice against."""
+RuleArrays = tuple[np.ndarray, np.ndarray, dict[str, np.ndarray]]
+"""What :meth:`Rule.decide_arrays` returns: (expert controls, expert queried, inputs by
+:class:`RuleInputs` field name), one entry per step."""
+
+
+class Rule(ABC):
+    """Base of the decision rules: what the rule is (its ``spec``), what the collection loop
+    validates the novice against, and the two ways of deciding (per step, vectorised).
+
+    A concrete rule sets ``spec``, its entry in :data:`rgdagger.algorithms.ALGORITHMS` (or
+    :data:`~rgdagger.algorithms.TEST_DRIVE`); ``name``, ``title``, ``variant`` and
+    ``label_steps`` are read from it when the class is made.
+    """
 
     __slots__ = ()
+    spec: ClassVar[Algorithm]
+    """The algorithm this rule decides for: name, display title, novice variant, labels."""
     name: ClassVar[str]
+    """The config's and ``--algo``'s value (``spec.name``)."""
+    title: ClassVar[str]
+    """Display name in tables and plots (``spec.title``)."""
+    variant: ClassVar[NoviceVariant]
+    """The novice it drives with: single, ensemble or safe (``spec.variant``)."""
     label_steps: ClassVar[LabelSteps] = "expert_controlled"
-    """Which steps become training labels: all queried ones, or only the expert-controlled."""
+    """Which steps become training labels: all queried ones, or only the expert-controlled
+    (``spec.label_steps``; a rule without a spec, e.g. a test's, keeps the expert's)."""
     needs_novice: ClassVar[bool] = True
     """The novice drives at some steps, so every step needs its mean."""
     needs_novice_variance: ClassVar[bool] = False
@@ -223,20 +236,36 @@ class Rule:
     draws_per_step: ClassVar[int] = 0
     """Uniform draws taken from the rng at every step."""
 
+    def __init_subclass__(cls, **kwargs: Any) -> None:
+        super().__init_subclass__(**kwargs)
+        spec = cls.__dict__.get("spec")
+        if spec is not None:
+            cls.name, cls.title = spec.name, spec.title
+            cls.variant, cls.label_steps = spec.variant, spec.label_steps
+
     @classmethod
     def from_config(cls, cfg: RulesConfig) -> Rule:
         """The rule with its hyperparameters from the ``[rules]`` config section."""
         return cls()
 
+    @abstractmethod
     def decide(
         self, ctx: RuleContext, query_expert: Callable[[], float], rng: UniformSource
     ) -> Decision:
         """Who controls this step; calls ``query_expert`` at most once."""
-        raise NotImplementedError
 
-    def _arrays(self, steps: StepArrays, expert: np.ndarray, z: np.ndarray, starts: np.ndarray):
-        """Vectorised decide over logged steps: (controls, queried, inputs by RuleInputs name)."""
-        raise NotImplementedError
+    @abstractmethod
+    def decide_arrays(
+        self, steps: StepArrays, expert: np.ndarray, z: np.ndarray, starts: np.ndarray
+    ) -> RuleArrays:
+        """:meth:`decide` over logged steps at once, with the same decisions.
+
+        ``expert``: the expert's logged steering per step (NaN where it was not queried),
+        ``z``: the step's uniform draw (NaN for rules that draw none), ``starts``: the
+        first step of each track (True at step 0). Returns (controls, queried, inputs by
+        :class:`RuleInputs` field name). Call it through :func:`replay_arrays`, which checks
+        the columns and the labels the rule needs.
+        """
 
     def keeps_label(self, decision: Decision) -> bool:
         """Whether this step's expert label goes into the training data."""
@@ -265,8 +294,7 @@ class Rule:
 class BehaviorCloning(Rule):
     """The expert drives everything; every step is labelled."""
 
-    name: ClassVar[str] = "bc"
-    label_steps: ClassVar[LabelSteps] = "queried"
+    spec: ClassVar[Algorithm] = ALGORITHMS["bc"]
     needs_novice: ClassVar[bool] = False
 
     def decide(
@@ -275,7 +303,9 @@ class BehaviorCloning(Rule):
         """Expert in control, queried; no draws."""
         return Decision(True, True, _ask(query_expert), NO_INPUTS)
 
-    def _arrays(self, steps, expert, z, starts):
+    def decide_arrays(
+        self, steps: StepArrays, expert: np.ndarray, z: np.ndarray, starts: np.ndarray
+    ) -> RuleArrays:
         ones = np.ones(len(steps), dtype=bool)
         return ones, ones, {}
 
@@ -286,8 +316,7 @@ class VanillaDAgger(Rule):
 
     beta0: float = 0.75
     lam: float = 0.91
-    name: ClassVar[str] = "vanilla"
-    label_steps: ClassVar[LabelSteps] = "queried"
+    spec: ClassVar[Algorithm] = ALGORITHMS["vanilla"]
     draws_per_step: ClassVar[int] = 1
 
     @classmethod
@@ -308,7 +337,9 @@ class VanillaDAgger(Rule):
         steer = _ask(query_expert)
         return Decision(_hits(z, beta), True, steer, RuleInputs(z=z, beta=beta))
 
-    def _arrays(self, steps, expert, z, starts):
+    def decide_arrays(
+        self, steps: StepArrays, expert: np.ndarray, z: np.ndarray, starts: np.ndarray
+    ) -> RuleArrays:
         beta = self.lam ** steps.iteration.astype(np.float64) * self.beta0
         return _hits_arrays(z, beta), np.ones(len(steps), dtype=bool), {"z": z, "beta": beta}
 
@@ -319,7 +350,7 @@ class EnsembleDAgger(Rule):
 
     tau: float = 0.8
     chi: float = 0.02
-    name: ClassVar[str] = "ensemble"
+    spec: ClassVar[Algorithm] = ALGORITHMS["ensemble"]
     needs_novice_variance: ClassVar[bool] = True
 
     @classmethod
@@ -338,7 +369,9 @@ class EnsembleDAgger(Rule):
         controls = discrepancy > self.tau or var > self.chi
         return Decision(controls, True, steer, RuleInputs(discrepancy=discrepancy, doubt=var))
 
-    def _arrays(self, steps, expert, z, starts):
+    def decide_arrays(
+        self, steps: StepArrays, expert: np.ndarray, z: np.ndarray, starts: np.ndarray
+    ) -> RuleArrays:
         diff = steps.novice_mean - expert
         discrepancy = diff * diff
         var = steps.novice_var
@@ -360,7 +393,7 @@ class RGDAgger(Rule):
     "z ≤ a or z ≤ b" is "z ≤ max(a, b)", logged as ``p``. The expert is queried only then.
     """
 
-    name: ClassVar[str] = "rg"
+    spec: ClassVar[Algorithm] = ALGORITHMS["rg"]
     draws_per_step: ClassVar[int] = 1
 
     def decide(
@@ -374,7 +407,9 @@ class RGDAgger(Rule):
             return Decision(True, True, _ask(query_expert), RuleInputs(z=z, p=p))
         return Decision(False, False, None, RuleInputs(z=z, p=p))
 
-    def _arrays(self, steps, expert, z, starts):
+    def decide_arrays(
+        self, steps: StepArrays, expert: np.ndarray, z: np.ndarray, starts: np.ndarray
+    ) -> RuleArrays:
         p = _rg_probability_arrays(steps)
         controls = _hits_arrays(z, p)
         return controls, controls, {"z": z, "p": p}
@@ -389,7 +424,7 @@ class SafeDAgger(Rule):
     """
 
     threshold: float = 0.5
-    name: ClassVar[str] = "safe"
+    spec: ClassVar[Algorithm] = ALGORITHMS["safe"]
     needs_novice_p_unsafe: ClassVar[bool] = True
 
     @classmethod
@@ -411,7 +446,9 @@ class SafeDAgger(Rule):
             return Decision(True, True, _ask(query_expert), RuleInputs(safety=p_unsafe))
         return Decision(False, False, None, RuleInputs(safety=p_unsafe))
 
-    def _arrays(self, steps, expert, z, starts):
+    def decide_arrays(
+        self, steps: StepArrays, expert: np.ndarray, z: np.ndarray, starts: np.ndarray
+    ) -> RuleArrays:
         controls = steps.novice_p_unsafe > self.threshold
         return controls, controls, {"safety": steps.novice_p_unsafe}
 
@@ -429,7 +466,7 @@ class HGDAgger(Rule):
     heading_deg: float = 25.0
     release: float = 0.5
     heading_rad: float = field(init=False, repr=False)
-    name: ClassVar[str] = "hg"
+    spec: ClassVar[Algorithm] = ALGORITHMS["hg"]
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "heading_rad", math.radians(self.heading_deg))
@@ -456,7 +493,9 @@ class HGDAgger(Rule):
             return Decision(True, True, _ask(query_expert), NO_INPUTS)
         return Decision(False, False, None, NO_INPUTS)
 
-    def _arrays(self, steps, expert, z, starts):
+    def decide_arrays(
+        self, steps: StepArrays, expert: np.ndarray, z: np.ndarray, starts: np.ndarray
+    ) -> RuleArrays:
         offset = np.abs(_finite_column(steps, "lateral_offset"))
         heading = np.abs(_finite_column(steps, "heading_error"))
         takeover = (offset > self.offset_m) | (heading > self.heading_rad)
@@ -486,7 +525,7 @@ class RGDoubtDAgger(Rule):
 
     doubt_scale: float = 0.02
     floor: float = 0.0
-    name: ClassVar[str] = "rg_doubt"
+    spec: ClassVar[Algorithm] = ALGORITHMS["rg_doubt"]
     needs_novice_variance: ClassVar[bool] = True
     draws_per_step: ClassVar[int] = 1
 
@@ -511,7 +550,9 @@ class RGDoubtDAgger(Rule):
             return Decision(True, True, _ask(query_expert), inputs)
         return Decision(False, False, None, inputs)
 
-    def _arrays(self, steps, expert, z, starts):
+    def decide_arrays(
+        self, steps: StepArrays, expert: np.ndarray, z: np.ndarray, starts: np.ndarray
+    ) -> RuleArrays:
         var = steps.novice_var
         factor = np.maximum(self.floor, np.minimum(1.0, var / self.doubt_scale))
         p = _rg_probability_arrays(steps) * factor
@@ -523,8 +564,7 @@ class RGDoubtDAgger(Rule):
 class NoviceOnly(Rule):
     """Test drives: the novice always drives; the expert is queried every step for labels only."""
 
-    name: ClassVar[str] = "test"
-    label_steps: ClassVar[LabelSteps] = "queried"
+    spec: ClassVar[Algorithm] = TEST_DRIVE
 
     def decide(
         self, ctx: RuleContext, query_expert: Callable[[], float], rng: UniformSource
@@ -533,7 +573,9 @@ class NoviceOnly(Rule):
         self._mean(ctx)
         return Decision(False, True, _ask(query_expert), NO_INPUTS)
 
-    def _arrays(self, steps, expert, z, starts):
+    def decide_arrays(
+        self, steps: StepArrays, expert: np.ndarray, z: np.ndarray, starts: np.ndarray
+    ) -> RuleArrays:
         n = len(steps)
         return np.zeros(n, dtype=bool), np.ones(n, dtype=bool), {}
 
@@ -577,169 +619,6 @@ def check_novice(
         missing.append("a safety classifier's P(unsafe)")
     if missing:
         raise ConfigError(f"{where}: rule {rule.name!r} needs {' and '.join(missing)}")
-
-
-class ReplayedDraws:
-    """A :class:`UniformSource` handing back logged z values in order (exact re-scoring)."""
-
-    __slots__ = ("_i", "_values")
-
-    def __init__(self, values: Sequence[float]) -> None:
-        self._values = [float(v) for v in values]
-        self._i = 0
-
-    def random(self) -> float:
-        if self._i >= len(self._values):
-            raise DataError(f"ran out of logged z values after {len(self._values)} draws")
-        z = self._values[self._i]
-        self._i += 1
-        return z
-
-    @property
-    def used(self) -> int:
-        """Draws handed out so far."""
-        return self._i
-
-
-class _LoggedExpert:
-    """query_expert for replay: the logged label of the current step."""
-
-    __slots__ = ("label", "step")
-
-    def __init__(self) -> None:
-        self.label: float | None = None
-        self.step = 0
-
-    def __call__(self) -> float:
-        if self.label is None:
-            raise DataError(
-                f"step {self.step} has no logged expert label, but the rule queries the expert "
-                "there; re-score a log whose expert was queried at every step (bc, vanilla, "
-                "ensemble)"
-            )
-        return self.label
-
-
-def replay_rule(
-    rule: Rule,
-    contexts: Sequence[RuleContext],
-    expert_actions: Sequence[float | None],
-    rng: UniformSource,
-    track_starts: Sequence[bool] | None = None,
-) -> list[Decision]:
-    """What ``rule`` would have decided on logged steps (offline re-scoring).
-
-    The states are the logged ones (no re-simulation). ``expert_in_control`` is threaded from
-    the replayed decisions themselves (reset to False at step 0 and at ``track_starts``), not
-    taken from the log. A step whose label is None raises DataError only if the rule queries
-    the expert there.
-    """
-    if len(expert_actions) != len(contexts):
-        raise DataError(f"replay: {len(contexts)} steps but {len(expert_actions)} expert actions")
-    if track_starts is not None and len(track_starts) != len(contexts):
-        raise DataError(f"replay: {len(contexts)} steps but {len(track_starts)} track starts")
-    expert = _LoggedExpert()
-    decisions: list[Decision] = []
-    in_control = False
-    for i, ctx in enumerate(contexts):
-        if i == 0 or (track_starts is not None and track_starts[i]):
-            in_control = False
-        if ctx.expert_in_control != in_control:
-            ctx = replace(ctx, expert_in_control=in_control)
-        label = expert_actions[i]
-        expert.label = None if label is None else float(label)
-        expert.step = i
-        decision = rule.decide(ctx, expert, rng)
-        in_control = decision.expert_controls
-        decisions.append(decision)
-    return decisions
-
-
-def contexts_from_columns(
-    columns: Mapping[str, Sequence[float | None]], iteration: int | Sequence[int]
-) -> list[RuleContext]:
-    """RuleContexts from step-record columns (a polars frame or a dict of lists).
-
-    Reads boundary_distance, lateral_offset, heading_error, signal_lane, signal_orient,
-    novice_mean, novice_var and, if present, novice_p_unsafe (else rule_safety); ``iteration``
-    is one value or a column. ``expert_in_control`` is left False: :func:`replay_rule` threads it.
-    """
-    names = (
-        "boundary_distance",
-        "lateral_offset",
-        "heading_error",
-        "signal_lane",
-        "signal_orient",
-        "novice_mean",
-        "novice_var",
-    )
-    try:
-        cols = [list(columns[n]) for n in names]
-    except KeyError as exc:
-        raise DataError(f"replay: the steps lack column {exc.args[0]!r}") from None
-    n = len(cols[0])
-    # The step record has no novice_p_unsafe; a SafeDAgger log keeps it as rule_safety.
-    p_name = next((c for c in ("novice_p_unsafe", "rule_safety") if c in columns), None)
-    p_unsafe = list(columns[p_name]) if p_name is not None else [None] * n
-    iters = [iteration] * n if isinstance(iteration, int) else list(iteration)
-    if any(len(c) != n for c in (*cols, p_unsafe, iters)):
-        raise DataError("replay: step columns differ in length")
-    return [
-        RuleContext(
-            iteration=int(it),
-            signals=LoggedSignals(bd, lat, head, lane, orient),
-            novice_mean=mean,
-            novice_var=var,
-            novice_p_unsafe=pu,
-        )
-        for (bd, lat, head, lane, orient, mean, var), pu, it in zip(
-            zip(*cols, strict=True), p_unsafe, iters, strict=True
-        )
-    ]
-
-
-@dataclass(frozen=True, slots=True)
-class ExpertTally:
-    """Counts over a run of decisions: expert time and control switches."""
-
-    steps: int
-    expert_steps: int
-    queried_steps: int
-    label_steps: int
-    takeovers: int
-    handbacks: int
-    dt: float
-
-    @property
-    def t_full(self) -> float:
-        """Seconds the expert had control."""
-        return self.expert_steps * self.dt
-
-    @property
-    def t_limited(self) -> float:
-        """Seconds the expert was queried (with or without control)."""
-        return self.queried_steps * self.dt
-
-
-def tally(
-    rule: Rule,
-    decisions: Sequence[Decision],
-    dt: float,
-    track_starts: Sequence[bool] | None = None,
-) -> ExpertTally:
-    """Expert time, kept labels and switches; a track's first step is never a switch."""
-    expert = queried = labels = takeovers = handbacks = 0
-    previous = False
-    for i, d in enumerate(decisions):
-        start = i == 0 or (track_starts is not None and bool(track_starts[i]))
-        expert += d.expert_controls
-        queried += d.expert_queried
-        labels += rule.keeps_label(d)
-        if not start and d.expert_controls != previous:
-            takeovers += d.expert_controls
-            handbacks += not d.expert_controls
-        previous = d.expert_controls
-    return ExpertTally(len(decisions), expert, queried, labels, takeovers, handbacks, dt)
 
 
 # ---------------------------------------------------------------- vectorised re-scoring
@@ -794,7 +673,7 @@ class StepArrays:
         return cls(**arrays)
 
 
-def _float_column(values: Sequence[float | None]) -> np.ndarray:
+def _float_column(values: Sequence[float | None] | np.ndarray) -> np.ndarray:
     if isinstance(values, np.ndarray):
         return values.astype(np.float64, copy=False)
     try:
@@ -822,7 +701,7 @@ class ArrayDecisions:
         return len(self.expert_controls)
 
     def decisions(self) -> list[Decision]:
-        """The same decisions as :class:`Decision` objects (what :func:`replay_rule` returns)."""
+        """The same decisions as :class:`Decision` objects (what ``decide`` gives per step)."""
 
         def opt(a: np.ndarray) -> list[float | None]:
             return [None if math.isnan(v) else v for v in a.tolist()]
@@ -899,12 +778,14 @@ def replay_arrays(
     z: Sequence[float] | np.ndarray | None = None,
     track_starts: Sequence[bool] | np.ndarray | None = None,
 ) -> ArrayDecisions:
-    """Vectorised :func:`replay_rule`: the same decisions, from columns instead of objects.
+    """``rule`` applied to logged steps: its decisions, from columns instead of objects.
 
-    Draws: ``z`` if given (e.g. the logged rule_z column), else ``rng.random(len(steps))``,
-    which yields the same values as that many scalar draws, so a seed reproduces
-    :func:`replay_rule` and the collection loop exactly. A NaN expert label raises DataError
-    only at a step where the rule queries the expert.
+    The same decisions as ``rule.decide`` step by step, with ``expert_in_control`` threaded
+    from the replayed decisions (reset at step 0 and at ``track_starts``), not taken from the
+    log. Draws: ``z`` if given (e.g. the logged rule_z column), else
+    ``rng.random(len(steps))``, which yields the same values as that many scalar draws, so a
+    seed reproduces the collection loop exactly. A NaN expert label raises DataError only at
+    a step where the rule queries the expert.
     """
     n = len(steps)
     expert = _float_column(expert_steer)
@@ -932,7 +813,7 @@ def replay_arrays(
         else:
             raise ValueError(f"rule {rule.name!r} draws z: pass rng or z")
     _check_novice_columns(rule, steps)
-    controls, queried, inputs = rule._arrays(steps, expert, draws, starts)
+    controls, queried, inputs = rule.decide_arrays(steps, expert, draws, starts)
     i = _first_bad(queried & np.isnan(expert))
     if i is not None:
         raise DataError(

@@ -9,16 +9,17 @@ from pathlib import Path
 import numpy as np
 import polars as pl
 
+from rgdagger.algorithms import BASE
 from rgdagger.atomic import atomic_write, write_text_atomic
 from rgdagger.collect.pictures import plot_track_topdown
 from rgdagger.collect.rules import make_rule
-from rgdagger.collect.session import BASE_ALGORITHM, rule_rng
+from rgdagger.collect.session import rule_rng
 from rgdagger.config import Config
 from rgdagger.datasets.index import file_kind
 from rgdagger.datasets.log import LogReader
 from rgdagger.datasets.network_input import to_network_input
 from rgdagger.errors import DataError
-from rgdagger.evaluate.rescore import novice_error, rescore_rule, switches_of, track_starts_of
+from rgdagger.evaluate.rescore import logged_control, novice_error, rescore_rule
 from rgdagger.evaluate.tables import frame_markdown
 
 
@@ -27,9 +28,9 @@ def split_index(frame: pl.DataFrame) -> tuple[pl.DataFrame, pl.DataFrame]:
     algorithm found in the index (iteration 0 is the same expert drive for all of them)."""
     train = frame.filter(pl.col("kind") == "train")
     test = frame.filter(pl.col("kind") == "test")
-    algos = sorted(set(frame["algorithm"].unique().to_list()) - {BASE_ALGORITHM})
-    base = train.filter(pl.col("algorithm") == BASE_ALGORITHM)
-    rest = train.filter(pl.col("algorithm") != BASE_ALGORITHM)
+    algos = sorted(set(frame["algorithm"].unique().to_list()) - {BASE})
+    base = train.filter(pl.col("algorithm") == BASE)
+    rest = train.filter(pl.col("algorithm") != BASE)
     if base.height and algos:
         copies = [base.with_columns(pl.lit(a).alias("algorithm")) for a in algos]
         train = pl.concat([*copies, rest], how="vertical")
@@ -44,7 +45,7 @@ def write_drive_maps(logs: Sequence[Path], out_dir: Path) -> list[Path]:
         reader = LogReader(path)
         meta = reader.metadata
         reader.close()
-        if meta.kind != "train" or meta.algorithm == BASE_ALGORITHM:
+        if meta.kind != "train" or meta.algorithm == BASE:
             continue
         if meta.iteration >= newest.get(meta.algorithm, (-1, path))[0]:
             newest[meta.algorithm] = (meta.iteration, Path(path))
@@ -104,14 +105,12 @@ def rescore_logs(
             raise DataError(f"{path}: the log has no steps")
         dt = float(meta.dt)
         kind = file_kind([t.kind for t in meta.tracks])
-        starts = track_starts_of(steps)
-        logged = (steps["controller"] == "expert").to_numpy()
+        logged, switches = logged_control(steps, dt)
         row = {
             "file": str(path), "algorithm": meta.algorithm, "iteration": meta.iteration,
             "seed": meta.seed, "kind": kind, "steps": steps.height,
-            "logged_t_full": float(logged.sum() * dt),
-            "logged_t_limited": float(steps["expert_queried"].sum()) * dt,
-            "logged_switches": switches_of(logged, starts),
+            "logged_t_full": logged.t_full, "logged_t_limited": logged.t_limited,
+            "logged_switches": switches.total,
         }  # fmt: skip
         if chosen is not None:
             z = None
