@@ -231,11 +231,6 @@ class LogWriter:
         self._closed = False
 
     # -- state ---------------------------------------------------------------------------------
-    @property
-    def steps_written(self) -> int:
-        """Steps accepted so far."""
-        return self._next_step
-
     def _check_open(self) -> None:
         if self._closed:
             raise ValueError(f"{self.path}: the log writer is closed")
@@ -828,10 +823,6 @@ class LogReader:
     def steps(self) -> list[StepRecord]:
         """All step records, in order (built on first use: tables need only the columns)."""
         return list(self._records())
-
-    def step_columns(self) -> StepColumns:
-        """All step records as columns (numpy arrays), as decoded."""
-        return self._step_columns
 
     def events(self) -> list[DriveEvent]:
         """All events, in order."""

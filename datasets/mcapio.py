@@ -113,11 +113,6 @@ class McapFileWriter:
         return start
 
     @property
-    def chunk_messages(self) -> int:
-        """Messages in the chunk being built."""
-        return sum(len(v) for v in self._chunk_index.values()) // 2
-
-    @property
     def chunk_bytes(self) -> int:
         """Uncompressed bytes in the chunk being built."""
         return len(self._chunk)
