@@ -184,27 +184,13 @@ class McapFileWriter:
         self, channel_id: int, sequence: int, log_time: int, publish_time: int, data: bytes
     ) -> None:
         """Append a message to the current chunk (nothing reaches the file until a flush)."""
-        chunk = self._chunk
-        if not chunk:
-            self._chunk_start = self._chunk_end = log_time
-        elif log_time > self._chunk_end:
-            self._chunk_end = log_time
-        elif log_time < self._chunk_start:
-            self._chunk_start = log_time
-        index = self._chunk_index.get(channel_id)
-        if index is None:
-            index = self._chunk_index[channel_id] = []
-        index += (log_time, len(chunk))
-        chunk += _MESSAGE_HEAD.pack(
-            Opcode.MESSAGE, _MESSAGE_FIXED + len(data), channel_id, sequence & _U32_MAX,
-            log_time, publish_time,
-        )  # fmt: skip
-        chunk += data
+        self.add_messages(sequence, log_time, publish_time, [(channel_id, data)])
 
     def add_messages(
         self, sequence: int, log_time: int, publish_time: int, items: list[tuple[int, bytes]]
     ) -> None:
-        """Several messages sharing sequence and times, as (channel_id, data) pairs."""
+        """Append several messages sharing sequence and times, as (channel_id, data) pairs,
+        to the current chunk; the chunk's time bounds and message indexes follow."""
         chunk = self._chunk
         if not chunk:
             self._chunk_start = self._chunk_end = log_time
