@@ -22,6 +22,7 @@ from foxglove_schemas_protobuf.LinePrimitive_pb2 import LinePrimitive
 from foxglove_schemas_protobuf.SceneEntity_pb2 import SceneEntity
 from foxglove_schemas_protobuf.SceneEntityDeletion_pb2 import SceneEntityDeletion
 from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
+from google.protobuf.descriptor import FieldDescriptor
 
 from rgdagger import __version__
 from rgdagger.collect.track import Track
@@ -119,18 +120,11 @@ class StepRecord:
 
 
 STEP_FIELDS: tuple[str, ...] = tuple(f.name for f in fields(StepRecord))
-OPTIONAL_STEP_FIELDS: tuple[str, ...] = (
-    "expert_steer",
-    "novice_mean",
-    "novice_var",
-    "novice_p_unsafe",
-    "rule_z",
-    "rule_beta",
-    "rule_discrepancy",
-    "rule_doubt",
-    "rule_p",
-    "rule_safety",
+_STEP_PROTO_FIELDS = {f.name: f for f in pb.StepRecord.DESCRIPTOR.fields}
+OPTIONAL_STEP_FIELDS: tuple[str, ...] = tuple(
+    name for name in STEP_FIELDS if _STEP_PROTO_FIELDS[name].has_presence
 )
+"""The fields that may be None: those declared ``optional`` in the proto (field presence)."""
 _StepProto = pb.StepRecord
 
 
@@ -158,7 +152,6 @@ def step_from_proto(msg: pb.StepRecord) -> StepRecord:
 
 
 # --- step records as columns ------------------------------------------------------------------
-_STEP_PROTO_FIELDS = {f.name: f for f in pb.StepRecord.DESCRIPTOR.fields}
 STEP_WIRE_SCHEMA = wire.schema_of(pb.StepRecord.DESCRIPTOR)
 """Field number -> wire type of StepRecord, for :func:`rgdagger.datasets.wire.decode_columns`."""
 
@@ -229,7 +222,12 @@ class StepColumns:
 
 
 _STEP_DTYPES: dict[str, Any] = {
-    name: {1: np.float64, 8: bool, 9: object, 14: object}.get(f.type, np.int64)
+    name: {
+        FieldDescriptor.TYPE_DOUBLE: np.float64,
+        FieldDescriptor.TYPE_BOOL: bool,
+        FieldDescriptor.TYPE_STRING: object,
+        FieldDescriptor.TYPE_ENUM: object,  # the controller, by name
+    }.get(f.type, np.int64)
     for name, f in _STEP_PROTO_FIELDS.items()
 }
 
@@ -259,10 +257,10 @@ def steps_from_wire(cols: wire.WireColumns, buf) -> tuple[StepColumns, np.ndarra
             fail(np.flatnonzero(col.present), f"field {name} has wire type {col.wire_type}")
             col = None  # the schema: the type was taken from the data
         has = col.present if col is not None else np.zeros(n, dtype=bool)
-        if fd.type == 1:  # double
+        if fd.type == FieldDescriptor.TYPE_DOUBLE:
             out = col.as_float64().copy() if col is not None else np.zeros(n)
             out[~has] = 0.0
-        elif fd.type == 9:  # string
+        elif fd.type == FieldDescriptor.TYPE_STRING:
             out = np.full(n, "", dtype=object)
             if col is not None:
                 codes, payloads = wire.unique_payloads(buf, col)
@@ -278,11 +276,11 @@ def steps_from_wire(cols: wire.WireColumns, buf) -> tuple[StepColumns, np.ndarra
         else:
             raw = col.value if col is not None else np.zeros(n, dtype=np.uint64)
             raw = np.where(has, raw, np.uint64(0))
-            if fd.type == 8:  # bool
+            if fd.type == FieldDescriptor.TYPE_BOOL:
                 out = raw != 0
-            elif fd.type == 13:  # uint32
+            elif fd.type == FieldDescriptor.TYPE_UINT32:
                 out = (raw & np.uint64(0xFFFFFFFF)).astype(np.int64)
-            elif fd.type == 14:  # enum: int32
+            elif fd.type == FieldDescriptor.TYPE_ENUM:  # an int32 on the wire
                 code = (raw & np.uint64(0xFFFFFFFF)).astype(np.uint32).view(np.int32)
                 known = np.isin(code, list(CONTROLLER_NAMES))
                 for bad in np.unique(code[~known]).tolist():
@@ -292,11 +290,13 @@ def steps_from_wire(cols: wire.WireColumns, buf) -> tuple[StepColumns, np.ndarra
                     dtype=object,
                 )
                 out = names[np.where(known, code, 0)]
-            else:  # uint64, kept as int64 (a step index never gets near 2^63)
+            elif fd.type == FieldDescriptor.TYPE_UINT64:  # as int64: a step is never near 2^63
                 beyond = has & (raw >= np.uint64(2**63))
                 if beyond.any():
                     fail(np.flatnonzero(beyond), f"field {name} is beyond the int64 range")
                 out = raw.view(np.int64)
+            else:
+                raise TypeError(f"StepRecord field {name}: no column decoder for type {fd.type}")
         if name in OPTIONAL_STEP_FIELDS:
             present[name] = has
         values[name] = out

@@ -21,6 +21,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from google.protobuf.descriptor import FieldDescriptor
 
 VARINT, FIXED64, LENGTH, FIXED32 = 0, 1, 2, 5
 """Protobuf wire types (3 and 4, the deprecated groups, are refused)."""
@@ -110,10 +111,17 @@ def _fixed(data: np.ndarray, pos: np.ndarray, width: int) -> np.ndarray:
 
 
 _WIRE_OF_FIELD_TYPE = {
-    1: FIXED64, 6: FIXED64, 16: FIXED64,  # double, fixed64, sfixed64
-    2: FIXED32, 7: FIXED32, 15: FIXED32,  # float, fixed32, sfixed32
-    9: LENGTH, 11: LENGTH, 12: LENGTH,  # string, message, bytes
-}  # fmt: skip
+    FieldDescriptor.TYPE_DOUBLE: FIXED64,
+    FieldDescriptor.TYPE_FIXED64: FIXED64,
+    FieldDescriptor.TYPE_SFIXED64: FIXED64,
+    FieldDescriptor.TYPE_FLOAT: FIXED32,
+    FieldDescriptor.TYPE_FIXED32: FIXED32,
+    FieldDescriptor.TYPE_SFIXED32: FIXED32,
+    FieldDescriptor.TYPE_STRING: LENGTH,
+    FieldDescriptor.TYPE_MESSAGE: LENGTH,
+    FieldDescriptor.TYPE_BYTES: LENGTH,
+}
+"""Wire type of each field type that is not a varint (non-packed fields)."""
 _MAX_TAG = np.uint64(2**32 - 1)
 
 

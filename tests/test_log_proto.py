@@ -5,12 +5,14 @@ from __future__ import annotations
 import ast
 import subprocess
 import sys
+import types
+import typing
 from pathlib import Path
 
 import pytest
 
 from rgdagger.datasets.proto import rgdagger_log_v1_pb2 as pb
-from rgdagger.datasets.records import OPTIONAL_STEP_FIELDS, SCHEMA_MAJOR, STEP_FIELDS
+from rgdagger.datasets.records import OPTIONAL_STEP_FIELDS, SCHEMA_MAJOR, STEP_FIELDS, StepRecord
 
 PROTO_DIR = Path(__file__).resolve().parents[1] / "datasets" / "proto"
 
@@ -51,3 +53,19 @@ def test_every_nullable_step_field_is_proto3_optional():
     assert set(fields) == set(STEP_FIELDS)
     for name in STEP_FIELDS:
         assert fields[name].has_presence == (name in OPTIONAL_STEP_FIELDS), name
+
+
+def test_optional_step_fields_come_from_the_proto_and_match_the_record_type():
+    """OPTIONAL_STEP_FIELDS is derived from the descriptor; the dataclass must agree (a field
+    is ``X | None`` exactly when the proto declares it ``optional``)."""
+    assert OPTIONAL_STEP_FIELDS == (
+        "expert_steer", "novice_mean", "novice_var", "novice_p_unsafe",
+        "rule_z", "rule_beta", "rule_discrepancy", "rule_doubt", "rule_p", "rule_safety",
+    )  # fmt: skip
+    hints = typing.get_type_hints(StepRecord)
+    nullable = tuple(
+        name
+        for name in STEP_FIELDS
+        if isinstance(hints[name], types.UnionType) and type(None) in typing.get_args(hints[name])
+    )
+    assert nullable == OPTIONAL_STEP_FIELDS
