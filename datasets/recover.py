@@ -14,6 +14,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from rgdagger import __version__
+from rgdagger.atomic import atomic_write
 from rgdagger.datasets import mcapio
 from rgdagger.datasets.log import LogReader, LogWarning
 from rgdagger.errors import LogError
@@ -68,56 +69,48 @@ def recover(
     with reader:
         scan = reader.scan
         report = reader.report
-        tmp = out.with_name(out.name + ".recovering" + PARTIAL_SUFFIX)  # never the source
-        out.parent.mkdir(parents=True, exist_ok=True)
         kept = 0
-        try:
-            with open(tmp, "wb") as fh:
-                header = scan.header
-                writer = mcapio.McapFileWriter(
-                    fh,
-                    library=header.library if header else f"rgdagger/{__version__}",
-                    profile=header.profile if header else "",
-                )
-                for sid, schema in sorted(scan.schemas.items()):
-                    writer.add_schema(schema.name, schema.encoding, schema.data, id=sid)
-                for cid, channel in sorted(scan.channels.items()):
-                    writer.add_channel(
-                        channel.topic, channel.message_encoding, channel.schema_id,
-                        channel.metadata, id=cid,
+        with atomic_write(out, fsync=True) as tmp, open(tmp, "wb") as fh:
+            header = scan.header
+            writer = mcapio.McapFileWriter(
+                fh,
+                library=header.library if header else f"rgdagger/{__version__}",
+                profile=header.profile if header else "",
+            )
+            for sid, schema in sorted(scan.schemas.items()):
+                writer.add_schema(schema.name, schema.encoding, schema.data, id=sid)
+            for cid, channel in sorted(scan.channels.items()):
+                writer.add_channel(
+                    channel.topic, channel.message_encoding, channel.schema_id,
+                    channel.metadata, id=cid,
+                )  # fmt: skip
+            for record in scan.metadata:
+                if record.name != RECOVERY_METADATA:
+                    writer.add_metadata(record.name, record.metadata)
+            for att in scan.attachments:
+                if att.crc_ok:
+                    writer.add_attachment(
+                        att.name, att.media_type, att.data, log_time=att.log_time,
+                        create_time=att.create_time,
                     )  # fmt: skip
-                for record in scan.metadata:
-                    if record.name != RECOVERY_METADATA:
-                        writer.add_metadata(record.name, record.metadata)
-                for att in scan.attachments:
-                    if att.crc_ok:
-                        writer.add_attachment(
-                            att.name, att.media_type, att.data, log_time=att.log_time,
-                            create_time=att.create_time,
-                        )  # fmt: skip
-                for _ref, data in reader.raw_good_chunks():
-                    for cid, seq, log_time, pub, s, e in mcapio.parse_chunk_records(data, {}, {}):
-                        writer.add_message(cid, seq, log_time, pub, data[s:e])
-                    writer.flush_chunk()
-                    kept += 1
-                writer.add_metadata(
-                    RECOVERY_METADATA,
-                    {
-                        "source": src.name,
-                        "source_bytes": str(report.file_size),
-                        "bytes_read": str(report.bytes_read),
-                        "chunks_kept": str(kept),
-                        "chunks_lost": str(report.chunks_bad),
-                        "steps": str(len(reader)),
-                        "problems": "; ".join(report.problems),
-                    },
-                )
-                writer.finish()
-                os.fsync(fh.fileno())
-            os.replace(tmp, out)
-        except BaseException:
-            tmp.unlink(missing_ok=True)
-            raise
+            for _ref, data in reader.raw_good_chunks():
+                for cid, seq, log_time, pub, s, e in mcapio.parse_chunk_records(data, {}, {}):
+                    writer.add_message(cid, seq, log_time, pub, data[s:e])
+                writer.flush_chunk()
+                kept += 1
+            writer.add_metadata(
+                RECOVERY_METADATA,
+                {
+                    "source": src.name,
+                    "source_bytes": str(report.file_size),
+                    "bytes_read": str(report.bytes_read),
+                    "chunks_kept": str(kept),
+                    "chunks_lost": str(report.chunks_bad),
+                    "steps": str(len(reader)),
+                    "problems": "; ".join(report.problems),
+                },
+            )
+            writer.finish()
         return RecoverResult(
             source=src,
             output=out,

@@ -336,6 +336,20 @@ def test_recover_a_corrupted_file_drops_the_bad_chunk(good, good_steps, tmp_path
         assert r.steps() == good_steps[STEPS_PER_CHUNK:]
 
 
+def test_a_failed_recover_leaves_neither_output_nor_temporary_file(good, tmp_path, monkeypatch):
+    from rgdagger.datasets import mcapio
+
+    src = _copy(good, tmp_path / "d.mcap.partial")
+
+    def fail(self):
+        raise OSError("disk full")
+
+    monkeypatch.setattr(mcapio.McapFileWriter, "finish", fail)
+    with pytest.raises(OSError, match="disk full"):
+        recover(src)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["d.mcap.partial"]
+
+
 def test_default_output_names():
     assert default_output("a/drive.mcap.partial") == Path("a/drive.mcap")
     assert default_output("a/drive.mcap") == Path("a/drive.recovered.mcap")
