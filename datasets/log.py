@@ -40,6 +40,7 @@ from rgdagger.collect.track import Track
 from rgdagger.datasets import mcapio, wire
 from rgdagger.datasets.config import LogConfig
 from rgdagger.datasets.imagecodec import FrameEncoder, decode_frame
+from rgdagger.datasets.mcap_writer import McapFileWriter
 from rgdagger.datasets.proto import rgdagger_log_v1_pb2 as pb
 from rgdagger.datasets.records import (
     CONTROLLER_CODES,
@@ -181,7 +182,7 @@ class LogWriter:
         self.partial_path.parent.mkdir(parents=True, exist_ok=True)
         self._fh: BinaryIO | None = open(self.partial_path, "wb")  # noqa: SIM115
         try:
-            self._mcap = mcapio.McapFileWriter(
+            self._mcap = McapFileWriter(
                 self._fh,
                 library=f"rgdagger/{__version__}",
                 zstd_level=self.cfg.zstd_level,

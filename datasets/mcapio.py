@@ -1,341 +1,34 @@
-"""MCAP at the byte level: a lean chunked writer and a damage-tolerant scanner.
+"""MCAP at the byte level, reading: a damage-tolerant scanner and column-wise chunk walks.
 
-Why not ``mcap.writer.Writer`` / ``mcap.reader``: the log is written at every control step, so
-the per-message cost matters (a message here is one ``struct.pack`` into a ``bytearray``), chunks
-must close on simulation time rather than on size, and a reader must take a file that a crash cut
-at any byte and say exactly what it could still read. The rare records (header, schema, channel,
-metadata, attachment, indexes, summary, footer) are serialised by the ``mcap`` package's own
-record classes, so the layout follows the spec; the tests read our files back with the ``mcap``
-package's readers, CRCs validated.
-
-Layout written: magic, Header, Schema and Channel records (outside chunks, so a file cut short
-still knows its channels), Metadata and Attachment records, then zstd Chunks each followed by
-its MessageIndex records, DataEnd (with the data-section CRC), the summary (schemas, channels,
-statistics, chunk/attachment/metadata indexes, summary offsets), Footer, magic.
+Why not ``mcap.reader``: a reader must take a file that a crash cut at any byte and say exactly
+what it could still read, and opening a log walks the records of many chunks at once with numpy
+(:func:`chunk_record_table`). The writer (``mcap_writer``) shares the constants defined here.
 """
 
 from __future__ import annotations
 
-import contextlib
 import io
-import os
 import struct
 import threading
 import zlib
 from collections.abc import Iterator
 from dataclasses import dataclass, field
-from typing import BinaryIO
 
+import lz4.frame
 import numpy as np
 import zstandard
-from mcap.data_stream import ReadDataStream, RecordBuilder
+from mcap.data_stream import ReadDataStream
 from mcap.opcode import Opcode
-from mcap.records import (
-    Attachment,
-    AttachmentIndex,
-    Channel,
-    ChunkIndex,
-    DataEnd,
-    Footer,
-    Header,
-    Metadata,
-    MetadataIndex,
-    Schema,
-    Statistics,
-    SummaryOffset,
-)
+from mcap.records import Attachment, Channel, Header, Metadata, Schema
 
 MAGIC = b"\x89MCAP0\r\n"
 _RECORD_HEAD = struct.Struct("<BQ")  # opcode, body length
-_MESSAGE_HEAD = struct.Struct("<BQHIQQ")  # opcode, length, channel, sequence, log, publish
-_MESSAGE_FIXED = 2 + 4 + 8 + 8
-_U32_MAX = 2**32 - 1
-_CHUNK_HEAD = struct.Struct("<BQQQQII")  # opcode, length, start, end, usize, crc, len("zstd")
-_ZSTD = b"zstd"
+MESSAGE_FIELDS = struct.Struct("<HIQQ")  # channel, sequence, log_time, publish_time
+_MESSAGE_FIXED = MESSAGE_FIELDS.size
 
 
 class ChunkCorrupt(Exception):
     """A chunk's data does not decompress or does not match its CRC."""
-
-
-# ---------------------------------------------------------------------------------------------
-# writer
-
-
-class McapFileWriter:
-    """Writes one MCAP file; the caller decides when a chunk ends (``flush_chunk``).
-
-    Every ``flush_chunk`` writes the chunk and its message indexes in one ``write`` and flushes
-    the file object, so a process killed afterwards (SIGKILL) leaves that chunk on disk.
-    """
-
-    def __init__(
-        self,
-        fh: BinaryIO,
-        *,
-        library: str,
-        profile: str = "",
-        zstd_level: int = 3,
-        fsync: bool = False,
-    ) -> None:
-        self._fh = fh
-        self._fsync = fsync
-        self._compressor = zstandard.ZstdCompressor(level=zstd_level)
-        self._pos = 0
-        self._schemas: list[Schema] = []
-        self._channels: list[Channel] = []
-        self._chunk_indexes: list[ChunkIndex] = []
-        self._attachment_indexes: list[AttachmentIndex] = []
-        self._metadata_indexes: list[MetadataIndex] = []
-        self._channel_counts: dict[int, int] = {}
-        self._message_count = 0
-        self._start_time = 0
-        self._end_time = 0
-        self._chunk = bytearray()
-        self._chunk_index: dict[int, list[int]] = {}  # channel -> flat (log_time, offset)
-        self._chunk_start = 0
-        self._chunk_end = 0
-        self._finished = False
-        self._write(MAGIC)
-        self._write_record(Header(profile=profile, library=library))
-
-    # -- plumbing ----------------------------------------------------------------------------
-    def _write(self, data: bytes | bytearray) -> None:
-        self._fh.write(data)
-        self._pos += len(data)
-
-    def _write_record(self, record) -> int:
-        """Serialise a library record at the current position; returns its start offset."""
-        builder = RecordBuilder()
-        record.write(builder)
-        start = self._pos
-        self._write(builder.end())
-        return start
-
-    @property
-    def chunk_bytes(self) -> int:
-        """Uncompressed bytes in the chunk being built."""
-        return len(self._chunk)
-
-    @property
-    def chunk_start_time(self) -> int | None:
-        """log_time of the chunk's first message, or None when the chunk is empty."""
-        return self._chunk_start if self._chunk else None
-
-    # -- records -----------------------------------------------------------------------------
-    def add_schema(self, name: str, encoding: str, data: bytes, *, id: int | None = None) -> int:
-        """Write a Schema record (ids count from 1 unless given, e.g. when copying a file)."""
-        schema_id = len(self._schemas) + 1 if id is None else id
-        schema = Schema(id=schema_id, name=name, encoding=encoding, data=data)
-        self._schemas.append(schema)
-        self._write_record(schema)
-        return schema.id
-
-    def add_channel(
-        self,
-        topic: str,
-        message_encoding: str,
-        schema_id: int,
-        metadata: dict[str, str],
-        *,
-        id: int | None = None,
-    ) -> int:
-        """Write a Channel record (ids count from 1 unless given)."""
-        channel = Channel(
-            id=len(self._channels) + 1 if id is None else id,
-            topic=topic,
-            message_encoding=message_encoding,
-            schema_id=schema_id,
-            metadata=dict(metadata),
-        )
-        self._channels.append(channel)
-        self._write_record(channel)
-        return channel.id
-
-    def add_metadata(self, name: str, data: dict[str, str]) -> None:
-        builder = RecordBuilder()
-        Metadata(name=name, metadata=dict(data)).write(builder)
-        raw = builder.end()
-        self._metadata_indexes.append(MetadataIndex(offset=self._pos, length=len(raw), name=name))
-        self._write(raw)
-
-    def add_attachment(
-        self, name: str, media_type: str, data: bytes, *, log_time: int = 0, create_time: int = 0
-    ) -> None:
-        builder = RecordBuilder()
-        Attachment(
-            create_time=create_time, log_time=log_time, name=name, media_type=media_type, data=data
-        ).write(builder)
-        raw = builder.end()
-        self._attachment_indexes.append(
-            AttachmentIndex(
-                offset=self._pos,
-                length=len(raw),
-                log_time=log_time,
-                create_time=create_time,
-                data_size=len(data),
-                name=name,
-                media_type=media_type,
-            )
-        )
-        self._write(raw)
-
-    def add_message(
-        self, channel_id: int, sequence: int, log_time: int, publish_time: int, data: bytes
-    ) -> None:
-        """Append a message to the current chunk (nothing reaches the file until a flush)."""
-        self.add_messages(sequence, log_time, publish_time, [(channel_id, data)])
-
-    def add_messages(
-        self, sequence: int, log_time: int, publish_time: int, items: list[tuple[int, bytes]]
-    ) -> None:
-        """Append several messages sharing sequence and times, as (channel_id, data) pairs,
-        to the current chunk; the chunk's time bounds and message indexes follow."""
-        chunk = self._chunk
-        if not chunk:
-            self._chunk_start = self._chunk_end = log_time
-        elif log_time > self._chunk_end:
-            self._chunk_end = log_time
-        elif log_time < self._chunk_start:
-            self._chunk_start = log_time
-        indexes = self._chunk_index
-        pack = _MESSAGE_HEAD.pack
-        seq = sequence & _U32_MAX
-        for channel_id, data in items:
-            index = indexes.get(channel_id)
-            if index is None:
-                index = indexes[channel_id] = []
-            index += (log_time, len(chunk))
-            chunk += pack(
-                Opcode.MESSAGE, _MESSAGE_FIXED + len(data), channel_id, seq, log_time, publish_time
-            )
-            chunk += data
-
-    def flush_chunk(self) -> None:
-        """Compress and write the current chunk and its message indexes; flush the file."""
-        chunk = self._chunk
-        if not chunk:
-            return
-        usize = len(chunk)
-        compressed = self._compressor.compress(chunk)
-        chunk_start = self._pos
-        # Chunk record: start, end, uncompressed size, crc, compression, records
-        body_len = 8 + 8 + 8 + 4 + 4 + len(_ZSTD) + 8 + len(compressed)
-        head = _CHUNK_HEAD.pack(
-            Opcode.CHUNK, body_len, self._chunk_start, self._chunk_end, usize,
-            zlib.crc32(chunk), len(_ZSTD),
-        ) + _ZSTD + struct.pack("<Q", len(compressed))  # fmt: skip
-        chunk_length = 9 + body_len
-        index_parts = []
-        offsets: dict[int, int] = {}
-        pos = chunk_start + chunk_length
-        for channel_id, entries in self._chunk_index.items():
-            offsets[channel_id] = pos
-            n = len(entries) // 2  # flat (log_time, offset) pairs
-            part = struct.pack(
-                f"<BQHI{2 * n}Q", Opcode.MESSAGE_INDEX, 6 + 16 * n, channel_id, 16 * n, *entries
-            )
-            index_parts.append(part)
-            pos += len(part)
-            self._channel_counts[channel_id] = self._channel_counts.get(channel_id, 0) + n
-            self._message_count += n
-        indexes = b"".join(index_parts)
-        if self._chunk_indexes:
-            self._start_time = min(self._start_time, self._chunk_start)
-            self._end_time = max(self._end_time, self._chunk_end)
-        else:
-            self._start_time, self._end_time = self._chunk_start, self._chunk_end
-        self._chunk_indexes.append(
-            ChunkIndex(
-                message_start_time=self._chunk_start,
-                message_end_time=self._chunk_end,
-                chunk_start_offset=chunk_start,
-                chunk_length=chunk_length,
-                message_index_offsets=offsets,
-                message_index_length=len(indexes),
-                compression="zstd",
-                compressed_size=len(compressed),
-                uncompressed_size=usize,
-            )
-        )
-        self._write(b"".join((head, compressed, indexes)))  # one write: all or nothing
-        self._chunk = bytearray()
-        self._chunk_index = {}
-        self.flush()
-
-    def flush(self) -> None:
-        """Hand everything written so far to the OS (and to the disk with ``fsync``)."""
-        self._fh.flush()
-        if self._fsync:
-            with contextlib.suppress(AttributeError, OSError, io.UnsupportedOperation):
-                os.fsync(self._fh.fileno())
-
-    def finish(self) -> None:
-        """Close the data section and write the summary, footer and closing magic."""
-        if self._finished:
-            return
-        self.flush_chunk()
-        # no data-section CRC (0 = not computed, as the spec allows): every chunk carries the
-        # CRC of its records and every attachment its own, which is what a reader checks
-        self._write_record(DataEnd(data_section_crc=0))
-        summary_start = self._pos
-        builder = RecordBuilder()
-        offsets: list[SummaryOffset] = []
-
-        def group(opcode: Opcode, records) -> None:
-            start = builder.count
-            for record in records:
-                record.write(builder)
-            if builder.count > start:
-                offsets.append(
-                    SummaryOffset(
-                        group_opcode=opcode,
-                        group_start=summary_start + start,
-                        group_length=builder.count - start,
-                    )
-                )
-
-        group(Opcode.SCHEMA, self._schemas)
-        group(Opcode.CHANNEL, self._channels)
-        stats = Statistics(
-            message_count=self._message_count,
-            schema_count=len(self._schemas),
-            channel_count=len(self._channels),
-            attachment_count=len(self._attachment_indexes),
-            metadata_count=len(self._metadata_indexes),
-            chunk_count=len(self._chunk_indexes),
-            message_start_time=self._start_time,
-            message_end_time=self._end_time,
-            channel_message_counts=dict(sorted(self._channel_counts.items())),
-        )
-        group(Opcode.STATISTICS, [stats])
-        group(Opcode.CHUNK_INDEX, self._chunk_indexes)
-        group(Opcode.ATTACHMENT_INDEX, self._attachment_indexes)
-        group(Opcode.METADATA_INDEX, self._metadata_indexes)
-        summary_offset_start = summary_start + builder.count
-        for offset in offsets:
-            offset.write(builder)
-        summary = builder.end()
-        crc = zlib.crc32(summary)
-        crc = zlib.crc32(
-            struct.pack("<BQQQ", Opcode.FOOTER, 8 + 8 + 4, summary_start, summary_offset_start),
-            crc,
-        )
-        self._write(summary)
-        self._write_record(
-            Footer(
-                summary_start=summary_start,
-                summary_offset_start=summary_offset_start,
-                summary_crc=crc,
-            )
-        )
-        self._write(MAGIC)
-        self.flush()
-        self._finished = True
-
-
-# ---------------------------------------------------------------------------------------------
-# scanner
 
 
 @dataclass(frozen=True)
@@ -500,8 +193,6 @@ def read_chunk(buf, ref: ChunkRef) -> bytes:
         if ref.compression == "zstd":
             data = _zstd().decompress(raw, max_output_size=ref.uncompressed_size)
         elif ref.compression == "lz4":
-            import lz4.frame
-
             data = lz4.frame.decompress(raw)
         elif ref.compression == "":
             data = raw
@@ -536,9 +227,6 @@ def iter_chunk_records(data: bytes) -> Iterator[tuple[int, int, int]]:
             raise ChunkCorrupt(f"record at byte {pos} overruns the chunk")
         yield opcode, pos + 9, end
         pos = end
-
-
-MESSAGE_FIELDS = struct.Struct("<HIQQ")  # channel, sequence, log_time, publish_time
 
 
 def parse_chunk_records(data: bytes, schemas: dict, channels: dict) -> list[tuple]:

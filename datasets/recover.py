@@ -17,6 +17,7 @@ from rgdagger import __version__
 from rgdagger.atomic import atomic_write
 from rgdagger.datasets import mcapio
 from rgdagger.datasets.log import LogReader, LogWarning
+from rgdagger.datasets.mcap_writer import McapFileWriter
 from rgdagger.errors import LogError
 
 RECOVERY_METADATA = "rgdagger.recovery"
@@ -72,7 +73,7 @@ def recover(
         kept = 0
         with atomic_write(out, fsync=True) as tmp, open(tmp, "wb") as fh:
             header = scan.header
-            writer = mcapio.McapFileWriter(
+            writer = McapFileWriter(
                 fh,
                 library=header.library if header else f"rgdagger/{__version__}",
                 profile=header.profile if header else "",

@@ -14,15 +14,23 @@ import warnings
 from pathlib import Path
 
 import pytest
+from foxglove_schemas_protobuf.Log_pb2 import Log
 from mcap.reader import make_reader
 from mcap_protobuf.writer import Writer as ProtobufWriter
 
 import rgdagger.datasets.log as log
+from rgdagger.datasets import mcapio
 from rgdagger.datasets.__main__ import main as datasets_main
 from rgdagger.datasets.log import LogReader, LogWarning
+from rgdagger.datasets.mcap_writer import McapFileWriter
 from rgdagger.datasets.records import check_schema_version
 from rgdagger.datasets.recover import default_output, recover
-from rgdagger.datasets.synthetic import write_synthetic_log
+from rgdagger.datasets.synthetic import (
+    arc_track,
+    fake_checkpoint,
+    synthetic_steps,
+    write_synthetic_log,
+)
 from rgdagger.errors import LogError
 
 STEPS_PER_CHUNK = 5  # dt 0.2 s, chunk_seconds 1.0
@@ -61,8 +69,6 @@ def test_missing_file(tmp_path):
 
 
 def test_mcap_from_another_tool(tmp_path):
-    from foxglove_schemas_protobuf.Log_pb2 import Log
-
     path = tmp_path / "other.mcap"
     with open(path, "wb") as fh, ProtobufWriter(fh) as w:
         w.write_message("/rosout", Log(message="hi"), log_time=1, publish_time=1)
@@ -189,11 +195,9 @@ def test_corrupted_chunk_data_is_an_error(good, tmp_path):
 def _rewrite_with(good: Path, out: Path, edit) -> Path:
     """Copy ``good`` message by message into a new file (same chunks, valid CRCs), with
     ``edit(topic, seq, data) -> data`` applied to every message."""
-    from rgdagger.datasets import mcapio
-
     with LogReader(good) as r, open(out, "wb") as fh:
         scan = r.scan
-        w = mcapio.McapFileWriter(fh, library=scan.header.library)
+        w = McapFileWriter(fh, library=scan.header.library)
         for sid, schema in sorted(scan.schemas.items()):
             w.add_schema(schema.name, schema.encoding, schema.data, id=sid)
         for cid, ch in sorted(scan.channels.items()):
@@ -276,8 +280,6 @@ CHILD = textwrap.dedent(
 
 
 def test_sigkill_mid_drive_then_read_and_recover(tmp_path):
-    from rgdagger.datasets.synthetic import arc_track, fake_checkpoint, synthetic_steps
-
     path = tmp_path / "drive.mcap"
     env = {**os.environ, "RERUN_ANALYTICS": "off"}
     proc = subprocess.Popen(
@@ -337,14 +339,12 @@ def test_recover_a_corrupted_file_drops_the_bad_chunk(good, good_steps, tmp_path
 
 
 def test_a_failed_recover_leaves_neither_output_nor_temporary_file(good, tmp_path, monkeypatch):
-    from rgdagger.datasets import mcapio
-
     src = _copy(good, tmp_path / "d.mcap.partial")
 
     def fail(self):
         raise OSError("disk full")
 
-    monkeypatch.setattr(mcapio.McapFileWriter, "finish", fail)
+    monkeypatch.setattr(McapFileWriter, "finish", fail)
     with pytest.raises(OSError, match="disk full"):
         recover(src)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["d.mcap.partial"]
