@@ -48,7 +48,6 @@ from rgdagger.datasets.records import (
     SCHEMA_MAJOR,
     SCHEMA_VERSION,
     STEP_FIELDS,
-    STEP_WIRE_SCHEMA,
     Attachment,
     Controller,
     DriveEvent,
@@ -56,7 +55,6 @@ from rgdagger.datasets.records import (
     NoviceCheckpoint,
     RoadRecord,
     RunMetadata,
-    StepColumns,
     StepRecord,
     TrackInfo,
     check_schema_version,
@@ -65,9 +63,9 @@ from rgdagger.datasets.records import (
     road_from_proto,
     road_to_proto_bytes,
     step_to_proto_bytes,
-    steps_from_wire,
     yaw_quaternion,
 )
+from rgdagger.datasets.step_columns import STEP_WIRE_SCHEMA, StepColumns, steps_from_wire
 from rgdagger.errors import LogError
 
 if TYPE_CHECKING:

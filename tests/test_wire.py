@@ -14,13 +14,11 @@ from rgdagger.datasets import mcapio, wire
 from rgdagger.datasets.proto import rgdagger_log_v1_pb2 as pb
 from rgdagger.datasets.records import (
     OPTIONAL_STEP_FIELDS,
-    STEP_WIRE_SCHEMA,
-    StepColumns,
     StepRecord,
     step_from_proto,
     step_to_proto_bytes,
-    steps_from_wire,
 )
+from rgdagger.datasets.step_columns import STEP_WIRE_SCHEMA, StepColumns, steps_from_wire
 
 
 def _varint(n: int) -> bytes:
