@@ -289,7 +289,7 @@ class _ChunkFrames:
         The chunks' records and image messages are located column-wise (numpy), as the log
         reader does; a chunk that does not read is skipped (the index left its steps out)."""
         from rgdagger.datasets import mcapio
-        from rgdagger.datasets.log import TOPIC_CAMERA, decode_images
+        from rgdagger.datasets.log_channels import TOPIC_CAMERA, decode_images
 
         datas = []
         for ref in refs:

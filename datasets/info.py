@@ -6,7 +6,7 @@ from typing import Any
 
 import polars as pl
 
-from rgdagger.datasets.log import LogReader
+from rgdagger.datasets.log_reader import LogReader
 
 
 def summarize(reader: LogReader) -> dict[str, Any]:

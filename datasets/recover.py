@@ -16,7 +16,7 @@ from pathlib import Path
 from rgdagger import __version__
 from rgdagger.atomic import atomic_write
 from rgdagger.datasets import mcapio
-from rgdagger.datasets.log import LogReader, LogWarning
+from rgdagger.datasets.log_reader import LogReader, LogWarning
 from rgdagger.datasets.mcap_writer import McapFileWriter
 from rgdagger.errors import LogError
 

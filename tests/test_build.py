@@ -359,7 +359,7 @@ def test_a_frame_logged_twice_is_decoded_once_the_last_copy_wins(tmp_path, cache
     finds it too; the row must be the last copy, as LogReader gives, and frames_sha256 must
     be the file's."""
     import rgdagger.datasets.synthetic as synthetic
-    from rgdagger.datasets.log import LogWriter
+    from rgdagger.datasets.log import TOPIC_CAMERA, LogWriter
 
     tracks = [synthetic.arc_track(i, 1) for i in range(3)]
     first = next(r for r in synthetic.synthetic_steps(tracks, 300, 0.2, 1, iteration=0)
@@ -368,9 +368,8 @@ def test_a_frame_logged_twice_is_decoded_once_the_last_copy_wins(tmp_path, cache
     close = LogWriter.__exit__
 
     def exit_with_a_second_copy(self, *exc):
-        self._img.timestamp.seconds, self._img.timestamp.nanos = divmod(t_ns, 10**9)
-        self._img.data = self._encoder.encode(synthetic.synthetic_frame(999))
-        self._mcap.add_message(self._cam_id, first.step, t_ns, 0, self._img.SerializeToString())
+        image = self._encoders[TOPIC_CAMERA](first, synthetic.synthetic_frame(999), t_ns)
+        self._mcap.add_message(self._channel[TOPIC_CAMERA], first.step, t_ns, 0, image)
         return close(self, *exc)
 
     monkeypatch.setattr(LogWriter, "__exit__", exit_with_a_second_copy)

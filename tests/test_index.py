@@ -12,6 +12,7 @@ import pytest
 
 import rgdagger.datasets.index as index_mod
 import rgdagger.datasets.log as log
+import rgdagger.datasets.log_writer as log_writer
 from rgdagger.collect.track import Track
 from rgdagger.datasets.index import (
     FILE_COLUMNS,
@@ -180,9 +181,9 @@ def test_damaged_log_gives_its_good_chunks_with_a_warning_every_time(logs, tmp_p
 
 
 def test_logs_of_different_schema_versions(logs, tmp_path, monkeypatch):
-    monkeypatch.setattr(log, "SCHEMA_VERSION", "1.1")
+    monkeypatch.setattr(log_writer, "SCHEMA_VERSION", "1.1")
     newer = write_synthetic_log(tmp_path / "newer.mcap", n_tracks=1, steps_per_track=3)
-    monkeypatch.setattr(log, "SCHEMA_VERSION", "2.0")
+    monkeypatch.setattr(log_writer, "SCHEMA_VERSION", "2.0")
     future = write_synthetic_log(tmp_path / "future.mcap", n_tracks=1, steps_per_track=3)
     monkeypatch.undo()
     with pytest.raises(

@@ -19,6 +19,7 @@ from mcap.reader import make_reader
 from mcap_protobuf.writer import Writer as ProtobufWriter
 
 import rgdagger.datasets.log as log
+import rgdagger.datasets.log_writer as log_writer
 from rgdagger.datasets import mcapio
 from rgdagger.datasets.__main__ import main as datasets_main
 from rgdagger.datasets.log import LogReader, LogWarning
@@ -80,7 +81,7 @@ def test_mcap_from_another_tool(tmp_path):
 
 
 def test_unknown_major_schema_version_is_rejected(tmp_path, monkeypatch):
-    monkeypatch.setattr(log, "SCHEMA_VERSION", "2.0")
+    monkeypatch.setattr(log_writer, "SCHEMA_VERSION", "2.0")
     path = write_synthetic_log(tmp_path / "future.mcap", n_tracks=1, steps_per_track=3)
     monkeypatch.undo()
     with pytest.raises(LogError, match=r"future\.mcap: log schema version 2\.0 is not supported"):
@@ -90,7 +91,7 @@ def test_unknown_major_schema_version_is_rejected(tmp_path, monkeypatch):
 
 
 def test_newer_minor_version_is_read(tmp_path, monkeypatch):
-    monkeypatch.setattr(log, "SCHEMA_VERSION", "1.9")
+    monkeypatch.setattr(log_writer, "SCHEMA_VERSION", "1.9")
     path = write_synthetic_log(tmp_path / "minor.mcap", n_tracks=1, steps_per_track=3)
     monkeypatch.undo()
     with LogReader(path) as r:
@@ -239,6 +240,17 @@ def test_a_message_that_does_not_decode_drops_its_chunk(good, good_steps, tmp_pa
     assert r.steps() == [s for s in good_steps if s.step not in lost]
     assert r.frame_steps() == [s.step for s in good_steps if s.step not in lost]
     assert r.report.chunks_bad == 1
+
+
+def test_the_first_message_that_does_not_decode_names_the_chunks_problem(good, tmp_path):
+    """Two bad messages in one chunk, on two channels: the error names the first in the file
+    (the frame of step 11 comes before the record of step 12), whatever the channel order."""
+    broken = {(log.TOPIC_CAMERA, 11): b"\x12\x7f", (log.TOPIC_STEP, 12): b"\x2b"}
+    bad = _rewrite_with(
+        good, tmp_path / "bad.mcap", lambda t, seq, data: data + broken.get((t, seq), b"")
+    )
+    with pytest.raises(LogError, match=r"chunk 2 at byte \d+ is corrupted: a camera frame does"):
+        LogReader(bad)
 
 
 def test_a_faithful_rewrite_reads_the_same(good, good_steps, tmp_path):

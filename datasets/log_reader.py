@@ -1,0 +1,518 @@
+"""The session log's reader: a drive's steps, events, roads, metadata and frames, read back typed.
+
+Opening a log scans its top-level records (``mcapio``), then decodes every declared channel's
+messages (``log_channels``: each channel's decoder) a batch of chunks at a time; frames stay
+encoded until asked for. A damaged or incomplete file is read as far as it goes, chunk by
+chunk, and says what it lost.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import mmap
+import os
+import warnings
+from collections import OrderedDict
+from collections.abc import Iterable, Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, BinaryIO
+
+import numpy as np
+import polars as pl
+
+from rgdagger.datasets import log_channels, mcapio
+from rgdagger.datasets.imagecodec import decode_frame
+from rgdagger.datasets.log_channels import (
+    CAMERA,
+    CHANNEL_SCHEMA_KEY,
+    EVENTS,
+    ROAD,
+    STEPS,
+    FrameIndex,
+)
+from rgdagger.datasets.records import (
+    METADATA_NAME,
+    SCHEMA_MAJOR,
+    STEP_FIELDS,
+    Attachment,
+    DriveEvent,
+    NoviceCheckpoint,
+    RoadRecord,
+    RunMetadata,
+    StepRecord,
+    check_schema_version,
+)
+from rgdagger.datasets.step_columns import StepColumns
+from rgdagger.errors import LogError
+
+
+class LogWarning(UserWarning):
+    """A log was read although it is incomplete or damaged (the message says how much)."""
+
+
+@dataclass(frozen=True)
+class ChannelInfo:
+    """A channel of the file and how many of its messages were read."""
+
+    topic: str
+    schema: str
+    encoding: str
+    count: int
+
+
+@dataclass(frozen=True)
+class ReadReport:
+    """How completely a file was read."""
+
+    file_size: int
+    bytes_read: int
+    """Offset just past the last complete top-level record."""
+    complete: bool
+    """Footer present, no damage: the file was closed cleanly."""
+    chunks: int
+    chunks_bad: int
+    problems: tuple[str, ...]
+
+    @property
+    def damaged(self) -> bool:
+        return bool(self.problems)
+
+
+_DECODE_BATCH_BYTES = 32 << 20
+"""Chunks are decoded together until their data reaches this size (bounds the extra memory)."""
+
+
+class LogReader:
+    """Reads a session log from a path or a binary stream.
+
+    Steps, events, tracks and metadata are decoded on opening (images are not: frames are
+    decoded on request, by step). A complete file must be undamaged; a damaged or incomplete
+    one (a ``.partial`` left by a crash, a truncated or corrupted file) raises LogError saying
+    what is wrong and what could still be read, unless ``allow_damaged`` (default: True for
+    names ending in ``.partial``), in which case the readable chunks are used and a LogWarning
+    says how much was read.
+    """
+
+    def __init__(
+        self, source: str | os.PathLike | BinaryIO, *, allow_damaged: bool | None = None
+    ) -> None:
+        self._mmap: mmap.mmap | None = None
+        self._file: BinaryIO | None = None
+        if isinstance(source, (str, os.PathLike)):
+            path = Path(source)
+            self.name = str(path)
+            if not path.is_file():
+                raise LogError(f"{path}: no such log file")
+            self._file = open(path, "rb")  # noqa: SIM115
+            size = os.fstat(self._file.fileno()).st_size
+            if size:
+                self._mmap = mmap.mmap(self._file.fileno(), 0, access=mmap.ACCESS_READ)
+                self._buf: Any = self._mmap
+            else:
+                self._buf = b""
+        else:
+            self.name = str(getattr(source, "name", "<stream>"))
+            data = source.read()
+            if not isinstance(data, (bytes, bytearray, memoryview)):
+                raise LogError(f"{self.name}: expected a binary stream, got {type(data).__name__}")
+            self._buf = bytes(data)
+        if allow_damaged is None:
+            allow_damaged = self.name.endswith(".partial")
+        self.allow_damaged = allow_damaged
+        self._cache: OrderedDict[int, bytes] = OrderedDict()
+        try:
+            self._load()
+        except BaseException:
+            self.close()
+            raise
+
+    # -- loading -------------------------------------------------------------------------------
+    def _load(self) -> None:
+        name = self.name
+        try:
+            sc = mcapio.scan(self._buf)
+        except ValueError as exc:
+            raise LogError(f"{name}: {exc}") from None
+        self._scan = sc
+        records = [m for m in sc.metadata if m.name == METADATA_NAME]
+        if not records:
+            self._raise_not_ours(sc)
+        self.metadata: RunMetadata = RunMetadata.from_mcap(records[0].metadata, name)
+        self._declared = {c.topic: c for c in log_channels.CHANNELS}
+        self._check_channels(sc.channels)
+        problems: list[str] = []
+        if sc.problem:
+            problems.append(sc.problem)
+        self._counts: dict[int, int] = {}
+        self._decoders = {c.topic: c.decoder() for c in self._declared.values() if c.decoder}
+        self._good_chunks: list[int] = []
+        self._bad_chunks = 0
+        batch: list[tuple[int, bytes]] = []
+        batch_bytes = 0
+        for ref in sc.chunks:
+            try:
+                data = mcapio.read_chunk(self._buf, ref)
+            except mcapio.ChunkCorrupt as exc:
+                problems.append(f"chunk {ref.number} at byte {ref.offset} is corrupted: {exc}")
+                self._bad_chunks += 1
+                continue
+            batch.append((ref.number, data))
+            batch_bytes += len(data)
+            if batch_bytes >= _DECODE_BATCH_BYTES:
+                self._decode_batch(batch, problems)
+                batch, batch_bytes = [], 0
+        if batch:
+            self._decode_batch(batch, problems)
+        self._data = {topic: decoder.result() for topic, decoder in self._decoders.items()}
+        del self._decoders
+        self._step_columns: StepColumns = self._data[STEPS.topic]
+        self._step_records: list[StepRecord] | None = None
+        self._frames: FrameIndex = self._data[CAMERA.topic]
+        for att in sc.attachments:
+            if not att.crc_ok:
+                problems.append(f"attachment {att.name!r} at byte {att.offset} fails its CRC")
+        complete = sc.footer and not problems
+        self.report = ReadReport(
+            file_size=sc.size,
+            bytes_read=sc.end,
+            complete=complete,
+            chunks=len(sc.chunks),
+            chunks_bad=self._bad_chunks,
+            problems=tuple(problems),
+        )
+        if problems:
+            self._damaged(problems)
+
+    def _decode_batch(self, batch: list[tuple[int, bytes]], problems: list[str]) -> None:
+        """Decode the records and the declared channels' messages of several chunks at once
+        (numpy, column-wise: see ``mcapio.chunk_record_table`` and the channels' decoders). A
+        chunk holding anything that does not decode is dropped whole and reported in
+        ``problems``, naming the first message (in file order) that does not."""
+        sc = self._scan
+        bounds = np.cumsum([0] + [len(data) for _, data in batch])
+        joined = b"".join(data for _, data in batch)
+        recs = mcapio.chunk_record_table(joined, bounds)
+        bad = dict(recs.bad)  # batch index of a chunk -> why it is dropped
+        topic = self._topics(joined, recs, bad)
+        is_msg = recs.opcode == mcapio.Opcode.MESSAGE
+        numbers = np.array([number for number, _ in batch], dtype=np.int64)
+        owners = []
+        failures = []  # (record row, batch index of its chunk, why)
+        for name, decoder in self._decoders.items():
+            rows = np.flatnonzero(topic == name)
+            owner = recs.chunk[rows]
+            msgs = log_channels.Messages(
+                joined, recs.start[rows], recs.end[rows], recs.sequence[rows], numbers[owner],
+                bounds[owner],
+            )  # fmt: skip
+            ok, why = decoder.decode(msgs)
+            what = self._declared[name].what
+            for r in np.flatnonzero(~ok).tolist():
+                reason = f"a {what} does not decode ({why[r] or 'bad'})"
+                failures.append((int(rows[r]), int(owner[r]), reason))
+            owners.append((decoder, owner))
+        for _row, i, why in sorted(failures):
+            bad.setdefault(i, why)
+        for i, (number, _) in enumerate(batch):
+            if i in bad:
+                ref = sc.chunks[number]
+                problems.append(f"chunk {number} at byte {ref.offset} is corrupted: {bad[i]}")
+                self._bad_chunks += 1
+            else:
+                self._good_chunks.append(number)
+        bad_list = list(bad)
+        for decoder, owner in owners:
+            decoder.keep(~np.isin(owner, bad_list))
+        good_msg = is_msg & ~np.isin(recs.chunk, bad_list) & (topic != "")
+        for cid, count in zip(*np.unique(recs.channel[good_msg], return_counts=True), strict=True):
+            self._counts[int(cid)] = self._counts.get(int(cid), 0) + int(count)
+
+    def _topics(self, joined, recs: mcapio.ChunkRecords, bad: dict[int, str]) -> np.ndarray:
+        """The topic of every record ('' for non-messages); channels and schemas defined inside
+        chunks (other writers do this) are added first, in file order; a chunk with a message
+        on an undefined channel is marked bad."""
+        sc = self._scan
+        for i, why in mcapio.add_definitions(joined, recs, sc.schemas, sc.channels).items():
+            bad.setdefault(i, why)
+        is_msg = recs.opcode == mcapio.Opcode.MESSAGE
+        topic = np.full(len(recs.chunk), "", dtype=object)
+        for cid in np.unique(recs.channel[is_msg]).tolist():
+            rows = is_msg & (recs.channel == cid)
+            channel = sc.channels.get(cid)
+            if channel is None:
+                for i in np.unique(recs.chunk[rows]).tolist():
+                    bad.setdefault(i, f"message on undefined channel {cid}")
+                continue
+            self._check_channels({cid: channel})
+            topic[rows] = channel.topic
+        return topic
+
+    def _what_was_read(self) -> str:
+        times = self._step_columns.values["sim_time"]
+        r = self.report
+        span = f" ({times[0]:.1f}-{times[-1]:.1f} s)" if len(times) else ""
+        return (
+            f"{len(times)} steps{span} in {r.chunks - r.chunks_bad} of {r.chunks} chunks "
+            f"(bytes 0-{r.bytes_read} of {r.file_size})"
+        )
+
+    def _damaged(self, problems: list[str]) -> None:
+        kind = "incomplete" if not self._scan.footer else "damaged"
+        what = "; ".join(problems)
+        if self.allow_damaged:
+            warnings.warn(
+                f"{self.name}: {kind} log ({what}); read {self._what_was_read()}",
+                LogWarning,
+                stacklevel=3,
+            )
+            return
+        raise LogError(
+            f"{self.name}: {kind} log ({what}); could still read {self._what_was_read()}: "
+            f"open it with allow_damaged=True, or run "
+            f"`python -m rgdagger.datasets recover {self.name}`"
+        )
+
+    def _raise_not_ours(self, sc: mcapio.Scan) -> None:
+        channels = dict(sc.channels)
+        for ref in sc.chunks[:1]:  # another tool may define its channels inside chunks
+            with contextlib.suppress(mcapio.ChunkCorrupt):
+                mcapio.parse_chunk_records(mcapio.read_chunk(self._buf, ref), {}, channels)
+        topics = sorted({c.topic for c in channels.values()})
+        library = sc.header.library if sc.header else ""
+        if sc.problem and (not library or library.startswith("rgdagger/") or STEPS.topic in topics):
+            raise LogError(
+                f"{self.name}: incomplete log ({sc.problem}), cut before its "
+                f"'{METADATA_NAME}' metadata record was written: nothing to read"
+            )
+        if STEPS.topic in topics:
+            raise LogError(
+                f"{self.name}: has a {STEPS.topic} channel but no '{METADATA_NAME}' metadata "
+                f"record, so it cannot be read as an rgdagger log"
+            )
+        raise LogError(
+            f"{self.name}: not an rgdagger log (written by {library!r}): no '{METADATA_NAME}' "
+            f"metadata record and no {STEPS.topic} channel "
+            f"(channels: {', '.join(topics) if topics else 'none'})"
+        )
+
+    def _check_channels(self, channels: dict) -> None:
+        schemas = self._scan.schemas
+        for channel in channels.values():
+            declared = self._declared.get(channel.topic)
+            if declared is None:
+                continue
+            version = channel.metadata.get(CHANNEL_SCHEMA_KEY)
+            if version is not None:
+                check_schema_version(version, f"{self.name}: channel {channel.topic}")
+            schema = schemas.get(channel.schema_id)
+            want = declared.schema_name
+            if schema is not None and (schema.name != want or schema.encoding != "protobuf"):
+                raise LogError(
+                    f"{self.name}: channel {channel.topic} has schema {schema.name!r} "
+                    f"({schema.encoding}), expected {want!r} (protobuf) for schema "
+                    f"{SCHEMA_MAJOR}.x"
+                )
+
+    # -- access --------------------------------------------------------------------------------
+    def __len__(self) -> int:
+        return len(self._step_columns)
+
+    def __iter__(self) -> Iterator[StepRecord]:
+        return iter(self._records())
+
+    def _records(self) -> list[StepRecord]:
+        if self._step_records is None:
+            self._step_records = self._step_columns.records()
+        return self._step_records
+
+    def steps(self) -> list[StepRecord]:
+        """All step records, in order (built on first use: tables need only the columns)."""
+        return list(self._records())
+
+    def channel_data(self, topic: str) -> Any:
+        """What was decoded of the declared channel ``topic`` (see its decoder in
+        ``log_channels``): StepColumns for the steps, the FrameIndex of the camera, lists of
+        records for events and roads (the accessors below give them in their usual forms);
+        empty for a declared channel the file does not have."""
+        if topic not in self._data:
+            declared = ", ".join(sorted(self._data))
+            raise LogError(f"{self.name}: no decoded channel {topic!r} (decoded: {declared})")
+        return self._data[topic]
+
+    def events(self) -> list[DriveEvent]:
+        """All events, in order."""
+        return list(self._data[EVENTS.topic])
+
+    def tracks(self) -> list[RoadRecord]:
+        """The tracks as logged on /map/road (edges and centreline), in order."""
+        return list(self._data[ROAD.topic])
+
+    def channels(self) -> list[ChannelInfo]:
+        """Channels with the number of messages read on each."""
+        out = []
+        for cid, channel in sorted(self._scan.channels.items()):
+            schema = self._scan.schemas.get(channel.schema_id)
+            out.append(
+                ChannelInfo(
+                    channel.topic,
+                    schema.name if schema else "",
+                    channel.message_encoding,
+                    self._counts.get(cid, 0),
+                )
+            )
+        return out
+
+    def attachments(self) -> dict[str, Attachment]:
+        """Attachments by name."""
+        return {
+            a.name: Attachment(a.name, a.media_type, a.data, a.log_time, a.create_time)
+            for a in self._scan.attachments
+        }
+
+    def novice_checkpoint(self) -> NoviceCheckpoint | None:
+        """The novice that drove (None at iteration 0); its hash is checked against the
+        metadata. ``.save(dir / "novice")`` writes files ``rgdagger.train`` loads."""
+        atts = self.attachments()
+        weights = atts.get(NoviceCheckpoint.WEIGHTS_ATTACHMENT)
+        card = atts.get(NoviceCheckpoint.CARD_ATTACHMENT)
+        if weights is None:
+            if self.metadata.novice_sha256:
+                raise LogError(
+                    f"{self.name}: metadata names novice {self.metadata.novice_sha256[:12]} "
+                    f"but the file has no {NoviceCheckpoint.WEIGHTS_ATTACHMENT} attachment"
+                )
+            return None
+        ckpt = NoviceCheckpoint(weights.data, card.data if card else b"{}")
+        if ckpt.sha256 != self.metadata.novice_sha256:
+            raise LogError(
+                f"{self.name}: attached novice has sha256 {ckpt.sha256[:12]}..., the metadata "
+                f"says {self.metadata.novice_sha256[:12] or 'none'}"
+            )
+        return ckpt
+
+    # -- frames --------------------------------------------------------------------------------
+    def frame_steps(self) -> list[int]:
+        """Steps that have a camera frame, ascending."""
+        return self._frames.steps()
+
+    def _chunk_data(self, number: int) -> bytes:
+        data = self._cache.get(number)
+        if data is None:
+            if self._buf is None:
+                raise LogError(f"{self.name}: the reader is closed")
+            data = mcapio.read_chunk(self._buf, self._scan.chunks[number])
+            self._cache[number] = data
+            if len(self._cache) > 2:
+                self._cache.popitem(last=False)
+        else:
+            self._cache.move_to_end(number)
+        return data
+
+    def _locate(self, step: int) -> tuple[int, int, int, str]:
+        """(chunk number, start, end, format) of the frame of ``step``."""
+        where = self._frames.locate(step)
+        if where is None:
+            raise LogError(f"{self.name}: no camera frame for step {step}")
+        return where
+
+    def frame_bytes(self, step: int) -> memoryview:
+        """The encoded frame of ``step`` as stored (JPEG/PNG), without a copy."""
+        chunk, start, end, _ = self._locate(step)
+        return memoryview(self._chunk_data(chunk))[start:end]
+
+    def frame_format(self, step: int) -> str:
+        """'jpeg' or 'png'."""
+        return self._locate(step)[3]
+
+    def frame(self, step: int, out: np.ndarray | None = None) -> np.ndarray:
+        """The RGB uint8 (H, W, 3) frame of ``step``, decoded now."""
+        try:
+            return decode_frame(self.frame_bytes(step), out)
+        except ValueError as exc:
+            raise LogError(f"{self.name}: frame of step {step}: {exc}") from None
+
+    def iter_frames(self, steps: Iterable[int] | None = None) -> Iterator[tuple[int, np.ndarray]]:
+        """(step, RGB frame) for ``steps`` (default: every frame), decoding one at a time."""
+        for step in self.frame_steps() if steps is None else steps:
+            yield step, self.frame(step)
+
+    # -- tables --------------------------------------------------------------------------------
+    def steps_frame(self) -> pl.DataFrame:
+        """One row per step (no image decoded): the StepRecord fields, then ``takeover`` and
+        ``handback`` (the controller changed to expert / novice at this step, not at a
+        track's first step) and ``dt`` (control period, s). Missing values are null."""
+        return steps_to_frame(self._step_columns, self.metadata.dt)
+
+    # -- lifetime ------------------------------------------------------------------------------
+    def raw_good_chunks(self) -> Iterator[tuple[mcapio.ChunkRef, bytes]]:
+        """(chunk, decompressed data) of every chunk that read cleanly (for ``recover``)."""
+        for number in self._good_chunks:
+            ref = self._scan.chunks[number]
+            yield ref, mcapio.read_chunk(self._buf, ref)
+
+    @property
+    def scan(self) -> mcapio.Scan:
+        """The file's top-level structure (header, schemas, channels, metadata records)."""
+        return self._scan
+
+    def close(self) -> None:
+        self._cache.clear()
+        if self._mmap is not None:
+            self._mmap.close()
+            self._mmap = None
+        if self._file is not None:
+            self._file.close()
+            self._file = None
+        self._buf = None
+
+    def __enter__(self) -> LogReader:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+STEPS_SCHEMA: dict[str, str] = {
+    **{name: "Float64" for name in STEP_FIELDS},
+    "track_index": "Int32",
+    "track_id": "String",
+    "step": "Int64",
+    "track_step": "Int32",
+    "controller": "String",
+    "expert_queried": "Boolean",
+    "fall": "Boolean",
+}
+"""Column -> polars dtype name of ``steps_frame`` (before takeover/handback/dt)."""
+
+
+def steps_to_frame(steps: StepColumns | list[StepRecord], dt: float) -> pl.DataFrame:
+    """The steps table of ``LogReader.steps_frame`` (from columns, or from records)."""
+    cols = steps if isinstance(steps, StepColumns) else StepColumns.from_records(steps)
+    series = []
+    for name in STEP_FIELDS:
+        dtype = getattr(pl, STEPS_SCHEMA[name])
+        values = cols.values[name]
+        col = pl.Series(name, values.tolist() if values.dtype == object else values, dtype)
+        mask = cols.present.get(name)
+        if mask is not None and not mask.all():
+            col = col.scatter(np.flatnonzero(~mask), None)
+        series.append(col)
+    df = pl.DataFrame(series)
+    same_track = pl.col("track_index").shift(1) == pl.col("track_index")
+    consecutive = (pl.col("step") - pl.col("step").shift(1)) == 1
+    prev = pl.col("controller").shift(1)
+    changed = same_track & consecutive & (prev != pl.col("controller"))
+    return df.with_columns(
+        takeover=(changed & (pl.col("controller") == "expert")).fill_null(False),
+        handback=(changed & (pl.col("controller") == "novice")).fill_null(False),
+        dt=pl.lit(float(dt), dtype=pl.Float64),
+    )
+
+
+def read_metadata(source: str | os.PathLike | BinaryIO) -> RunMetadata:
+    """Just the metadata of a log (damage tolerated)."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", LogWarning)
+        with LogReader(source, allow_damaged=True) as reader:
+            return reader.metadata

@@ -1,0 +1,365 @@
+"""The session log's writer: one drive, step by step, into ``NAME.partial``, renamed on close.
+
+What goes on which channel is declared in ``log_channels`` (the writer registers every declared
+channel, then encodes each step's messages with the step channels' encoders); the writer adds
+the events it derives (track start/end, fall, takeover, handback), the metadata record and the
+novice's attachments. ``log_time`` is the simulation clock in ns, ``publish_time`` the wall
+clock; chunks close every ``LogConfig.chunk_seconds`` of simulation time, so a killed writer
+loses at most about that much.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import time
+from collections.abc import Callable
+from dataclasses import replace
+from pathlib import Path
+from typing import BinaryIO
+
+import numpy as np
+
+from rgdagger import __version__
+from rgdagger.collect.track import Track
+from rgdagger.datasets import log_channels
+from rgdagger.datasets.config import LogConfig
+from rgdagger.datasets.log_channels import CHANNEL_SCHEMA_KEY, EVENTS, step_write_order
+from rgdagger.datasets.mcap_writer import McapFileWriter
+from rgdagger.datasets.records import (
+    CONTROLLER_CODES,
+    METADATA_NAME,
+    SCHEMA_VERSION,
+    DriveEvent,
+    NoviceCheckpoint,
+    RunMetadata,
+    StepRecord,
+)
+
+AUTOMATIC_EVENTS = frozenset({"track_start", "track_end", "fall", "takeover", "handback"})
+"""Events the writer derives itself (from begin_track/end_track and the step records)."""
+_CHUNK_SLACK_NS = 1_000  # tolerance for sim clocks accumulated in floating point
+
+
+def _ns(seconds: float) -> int:
+    return round(seconds * 1e9)
+
+
+def _partial_path(path: Path) -> Path:
+    return path.with_name(path.name + ".partial")
+
+
+class LogWriter:
+    """Writes one drive to ``path`` (via ``path.partial``, renamed on ``close``).
+
+    Usage: ``begin_track(track, index, sim_time)``, then ``write_step(record, frame)`` for every
+    control step, ``end_track()``; ``write_event`` for resets; ``close()`` (or a ``with``
+    block; an exception in the block calls ``abort``, which keeps the ``.partial``). The writer
+    emits track_start/track_end, fall (from ``record.fall``) and takeover/handback (from
+    controller changes inside a track) itself.
+
+    Input is checked at the call (ValueError, and nothing is written). ``clock`` (wall clock,
+    s) is injectable: with a fixed clock the same records give the same bytes.
+    """
+
+    def __init__(
+        self,
+        path: str | os.PathLike,
+        metadata: RunMetadata,
+        cfg: LogConfig | None = None,
+        *,
+        novice: NoviceCheckpoint | str | os.PathLike | None = None,
+        clock: Callable[[], float] = time.time,
+    ) -> None:
+        self.cfg = cfg or LogConfig()
+        self.path = Path(path)
+        self.partial_path = _partial_path(self.path)
+        self._clock = clock
+        if novice is not None and not isinstance(novice, NoviceCheckpoint):
+            novice = NoviceCheckpoint.from_path(novice)
+        sha = novice.sha256 if novice is not None else ""
+        if metadata.novice_sha256 and metadata.novice_sha256 != sha:
+            raise ValueError(
+                f"metadata.novice_sha256 {metadata.novice_sha256} does not match the "
+                f"checkpoint given ({sha or 'none'})"
+            )
+        created = float(clock())
+        self.metadata = replace(
+            metadata,
+            novice_sha256=sha,
+            tool_version=__version__,
+            schema_version=SCHEMA_VERSION,
+            created_unix=created,
+        )
+        channels = log_channels.CHANNELS
+        # encoders first: a bad config (e.g. an unknown image format) opens no file
+        self._encoders = {c.topic: c.encoder(self.cfg) for c in channels}
+        self._chunk_ns = max(_ns(self.cfg.chunk_seconds) - _CHUNK_SLACK_NS, 1)
+        self._chunk_max_bytes = int(self.cfg.chunk_max_mib * 2**20)
+        self.partial_path.parent.mkdir(parents=True, exist_ok=True)
+        self._fh: BinaryIO | None = open(self.partial_path, "wb")  # noqa: SIM115
+        try:
+            self._mcap = McapFileWriter(
+                self._fh,
+                library=f"rgdagger/{__version__}",
+                zstd_level=self.cfg.zstd_level,
+                fsync=self.cfg.fsync,
+            )
+            self._channel: dict[str, int] = {}  # topic -> channel id
+            for channel in channels:
+                schema_id = self._mcap.add_schema(
+                    channel.schema_name, "protobuf", channel.schema_data()
+                )
+                self._channel[channel.topic] = self._mcap.add_channel(
+                    channel.topic, "protobuf", schema_id, {CHANNEL_SCHEMA_KEY: SCHEMA_VERSION}
+                )
+            self._mcap.add_metadata(METADATA_NAME, self.metadata.to_mcap())
+            if novice is not None:
+                created_ns = _ns(created)
+                self._mcap.add_attachment(
+                    NoviceCheckpoint.WEIGHTS_ATTACHMENT, "application/octet-stream",
+                    novice.weights, create_time=created_ns,
+                )  # fmt: skip
+                self._mcap.add_attachment(
+                    NoviceCheckpoint.CARD_ATTACHMENT, "application/json", novice.card,
+                    create_time=created_ns,
+                )  # fmt: skip
+            self._mcap.flush()
+        except BaseException:
+            self._fh.close()
+            self.partial_path.unlink(missing_ok=True)
+            raise
+        # (channel id, encoder) of the messages written with each step, each track
+        pairs = {c.topic: (self._channel[c.topic], self._encoders[c.topic]) for c in channels}
+        self._step_encoders = [pairs[c.topic] for c in step_write_order(channels)]
+        self._track_encoders = [pairs[c.topic] for c in channels if c.per == "track"]
+        self._event_id, self._encode_event = pairs[EVENTS.topic]
+        self._last_ns = 0
+        self._next_step = 0
+        self._tracks_begun = 0
+        self._track: Track | None = None
+        self._track_index = -1
+        self._track_steps = 0
+        self._prev_controller: str | None = None
+        self._last_sim_time = 0.0
+        self._events = 0
+        self._closed = False
+
+    # -- state ---------------------------------------------------------------------------------
+    def _check_open(self) -> None:
+        if self._closed:
+            raise ValueError(f"{self.path}: the log writer is closed")
+
+    def _check_time(self, sim_time: float, what: str) -> int:
+        """log_time (ns) of ``sim_time``; ValueError if it would go backwards."""
+        t = _ns(sim_time)
+        if t < self._last_ns:
+            raise ValueError(
+                f"{what}: sim_time {sim_time!r} s is before the previous message "
+                f"({self._last_ns / 1e9!r} s); log_time must not go backwards"
+            )
+        return t
+
+    def _publish_ns(self) -> int:
+        return int(self._clock() * 1e9)
+
+    def _advance(self, t: int) -> None:
+        """Move the clock to ``t`` (already checked) and close the chunk when it is due."""
+        self._last_ns = t
+        self._tick(t)
+
+    def _tick(self, t: int) -> None:
+        """Before the messages of a call at ``t``: close the chunk when it is due. A chunk
+        holds less than ``chunk_seconds`` of sim time (or ``chunk_max_mib``) and closes only
+        between calls, so a step never straddles two chunks."""
+        mcap = self._mcap
+        start = mcap.chunk_start_time
+        if start is not None and (
+            t - start >= self._chunk_ns or mcap.chunk_bytes >= self._chunk_max_bytes
+        ):
+            mcap.flush_chunk()
+
+    def _emit_step(self, t, step, pub, items, events) -> None:
+        self._tick(t)
+        mcap = self._mcap
+        mcap.add_messages(step, t, pub, items)
+        for seq, data in events:
+            mcap.add_message(self._event_id, seq, t, pub, data)
+
+    def _event_bytes(self, kind: str, step: int, detail: str, sim_time: float):
+        """(sequence, bytes) of the next event."""
+        ev = DriveEvent(kind, sim_time, self._track_index, step, detail)  # type: ignore[arg-type]
+        self._events += 1
+        return self._events - 1, self._encode_event(ev)
+
+    def _event(self, kind: str, t: int, pub: int, step: int, detail: str, sim_time: float):
+        ev = DriveEvent(kind, sim_time, self._track_index, step, detail)  # type: ignore[arg-type]
+        self._mcap.add_message(self._event_id, self._events, t, pub, self._encode_event(ev))
+        self._events += 1
+
+    # -- tracks and events ---------------------------------------------------------------------
+    def begin_track(self, track: Track, track_index: int, sim_time: float) -> None:
+        """Start a track: writes its /map/road scene update and a track_start event. An open
+        track is ended first. ``track_index`` counts tracks in this file from 0."""
+        self._check_open()
+        if track_index != self._tracks_begun:
+            raise ValueError(
+                f"begin_track: track_index {track_index}, expected {self._tracks_begun} "
+                f"(tracks are numbered 0, 1, 2, ... in file order)"
+            )
+        plan = self.metadata.tracks
+        if plan and (track_index >= len(plan) or plan[track_index].track_id != track.track_id):
+            planned = plan[track_index].track_id if track_index < len(plan) else "nothing"
+            raise ValueError(
+                f"begin_track: track {track.track_id} at index {track_index}, but the "
+                f"metadata lists {planned} there"
+            )
+        t = self._check_time(sim_time, f"track {track.track_id}")
+        messages = [(cid, encode(track, track_index, t)) for cid, encode in self._track_encoders]
+        if self._track is not None:
+            self.end_track(sim_time)
+        pub = self._publish_ns()
+        self._track = track
+        self._track_index = track_index
+        self._tracks_begun += 1
+        self._track_steps = 0
+        self._prev_controller = None
+        self._last_sim_time = sim_time
+        self._advance(t)
+        for cid, data in messages:
+            self._mcap.add_message(cid, track_index, t, pub, data)
+        self._event("track_start", t, pub, self._next_step, track.track_id, sim_time)
+
+    def end_track(self, sim_time: float | None = None) -> None:
+        """End the open track (track_end event at ``sim_time``, default its last step's)."""
+        self._check_open()
+        if self._track is None:
+            raise ValueError("end_track: no track is open")
+        when = self._last_sim_time if sim_time is None else sim_time
+        t = self._check_time(when, f"track {self._track.track_id} end")
+        last = max(self._next_step - 1, 0)
+        self._advance(t)
+        self._event("track_end", t, self._publish_ns(), last, f"{self._track_steps} steps", when)
+        self._track = None
+
+    def write_event(self, event: DriveEvent) -> None:
+        """Write an event the writer cannot derive (e.g. 'reset'); the automatic kinds
+        (track_start/track_end/fall/takeover/handback) are rejected to avoid duplicates."""
+        self._check_open()
+        if event.kind in AUTOMATIC_EVENTS:
+            raise ValueError(
+                f"write_event: {event.kind!r} events are written automatically by LogWriter"
+            )
+        t = self._check_time(event.sim_time, f"event {event.kind}")
+        data = self._encode_event(event)
+        self._advance(t)
+        self._mcap.add_message(self._event_id, self._events, t, self._publish_ns(), data)
+        self._events += 1
+
+    # -- steps ---------------------------------------------------------------------------------
+    def write_step(self, rec: StepRecord, frame: np.ndarray | bytes | None = None) -> None:
+        """Write one control step: its record, its camera frame (RGB uint8 (H, W, 3) array, or
+        bytes already encoded in ``cfg.image_format``; None for no frame) and the vehicle
+        pose. The frame is encoded before returning: the caller may reuse its buffer."""
+        if self._closed:
+            raise ValueError(f"{self.path}: the log writer is closed")
+        step = rec.step
+        track = self._track
+        if (
+            track is None
+            or rec.track_index != self._track_index
+            or rec.track_id != track.track_id
+            or step != self._next_step
+            or rec.track_step != self._track_steps
+            or rec.controller not in CONTROLLER_CODES
+            or rec.expert_queried != (rec.expert_steer is not None)
+        ):
+            self._refuse(rec)
+        t = round(rec.sim_time * 1e9)
+        if t < self._last_ns:
+            self._check_time(rec.sim_time, f"step {step}")
+        items = [
+            (cid, data) for cid, encode in self._step_encoders
+            if (data := encode(rec, frame, t)) is not None
+        ]  # fmt: skip
+        # everything above only checks and prepares: a refused step leaves no trace
+        self._last_ns = t
+        pub = int(self._clock() * 1e9)
+        events = []
+        controller = rec.controller
+        prev = self._prev_controller
+        if prev is not None and controller != prev:
+            kind = "takeover" if controller == "expert" else "handback"
+            events.append(self._event_bytes(kind, step, "", rec.sim_time))
+        if rec.fall:
+            detail = f"boundary_distance={rec.boundary_distance:.3f}"
+            events.append(self._event_bytes("fall", step, detail, rec.sim_time))
+        self._prev_controller = controller
+        self._track_steps += 1
+        self._next_step = step + 1
+        self._last_sim_time = rec.sim_time
+        self._emit_step(t, step, pub, items, events)
+
+    def _refuse(self, rec: StepRecord) -> None:
+        """Raise the ValueError that says why ``write_step`` cannot take ``rec``."""
+        track = self._track
+        if track is None or rec.track_index != self._track_index:
+            raise ValueError(
+                f"step {rec.step}: track_index {rec.track_index} is not the open track "
+                f"({'none' if track is None else self._track_index}); call begin_track"
+            )
+        if rec.track_id != track.track_id:
+            raise ValueError(
+                f"step {rec.step}: track_id {rec.track_id!r} != open track {track.track_id!r}"
+            )
+        if rec.step != self._next_step or rec.track_step != self._track_steps:
+            raise ValueError(
+                f"step {rec.step} (track_step {rec.track_step}): expected step "
+                f"{self._next_step}, track_step {self._track_steps} (consecutive from 0)"
+            )
+        if rec.controller not in CONTROLLER_CODES:
+            raise ValueError(
+                f"step {rec.step}: controller must be 'expert' or 'novice', got {rec.controller!r}"
+            )
+        raise ValueError(
+            f"step {rec.step}: expert_steer must be given exactly when expert_queried "
+            f"(expert_queried={rec.expert_queried}, expert_steer={rec.expert_steer})"
+        )
+
+    # -- closing -------------------------------------------------------------------------------
+    def close(self) -> Path:
+        """End the open track, write the index and summary, rename to the final name."""
+        if self._closed:
+            return self.path
+        if self._track is not None:
+            self.end_track()
+        self._mcap.finish()
+        assert self._fh is not None
+        with contextlib.suppress(OSError):
+            os.fsync(self._fh.fileno())
+        self._fh.close()
+        self._closed = True
+        os.replace(self.partial_path, self.path)
+        return self.path
+
+    def abort(self) -> Path:
+        """Stop without finishing: what was written stays in ``NAME.partial`` (readable,
+        recoverable), as after a crash. Returns the partial path."""
+        if self._closed:
+            return self.partial_path
+        self._closed = True
+        assert self._fh is not None
+        try:
+            self._mcap.flush_chunk()
+        finally:
+            self._fh.close()
+        return self.partial_path
+
+    def __enter__(self) -> LogWriter:
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        if exc_type is None:
+            self.close()
+        else:
+            self.abort()
