@@ -8,11 +8,11 @@
 - bytes per step on disk;
 - overhead: a collection-like loop (a fixed 0.5 ms of CPU work per step standing in for
   simulate + render, then build the step record and write it with its frame) against the same
-  loop without logging; the target is at most 1.15 at 66x200. When the collect stage exists,
-  the same ratio with ``Camera.render`` as the work, and for the real ``drive()`` loop.
+  loop without logging; the target is at most 1.15 at 66x200; the same ratio with
+  ``Camera.render`` as the work, and for the real ``drive()`` loop.
 
-Frames are camera renders when ``rgdagger.collect.camera`` is importable (realistic JPEG
-sizes), else textured synthetic frames. Medians of several repeats, ratios from one run.
+Frames are camera renders (realistic JPEG sizes). Medians of several repeats, ratios from one
+run.
 """
 
 from __future__ import annotations
@@ -28,43 +28,33 @@ from pathlib import Path
 import numpy as np
 
 from bench import markdown
+from rgdagger.collect.camera import Camera
+from rgdagger.collect.camera_config import CameraConfig
+from rgdagger.collect.experts import make_expert
+from rgdagger.collect.rollout import drive
+from rgdagger.collect.rules import make_rule
+from rgdagger.collect.session import expert_rng, iteration_tracks, rule_rng, sim_worlds
+from rgdagger.config import config_dict, load_config
 from rgdagger.datasets.config import LogConfig
 from rgdagger.datasets.log import LogReader, LogWriter
 from rgdagger.datasets.records import RunMetadata, StepRecord, TrackInfo
 from rgdagger.datasets.synthetic import arc_track
+from rgdagger.train.novice import init_novice, load_novice
 
 DT = 0.2
 WORK_S = 0.5e-3
 
 
-def _camera(height: int, width: int):
-    try:
-        from rgdagger.collect.camera import Camera
-        from rgdagger.collect.camera_config import CameraConfig
-    except ImportError:
-        return None
+def _camera(height: int, width: int) -> Camera:
     return Camera(CameraConfig(height=height, width=width))
 
 
 def _frames(track, shape: tuple[int, int], n: int) -> tuple[list[np.ndarray], str]:
-    """``n`` frames along the track: camera renders if available, else textured synthetics."""
+    """``n`` camera renders along the track (realistic JPEG sizes)."""
     cam = _camera(*shape)
     idx = np.linspace(0, len(track.points) - 1, n).astype(int)
-    if cam is not None:
-        frames = [cam.render(track, *track.points[i], track.heading[i]).copy() for i in idx]
-        return frames, "camera renders"
-    rng = np.random.default_rng(0)
-    h, w = shape
-    base = np.zeros((h, w, 3), np.float32)
-    base[: h // 3] = (150, 190, 235)
-    base[h // 3 :] = (80, 130, 60)
-    frames = []
-    for k in range(n):
-        f = base + rng.normal(0, 12, (h, w, 3))
-        c = w // 2 + int(20 * np.sin(k / 5))
-        f[h // 2 :, max(c - w // 6, 0) : c + w // 6] = 95
-        frames.append(np.clip(f, 0, 255).astype(np.uint8))
-    return frames, "synthetic textured frames"
+    frames = [cam.render(track, *track.points[i], track.heading[i]).copy() for i in idx]
+    return frames, "camera renders"
 
 
 def _template(track) -> dict:
@@ -198,15 +188,14 @@ def main(quick: bool = False) -> list[dict]:
              time.thread_time),
         ]  # fmt: skip
         cam = _camera(66, 200)
-        if cam is not None:
-            out = np.empty((66, 200, 3), np.uint8)
-            pts, hdg = track.points, track.heading
+        out = np.empty((66, 200, 3), np.uint8)
+        pts, hdg = track.points, track.heading
 
-            def render(i: int) -> np.ndarray:
-                k = (i * 2) % len(pts)
-                return cam.render(track, pts[k, 0], pts[k, 1], hdg[k], out=out, hint=k)
+        def render(i: int) -> np.ndarray:
+            k = (i * 2) % len(pts)
+            return cam.render(track, pts[k, 0], pts[k, 1], hdg[k], out=out, hint=k)
 
-            works.append(("Camera.render only", render, time.perf_counter))
+        works.append(("Camera.render only", render, time.perf_counter))
         for name, work, timer in works:
             base, logged = [], []
             for _ in range(repeats):
@@ -227,18 +216,7 @@ def main(quick: bool = False) -> list[dict]:
 def _real_loop_rows(tmp: Path, repeats: int) -> list[dict]:
     """The actual collection loop (``rgdagger.collect.rollout.drive``: simulator, camera,
     a randomly initialised PilotNet novice, pure-pursuit expert, RG-DAgger rule) on two
-    training tracks, with and without the log writer. Skipped if those modules are missing."""
-    try:
-        from rgdagger.collect.camera import Camera
-        from rgdagger.collect.experts import make_expert
-        from rgdagger.collect.rollout import drive
-        from rgdagger.collect.rules import make_rule
-        from rgdagger.collect.session import expert_rng, iteration_tracks, rule_rng, sim_worlds
-        from rgdagger.config import config_dict, load_config
-        from rgdagger.train.novice import init_novice, load_novice
-    except ImportError as exc:
-        print(f"(real collect loop skipped: {exc})")
-        return []
+    training tracks, with and without the log writer."""
     cfg = load_config()
     tracks = iteration_tracks(cfg, 1)[:2]
     novice_path = init_novice(1, seed=0, out=tmp / "novice.safetensors")
