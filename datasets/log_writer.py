@@ -75,9 +75,11 @@ class LogWriter:
         self.path = Path(path)
         self.partial_path = _partial_path(self.path)
         self._clock = clock
-        if novice is not None and not isinstance(novice, NoviceCheckpoint):
-            novice = NoviceCheckpoint.from_path(novice)
-        sha = novice.sha256 if novice is not None else ""
+        if novice is None or isinstance(novice, NoviceCheckpoint):
+            ckpt = novice
+        else:
+            ckpt = NoviceCheckpoint.from_path(novice)
+        sha = ckpt.sha256 if ckpt is not None else ""
         if metadata.novice_sha256 and metadata.novice_sha256 != sha:
             raise ValueError(
                 f"metadata.novice_sha256 {metadata.novice_sha256} does not match the "
@@ -114,14 +116,14 @@ class LogWriter:
                     channel.topic, "protobuf", schema_id, {CHANNEL_SCHEMA_KEY: SCHEMA_VERSION}
                 )
             self._mcap.add_metadata(METADATA_NAME, self.metadata.to_mcap())
-            if novice is not None:
+            if ckpt is not None:
                 created_ns = _ns(created)
                 self._mcap.add_attachment(
                     NoviceCheckpoint.WEIGHTS_ATTACHMENT, "application/octet-stream",
-                    novice.weights, create_time=created_ns,
+                    ckpt.weights, create_time=created_ns,
                 )  # fmt: skip
                 self._mcap.add_attachment(
-                    NoviceCheckpoint.CARD_ATTACHMENT, "application/json", novice.card,
+                    NoviceCheckpoint.CARD_ATTACHMENT, "application/json", ckpt.card,
                     create_time=created_ns,
                 )  # fmt: skip
             self._mcap.flush()

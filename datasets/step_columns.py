@@ -148,15 +148,15 @@ def steps_from_wire(cols: wire.WireColumns, buf) -> tuple[StepColumns, np.ndarra
             elif fd.type == FieldDescriptor.TYPE_UINT32:
                 out = (raw & np.uint64(0xFFFFFFFF)).astype(np.int64)
             elif fd.type == FieldDescriptor.TYPE_ENUM:  # an int32 on the wire
-                code = (raw & np.uint64(0xFFFFFFFF)).astype(np.uint32).view(np.int32)
-                known = np.isin(code, list(CONTROLLER_NAMES))
-                for bad in np.unique(code[~known]).tolist():
-                    fail(np.flatnonzero(code == bad), f"unknown controller code {bad}")
+                enum = (raw & np.uint64(0xFFFFFFFF)).astype(np.uint32).view(np.int32)
+                known = np.isin(enum, list(CONTROLLER_NAMES))
+                for bad in np.unique(enum[~known]).tolist():
+                    fail(np.flatnonzero(enum == bad), f"unknown controller code {bad}")
                 names = np.array(
                     [CONTROLLER_NAMES.get(c, "") for c in range(max(CONTROLLER_NAMES) + 1)],
                     dtype=object,
                 )
-                out = names[np.where(known, code, 0)]
+                out = names[np.where(known, enum, 0)]
             elif fd.type == FieldDescriptor.TYPE_UINT64:  # as int64: a step is never near 2^63
                 beyond = has & (raw >= np.uint64(2**63))
                 if beyond.any():

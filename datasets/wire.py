@@ -150,9 +150,9 @@ def decode_columns(buf, starts, ends, schema: dict[int, int] | None = None) -> W
     problem = np.full(n, "", dtype=object)
     fields: dict[int, WireField] = {}
     if schema is not None:
-        for num, wtype in schema.items():
-            fields[num] = WireField(
-                num, wtype, np.zeros(n, dtype=bool), np.zeros(n, dtype=np.uint64),
+        for field_number, wtype in schema.items():
+            fields[field_number] = WireField(
+                field_number, wtype, np.zeros(n, dtype=bool), np.zeros(n, dtype=np.uint64),
                 np.zeros(n, dtype=np.int64) if wtype == LENGTH else None,
             )  # fmt: skip
     pos = starts.copy()
