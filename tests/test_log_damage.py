@@ -14,15 +14,24 @@ import warnings
 from pathlib import Path
 
 import pytest
+from foxglove_schemas_protobuf.Log_pb2 import Log
 from mcap.reader import make_reader
 from mcap_protobuf.writer import Writer as ProtobufWriter
 
 import rgdagger.datasets.log as log
+import rgdagger.datasets.log_writer as log_writer
+from rgdagger.datasets import mcapio
 from rgdagger.datasets.__main__ import main as datasets_main
 from rgdagger.datasets.log import LogReader, LogWarning
+from rgdagger.datasets.mcap_writer import McapFileWriter
 from rgdagger.datasets.records import check_schema_version
 from rgdagger.datasets.recover import default_output, recover
-from rgdagger.datasets.synthetic import write_synthetic_log
+from rgdagger.datasets.synthetic import (
+    arc_track,
+    fake_checkpoint,
+    synthetic_steps,
+    write_synthetic_log,
+)
 from rgdagger.errors import LogError
 
 STEPS_PER_CHUNK = 5  # dt 0.2 s, chunk_seconds 1.0
@@ -61,8 +70,6 @@ def test_missing_file(tmp_path):
 
 
 def test_mcap_from_another_tool(tmp_path):
-    from foxglove_schemas_protobuf.Log_pb2 import Log
-
     path = tmp_path / "other.mcap"
     with open(path, "wb") as fh, ProtobufWriter(fh) as w:
         w.write_message("/rosout", Log(message="hi"), log_time=1, publish_time=1)
@@ -74,7 +81,7 @@ def test_mcap_from_another_tool(tmp_path):
 
 
 def test_unknown_major_schema_version_is_rejected(tmp_path, monkeypatch):
-    monkeypatch.setattr(log, "SCHEMA_VERSION", "2.0")
+    monkeypatch.setattr(log_writer, "SCHEMA_VERSION", "2.0")
     path = write_synthetic_log(tmp_path / "future.mcap", n_tracks=1, steps_per_track=3)
     monkeypatch.undo()
     with pytest.raises(LogError, match=r"future\.mcap: log schema version 2\.0 is not supported"):
@@ -84,7 +91,7 @@ def test_unknown_major_schema_version_is_rejected(tmp_path, monkeypatch):
 
 
 def test_newer_minor_version_is_read(tmp_path, monkeypatch):
-    monkeypatch.setattr(log, "SCHEMA_VERSION", "1.9")
+    monkeypatch.setattr(log_writer, "SCHEMA_VERSION", "1.9")
     path = write_synthetic_log(tmp_path / "minor.mcap", n_tracks=1, steps_per_track=3)
     monkeypatch.undo()
     with LogReader(path) as r:
@@ -189,11 +196,9 @@ def test_corrupted_chunk_data_is_an_error(good, tmp_path):
 def _rewrite_with(good: Path, out: Path, edit) -> Path:
     """Copy ``good`` message by message into a new file (same chunks, valid CRCs), with
     ``edit(topic, seq, data) -> data`` applied to every message."""
-    from rgdagger.datasets import mcapio
-
     with LogReader(good) as r, open(out, "wb") as fh:
         scan = r.scan
-        w = mcapio.McapFileWriter(fh, library=scan.header.library)
+        w = McapFileWriter(fh, library=scan.header.library)
         for sid, schema in sorted(scan.schemas.items()):
             w.add_schema(schema.name, schema.encoding, schema.data, id=sid)
         for cid, ch in sorted(scan.channels.items()):
@@ -237,6 +242,17 @@ def test_a_message_that_does_not_decode_drops_its_chunk(good, good_steps, tmp_pa
     assert r.report.chunks_bad == 1
 
 
+def test_the_first_message_that_does_not_decode_names_the_chunks_problem(good, tmp_path):
+    """Two bad messages in one chunk, on two channels: the error names the first in the file
+    (the frame of step 11 comes before the record of step 12), whatever the channel order."""
+    broken = {(log.TOPIC_CAMERA, 11): b"\x12\x7f", (log.TOPIC_STEP, 12): b"\x2b"}
+    bad = _rewrite_with(
+        good, tmp_path / "bad.mcap", lambda t, seq, data: data + broken.get((t, seq), b"")
+    )
+    with pytest.raises(LogError, match=r"chunk 2 at byte \d+ is corrupted: a camera frame does"):
+        LogReader(bad)
+
+
 def test_a_faithful_rewrite_reads_the_same(good, good_steps, tmp_path):
     same = _rewrite_with(good, tmp_path / "same.mcap", lambda t, seq, data: data)
     with LogReader(same) as r:
@@ -276,8 +292,6 @@ CHILD = textwrap.dedent(
 
 
 def test_sigkill_mid_drive_then_read_and_recover(tmp_path):
-    from rgdagger.datasets.synthetic import arc_track, fake_checkpoint, synthetic_steps
-
     path = tmp_path / "drive.mcap"
     env = {**os.environ, "RERUN_ANALYTICS": "off"}
     proc = subprocess.Popen(
@@ -334,6 +348,18 @@ def test_recover_a_corrupted_file_drops_the_bad_chunk(good, good_steps, tmp_path
     assert result.output == tmp_path / "bad.recovered.mcap" and result.chunks_lost == 1
     with LogReader(result.output) as r:
         assert r.steps() == good_steps[STEPS_PER_CHUNK:]
+
+
+def test_a_failed_recover_leaves_neither_output_nor_temporary_file(good, tmp_path, monkeypatch):
+    src = _copy(good, tmp_path / "d.mcap.partial")
+
+    def fail(self):
+        raise OSError("disk full")
+
+    monkeypatch.setattr(McapFileWriter, "finish", fail)
+    with pytest.raises(OSError, match="disk full"):
+        recover(src)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["d.mcap.partial"]
 
 
 def test_default_output_names():
