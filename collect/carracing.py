@@ -346,7 +346,7 @@ class CarRacingWorld(DriveReadout):
 
     def step(self, steer: float) -> StepOutcome:
         """Apply ``steer`` (in [-1, 1], > 0 left) for one control period at constant speed."""
-        if self._state is None:
+        if self._state is None or self._projection is None:  # reset() sets both
             raise RuntimeError("call reset() before step()")
         if self._done:
             raise RuntimeError("the drive is over (done); call reset() to drive again")

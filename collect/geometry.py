@@ -235,13 +235,11 @@ class TrackGeometry:
     def _refine(self, x: float, y: float, i: int, yaw: float | None) -> Projection:
         """Foot point on a chord next to vertex i, along the interpolated road normal."""
         last_seg = self.n - 2
-        best = None
-        for j in (max(i - 1, 0), min(i, last_seg)):
-            t = self._foot_t(x, y, j)
-            miss = max(0.0, -t, t - 1.0)
-            if best is None or miss < best[0]:
-                best = (miss, j, t)
-        _, j, t = best
+        # Two candidate chords; the second wins only if its foot point misses by less.
+        j, j1 = max(i - 1, 0), min(i, last_seg)
+        t, t1 = self._foot_t(x, y, j), self._foot_t(x, y, j1)
+        if max(0.0, -t1, t1 - 1.0) < max(0.0, -t, t - 1.0):
+            j, t = j1, t1
         t = min(max(t, 0.0), 1.0)
         nx0, ny0 = self._nx[j], self._ny[j]
         nx = nx0 + t * (self._nx[j + 1] - nx0)
@@ -288,16 +286,12 @@ class TrackGeometry:
             return Projections(np.empty(0, np.int64), e, e, e, e, e)
         i = self._nearest_many(q)
         last_seg = self.n - 2
-        best_j = best_t = best_miss = None
-        for j in (np.maximum(i - 1, 0), np.minimum(i, last_seg)):
-            t = self._foot_t_many(q, j)
-            miss = np.maximum(0.0, np.maximum(-t, t - 1.0))
-            if best_j is None:
-                best_j, best_t, best_miss = j, t, miss
-            else:
-                take = miss < best_miss
-                best_j, best_t = np.where(take, j, best_j), np.where(take, t, best_t)
-        j, t = best_j, np.clip(best_t, 0.0, 1.0)
+        # Two candidate chords per point; the second wins where its foot point misses by less.
+        j0, j1 = np.maximum(i - 1, 0), np.minimum(i, last_seg)
+        t0, t1 = self._foot_t_many(q, j0), self._foot_t_many(q, j1)
+        miss0 = np.maximum(0.0, np.maximum(-t0, t0 - 1.0))
+        take = np.maximum(0.0, np.maximum(-t1, t1 - 1.0)) < miss0
+        j, t = np.where(take, j1, j0), np.clip(np.where(take, t1, t0), 0.0, 1.0)
         n = self.normal[j] + t[:, None] * (self.normal[j + 1] - self.normal[j])
         n /= np.hypot(n[:, 0], n[:, 1])[:, None]
         cl = self.chord_len[j]

@@ -14,7 +14,7 @@ DAgger-style libraries can query it.
 
 from __future__ import annotations
 
-from typing import Any, ClassVar
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
@@ -23,7 +23,7 @@ from gymnasium import spaces
 from rgdagger.collect.camera import Camera
 from rgdagger.collect.experts import make_expert
 from rgdagger.collect.sim import Simulator
-from rgdagger.collect.tracks import drive_seconds, make_track
+from rgdagger.collect.tracks import TrackKind, drive_seconds, make_track
 from rgdagger.config import Config
 from rgdagger.datasets.network_input import INPUT_SHAPE
 
@@ -34,12 +34,13 @@ FALL_PENALTY = 10.0
 class DrivingEnv(gym.Env):
     """Constant-speed, steering-only driving on seeded procedural roads."""
 
-    metadata: ClassVar[dict[str, Any]] = {"render_modes": ["rgb_array"], "render_fps": 5}
+    # An instance attribute on gym.Env (not a ClassVar), so it is declared as the base does.
+    metadata: dict[str, Any] = {"render_modes": ["rgb_array"], "render_fps": 5}  # noqa: RUF012
 
     def __init__(
         self,
         config: Config | None = None,
-        kind: str = "train",
+        kind: TrackKind = "train",
         track_index: int | None = None,
         duration_s: float | None = None,
         render_mode: str | None = None,
@@ -60,14 +61,20 @@ class DrivingEnv(gym.Env):
         self._sim: Simulator | None = None
         self._frame: np.ndarray | None = None
 
+    def _running(self) -> Simulator:
+        """The drive in progress (``reset`` starts one)."""
+        if self._sim is None:
+            raise RuntimeError("call reset() before step()")
+        return self._sim
+
     def _observe(self) -> np.ndarray:
-        sim = self._sim
+        sim = self._running()
         st = sim.state
         self._frame = self._camera.render(sim.track, st.x, st.y, st.yaw, hint=sim.projection.index)
         return np.ascontiguousarray(self._camera.to_network_input(self._frame))
 
     def _info(self, fall: bool) -> dict[str, Any]:
-        sim = self._sim
+        sim = self._running()
         sig = sim.signals
         return {
             "signal_lane": sig.signal_lane,

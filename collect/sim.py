@@ -190,7 +190,7 @@ class Simulator(DriveReadout):
 
     def step(self, steer: float) -> StepOutcome:
         """Apply ``steer`` (in [-1, 1]) for one control period."""
-        if self._state is None:
+        if self._state is None or self._projection is None:  # reset() sets both
             raise RuntimeError("call reset() before step()")
         if self._done:
             raise RuntimeError("the drive is over (done); call reset() to drive again")
