@@ -24,6 +24,7 @@ from __future__ import annotations
 import bisect
 import math
 from collections import OrderedDict
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import cv2
@@ -330,7 +331,8 @@ class _Scene:
         glow = np.exp(-(d_az[None, :] ** 2) / 0.5) * np.exp(-np.maximum(elev, 0) / 0.3)[:, None]
         img += (glow * 40.0 * light.brightness)[..., None]
         # Clouds: periodic noise, more of them when shadows are strong.
-        noise = th.periodic_noise(rng, 256, 8) * 0.7 + th.periodic_noise(rng, 256, 24) * 0.3
+        coarse, fine = th.periodic_noise(rng, 256, 8), th.periodic_noise(rng, 256, 24)
+        noise: np.ndarray = coarse * 0.7 + fine * 0.3
         noise = cv2.resize(noise, (wp, 256), interpolation=cv2.INTER_LINEAR)
         rows = np.clip(((elev - elev.min()) / 0.6 * 255).astype(int), 0, 255)
         cover = 0.72 - 0.5 * light.shadow_strength
@@ -671,6 +673,7 @@ class Camera:
         fwd, left = self._to_camera(sc.lines[sel], x, y, c, s)
         polys = self._road_polygons(sc, fwd, left)
         if polys["kerb"]:
+            assert sc.kerb is not None  # kerb polygons are only made when the road has kerbs
             cv2.fillPoly(out, polys["kerb"], sc.kerb, cv2.LINE_AA, _SHIFT)
         mask = self._mask
         mask.fill(0)
@@ -687,7 +690,8 @@ class Camera:
             if b > a:
                 dashes = self._dash_polygons(sc, x, y, c, s, a, b)
                 if dashes is not None:
-                    cv2.fillPoly(out, dashes, sc.centre, cv2.LINE_AA, _SHIFT)
+                    # The stub wants a sequence of polygons; cv2 takes an (m, 4, 2) array as one.
+                    cv2.fillPoly(out, dashes, sc.centre, cv2.LINE_AA, _SHIFT)  # type: ignore[call-overload]
 
     def _dash_polygons(
         self, sc: _Scene, x: float, y: float, c: float, s: float, a: int, b: int
@@ -715,7 +719,7 @@ class Camera:
             np.stack([pts[:, 0, 0], pts[:, 0, 1], pts[:, 1, 1], pts[:, 1, 0]], axis=1)
         )
 
-    def _fogged(self, sc: _Scene, colour: np.ndarray, dist: float) -> tuple[int, int, int]:
+    def _fogged(self, sc: _Scene, colour: Sequence[float], dist: float) -> tuple[int, int, int]:
         """A colour seen through the haze at ``dist`` metres (same law as the ground)."""
         d = dist / self._view.view
         near = sc.light.haze * min(d, 1.0) ** 1.5

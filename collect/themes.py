@@ -155,7 +155,7 @@ def desert_texture(rng: np.random.Generator, size: int) -> np.ndarray:
 def asphalt_texture(rng: np.random.Generator, size: int, colour: RGB) -> np.ndarray:
     """Road surface: the theme's asphalt colour with fine grain and faint repair patches."""
     img = np.broadcast_to(_colour(colour), (size, size, 3)).copy()
-    grain = rng.normal(0.0, 1.0, (size, size)).astype(np.float32)
+    grain: np.ndarray = rng.normal(0.0, 1.0, (size, size)).astype(np.float32)
     grain = cv2.GaussianBlur(grain, (0, 0), 0.7, borderType=cv2.BORDER_REFLECT)
     wear = fbm(rng, size, 16, 3)
     img *= (0.9 + 0.2 * wear + 0.06 * grain)[..., None]
