@@ -37,7 +37,7 @@ import os
 import time
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
-from typing import Any, Protocol
+from typing import Any, Generic, Protocol, TypeVar
 
 import numpy as np
 
@@ -46,7 +46,7 @@ import pygame
 
 from rgdagger.collect.camera import Camera
 from rgdagger.collect.experts import ExpertView
-from rgdagger.collect.rules import Decision, Rule, RuleContext, UniformSource
+from rgdagger.collect.rules import Decision, LabelSteps, Rule, RuleContext, UniformSource
 from rgdagger.collect.vehicle import VehicleState, bicycle_step
 from rgdagger.config import Config
 from rgdagger.datasets.track import Track
@@ -327,6 +327,22 @@ class LiveExpert:
         return self._session.input.steer
 
 
+V = TypeVar("V")
+
+
+class _FromWrapped(Generic[V]):
+    """A rule attribute (class-level on :class:`Rule`) that :class:`HumanOverride` reads from
+    the rule it wraps."""
+
+    def __set_name__(self, owner: type, attr: str) -> None:
+        self.attr = attr
+
+    def __get__(self, obj: HumanOverride | None, owner: type | None = None) -> V:
+        if obj is None:
+            raise AttributeError(f"{self.attr}: read from the rule a HumanOverride wraps")
+        return getattr(obj.rule, self.attr)
+
+
 class HumanOverride(Rule):
     """A rule wrapped with the human's take-over key (HG-DAgger style).
 
@@ -335,15 +351,16 @@ class HumanOverride(Rule):
     way, so its draws and logged inputs are those of a drive without a human.
     """
 
+    name = _FromWrapped[str]()
+    label_steps = _FromWrapped[LabelSteps]()
+    needs_novice = _FromWrapped[bool]()
+    needs_novice_variance = _FromWrapped[bool]()
+    needs_novice_p_unsafe = _FromWrapped[bool]()
+    draws_per_step = _FromWrapped[int]()
+
     def __init__(self, rule: Rule, session: LiveSession) -> None:
         self.rule = rule
         self._session = session
-        self.name = rule.name
-        self.label_steps = rule.label_steps
-        self.needs_novice = rule.needs_novice
-        self.needs_novice_variance = rule.needs_novice_variance
-        self.needs_novice_p_unsafe = rule.needs_novice_p_unsafe
-        self.draws_per_step = rule.draws_per_step
 
     def decide(
         self, ctx: RuleContext, query_expert: Callable[[], float], rng: UniformSource
@@ -496,7 +513,10 @@ class LiveSession:
         try:
             if pygame.mixer.get_init() is None:
                 pygame.mixer.init(frequency=22050, size=-16, channels=1)
-            rate, size, channels = pygame.mixer.get_init()
+            mixer = pygame.mixer.get_init()
+            if mixer is None:
+                raise pygame.error("the mixer did not start")
+            rate, size, channels = mixer
             if size not in (-16, 16):
                 raise pygame.error(f"unsupported mixer sample size {size}")
             samples = beep_samples(int(rate), int(channels))
