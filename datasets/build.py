@@ -353,10 +353,11 @@ _IOV_MAX = 512
 def _pwritev_all(fd: int, buffers: list[np.ndarray], pos: int) -> None:
     """Write ``buffers`` back to back at ``pos``; a short write (or a system without
     ``pwritev``) finishes with plain ``pwrite`` calls."""
-    done = os.pwritev(fd, buffers, pos) if hasattr(os, "pwritev") else 0
+    # numpy's stubs declare ndarray.__buffer__ only for Python >= 3.12; arrays are buffers.
+    done = os.pwritev(fd, buffers, pos) if hasattr(os, "pwritev") else 0  # type: ignore[arg-type]
     total = sum(b.nbytes for b in buffers)
     if done < total:
-        rest = memoryview(b"".join(buffers))[done:]
+        rest = memoryview(b"".join(buffers))[done:]  # type: ignore[arg-type]  # as above
         while rest.nbytes:
             written = os.pwrite(fd, rest, pos + done)
             rest, done = rest[written:], done + written

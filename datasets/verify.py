@@ -78,7 +78,7 @@ def _info(root: Path) -> dict[str, Any]:
     return info
 
 
-def _frames(root: Path, n: int) -> tuple[np.ndarray | None, Check]:
+def _frames(root: Path, n: int) -> tuple[np.memmap | None, Check]:
     from rgdagger.datasets.network_input import INPUT_SHAPE
 
     path = root / "frames.npy"

@@ -16,7 +16,9 @@ from pathlib import Path
 import matplotlib
 import numpy as np
 import polars as pl
+from matplotlib.axes import Axes
 from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.colors import to_rgb
 from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 
@@ -51,7 +53,7 @@ FIGURE_TITLES: dict[str, str] = {
 }
 """Title of each figure (also its caption in report.md)."""
 
-_PALETTE = matplotlib.colormaps["tab10"].colors
+_PALETTE = [to_rgb(c) for c in matplotlib.color_sequences["tab10"]]
 
 
 def algorithm_color(algorithm: str) -> tuple[float, float, float]:
@@ -61,7 +63,7 @@ def algorithm_color(algorithm: str) -> tuple[float, float, float]:
     return _PALETTE[i % len(_PALETTE)]
 
 
-def _new_figure() -> tuple[Figure, object]:
+def _new_figure() -> tuple[Figure, Axes]:
     fig = Figure(figsize=FIGSIZE, dpi=DPI, layout="constrained")
     FigureCanvasAgg(fig)
     return fig, fig.add_subplot()
@@ -77,12 +79,18 @@ def _save(fig: Figure, path: Path) -> Path:
 
 def _spread(std: pl.Series, n_seeds: pl.Series) -> np.ndarray | None:
     """Error bar half-lengths (std over seeds) or None with a single seed everywhere."""
-    if int(n_seeds.max() or 0) < 2:
+    if _most(n_seeds) < 2:
         return None
     return std.fill_null(0.0).to_numpy()
 
 
-def _empty(ax: object, message: str) -> None:
+def _most(n_seeds: pl.Series) -> int:
+    """The largest seed count (0 for an empty or all-null column)."""
+    top = n_seeds.max()
+    return int(top) if isinstance(top, int | float) else 0
+
+
+def _empty(ax: Axes, message: str) -> None:
     ax.text(0.5, 0.5, message, ha="center", va="center", transform=ax.transAxes)
     ax.set_axis_off()
 
@@ -169,11 +177,11 @@ def _dodge(k: int, agg: pl.DataFrame, step: float = 0.06) -> float:
 
 
 def _max(agg: pl.DataFrame) -> int:
-    return int(agg.get_column("n_seeds").max() or 0) if not agg.is_empty() else 0
+    return _most(agg.get_column("n_seeds")) if not agg.is_empty() else 0
 
 
 def _bars(
-    ax: object, agg: pl.DataFrame, values: list[tuple[str, str]], ylabel: str, note: str
+    ax: Axes, agg: pl.DataFrame, values: list[tuple[str, str]], ylabel: str, note: str
 ) -> None:
     """Grouped bars: a group per algorithm, a bar per (value column, label)."""
     algs = agg.get_column("algorithm").to_list()
