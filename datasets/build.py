@@ -38,6 +38,7 @@ import errno
 import hashlib
 import json
 import math
+import mmap
 import os
 import shutil
 import tempfile
@@ -52,12 +53,16 @@ from typing import Any
 import cv2 as _cv2
 import numpy as np
 import polars as pl
+from tqdm import tqdm
 
 from rgdagger import __version__, configlib
 from rgdagger.config.datasets import BuildConfig, SelectConfig
+from rgdagger.datasets import mcapio
 from rgdagger.datasets.bootstrap import Bootstrap, make_bootstrap
 from rgdagger.datasets.index import LogSummary, file_sha256, index_logs
+from rgdagger.datasets.log import TOPIC_CAMERA, decode_images
 from rgdagger.datasets.network_input import INPUT_SHAPE, to_network_input
+from rgdagger.datasets.records import METADATA_NAME, RunMetadata
 from rgdagger.datasets.select import (
     SelectionResult,
     apply_selection,
@@ -179,11 +184,6 @@ class _ChunkFrames:
     """
 
     def __init__(self, path: str) -> None:
-        import mmap
-
-        from rgdagger.datasets import mcapio
-        from rgdagger.datasets.records import METADATA_NAME, RunMetadata
-
         self.path = path
         self._fh = open(path, "rb")  # noqa: SIM115
         try:
@@ -224,9 +224,6 @@ class _ChunkFrames:
         """Decode the wanted frames found in ``refs`` and write them to ``out``; the rows.
         The chunks' records and image messages are located column-wise (numpy), as the log
         reader does; a chunk that does not read is skipped (the index left its steps out)."""
-        from rgdagger.datasets import mcapio
-        from rgdagger.datasets.log import TOPIC_CAMERA, decode_images
-
         datas = []
         for ref in refs:
             with contextlib.suppress(mcapio.ChunkCorrupt):
@@ -623,8 +620,6 @@ def _decode_rows(
     the file wins, as in ``LogReader``, and ``hasher`` then hashes the finished file."""
     if todo.size == 0:
         return 0
-    from tqdm import tqdm
-
     sha_col = manifest["source_sha256"].to_numpy()[todo]
     step_col = manifest["step"].to_numpy()[todo]
     time_col = manifest["sim_time"].to_numpy()[todo]

@@ -28,6 +28,7 @@ import numpy as np
 import polars as pl
 
 from rgdagger.atomic import atomic_write, write_bytes_atomic
+from rgdagger.datasets.log import LogReader, LogWarning
 from rgdagger.errors import DataError, LogError
 
 INDEX_VERSION = 1
@@ -182,8 +183,6 @@ def file_kind(track_kinds: Sequence[str], track_ids: Iterable[str] = ()) -> str:
 
 def _read_log(path: Path, sha: str) -> tuple[pl.DataFrame, dict[str, Any]]:
     """Open the MCAP: (content columns, summary fields). Damage -> good chunks, recorded."""
-    from rgdagger.datasets.log import LogReader, LogWarning
-
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always", LogWarning)
         with LogReader(path, allow_damaged=True) as reader:

@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from rgdagger.config.datasets import LogConfig
+from rgdagger.datasets.log import LogWriter
 from rgdagger.datasets.network_input import INPUT_SHAPE
 from rgdagger.datasets.records import (
     DriveEvent,
@@ -106,8 +107,6 @@ def write_synthetic_log(
     algorithm: str = "rg",
 ) -> Path:  # fmt: skip
     """Write a complete synthetic log; returns its path."""
-    from rgdagger.datasets.log import LogWriter
-
     dt = 0.2
     tracks = [arc_track(i, seed) for i in range(n_tracks)]
     meta = RunMetadata(

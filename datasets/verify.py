@@ -20,7 +20,15 @@ from typing import Any
 import numpy as np
 import polars as pl
 
+from rgdagger.datasets.build import (
+    DATASET_VERSION,
+    _decode_rows,
+    _FramesFile,
+    dataset_fingerprint,
+    decoder_identity,
+)
 from rgdagger.datasets.index import file_sha256
+from rgdagger.datasets.network_input import INPUT_SHAPE
 from rgdagger.errors import DataError
 
 
@@ -61,8 +69,6 @@ class VerifyReport:
 
 
 def _info(root: Path) -> dict[str, Any]:
-    from rgdagger.datasets.build import DATASET_VERSION
-
     path = root / "dataset.json"
     if not path.is_file():
         raise DataError(f"{root}: not a training set (no dataset.json)")
@@ -79,8 +85,6 @@ def _info(root: Path) -> dict[str, Any]:
 
 
 def _frames(root: Path, n: int) -> tuple[np.memmap | None, Check]:
-    from rgdagger.datasets.network_input import INPUT_SHAPE
-
     path = root / "frames.npy"
     try:
         with open(path, "rb") as fh:
@@ -108,8 +112,6 @@ def _frames(root: Path, n: int) -> tuple[np.memmap | None, Check]:
 
 
 def _identity(root: Path, info: dict[str, Any], header: bytes) -> Check:
-    from rgdagger.datasets.build import dataset_fingerprint
-
     if info["version"] == 1:  # sha256 of manifest.parquet then frames.npy
         got = file_sha256(root / "manifest.parquet", root / "frames.npy")
         want, what = info.get("sha256"), "sha256 (version 1)"
@@ -125,7 +127,6 @@ def _identity(root: Path, info: dict[str, Any], header: bytes) -> Check:
 
 
 def _frames_hash(root: Path, info: dict[str, Any]) -> Check:
-
     want = info.get("frames_sha256")
     if not want:
         return Check("frames_sha256", None, "not recorded (build.hash_frames = false)")
@@ -158,8 +159,6 @@ def _redecode(
     threads: int,
     progress: bool,
 ) -> Check:
-    from rgdagger.datasets.build import _decode_rows, _FramesFile, decoder_identity
-
     manifest = pl.read_parquet(
         root / "manifest.parquet", columns=["source_sha256", "step", "sim_time"]
     )

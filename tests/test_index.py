@@ -111,7 +111,7 @@ def test_second_index_does_not_open_or_hash_the_log(logs, tmp_path, monkeypatch)
     def refuse(*a, **k):
         raise AssertionError("the cached index opened or hashed the MCAP")
 
-    monkeypatch.setattr(log, "LogReader", refuse)
+    monkeypatch.setattr(index_mod, "LogReader", refuse)
     monkeypatch.setattr(index_mod, "file_sha256", refuse)
     warm = index_logs([base, it1], cache_dir=tmp_path)
     assert all(s.cached for s in warm.logs)
@@ -131,7 +131,7 @@ def test_changed_log_is_reindexed_and_moved_log_keeps_its_entry(logs, tmp_path, 
     # another path with the same bytes: hashed, but not re-read (keyed by content)
     moved = tmp_path / "moved.mcap"
     moved.write_bytes(copy.read_bytes())
-    monkeypatch.setattr(log, "LogReader", None)
+    monkeypatch.setattr(index_mod, "LogReader", None)
     frame2, summary = index_log(moved, cache_dir=tmp_path / "c")
     assert summary.cached and frame2["file"].unique().to_list() == [str(moved)]
 
