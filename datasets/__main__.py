@@ -11,8 +11,11 @@ import json
 import sys
 from collections.abc import Sequence
 
+from rgdagger import configlib
 from rgdagger.cli import Subcommand, run_main, run_subcommand, subcommand_parser
-from rgdagger.errors import RgDaggerError
+from rgdagger.config.datasets import BuildConfig
+from rgdagger.datasets import select as sel
+from rgdagger.errors import ConfigError, RgDaggerError
 
 
 def _positive_int(text: str) -> int:
@@ -53,6 +56,7 @@ def _info_args(p: argparse.ArgumentParser) -> None:
 
 
 def _info_run(args: argparse.Namespace) -> int:
+    # Lazy: the log stack (cv2, mcap, protobuf schemas) adds ~0.5 s to every --help.
     from rgdagger.datasets.info import format_summary, summarize
     from rgdagger.datasets.log import LogReader
 
@@ -78,6 +82,7 @@ def _recover_args(p: argparse.ArgumentParser) -> None:
 
 
 def _recover_run(args: argparse.Namespace) -> int:
+    # Lazy: the log stack (cv2, mcap, protobuf schemas) adds ~0.5 s to every --help.
     from rgdagger.datasets.recover import recover
 
     result = recover(args.file, args.output, force=args.force)
@@ -101,6 +106,7 @@ def _index_args(p: argparse.ArgumentParser) -> None:
 
 
 def _index_run(args: argparse.Namespace) -> int:
+    # Lazy: the log stack (cv2, mcap, protobuf schemas) adds ~0.5 s to every --help.
     from rgdagger.datasets.index import index_logs, write_index
 
     index = index_logs(args.logs, cache_dir=args.cache_dir, use_cache=not args.no_cache)
@@ -116,13 +122,11 @@ def _index_run(args: argparse.Namespace) -> int:
 
 
 def _filter_args(p: argparse.ArgumentParser) -> None:
-    from rgdagger.datasets.select import SELECTIONS
-
     p.add_argument(
         "--select",
         dest="selection",
         required=True,
-        choices=list(SELECTIONS),
+        choices=list(sel.SELECTIONS),
         help="named selection (the algorithm): which labelled steps are kept",
     )
     g = p.add_argument_group("filters (override the config's [select] table)")
@@ -203,9 +207,6 @@ def _filter_args(p: argparse.ArgumentParser) -> None:
 
 
 def _config_tables(args: argparse.Namespace) -> dict:
-    from rgdagger import configlib
-    from rgdagger.errors import ConfigError
-
     data = configlib.read_toml(args.config) if args.config else {}
     tables = {k: dict(data.get(k, {})) for k in ("select", "build")}
     for text in args.overrides:
@@ -218,8 +219,6 @@ def _config_tables(args: argparse.Namespace) -> dict:
 
 
 def _select_config(args: argparse.Namespace, table: dict):
-    from rgdagger.datasets import select as sel
-
     flags = {
         "upto": args.upto,
         "iterations": sel.parse_int_list(args.iterations) if args.iterations is not None else None,
@@ -247,12 +246,12 @@ def _select_args(p: argparse.ArgumentParser) -> None:
 
 
 def _select_run(args: argparse.Namespace) -> int:
+    # Lazy: the log stack (cv2, mcap, protobuf schemas) adds ~0.5 s to every --help.
     from rgdagger.datasets.index import LogIndex, index_logs, write_index
-    from rgdagger.datasets.select import select
 
     cfg = _select_config(args, _config_tables(args)["select"])
     index = index_logs(args.logs, cache_dir=args.cache_dir, use_cache=not args.no_cache)
-    result = select(index.frame, args.selection, cfg)
+    result = sel.select(index.frame, args.selection, cfg)
     print(result.report())
     if args.out:
         print(f"wrote {write_index(LogIndex(result.frame, index.logs), args.out)}")
@@ -283,8 +282,7 @@ def _build_args(p: argparse.ArgumentParser) -> None:
 
 
 def _build_run(args: argparse.Namespace) -> int:
-    from rgdagger import configlib
-    from rgdagger.config.datasets import BuildConfig
+    # Lazy: the log stack (cv2, mcap, protobuf schemas) adds ~0.5 s to every --help.
     from rgdagger.datasets.build import build_dataset
 
     tables = _config_tables(args)
@@ -319,6 +317,7 @@ def _verify_args(p: argparse.ArgumentParser) -> None:
 
 
 def _verify_run(args: argparse.Namespace) -> int:
+    # Lazy: the log stack (cv2, mcap, protobuf schemas) adds ~0.5 s to every --help.
     from rgdagger.datasets.verify import verify_dataset
 
     def report(root: str) -> tuple[str, bool]:
