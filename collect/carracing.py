@@ -82,7 +82,7 @@ _HALF_PI = 0.5 * math.pi
 
 def _require_box2d():
     """gymnasium, once Box2D is known to import; ConfigError naming the extra otherwise."""
-    try:
+    try:  # lazy: Box2D is the optional extra, probed only when a CarRacing world is made
         import Box2D  # noqa: F401
         import gymnasium as gym
     except ImportError as exc:  # pragma: no cover - depends on the environment

@@ -15,7 +15,13 @@ from pathlib import Path
 
 import numpy as np
 
+from rgdagger import configlib
 from rgdagger.cli import add_common_args, run_main
+from rgdagger.collect.experts import make_expert
+from rgdagger.collect.sim import Simulator
+from rgdagger.collect.tracks import make_track
+from rgdagger.config import load_config
+from rgdagger.config.collect import CameraConfig
 
 
 def demo_main(argv: Sequence[str] | None = None) -> int:
@@ -28,15 +34,9 @@ def demo_main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--seed", type=int, default=None, help="override the config's seed")
     add_common_args(parser)
     args = parser.parse_args(argv)
-
-    from rgdagger import configlib
+    # Lazy: cv2 and matplotlib (camera, pictures) add ~0.6 s to --help.
     from rgdagger.collect.camera import Camera
-    from rgdagger.collect.experts import make_expert
     from rgdagger.collect.pictures import contact_sheet, plot_track_topdown, save_png
-    from rgdagger.collect.sim import Simulator
-    from rgdagger.collect.tracks import make_track
-    from rgdagger.config import load_config
-    from rgdagger.config.collect import CameraConfig
 
     overrides = list(args.overrides) + ([f"seed={args.seed}"] if args.seed is not None else [])
     cfg = load_config(args.config, overrides)

@@ -23,9 +23,10 @@ from gymnasium import spaces
 from rgdagger.collect.camera import Camera
 from rgdagger.collect.experts import make_expert
 from rgdagger.collect.sim import Simulator
-from rgdagger.collect.tracks import TrackKind, drive_seconds, make_track
+from rgdagger.collect.tracks import drive_seconds, make_track
 from rgdagger.config import Config
 from rgdagger.datasets.network_input import INPUT_SHAPE
+from rgdagger.datasets.track import TrackKind
 
 ENV_ID = "rgdagger/Driving-v0"
 FALL_PENALTY = 10.0

@@ -10,7 +10,11 @@ from collections.abc import Sequence
 from pathlib import Path
 
 import cv2
+import matplotlib
 import numpy as np
+from matplotlib.collections import LineCollection
+from matplotlib.figure import Figure
+from matplotlib.lines import Line2D
 
 from rgdagger.atomic import atomic_write, write_bytes_atomic
 from rgdagger.datasets.track import Track
@@ -97,12 +101,7 @@ def plot_track_topdown(
     "novice" (or booleans, True = expert) colours each path segment by who had control;
     ``falls_xy`` (F, 2) marks where the car left the road. Written atomically.
     """
-    import matplotlib
-
     matplotlib.use("Agg")
-    from matplotlib.collections import LineCollection
-    from matplotlib.figure import Figure
-    from matplotlib.lines import Line2D
 
     fig = Figure(figsize=(7, 7), dpi=110)
     ax = fig.add_subplot()
