@@ -96,12 +96,6 @@ def _clip(
     return cand[keep], np.bincount(ids, minlength=len(layout.counts))
 
 
-def _split(points: np.ndarray, counts: np.ndarray) -> list[np.ndarray]:
-    """Per-polygon int32 vertex arrays, dropping polygons left with fewer than 3 vertices."""
-    parts = np.split(points, np.cumsum(counts)[:-1])
-    return [p for p in parts if len(p) >= 3]
-
-
 # --------------------------------------------------------------------------- per-camera geometry
 
 

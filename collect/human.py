@@ -647,11 +647,6 @@ class LiveSession:
                 pass
             self._last_beep = now
 
-    @property
-    def alert_active(self) -> bool:
-        """The TAKE OVER banner is flashing."""
-        return self.clock.time() < self._alert_until
-
     # ------------------------------------------------------------------ events and drawing
 
     def _pump(self, now: float) -> None:
