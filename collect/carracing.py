@@ -82,7 +82,7 @@ _HALF_PI = 0.5 * math.pi
 
 def _require_box2d():
     """gymnasium, once Box2D is known to import; ConfigError naming the extra otherwise."""
-    try:
+    try:  # lazy: Box2D is the optional extra, probed only when a CarRacing world is made
         import Box2D  # noqa: F401
         import gymnasium as gym
     except ImportError as exc:  # pragma: no cover - depends on the environment
@@ -346,7 +346,7 @@ class CarRacingWorld(DriveReadout):
 
     def step(self, steer: float) -> StepOutcome:
         """Apply ``steer`` (in [-1, 1], > 0 left) for one control period at constant speed."""
-        if self._state is None:
+        if self._state is None or self._projection is None:  # reset() sets both
             raise RuntimeError("call reset() before step()")
         if self._done:
             raise RuntimeError("the drive is over (done); call reset() to drive again")

@@ -239,7 +239,7 @@ class Rule(ABC):
     def __init_subclass__(cls, **kwargs: Any) -> None:
         super().__init_subclass__(**kwargs)
         spec = cls.__dict__.get("spec")
-        if spec is not None:
+        if isinstance(spec, Algorithm):  # a wrapper (the live human's) reads its rule's instead
             cls.name, cls.title = spec.name, spec.title
             cls.variant, cls.label_steps = spec.variant, spec.label_steps
 
