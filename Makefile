@@ -24,9 +24,12 @@ $(STAMP): pyproject.toml constraints.txt
 	$(PY) -m pip install --quiet -c constraints.txt -e '.[dev,human,carracing]'
 	touch $(STAMP)
 
+# ruff; the dependency arrows (import-linter's contract in pyproject.toml); mypy on the package.
 lint: $(STAMP)
 	$(VENV)/bin/ruff check .
 	$(VENV)/bin/ruff format --check .
+	$(PY) tools/package_tree.py imports
+	$(PY) tools/package_tree.py types
 
 test: $(STAMP) lint
 	$(VENV)/bin/pytest

@@ -68,8 +68,9 @@ def collect_main(argv: Sequence[str] | None = None) -> int:
     make_rule(args.algo, cfg.rules)  # unknown names fail before anything is driven
     job = DriveJob(args.algo, args.iteration, args.kind, args.novice)
     hooks: dict = {}
-    if WORLDS[args.world] is not None:
-        hooks["worlds"] = _load(WORLDS[args.world])
+    factory = WORLDS[args.world]
+    if factory is not None:
+        hooks["worlds"] = _load(factory)
     live = None
     if args.expert_source == "live":
         from rgdagger.collect.human import LiveSession  # lazy: pygame-ce, an optional extra

@@ -167,6 +167,7 @@ def drive(
             )
             decision = rule.decide(ctx, query_expert, rng)
             if decision.expert_controls:
+                assert decision.expert_steer is not None  # Decision: control implies a query
                 applied = decision.expert_steer
             elif ctx.novice_mean is not None:
                 applied = ctx.novice_mean

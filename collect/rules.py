@@ -40,7 +40,7 @@ from __future__ import annotations
 
 import math
 from abc import ABC, abstractmethod
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any, ClassVar, Literal, Protocol
 
@@ -68,6 +68,13 @@ class SignalsLike(Protocol):
     def signal_lane(self) -> float: ...
     @property
     def signal_orient(self) -> float: ...
+
+
+class StepColumnSource(Protocol):
+    """Step-record columns by name: a polars frame, or a dict of lists or arrays."""
+
+    def __contains__(self, name: str, /) -> bool: ...
+    def __getitem__(self, name: str, /) -> Any: ...
 
 
 class UniformSource(Protocol):
@@ -643,9 +650,7 @@ class StepArrays:
         return len(self.iteration)
 
     @classmethod
-    def from_columns(
-        cls, columns: Mapping[str, Sequence[float | None]], iteration: int | Sequence[int]
-    ) -> StepArrays:
+    def from_columns(cls, columns: StepColumnSource, iteration: int | Sequence[int]) -> StepArrays:
         """From step-record columns (a polars frame or dict of lists; null/None -> NaN).
 
         novice_p_unsafe is read from ``novice_p_unsafe`` or else ``rule_safety``; absent: NaN.
@@ -673,7 +678,8 @@ class StepArrays:
         return cls(**arrays)
 
 
-def _float_column(values: Sequence[float | None] | np.ndarray) -> np.ndarray:
+def _float_column(values: Any) -> np.ndarray:
+    """A column (list with None, numpy array, polars Series) as float64, None/null -> NaN."""
     if isinstance(values, np.ndarray):
         return values.astype(np.float64, copy=False)
     try:

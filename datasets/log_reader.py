@@ -212,8 +212,8 @@ class LogReader:
                 reason = f"a {what} does not decode ({why[r] or 'bad'})"
                 failures.append((int(rows[r]), int(owner[r]), reason))
             owners.append((decoder, owner))
-        for _row, i, why in sorted(failures):
-            bad.setdefault(i, why)
+        for _row, i, reason in sorted(failures):
+            bad.setdefault(i, reason)
         for i, (number, _) in enumerate(batch):
             if i in bad:
                 ref = sc.chunks[number]

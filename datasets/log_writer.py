@@ -16,7 +16,7 @@ import time
 from collections.abc import Callable
 from dataclasses import replace
 from pathlib import Path
-from typing import BinaryIO
+from typing import BinaryIO, cast
 
 import numpy as np
 
@@ -79,7 +79,7 @@ class LogWriter:
         if novice is None or isinstance(novice, NoviceCheckpoint):
             ckpt = novice
         else:
-            ckpt = NoviceCheckpoint.from_path(novice)
+            ckpt = NoviceCheckpoint.from_path(Path(novice))
         sha = ckpt.sha256 if ckpt is not None else ""
         if metadata.novice_sha256 and metadata.novice_sha256 != sha:
             raise ValueError(
@@ -136,7 +136,9 @@ class LogWriter:
         pairs = {c.topic: (self._channel[c.topic], self._encoders[c.topic]) for c in channels}
         self._step_encoders = [pairs[c.topic] for c in step_write_order(channels)]
         self._track_encoders = [pairs[c.topic] for c in channels if c.per == "track"]
-        self._event_id, self._encode_event = pairs[EVENTS.topic]
+        self._event_id, encode_event = pairs[EVENTS.topic]
+        # an event always encodes (only a step's optional channels may have nothing to write)
+        self._encode_event = cast(Callable[[DriveEvent], bytes], encode_event)
         self._last_ns = 0
         self._next_step = 0
         self._tracks_begun = 0
@@ -229,7 +231,8 @@ class LogWriter:
         self._last_sim_time = sim_time
         self._advance(t)
         for cid, data in messages:
-            self._mcap.add_message(cid, track_index, t, pub, data)
+            if data is not None:  # a per-track channel with nothing for this track
+                self._mcap.add_message(cid, track_index, t, pub, data)
         self._event("track_start", t, pub, self._next_step, track.track_id, sim_time)
 
     def end_track(self, sim_time: float | None = None) -> None:

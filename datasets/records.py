@@ -171,7 +171,7 @@ def event_to_proto_bytes(ev: DriveEvent) -> bytes:
     if ev.kind not in EVENT_CODES:
         raise ValueError(f"unknown event kind {ev.kind!r} (known: {', '.join(EVENT_CODES)})")
     return pb.DriveEvent(
-        kind=EVENT_CODES[ev.kind],
+        kind=EVENT_CODES[ev.kind],  # type: ignore[arg-type]  # the stubs want the enum's NewType
         sim_time=ev.sim_time,
         track_index=ev.track_index,
         step=ev.step,

@@ -124,6 +124,7 @@ def steps_from_wire(cols: wire.WireColumns, buf) -> tuple[StepColumns, np.ndarra
             fail(np.flatnonzero(col.present), f"field {name} has wire type {col.wire_type}")
             col = None  # the schema: the type was taken from the data
         has = col.present if col is not None else np.zeros(n, dtype=bool)
+        out: np.ndarray
         if fd.type == FieldDescriptor.TYPE_DOUBLE:
             out = col.as_float64().copy() if col is not None else np.zeros(n)
             out[~has] = 0.0
@@ -132,16 +133,16 @@ def steps_from_wire(cols: wire.WireColumns, buf) -> tuple[StepColumns, np.ndarra
             if col is not None:
                 codes, payloads = wire.unique_payloads(buf, col)
                 texts = []
-                for code, raw in enumerate(payloads):
+                for code, payload in enumerate(payloads):
                     try:
-                        texts.append(raw.decode("utf-8"))
+                        texts.append(payload.decode("utf-8"))
                     except UnicodeDecodeError:
                         fail(np.flatnonzero(codes == code), f"field {name} is not UTF-8")
                         texts.append("")
                 table = np.array([*texts, ""], dtype=object)
                 out = table[codes]
         else:
-            raw = col.value if col is not None else np.zeros(n, dtype=np.uint64)
+            raw: np.ndarray = col.value if col is not None else np.zeros(n, dtype=np.uint64)
             raw = np.where(has, raw, np.uint64(0))
             if fd.type == FieldDescriptor.TYPE_BOOL:
                 out = raw != 0

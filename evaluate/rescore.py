@@ -72,7 +72,9 @@ def rescore_rule(
     starts = track_starts(track, step)
     arrays = StepArrays.from_columns(steps, iteration)
     try:
-        out = replay_arrays(rule, arrays, steps["expert_steer"], rng, z=z, track_starts=starts)
+        out = replay_arrays(
+            rule, arrays, steps["expert_steer"].to_numpy(), rng, z=z, track_starts=starts
+        )
     except RuleInputError as exc:
         raise DataError(
             f"{where}: rule {rule.name!r} cannot be applied to this log: {exc}"

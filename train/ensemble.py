@@ -40,6 +40,10 @@ _FCS = ("fc1", "fc2", "fc3", "out")
 class StackedNet(nn.Module):
     """M PilotNets with stacked weights; ``forward`` gives pre-activations (M, B)."""
 
+    out_weight: nn.Parameter
+    """(M, 1, 10): the output layer of every member (registered by name in ``__init__``)."""
+    out_bias: nn.Parameter
+
     def __init__(self, members: int) -> None:
         super().__init__()
         if members < 1:
@@ -174,7 +178,7 @@ class EnsembleNovice:
         self.device = torch.device(device)
         net = StackedNet.from_stacked(state).eval()
         if channels_last:
-            net = net.to(memory_format=torch.channels_last)
+            net = net.to(memory_format=torch.channels_last)  # type: ignore[call-overload]  # stubs omit it
         self.net = net.to(self.device)
         self._frame = torch.empty((1, *INPUT_SHAPE), dtype=torch.uint8, device="cpu")
         self._frame_np = self._frame.numpy()

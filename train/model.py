@@ -89,7 +89,7 @@ def parameter_count(model: nn.Module) -> int:
 
 def layer_shapes(model: PilotNet, frames: torch.Tensor) -> list[tuple[int, ...]]:
     """(H, W, C) after each convolution, for checking against Fig. 3.3."""
-    shapes = []
+    shapes: list[tuple[int, ...]] = []
     x = normalise(frames)
     for conv in (model.conv1, model.conv2, model.conv3, model.conv4):
         x = F.relu(conv(x))

@@ -102,7 +102,7 @@ def init_net(
         states.append(net.state_dict())
     stacked = StackedNet.from_stacked(stack_states(states))
     if cfg.channels_last:
-        stacked = stacked.to(memory_format=torch.channels_last)
+        stacked = stacked.to(memory_format=torch.channels_last)  # type: ignore[call-overload]  # stubs omit it
     return stacked.to(device), rngs
 
 

@@ -113,6 +113,7 @@ def track_from_header(f: HeaderFields, track_id: str) -> Track:
         heading = headings_of(centre)
     elif heading.shape != (len(centre),):
         raise f.fail("heading", f"must have one value per centre point ({len(centre)})")
+    assert spacing is not None  # given (uniform) or set by the resampling above
     kind = f.string("kind", default="train", choices=("base", "train", "test"))
     try:
         return Track(

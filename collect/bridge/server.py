@@ -187,6 +187,7 @@ class RemoteWorld:
 
     def expert_view(self) -> ExpertView:
         obs = self._current()
+        assert self._projection is not None  # _current() has posed the car
         return ExpertView(
             self.track, self.geometry, obs.state, self._projection, obs.time, self._applied
         )
@@ -232,6 +233,7 @@ class RemoteWorld:
         if obs.road is not None:
             index, s, road_heading = obs.road.index, obs.road.s, obs.road.road_heading
         else:
+            assert computed is not None  # no road sent: projected above
             index, s, road_heading = computed.index, computed.s, computed.road_heading
         bd = sent.get("boundary_distance", computed.boundary_distance if computed else 0.0)
         lateral = sent.get("lateral_offset", computed.lateral if computed else 0.0)
