@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import os
 import shutil
+import signal
 import socket
 import subprocess
 import sys
@@ -72,8 +73,6 @@ class Server:
 
     def stop(self) -> None:
         """Stop the server and every process it started (its whole process group)."""
-        import signal
-
         group = self.process.pid
         for sig in (signal.SIGTERM, signal.SIGKILL):
             try:
