@@ -452,7 +452,7 @@ def carracing_network_input(frame: np.ndarray, out: np.ndarray | None = None) ->
         return frame
     if frame.shape[:2] != (96, 96):
         raise ValueError(
-            f"expected CarRacing's 96x96 observation or a (66, 200, 3) frame, got {frame.shape}"
+            f"expected CarRacing's 96x96 observation or a {INPUT_SHAPE} frame, got {frame.shape}"
         )
     return cv2.resize(
         frame[: 96 - BAR_ROWS],

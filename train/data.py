@@ -92,8 +92,9 @@ class TrainingSet:
         except ValueError as exc:
             raise DataError(f"{paths['frames.npy']}: not a plain .npy array: {exc}") from None
         if frames.dtype != np.uint8 or frames.ndim != 4 or frames.shape[1:] != INPUT_SHAPE:
+            h, w, c = INPUT_SHAPE
             raise DataError(
-                f"{paths['frames.npy']}: expected uint8 (N, 66, 200, 3), "
+                f"{paths['frames.npy']}: expected uint8 (N, {h}, {w}, {c}), "
                 f"got {frames.dtype} {frames.shape}"
             )
         try:

@@ -216,8 +216,9 @@ class EnsembleNovice:
         """(B, 66, 200, 3) uint8 -> NoviceBatch of (B,) float32 arrays."""
         frames = np.asarray(frames)
         if frames.ndim != 4 or frames.shape[1:] != INPUT_SHAPE or frames.dtype != np.uint8:
+            h, w, c = INPUT_SHAPE
             raise ValueError(
-                f"novice input must be uint8 (B, 66, 200, 3), got {frames.dtype} {frames.shape}"
+                f"novice input must be uint8 (B, {h}, {w}, {c}), got {frames.dtype} {frames.shape}"
             )
         raws = []
         with torch.inference_mode():
