@@ -20,25 +20,25 @@ import tomllib
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
-PYPROJECT = ROOT / "pyproject.toml"
 
 
-def package_dirs() -> dict[str, str]:
-    """Dotted package -> folder, from pyproject.toml's ``[tool.setuptools.package-dir]``."""
-    return tomllib.loads(PYPROJECT.read_text())["tool"]["setuptools"]["package-dir"]
+def package_dirs(root: Path) -> dict[str, str]:
+    """Dotted package -> folder: ``[tool.setuptools.package-dir]`` of root's pyproject.toml."""
+    pyproject = tomllib.loads((root / "pyproject.toml").read_text())
+    return pyproject["tool"]["setuptools"]["package-dir"]
 
 
-def link_tree(dest: Path, dirs: dict[str, str]) -> None:
+def link_tree(dest: Path, root: Path, dirs: dict[str, str]) -> None:
     """Links under ``dest`` so that every mapped package sits at its dotted path."""
     for name, folder in sorted(dirs.items(), key=lambda kv: kv[0].count(".")):
         target = dest.joinpath(*name.split("."))
         if "." not in name:
             target.mkdir(parents=True)
-            for item in (ROOT / folder).iterdir():
+            for item in (root / folder).iterdir():
                 if item.name != "__pycache__":
                     (target / item.name).symlink_to(item)
         elif not target.exists():
-            target.symlink_to(ROOT / folder)
+            target.symlink_to(root / folder)
 
 
 def repo_paths(text: str, dirs: dict[str, str]) -> str:
@@ -48,27 +48,39 @@ def repo_paths(text: str, dirs: dict[str, str]) -> str:
     return text
 
 
-def command(tool: str) -> list[str]:
+def command(tool: str, root: Path) -> list[str]:
+    """The checker's command line; the root package is the one named by import-linter's
+    ``root_package`` (mypy checks that package)."""
+    pyproject = root / "pyproject.toml"
     bin_dir = Path(sys.executable).parent
     if tool == "imports":
-        return [str(bin_dir / "lint-imports"), "--no-cache", str(PYPROJECT)]
+        return [str(bin_dir / "lint-imports"), "--no-cache", str(pyproject)]
     if tool == "types":
+        package = tomllib.loads(pyproject.read_text())["tool"]["importlinter"]["root_package"]
         return [
-            sys.executable, "-m", "mypy", "--config-file", str(PYPROJECT),
-            "--cache-dir", str(ROOT / ".mypy_cache"), "-p", "rgdagger",
+            sys.executable, "-m", "mypy", "--config-file", str(pyproject),
+            "--cache-dir", str(root / ".mypy_cache"), "-p", package,
         ]  # fmt: skip
     raise SystemExit(f"usage: {sys.argv[0]} imports|types (got {tool!r})")
 
 
-def main(argv: list[str]) -> int:
-    cmd = command(argv[0] if argv else "")
-    dirs = package_dirs()
+def run(tool: str, root: Path = ROOT) -> subprocess.CompletedProcess[str]:
+    """Run ``tool`` over a link tree of ``root``'s package; its output in repository paths."""
+    cmd = command(tool, root)
+    dirs = package_dirs(root)
     with tempfile.TemporaryDirectory(prefix="rgdagger-tree-") as tmp:
-        link_tree(Path(tmp), dirs)
+        link_tree(Path(tmp), root, dirs)
         env = {**os.environ, "PYTHONPATH": tmp, "MYPYPATH": tmp, "PYTHONDONTWRITEBYTECODE": "1"}
         done = subprocess.run(cmd, cwd=tmp, env=env, capture_output=True, text=True)
-    sys.stdout.write(repo_paths(done.stdout, dirs))
-    sys.stderr.write(repo_paths(done.stderr, dirs))
+    return subprocess.CompletedProcess(
+        done.args, done.returncode, repo_paths(done.stdout, dirs), repo_paths(done.stderr, dirs)
+    )
+
+
+def main(argv: list[str]) -> int:
+    done = run(argv[0] if argv else "")
+    sys.stdout.write(done.stdout)
+    sys.stderr.write(done.stderr)
     return done.returncode
 
 
