@@ -110,7 +110,7 @@ def plan(cfg: Config, config_path: str) -> Plan:
             out: str, data_json: str, kind: str, init: str | None, common: str = common
         ) -> str:
             flags = {"single": "--members 1", "ensemble": f"--members {members}",
-                     "safe": "--members 1 --safety"}[kind]  # fmt: skip
+                     "safe": "--members 1 --safety-head"}[kind]  # fmt: skip
             warm = f" --warm-start {init}" if init and cfg.train.warm_start else ""
             deps = (data_json, stamps["train"]) + ((init,) if init and warm else ())
             targets.append(Target(

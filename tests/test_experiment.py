@@ -154,7 +154,11 @@ def test_each_algorithm_trains_the_novice_variant_of_its_spec():
     cfg = load_config(overrides=[f"experiment.algorithms={list(ALGORITHMS)}",
                                  "experiment.iterations=1"])  # fmt: skip
     p = plan(cfg, "configs/x.toml")
-    members = {"single": "--members 1", "ensemble": "--members 10", "safe": "--members 1 --safety"}
+    members = {
+        "single": "--members 1",
+        "ensemble": "--members 10",
+        "safe": "--members 1 --safety-head",
+    }
     targets = {t.path: t for t in p.targets}
     seed = f"{p.run_dir}/seed_0"
     for name, algo in ALGORITHMS.items():
@@ -162,4 +166,4 @@ def test_each_algorithm_trains_the_novice_variant_of_its_spec():
         assert base in targets[f"{seed}/{name}/iter_00/test.mcap"].deps, name
         command = targets[f"{seed}/{name}/iter_01/novice.safetensors"].command
         assert command.endswith(members[algo.variant]) or f"{members[algo.variant]} " in command
-        assert ("--safety" in command) == (algo.variant == "safe"), name
+        assert ("--safety-head" in command) == (algo.variant == "safe"), name

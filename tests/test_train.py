@@ -286,7 +286,7 @@ def test_cli_writes_checkpoint_and_card(tiny, tmp_path, capsys):
             "train.threads=1",
             "--set",
             "train.batch_size=16",
-            "--safety",
+            "--safety-head",
         ]
     )
     assert rc == 0 and out.is_file() and card_path(out).is_file()

@@ -40,7 +40,11 @@ def build_parser() -> argparse.ArgumentParser:
         help="warm start from this checkpoint, the previous iteration's (sets train.warm_start)",
     )
     p.add_argument("--seed", type=int, default=None, help="seed (the config's seed)")
-    p.add_argument("--safety", action="store_true", help="also train the SafeDAgger classifier")
+    p.add_argument(
+        "--safety-head",
+        action="store_true",
+        help="also train the SafeDAgger classifier (train.safety_head)",
+    )
     p.add_argument(
         "--random-init",
         action="store_true",
@@ -57,7 +61,7 @@ def train_main(argv: Sequence[str] | None = None) -> int:
     train_changes = {}
     if args.members is not None:
         train_changes["members"] = args.members
-    if args.safety:
+    if args.safety_head:
         train_changes["safety_head"] = True
     if args.warm_start is not None:
         train_changes["warm_start"] = True
