@@ -17,12 +17,13 @@ from __future__ import annotations
 import time
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
-from typing import Protocol
+from typing import Any, Protocol
 
 import numpy as np
 
 from rgdagger.collect.experts import Expert, ExpertView
-from rgdagger.collect.rules import Decision, Rule, RuleContext
+from rgdagger.collect.rules import Decision, Rule, RuleContext, SignalsLike
+from rgdagger.collect.vehicle import VehicleState
 from rgdagger.collect.world import World
 from rgdagger.datasets.control import ExpertTime, control_switches, expert_time
 from rgdagger.datasets.log import DriveEvent, LogWriter, StepRecord
@@ -102,6 +103,20 @@ class DriveSummary:
             f"falls {self.falls}, control switches {self.switches}"
         )
 
+    def end_track(self, track_id: str, steps: int, falls: int, first_step: int) -> None:
+        """Count one finished track (its steps are ``first_step`` on)."""
+        self.tracks += 1
+        self.per_track.append(
+            {
+                "track_id": track_id,
+                "steps": steps,
+                "falls": falls,
+                "expert_steps": expert_time(
+                    self.expert[first_step:], self.queried[first_step:]
+                ).expert_steps,
+            }
+        )
+
 
 ProgressHook = Callable[[DriveSummary], None]
 
@@ -131,115 +146,177 @@ def drive(
     """
     summary = DriveSummary(dt=dt)
     t0_wall = time.perf_counter()
-    step = 0
+    loop = _Loop(
+        dt=dt, rule=rule, expert=expert, novice=novice, iteration=iteration, rng=rng,
+        expert_rng=expert_rng, writer=writer, on_step=on_step, clock=clock, pace=pace,
+        summary=summary,
+    )  # fmt: skip
     sim_offset = 0.0
     for track_index, world in enumerate(worlds):
+        sim_offset = loop.drive_track(track_index, world, sim_offset)
+    summary.wall_seconds = time.perf_counter() - t0_wall
+    return summary
+
+
+@dataclass
+class _Loop:
+    """One drive's fixed parts (what every step reads) and its global step counter."""
+
+    dt: float
+    rule: Rule
+    expert: Expert
+    novice: NoviceLike | None
+    iteration: int
+    rng: np.random.Generator
+    expert_rng: np.random.Generator
+    writer: LogWriter | None
+    on_step: ProgressHook | None
+    clock: Callable[[], float]
+    pace: Callable[[float], None] | None
+    summary: DriveSummary
+    step: int = 0
+    """The drive's next step (global across tracks)."""
+
+    def drive_track(self, track_index: int, world: World, sim_offset: float) -> float:
+        """Drive ``world`` to its end from ``sim_offset`` on the log's clock; the sim time at
+        its end (where the next track starts)."""
+        dt, rule, novice, writer = self.dt, self.rule, self.novice, self.writer
+        summary = self.summary
         track = world.track
         obs = world.reset()
         state, signals = obs.state, obs.signals
-        expert.reset(track, expert_rng)
+        self.expert.reset(track, self.expert_rng)
         if writer is not None:
             writer.begin_track(track, track_index, sim_offset)
         expert_in_control = False
-        first_step = step
+        first_step = self.step
         track_steps = track_falls = 0
         while True:
             sim_time = sim_offset + track_steps * dt
             frame = world.render()
             out = novice.predict(world.network_input(frame)) if novice is not None else None
-            view = world.expert_view()
-            asked: list[float] = []
-
-            def query_expert(view: ExpertView = view, asked: list[float] = asked) -> float:
-                if not asked:
-                    asked.append(float(expert.act(view, True)))
-                return asked[0]
-
-            ctx = RuleContext(
-                iteration=iteration,
-                signals=signals,
-                novice_mean=None if out is None else float(out.mean),
-                novice_var=None if out is None or out.var is None else float(out.var),
-                novice_p_unsafe=None
-                if out is None or out.p_unsafe is None
-                else float(out.p_unsafe),
-                expert_in_control=expert_in_control,
-            )
-            decision = rule.decide(ctx, query_expert, rng)
-            if decision.expert_controls:
-                assert decision.expert_steer is not None  # Decision: control implies a query
-                applied = decision.expert_steer
-            elif ctx.novice_mean is not None:
-                applied = ctx.novice_mean
-            else:
-                raise RuntimeError(f"rule {rule.name!r} gave control to a missing novice")
-            applied = min(1.0, max(-1.0, float(applied)))
+            query_expert = _query_once(self.expert, world.expert_view())
+            ctx = _rule_context(self.iteration, signals, out, expert_in_control)
+            decision = rule.decide(ctx, query_expert, self.rng)
+            applied = _applied_steer(rule, decision, ctx)
             result = world.step(applied)
             if writer is not None:
-                writer.write_step(
-                    StepRecord(
-                        track_index=track_index,
-                        track_id=track.track_id,
-                        step=step,
-                        track_step=track_steps,
-                        sim_time=sim_time,
-                        controller=decision.controller,
-                        expert_queried=decision.expert_queried,
-                        expert_steer=decision.expert_steer,
-                        novice_mean=ctx.novice_mean,
-                        novice_var=ctx.novice_var,
-                        novice_p_unsafe=ctx.novice_p_unsafe,
-                        applied_steer=applied,
-                        boundary_distance=signals.boundary_distance,
-                        lateral_offset=signals.lateral_offset,
-                        heading_error=signals.heading_error,
-                        signal_lane=signals.signal_lane,
-                        signal_orient=signals.signal_orient,
-                        **decision.inputs.as_record(),
-                        x=state.x,
-                        y=state.y,
-                        yaw=state.yaw,
-                        speed=state.speed,
-                        fall=result.fall,
-                        wall_time=clock(),
-                    ),
-                    frame,
-                )
-                if result.fall:
-                    writer.write_event(
-                        DriveEvent(
-                            "reset",
-                            sim_time + dt,
-                            track_index,
-                            step,
-                            "back on the centreline, parallel to the road",
-                        )
-                    )
+                record = _step_record(
+                    track_index, track.track_id, self.step, track_steps, sim_time,
+                    ctx, decision, applied, state, result.fall, self.clock(),
+                )  # fmt: skip
+                _log_step(writer, record, frame, dt)
             expert_in_control = decision.expert_controls
             summary.add_step(track_index, decision, result.fall)
             track_falls += result.fall
             track_steps += 1
-            step += 1
-            if pace is not None:
-                pace(sim_time)
-            if on_step is not None:
-                on_step(summary)
+            self.step += 1
+            if self.pace is not None:
+                self.pace(sim_time)
+            if self.on_step is not None:
+                self.on_step(summary)
             state, signals = result.state, result.signals
             if result.done:
                 break
-        sim_offset += track_steps * dt
+        sim_end = sim_offset + track_steps * dt
         if writer is not None:
-            writer.end_track(sim_offset)
-        summary.tracks += 1
-        summary.per_track.append(
-            {
-                "track_id": track.track_id,
-                "steps": track_steps,
-                "falls": track_falls,
-                "expert_steps": expert_time(
-                    summary.expert[first_step:], summary.queried[first_step:]
-                ).expert_steps,
-            }
+            writer.end_track(sim_end)
+        summary.end_track(track.track_id, track_steps, track_falls, first_step)
+        return sim_end
+
+
+def _query_once(expert: Expert, view: ExpertView) -> Callable[[], float]:
+    """The step's ``query_expert`` for the rule: asks ``expert`` (engaged) at most once."""
+    asked: list[float] = []
+
+    def query_expert() -> float:
+        if not asked:
+            asked.append(float(expert.act(view, True)))
+        return asked[0]
+
+    return query_expert
+
+
+def _rule_context(
+    iteration: int, signals: SignalsLike, out: Any, expert_in_control: bool
+) -> RuleContext:
+    """What the rule sees of one step: the signals and the novice's output (``out``, None
+    without a novice) as floats, None where the novice has no variance or P(unsafe)."""
+    return RuleContext(
+        iteration=iteration,
+        signals=signals,
+        novice_mean=None if out is None else float(out.mean),
+        novice_var=None if out is None or out.var is None else float(out.var),
+        novice_p_unsafe=None if out is None or out.p_unsafe is None else float(out.p_unsafe),
+        expert_in_control=expert_in_control,
+    )
+
+
+def _applied_steer(rule: Rule, decision: Decision, ctx: RuleContext) -> float:
+    """The steering the car gets: the controller's, clipped to [-1, 1]."""
+    if decision.expert_controls:
+        assert decision.expert_steer is not None  # Decision: control implies a query
+        applied = decision.expert_steer
+    elif ctx.novice_mean is not None:
+        applied = ctx.novice_mean
+    else:
+        raise RuntimeError(f"rule {rule.name!r} gave control to a missing novice")
+    return min(1.0, max(-1.0, float(applied)))
+
+
+def _step_record(
+    track_index: int,
+    track_id: str,
+    step: int,
+    track_step: int,
+    sim_time: float,
+    ctx: RuleContext,
+    decision: Decision,
+    applied: float,
+    state: VehicleState,
+    fall: bool,
+    wall_time: float,
+) -> StepRecord:
+    """The log's record of one step: ``state`` and ``ctx`` as the rule saw them before it."""
+    signals = ctx.signals
+    return StepRecord(
+        track_index=track_index,
+        track_id=track_id,
+        step=step,
+        track_step=track_step,
+        sim_time=sim_time,
+        controller=decision.controller,
+        expert_queried=decision.expert_queried,
+        expert_steer=decision.expert_steer,
+        novice_mean=ctx.novice_mean,
+        novice_var=ctx.novice_var,
+        novice_p_unsafe=ctx.novice_p_unsafe,
+        applied_steer=applied,
+        boundary_distance=signals.boundary_distance,
+        lateral_offset=signals.lateral_offset,
+        heading_error=signals.heading_error,
+        signal_lane=signals.signal_lane,
+        signal_orient=signals.signal_orient,
+        **decision.inputs.as_record(),
+        x=state.x,
+        y=state.y,
+        yaw=state.yaw,
+        speed=state.speed,
+        fall=fall,
+        wall_time=wall_time,
+    )
+
+
+def _log_step(writer: LogWriter, record: StepRecord, frame: np.ndarray, dt: float) -> None:
+    """Write the step and its frame; after a fall, the reset event at the step's end."""
+    writer.write_step(record, frame)
+    if record.fall:
+        writer.write_event(
+            DriveEvent(
+                "reset",
+                record.sim_time + dt,
+                record.track_index,
+                record.step,
+                "back on the centreline, parallel to the road",
+            )
         )
-    summary.wall_seconds = time.perf_counter() - t0_wall
-    return summary
