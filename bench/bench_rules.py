@@ -12,7 +12,9 @@ from __future__ import annotations
 import numpy as np
 
 from bench import median_time
-from rgdagger.collect.rules import RULES, RuleContext, StepArrays, make_rule, replay_arrays
+from rgdagger.collect.rule_arrays import replay_arrays
+from rgdagger.collect.rule_types import RuleContext, StepArrays
+from rgdagger.collect.rules import RULES, make_rule
 
 # The scalar per-step replay is test support (the reference the tests pin replay_arrays to);
 # it lives in the tests, which `python -m bench` reaches from the repository root.

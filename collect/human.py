@@ -47,7 +47,7 @@ import pygame
 from rgdagger.algorithms import Algorithm, LabelSteps, NoviceVariant
 from rgdagger.collect.camera import Camera
 from rgdagger.collect.experts import ExpertView
-from rgdagger.collect.rules import Decision, Rule, RuleContext, UniformSource
+from rgdagger.collect.rule_types import Decision, Rule, RuleContext, UniformSource
 from rgdagger.collect.vehicle import VehicleState, bicycle_step
 from rgdagger.config import Config
 from rgdagger.datasets.track import Track

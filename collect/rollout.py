@@ -22,7 +22,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from rgdagger.collect.experts import Expert, ExpertView
-from rgdagger.collect.rules import Decision, Rule, RuleContext, SignalsLike
+from rgdagger.collect.rule_types import Decision, Rule, RuleContext, SignalsLike
 from rgdagger.collect.vehicle import VehicleState
 from rgdagger.collect.world import World
 from rgdagger.datasets.control import ExpertTime, control_switches, expert_time

@@ -28,160 +28,37 @@ Contracts every rule keeps:
 What a rule is lives on it: ``Rule.spec``, its entry in :data:`rgdagger.algorithms.ALGORITHMS`,
 gives its ``name``, display ``title``, novice ``variant`` and ``label_steps``.
 
-Offline re-scoring (what another rule or other hyperparameters would have decided on the
-logged states; no re-simulation): :func:`replay_arrays` over step-record columns
-(:class:`StepArrays`), through each rule's vectorised :meth:`Rule.decide_arrays`, which gives
-the decisions ``decide`` gives step by step with ``expert_in_control`` threaded from them (the
-tests pin the two together with a scalar reference replay, ``tests/rule_replay.py``).
-Expert time and control switches are counted by ``rgdagger.datasets.control``.
+Offline re-scoring runs each rule's vectorised :meth:`Rule.decide_arrays` through
+``rgdagger.collect.rule_arrays.replay_arrays``; the scalar and column forms of each comparison
+sit side by side here. The interface (:class:`Rule`, :class:`RuleContext`, :class:`Decision`,
+...) is ``rgdagger.collect.rule_types``.
 """
 
 from __future__ import annotations
 
 import math
-from abc import ABC, abstractmethod
-from collections.abc import Callable, Sequence
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any, ClassVar, Literal, Protocol
+from typing import ClassVar
 
 import numpy as np
 
-from rgdagger.algorithms import ALGORITHMS, TEST_DRIVE, Algorithm, LabelSteps, NoviceVariant
+from rgdagger.algorithms import ALGORITHMS, TEST_DRIVE, Algorithm
+from rgdagger.collect.rule_arrays import first_bad
+from rgdagger.collect.rule_types import (
+    NO_INPUTS,
+    Decision,
+    Rule,
+    RuleArrays,
+    RuleContext,
+    RuleInputError,
+    RuleInputs,
+    SignalsLike,
+    StepArrays,
+    UniformSource,
+)
 from rgdagger.config.collect import RulesConfig
-from rgdagger.errors import ConfigError, DataError, RgDaggerError
-
-
-class RuleInputError(RgDaggerError, ValueError):
-    """A step's inputs do not fit the rule: NaN, out of range, or a needed novice output missing."""
-
-
-class SignalsLike(Protocol):
-    """What a rule reads of the step's safety signals (``rgdagger.collect.signals.Signals``)."""
-
-    @property
-    def boundary_distance(self) -> float: ...
-    @property
-    def lateral_offset(self) -> float: ...
-    @property
-    def heading_error(self) -> float: ...
-    @property
-    def signal_lane(self) -> float: ...
-    @property
-    def signal_orient(self) -> float: ...
-
-
-class StepColumnSource(Protocol):
-    """Step-record columns by name: a polars frame, or a dict of lists or arrays."""
-
-    def __contains__(self, name: str, /) -> bool: ...
-    def __getitem__(self, name: str, /) -> Any: ...
-
-
-class UniformSource(Protocol):
-    """Source of z ~ U(0, 1): a ``numpy.random.Generator``, or logged draws handed back."""
-
-    def random(self) -> float: ...
-
-
-def _check_optional(name: str, value: float | None, low: float, high: float) -> None:
-    if value is not None and not (math.isfinite(value) and low <= value <= high):
-        raise RuleInputError(
-            f"{name} must be finite and in [{low}, {high}] (or None), got {value!r}"
-        )
-
-
-@dataclass(frozen=True, slots=True)
-class RuleContext:
-    """Everything a rule may look at for one control step (no images, no I/O)."""
-
-    iteration: int
-    """DAgger iteration i (0: the base drive)."""
-    signals: SignalsLike
-    """The step's safety signals and the geometry they come from (heading error in rad)."""
-    novice_mean: float | None = None
-    """The novice's steering (ensemble mean); None when there is no novice (iteration 0)."""
-    novice_var: float | None = None
-    """Variance of the novice's steering (ensembles, MC dropout); None when it has none."""
-    novice_p_unsafe: float | None = None
-    """SafeDAgger: the safety classifier's probability that the novice deviates beyond τ."""
-    expert_in_control: bool = False
-    """Who controlled at the previous step (False at a track's first step); HG's hysteresis."""
-
-    def __post_init__(self) -> None:
-        if isinstance(self.iteration, bool) or not isinstance(self.iteration, (int, np.integer)):
-            raise RuleInputError(f"iteration must be an integer, got {self.iteration!r}")
-        if self.iteration < 0:
-            raise RuleInputError(f"iteration must be >= 0, got {self.iteration}")
-        _check_optional("novice_mean", self.novice_mean, -math.inf, math.inf)
-        _check_optional("novice_var", self.novice_var, 0.0, math.inf)
-        _check_optional("novice_p_unsafe", self.novice_p_unsafe, 0.0, 1.0)
-
-
-@dataclass(frozen=True, slots=True)
-class RuleInputs:
-    """The numbers a rule compared (logged as the step record's ``rule_*`` fields)."""
-
-    z: float | None = None
-    """The uniform draw (vanilla, rg, rg_doubt)."""
-    beta: float | None = None
-    """Vanilla: β_i = λ^i β0."""
-    discrepancy: float | None = None
-    """Ensemble: ‖mean − a_exp‖²."""
-    doubt: float | None = None
-    """Ensemble, rg_doubt: the novice's variance."""
-    p: float | None = None
-    """rg: max(signalLane, signalOrient); rg_doubt: that times the familiarity factor."""
-    safety: float | None = None
-    """Safe: the classifier's P(unsafe)."""
-
-    def as_record(self) -> dict[str, float | None]:
-        """The step record's field names: rule_z, rule_beta, ..., rule_safety."""
-        return {
-            "rule_z": self.z,
-            "rule_beta": self.beta,
-            "rule_discrepancy": self.discrepancy,
-            "rule_doubt": self.doubt,
-            "rule_p": self.p,
-            "rule_safety": self.safety,
-        }
-
-
-NO_INPUTS = RuleInputs()
-
-
-@dataclass(frozen=True, slots=True)
-class Decision:
-    """Who drives this step and what the rule knew."""
-
-    expert_controls: bool
-    """The expert's action is applied (t_full)."""
-    expert_queried: bool
-    """The expert was asked for its action (t_limited); always true when it controls."""
-    expert_steer: float | None
-    """The expert's steering when queried, else None (never 0 as a stand-in)."""
-    inputs: RuleInputs = NO_INPUTS
-    """The numbers the rule compared."""
-
-    def __post_init__(self) -> None:
-        if self.expert_queried != (self.expert_steer is not None):
-            raise ValueError("expert_steer must be given exactly when the expert was queried")
-        if self.expert_controls and not self.expert_queried:
-            raise ValueError("the expert cannot control without being queried")
-
-    @property
-    def t_full(self) -> bool:
-        """This step counts towards the expert's full-control time."""
-        return self.expert_controls
-
-    @property
-    def t_limited(self) -> bool:
-        """This step counts towards the expert's limited-control (queried) time."""
-        return self.expert_queried
-
-    @property
-    def controller(self) -> Literal["expert", "novice"]:
-        """The step record's ``controller`` value."""
-        return "expert" if self.expert_controls else "novice"
+from rgdagger.errors import ConfigError
 
 
 def _ask(query_expert: Callable[[], float]) -> float:
@@ -208,93 +85,27 @@ def _finite(name: str, value: float) -> float:
     return float(value)
 
 
-RuleArrays = tuple[np.ndarray, np.ndarray, dict[str, np.ndarray]]
-"""What :meth:`Rule.decide_arrays` returns: (expert controls, expert queried, inputs by
-:class:`RuleInputs` field name), one entry per step."""
+# the same checks over columns (decide_arrays), beside their per-step twins
 
 
-class Rule(ABC):
-    """Base of the decision rules: what the rule is (its ``spec``), what the collection loop
-    validates the novice against, and the two ways of deciding (per step, vectorised).
+def _hits_arrays(z: np.ndarray, p: np.ndarray) -> np.ndarray:
+    return (p > 0.0) & (z <= p)
 
-    A concrete rule sets ``spec``, its entry in :data:`rgdagger.algorithms.ALGORITHMS` (or
-    :data:`~rgdagger.algorithms.TEST_DRIVE`); ``name``, ``title``, ``variant`` and
-    ``label_steps`` are read from it when the class is made.
-    """
 
-    __slots__ = ()
-    spec: ClassVar[Algorithm]
-    """The algorithm this rule decides for: name, display title, novice variant, labels."""
-    name: ClassVar[str]
-    """The config's and ``--algo``'s value (``spec.name``)."""
-    title: ClassVar[str]
-    """Display name in tables and plots (``spec.title``)."""
-    variant: ClassVar[NoviceVariant]
-    """The novice it drives with: single, ensemble or safe (``spec.variant``)."""
-    label_steps: ClassVar[LabelSteps] = "expert_controlled"
-    """Which steps become training labels: all queried ones, or only the expert-controlled
-    (``spec.label_steps``; a rule without a spec, e.g. a test's, keeps the expert's)."""
-    needs_novice: ClassVar[bool] = True
-    """The novice drives at some steps, so every step needs its mean."""
-    needs_novice_variance: ClassVar[bool] = False
-    """Needs ``novice_var`` (an ensemble or MC-dropout novice)."""
-    needs_novice_p_unsafe: ClassVar[bool] = False
-    """Needs ``novice_p_unsafe`` (a novice with a safety classifier)."""
-    draws_per_step: ClassVar[int] = 0
-    """Uniform draws taken from the rng at every step."""
+def _probability_column(steps: StepArrays, name: str) -> np.ndarray:
+    arr = getattr(steps, name)
+    i = first_bad(~((arr >= 0.0) & (arr <= 1.0)))
+    if i is not None:
+        raise RuleInputError(f"step {i}: signals.{name} must be in [0, 1], got {arr[i]!r}")
+    return arr
 
-    def __init_subclass__(cls, **kwargs: Any) -> None:
-        super().__init_subclass__(**kwargs)
-        spec = cls.__dict__.get("spec")
-        if isinstance(spec, Algorithm):  # a wrapper (the live human's) reads its rule's instead
-            cls.name, cls.title = spec.name, spec.title
-            cls.variant, cls.label_steps = spec.variant, spec.label_steps
 
-    @classmethod
-    def from_config(cls, cfg: RulesConfig) -> Rule:
-        """The rule with its hyperparameters from the ``[rules]`` config section."""
-        return cls()
-
-    @abstractmethod
-    def decide(
-        self, ctx: RuleContext, query_expert: Callable[[], float], rng: UniformSource
-    ) -> Decision:
-        """Who controls this step; calls ``query_expert`` at most once."""
-
-    @abstractmethod
-    def decide_arrays(
-        self, steps: StepArrays, expert: np.ndarray, z: np.ndarray, starts: np.ndarray
-    ) -> RuleArrays:
-        """:meth:`decide` over logged steps at once, with the same decisions.
-
-        ``expert``: the expert's logged steering per step (NaN where it was not queried),
-        ``z``: the step's uniform draw (NaN for rules that draw none), ``starts``: the
-        first step of each track (True at step 0). Returns (controls, queried, inputs by
-        :class:`RuleInputs` field name). Call it through :func:`replay_arrays`, which checks
-        the columns and the labels the rule needs.
-        """
-
-    def keeps_label(self, decision: Decision) -> bool:
-        """Whether this step's expert label goes into the training data."""
-        if self.label_steps == "queried":
-            return decision.expert_queried
-        return decision.expert_controls
-
-    def _mean(self, ctx: RuleContext) -> float:
-        if ctx.novice_mean is None:
-            raise RuleInputError(
-                f"rule {self.name!r} needs the novice's steering at every step "
-                f"(iteration {ctx.iteration}: novice_mean is None)"
-            )
-        return float(ctx.novice_mean)
-
-    def _var(self, ctx: RuleContext) -> float:
-        if ctx.novice_var is None:
-            raise RuleInputError(
-                f"rule {self.name!r} needs the novice's variance (an ensemble or MC-dropout "
-                f"novice); novice_var is None at iteration {ctx.iteration}"
-            )
-        return float(ctx.novice_var)
+def _finite_column(steps: StepArrays, name: str) -> np.ndarray:
+    arr = getattr(steps, name)
+    i = first_bad(~np.isfinite(arr))
+    if i is not None:
+        raise RuleInputError(f"step {i}: signals.{name} must be finite, got {arr[i]!r}")
+    return arr
 
 
 @dataclass(frozen=True, slots=True)
@@ -391,6 +202,12 @@ def _rg_probability(signals: SignalsLike) -> float:
     lane = _probability("signal_lane", signals.signal_lane)
     orient = _probability("signal_orient", signals.signal_orient)
     return lane if lane >= orient else orient
+
+
+def _rg_probability_arrays(steps: StepArrays) -> np.ndarray:
+    lane = _probability_column(steps, "signal_lane")
+    orient = _probability_column(steps, "signal_orient")
+    return np.maximum(lane, orient)
 
 
 @dataclass(frozen=True, slots=True)
@@ -626,213 +443,3 @@ def check_novice(
         missing.append("a safety classifier's P(unsafe)")
     if missing:
         raise ConfigError(f"{where}: rule {rule.name!r} needs {' and '.join(missing)}")
-
-
-# ---------------------------------------------------------------- vectorised re-scoring
-
-_NAN = float("nan")
-
-
-@dataclass(frozen=True)
-class StepArrays:
-    """Logged steps as float64 columns (NaN = missing), for vectorised re-scoring."""
-
-    iteration: np.ndarray
-    lateral_offset: np.ndarray
-    heading_error: np.ndarray
-    signal_lane: np.ndarray
-    signal_orient: np.ndarray
-    novice_mean: np.ndarray
-    novice_var: np.ndarray
-    novice_p_unsafe: np.ndarray
-
-    def __len__(self) -> int:
-        return len(self.iteration)
-
-    @classmethod
-    def from_columns(cls, columns: StepColumnSource, iteration: int | Sequence[int]) -> StepArrays:
-        """From step-record columns (a polars frame or dict of lists; null/None -> NaN).
-
-        novice_p_unsafe is read from ``novice_p_unsafe`` or else ``rule_safety``; absent: NaN.
-        """
-        names = ("lateral_offset", "heading_error", "signal_lane", "signal_orient",
-                 "novice_mean", "novice_var")  # fmt: skip
-        arrays: dict[str, np.ndarray] = {}
-        for name in names:
-            if name not in columns:
-                raise DataError(f"replay: the steps lack column {name!r}")
-            arrays[name] = _float_column(columns[name])
-        n = len(arrays["lateral_offset"])
-        p_name = next((c for c in ("novice_p_unsafe", "rule_safety") if c in columns), None)
-        arrays["novice_p_unsafe"] = (
-            _float_column(columns[p_name]) if p_name is not None else np.full(n, _NAN)
-        )
-        if isinstance(iteration, int):
-            arrays["iteration"] = np.full(n, iteration, dtype=np.int64)
-        else:
-            arrays["iteration"] = np.asarray(iteration, dtype=np.int64)
-        if any(len(a) != n for a in arrays.values()):
-            raise DataError("replay: step columns differ in length")
-        if n and arrays["iteration"].min() < 0:
-            raise RuleInputError("replay: iteration must be >= 0")
-        return cls(**arrays)
-
-
-def _float_column(values: Any) -> np.ndarray:
-    """A column (list with None, numpy array, polars Series) as float64, None/null -> NaN."""
-    if isinstance(values, np.ndarray):
-        return values.astype(np.float64, copy=False)
-    try:
-        return np.asarray(values, dtype=np.float64)
-    except TypeError:  # a list with None
-        return np.array([_NAN if v is None else v for v in values], dtype=np.float64)
-
-
-@dataclass(frozen=True)
-class ArrayDecisions:
-    """A rule's decisions over logged steps, one entry per step (NaN: the rule has no value)."""
-
-    expert_controls: np.ndarray
-    expert_queried: np.ndarray
-    expert_steer: np.ndarray
-    labels_kept: np.ndarray
-    z: np.ndarray
-    beta: np.ndarray
-    discrepancy: np.ndarray
-    doubt: np.ndarray
-    p: np.ndarray
-    safety: np.ndarray
-
-    def __len__(self) -> int:
-        return len(self.expert_controls)
-
-    def decisions(self) -> list[Decision]:
-        """The same decisions as :class:`Decision` objects (what ``decide`` gives per step)."""
-
-        def opt(a: np.ndarray) -> list[float | None]:
-            return [None if math.isnan(v) else v for v in a.tolist()]
-
-        inputs = zip(*(opt(getattr(self, f)) for f in _INPUT_NAMES), strict=True)
-        return [
-            Decision(c, q, None if math.isnan(s) else s, RuleInputs(*i))
-            for c, q, s, i in zip(
-                self.expert_controls.tolist(),
-                self.expert_queried.tolist(),
-                self.expert_steer.tolist(),
-                inputs,
-                strict=True,
-            )
-        ]
-
-
-_INPUT_NAMES = ("z", "beta", "discrepancy", "doubt", "p", "safety")
-
-
-def _hits_arrays(z: np.ndarray, p: np.ndarray) -> np.ndarray:
-    return (p > 0.0) & (z <= p)
-
-
-def _first_bad(bad: np.ndarray) -> int | None:
-    idx = np.flatnonzero(bad)
-    return int(idx[0]) if idx.size else None
-
-
-def _probability_column(steps: StepArrays, name: str) -> np.ndarray:
-    arr = getattr(steps, name)
-    i = _first_bad(~((arr >= 0.0) & (arr <= 1.0)))
-    if i is not None:
-        raise RuleInputError(f"step {i}: signals.{name} must be in [0, 1], got {arr[i]!r}")
-    return arr
-
-
-def _finite_column(steps: StepArrays, name: str) -> np.ndarray:
-    arr = getattr(steps, name)
-    i = _first_bad(~np.isfinite(arr))
-    if i is not None:
-        raise RuleInputError(f"step {i}: signals.{name} must be finite, got {arr[i]!r}")
-    return arr
-
-
-def _rg_probability_arrays(steps: StepArrays) -> np.ndarray:
-    lane = _probability_column(steps, "signal_lane")
-    orient = _probability_column(steps, "signal_orient")
-    return np.maximum(lane, orient)
-
-
-def _check_novice_columns(rule: Rule, steps: StepArrays) -> None:
-    checks = [
-        (rule.needs_novice, "novice_mean", np.isfinite(steps.novice_mean)),
-        (rule.needs_novice_variance, "novice_var", steps.novice_var >= 0.0),
-        (rule.needs_novice_p_unsafe, "novice_p_unsafe",
-         (steps.novice_p_unsafe >= 0.0) & (steps.novice_p_unsafe <= 1.0)),
-    ]  # fmt: skip
-    for needed, name, ok in checks:
-        i = _first_bad(~ok) if needed else None
-        if i is not None:
-            raise RuleInputError(
-                f"step {i}: rule {rule.name!r} needs {name} at every step, got "
-                f"{getattr(steps, name)[i]!r}"
-            )
-
-
-def replay_arrays(
-    rule: Rule,
-    steps: StepArrays,
-    expert_steer: Sequence[float | None] | np.ndarray,
-    rng: np.random.Generator | None = None,
-    *,
-    z: Sequence[float] | np.ndarray | None = None,
-    track_starts: Sequence[bool] | np.ndarray | None = None,
-) -> ArrayDecisions:
-    """``rule`` applied to logged steps: its decisions, from columns instead of objects.
-
-    The same decisions as ``rule.decide`` step by step, with ``expert_in_control`` threaded
-    from the replayed decisions (reset at step 0 and at ``track_starts``), not taken from the
-    log. Draws: ``z`` if given (e.g. the logged rule_z column), else
-    ``rng.random(len(steps))``, which yields the same values as that many scalar draws, so a
-    seed reproduces the collection loop exactly. A NaN expert label raises DataError only at
-    a step where the rule queries the expert.
-    """
-    n = len(steps)
-    expert = _float_column(expert_steer)
-    if len(expert) != n:
-        raise DataError(f"replay: {n} steps but {len(expert)} expert actions")
-    starts = np.zeros(n, dtype=bool)
-    if track_starts is not None:
-        starts = np.asarray(track_starts, dtype=bool).copy()
-        if len(starts) != n:
-            raise DataError(f"replay: {n} steps but {len(starts)} track starts")
-    if n:
-        starts[0] = True
-    draws = np.full(n, _NAN)
-    if rule.draws_per_step:
-        if z is not None:
-            draws = _float_column(z)
-            if len(draws) != n:
-                raise DataError(f"replay: {n} steps but {len(draws)} logged z values")
-            if np.isnan(draws).any():
-                raise DataError(
-                    f"replay: logged z is missing at step {_first_bad(np.isnan(draws))}"
-                )
-        elif rng is not None:
-            draws = rng.random(n)
-        else:
-            raise ValueError(f"rule {rule.name!r} draws z: pass rng or z")
-    _check_novice_columns(rule, steps)
-    controls, queried, inputs = rule.decide_arrays(steps, expert, draws, starts)
-    i = _first_bad(queried & np.isnan(expert))
-    if i is not None:
-        raise DataError(
-            f"step {i} has no logged expert label, but rule {rule.name!r} queries the expert there"
-        )
-    i = _first_bad(queried & ~((expert >= -1.0) & (expert <= 1.0)))
-    if i is not None:
-        raise RuleInputError(f"step {i}: the expert's steering must be in [-1, 1], got {expert[i]}")
-    none = np.full(n, _NAN)
-    return ArrayDecisions(
-        expert_controls=controls,
-        expert_queried=queried,
-        expert_steer=np.where(queried, expert, _NAN),
-        labels_kept=queried.copy() if rule.label_steps == "queried" else controls.copy(),
-        **{name: inputs.get(name, none) for name in _INPUT_NAMES},
-    )

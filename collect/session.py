@@ -20,7 +20,8 @@ from rgdagger.algorithms import BASE
 from rgdagger.collect.camera import Camera
 from rgdagger.collect.experts import Expert, make_expert
 from rgdagger.collect.rollout import DriveSummary, drive
-from rgdagger.collect.rules import NoviceOnly, Rule, check_novice, make_rule
+from rgdagger.collect.rule_types import Rule
+from rgdagger.collect.rules import NoviceOnly, check_novice, make_rule
 from rgdagger.collect.tracks import make_track
 from rgdagger.collect.world import SimWorld, World
 from rgdagger.config import Config, config_dict

@@ -22,7 +22,8 @@ from dataclasses import dataclass
 import numpy as np
 import polars as pl
 
-from rgdagger.collect.rules import Rule, RuleInputError, StepArrays, replay_arrays
+from rgdagger.collect.rule_arrays import replay_arrays
+from rgdagger.collect.rule_types import Rule, RuleInputError, StepArrays
 from rgdagger.datasets.control import (
     ExpertTime,
     Switches,

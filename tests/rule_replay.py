@@ -1,7 +1,7 @@
 """The scalar reference replay: a decision rule applied step by step to logged steps.
 
 Test support (and the per-step baseline ``bench/bench_rules.py`` times): the package re-scores
-with the vectorised ``rgdagger.collect.rules.replay_arrays``; the tests pin it to this loop
+with the vectorised ``rgdagger.collect.rule_arrays.replay_arrays``; the tests pin it to this loop
 over ``Rule.decide``, which threads ``expert_in_control`` from the replayed decisions the way
 the collection loop does. Counts go through ``rgdagger.datasets.control``, the one definition
 of expert time and control switches.
@@ -14,7 +14,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from rgdagger.collect.rules import Decision, Rule, RuleContext, UniformSource
+from rgdagger.collect.rule_types import Decision, Rule, RuleContext, UniformSource
 from rgdagger.datasets.control import ExpertTime, Switches, control_switches, expert_time
 from rgdagger.errors import DataError
 

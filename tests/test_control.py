@@ -9,7 +9,8 @@ import polars as pl
 import pytest
 
 from rgdagger.collect.rollout import DriveSummary
-from rgdagger.collect.rules import HGDAgger, RuleContext
+from rgdagger.collect.rule_types import RuleContext
+from rgdagger.collect.rules import HGDAgger
 from rgdagger.collect.signals import Signals
 from rgdagger.datasets.control import control_switches, expert_time, track_starts
 from rgdagger.datasets.log import LogReader, LogWriter

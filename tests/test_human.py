@@ -26,7 +26,8 @@ from rgdagger.collect.human import (
     beep_samples,
     gamepad_steer,
 )
-from rgdagger.collect.rules import NO_INPUTS, Decision, Rule, check_novice, make_rule
+from rgdagger.collect.rule_types import NO_INPUTS, Decision, Rule
+from rgdagger.collect.rules import check_novice, make_rule
 from rgdagger.collect.session import DriveJob, rule_rng, run_drive
 from rgdagger.collect.vehicle import VehicleState, bicycle_step
 from rgdagger.config import load_config

@@ -10,25 +10,27 @@ import pytest
 
 from rgdagger import configlib
 from rgdagger.algorithms import ALGORITHMS, TEST_DRIVE
+from rgdagger.collect.rule_arrays import replay_arrays
+from rgdagger.collect.rule_types import (
+    Decision,
+    Rule,
+    RuleContext,
+    RuleInputError,
+    RuleInputs,
+    StepArrays,
+)
 from rgdagger.collect.rules import (
     RULES,
     BehaviorCloning,
-    Decision,
     EnsembleDAgger,
     HGDAgger,
     NoviceOnly,
     RGDAgger,
     RGDoubtDAgger,
-    Rule,
-    RuleContext,
-    RuleInputError,
-    RuleInputs,
     SafeDAgger,
-    StepArrays,
     VanillaDAgger,
     check_novice,
     make_rule,
-    replay_arrays,
 )
 from rgdagger.config.collect import RulesConfig
 from rgdagger.errors import ConfigError, DataError, RgDaggerError

@@ -54,7 +54,7 @@ from rgdagger.collect.camera import Camera
 from rgdagger.collect.experts import ExpertView
 from rgdagger.collect.geometry import Projection, TrackGeometry
 from rgdagger.collect.rollout import DriveSummary
-from rgdagger.collect.rules import Decision, Rule
+from rgdagger.collect.rule_types import Decision, Rule
 from rgdagger.collect.session import DriveJob, run_drive
 from rgdagger.collect.signals import Signals, lane_span_m, signal_lane, signal_orient
 from rgdagger.collect.sim import Observation, StepOutcome
