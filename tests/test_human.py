@@ -16,16 +16,9 @@ import numpy as np
 import pygame
 import pytest
 
-from rgdagger.collect.human import (
-    DriveStopped,
-    HumanInput,
-    KeyboardWheel,
-    LiveSession,
-    LiveWindowError,
-    WheelSettings,
-    beep_samples,
-    gamepad_steer,
-)
+from rgdagger.collect.human import DriveStopped, LiveSession
+from rgdagger.collect.human_input import HumanInput, KeyboardWheel, WheelSettings, gamepad_steer
+from rgdagger.collect.human_window import LiveWindowError, beep_samples
 from rgdagger.collect.rule_types import NO_INPUTS, Decision, Rule
 from rgdagger.collect.rules import check_novice, make_rule
 from rgdagger.collect.session import DriveJob, rule_rng, run_drive
