@@ -25,18 +25,17 @@ import bisect
 import math
 from collections import OrderedDict
 from collections.abc import Sequence
-from dataclasses import dataclass
 
 import cv2
 import numpy as np
 
 from rgdagger.collect import themes as th
+from rgdagger.collect.camera_clip import PolyLayout, clip, poly_layout
+from rgdagger.collect.camera_view import ONE, SHIFT, ViewGeometry, to_camera
 from rgdagger.config.collect import CameraConfig
 from rgdagger.datasets.network_input import network_crop, to_network_input
 from rgdagger.datasets.track import Track
 
-_SHIFT = 4  # fixed-point fraction bits of the polygon vertices handed to OpenCV
-_ONE = 1 << _SHIFT
 _EDGE_LINE_W = 0.12  # width of the white edge lines, metres
 _EDGE_LINE_IN = 0.08  # distance of the edge lines inside the road edge
 _CENTRE_W = 0.10
@@ -48,158 +47,6 @@ _SCENES_CACHED = 3
 
 def _wrap(angle: float) -> float:
     return (angle + math.pi) % (2 * math.pi) - math.pi
-
-
-# --------------------------------------------------------------------------- polygon clipping
-
-
-@dataclass(frozen=True)
-class _PolyLayout:
-    """Polygons as one flat vertex gather plus, per vertex, its polygon and next vertex."""
-
-    gather: np.ndarray  # (M,) indices into the flat vertex source
-    poly: np.ndarray  # (M,) polygon id of each vertex
-    nxt: np.ndarray  # (M,) position (in 0..M-1) of the next vertex of the same polygon
-    counts: np.ndarray  # (P,) vertices per polygon
-
-
-def _layout(polys: list[np.ndarray]) -> _PolyLayout:
-    counts = np.array([len(p) for p in polys], np.int64)
-    starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
-    gather = np.concatenate(polys).astype(np.int64)
-    poly = np.repeat(np.arange(len(polys)), counts)
-    local = np.arange(len(gather)) - starts[poly]
-    nxt = starts[poly] + (local + 1) % counts[poly]
-    return _PolyLayout(gather, poly, nxt, counts)
-
-
-def _clip(
-    verts: np.ndarray, dist: np.ndarray, layout: _PolyLayout
-) -> tuple[np.ndarray, np.ndarray]:
-    """Clip many polygons against the half-space ``dist >= 0`` at once (Sutherland-Hodgman).
-
-    ``verts`` (M, C) are the vertex attributes (interpolated at crossings), ``dist`` (M,)
-    their signed distances. Returns the clipped vertices and the new per-polygon counts.
-    Works for non-convex polygons too (a clipped strip may gain edges along the plane).
-    """
-    inside = dist >= 0.0
-    if inside.all():
-        return verts, layout.counts
-    j = layout.nxt
-    cross = inside != inside[j]
-    denom = np.where(cross, dist - dist[j], 1.0)
-    t = (dist / denom)[:, None]
-    hit = verts + t * (verts[j] - verts)
-    cand = np.stack([verts, hit], axis=1).reshape(-1, verts.shape[1])
-    keep = np.stack([inside, cross], axis=1).ravel()
-    ids = np.repeat(layout.poly, 2)[keep]
-    return cand[keep], np.bincount(ids, minlength=len(layout.counts))
-
-
-# --------------------------------------------------------------------------- per-camera geometry
-
-
-@dataclass(frozen=True)
-class _Band:
-    """Image rows (relative to the first ground row) sampled from one texture detail level."""
-
-    level: int
-    r0: int
-    r1: int
-
-
-class _ViewGeometry:
-    """Everything about the camera that does not depend on the track or the pose."""
-
-    def __init__(self, cfg: CameraConfig) -> None:
-        w, h = cfg.width, cfg.height
-        self.width, self.height = w, h
-        self.f = (w / 2) / math.tan(math.radians(cfg.fov_deg) / 2)
-        self.cx, self.cy = w / 2, h / 2
-        pitch = math.radians(cfg.pitch_deg)
-        self.sp, self.cp = math.sin(pitch), math.cos(pitch)
-        self.cam_h = cfg.mount_height_m
-        self.view = cfg.view_distance_m
-        self.far = 4.0 * cfg.view_distance_m
-        u = (np.arange(w) + 0.5 - self.cx) / self.f
-        v = (np.arange(h) + 0.5 - self.cy) / self.f
-        down = self.sp + v * self.cp  # downward component of each row's ray
-        fwd_dir = self.cp - v * self.sp
-        ground = down > 1e-6
-        self.r_ground = int(np.argmax(ground)) if ground.any() else h
-        self.horizon_row = self.cy - self.f * math.tan(pitch)
-
-        # Ground rows: distances along the ground plane.
-        rows = slice(self.r_ground, h)
-        t = self.cam_h / down[rows]
-        dist_f = t * fwd_dir[rows]  # true forward distance of each ground row
-        scale = np.minimum(1.0, self.far / dist_f)
-        self.row_forward = dist_f  # unclamped, for haze
-        fwd = dist_f * scale
-        left = -(t * scale)[:, None] * u[None, :]
-        self.f_bottom = float(dist_f[-1]) if len(dist_f) else self.far
-        self.f_near = 0.9 * self.f_bottom  # ground behind this line is below the frame
-        lateral_fp = t / self.f
-        depth_fp = np.abs(np.gradient(dist_f)) if len(dist_f) > 1 else lateral_fp
-        footprint = np.sqrt(lateral_fp * np.maximum(depth_fp, lateral_fp))
-        level = np.clip(np.round(np.log2(footprint / th.TEXEL_M + 1e-9)), 0, th.MIP_LEVELS - 1)
-        level = np.maximum.accumulate(level[::-1])[::-1].astype(int)  # monotone to the horizon
-        self.bands: list[_Band] = []
-        start = 0
-        for i in range(1, len(level) + 1):
-            if i == len(level) or level[i] != level[start]:
-                self.bands.append(_Band(int(level[start]), start, i))
-                start = i
-        self.ground_fwd = (fwd / th.TEXEL_M).astype(np.float32)[:, None]  # texels
-        self.ground_left = np.ascontiguousarray(left / th.TEXEL_M, dtype=np.float32)
-        n_ground = h - self.r_ground
-        self.map_x = np.empty((n_ground, w), np.float32)
-        self.map_y = np.empty((n_ground, w), np.float32)
-
-        # Sky rows: azimuth/elevation of each pixel, as panorama pixel coordinates.
-        self.pano_k = self.f  # panorama pixels per radian
-        self.pano_w = max(16, round(2 * math.pi * self.pano_k))
-        sky = slice(0, self.r_ground)
-        fw = np.broadcast_to(fwd_dir[sky, None], (self.r_ground, w))
-        lf = np.broadcast_to(-u[None, :], (self.r_ground, w))
-        up = -np.broadcast_to(down[sky, None], (self.r_ground, w))
-        az = np.arctan2(lf, fw)
-        elev = np.arctan2(up, np.hypot(fw, lf))
-        if self.r_ground > 0:
-            self.elev_min = float(elev.min()) - 2 / self.pano_k
-            self.elev_max = float(elev.max()) + 2 / self.pano_k
-        else:
-            self.elev_min, self.elev_max = 0.0, 0.1
-        self.pano_h = max(2, math.ceil((self.elev_max - self.elev_min) * self.pano_k) + 2)
-        az_px = az * self.pano_k
-        self.az_min_px = float(az_px.min()) if az.size else 0.0
-        self.sky_pad = math.ceil(float(az_px.max() - az_px.min())) + 4 if az.size else 4
-        # Panorama columns sampled: (yaw mod 2pi) * k + (az - az_min) * k, inside the
-        # panorama widened by sky_pad wrapped columns, so no border handling is needed.
-        self.sky_x0 = (az_px - (az_px.min() if az.size else 0.0)).astype(np.float32)
-        self.sky_y = ((self.elev_max - elev) * self.pano_k).astype(np.float32)  # row 0 = top
-        self.sky_x = np.empty_like(self.sky_x0)
-        self.interp = {
-            "auto": cv2.INTER_NEAREST if w < 320 else cv2.INTER_LINEAR,
-            "nearest": cv2.INTER_NEAREST,
-            "linear": cv2.INTER_LINEAR,
-        }[cfg.texture_filter]
-
-    def haze_weight(self, haze: float) -> np.ndarray:
-        """(ground rows,) haze weight in [0, 1]: grows with distance, 1 past the road's end."""
-        d = self.row_forward / self.view
-        near = haze * np.minimum(d, 1.0) ** 1.5
-        far = np.clip((d - 1.0) / 0.6, 0.0, 1.0)
-        return np.clip(near + (1.0 - near) * far, 0.0, 1.0)
-
-    def project_ground(self, fwd: np.ndarray, left: np.ndarray) -> np.ndarray:
-        """Ground points (camera frame, metres) -> int32 fixed-point pixel coordinates."""
-        z = fwd * self.cp + self.cam_h * self.sp
-        inv = self.f / z
-        pts = np.empty((len(fwd), 2), np.int32)
-        pts[:, 0] = np.rint((self.cx - 0.5 - left * inv) * _ONE)
-        pts[:, 1] = np.rint((self.cy - 0.5 + (self.cam_h * self.cp - fwd * self.sp) * inv) * _ONE)
-        return pts
 
 
 # --------------------------------------------------------------------------- per-track scene
@@ -247,7 +94,7 @@ def _window_offsets(spacing: float, reach_m: float) -> np.ndarray:
 class _Scene:
     """One track as this camera draws it: lit textures, sky, haze, road geometry, objects."""
 
-    def __init__(self, track: Track, view: _ViewGeometry, cfg: CameraConfig) -> None:
+    def __init__(self, track: Track, view: ViewGeometry, cfg: CameraConfig) -> None:
         self.track = track
         self.theme = theme = th.get_theme(track.theme)
         self.light = light = th.lighting_for(track.seed, theme)
@@ -304,14 +151,14 @@ class _Scene:
         if self.kerb is not None:
             self.strips += [(8, 9)]  # kerb-to-kerb, drawn under the road
             self.roles += ["kerb"]
-        self._layouts: dict[int, _PolyLayout] = {}
+        self._layouts: dict[int, PolyLayout] = {}
         self._dashes(track)
         self._poles(track, road)
         self._buildings(track, road, light)
 
     # --- textures and sky
 
-    def _panorama(self, view: _ViewGeometry, theme: th.Theme, light: th.Lighting) -> np.ndarray:
+    def _panorama(self, view: ViewGeometry, theme: th.Theme, light: th.Lighting) -> np.ndarray:
         rng = np.random.default_rng([self.track.seed & 0xFFFFFFFFFFFF, 0x534B59])
         hp, wp, k = view.pano_h, view.pano_w, view.pano_k
         elev = view.elev_max - (np.arange(hp) + 0.5) / k  # per row
@@ -344,14 +191,14 @@ class _Scene:
 
     # --- road layout
 
-    def layout(self, n: int) -> _PolyLayout:
+    def layout(self, n: int) -> PolyLayout:
         """The strips as polygons over a window of ``n`` points (for the general clipper)."""
         cached = self._layouts.get(n)
         if cached is not None:
             return cached
         idx = np.arange(n) * self.n_lines  # flat (n * K) vertex index of each line's point
         polys = [np.concatenate([idx + a, (idx + b)[::-1]]) for a, b in self.strips]
-        out = _layout(polys)
+        out = poly_layout(polys)
         if len(self._layouts) > 8:
             self._layouts.clear()
         self._layouts[n] = out
@@ -454,7 +301,7 @@ class Camera:
 
     def __init__(self, cfg: CameraConfig) -> None:
         self.cfg = cfg
-        self._view = _ViewGeometry(cfg)
+        self._view = ViewGeometry(cfg)
         self._scenes: OrderedDict[int, _Scene] = OrderedDict()
         self._mask = np.zeros((cfg.height, cfg.width), np.uint8)
         self._asphalt = np.zeros((cfg.height - self._view.r_ground, cfg.width, 3), np.uint8)
@@ -522,10 +369,10 @@ class Camera:
         cy, sy = math.cos(yaw), math.sin(yaw)
         idx = self.nearest_index(track, x, y, hint)
 
-        self._sky(sc, yaw, out)
+        v.sample_sky(sc.pano, yaw, out)
         ground = out[v.r_ground :]
-        self._ground_maps(sc, x, y, cy, sy)
-        self._lookup(sc.terrain, ground)
+        v.ground_maps(x, y, cy, sy, sc.light.texture_offset, sc.tile_m)
+        v.sample_ground(sc.terrain, ground)
         sel = self._window(sc, idx, yaw)
         i0, i1 = int(sel[0]), int(sel[-1]) + 1
         self._road(sc, x, y, cy, sy, sel, i0, i1, out, ground)
@@ -536,48 +383,6 @@ class Camera:
         if len(sc.bld_anchor):
             self._draw_buildings(sc, x, y, cy, sy, i0, i1, out)
         return out
-
-    def _sky(self, sc: _Scene, yaw: float, out: np.ndarray) -> None:
-        v = self._view
-        if v.r_ground == 0:
-            return
-        np.add(v.sky_x0, (yaw * v.pano_k + v.az_min_px) % v.pano_w, out=v.sky_x)
-        cv2.remap(
-            sc.pano,
-            v.sky_x,
-            v.sky_y,
-            cv2.INTER_LINEAR,
-            dst=out[: v.r_ground],
-            borderMode=cv2.BORDER_REPLICATE,
-        )
-
-    def _ground_maps(self, sc: _Scene, x: float, y: float, c: float, s: float) -> None:
-        """Texture coordinates of every ground pixel: the precomputed ground-plane offsets
-        rotated by the yaw and shifted by the car's position (modulo the texture tile)."""
-        v = self._view
-        ox = ((x + sc.light.texture_offset[0]) % sc.tile_m) / th.TEXEL_M
-        oy = ((y + sc.light.texture_offset[1]) % sc.tile_m) / th.TEXEL_M
-        np.multiply(v.ground_left, -s, out=v.map_x)
-        v.map_x += v.ground_fwd * c + ox
-        np.multiply(v.ground_left, c, out=v.map_y)
-        v.map_y += v.ground_fwd * s + oy
-
-    def _lookup(self, levels: list[np.ndarray], dst: np.ndarray, first_row: int = 0) -> None:
-        """Sample a texture (one remap per detail band) into ``dst`` from ``first_row`` on."""
-        v = self._view
-        for band in v.bands:
-            r0 = max(band.r0, first_row)
-            if r0 >= band.r1:
-                continue
-            r1 = band.r1
-            cv2.remap(
-                levels[band.level],
-                v.map_x[r0:r1],
-                v.map_y[r0:r1],
-                v.interp,
-                dst=dst[r0:r1],
-                borderMode=cv2.BORDER_WRAP,
-            )
 
     def _window(self, sc: _Scene, idx: int, yaw: float) -> np.ndarray:
         """Indices of the centreline points worth drawing, ahead of the car along the way it
@@ -597,12 +402,6 @@ class Camera:
             sel = np.array([max(0, idx - 1), min(n - 1, max(idx, 1))])
         return sel
 
-    def _to_camera(
-        self, xy: np.ndarray, x: float, y: float, c: float, s: float
-    ) -> tuple[np.ndarray, np.ndarray]:
-        dx, dy = xy[..., 0] - x, xy[..., 1] - y
-        return dx * c + dy * s, dy * c - dx * s
-
     def _road_polygons(
         self, sc: _Scene, fwd: np.ndarray, left: np.ndarray
     ) -> dict[str, list[np.ndarray]]:
@@ -621,7 +420,7 @@ class Camera:
         if n > 1 and not (valid[1:] >= valid[:-1]).all():
             layout = sc.layout(n)
             flat = np.stack([fwd.ravel()[layout.gather], left.ravel()[layout.gather]], axis=1)
-            verts, counts = _clip(flat, flat[:, 0] - v.f_near, layout)
+            verts, counts = clip(flat, flat[:, 0] - v.f_near, layout)
             pts = v.project_ground(verts[:, 0], verts[:, 1])
             starts = np.concatenate([[0], np.cumsum(counts)])
             for role, a, b in zip(roles, starts[:-1], starts[1:], strict=True):
@@ -664,35 +463,35 @@ class Camera:
         ground: np.ndarray,
     ) -> None:
         v = self._view
-        fwd, left = self._to_camera(sc.lines[sel], x, y, c, s)
+        fwd, left = to_camera(sc.lines[sel], x, y, c, s)
         polys = self._road_polygons(sc, fwd, left)
         if polys["kerb"]:
             assert sc.kerb is not None  # kerb polygons are only made when the road has kerbs
-            cv2.fillPoly(out, polys["kerb"], sc.kerb, cv2.LINE_AA, _SHIFT)
+            cv2.fillPoly(out, polys["kerb"], sc.kerb, cv2.LINE_AA, SHIFT)
         mask = self._mask
         mask.fill(0)
         if polys["road"]:
-            cv2.fillPoly(mask, polys["road"], 255, cv2.LINE_8, _SHIFT)
-            top = min(int(p[:, 1].min()) for p in polys["road"]) >> _SHIFT
-            self._lookup(sc.asphalt, self._asphalt, max(0, top - v.r_ground))
+            cv2.fillPoly(mask, polys["road"], 255, cv2.LINE_8, SHIFT)
+            top = min(int(p[:, 1].min()) for p in polys["road"]) >> SHIFT
+            v.sample_ground(sc.asphalt, self._asphalt, max(0, top - v.r_ground))
             cv2.copyTo(self._asphalt, mask[v.r_ground :], ground)
         if polys["line"]:
-            cv2.fillPoly(out, polys["line"], sc.marking, cv2.LINE_AA, _SHIFT)
-            cv2.polylines(out, polys["thin"], True, sc.marking, 1, cv2.LINE_AA, _SHIFT)
+            cv2.fillPoly(out, polys["line"], sc.marking, cv2.LINE_AA, SHIFT)
+            cv2.polylines(out, polys["thin"], True, sc.marking, 1, cv2.LINE_AA, SHIFT)
         if sc.centre is not None and len(sc.dash_start):
             a, b = np.searchsorted(sc.dash_start, [i0, i1])
             if b > a:
                 dashes = self._dash_polygons(sc, x, y, c, s, a, b)
                 if dashes is not None:
                     # The stub wants a sequence of polygons; cv2 takes an (m, 4, 2) array as one.
-                    cv2.fillPoly(out, dashes, sc.centre, cv2.LINE_AA, _SHIFT)  # type: ignore[call-overload]
+                    cv2.fillPoly(out, dashes, sc.centre, cv2.LINE_AA, SHIFT)  # type: ignore[call-overload]
 
     def _dash_polygons(
         self, sc: _Scene, x: float, y: float, c: float, s: float, a: int, b: int
     ) -> np.ndarray | None:
         """Centre-line dashes (m, 4, 2) int32, each side cut at the near line."""
         v = self._view
-        fwd, left = self._to_camera(sc.dash_ends[a:b], x, y, c, s)  # (m, 2 sides, 2 ends)
+        fwd, left = to_camera(sc.dash_ends[a:b], x, y, c, s)  # (m, 2 sides, 2 ends)
         ahead = fwd >= v.f_near
         keep = ahead.any(axis=(1, 2))
         if not keep.any():
@@ -725,16 +524,6 @@ class Camera:
             round(colour[2] * (1 - w) + hz[2] * w),
         )
 
-    def _project3(self, fwd: np.ndarray, left: np.ndarray, height: np.ndarray) -> np.ndarray:
-        v = self._view
-        rel = v.cam_h - height
-        z = fwd * v.cp + rel * v.sp
-        inv = v.f / z
-        pts = np.empty((*fwd.shape, 2), np.int32)
-        pts[..., 0] = np.rint((v.cx - 0.5 - left * inv) * _ONE)
-        pts[..., 1] = np.rint((v.cy - 0.5 + (rel * v.cp - fwd * v.sp) * inv) * _ONE)
-        return pts
-
     def _draw_poles(
         self, sc: _Scene, x: float, y: float, c: float, s: float, i0: int, i1: int, out: np.ndarray
     ) -> None:
@@ -754,16 +543,16 @@ class Camera:
             drawn.append((fw, lf, z0, z1))
         for fw, lf, z0, z1 in sorted(drawn, reverse=True):
             p0 = (
-                round((v.cx - 0.5 - f * lf / z0) * _ONE),
-                round((v.cy - 0.5 + f * (h * cp - fw * sp) / z0) * _ONE),
+                round((v.cx - 0.5 - f * lf / z0) * ONE),
+                round((v.cy - 0.5 + f * (h * cp - fw * sp) / z0) * ONE),
             )
             p1 = (
-                round((v.cx - 0.5 - f * lf / z1) * _ONE),
-                round((v.cy - 0.5 + f * (hp * cp - fw * sp) / z1) * _ONE),
+                round((v.cx - 0.5 - f * lf / z1) * ONE),
+                round((v.cy - 0.5 + f * (hp * cp - fw * sp) / z1) * ONE),
             )
             thick = max(1, round(f * _POLE_W / z0))
             col = self._fogged(sc, sc.pole_colour, fw)
-            cv2.line(out, p0, p1, col, thick, cv2.LINE_AA, _SHIFT)
+            cv2.line(out, p0, p1, col, thick, cv2.LINE_AA, SHIFT)
 
     def _draw_buildings(
         self, sc: _Scene, x: float, y: float, c: float, s: float, i0: int, i1: int, out: np.ndarray
@@ -775,7 +564,7 @@ class Camera:
         if b <= a:
             return
         quads = sc.bld_quad[a:b]  # (m, 4, 2) world footprints, counter-clockwise
-        fwd, left = self._to_camera(quads, x, y, c, s)  # (m, 4)
+        fwd, left = to_camera(quads, x, y, c, s)  # (m, 4)
         dist = np.hypot(fwd, left).mean(axis=1)
         rel_w = quads - np.array([x, y])
         facing = (sc.bld_normal[a:b] * rel_w).sum(axis=-1) < 0  # (m, 4) walls seen from outside
@@ -802,7 +591,7 @@ class Camera:
         f4, l4 = fp[:, [0, 1, 1, 0]], lp[:, [0, 1, 1, 0]]
         h4 = np.zeros_like(f4)
         h4[:, 2:] = hgt[:, None]
-        pts = self._project3(f4, l4, h4)
+        pts = v.project_points(f4, l4, h4)
         # Colours: facade under the sun, then the haze at the building's distance.
         d = dist[bi] / v.view
         near = sc.light.haze * np.minimum(d, 1.0) ** 1.5
@@ -811,7 +600,7 @@ class Camera:
         colours = np.rint(col * (1 - w) + sc.haze * w).astype(int).tolist()
         order = np.argsort(-dist[bi], kind="stable")
         for i in order[seen[order]].tolist():
-            cv2.fillConvexPoly(out, pts[i], colours[i], cv2.LINE_AA, _SHIFT)
+            cv2.fillConvexPoly(out, pts[i], colours[i], cv2.LINE_AA, SHIFT)
 
     def road_mask(self) -> np.ndarray:
         """(H, W) uint8 copy of the last frame's road-surface mask (255 = road), for tests
@@ -823,6 +612,3 @@ class Camera:
     def to_network_input(self, frame: np.ndarray) -> np.ndarray:
         """A frame of this camera as the network's (66, 200, 3) uint8 input (crop + resize)."""
         return to_network_input(frame, self.crop)
-
-
-_QUAD = _layout([np.arange(4)])

@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from rgdagger.collect import camera as cam_mod
+from rgdagger.collect import camera_clip
 from rgdagger.collect.camera import Camera
 from rgdagger.config.collect import CameraConfig
 from rgdagger.datasets.network_input import network_crop, to_network_input
@@ -216,11 +216,11 @@ def test_window_is_bounded_by_the_view_not_the_track():
 
 def test_clip_square_against_half_plane():
     square = np.array([[0.0, 0.0], [2.0, 0.0], [2.0, 2.0], [0.0, 2.0]])
-    layout = cam_mod._layout([np.arange(4)])
-    verts, counts = cam_mod._clip(square, square[:, 0] - 1.0, layout)  # keep x >= 1
+    layout = camera_clip.poly_layout([np.arange(4)])
+    verts, counts = camera_clip.clip(square, square[:, 0] - 1.0, layout)  # keep x >= 1
     assert counts.tolist() == [4]
     np.testing.assert_allclose(sorted(map(tuple, verts)), [(1, 0), (1, 2), (2, 0), (2, 2)])
-    all_in, counts = cam_mod._clip(square, square[:, 0] + 5.0, layout)
+    all_in, counts = camera_clip.clip(square, square[:, 0] + 5.0, layout)
     assert all_in is square and counts.tolist() == [4]
 
 
