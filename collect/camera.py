@@ -21,17 +21,16 @@ logged 480x640) into the network's 66x200 with the same framing as a direct 66x2
 
 from __future__ import annotations
 
-import bisect
 import math
 from collections import OrderedDict
-from collections.abc import Sequence
 
 import cv2
 import numpy as np
 
 from rgdagger.collect import themes as th
 from rgdagger.collect.camera_clip import PolyLayout, clip, poly_layout
-from rgdagger.collect.camera_view import ONE, SHIFT, ViewGeometry, to_camera
+from rgdagger.collect.camera_roadside import KERB_W, Buildings, Poles
+from rgdagger.collect.camera_view import SHIFT, ViewGeometry, to_camera
 from rgdagger.config.collect import CameraConfig
 from rgdagger.datasets.network_input import network_crop, to_network_input
 from rgdagger.datasets.track import Track
@@ -40,8 +39,6 @@ _EDGE_LINE_W = 0.12  # width of the white edge lines, metres
 _EDGE_LINE_IN = 0.08  # distance of the edge lines inside the road edge
 _CENTRE_W = 0.10
 _DASH_ON, _DASH_PERIOD = 3.0, 7.5
-_KERB_W = 0.25
-_POLE_W = 0.12
 _SCENES_CACHED = 3
 
 
@@ -60,23 +57,6 @@ def _offset_lines(track: Track, offsets: list[float]) -> np.ndarray:
 
 def _rgb(colour: np.ndarray) -> tuple[int, int, int]:
     return tuple(round(float(c)) for c in colour)  # type: ignore[return-value]
-
-
-def _far_from_road(track: Track, samples: np.ndarray, clearance: float) -> np.ndarray:
-    """(B,) whether every sample point of each building (B, S, 2) keeps ``clearance`` metres
-    from the centreline, via a distance transform of the road rasterised once."""
-    lo = track.points.min(axis=0) - 40.0
-    hi = track.points.max(axis=0) + 40.0
-    res = max(0.5, float((hi - lo).max()) / 2048.0)
-    shape = (math.ceil((hi[1] - lo[1]) / res) + 1, math.ceil((hi[0] - lo[0]) / res) + 1)
-    raster = np.full(shape, 255, np.uint8)
-    pix = np.rint((track.points - lo) / res).astype(np.int32)
-    cv2.polylines(raster, [pix.reshape(-1, 1, 2)], False, 0, 1)
-    dist = cv2.distanceTransform(raster, cv2.DIST_L2, 5) * res
-    sp = np.rint((samples - lo) / res).astype(int)
-    sp[..., 0] = np.clip(sp[..., 0], 0, shape[1] - 1)
-    sp[..., 1] = np.clip(sp[..., 1], 0, shape[0] - 1)
-    return (dist[sp[..., 1], sp[..., 0]] > clearance + 1.5 * res).all(axis=1)
 
 
 def _window_offsets(spacing: float, reach_m: float) -> np.ndarray:
@@ -140,7 +120,7 @@ class _Scene:
             -half + _EDGE_LINE_IN + _EDGE_LINE_W / 2,
         ]
         if self.kerb is not None:
-            offs += [half + _KERB_W, -half - _KERB_W]
+            offs += [half + KERB_W, -half - KERB_W]
         self.lines = _offset_lines(track, offs)  # (N, K, 2)
         self.n_lines = len(offs)
         self.window_offsets = _window_offsets(track.spacing, 1.25 * view.view + 6.0 + track.width)
@@ -153,8 +133,8 @@ class _Scene:
             self.roles += ["kerb"]
         self._layouts: dict[int, PolyLayout] = {}
         self._dashes(track)
-        self._poles(track, road)
-        self._buildings(track, road, light)
+        self.poles = Poles.place(track, road, light)
+        self.buildings = Buildings.place(track, road, light)
 
     # --- textures and sky
 
@@ -219,78 +199,6 @@ class _Scene:
         hw = _CENTRE_W / 2
         self.dash_ends = np.stack([pts + nrm * hw, pts - nrm * hw], axis=1)  # (D, side, end, 2)
         self.dash_start = starts
-
-    def _poles(self, track: Track, road: th.RoadsideObjects) -> None:
-        self.pole_anchor = np.zeros(0, np.int64)
-        self.pole_xy = np.zeros((0, 2))
-        self.pole_list: list[int] = []
-        if road.pole_colour is None:
-            return
-        step = max(1, round(road.pole_spacing_m / track.spacing))
-        anchors = np.arange(step // 2, len(track.points), step)
-        side = np.where(np.arange(len(anchors)) % 2 == 0, 1.0, -1.0)  # alternate sides
-        off = (track.width / 2 + road.pole_offset_m) * side
-        self.pole_xy = track.points[anchors] + track.normals[anchors] * off[:, None]
-        self.pole_anchor = anchors
-        self.pole_list = anchors.tolist()
-        self.pole_xy_list = self.pole_xy.tolist()
-        self.pole_colour = [float(c) for c in self.light.apply(road.pole_colour)]
-        self.pole_height = road.pole_height_m
-
-    def _buildings(self, track: Track, road: th.RoadsideObjects, light: th.Lighting) -> None:
-        self.bld_anchor = np.zeros(0, np.int64)
-        if not road.buildings or not road.building_colours:
-            return
-        rng = np.random.default_rng([track.seed & 0xFFFFFFFFFFFF, 0x424C44])
-        boxes, anchors, heights, colours = [], [], [], []
-        half = track.width / 2
-        for side in (1.0, -1.0):
-            s = float(rng.uniform(0, 10))
-            while s < track.length:
-                length = rng.uniform(8.0, 20.0)
-                mid = s + length / 2
-                i = min(int(mid / track.spacing), len(track.points) - 1)
-                if rng.random() < 0.85:
-                    setback = half + _KERB_W + rng.uniform(2.5, 6.0)
-                    depth = rng.uniform(6.0, 14.0)
-                    p, hdg = track.points[i], track.heading[i]
-                    t = np.array([math.cos(hdg), math.sin(hdg)])
-                    n = np.array([-t[1], t[0]]) * side
-                    a, b = -length / 2, length / 2
-                    c0, c1 = setback, setback + depth
-                    quad = np.array(
-                        [
-                            p + t * a + n * c0,
-                            p + t * b + n * c0,
-                            p + t * b + n * c1,
-                            p + t * a + n * c1,
-                        ]
-                    )
-                    if side < 0:  # keep the corners counter-clockwise
-                        quad = quad[::-1]
-                    boxes.append(quad)
-                    anchors.append(i)
-                    heights.append(rng.uniform(4.0, 16.0))
-                    colours.append(road.building_colours[rng.integers(len(road.building_colours))])
-                s += length + rng.uniform(1.0, 8.0)
-        if not boxes:
-            return
-        quads = np.array(boxes)
-        samples = np.concatenate(
-            [quads, (quads + np.roll(quads, -1, axis=1)) / 2, quads.mean(axis=1, keepdims=True)],
-            axis=1,
-        )
-        ok = _far_from_road(track, samples, half + _KERB_W + 1.0)
-        order = np.argsort(np.array(anchors)[ok], kind="stable")
-        self.bld_quad = quads[ok][order]
-        self.bld_anchor = np.array(anchors)[ok][order]
-        self.bld_height = np.array(heights)[ok][order]
-        self.bld_colour = np.array([light.apply(c) for c in colours])[ok][order]
-        sun = np.array([math.cos(light.sun_azimuth), math.sin(light.sun_azimuth)])
-        edge = np.roll(self.bld_quad, -1, axis=1) - self.bld_quad
-        self.bld_normal = np.stack([edge[..., 1], -edge[..., 0]], axis=-1)  # outward
-        unit = self.bld_normal / np.linalg.norm(self.bld_normal, axis=-1, keepdims=True)
-        self.bld_shade = 0.62 + 0.38 * np.clip(unit @ sun, 0.0, 1.0)  # (B, 4) per wall
 
 
 # --------------------------------------------------------------------------- the camera
@@ -378,10 +286,10 @@ class Camera:
         self._road(sc, x, y, cy, sy, sel, i0, i1, out, ground)
         cv2.multiply(ground, sc.fog_mul, dst=ground, scale=1.0 / 255.0)
         cv2.add(ground, sc.fog_add, dst=ground)
-        if len(sc.pole_anchor):
-            self._draw_poles(sc, x, y, cy, sy, i0, i1, out)
-        if len(sc.bld_anchor):
-            self._draw_buildings(sc, x, y, cy, sy, i0, i1, out)
+        if sc.poles is not None:
+            sc.poles.draw(v, sc.light.haze, sc.haze_list, (x, y, cy, sy), i0, i1, out)
+        if sc.buildings is not None:
+            sc.buildings.draw(v, sc.light.haze, sc.haze, (x, y, cy, sy), i0, i1, out)
         return out
 
     def _window(self, sc: _Scene, idx: int, yaw: float) -> np.ndarray:
@@ -511,96 +419,6 @@ class Camera:
         return np.ascontiguousarray(
             np.stack([pts[:, 0, 0], pts[:, 0, 1], pts[:, 1, 1], pts[:, 1, 0]], axis=1)
         )
-
-    def _fogged(self, sc: _Scene, colour: Sequence[float], dist: float) -> tuple[int, int, int]:
-        """A colour seen through the haze at ``dist`` metres (same law as the ground)."""
-        d = dist / self._view.view
-        near = sc.light.haze * min(d, 1.0) ** 1.5
-        w = near + (1 - near) * min(max((d - 1.0) / 0.6, 0.0), 1.0)
-        hz = sc.haze_list
-        return (
-            round(colour[0] * (1 - w) + hz[0] * w),
-            round(colour[1] * (1 - w) + hz[1] * w),
-            round(colour[2] * (1 - w) + hz[2] * w),
-        )
-
-    def _draw_poles(
-        self, sc: _Scene, x: float, y: float, c: float, s: float, i0: int, i1: int, out: np.ndarray
-    ) -> None:
-        """Posts beside the road: a handful per frame, so plain Python arithmetic."""
-        v = self._view
-        a, b = bisect.bisect_left(sc.pole_list, i0), bisect.bisect_left(sc.pole_list, i1)
-        h, hp, cp, sp, f = v.cam_h, v.cam_h - sc.pole_height, v.cp, v.sp, v.f
-        spread = v.width / v.f
-        drawn = []
-        for j in range(a, b):
-            px, py = sc.pole_xy_list[j]
-            dx, dy = px - x, py - y
-            fw, lf = dx * c + dy * s, dy * c - dx * s
-            z0, z1 = fw * cp + h * sp, fw * cp + hp * sp
-            if fw < 0.5 or z1 < 0.05 or abs(lf) > fw * spread + 1.0:
-                continue
-            drawn.append((fw, lf, z0, z1))
-        for fw, lf, z0, z1 in sorted(drawn, reverse=True):
-            p0 = (
-                round((v.cx - 0.5 - f * lf / z0) * ONE),
-                round((v.cy - 0.5 + f * (h * cp - fw * sp) / z0) * ONE),
-            )
-            p1 = (
-                round((v.cx - 0.5 - f * lf / z1) * ONE),
-                round((v.cy - 0.5 + f * (hp * cp - fw * sp) / z1) * ONE),
-            )
-            thick = max(1, round(f * _POLE_W / z0))
-            col = self._fogged(sc, sc.pole_colour, fw)
-            cv2.line(out, p0, p1, col, thick, cv2.LINE_AA, SHIFT)
-
-    def _draw_buildings(
-        self, sc: _Scene, x: float, y: float, c: float, s: float, i0: int, i1: int, out: np.ndarray
-    ) -> None:
-        """Building blocks: the walls turned towards the camera, far to near (painter's)."""
-        v = self._view
-        pad = int(25.0 / sc.track.spacing)
-        a, b = np.searchsorted(sc.bld_anchor, [i0 - pad, i1 + pad])
-        if b <= a:
-            return
-        quads = sc.bld_quad[a:b]  # (m, 4, 2) world footprints, counter-clockwise
-        fwd, left = to_camera(quads, x, y, c, s)  # (m, 4)
-        dist = np.hypot(fwd, left).mean(axis=1)
-        rel_w = quads - np.array([x, y])
-        facing = (sc.bld_normal[a:b] * rel_w).sum(axis=-1) < 0  # (m, 4) walls seen from outside
-        facing &= ((fwd.max(axis=1) > 0.5) & (dist < 1.3 * v.view))[:, None]
-        bi, fj = np.nonzero(facing)
-        if len(bi) == 0:
-            return
-        fn = (fj + 1) % 4
-        fp = np.stack([fwd[bi, fj], fwd[bi, fn]], axis=1)  # (q, 2) wall footprint ends
-        lp = np.stack([left[bi, fj], left[bi, fn]], axis=1)
-        # Cut each wall's footprint where its top would pass behind the camera (a wall that
-        # close to the side is outside the field of view when the car is on the road).
-        hgt = sc.bld_height[a:b][bi]
-        f_cut = (0.05 - (v.cam_h - hgt) * v.sp) / v.cp + 0.05
-        ahead = fp >= f_cut[:, None]
-        seen = ahead.any(axis=1)
-        part = seen & (ahead[:, 0] != ahead[:, 1])
-        if part.any():
-            t = np.where(part, (f_cut - fp[:, 0]) / np.where(part, fp[:, 1] - fp[:, 0], 1.0), 0)
-            l_hit = lp[:, 0] + t * (lp[:, 1] - lp[:, 0])
-            behind = ~ahead & part[:, None]
-            fp = np.where(behind, f_cut[:, None], fp)
-            lp = np.where(behind, l_hit[:, None], lp)
-        f4, l4 = fp[:, [0, 1, 1, 0]], lp[:, [0, 1, 1, 0]]
-        h4 = np.zeros_like(f4)
-        h4[:, 2:] = hgt[:, None]
-        pts = v.project_points(f4, l4, h4)
-        # Colours: facade under the sun, then the haze at the building's distance.
-        d = dist[bi] / v.view
-        near = sc.light.haze * np.minimum(d, 1.0) ** 1.5
-        w = (near + (1 - near) * np.clip((d - 1.0) / 0.6, 0.0, 1.0))[:, None]
-        col = sc.bld_colour[a:b][bi] * sc.bld_shade[a:b][bi, fj][:, None]
-        colours = np.rint(col * (1 - w) + sc.haze * w).astype(int).tolist()
-        order = np.argsort(-dist[bi], kind="stable")
-        for i in order[seen[order]].tolist():
-            cv2.fillConvexPoly(out, pts[i], colours[i], cv2.LINE_AA, SHIFT)
 
     def road_mask(self) -> np.ndarray:
         """(H, W) uint8 copy of the last frame's road-surface mask (255 = road), for tests

@@ -1,0 +1,284 @@
+"""The roadside objects the camera draws: posts and building blocks beside the road.
+
+Placed once per track from the theme's :class:`~rgdagger.collect.themes.RoadsideObjects`
+(seeded by the track, so the same track always has the same objects) and kept sorted by the
+centreline index they stand at, so a frame draws only those beside its window of road: posts
+as anti-aliased lines, buildings as the walls turned towards the camera, far to near, each
+under the sun and the haze at its distance. (Kerbs are strips of the road itself, drawn with
+it; only their width lives here.)
+"""
+
+from __future__ import annotations
+
+import bisect
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from rgdagger.collect import themes as th
+from rgdagger.collect.camera_view import ONE, SHIFT, ViewGeometry, to_camera
+from rgdagger.datasets.track import Track
+
+KERB_W = 0.25
+"""Width of a kerb beside the road edge, metres."""
+POLE_W = 0.12
+"""Width of a post, metres."""
+
+
+def fogged(
+    colour: Sequence[float], dist: float, view_m: float, haze: float, haze_rgb: Sequence[float]
+) -> tuple[int, int, int]:
+    """A colour seen through the haze at ``dist`` metres (same law as the ground): ``haze``
+    the track's haze strength, ``haze_rgb`` its colour, ``view_m`` the view distance."""
+    d = dist / view_m
+    near = haze * min(d, 1.0) ** 1.5
+    w = near + (1 - near) * min(max((d - 1.0) / 0.6, 0.0), 1.0)
+    hz = haze_rgb
+    return (
+        round(colour[0] * (1 - w) + hz[0] * w),
+        round(colour[1] * (1 - w) + hz[1] * w),
+        round(colour[2] * (1 - w) + hz[2] * w),
+    )
+
+
+# --------------------------------------------------------------------------- posts
+
+
+@dataclass(frozen=True)
+class Poles:
+    """Posts beside the road, alternating sides, every ``pole_spacing_m`` of the theme."""
+
+    anchor: list[int]
+    """Centreline index of each post, ascending."""
+    xy: list[list[float]]
+    """World position of each post, metres."""
+    colour: list[float]
+    """The post colour under the track's light."""
+    height: float
+
+    @classmethod
+    def place(cls, track: Track, road: th.RoadsideObjects, light: th.Lighting) -> Poles | None:
+        """The track's posts, or None when its theme has none."""
+        if road.pole_colour is None:
+            return None
+        step = max(1, round(road.pole_spacing_m / track.spacing))
+        anchors = np.arange(step // 2, len(track.points), step)
+        if len(anchors) == 0:
+            return None
+        side = np.where(np.arange(len(anchors)) % 2 == 0, 1.0, -1.0)  # alternate sides
+        off = (track.width / 2 + road.pole_offset_m) * side
+        xy = track.points[anchors] + track.normals[anchors] * off[:, None]
+        return cls(
+            anchors.tolist(),
+            xy.tolist(),
+            [float(c) for c in light.apply(road.pole_colour)],
+            road.pole_height_m,
+        )
+
+    def draw(
+        self,
+        v: ViewGeometry,
+        haze: float,
+        haze_rgb: Sequence[float],
+        pose: tuple[float, float, float, float],
+        i0: int,
+        i1: int,
+        out: np.ndarray,
+    ) -> None:
+        """The posts beside centreline points ``i0:i1`` seen from ``pose`` (x, y, cos yaw,
+        sin yaw): a handful per frame, so plain Python arithmetic."""
+        x, y, c, s = pose
+        a, b = bisect.bisect_left(self.anchor, i0), bisect.bisect_left(self.anchor, i1)
+        h, hp, cp, sp, f = v.cam_h, v.cam_h - self.height, v.cp, v.sp, v.f
+        spread = v.width / v.f
+        drawn = []
+        for j in range(a, b):
+            px, py = self.xy[j]
+            dx, dy = px - x, py - y
+            fw, lf = dx * c + dy * s, dy * c - dx * s
+            z0, z1 = fw * cp + h * sp, fw * cp + hp * sp
+            if fw < 0.5 or z1 < 0.05 or abs(lf) > fw * spread + 1.0:
+                continue
+            drawn.append((fw, lf, z0, z1))
+        for fw, lf, z0, z1 in sorted(drawn, reverse=True):
+            p0 = (
+                round((v.cx - 0.5 - f * lf / z0) * ONE),
+                round((v.cy - 0.5 + f * (h * cp - fw * sp) / z0) * ONE),
+            )
+            p1 = (
+                round((v.cx - 0.5 - f * lf / z1) * ONE),
+                round((v.cy - 0.5 + f * (hp * cp - fw * sp) / z1) * ONE),
+            )
+            thick = max(1, round(f * POLE_W / z0))
+            col = fogged(self.colour, fw, v.view, haze, haze_rgb)
+            cv2.line(out, p0, p1, col, thick, cv2.LINE_AA, SHIFT)
+
+
+# --------------------------------------------------------------------------- buildings
+
+
+def _far_from_road(track: Track, samples: np.ndarray, clearance: float) -> np.ndarray:
+    """(B,) whether every sample point of each building (B, S, 2) keeps ``clearance`` metres
+    from the centreline, via a distance transform of the road rasterised once."""
+    lo = track.points.min(axis=0) - 40.0
+    hi = track.points.max(axis=0) + 40.0
+    res = max(0.5, float((hi - lo).max()) / 2048.0)
+    shape = (math.ceil((hi[1] - lo[1]) / res) + 1, math.ceil((hi[0] - lo[0]) / res) + 1)
+    raster = np.full(shape, 255, np.uint8)
+    pix = np.rint((track.points - lo) / res).astype(np.int32)
+    cv2.polylines(raster, [pix.reshape(-1, 1, 2)], False, 0, 1)
+    dist = cv2.distanceTransform(raster, cv2.DIST_L2, 5) * res
+    sp = np.rint((samples - lo) / res).astype(int)
+    sp[..., 0] = np.clip(sp[..., 0], 0, shape[1] - 1)
+    sp[..., 1] = np.clip(sp[..., 1], 0, shape[0] - 1)
+    return (dist[sp[..., 1], sp[..., 0]] > clearance + 1.5 * res).all(axis=1)
+
+
+def _building_lots(
+    track: Track, road: th.RoadsideObjects
+) -> tuple[list[np.ndarray], list[int], list[float], list[th.RGB]]:
+    """Building blocks drawn along both sides of the road (seeded by the track): footprints
+    (4, 2) counter-clockwise, centreline index, height and colour of each."""
+    rng = np.random.default_rng([track.seed & 0xFFFFFFFFFFFF, 0x424C44])
+    boxes, anchors, heights, colours = [], [], [], []
+    half = track.width / 2
+    for side in (1.0, -1.0):
+        s = float(rng.uniform(0, 10))
+        while s < track.length:
+            length = rng.uniform(8.0, 20.0)
+            mid = s + length / 2
+            i = min(int(mid / track.spacing), len(track.points) - 1)
+            if rng.random() < 0.85:
+                setback = half + KERB_W + rng.uniform(2.5, 6.0)
+                depth = rng.uniform(6.0, 14.0)
+                p, hdg = track.points[i], track.heading[i]
+                t = np.array([math.cos(hdg), math.sin(hdg)])
+                n = np.array([-t[1], t[0]]) * side
+                a, b = -length / 2, length / 2
+                c0, c1 = setback, setback + depth
+                quad = np.array(
+                    [
+                        p + t * a + n * c0,
+                        p + t * b + n * c0,
+                        p + t * b + n * c1,
+                        p + t * a + n * c1,
+                    ]
+                )
+                if side < 0:  # keep the corners counter-clockwise
+                    quad = quad[::-1]
+                boxes.append(quad)
+                anchors.append(i)
+                heights.append(rng.uniform(4.0, 16.0))
+                colours.append(road.building_colours[rng.integers(len(road.building_colours))])
+            s += length + rng.uniform(1.0, 8.0)
+    return boxes, anchors, heights, colours
+
+
+@dataclass(frozen=True)
+class Buildings:
+    """Building blocks beside the road, sorted by the centreline index they stand at."""
+
+    quad: np.ndarray
+    """(B, 4, 2) world footprints, counter-clockwise."""
+    anchor: np.ndarray
+    """(B,) centreline index of each block, ascending."""
+    height: np.ndarray
+    colour: np.ndarray
+    """(B, 3) facade colour under the track's light."""
+    normal: np.ndarray
+    """(B, 4, 2) outward normal of each wall."""
+    shade: np.ndarray
+    """(B, 4) sunlight on each wall."""
+    spacing: float
+    """The track's centreline spacing."""
+
+    @classmethod
+    def place(cls, track: Track, road: th.RoadsideObjects, light: th.Lighting) -> Buildings | None:
+        """The track's buildings (none closer to the road than its kerb and a metre), or None."""
+        if not road.buildings or not road.building_colours:
+            return None
+        boxes, anchors, heights, colours = _building_lots(track, road)
+        if not boxes:
+            return None
+        quads = np.array(boxes)
+        samples = np.concatenate(
+            [quads, (quads + np.roll(quads, -1, axis=1)) / 2, quads.mean(axis=1, keepdims=True)],
+            axis=1,
+        )
+        ok = _far_from_road(track, samples, track.width / 2 + KERB_W + 1.0)
+        if not ok.any():
+            return None
+        order = np.argsort(np.array(anchors)[ok], kind="stable")
+        quad = quads[ok][order]
+        sun = np.array([math.cos(light.sun_azimuth), math.sin(light.sun_azimuth)])
+        edge = np.roll(quad, -1, axis=1) - quad
+        normal = np.stack([edge[..., 1], -edge[..., 0]], axis=-1)  # outward
+        unit = normal / np.linalg.norm(normal, axis=-1, keepdims=True)
+        return cls(
+            quad=quad,
+            anchor=np.array(anchors)[ok][order],
+            height=np.array(heights)[ok][order],
+            colour=np.array([light.apply(c) for c in colours])[ok][order],
+            normal=normal,
+            shade=0.62 + 0.38 * np.clip(unit @ sun, 0.0, 1.0),  # (B, 4) per wall
+            spacing=track.spacing,
+        )
+
+    def draw(
+        self,
+        v: ViewGeometry,
+        haze: float,
+        haze_rgb: np.ndarray,
+        pose: tuple[float, float, float, float],
+        i0: int,
+        i1: int,
+        out: np.ndarray,
+    ) -> None:
+        """The blocks beside centreline points ``i0:i1`` (and 25 m more) seen from ``pose``
+        (x, y, cos yaw, sin yaw): the walls turned towards the camera, far to near (painter's)."""
+        x, y, c, s = pose
+        pad = int(25.0 / self.spacing)
+        a, b = np.searchsorted(self.anchor, [i0 - pad, i1 + pad])
+        if b <= a:
+            return
+        quads = self.quad[a:b]  # (m, 4, 2) world footprints, counter-clockwise
+        fwd, left = to_camera(quads, x, y, c, s)  # (m, 4)
+        dist = np.hypot(fwd, left).mean(axis=1)
+        rel_w = quads - np.array([x, y])
+        facing = (self.normal[a:b] * rel_w).sum(axis=-1) < 0  # (m, 4) walls seen from outside
+        facing &= ((fwd.max(axis=1) > 0.5) & (dist < 1.3 * v.view))[:, None]
+        bi, fj = np.nonzero(facing)
+        if len(bi) == 0:
+            return
+        fn = (fj + 1) % 4
+        fp = np.stack([fwd[bi, fj], fwd[bi, fn]], axis=1)  # (q, 2) wall footprint ends
+        lp = np.stack([left[bi, fj], left[bi, fn]], axis=1)
+        # Cut each wall's footprint where its top would pass behind the camera (a wall that
+        # close to the side is outside the field of view when the car is on the road).
+        hgt = self.height[a:b][bi]
+        f_cut = (0.05 - (v.cam_h - hgt) * v.sp) / v.cp + 0.05
+        ahead = fp >= f_cut[:, None]
+        seen = ahead[:, 0] | ahead[:, 1]  # either end of the wall ahead of the cut
+        part = seen & (ahead[:, 0] != ahead[:, 1])
+        if part.any():
+            t = np.where(part, (f_cut - fp[:, 0]) / np.where(part, fp[:, 1] - fp[:, 0], 1.0), 0)
+            l_hit = lp[:, 0] + t * (lp[:, 1] - lp[:, 0])
+            behind = ~ahead & part[:, None]
+            fp = np.where(behind, f_cut[:, None], fp)
+            lp = np.where(behind, l_hit[:, None], lp)
+        f4, l4 = fp[:, [0, 1, 1, 0]], lp[:, [0, 1, 1, 0]]
+        h4 = np.zeros_like(f4)
+        h4[:, 2:] = hgt[:, None]
+        pts = v.project_points(f4, l4, h4)
+        # Colours: facade under the sun, then the haze at the building's distance.
+        d = dist[bi] / v.view
+        near = haze * np.minimum(d, 1.0) ** 1.5
+        w = (near + (1 - near) * np.clip((d - 1.0) / 0.6, 0.0, 1.0))[:, None]
+        col = self.colour[a:b][bi] * self.shade[a:b][bi, fj][:, None]
+        colours = np.rint(col * (1 - w) + haze_rgb * w).astype(int).tolist()
+        order = np.argsort(-dist[bi], kind="stable")
+        for i in order[seen[order]].tolist():
+            cv2.fillConvexPoly(out, pts[i], colours[i], cv2.LINE_AA, SHIFT)
