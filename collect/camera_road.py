@@ -1,0 +1,157 @@
+"""The road in a frame: the window of road near the car, projected, clipped and filled.
+
+Per frame, only a window of centreline points around the car's nearest index is drawn (never
+the whole track): its offset polylines are moved into the camera frame, cut at the near line,
+projected and filled with ``cv2.fillPoly``: kerbs, the asphalt (looked up through the road
+mask), the edge lines, then the centre-line dashes. :class:`RoadPainter` owns the road mask
+and the asphalt buffer it draws with.
+"""
+
+from __future__ import annotations
+
+import math
+
+import cv2
+import numpy as np
+
+from rgdagger.collect.camera_clip import clip
+from rgdagger.collect.camera_scene import Scene
+from rgdagger.collect.camera_view import SHIFT, ViewGeometry, to_camera
+
+
+def _wrap(angle: float) -> float:
+    return (angle + math.pi) % (2 * math.pi) - math.pi
+
+
+class RoadPainter:
+    """Draws a scene's road near the car into a frame, for one camera's view geometry."""
+
+    def __init__(self, view: ViewGeometry) -> None:
+        self.view = view
+        self.mask = np.zeros((view.height, view.width), np.uint8)
+        """The last frame's road-surface mask (255 = road)."""
+        self._asphalt = np.zeros((view.height - view.r_ground, view.width, 3), np.uint8)
+
+    def window(self, sc: Scene, idx: int, yaw: float) -> np.ndarray:
+        """Indices of the centreline points worth drawing, ahead of the car along the way it
+        faces: every point near the car, sparser further away (never the whole track)."""
+        track = sc.track
+        err = _wrap(yaw - float(track.heading[idx]))
+        reach = 1.25 * self.view.view
+        margin = 6.0 + track.width
+        ahead = (margin + reach * max(math.cos(err), 0.0)) / track.spacing
+        behind = (margin + reach * max(-math.cos(err), 0.0)) / track.spacing
+        n = len(track.points)
+        offs = sc.window_offsets
+        lo = int(np.searchsorted(offs, max(-behind, -idx), side="left"))
+        hi = int(np.searchsorted(offs, min(ahead, n - 1 - idx), side="right"))
+        sel = idx + offs[lo:hi]
+        if len(sel) < 2:
+            sel = np.array([max(0, idx - 1), min(n - 1, max(idx, 1))])
+        return sel
+
+    def draw(
+        self,
+        sc: Scene,
+        pose: tuple[float, float, float, float],
+        sel: np.ndarray,
+        out: np.ndarray,
+        ground: np.ndarray,
+    ) -> None:
+        """The road of window ``sel`` seen from ``pose`` (x, y, cos yaw, sin yaw) into
+        ``out`` (``ground`` its ground rows): kerbs, asphalt, edge lines, centre dashes."""
+        v = self.view
+        fwd, left = to_camera(sc.lines[sel], *pose)
+        polys = self.polygons(sc, fwd, left)
+        if polys["kerb"]:
+            assert sc.kerb is not None  # kerb polygons are only made when the road has kerbs
+            cv2.fillPoly(out, polys["kerb"], sc.kerb, cv2.LINE_AA, SHIFT)
+        mask = self.mask
+        mask.fill(0)
+        if polys["road"]:
+            cv2.fillPoly(mask, polys["road"], 255, cv2.LINE_8, SHIFT)
+            top = min(int(p[:, 1].min()) for p in polys["road"]) >> SHIFT
+            v.sample_ground(sc.asphalt, self._asphalt, max(0, top - v.r_ground))
+            cv2.copyTo(self._asphalt, mask[v.r_ground :], ground)
+        if polys["line"]:
+            cv2.fillPoly(out, polys["line"], sc.marking, cv2.LINE_AA, SHIFT)
+            cv2.polylines(out, polys["thin"], True, sc.marking, 1, cv2.LINE_AA, SHIFT)
+        if sc.centre is not None and len(sc.dash_start):
+            i0, i1 = int(sel[0]), int(sel[-1]) + 1
+            a, b = np.searchsorted(sc.dash_start, [i0, i1])
+            if b > a:
+                dashes = self.dashes(sc, pose, a, b)
+                if dashes is not None:
+                    # The stub wants a sequence of polygons; cv2 takes an (m, 4, 2) array as one.
+                    cv2.fillPoly(out, dashes, sc.centre, cv2.LINE_AA, SHIFT)  # type: ignore[call-overload]
+
+    def polygons(self, sc: Scene, fwd: np.ndarray, left: np.ndarray) -> dict[str, list[np.ndarray]]:
+        """Projected, near-clipped road/marking/kerb polygons by role from the window's
+        offset polylines (n, K) in camera coordinates.
+
+        Fast path: along each polyline the points go from behind the near line to in front
+        of it at most once (the usual case), so each polyline is clipped by one interpolated
+        point. Otherwise every polygon goes through the general clipper.
+        """
+        v = self.view
+        n, k = fwd.shape
+        roles = sc.roles
+        polys: dict[str, list[np.ndarray]] = {"road": [], "line": [], "thin": [], "kerb": []}
+        valid = fwd >= v.f_near
+        if n > 1 and not (valid[1:] >= valid[:-1]).all():
+            layout = sc.layout(n)
+            flat = np.stack([fwd.ravel()[layout.gather], left.ravel()[layout.gather]], axis=1)
+            verts, counts = clip(flat, flat[:, 0] - v.f_near, layout)
+            pts = v.project_ground(verts[:, 0], verts[:, 1])
+            starts = np.concatenate([[0], np.cumsum(counts)])
+            for role, a, b in zip(roles, starts[:-1], starts[1:], strict=True):
+                if b - a >= 3:
+                    polys[role].append(pts[a:b])
+            return polys
+        first = np.argmax(valid, axis=0)  # first point in front of the near line, per line
+        alive = valid[-1]
+        f_cut, l_cut = np.where(valid, fwd, v.f_near), left
+        cut = np.flatnonzero(alive & (first > 0))
+        if cut.size:  # move the last point behind the line onto it, along the polyline
+            a = first[cut]
+            f0, f1 = fwd[a - 1, cut], fwd[a, cut]
+            t = (v.f_near - f0) / (f1 - f0)
+            l_cut = left.copy()
+            l_cut[a - 1, cut] = left[a - 1, cut] + t * (left[a, cut] - left[a - 1, cut])
+        pts = v.project_ground(f_cut.ravel(), l_cut.ravel()).reshape(n, k, 2)
+        begin = np.maximum(first - 1, 0)
+        lines = [pts[begin[j] :, j] if alive[j] else None for j in range(k)]
+        for role, (ja, jb) in zip(roles, sc.strips, strict=True):
+            la, lb = lines[ja], lines[jb]
+            if la is None or lb is None:
+                continue
+            poly = np.concatenate([la, lb[::-1]])
+            if len(poly) >= 3:
+                polys[role].append(poly)
+        return polys
+
+    def dashes(
+        self, sc: Scene, pose: tuple[float, float, float, float], a: int, b: int
+    ) -> np.ndarray | None:
+        """Centre-line dashes ``a:b`` (m, 4, 2) int32, each side cut at the near line."""
+        v = self.view
+        fwd, left = to_camera(sc.dash_ends[a:b], *pose)  # (m, 2 sides, 2 ends)
+        ahead = fwd >= v.f_near
+        keep = ahead.any(axis=(1, 2))
+        if not keep.any():
+            return None
+        fwd, left, ahead = fwd[keep], left[keep], ahead[keep]
+        part = ahead[..., 0] != ahead[..., 1]  # (m, 2) side crossing the near line
+        if part.any():
+            f0, f1 = fwd[..., 0], fwd[..., 1]
+            t = np.where(part, (v.f_near - f0) / np.where(part, f1 - f0, 1.0), 0.0)
+            behind = ~ahead & part[..., None]
+            lcut = left[..., 0] + t * (left[..., 1] - left[..., 0])
+            fwd = np.where(behind, v.f_near, fwd)
+            left = np.where(behind, lcut[..., None], left)
+            fwd = np.maximum(fwd, v.f_near)
+        # vertex order: left start, left end, right end, right start
+        pts = v.project_ground(fwd.ravel(), left.ravel()).reshape(-1, 2, 2, 2)
+        return np.ascontiguousarray(
+            np.stack([pts[:, 0, 0], pts[:, 0, 1], pts[:, 1, 1], pts[:, 1, 0]], axis=1)
+        )
