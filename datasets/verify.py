@@ -23,10 +23,10 @@ import polars as pl
 from rgdagger.datasets.build import (
     DATASET_VERSION,
     _decode_rows,
-    _FramesFile,
     dataset_fingerprint,
     decoder_identity,
 )
+from rgdagger.datasets.frames_file import FramesFile
 from rgdagger.datasets.index import file_sha256
 from rgdagger.datasets.network_input import INPUT_SHAPE
 from rgdagger.errors import DataError
@@ -174,7 +174,7 @@ def _redecode(
     # next to the set (its disk, not a RAM-backed /tmp), removed afterwards
     tmp = Path(tempfile.mkdtemp(prefix=f".{root.name}.verify-", dir=root.parent))
     try:
-        fresh = _FramesFile(tmp / "frames.npy", manifest.height)
+        fresh = FramesFile(tmp / "frames.npy", manifest.height)
         try:
             _decode_rows(fresh, manifest, np.arange(manifest.height), files, threads, progress)
         except DataError as exc:  # e.g. a step the log does not hold: this check fails

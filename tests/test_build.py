@@ -19,6 +19,7 @@ from rgdagger.config.datasets import BuildConfig, SelectConfig
 from rgdagger.datasets.__main__ import main as datasets_main
 from rgdagger.datasets.bootstrap import assign_parts, draw_member, make_bootstrap
 from rgdagger.datasets.build import BuildWarning, build_dataset
+from rgdagger.datasets.frames_file import FramesFile
 from rgdagger.datasets.index import IndexWarning, index_logs
 from rgdagger.datasets.log import LogReader
 from rgdagger.datasets.network_input import INPUT_SHAPE, to_network_input
@@ -292,7 +293,7 @@ def test_opencv_without_rgb_decoding_gives_the_same_frames(logs, tmp_path, cache
 
 
 def test_frames_file_writes_rows_in_any_order_as_runs(tmp_path, monkeypatch):
-    frames = build_mod._FramesFile(tmp_path / "frames.npy", 8)
+    frames = FramesFile(tmp_path / "frames.npy", 8)
     calls = []
     real = os.pwritev
     monkeypatch.setattr(
@@ -308,7 +309,7 @@ def test_frames_file_writes_rows_in_any_order_as_runs(tmp_path, monkeypatch):
 
 
 def test_a_short_pwritev_is_finished_with_pwrite(tmp_path, monkeypatch):
-    frames = build_mod._FramesFile(tmp_path / "frames.npy", 2)
+    frames = FramesFile(tmp_path / "frames.npy", 2)
     real = os.pwritev
     monkeypatch.setattr(os, "pwritev", lambda fd, bufs, pos: real(fd, [bufs[0][:1]], pos))
     frames.write_frames([0, 1], [np.full(INPUT_SHAPE, v, np.uint8) for v in (7, 9)])
