@@ -20,12 +20,8 @@ from typing import Any
 import numpy as np
 import polars as pl
 
-from rgdagger.datasets.build import (
-    DATASET_VERSION,
-    _decode_rows,
-    dataset_fingerprint,
-    decoder_identity,
-)
+from rgdagger.datasets.build import DATASET_VERSION, dataset_fingerprint
+from rgdagger.datasets.frame_decoder import decode_rows, decoder_identity
 from rgdagger.datasets.frames_file import FramesFile
 from rgdagger.datasets.index import file_sha256
 from rgdagger.datasets.network_input import INPUT_SHAPE
@@ -176,7 +172,7 @@ def _redecode(
     try:
         fresh = FramesFile(tmp / "frames.npy", manifest.height)
         try:
-            _decode_rows(fresh, manifest, np.arange(manifest.height), files, threads, progress)
+            decode_rows(fresh, manifest, np.arange(manifest.height), files, threads, progress)
         except DataError as exc:  # e.g. a step the log does not hold: this check fails
             return Check("frames = logs", False, f"cannot re-decode: {exc}")
         finally:

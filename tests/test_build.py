@@ -14,7 +14,7 @@ import polars as pl
 import pytest
 
 import rgdagger
-import rgdagger.datasets.build as build_mod
+import rgdagger.datasets.frame_decoder as frame_decoder
 from rgdagger.config.datasets import BuildConfig, SelectConfig
 from rgdagger.datasets.__main__ import main as datasets_main
 from rgdagger.datasets.bootstrap import assign_parts, draw_member, make_bootstrap
@@ -260,7 +260,7 @@ def test_failed_build_leaves_the_previous_set_and_no_partial(logs, tmp_path, cac
     def boom(self, refs, wanted, frames):
         raise RuntimeError("disk full")
 
-    monkeypatch.setattr(build_mod._ChunkFrames, "decode", boom)
+    monkeypatch.setattr(frame_decoder.ChunkFrames, "decode", boom)
     with pytest.raises(RuntimeError, match="disk full"):
         build_dataset(logs, tmp_path / "ds", "rg", cache_dir=cache, reuse=False)
     assert _files(tmp_path / "ds") == before
@@ -286,7 +286,7 @@ def test_a_frame_that_does_not_decode_names_its_log_and_step(tmp_path, cache, mo
 
 def test_opencv_without_rgb_decoding_gives_the_same_frames(logs, tmp_path, cache, monkeypatch):
     a = build_dataset(logs[:1], tmp_path / "a", "bc", cache_dir=cache)
-    monkeypatch.setattr(build_mod, "_IMREAD_RGB", None)  # OpenCV < 4.11: BGR, then converted
+    monkeypatch.setattr(frame_decoder, "_IMREAD_RGB", None)  # OpenCV < 4.11: BGR, then converted
     b = build_dataset(logs[:1], tmp_path / "b", "bc", cache_dir=cache)
     assert a.n == b.n > 0
     assert (tmp_path / "a/frames.npy").read_bytes() == (tmp_path / "b/frames.npy").read_bytes()
@@ -332,7 +332,7 @@ def test_a_full_disk_is_an_error_before_decoding(logs, tmp_path, cache, monkeypa
         raise AssertionError("decoded although the disk is full")
 
     monkeypatch.setattr(os, "posix_fallocate", full)
-    monkeypatch.setattr(build_mod._ChunkFrames, "decode", never)
+    monkeypatch.setattr(frame_decoder.ChunkFrames, "decode", never)
     with pytest.raises(DataError, match=r"ds\.partial-\w+: no room for frames\.npy \(\d+ MiB\)"):
         build_dataset(logs, tmp_path / "ds", "rg", cache_dir=cache, reuse=False)
     assert _files(tmp_path / "ds") == before
