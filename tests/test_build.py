@@ -18,7 +18,8 @@ import rgdagger.datasets.frame_decoder as frame_decoder
 from rgdagger.config.datasets import BuildConfig, SelectConfig
 from rgdagger.datasets.__main__ import main as datasets_main
 from rgdagger.datasets.bootstrap import assign_parts, draw_member, make_bootstrap
-from rgdagger.datasets.build import BuildWarning, build_dataset
+from rgdagger.datasets.build import build_dataset
+from rgdagger.datasets.build_result import BuildWarning
 from rgdagger.datasets.frames_file import FramesFile
 from rgdagger.datasets.index import IndexWarning, index_logs
 from rgdagger.datasets.log import LogReader
