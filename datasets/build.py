@@ -50,6 +50,7 @@ from rgdagger import __version__, configlib
 from rgdagger.config.datasets import BuildConfig, SelectConfig
 from rgdagger.datasets.bootstrap import make_bootstrap
 from rgdagger.datasets.build_result import BuildResult, BuildWarning
+from rgdagger.datasets.build_reuse import copy_reused, previous_frames, reuse_dir, source_rows
 from rgdagger.datasets.frame_decoder import decode_rows, decoder_identity
 from rgdagger.datasets.frames_file import FrameHasher, FramesFile
 from rgdagger.datasets.index import LogSummary, index_logs
@@ -104,45 +105,6 @@ def dataset_fingerprint(manifest: bytes, header: bytes, decoder: dict[str, Any])
     h.update(header)
     h.update(json.dumps(decoder, sort_keys=True, separators=(",", ":")).encode())
     return h.hexdigest()
-
-
-def _previous_frames(
-    reuse: Path | None, decoder: dict[str, Any]
-) -> tuple[np.ndarray | None, dict[tuple[str, int], int]]:
-    """The previous set's frames and (source_sha256, step) -> row, or (None, {}); also
-    (None, {}) with a BuildWarning when another decoder made them."""
-    if reuse is None:
-        return None, {}
-    if not (reuse / "dataset.json").is_file():
-        raise DataError(f"--reuse {reuse}: not a training set (no dataset.json)")
-    try:
-        theirs = json.loads((reuse / "dataset.json").read_text()).get("decoder")
-    except (OSError, ValueError, AttributeError) as exc:
-        raise DataError(f"--reuse {reuse}: cannot read dataset.json: {exc}") from None
-    if theirs != decoder:
-        warnings.warn(
-            f"--reuse {reuse}: its frames were decoded by {theirs or 'an unrecorded decoder'}, "
-            f"not {decoder}; decoding every frame again",
-            BuildWarning,
-            stacklevel=3,
-        )
-        return None, {}
-    try:
-        frames = np.load(reuse / "frames.npy", mmap_mode="r", allow_pickle=False)
-        prev = pl.read_parquet(reuse / "manifest.parquet", columns=["source_sha256", "step"])
-    except (OSError, ValueError, pl.exceptions.PolarsError) as exc:
-        raise DataError(f"--reuse {reuse}: cannot read the previous set: {exc}") from None
-    if (
-        frames.dtype != np.uint8
-        or frames.shape[1:] != INPUT_SHAPE
-        or frames.shape[0] != prev.height
-    ):
-        raise DataError(
-            f"--reuse {reuse}: frames.npy {frames.dtype} {frames.shape} does not match its "
-            f"manifest ({prev.height} rows of {INPUT_SHAPE})"
-        )
-    keys = zip(prev["source_sha256"].to_list(), prev["step"].to_list(), strict=True)
-    return frames, {k: i for i, k in enumerate(keys)}
 
 
 def _manifest(result: SelectionResult, parts: np.ndarray) -> pl.DataFrame:
@@ -205,14 +167,8 @@ def build_dataset(
     )  # fmt: skip
     manifest = _manifest(result, boot.row_parts)
 
-    if reuse is True:
-        reuse_dir = out if (out / "dataset.json").is_file() else None
-    elif reuse in (False, None):
-        reuse_dir = None
-    else:
-        reuse_dir = Path(reuse)  # type: ignore[arg-type]
     decoder = decoder_identity()
-    prev_frames, prev_rows = _previous_frames(reuse_dir, decoder)
+    prev_frames, prev_rows = previous_frames(reuse_dir(reuse, out), decoder)
 
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f"{out.name}.partial-", dir=out.parent))
@@ -226,18 +182,8 @@ def build_dataset(
             )
             hasher = FrameHasher(header, frames) if build_cfg.hash_frames else None
             try:
-                shas = manifest["source_sha256"].to_list()
-                steps = manifest["step"].to_list()
-                src = np.fromiter(
-                    (prev_rows.get(k, -1) for k in zip(shas, steps, strict=True)), np.int64, count=n
-                )
-                reused_rows = np.flatnonzero(src >= 0)
-                if prev_frames is not None:
-                    for a in range(0, reused_rows.size, 1024):
-                        rows = reused_rows[a : a + 1024]
-                        frames.write_frames(rows.tolist(), list(prev_frames[src[rows]]))
-                        if hasher is not None:
-                            hasher.mark(rows)
+                src = source_rows(prev_rows, manifest)
+                reused_rows = copy_reused(prev_frames, src, frames, hasher)
                 todo = np.flatnonzero(src < 0)
                 files = {s.sha256: s.file for s in index.logs}
                 decoded = decode_rows(
