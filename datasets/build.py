@@ -21,13 +21,15 @@ records it as ``frames_sha256`` (equal to ``sha256sum frames.npy``). ``verify_da
 checks either, and with the logs at hand re-decodes the frames and compares them byte for
 byte.
 
-Incremental: frames already decoded in a previous set (``reuse``; by default the output
-directory itself when it holds a set) are copied by (source sha256, step) instead of decoded,
-so iteration i's build decodes only iteration i's log, and gives the same bytes as a full
-rebuild. Decoding runs on a thread pool (OpenCV releases the GIL; one OpenCV thread each), and
-each decoded frame goes to frames.npy by ``pwritev`` straight from OpenCV's array: no staging
-buffer, whose fresh pages (a new one per build and thread) cost more than the copy. The
-directory is built as ``OUT.partial-XXXX`` and renamed into place when complete.
+Incremental (:mod:`~rgdagger.datasets.build_reuse`): frames already decoded in a previous set
+(``reuse``; by default the output directory itself when it holds a set) are copied by (source
+sha256, step) instead of decoded, so iteration i's build decodes only iteration i's log, and
+gives the same bytes as a full rebuild. Decoding (:mod:`~rgdagger.datasets.frame_decoder`) runs
+on a thread pool (OpenCV releases the GIL; one OpenCV thread each), and each decoded frame goes
+to frames.npy (:mod:`~rgdagger.datasets.frames_file`) by ``pwritev`` straight from OpenCV's
+array: no staging buffer, whose fresh pages (a new one per build and thread) cost more than the
+copy. The directory is built as ``OUT.partial-XXXX`` and renamed into place when complete. What
+a build returns and its summary: :mod:`~rgdagger.datasets.build_result`.
 """
 
 from __future__ import annotations
@@ -40,6 +42,7 @@ import shutil
 import tempfile
 import warnings
 from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -48,14 +51,15 @@ import polars as pl
 
 from rgdagger import __version__, configlib
 from rgdagger.config.datasets import BuildConfig, SelectConfig
-from rgdagger.datasets.bootstrap import make_bootstrap
+from rgdagger.datasets.bootstrap import Bootstrap, make_bootstrap
 from rgdagger.datasets.build_result import BuildResult, BuildWarning
 from rgdagger.datasets.build_reuse import copy_reused, previous_frames, reuse_dir, source_rows
 from rgdagger.datasets.frame_decoder import decode_rows, decoder_identity
 from rgdagger.datasets.frames_file import FrameHasher, FramesFile
-from rgdagger.datasets.index import LogSummary, index_logs
+from rgdagger.datasets.index import LogIndex, LogSummary, index_logs
 from rgdagger.datasets.network_input import INPUT_SHAPE
 from rgdagger.datasets.select import (
+    Selection,
     SelectionResult,
     apply_selection,
     plan_selection,
@@ -86,7 +90,6 @@ MANIFEST_BASE: tuple[str, ...] = (
 """Manifest columns always written (then the columns the selection's filters read)."""
 
 
-# --- helpers -------------------------------------------------------------------------------
 def _json_safe(value: Any) -> Any:
     """inf/nan -> strings so dataset.json is strict JSON."""
     if isinstance(value, float) and not math.isfinite(value):
@@ -125,7 +128,6 @@ def _manifest(result: SelectionResult, parts: np.ndarray) -> pl.DataFrame:
     )
 
 
-# --- the build -----------------------------------------------------------------------------
 def _check_out(out: Path) -> None:
     if out.exists() and not (out / "dataset.json").is_file():
         raise DataError(
@@ -159,14 +161,11 @@ def build_dataset(
     newest = max(s.iteration for s in index.logs)
     selection = plan_selection(select_name, select_cfg, newest_iteration=newest, extra=extra)
     result = apply_selection(index.frame, selection)
+    # _warn_algorithms and previous_frames warn with stacklevel=3: called from here, the
+    # warning names this function's caller.
     _warn_algorithms(index.logs, select_name)
-    n = result.frame.height
-    boot = make_bootstrap(
-        n, build_cfg.parts, build_cfg.members, build_cfg.seed,
-        build_cfg.member_fraction, build_cfg.part_probability,
-    )  # fmt: skip
+    boot = _bootstrap(result.frame.height, build_cfg)
     manifest = _manifest(result, boot.row_parts)
-
     decoder = decoder_identity()
     prev_frames, prev_rows = previous_frames(reuse_dir(reuse, out), decoder)
 
@@ -174,61 +173,110 @@ def build_dataset(
     tmp = Path(tempfile.mkdtemp(prefix=f"{out.name}.partial-", dir=out.parent))
     try:
         manifest.write_parquet(tmp / "manifest.parquet", compression="zstd", statistics=False)
-        frames = FramesFile(tmp / "frames.npy", n)
-        try:
-            header = frames.header()
-            fingerprint = dataset_fingerprint(
-                (tmp / "manifest.parquet").read_bytes(), header, decoder
-            )
-            hasher = FrameHasher(header, frames) if build_cfg.hash_frames else None
-            try:
-                src = source_rows(prev_rows, manifest)
-                reused_rows = copy_reused(prev_frames, src, frames, hasher)
-                todo = np.flatnonzero(src < 0)
-                files = {s.sha256: s.file for s in index.logs}
-                decoded = decode_rows(
-                    frames, manifest, todo, files, build_cfg.threads, progress, hasher
-                )
-                frames_sha = hasher.hexdigest() if hasher is not None else None
-            except BaseException:
-                if hasher is not None:
-                    hasher.cancel()
-                raise
-        finally:
-            frames.close(fsync=build_cfg.fsync)
-        used = {s.sha256 for s in index.logs} & set(manifest["source_sha256"].unique().to_list())
-        info = {
-            "version": DATASET_VERSION,
-            "n": n,
-            "fingerprint": fingerprint,
-            "decoder": decoder,
-            "frames_sha256": frames_sha,
-            "frame_shape": list(INPUT_SHAPE),
-            "bootstrap": boot.as_dict(),
-            "selection": {
-                **selection.describe(),
-                "counts": [
-                    {"name": c.name, "mode": c.mode, "before": c.before, "after": c.after}
-                    for c in result.counts
-                ],
-                "indexed": result.total,
-            },
-            "config": {
-                "select": configlib.to_dict(select_cfg),
-                "build": configlib.to_dict(build_cfg),
-            },
-            "sources": [dict(s.as_source(), used=s.sha256 in used) for s in index.logs],
-            "tool_version": __version__,
-        }
+        src = source_rows(prev_rows, manifest)
+        files = {s.sha256: s.file for s in index.logs}
+        frames = _write_frames(tmp, manifest, decoder, prev_frames, src, files, build_cfg, progress)
+        info = _dataset_info(frames, decoder, boot, selection, result, index, manifest,
+                             select_cfg, build_cfg)  # fmt: skip
         text = json.dumps(_json_safe(info), indent=2, sort_keys=True, allow_nan=False)
         (tmp / "dataset.json").write_text(text + "\n")
         _replace_dir(tmp, out)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
-    return BuildResult(
-        out, n, fingerprint, frames_sha, decoded, int(reused_rows.size), result, boot, manifest
+    return BuildResult(out, frames.n, frames.fingerprint, frames.frames_sha256, frames.decoded,
+                       frames.reused, result, boot, manifest)  # fmt: skip
+
+
+def _bootstrap(n: int, cfg: BuildConfig) -> Bootstrap:
+    """The parts and members of a set of ``n`` rows."""
+    return make_bootstrap(
+        n, cfg.parts, cfg.members, cfg.seed, cfg.member_fraction, cfg.part_probability
     )
+
+
+@dataclass(frozen=True)
+class _Frames:
+    """What writing frames.npy gave: its identity and how its rows were filled."""
+
+    n: int
+    fingerprint: str
+    frames_sha256: str | None
+    decoded: int
+    reused: int
+
+
+def _write_frames(
+    tmp: Path,
+    manifest: pl.DataFrame,
+    decoder: dict[str, Any],
+    prev_frames: np.ndarray | None,
+    src: np.ndarray,
+    files: dict[str, str],
+    build_cfg: BuildConfig,
+    progress: bool,
+) -> _Frames:
+    """Write ``tmp/frames.npy`` for ``manifest`` (already written beside it): the rows found in
+    the previous set (``src`` >= 0) copied from ``prev_frames``, the others decoded from their
+    logs (``files``: sha256 -> path); hashed as they fill when ``build.hash_frames``."""
+    n = manifest.height
+    frames = FramesFile(tmp / "frames.npy", n)
+    try:
+        header = frames.header()
+        fingerprint = dataset_fingerprint((tmp / "manifest.parquet").read_bytes(), header, decoder)
+        hasher = FrameHasher(header, frames) if build_cfg.hash_frames else None
+        try:
+            reused_rows = copy_reused(prev_frames, src, frames, hasher)
+            todo = np.flatnonzero(src < 0)
+            decoded = decode_rows(
+                frames, manifest, todo, files, build_cfg.threads, progress, hasher
+            )
+            frames_sha = hasher.hexdigest() if hasher is not None else None
+        except BaseException:
+            if hasher is not None:
+                hasher.cancel()
+            raise
+    finally:
+        frames.close(fsync=build_cfg.fsync)
+    return _Frames(n, fingerprint, frames_sha, decoded, int(reused_rows.size))
+
+
+def _dataset_info(
+    frames: _Frames,
+    decoder: dict[str, Any],
+    boot: Bootstrap,
+    selection: Selection,
+    result: SelectionResult,
+    index: LogIndex,
+    manifest: pl.DataFrame,
+    select_cfg: SelectConfig,
+    build_cfg: BuildConfig,
+) -> dict[str, Any]:
+    """The dataset.json record (before ``_json_safe``)."""
+    used = {s.sha256 for s in index.logs} & set(manifest["source_sha256"].unique().to_list())
+    return {
+        "version": DATASET_VERSION,
+        "n": frames.n,
+        "fingerprint": frames.fingerprint,
+        "decoder": decoder,
+        "frames_sha256": frames.frames_sha256,
+        "frame_shape": list(INPUT_SHAPE),
+        "bootstrap": boot.as_dict(),
+        "selection": {
+            **selection.describe(),
+            "counts": [
+                {"name": c.name, "mode": c.mode, "before": c.before, "after": c.after}
+                for c in result.counts
+            ],
+            "indexed": result.total,
+        },
+        "config": {
+            "select": configlib.to_dict(select_cfg),
+            "build": configlib.to_dict(build_cfg),
+        },
+        "sources": [dict(s.as_source(), used=s.sha256 in used) for s in index.logs],
+        "tool_version": __version__,
+    }
 
 
 def _warn_algorithms(logs: Sequence[LogSummary], name: str) -> None:
