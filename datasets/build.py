@@ -21,49 +21,45 @@ records it as ``frames_sha256`` (equal to ``sha256sum frames.npy``). ``verify_da
 checks either, and with the logs at hand re-decodes the frames and compares them byte for
 byte.
 
-Incremental: frames already decoded in a previous set (``reuse``; by default the output
-directory itself when it holds a set) are copied by (source sha256, step) instead of decoded,
-so iteration i's build decodes only iteration i's log, and gives the same bytes as a full
-rebuild. Decoding runs on a thread pool (OpenCV releases the GIL; one OpenCV thread each), and
-each decoded frame goes to frames.npy by ``pwritev`` straight from OpenCV's array: no staging
-buffer, whose fresh pages (a new one per build and thread) cost more than the copy. The
-directory is built as ``OUT.partial-XXXX`` and renamed into place when complete.
+Incremental (:mod:`~rgdagger.datasets.build_reuse`): frames already decoded in a previous set
+(``reuse``; by default the output directory itself when it holds a set) are copied by (source
+sha256, step) instead of decoded, so iteration i's build decodes only iteration i's log, and
+gives the same bytes as a full rebuild. Decoding (:mod:`~rgdagger.datasets.frame_decoder`) runs
+on a thread pool (OpenCV releases the GIL; one OpenCV thread each), and each decoded frame goes
+to frames.npy (:mod:`~rgdagger.datasets.frames_file`) by ``pwritev`` straight from OpenCV's
+array: no staging buffer, whose fresh pages (a new one per build and thread) cost more than the
+copy. The directory is built as ``OUT.partial-XXXX`` and renamed into place when complete. What
+a build returns and its summary: :mod:`~rgdagger.datasets.build_result`.
 """
 
 from __future__ import annotations
 
-import concurrent.futures
-import contextlib
-import errno
 import hashlib
 import json
 import math
-import mmap
 import os
 import shutil
 import tempfile
-import threading
 import warnings
 from collections.abc import Sequence
-from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import cv2 as _cv2
 import numpy as np
 import polars as pl
-from tqdm import tqdm
 
 from rgdagger import __version__, configlib
 from rgdagger.config.datasets import BuildConfig, SelectConfig
-from rgdagger.datasets import mcapio
 from rgdagger.datasets.bootstrap import Bootstrap, make_bootstrap
-from rgdagger.datasets.index import LogSummary, file_sha256, index_logs
-from rgdagger.datasets.log_channels import TOPIC_CAMERA, decode_images
-from rgdagger.datasets.network_input import INPUT_SHAPE, to_network_input
-from rgdagger.datasets.records import METADATA_NAME, RunMetadata
+from rgdagger.datasets.build_result import BuildResult, BuildWarning
+from rgdagger.datasets.build_reuse import copy_reused, previous_frames, reuse_dir, source_rows
+from rgdagger.datasets.frame_decoder import decode_rows, decoder_identity
+from rgdagger.datasets.frames_file import FrameHasher, FramesFile
+from rgdagger.datasets.index import LogIndex, LogSummary, index_logs
+from rgdagger.datasets.network_input import INPUT_SHAPE
 from rgdagger.datasets.select import (
+    Selection,
     SelectionResult,
     apply_selection,
     plan_selection,
@@ -92,44 +88,8 @@ MANIFEST_BASE: tuple[str, ...] = (
     "fall",
 )
 """Manifest columns always written (then the columns the selection's filters read)."""
-_IMREAD_RGB: int | None = getattr(_cv2, "IMREAD_COLOR_RGB", None)
-"""OpenCV >= 4.11 decodes JPEG straight to RGB; older ones decode BGR and convert."""
-_WRITE_BATCH = 32
-"""Decoded frames per ``pwritev``: few enough that the thread's heap recycles their memory
-(fresh pages cost a fault per 4 KiB), enough that the syscall costs < 0.1 µs per frame."""
-_CHUNKS_PER_TASK = 64
-"""Chunks per decoding task (~320 frames at 5 Hz and 1 s chunks): enough that the column-wise
-record walk costs a few µs per frame, few enough that two threads share the work evenly."""
 
 
-class BuildWarning(UserWarning):
-    """A build went on although something looks off (e.g. logs of another algorithm)."""
-
-
-@dataclass(frozen=True)
-class BuildResult:
-    """What a build wrote and how."""
-
-    out: Path
-    n: int
-    fingerprint: str
-    """What determines the frames (see the module docstring); the set's name in a card."""
-    frames_sha256: str | None
-    """sha256 of frames.npy when ``build.hash_frames``, else None."""
-    decoded: int
-    """Frames decoded from the logs."""
-    reused: int
-    """Frames copied from the previous set."""
-    selection: SelectionResult
-    bootstrap: Bootstrap
-    manifest: pl.DataFrame = field(repr=False)
-
-    def summary(self) -> str:
-        """Frames by iteration and controller, label histogram, stage counts."""
-        return format_summary(self)
-
-
-# --- helpers -------------------------------------------------------------------------------
 def _json_safe(value: Any) -> Any:
     """inf/nan -> strings so dataset.json is strict JSON."""
     if isinstance(value, float) and not math.isfinite(value):
@@ -141,12 +101,6 @@ def _json_safe(value: Any) -> Any:
     return value
 
 
-def decoder_identity() -> dict[str, Any]:
-    """What turns a logged JPEG into a frame's bytes: a set's frames are reused by a later
-    build only when this matches (another libjpeg/OpenCV may round differently)."""
-    return {"opencv": _cv2.__version__, "rgdagger": __version__, "frame_shape": list(INPUT_SHAPE)}
-
-
 def dataset_fingerprint(manifest: bytes, header: bytes, decoder: dict[str, Any]) -> str:
     """sha256 of manifest.parquet's bytes, frames.npy's header, then the decoder record as
     sorted compact JSON: the set's identity (the manifest names every row's log and step)."""
@@ -154,249 +108,6 @@ def dataset_fingerprint(manifest: bytes, header: bytes, decoder: dict[str, Any])
     h.update(header)
     h.update(json.dumps(decoder, sort_keys=True, separators=(",", ":")).encode())
     return h.hexdigest()
-
-
-def _decode_frame(buf) -> np.ndarray | None:
-    """Decode one JPEG/PNG frame as RGB, or None when it does not decode. OpenCV >= 4.11
-    decodes straight to RGB (no colour conversion pass); older ones convert."""
-    if _IMREAD_RGB is not None:
-        return _cv2.imdecode(np.frombuffer(buf, dtype=np.uint8), _IMREAD_RGB)
-    img = _cv2.imdecode(np.frombuffer(buf, dtype=np.uint8), _cv2.IMREAD_COLOR)
-    return None if img is None else _cv2.cvtColor(img, _cv2.COLOR_BGR2RGB)
-
-
-def _network_frame(img: np.ndarray) -> np.ndarray:
-    """A decoded frame as one contiguous network-input row (cropped and resized if larger: the
-    crop depends on the frame size alone, as the camera's does)."""
-    if img.shape != INPUT_SHAPE:
-        img = to_network_input(img)
-    return img if img.flags.c_contiguous else np.ascontiguousarray(img)
-
-
-class _ChunkFrames:
-    """One log's camera frames read straight from its chunks with mcapio's scanner.
-
-    No step record is decoded (``LogReader`` decodes all of them when it opens; the build
-    needs only the frames). The index has already validated the file (metadata,
-    schema version, damage); a chunk that fails its CRC is skipped (the index left its steps
-    out). Only the chunks whose time span holds a wanted frame are decompressed, in parallel
-    tasks of a few chunks each (zstd, CRC and imdecode release the GIL).
-    """
-
-    def __init__(self, path: str) -> None:
-        self.path = path
-        self._fh = open(path, "rb")  # noqa: SIM115
-        try:
-            self.buf = mmap.mmap(self._fh.fileno(), 0, access=mmap.ACCESS_READ)
-            self.scan = mcapio.scan(self.buf)
-        except (OSError, ValueError) as exc:
-            self._fh.close()
-            raise DataError(f"{path}: cannot read the log's frames: {exc}") from None
-        records = [m for m in self.scan.metadata if m.name == METADATA_NAME]
-        self.config = (
-            dict(RunMetadata.from_mcap(records[0].metadata, path).config) if records else {}
-        )
-
-    def tasks(
-        self, steps: np.ndarray, sim_times: np.ndarray, rows: np.ndarray, chunks_per_task: int
-    ) -> list[tuple[list, dict[int, int]]]:
-        """(chunks, {step: output row}) work items covering every wanted frame."""
-        t = np.round(sim_times * 1e9).astype(np.int64)
-        order = np.argsort(t, kind="stable")
-        t_sorted = t[order]
-        chunks = self.scan.chunks
-        starts = np.array([c.start_time for c in chunks], dtype=np.int64)
-        ends = np.array([c.end_time for c in chunks], dtype=np.int64)
-        lo = np.searchsorted(t_sorted, starts, "left")
-        hi = np.searchsorted(t_sorted, ends, "right")
-        needed = [i for i in range(len(chunks)) if hi[i] > lo[i]]
-        out = []
-        for a in range(0, len(needed), chunks_per_task):
-            group = needed[a : a + chunks_per_task]
-            wanted: dict[int, int] = {}
-            for i in group:
-                sel = order[lo[i] : hi[i]]
-                wanted.update(zip(steps[sel].tolist(), rows[sel].tolist(), strict=True))
-            out.append(([chunks[i] for i in group], wanted))
-        return out
-
-    def decode(self, refs: list, wanted: dict[int, int], out: _FramesFile) -> list[int]:
-        """Decode the wanted frames found in ``refs`` and write them to ``out``; the rows.
-        The chunks' records and image messages are located column-wise (numpy), as the log
-        reader does; a chunk that does not read is skipped (the index left its steps out)."""
-        datas = []
-        for ref in refs:
-            with contextlib.suppress(mcapio.ChunkCorrupt):
-                datas.append(mcapio.read_chunk(self.buf, ref))
-        joined = b"".join(datas)
-        recs = mcapio.chunk_record_table(joined, np.cumsum([0] + [len(d) for d in datas]))
-        channels = dict(self.scan.channels)
-        mcapio.add_definitions(joined, recs, {}, channels)  # the index reported bad ones
-        camera = [cid for cid, c in channels.items() if c.topic == TOPIC_CAMERA]
-        keys = np.fromiter(wanted, dtype=np.int64, count=len(wanted))
-        rows = np.flatnonzero(
-            (recs.opcode == mcapio.Opcode.MESSAGE)
-            & np.isin(recs.channel, camera)
-            & np.isin(recs.sequence, keys)
-        )
-        image, data_field, _ = decode_images(joined, recs.start[rows], recs.end[rows])
-        filled: list[int] = []
-        if data_field is not None:
-            view = memoryview(joined)
-            ok = image.ok & data_field.present
-            spans = {  # a step logged with two frames: the last one, as LogReader does
-                seq: (a, b)
-                for seq, a, b in zip(recs.sequence[rows][ok].tolist(),
-                                     data_field.value[ok].tolist(), data_field.end[ok].tolist(),
-                                     strict=True)
-            }  # fmt: skip
-            batch_rows: list[int] = []
-            batch: list[np.ndarray] = []
-            for seq, (a, b) in spans.items():
-                img = _decode_frame(view[a:b])
-                if img is None:
-                    raise DataError(f"{self.path}: step {seq}: the frame does not decode")
-                batch_rows.append(wanted[seq])
-                batch.append(_network_frame(img))
-                if len(batch) == _WRITE_BATCH:
-                    out.write_frames(batch_rows, batch)
-                    filled += batch_rows
-                    batch_rows, batch = [], []
-            out.write_frames(batch_rows, batch)
-            filled += batch_rows
-        return filled
-
-    def close(self) -> None:
-        self.buf.close()
-        self._fh.close()
-
-
-def _init_thread() -> None:
-    _cv2.setNumThreads(1)
-
-
-class _FramesFile:
-    """The output ``frames.npy`` written with positioned writes (``os.pwritev`` releases the
-    GIL and, unlike stores into a fresh shared memory map, costs no page fault per 4 KiB). Its
-    blocks are reserved up front, so a full disk is an error before any decoding."""
-
-    def __init__(self, path: Path, n: int) -> None:
-        self.path = path
-        self.n = n
-        header = np.lib.format.open_memmap(path, mode="w+", dtype=np.uint8, shape=(n, *INPUT_SHAPE))
-        self.offset = int(header.offset)
-        del header
-        self.row_bytes = int(np.prod(INPUT_SHAPE))
-        self._fd = os.open(path, os.O_RDWR)
-        size = self.offset + n * self.row_bytes
-        try:
-            os.posix_fallocate(self._fd, 0, size)
-        except AttributeError:  # no posix_fallocate here: a full disk shows when writing
-            pass
-        except OSError as exc:
-            if exc.errno not in _CANNOT_RESERVE:  # full disk, quota, file too large, ...
-                os.close(self._fd)
-                full = exc.errno in (errno.ENOSPC, errno.EDQUOT)
-                why = "no room for" if full else "cannot reserve"
-                raise DataError(
-                    f"{path.parent}: {why} frames.npy ({size / 2**20:,.0f} MiB): {exc.strerror}"
-                ) from None
-
-    def header(self) -> bytes:
-        return os.pread(self._fd, self.offset, 0)
-
-    def write_frames(self, rows: Sequence[int], frames: Sequence[np.ndarray]) -> None:
-        """Write ``frames[i]`` (one C-contiguous frame each) to row ``rows[i]``: each run of
-        consecutive rows in one ``pwritev``, straight from the given arrays (no copy into a
-        staging buffer). DataError naming the file when the write fails."""
-        order = sorted(range(len(rows)), key=rows.__getitem__)
-        a = 0
-        while a < len(order):
-            b = a + 1
-            while b < len(order) and b - a < _IOV_MAX and rows[order[b]] == rows[order[b - 1]] + 1:
-                b += 1
-            pos = self.offset + int(rows[order[a]]) * self.row_bytes
-            try:
-                _pwritev_all(self._fd, [frames[i] for i in order[a:b]], pos)
-            except OSError as exc:
-                why = exc.strerror or exc
-                raise DataError(f"{self.path}: cannot write frames: {why}") from None
-            a = b
-
-    def read_rows(self, a: int, b: int) -> bytes:
-        size = (b - a) * self.row_bytes
-        data = os.pread(self._fd, size, self.offset + a * self.row_bytes)
-        if len(data) != size:
-            raise DataError(f"{self.path}: short read of rows {a}-{b}")
-        return data
-
-    def close(self, fsync: bool) -> None:
-        if self._fd >= 0:
-            try:
-                if fsync:
-                    os.fsync(self._fd)
-            finally:
-                os.close(self._fd)
-                self._fd = -1
-
-
-_CANNOT_RESERVE = {errno.EOPNOTSUPP, errno.ENOTSUP, errno.ENOSYS, errno.EINVAL}
-"""posix_fallocate errnos that mean "this file system does not reserve blocks" (writing still
-works); any other is an error before decoding."""
-_IOV_MAX = 512
-"""Buffers per ``pwritev`` (Linux allows 1024)."""
-
-
-def _pwritev_all(fd: int, buffers: list[np.ndarray], pos: int) -> None:
-    """Write ``buffers`` back to back at ``pos``; a short write (or a system without
-    ``pwritev``) finishes with plain ``pwrite`` calls."""
-    # numpy's stubs declare ndarray.__buffer__ only for Python >= 3.12; arrays are buffers.
-    done = os.pwritev(fd, buffers, pos) if hasattr(os, "pwritev") else 0  # type: ignore[arg-type]
-    total = sum(b.nbytes for b in buffers)
-    if done < total:
-        rest = memoryview(b"".join(buffers))[done:]  # type: ignore[arg-type]  # as above
-        while rest.nbytes:
-            written = os.pwrite(fd, rest, pos + done)
-            rest, done = rest[written:], done + written
-
-
-def _previous_frames(
-    reuse: Path | None, decoder: dict[str, Any]
-) -> tuple[np.ndarray | None, dict[tuple[str, int], int]]:
-    """The previous set's frames and (source_sha256, step) -> row, or (None, {}); also
-    (None, {}) with a BuildWarning when another decoder made them."""
-    if reuse is None:
-        return None, {}
-    if not (reuse / "dataset.json").is_file():
-        raise DataError(f"--reuse {reuse}: not a training set (no dataset.json)")
-    try:
-        theirs = json.loads((reuse / "dataset.json").read_text()).get("decoder")
-    except (OSError, ValueError, AttributeError) as exc:
-        raise DataError(f"--reuse {reuse}: cannot read dataset.json: {exc}") from None
-    if theirs != decoder:
-        warnings.warn(
-            f"--reuse {reuse}: its frames were decoded by {theirs or 'an unrecorded decoder'}, "
-            f"not {decoder}; decoding every frame again",
-            BuildWarning,
-            stacklevel=3,
-        )
-        return None, {}
-    try:
-        frames = np.load(reuse / "frames.npy", mmap_mode="r", allow_pickle=False)
-        prev = pl.read_parquet(reuse / "manifest.parquet", columns=["source_sha256", "step"])
-    except (OSError, ValueError, pl.exceptions.PolarsError) as exc:
-        raise DataError(f"--reuse {reuse}: cannot read the previous set: {exc}") from None
-    if (
-        frames.dtype != np.uint8
-        or frames.shape[1:] != INPUT_SHAPE
-        or frames.shape[0] != prev.height
-    ):
-        raise DataError(
-            f"--reuse {reuse}: frames.npy {frames.dtype} {frames.shape} does not match its "
-            f"manifest ({prev.height} rows of {INPUT_SHAPE})"
-        )
-    keys = zip(prev["source_sha256"].to_list(), prev["step"].to_list(), strict=True)
-    return frames, {k: i for i, k in enumerate(keys)}
 
 
 def _manifest(result: SelectionResult, parts: np.ndarray) -> pl.DataFrame:
@@ -417,7 +128,6 @@ def _manifest(result: SelectionResult, parts: np.ndarray) -> pl.DataFrame:
     )
 
 
-# --- the build -----------------------------------------------------------------------------
 def _check_out(out: Path) -> None:
     if out.exists() and not (out / "dataset.json").is_file():
         raise DataError(
@@ -451,92 +161,122 @@ def build_dataset(
     newest = max(s.iteration for s in index.logs)
     selection = plan_selection(select_name, select_cfg, newest_iteration=newest, extra=extra)
     result = apply_selection(index.frame, selection)
+    # _warn_algorithms and previous_frames warn with stacklevel=3: called from here, the
+    # warning names this function's caller.
     _warn_algorithms(index.logs, select_name)
-    n = result.frame.height
-    boot = make_bootstrap(
-        n, build_cfg.parts, build_cfg.members, build_cfg.seed,
-        build_cfg.member_fraction, build_cfg.part_probability,
-    )  # fmt: skip
+    boot = _bootstrap(result.frame.height, build_cfg)
     manifest = _manifest(result, boot.row_parts)
-
-    if reuse is True:
-        reuse_dir = out if (out / "dataset.json").is_file() else None
-    elif reuse in (False, None):
-        reuse_dir = None
-    else:
-        reuse_dir = Path(reuse)  # type: ignore[arg-type]
     decoder = decoder_identity()
-    prev_frames, prev_rows = _previous_frames(reuse_dir, decoder)
+    prev_frames, prev_rows = previous_frames(reuse_dir(reuse, out), decoder)
 
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f"{out.name}.partial-", dir=out.parent))
     try:
         manifest.write_parquet(tmp / "manifest.parquet", compression="zstd", statistics=False)
-        frames = _FramesFile(tmp / "frames.npy", n)
-        try:
-            header = frames.header()
-            fingerprint = dataset_fingerprint(
-                (tmp / "manifest.parquet").read_bytes(), header, decoder
-            )
-            hasher = _FrameHasher(header, frames) if build_cfg.hash_frames else None
-            try:
-                shas = manifest["source_sha256"].to_list()
-                steps = manifest["step"].to_list()
-                src = np.fromiter(
-                    (prev_rows.get(k, -1) for k in zip(shas, steps, strict=True)), np.int64, count=n
-                )
-                reused_rows = np.flatnonzero(src >= 0)
-                if prev_frames is not None:
-                    for a in range(0, reused_rows.size, 1024):
-                        rows = reused_rows[a : a + 1024]
-                        frames.write_frames(rows.tolist(), list(prev_frames[src[rows]]))
-                        if hasher is not None:
-                            hasher.mark(rows)
-                todo = np.flatnonzero(src < 0)
-                files = {s.sha256: s.file for s in index.logs}
-                decoded = _decode_rows(
-                    frames, manifest, todo, files, build_cfg.threads, progress, hasher
-                )
-                frames_sha = hasher.hexdigest() if hasher is not None else None
-            except BaseException:
-                if hasher is not None:
-                    hasher.cancel()
-                raise
-        finally:
-            frames.close(fsync=build_cfg.fsync)
-        used = {s.sha256 for s in index.logs} & set(manifest["source_sha256"].unique().to_list())
-        info = {
-            "version": DATASET_VERSION,
-            "n": n,
-            "fingerprint": fingerprint,
-            "decoder": decoder,
-            "frames_sha256": frames_sha,
-            "frame_shape": list(INPUT_SHAPE),
-            "bootstrap": boot.as_dict(),
-            "selection": {
-                **selection.describe(),
-                "counts": [
-                    {"name": c.name, "mode": c.mode, "before": c.before, "after": c.after}
-                    for c in result.counts
-                ],
-                "indexed": result.total,
-            },
-            "config": {
-                "select": configlib.to_dict(select_cfg),
-                "build": configlib.to_dict(build_cfg),
-            },
-            "sources": [dict(s.as_source(), used=s.sha256 in used) for s in index.logs],
-            "tool_version": __version__,
-        }
+        src = source_rows(prev_rows, manifest)
+        files = {s.sha256: s.file for s in index.logs}
+        frames = _write_frames(tmp, manifest, decoder, prev_frames, src, files, build_cfg, progress)
+        info = _dataset_info(frames, decoder, boot, selection, result, index, manifest,
+                             select_cfg, build_cfg)  # fmt: skip
         text = json.dumps(_json_safe(info), indent=2, sort_keys=True, allow_nan=False)
         (tmp / "dataset.json").write_text(text + "\n")
         _replace_dir(tmp, out)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
-    return BuildResult(
-        out, n, fingerprint, frames_sha, decoded, int(reused_rows.size), result, boot, manifest
+    return BuildResult(out, frames.n, frames.fingerprint, frames.frames_sha256, frames.decoded,
+                       frames.reused, result, boot, manifest)  # fmt: skip
+
+
+def _bootstrap(n: int, cfg: BuildConfig) -> Bootstrap:
+    """The parts and members of a set of ``n`` rows."""
+    return make_bootstrap(
+        n, cfg.parts, cfg.members, cfg.seed, cfg.member_fraction, cfg.part_probability
     )
+
+
+@dataclass(frozen=True)
+class _Frames:
+    """What writing frames.npy gave: its identity and how its rows were filled."""
+
+    n: int
+    fingerprint: str
+    frames_sha256: str | None
+    decoded: int
+    reused: int
+
+
+def _write_frames(
+    tmp: Path,
+    manifest: pl.DataFrame,
+    decoder: dict[str, Any],
+    prev_frames: np.ndarray | None,
+    src: np.ndarray,
+    files: dict[str, str],
+    build_cfg: BuildConfig,
+    progress: bool,
+) -> _Frames:
+    """Write ``tmp/frames.npy`` for ``manifest`` (already written beside it): the rows found in
+    the previous set (``src`` >= 0) copied from ``prev_frames``, the others decoded from their
+    logs (``files``: sha256 -> path); hashed as they fill when ``build.hash_frames``."""
+    n = manifest.height
+    frames = FramesFile(tmp / "frames.npy", n)
+    try:
+        header = frames.header()
+        fingerprint = dataset_fingerprint((tmp / "manifest.parquet").read_bytes(), header, decoder)
+        hasher = FrameHasher(header, frames) if build_cfg.hash_frames else None
+        try:
+            reused_rows = copy_reused(prev_frames, src, frames, hasher)
+            todo = np.flatnonzero(src < 0)
+            decoded = decode_rows(
+                frames, manifest, todo, files, build_cfg.threads, progress, hasher
+            )
+            frames_sha = hasher.hexdigest() if hasher is not None else None
+        except BaseException:
+            if hasher is not None:
+                hasher.cancel()
+            raise
+    finally:
+        frames.close(fsync=build_cfg.fsync)
+    return _Frames(n, fingerprint, frames_sha, decoded, int(reused_rows.size))
+
+
+def _dataset_info(
+    frames: _Frames,
+    decoder: dict[str, Any],
+    boot: Bootstrap,
+    selection: Selection,
+    result: SelectionResult,
+    index: LogIndex,
+    manifest: pl.DataFrame,
+    select_cfg: SelectConfig,
+    build_cfg: BuildConfig,
+) -> dict[str, Any]:
+    """The dataset.json record (before ``_json_safe``)."""
+    used = {s.sha256 for s in index.logs} & set(manifest["source_sha256"].unique().to_list())
+    return {
+        "version": DATASET_VERSION,
+        "n": frames.n,
+        "fingerprint": frames.fingerprint,
+        "decoder": decoder,
+        "frames_sha256": frames.frames_sha256,
+        "frame_shape": list(INPUT_SHAPE),
+        "bootstrap": boot.as_dict(),
+        "selection": {
+            **selection.describe(),
+            "counts": [
+                {"name": c.name, "mode": c.mode, "before": c.before, "after": c.after}
+                for c in result.counts
+            ],
+            "indexed": result.total,
+        },
+        "config": {
+            "select": configlib.to_dict(select_cfg),
+            "build": configlib.to_dict(build_cfg),
+        },
+        "sources": [dict(s.as_source(), used=s.sha256 in used) for s in index.logs],
+        "tool_version": __version__,
+    }
 
 
 def _warn_algorithms(logs: Sequence[LogSummary], name: str) -> None:
@@ -550,125 +290,6 @@ def _warn_algorithms(logs: Sequence[LogSummary], name: str) -> None:
         )
 
 
-class _FrameHasher:
-    """sha256 of ``frames.npy`` (its header ``prefix``, then the rows), computed while the
-    frames decode: a background thread hashes blocks of rows as soon as all of a block's rows
-    are marked filled (hashlib releases the GIL, so it overlaps the decoding)."""
-
-    def __init__(self, prefix: bytes, frames: _FramesFile, block_rows: int = 64) -> None:
-        self._h = hashlib.sha256(prefix)
-        self._stale = False
-        self._frames = frames
-        self._block = block_rows
-        n = frames.n
-        self._need = np.bincount(np.arange(n) // block_rows) if n else np.zeros(0, np.int64)
-        self._have = np.zeros_like(self._need)
-        self._cond = threading.Condition()
-        self._stop = False
-        self._thread = threading.Thread(target=self._run, name="frame-hasher", daemon=True)
-        self._thread.start()
-
-    def mark(self, rows: np.ndarray | Sequence[int]) -> None:
-        """Rows that hold their final bytes."""
-        rows = np.asarray(rows, dtype=np.int64)
-        if rows.size:
-            with self._cond:
-                np.add.at(self._have, rows // self._block, 1)
-                self._cond.notify()
-
-    def _run(self) -> None:
-        for b in range(self._need.size):
-            with self._cond:
-                while self._have[b] < self._need[b] and not self._stop:
-                    self._cond.wait()
-                if self._stop:
-                    return
-            a = b * self._block
-            self._h.update(self._frames.read_rows(a, min(a + self._block, self._frames.n)))
-
-    def restart(self) -> None:
-        """Rows already hashed were written again: hash the whole file at the end instead."""
-        self._stale = True
-
-    def hexdigest(self) -> str:
-        self._thread.join()
-        if self._stale:  # the header prefix is the file's own: hash the finished file
-            return file_sha256(self._frames.path)
-        return self._h.hexdigest()
-
-    def cancel(self) -> None:
-        with self._cond:
-            self._stop = True
-            self._cond.notify()
-        self._thread.join()
-
-
-def _decode_rows(
-    frames: _FramesFile,
-    manifest: pl.DataFrame,
-    todo: np.ndarray,
-    files: dict[str, str],
-    threads: int,
-    progress: bool,
-    hasher: _FrameHasher | None = None,
-) -> int:
-    """Decode the frames of manifest rows ``todo`` into ``frames``, log by log, in parallel
-    tasks; DataError naming the log and steps when a wanted frame is not found.
-
-    A step whose frame is logged twice may be found by two tasks (their chunks' time spans
-    both hold it); such rows are decoded once more in a single task, where the last copy in
-    the file wins, as in ``LogReader``, and ``hasher`` then hashes the finished file."""
-    if todo.size == 0:
-        return 0
-    sha_col = manifest["source_sha256"].to_numpy()[todo]
-    step_col = manifest["step"].to_numpy()[todo]
-    time_col = manifest["sim_time"].to_numpy()[todo]
-    done = 0
-    with (
-        ThreadPoolExecutor(max_workers=threads, initializer=_init_thread) as pool,
-        tqdm(total=int(todo.size), unit="frame", desc="decoding", disable=not progress) as bar,
-    ):
-        for sha in dict.fromkeys(sha_col.tolist()):
-            sel = sha_col == sha
-            rows, steps, times = todo[sel], step_col[sel], time_col[sel]
-            source = _ChunkFrames(files[sha])
-            futures: list[concurrent.futures.Future] = []
-            filled: set[int] = set()
-            twice: set[int] = set()
-            try:
-                tasks = source.tasks(steps, times, rows, _CHUNKS_PER_TASK)
-                futures = [pool.submit(source.decode, refs, w, frames) for refs, w in tasks]
-                for f in futures:
-                    got = f.result()
-                    seen = filled.intersection(got)
-                    twice |= seen
-                    bar.update(len(got) - len(seen))
-                    filled.update(got)
-                    if hasher is not None:
-                        hasher.mark(got)
-                if twice:  # every chunk that may hold them, in file order, in one task
-                    again = np.isin(rows, np.fromiter(twice, np.int64, len(twice)))
-                    ((refs, wanted),) = source.tasks(
-                        steps[again], times[again], rows[again], len(source.scan.chunks)
-                    )
-                    source.decode(refs, wanted, frames)
-                    if hasher is not None:
-                        hasher.restart()
-            finally:
-                for f in futures:
-                    f.cancel()
-                concurrent.futures.wait(futures)
-                source.close()
-            missing = [int(s) for r, s in zip(rows, steps, strict=True) if int(r) not in filled]
-            if missing:
-                raise DataError(
-                    f"{files[sha]}: no readable camera frame for {len(missing)} selected step(s) "
-                    f"({', '.join(map(str, missing[:5]))}{', ...' if len(missing) > 5 else ''})"
-                )
-            done += len(filled)
-    return done
-
-
 def _replace_dir(tmp: Path, out: Path) -> None:
     """Move the finished ``tmp`` to ``out``; an older set there is removed after the swap."""
     if out.exists():
@@ -678,48 +299,3 @@ def _replace_dir(tmp: Path, out: Path) -> None:
         shutil.rmtree(old, ignore_errors=True)
     else:
         os.replace(tmp, out)
-
-
-# --- summary -------------------------------------------------------------------------------
-def label_histogram(labels: np.ndarray, bins: int = 10, width: int = 30) -> list[str]:
-    """Text histogram of the labels over [-1, 1]."""
-    counts, edges = np.histogram(np.clip(labels, -1, 1), bins=bins, range=(-1.0, 1.0))
-    top = max(int(counts.max()), 1)
-    return [
-        f"  [{lo:+.1f}, {hi:+.1f}{']' if i == bins - 1 else ')'} {c:>7} "
-        + "#" * round(width * c / top)
-        for i, (lo, hi, c) in enumerate(zip(edges[:-1], edges[1:], counts, strict=True))
-    ]
-
-
-def format_summary(r: BuildResult) -> str:
-    m = r.manifest
-    table = (
-        m.group_by("iteration", "controller")
-        .len()
-        .pivot(on="controller", index="iteration", values="len")
-        .fill_null(0)
-        .sort("iteration")
-    )
-    ctrl = [c for c in ("expert", "novice") if c in table.columns]
-    lines = [
-        f"wrote {r.out}: {r.n} frames ({r.decoded} decoded, {r.reused} reused), "
-        f"fingerprint {r.fingerprint[:16]}",
-        "selection:",
-        *("  " + line for line in r.selection.report().splitlines()),
-        "frames by iteration and controller:",
-        "  iteration " + " ".join(f"{c:>8}" for c in ctrl) + "    total",
-    ]
-    for row in table.iter_rows(named=True):
-        vals = [int(row[c]) for c in ctrl]
-        lines.append(
-            f"  {row['iteration']:>9} " + " ".join(f"{v:>8}" for v in vals) + f" {sum(vals):>8}"
-        )
-    lines.append("label histogram:")
-    lines += label_histogram(m["label"].to_numpy())
-    b = r.bootstrap
-    lines.append(
-        f"bootstrap: {b.parts} parts, {len(b.members)} members "
-        f"(each ≥{b.fraction:.0%} of the rows, parts taken with p={b.probability})"
-    )
-    return "\n".join(lines)
