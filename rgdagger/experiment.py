@@ -30,13 +30,15 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from rgdagger.algorithms import ALGORITHMS, BASE
+from rgdagger.algorithms import ALGORITHMS, BASE, NoviceVariant
 from rgdagger.atomic import atomic_write
 from rgdagger.cli import add_common_args, run_main
 from rgdagger.config import Config, config_dict, load_config
 from rgdagger.errors import ConfigError
 
 PY = "$(PY)"
+QUIET = "--no-progress"
+"""Every planned command runs without a progress bar."""
 STAMP_SECTIONS = {
     "drive": ("seed", "sim", "tracks", "camera", "signals", "expert", "rules", "log"),
     "data": ("select", "build", "experiment.ensemble_members"),
@@ -71,113 +73,168 @@ def run_dir(config_path: str | Path, cfg: Config) -> str:
 
 
 def plan(cfg: Config, config_path: str) -> Plan:
-    """All targets of the experiment described by ``cfg``."""
-    exp = cfg.experiment
-    root = run_dir(config_path, cfg)
-    conf = shlex.quote(str(config_path))
-    stamps = {k: f"{root}/stamps/{k}.json" for k in STAMP_SECTIONS}
-    targets: list[Target] = []
-    aliases: dict[str, list[str]] = {"experiment": [], "drives": []}
-    members = exp.ensemble_members
-    quiet = "--no-progress"
+    """All targets of the experiment described by ``cfg``: per seed the base (iteration 0)
+    and one chain of iterations per algorithm, then the report over every log and a Rerun
+    replay of each algorithm's drives."""
+    planner = _Planner(cfg, config_path)
     for seed in cfg.seeds:
-        r = f"{root}/seed_{seed}"
-        common = f"--config {conf} --seed {seed}"
-        base = f"{r}/{BASE}"
-        base_drive = f"{base}/drive.mcap"
-        targets.append(
-            Target(
-                base_drive,
-                (stamps["drive"],),
-                f"{PY} -m rgdagger.collect {common} --iteration 0 --out $@ {quiet}",
-            )
-        )
-        aliases["drives"].append(base_drive)
+        base = planner.base_targets(seed)
+        for algo in _chain_order(cfg.experiment.algorithms):
+            planner.iteration_targets(seed, algo, base)
+    planner.report_target()
+    planner.replay_targets()
+    return planner.plan()
 
-        def data(
-            out_dir: str, logs: list[str], select: str, reuse: str | None, common: str = common
-        ) -> str:
-            target = f"{out_dir}/dataset.json"
-            cmd = (f"{PY} -m rgdagger.datasets build {common} --logs {' '.join(logs)} "
-                   f"--select {select} --members {members} --parts {members} "
-                   f"--out {out_dir} {quiet}"
-                   + (f" --reuse {reuse}" if reuse else ""))  # fmt: skip
-            deps = (*logs, stamps["data"]) + ((f"{reuse}/dataset.json",) if reuse else ())
-            targets.append(Target(target, deps, cmd, folder=str(Path(out_dir).parent)))
-            return target
 
-        def novice(
-            out: str, data_json: str, kind: str, init: str | None, common: str = common
-        ) -> str:
-            flags = {"single": "--members 1", "ensemble": f"--members {members}",
-                     "safe": "--members 1 --safety"}[kind]  # fmt: skip
-            warm = f" --warm-start {init}" if init and cfg.train.warm_start else ""
-            deps = (data_json, stamps["train"]) + ((init,) if init and warm else ())
-            targets.append(Target(
-                out, deps,
-                f"{PY} -m rgdagger.train {common} --data $(dir $<) --out $@ {flags}{warm}",
-            ))  # fmt: skip
-            return out
+def _chain_order(algorithms: Sequence[str]) -> list[str]:
+    """The ensemble chains first: they are the critical path (each iteration trains ten
+    members and needs the previous model), so ``make -j2`` should start them early."""
+    return sorted(algorithms, key=lambda a: ALGORITHMS[a].variant != "ensemble")
 
-        base_data = data(f"{base}/data", [base_drive], "bc", None)
-        base_novice = {
-            v: novice(f"{base}/novice_{v}.safetensors", base_data, v, None)
-            for v in sorted({ALGORITHMS[a].variant for a in exp.algorithms})
+
+@dataclass(frozen=True)
+class _Base:
+    """A seed's iteration 0, shared by every algorithm."""
+
+    drive: str
+    """The expert's drive on the base track."""
+    data: str
+    """D0's folder."""
+    novices: dict[NoviceVariant, str]
+    """pi_0 per novice variant."""
+
+
+class _Planner:
+    """The targets and aliases of one plan, collected in the order they are planned."""
+
+    def __init__(self, cfg: Config, config_path: str) -> None:
+        self.cfg = cfg
+        self.root = run_dir(config_path, cfg)
+        self.conf = shlex.quote(str(config_path))
+        self.stamps = {k: f"{self.root}/stamps/{k}.json" for k in STAMP_SECTIONS}
+        self.targets: list[Target] = []
+        self.aliases: dict[str, list[str]] = {"experiment": [], "drives": []}
+
+    def plan(self) -> Plan:
+        aliases = {k: tuple(v) for k, v in self.aliases.items()}
+        return Plan(self.root, tuple(self.targets), aliases)
+
+    # --- the DAG, top to bottom -----------------------------------------------------------------
+    def base_targets(self, seed: int) -> _Base:
+        """Iteration 0 of a seed: the expert drives the base track, D0 is built from that
+        drive (the bc selection), and pi_0 is trained on D0 for each novice variant."""
+        base = self.base_dir(seed)
+        drive = self.drive(seed, f"{base}/drive.mcap", "rgdagger.collect", 0, "drives")
+        d0 = self.data(seed, f"{base}/data", [drive], "bc", reuse=None)
+        variants = sorted({ALGORITHMS[a].variant for a in self.cfg.experiment.algorithms})
+        novices = {
+            v: self.novice(seed, f"{base}/novice_{v}.safetensors", d0, v, init=None)
+            for v in variants
         }
-        # the ensemble chains first: they are the critical path (each iteration trains ten
-        # members and needs the previous model), so `make -j2` should start them early
-        for algo in sorted(exp.algorithms, key=lambda a: ALGORITHMS[a].variant != "ensemble"):
-            v = ALGORITHMS[algo].variant
-            prev_novice, prev_data = base_novice[v], f"{base}/data"
-            logs = [base_drive]
-            for i in range(exp.iterations + 1):
-                d = f"{r}/{algo}/iter_{i:02d}"
-                if i == 0:
-                    current = base_novice[v]
-                else:
-                    drive = f"{d}/drive.mcap"
-                    targets.append(Target(
-                        drive, (prev_novice, stamps["drive"]),
-                        f"{PY} -m rgdagger.collect {common} --algo {algo} --iteration {i} "
-                        f"--novice {prev_novice} --out $@ {quiet}",
-                    ))  # fmt: skip
-                    aliases["drives"].append(drive)
-                    logs = [*logs, drive]
-                    data_json = data(f"{d}/data", logs, algo, prev_data)
-                    current = novice(f"{d}/novice.safetensors", data_json, v, prev_novice)
-                    prev_data = f"{d}/data"
-                test = f"{d}/test.mcap"
-                targets.append(Target(
-                    test, (current, stamps["drive"]),
-                    f"{PY} -m rgdagger.evaluate drive {common} --algo {algo} --iteration {i} "
-                    f"--novice {current} --out $@ {quiet}",
-                ))  # fmt: skip
-                aliases.setdefault(f"iter-{algo}-{i}", []).append(test)
-                aliases["experiment"].append(test)
-                prev_novice = current
-    report = f"{root}/report/report.md"
-    all_logs = tuple(aliases["drives"] + aliases["experiment"])
-    targets.append(Target(
-        report, all_logs,
-        f"{PY} -m rgdagger.evaluate report --config {conf} --out $(dir $@) $^",
-    ))  # fmt: skip
-    aliases["report"] = [report]
-    replays = []
-    for algo in exp.algorithms:
-        seed = cfg.seeds[0]
-        logs = [f"{root}/seed_{seed}/{BASE}/drive.mcap"] + [
-            f"{root}/seed_{seed}/{algo}/iter_{i:02d}/drive.mcap"
-            for i in range(1, exp.iterations + 1)
-        ]
-        rrd = f"{root}/replay/{algo}_seed{seed}.rrd"
-        targets.append(
-            Target(
-                rrd, tuple(logs), f"{PY} -m rgdagger.evaluate replay --session --quiet --rrd $@ $^"
+        return _Base(drive, f"{base}/data", novices)
+
+    def iteration_targets(self, seed: int, algo: str, base: _Base) -> None:
+        """One algorithm's chain: pi_0 is tested (iteration 0); iteration i drives with
+        pi_{i-1} and the algorithm's rule, aggregates D_i from every drive so far, trains
+        pi_i on it (warm-started from pi_{i-1}) and tests pi_i."""
+        variant = ALGORITHMS[algo].variant
+        novice, data_dir, logs = base.novices[variant], base.data, [base.drive]
+        self.test_drive(seed, algo, 0, novice)
+        for i in range(1, self.cfg.experiment.iterations + 1):
+            d = self.iteration_dir(seed, algo, i)
+            drive = self.drive(
+                seed, f"{d}/drive.mcap", "rgdagger.collect", i, "drives", algo=algo, novice=novice
             )
-        )
-        replays.append(rrd)
-    aliases["replay"] = replays
-    return Plan(root, tuple(targets), {k: tuple(v) for k, v in aliases.items()})
+            logs.append(drive)
+            data_json = self.data(seed, f"{d}/data", logs, algo, reuse=data_dir)
+            novice = self.novice(seed, f"{d}/novice.safetensors", data_json, variant, init=novice)
+            data_dir = f"{d}/data"
+            self.test_drive(seed, algo, i, novice)
+
+    def test_drive(self, seed: int, algo: str, i: int, novice: str) -> str:
+        """pi_i on the held-out test track: a target of iter-<algo>-<i> and experiment."""
+        out = f"{self.iteration_dir(seed, algo, i)}/test.mcap"
+        return self.drive(
+            seed, out, "rgdagger.evaluate drive", i, f"iter-{algo}-{i}", "experiment",
+            algo=algo, novice=novice,
+        )  # fmt: skip
+
+    def report_target(self) -> None:
+        """The report over every drive and test drive of every seed."""
+        report = f"{self.root}/report/report.md"
+        logs = tuple(self.aliases["drives"] + self.aliases["experiment"])
+        cmd = f"{PY} -m rgdagger.evaluate report --config {self.conf} --out $(dir $@) $^"
+        self.add(Target(report, logs, cmd))
+        self.aliases["report"] = [report]
+
+    def replay_targets(self) -> None:
+        """One Rerun recording per algorithm: the first seed's drives, base to last iteration."""
+        seed = self.cfg.seeds[0]
+        replays = []
+        for algo in self.cfg.experiment.algorithms:
+            logs = [f"{self.base_dir(seed)}/drive.mcap"] + [
+                f"{self.iteration_dir(seed, algo, i)}/drive.mcap"
+                for i in range(1, self.cfg.experiment.iterations + 1)
+            ]
+            rrd = f"{self.root}/replay/{algo}_seed{seed}.rrd"
+            cmd = f"{PY} -m rgdagger.evaluate replay --session --quiet --rrd $@ $^"
+            replays.append(self.add(Target(rrd, tuple(logs), cmd)))
+        self.aliases["replay"] = replays
+
+    # --- one target of each kind ----------------------------------------------------------------
+    def drive(
+        self, seed: int, out: str, command: str, iteration: int, *aliases: str,
+        algo: str | None = None, novice: str | None = None,
+    ) -> str:  # fmt: skip
+        """A drive's log, made by ``command`` (a collection or a test drive) with the novice
+        ``novice`` (none: the expert drives alone), listed under ``aliases``."""
+        flags = ([f"--algo {algo}"] if algo else []) + [f"--iteration {iteration}"]
+        flags += [f"--novice {novice}"] if novice else []
+        deps = ((novice,) if novice else ()) + (self.stamps["drive"],)
+        cmd = f"{PY} -m {command} {self.common(seed)} {' '.join(flags)} --out $@ {QUIET}"
+        return self.add(Target(out, deps, cmd), *aliases)
+
+    def data(self, seed: int, out_dir: str, logs: list[str], select: str, reuse: str | None) -> str:
+        """A training set built from ``logs`` by the ``select`` selection, reusing the frames
+        already decoded into ``reuse`` (the previous iteration's set); its dataset.json."""
+        members = self.cfg.experiment.ensemble_members
+        cmd = (f"{PY} -m rgdagger.datasets build {self.common(seed)} --logs {' '.join(logs)} "
+               f"--select {select} --members {members} --parts {members} "
+               f"--out {out_dir} {QUIET}"
+               + (f" --reuse {reuse}" if reuse else ""))  # fmt: skip
+        deps = (*logs, self.stamps["data"]) + ((f"{reuse}/dataset.json",) if reuse else ())
+        target = Target(f"{out_dir}/dataset.json", deps, cmd, folder=str(Path(out_dir).parent))
+        return self.add(target)
+
+    def novice(
+        self, seed: int, out: str, data_json: str, variant: NoviceVariant, init: str | None
+    ) -> str:
+        """A novice of ``variant`` trained on a set, warm-started from ``init`` when the
+        config says so."""
+        members = self.cfg.experiment.ensemble_members
+        flags = {"single": "--members 1", "ensemble": f"--members {members}",
+                 "safe": "--members 1 --safety"}[variant]  # fmt: skip
+        warm = f" --warm-start {init}" if init and self.cfg.train.warm_start else ""
+        deps = (data_json, self.stamps["train"]) + ((init,) if init and warm else ())
+        cmd = f"{PY} -m rgdagger.train {self.common(seed)} --data $(dir $<) --out $@ {flags}{warm}"
+        return self.add(Target(out, deps, cmd))
+
+    # --- paths and the shared flags -------------------------------------------------------------
+    def base_dir(self, seed: int) -> str:
+        return f"{self.root}/seed_{seed}/{BASE}"
+
+    def iteration_dir(self, seed: int, algo: str, i: int) -> str:
+        return f"{self.root}/seed_{seed}/{algo}/iter_{i:02d}"
+
+    def common(self, seed: int) -> str:
+        return f"--config {self.conf} --seed {seed}"
+
+    def add(self, target: Target, *aliases: str) -> str:
+        """Plan ``target``, list it under each of ``aliases``; its path."""
+        self.targets.append(target)
+        for name in aliases:
+            self.aliases.setdefault(name, []).append(target.path)
+        return target.path
 
 
 def render_makefile(p: Plan) -> str:
