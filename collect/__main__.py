@@ -15,7 +15,7 @@ import importlib
 import sys
 from collections.abc import Sequence
 
-from rgdagger.cli import add_common_args, add_drive_args, run_main
+from rgdagger.cli import add_common_args, add_drive_args, config_overrides, run_main
 from rgdagger.collect.rules import make_rule
 from rgdagger.collect.session import DriveJob, run_drive
 from rgdagger.config import load_config
@@ -63,8 +63,7 @@ def build_parser() -> argparse.ArgumentParser:
 def collect_main(argv: Sequence[str] | None = None) -> int:
     """Parse, load the config, drive, print the one-line summary."""
     args = build_parser().parse_args(argv)
-    overrides = list(args.overrides) + ([f"seed={args.seed}"] if args.seed is not None else [])
-    cfg = load_config(args.config, overrides)
+    cfg = load_config(args.config, config_overrides(args))
     make_rule(args.algo, cfg.rules)  # unknown names fail before anything is driven
     job = DriveJob(args.algo, args.iteration, args.kind, args.novice)
     hooks: dict = {}

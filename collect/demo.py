@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from rgdagger import configlib
-from rgdagger.cli import add_common_args, run_main
+from rgdagger.cli import add_common_args, config_overrides, run_main
 from rgdagger.collect.experts import make_expert
 from rgdagger.collect.sim import Simulator
 from rgdagger.collect.tracks import make_track
@@ -38,8 +38,7 @@ def demo_main(argv: Sequence[str] | None = None) -> int:
     from rgdagger.collect.camera import Camera
     from rgdagger.collect.pictures import contact_sheet, plot_track_topdown, save_png
 
-    overrides = list(args.overrides) + ([f"seed={args.seed}"] if args.seed is not None else [])
-    cfg = load_config(args.config, overrides)
+    cfg = load_config(args.config, config_overrides(args))
     net_cam = Camera(cfg.camera)
     big_cam = Camera(configlib.replace(CameraConfig(), width=640, height=480))
     frames, labels = [], []

@@ -12,7 +12,7 @@ import sys
 from collections.abc import Sequence
 
 from rgdagger import configlib
-from rgdagger.cli import Subcommand, run_main, run_subcommand, subcommand_parser
+from rgdagger.cli import Subcommand, SubcommandTool
 from rgdagger.config.datasets import BuildConfig
 from rgdagger.datasets import select as sel
 from rgdagger.errors import ConfigError, RgDaggerError
@@ -360,18 +360,8 @@ COMMANDS: dict[str, Subcommand] = {
 }
 
 
-def build_parser() -> argparse.ArgumentParser:
-    """The command's parser: one sub-parser per entry of COMMANDS."""
-    return subcommand_parser("python -m rgdagger.datasets", __doc__.splitlines()[0], COMMANDS)
-
-
-def _main(argv: Sequence[str] | None) -> int:
-    return run_subcommand(build_parser(), argv)
-
-
-def main(argv: Sequence[str] | None = None) -> int:
-    """Entry point (console script ``rgdagger-datasets``)."""
-    return run_main(_main, argv)
+TOOL = SubcommandTool("python -m rgdagger.datasets", __doc__.splitlines()[0], COMMANDS)
+build_parser, main = TOOL.build_parser, TOOL.main  # main: the console script rgdagger-datasets
 
 
 if __name__ == "__main__":

@@ -11,11 +11,10 @@ import argparse
 import os
 import sys
 import time
-from collections.abc import Sequence
 from pathlib import Path
 from urllib.parse import quote
 
-from rgdagger.cli import Subcommand, add_drive_args, run_main, run_subcommand, subcommand_parser
+from rgdagger.cli import Subcommand, SubcommandTool, add_drive_args, config_overrides
 
 os.environ.setdefault("RERUN_ANALYTICS", "off")
 
@@ -140,8 +139,7 @@ def _drive_run(args: argparse.Namespace) -> int:
     from rgdagger.collect.session import DriveJob, run_drive
     from rgdagger.config import load_config
 
-    overrides = list(args.overrides) + ([f"seed={args.seed}"] if args.seed is not None else [])
-    cfg = load_config(args.config, overrides)
+    cfg = load_config(args.config, config_overrides(args))
     make_rule(args.algo, cfg.rules)  # an unknown algorithm name fails before driving
     job = DriveJob(args.algo, args.iteration, "test", args.novice)
     summary = run_drive(cfg, job, args.out, progress=not args.no_progress and sys.stderr.isatty())
@@ -270,18 +268,8 @@ COMMANDS: dict[str, Subcommand] = {
 }
 
 
-def build_parser() -> argparse.ArgumentParser:
-    """The command's parser: one sub-parser per entry of COMMANDS."""
-    return subcommand_parser("python -m rgdagger.evaluate", __doc__.splitlines()[0], COMMANDS)
-
-
-def _main(argv: Sequence[str] | None) -> int:
-    return run_subcommand(build_parser(), argv)
-
-
-def main(argv: Sequence[str] | None = None) -> int:
-    """Entry point (console script ``rgdagger-evaluate``)."""
-    return run_main(_main, argv)
+TOOL = SubcommandTool("python -m rgdagger.evaluate", __doc__.splitlines()[0], COMMANDS)
+build_parser, main = TOOL.build_parser, TOOL.main  # main: the console script rgdagger-evaluate
 
 
 if __name__ == "__main__":

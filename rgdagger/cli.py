@@ -1,5 +1,6 @@
-"""Shared command-line plumbing: one error style, --debug, the --config/--set pair, and the
-arguments of a drive (--algo/--iteration/--novice/--out) shared by the commands that drive."""
+"""Shared command-line plumbing: one error style, --debug, the --config/--set pair, the
+arguments of a drive (--algo/--iteration/--novice/--out) shared by the commands that drive, and
+the ``tool COMMAND`` programs (a table of subcommands and one entry point)."""
 
 from __future__ import annotations
 
@@ -8,6 +9,7 @@ import logging
 import sys
 import warnings
 from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import NamedTuple
 
@@ -111,6 +113,11 @@ def add_drive_args(
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
+def config_overrides(args: argparse.Namespace) -> list[str]:
+    """The --set overrides, then ``seed=S`` when --seed S was given (it wins)."""
+    return [*args.overrides, *([f"seed={args.seed}"] if args.seed is not None else [])]
+
+
 def run_main(
     main: Callable[[Sequence[str] | None], int | None], argv: Sequence[str] | None = None
 ) -> int:
@@ -155,29 +162,39 @@ class Subcommand(NamedTuple):
     """Whether the command takes --config FILE / --set KEY=VALUE."""
 
 
-def subcommand_parser(
-    prog: str, description: str, commands: dict[str, Subcommand]
-) -> argparse.ArgumentParser:
-    """A parser with one sub-parser per command (each with --debug, and --config/--set)."""
-    parser = argparse.ArgumentParser(prog=prog, description=description)
-    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
-    for name, cmd in commands.items():
-        p = sub.add_parser(name, help=cmd.help, description=cmd.help)
-        add_common_args(p, config=cmd.config)
-        cmd.add_arguments(p)
-        p.set_defaults(_run=cmd.run)
-    return parser
-
-
 def _show_warning(message, category, filename, lineno, file=None, line=None) -> None:
     print(f"warning: {message}", file=sys.stderr)
 
 
-def run_subcommand(parser: argparse.ArgumentParser, argv: Sequence[str] | None) -> int:
-    """Parse and run the chosen command; warnings print as one ``warning:`` line."""
-    args = parser.parse_args(argv)
-    with warnings.catch_warnings():
-        warnings.simplefilter("always")
-        if not args.debug:
-            warnings.showwarning = _show_warning
-        return int(args._run(args) or 0)
+@dataclass(frozen=True)
+class SubcommandTool:
+    """A ``tool COMMAND`` program (rgdagger-datasets, -evaluate, -bridge): its parser, one
+    sub-parser per entry of ``commands``, and its entry point."""
+
+    prog: str
+    description: str
+    commands: dict[str, Subcommand]
+
+    def build_parser(self) -> argparse.ArgumentParser:
+        """One sub-parser per command (each with --debug, and --config/--set)."""
+        parser = argparse.ArgumentParser(prog=self.prog, description=self.description)
+        sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+        for name, cmd in self.commands.items():
+            p = sub.add_parser(name, help=cmd.help, description=cmd.help)
+            add_common_args(p, config=cmd.config)
+            cmd.add_arguments(p)
+            p.set_defaults(_run=cmd.run)
+        return parser
+
+    def run(self, argv: Sequence[str] | None) -> int:
+        """Parse and run the chosen command; warnings print as one ``warning:`` line."""
+        args = self.build_parser().parse_args(argv)
+        with warnings.catch_warnings():
+            warnings.simplefilter("always")
+            if not args.debug:
+                warnings.showwarning = _show_warning
+            return int(args._run(args) or 0)
+
+    def main(self, argv: Sequence[str] | None = None) -> int:
+        """The console script: user errors as one line, tracebacks only with --debug."""
+        return run_main(self.run, argv)

@@ -12,10 +12,9 @@ import argparse
 import ipaddress
 import logging
 import sys
-from collections.abc import Sequence
 from pathlib import Path
 
-from rgdagger.cli import Subcommand, add_drive_args, run_main, run_subcommand, subcommand_parser
+from rgdagger.cli import Subcommand, SubcommandTool, add_drive_args
 from rgdagger.collect.bridge.client import ReferenceSimulator
 from rgdagger.collect.bridge.protocol import (
     DEFAULT_MAX_MESSAGE_BYTES,
@@ -181,25 +180,13 @@ COMMANDS: dict[str, Subcommand] = {
 }
 
 
-def build_parser() -> argparse.ArgumentParser:
-    """``serve`` (the toolkit end, writes the log) and ``client`` (the reference simulator)."""
-    return subcommand_parser(
-        "rgdagger-bridge",
-        f"The TCP bridge between the toolkit and a simulator (protocol {PROTOCOL_VERSION}, "
-        "see docs/BRIDGE_PROTOCOL.md).",
-        COMMANDS,
-    )
-
-
-def bridge_main(argv: Sequence[str] | None = None) -> int:
-    """Parse and run ``serve`` or ``client``."""
-    return run_subcommand(build_parser(), argv)
-
-
-def main(argv: Sequence[str] | None = None) -> int:
-    """Entry point (console script ``rgdagger-bridge``): user errors as one line, tracebacks
-    only with --debug."""
-    return run_main(bridge_main, argv)
+TOOL = SubcommandTool(
+    "rgdagger-bridge",
+    f"The TCP bridge between the toolkit and a simulator (protocol {PROTOCOL_VERSION}, "
+    "see docs/BRIDGE_PROTOCOL.md).",
+    COMMANDS,
+)
+build_parser, main = TOOL.build_parser, TOOL.main  # main: the console script rgdagger-bridge
 
 
 if __name__ == "__main__":
