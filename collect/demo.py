@@ -34,9 +34,9 @@ def demo_main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--seed", type=int, default=None, help="override the config's seed")
     add_common_args(parser)
     args = parser.parse_args(argv)
-    # Lazy: cv2 and matplotlib (camera, pictures) add ~0.6 s to --help.
-    from rgdagger.collect.camera import Camera
-    from rgdagger.collect.pictures import contact_sheet, plot_track_topdown, save_png
+    # cv2 and matplotlib add ~0.6 s to --help:
+    from rgdagger.collect.camera import Camera  # cv2
+    from rgdagger.collect.pictures import contact_sheet, plot_track_topdown, save_png  # matplotlib
 
     cfg = load_config(args.config, config_overrides(args))
     net_cam = Camera(cfg.camera)

@@ -17,6 +17,9 @@ from rgdagger.config.datasets import BuildConfig
 from rgdagger.datasets import select as sel
 from rgdagger.errors import ConfigError, RgDaggerError
 
+# The commands that read logs import the log stack (cv2, mcap, protobuf schemas) inside their
+# run functions: at module level it would add ~0.5 s to every --help.
+
 
 def _positive_int(text: str) -> int:
     """argparse type: an integer >= 1."""
@@ -56,9 +59,8 @@ def _info_args(p: argparse.ArgumentParser) -> None:
 
 
 def _info_run(args: argparse.Namespace) -> int:
-    # Lazy: the log stack (cv2, mcap, protobuf schemas) adds ~0.5 s to every --help.
-    from rgdagger.datasets.info import format_summary, summarize
-    from rgdagger.datasets.log import LogReader
+    from rgdagger.datasets.info import format_summary, summarize  # cv2, mcap: log stack
+    from rgdagger.datasets.log import LogReader  # cv2, mcap: log stack
 
     def report(name: str) -> tuple[str, bool]:
         with LogReader(name, allow_damaged=False if args.strict else None) as reader:
@@ -82,8 +84,7 @@ def _recover_args(p: argparse.ArgumentParser) -> None:
 
 
 def _recover_run(args: argparse.Namespace) -> int:
-    # Lazy: the log stack (cv2, mcap, protobuf schemas) adds ~0.5 s to every --help.
-    from rgdagger.datasets.recover import recover
+    from rgdagger.datasets.recover import recover  # cv2, mcap: log stack
 
     result = recover(args.file, args.output, force=args.force)
     print(result.summary())
@@ -106,8 +107,7 @@ def _index_args(p: argparse.ArgumentParser) -> None:
 
 
 def _index_run(args: argparse.Namespace) -> int:
-    # Lazy: the log stack (cv2, mcap, protobuf schemas) adds ~0.5 s to every --help.
-    from rgdagger.datasets.index import index_logs, write_index
+    from rgdagger.datasets.index import index_logs, write_index  # cv2, mcap: log stack
 
     index = index_logs(args.logs, cache_dir=args.cache_dir, use_cache=not args.no_cache)
     for s in index.logs:
@@ -246,8 +246,7 @@ def _select_args(p: argparse.ArgumentParser) -> None:
 
 
 def _select_run(args: argparse.Namespace) -> int:
-    # Lazy: the log stack (cv2, mcap, protobuf schemas) adds ~0.5 s to every --help.
-    from rgdagger.datasets.index import LogIndex, index_logs, write_index
+    from rgdagger.datasets.index import LogIndex, index_logs, write_index  # cv2, mcap: log stack
 
     cfg = _select_config(args, _config_tables(args)["select"])
     index = index_logs(args.logs, cache_dir=args.cache_dir, use_cache=not args.no_cache)
@@ -282,8 +281,7 @@ def _build_args(p: argparse.ArgumentParser) -> None:
 
 
 def _build_run(args: argparse.Namespace) -> int:
-    # Lazy: the log stack (cv2, mcap, protobuf schemas) adds ~0.5 s to every --help.
-    from rgdagger.datasets.build import build_dataset
+    from rgdagger.datasets.build import build_dataset  # cv2, mcap: log stack
 
     tables = _config_tables(args)
     cfg = _select_config(args, tables["select"])
@@ -317,8 +315,7 @@ def _verify_args(p: argparse.ArgumentParser) -> None:
 
 
 def _verify_run(args: argparse.Namespace) -> int:
-    # Lazy: the log stack (cv2, mcap, protobuf schemas) adds ~0.5 s to every --help.
-    from rgdagger.datasets.verify import verify_dataset
+    from rgdagger.datasets.verify import verify_dataset  # cv2, mcap: log stack
 
     def report(root: str) -> tuple[str, bool]:
         checked = verify_dataset(

@@ -15,6 +15,9 @@ from pathlib import Path
 from urllib.parse import quote
 
 from rgdagger.cli import Subcommand, SubcommandTool, add_drive_args, config_overrides
+from rgdagger.collect.rules import RULES, make_rule
+from rgdagger.config import config_dict, load_config
+from rgdagger.errors import ConfigError
 
 os.environ.setdefault("RERUN_ANALYTICS", "off")
 
@@ -64,11 +67,10 @@ def _replay_args(p: argparse.ArgumentParser) -> None:
 
 
 def _replay_run(args: argparse.Namespace) -> int:
-    from rgdagger.datasets.index import find_logs
-    from rgdagger.errors import ConfigError
+    from rgdagger.datasets.index import find_logs  # cv2, mcap (the log reader): not for --help
     from rgdagger.evaluate import replay  # rerun: only replay needs it
-    from rgdagger.evaluate.entities import log_stem
-    from rgdagger.evaluate.viewer import start_server
+    from rgdagger.evaluate.entities import log_stem  # rerun, as above
+    from rgdagger.evaluate.viewer import start_server  # rerun, as above
 
     if args.batch_steps < 1:
         raise ConfigError(f"--batch-steps must be >= 1, got {args.batch_steps}")
@@ -135,9 +137,7 @@ def _drive_args(p: argparse.ArgumentParser) -> None:
 
 
 def _drive_run(args: argparse.Namespace) -> int:
-    from rgdagger.collect.rules import make_rule
-    from rgdagger.collect.session import DriveJob, run_drive
-    from rgdagger.config import load_config
+    from rgdagger.collect.session import DriveJob, run_drive  # cv2, mcap: the camera, the log
 
     cfg = load_config(args.config, config_overrides(args))
     make_rule(args.algo, cfg.rules)  # an unknown algorithm name fails before driving
@@ -158,10 +158,9 @@ def _report_args(p: argparse.ArgumentParser) -> None:
 
 
 def _report_run(args: argparse.Namespace) -> int:
-    from rgdagger.config import config_dict, load_config
-    from rgdagger.datasets.index import find_logs, index_logs
-    from rgdagger.evaluate.logs import split_index, write_drive_maps
-    from rgdagger.evaluate.tables import write_report
+    from rgdagger.datasets.index import find_logs, index_logs  # cv2, mcap: the log reader
+    from rgdagger.evaluate.logs import split_index, write_drive_maps  # matplotlib: the maps
+    from rgdagger.evaluate.tables import write_report  # matplotlib: the plots
 
     cfg = load_config(args.config, args.overrides)
     logs = find_logs(args.logs, include_partial=False)
@@ -179,8 +178,6 @@ def _report_run(args: argparse.Namespace) -> int:
 
 # --- rescore ----------------------------------------------------------------------------------
 def _rescore_args(p: argparse.ArgumentParser) -> None:
-    from rgdagger.collect.rules import RULES
-
     p.add_argument("logs", nargs="+", metavar="LOG", help="logs (or folders) to re-score")
     p.add_argument(
         "--rule",
@@ -214,16 +211,13 @@ def _rescore_args(p: argparse.ArgumentParser) -> None:
 
 
 def _rescore_run(args: argparse.Namespace) -> int:
-    from rgdagger.config import load_config
-    from rgdagger.datasets.index import find_logs
-    from rgdagger.errors import ConfigError
-    from rgdagger.evaluate.logs import rescore_logs
+    from rgdagger.datasets.index import find_logs  # cv2, mcap: the log reader
+    from rgdagger.evaluate.logs import rescore_logs  # cv2, matplotlib: frames, maps
+    from rgdagger.evaluate.tables import frame_markdown  # matplotlib: the plots
 
     if args.rule is None and args.checkpoint is None and not args.attached:
         raise ConfigError("rescore: give --rule NAME, --checkpoint CKPT and/or --attached")
     cfg = load_config(args.config, args.overrides)
-    from rgdagger.evaluate.tables import frame_markdown
-
     table = rescore_logs(
         find_logs(args.logs, include_partial=False),
         cfg,
@@ -239,7 +233,7 @@ def _rescore_run(args: argparse.Namespace) -> int:
 
 def pl_basename(table):
     """The file column shortened to its last two path parts, for the terminal."""
-    import polars as pl
+    import polars as pl  # polars (~0.2 s): --help needs none of it
 
     return pl.col("file").map_elements(
         lambda f: "/".join(Path(f).parts[-2:]), return_dtype=pl.String

@@ -40,8 +40,8 @@ def to_toml(data: dict) -> str:
 
 def reference_markdown() -> str:
     """Every config key with its default and its docstring, as a Markdown table."""
-    from rgdagger import configlib
-    from rgdagger.config import Config
+    from rgdagger import configlib  # tomllib and the schemas (~25 ms): not for --help
+    from rgdagger.config import Config  # as above
 
     lines = [
         "# Config reference",
@@ -70,7 +70,7 @@ def config_main(argv: Sequence[str] | None = None) -> int:
     if args.reference:
         print(reference_markdown(), end="")
         return 0
-    from rgdagger.config import config_dict, load_config
+    from rgdagger.config import config_dict, load_config  # ~25 ms that --help does without
 
     print(to_toml(config_dict(load_config(args.config, args.overrides))), end="")
     return 0

@@ -89,10 +89,10 @@ def train_main(argv: Sequence[str] | None = None) -> int:
             "train.warm_start is set but no --warm-start was given (a base model): from scratch"
         )
 
-    # lazy: --help and argument errors answer without importing torch (seconds)
-    from rgdagger.train.checkpoint import load_checkpoint, save_checkpoint
-    from rgdagger.train.data import TrainingSet
-    from rgdagger.train.trainer import train_novice
+    # --help and argument errors answer without these (seconds):
+    from rgdagger.train.checkpoint import load_checkpoint, save_checkpoint  # torch
+    from rgdagger.train.data import TrainingSet  # cv2, polars
+    from rgdagger.train.trainer import train_novice  # torch
 
     data = TrainingSet.open(args.data)
     init = load_checkpoint(args.warm_start) if args.warm_start is not None else None
