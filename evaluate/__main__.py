@@ -66,12 +66,8 @@ def _replay_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--quiet", action="store_true", help="no per-log summary lines")
 
 
-def _replay_run(args: argparse.Namespace) -> int:
-    from rgdagger.datasets.index import find_logs  # cv2, mcap (the log reader): not for --help
-    from rgdagger.evaluate import replay  # rerun: only replay needs it
-    from rgdagger.evaluate.entities import log_stem  # rerun, as above
-    from rgdagger.evaluate.viewer import start_server  # rerun, as above
-
+def _check_replay_args(args: argparse.Namespace) -> None:
+    """Refuse option values that cannot work, before any log is read."""
     if args.batch_steps < 1:
         raise ConfigError(f"--batch-steps must be >= 1, got {args.batch_steps}")
     if args.window < 0:
@@ -81,6 +77,15 @@ def _replay_run(args: argparse.Namespace) -> int:
             f"--spawn and --serve both want port {args.grpc_port}: give the viewer another "
             f"with --viewer-port"
         )
+
+
+def _replay_run(args: argparse.Namespace) -> int:
+    from rgdagger.datasets.index import find_logs  # cv2, mcap (the log reader): not for --help
+    from rgdagger.evaluate import replay  # rerun: only replay needs it
+    from rgdagger.evaluate.entities import log_stem  # rerun, as above
+    from rgdagger.evaluate.viewer import start_server  # rerun, as above
+
+    _check_replay_args(args)
     logs = find_logs(args.logs)
     report = None if args.quiet else (lambda s: print(s.summary(), file=sys.stderr))
     options = dict(
@@ -93,21 +98,19 @@ def _replay_run(args: argparse.Namespace) -> int:
             server = start_server(
                 args.bind, args.grpc_port, args.web_port, args.server_memory_limit
             )
-        live = args.spawn or server is not None
-        sinks = replay.Sinks(
-            rrd=args.rrd, spawn=args.spawn, viewer_port=args.viewer_port,
-            grpc_url=server.grpc_url if server is not None else None,
-        )  # fmt: skip
-        if args.rrd is not None or live:
-            stats = replay.replay_logs(logs, sinks, **options)
+        if args.rrd is not None or args.spawn or server is not None:
+            sinks = replay.Sinks(
+                rrd=args.rrd, spawn=args.spawn, viewer_port=args.viewer_port,
+                grpc_url=server.grpc_url if server is not None else None,
+            )  # fmt: skip
+            runs = [(logs, sinks)]
         elif args.session:
-            out = logs[0].with_name("session.rrd")
-            stats = replay.replay_logs(logs, replay.Sinks(rrd=out), **options)
+            runs = [(logs, replay.Sinks(rrd=logs[0].with_name("session.rrd")))]
         else:  # default: LOG.rrd next to each log
-            stats = []
-            for log in logs:
-                out = log.with_name(f"{log_stem(log)}.rrd")
-                stats += replay.replay_logs([log], replay.Sinks(rrd=out), **options)
+            runs = [
+                ([log], replay.Sinks(rrd=log.with_name(f"{log_stem(log)}.rrd"))) for log in logs
+            ]
+        stats = [s for group, out in runs for s in replay.replay_logs(group, out, **options)]
         if server is not None:
             viewer = f"{server.web_url}/?url={quote(server.grpc_url, safe='')}"
             print(
