@@ -14,32 +14,43 @@ import sys
 import numpy as np
 
 from bench import markdown, median_time, row
-from rgdagger.collect.experts import make_expert
+from rgdagger.collect.experts import Expert, make_expert
 from rgdagger.collect.geometry import TrackGeometry
 from rgdagger.collect.signals import compute_signals
 from rgdagger.collect.sim import Simulator
 from rgdagger.collect.tracks import make_track
 from rgdagger.config.collect import ExpertConfig, SignalsConfig, SimConfig, TracksConfig
+from rgdagger.datasets.track import Track
 
 STEP_BUDGET_S = 0.5e-3
+STEP_BUDGET = "0.5 ms per-step budget"
 
 
 def main(quick: bool = False) -> list[dict]:
     repeats = 3 if quick else 7
     sim_cfg, tracks, signals = SimConfig(), TracksConfig(), SignalsConfig()
-    rows: list[dict] = []
-
-    def add(metric: str, value: float, unit: str, ratio: float, bound: str) -> None:
-        rows.append(row("sim", metric, value, unit, ratio, bound))
-
     gen_s = median_time(lambda: make_track("base", 0, 1200, sim_cfg, tracks, 0), repeats)
-    add("generate base track (1200 s, 6.7 km)", gen_s * 1e3, "ms", gen_s / 1.0, "1 s")
-
+    rows = [row("sim", "generate base track (1200 s, 6.7 km)", gen_s * 1e3, "ms", gen_s, "1 s")]
     track = make_track("test", 0, 900, sim_cfg, tracks, 0)
-    n_steps = 1000 if quick else 4000
-    # the AI expert's actions, recorded once, so the step is timed alone
-    expert = make_expert(ExpertConfig(), sim_cfg)
     sim = Simulator(track, sim_cfg, signals)
+    n_steps = 1000 if quick else 4000
+    step_rows, step_s = _step_rows(sim, track, sim_cfg, n_steps, repeats)
+    rows += step_rows
+    rows += _query_rows(track, signals, step_s, 2000 if quick else 10000, repeats)
+    print(markdown(rows))
+    return rows
+
+
+def _step_row(metric: str, step_s: float) -> dict:
+    return row("sim", metric, 1.0 / step_s, "steps/s", step_s / STEP_BUDGET_S, STEP_BUDGET)
+
+
+def _step_rows(
+    sim: Simulator, track: Track, sim_cfg: SimConfig, n_steps: int, repeats: int
+) -> tuple[list[dict], float]:
+    """A step alone (the AI expert's actions, recorded once, replayed), then a step with the
+    AI expert and with the simulated human choosing each action; and the lone step's time."""
+    expert = make_expert(ExpertConfig(), sim_cfg)
     sim.reset()
     expert.reset(track, np.random.default_rng(0))
     actions = []
@@ -53,50 +64,32 @@ def main(quick: bool = False) -> list[dict]:
         for a in actions:
             sim.step(a)
 
+    def driven_step_s(driver: Expert) -> float:
+        def driven_steps() -> None:
+            sim.reset()
+            driver.reset(track, np.random.default_rng(0))
+            for _ in range(n_steps):
+                sim.step(driver.act(sim.expert_view(), True))
+
+        return median_time(driven_steps, repeats) / n_steps
+
     step_s = median_time(steps, repeats) / n_steps
-    add(
-        "sim step (physics + geometry + signals)",
-        1.0 / step_s,
-        "steps/s",
-        step_s / STEP_BUDGET_S,
-        "0.5 ms per-step budget",
-    )
-
-    def expert_steps() -> None:
-        sim.reset()
-        expert.reset(track, np.random.default_rng(0))
-        for _ in range(n_steps):
-            sim.step(expert.act(sim.expert_view(), True))
-
-    both_s = median_time(expert_steps, repeats) / n_steps
-    add(
-        "sim step + AI expert act",
-        1.0 / both_s,
-        "steps/s",
-        both_s / STEP_BUDGET_S,
-        "0.5 ms per-step budget",
-    )
-
+    rows = [
+        _step_row("sim step (physics + geometry + signals)", step_s),
+        _step_row("sim step + AI expert act", driven_step_s(expert)),
+    ]
     human = make_expert(ExpertConfig(kind="human"), sim_cfg)
+    rows.append(_step_row("sim step + simulated human act", driven_step_s(human)))
+    return rows, step_s
 
-    def human_steps() -> None:
-        sim.reset()
-        human.reset(track, np.random.default_rng(0))
-        for _ in range(n_steps):
-            sim.step(human.act(sim.expert_view(), True))
 
-    human_s = median_time(human_steps, repeats) / n_steps
-    add(
-        "sim step + simulated human act",
-        1.0 / human_s,
-        "steps/s",
-        human_s / STEP_BUDGET_S,
-        "0.5 ms per-step budget",
-    )
-
+def _query_rows(
+    track: Track, signals: SignalsConfig, step_s: float, m: int, repeats: int
+) -> list[dict]:
+    """Projections onto the road (hinted walk, grid, vectorised) and the signals, against
+    the cost of a sim step."""
     geom = TrackGeometry(track)
     rng = np.random.default_rng(1)
-    m = 2000 if quick else 10000
     idx = np.sort(rng.integers(0, len(track.points) - 1, m))
     q = track.points[idx] + rng.normal(0.0, 1.0, (m, 2))
     qs = q.tolist()
@@ -113,38 +106,22 @@ def main(quick: bool = False) -> list[dict]:
     hinted_s = median_time(hinted, repeats) / m
     grid_s = median_time(grid, repeats) / (m // 10)
     many_s = median_time(lambda: geom.project_many(q, np.zeros(m)), repeats) / m
-    add(
-        "project, hinted walk (single)",
-        1.0 / hinted_s,
-        "queries/s",
-        hinted_s / step_s,
-        "share of a sim step",
-    )
-    add(
-        "project, no hint: grid (single)",
-        1.0 / grid_s,
-        "queries/s",
-        grid_s / hinted_s,
-        "x hinted query cost",
-    )
-    add(
-        f"project_many ({m} points)",
-        1.0 / many_s,
-        "queries/s",
-        hinted_s / many_s,
-        "x faster than hinted single",
-    )
-
     proj = geom.project(*qs[0], hints[0], 0.1)
-    sig_s = (
-        median_time(
-            lambda: [compute_signals(proj, track.width, signals) for _ in range(m)], repeats
-        )
-        / m
-    )
-    add("compute_signals", 1.0 / sig_s, "calls/s", sig_s / step_s, "share of a sim step")
-    print(markdown(rows))
-    return rows
+
+    def signal_calls() -> list:
+        return [compute_signals(proj, track.width, signals) for _ in range(m)]
+
+    sig_s = median_time(signal_calls, repeats) / m
+    return [
+        row("sim", "project, hinted walk (single)", 1.0 / hinted_s, "queries/s",
+            hinted_s / step_s, "share of a sim step"),
+        row("sim", "project, no hint: grid (single)", 1.0 / grid_s, "queries/s",
+            grid_s / hinted_s, "x hinted query cost"),
+        row("sim", f"project_many ({m} points)", 1.0 / many_s, "queries/s",
+            hinted_s / many_s, "x faster than hinted single"),
+        row("sim", "compute_signals", 1.0 / sig_s, "calls/s", sig_s / step_s,
+            "share of a sim step"),
+    ]  # fmt: skip
 
 
 if __name__ == "__main__":
