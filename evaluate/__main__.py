@@ -11,11 +11,13 @@ import argparse
 import os
 import sys
 import time
-from collections.abc import Sequence
 from pathlib import Path
 from urllib.parse import quote
 
-from rgdagger.cli import Subcommand, add_drive_args, run_main, run_subcommand, subcommand_parser
+from rgdagger.cli import Subcommand, SubcommandTool, add_drive_args, config_overrides
+from rgdagger.collect.rules import RULES, make_rule
+from rgdagger.config import config_dict, load_config
+from rgdagger.errors import ConfigError
 
 os.environ.setdefault("RERUN_ANALYTICS", "off")
 
@@ -64,13 +66,8 @@ def _replay_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--quiet", action="store_true", help="no per-log summary lines")
 
 
-def _replay_run(args: argparse.Namespace) -> int:
-    from rgdagger.datasets.index import find_logs
-    from rgdagger.errors import ConfigError
-    from rgdagger.evaluate import replay  # rerun: only replay needs it
-    from rgdagger.evaluate.entities import log_stem
-    from rgdagger.evaluate.viewer import start_server
-
+def _check_replay_args(args: argparse.Namespace) -> None:
+    """Refuse option values that cannot work, before any log is read."""
     if args.batch_steps < 1:
         raise ConfigError(f"--batch-steps must be >= 1, got {args.batch_steps}")
     if args.window < 0:
@@ -80,6 +77,15 @@ def _replay_run(args: argparse.Namespace) -> int:
             f"--spawn and --serve both want port {args.grpc_port}: give the viewer another "
             f"with --viewer-port"
         )
+
+
+def _replay_run(args: argparse.Namespace) -> int:
+    from rgdagger.datasets.index import find_logs  # cv2, mcap (the log reader): not for --help
+    from rgdagger.evaluate import replay  # rerun: only replay needs it
+    from rgdagger.evaluate.entities import log_stem  # rerun, as above
+    from rgdagger.evaluate.viewer import start_server  # rerun, as above
+
+    _check_replay_args(args)
     logs = find_logs(args.logs)
     report = None if args.quiet else (lambda s: print(s.summary(), file=sys.stderr))
     options = dict(
@@ -92,21 +98,19 @@ def _replay_run(args: argparse.Namespace) -> int:
             server = start_server(
                 args.bind, args.grpc_port, args.web_port, args.server_memory_limit
             )
-        live = args.spawn or server is not None
-        sinks = replay.Sinks(
-            rrd=args.rrd, spawn=args.spawn, viewer_port=args.viewer_port,
-            grpc_url=server.grpc_url if server is not None else None,
-        )  # fmt: skip
-        if args.rrd is not None or live:
-            stats = replay.replay_logs(logs, sinks, **options)
+        if args.rrd is not None or args.spawn or server is not None:
+            sinks = replay.Sinks(
+                rrd=args.rrd, spawn=args.spawn, viewer_port=args.viewer_port,
+                grpc_url=server.grpc_url if server is not None else None,
+            )  # fmt: skip
+            runs = [(logs, sinks)]
         elif args.session:
-            out = logs[0].with_name("session.rrd")
-            stats = replay.replay_logs(logs, replay.Sinks(rrd=out), **options)
+            runs = [(logs, replay.Sinks(rrd=logs[0].with_name("session.rrd")))]
         else:  # default: LOG.rrd next to each log
-            stats = []
-            for log in logs:
-                out = log.with_name(f"{log_stem(log)}.rrd")
-                stats += replay.replay_logs([log], replay.Sinks(rrd=out), **options)
+            runs = [
+                ([log], replay.Sinks(rrd=log.with_name(f"{log_stem(log)}.rrd"))) for log in logs
+            ]
+        stats = [s for group, out in runs for s in replay.replay_logs(group, out, **options)]
         if server is not None:
             viewer = f"{server.web_url}/?url={quote(server.grpc_url, safe='')}"
             print(
@@ -136,12 +140,9 @@ def _drive_args(p: argparse.ArgumentParser) -> None:
 
 
 def _drive_run(args: argparse.Namespace) -> int:
-    from rgdagger.collect.rules import make_rule
-    from rgdagger.collect.session import DriveJob, run_drive
-    from rgdagger.config import load_config
+    from rgdagger.collect.session import DriveJob, run_drive  # cv2, mcap: the camera, the log
 
-    overrides = list(args.overrides) + ([f"seed={args.seed}"] if args.seed is not None else [])
-    cfg = load_config(args.config, overrides)
+    cfg = load_config(args.config, config_overrides(args))
     make_rule(args.algo, cfg.rules)  # an unknown algorithm name fails before driving
     job = DriveJob(args.algo, args.iteration, "test", args.novice)
     summary = run_drive(cfg, job, args.out, progress=not args.no_progress and sys.stderr.isatty())
@@ -160,10 +161,9 @@ def _report_args(p: argparse.ArgumentParser) -> None:
 
 
 def _report_run(args: argparse.Namespace) -> int:
-    from rgdagger.config import config_dict, load_config
-    from rgdagger.datasets.index import find_logs, index_logs
-    from rgdagger.evaluate.logs import split_index, write_drive_maps
-    from rgdagger.evaluate.tables import write_report
+    from rgdagger.datasets.index import find_logs, index_logs  # cv2, mcap: the log reader
+    from rgdagger.evaluate.logs import split_index, write_drive_maps  # matplotlib: the maps
+    from rgdagger.evaluate.tables import write_report  # matplotlib: the plots
 
     cfg = load_config(args.config, args.overrides)
     logs = find_logs(args.logs, include_partial=False)
@@ -181,8 +181,6 @@ def _report_run(args: argparse.Namespace) -> int:
 
 # --- rescore ----------------------------------------------------------------------------------
 def _rescore_args(p: argparse.ArgumentParser) -> None:
-    from rgdagger.collect.rules import RULES
-
     p.add_argument("logs", nargs="+", metavar="LOG", help="logs (or folders) to re-score")
     p.add_argument(
         "--rule",
@@ -216,16 +214,13 @@ def _rescore_args(p: argparse.ArgumentParser) -> None:
 
 
 def _rescore_run(args: argparse.Namespace) -> int:
-    from rgdagger.config import load_config
-    from rgdagger.datasets.index import find_logs
-    from rgdagger.errors import ConfigError
-    from rgdagger.evaluate.logs import rescore_logs
+    from rgdagger.datasets.index import find_logs  # cv2, mcap: the log reader
+    from rgdagger.evaluate.logs import rescore_logs  # cv2, matplotlib: frames, maps
+    from rgdagger.evaluate.tables import frame_markdown  # matplotlib: the plots
 
     if args.rule is None and args.checkpoint is None and not args.attached:
         raise ConfigError("rescore: give --rule NAME, --checkpoint CKPT and/or --attached")
     cfg = load_config(args.config, args.overrides)
-    from rgdagger.evaluate.tables import frame_markdown
-
     table = rescore_logs(
         find_logs(args.logs, include_partial=False),
         cfg,
@@ -241,7 +236,7 @@ def _rescore_run(args: argparse.Namespace) -> int:
 
 def pl_basename(table):
     """The file column shortened to its last two path parts, for the terminal."""
-    import polars as pl
+    import polars as pl  # polars (~0.2 s): --help needs none of it
 
     return pl.col("file").map_elements(
         lambda f: "/".join(Path(f).parts[-2:]), return_dtype=pl.String
@@ -270,18 +265,8 @@ COMMANDS: dict[str, Subcommand] = {
 }
 
 
-def build_parser() -> argparse.ArgumentParser:
-    """The command's parser: one sub-parser per entry of COMMANDS."""
-    return subcommand_parser("python -m rgdagger.evaluate", __doc__.splitlines()[0], COMMANDS)
-
-
-def _main(argv: Sequence[str] | None) -> int:
-    return run_subcommand(build_parser(), argv)
-
-
-def main(argv: Sequence[str] | None = None) -> int:
-    """Entry point (console script ``rgdagger-evaluate``)."""
-    return run_main(_main, argv)
+TOOL = SubcommandTool("python -m rgdagger.evaluate", __doc__.splitlines()[0], COMMANDS)
+build_parser, main = TOOL.build_parser, TOOL.main  # main: the console script rgdagger-evaluate
 
 
 if __name__ == "__main__":
