@@ -278,6 +278,19 @@ def _control_columns(steps: pl.DataFrame) -> pl.DataFrame:
     return steps.with_columns(_after_takeover=is_expert & ~opening)
 
 
+_DT = pl.col("dt").cast(pl.Float64)
+
+
+def _drive_aggregates() -> dict[str, pl.Expr]:
+    """What every drive's row has: its steps, seconds driven, distance and falls."""
+    return {
+        "steps": pl.len().cast(pl.Int64),
+        "drive_s": _DT.sum(),
+        "distance_m": (pl.col("speed").cast(pl.Float64) * _DT).sum(),
+        "falls": pl.col("fall").cast(pl.Int64).sum(),
+    }
+
+
 def train_metrics(index: pl.DataFrame) -> pl.DataFrame:
     """Expert burden per training drive: one row per (algorithm, seed, iteration).
 
@@ -289,17 +302,14 @@ def train_metrics(index: pl.DataFrame) -> pl.DataFrame:
     steps = _of_kind(index, TRAIN_KIND, TRAIN_COLUMNS)
     _check_controller(steps, what)
     steps = _control_columns(_in_step_order(steps))
-    dt = pl.col("dt").cast(pl.Float64)
+    dt = _DT
     out = (
         steps.lazy()
         .group_by(list(GROUP_KEYS))
         .agg(
-            steps=pl.len().cast(pl.Int64),
-            drive_s=dt.sum(),
-            distance_m=(pl.col("speed").cast(pl.Float64) * dt).sum(),
+            **_drive_aggregates(),
             t_full=dt.filter(pl.col("_expert")).sum(),
             t_limited=dt.filter(pl.col("_queried")).sum(),
-            falls=pl.col("fall").cast(pl.Int64).sum(),
             takeovers=pl.col("_takeover").cast(pl.Int64).sum(),
             handbacks=pl.col("_handback").cast(pl.Int64).sum(),
             takeover_s=dt.filter(pl.col("_after_takeover")).sum(),
@@ -324,17 +334,13 @@ def eval_metrics(index: pl.DataFrame) -> pl.DataFrame:
     covered no distance. Rows whose ``kind`` is not ``"test"`` are ignored.
     """
     steps = _of_kind(index, TEST_KIND, TEST_COLUMNS)
-    dt = pl.col("dt").cast(pl.Float64)
     error = pl.col("novice_mean").cast(pl.Float64) - pl.col("expert_steer").cast(pl.Float64)
     labelled = pl.col("novice_mean").is_not_null() & pl.col("expert_steer").is_not_null()
     out = (
         steps.lazy()
         .group_by(list(GROUP_KEYS))
         .agg(
-            steps=pl.len().cast(pl.Int64),
-            drive_s=dt.sum(),
-            distance_m=(pl.col("speed").cast(pl.Float64) * dt).sum(),
-            falls=pl.col("fall").cast(pl.Int64).sum(),
+            **_drive_aggregates(),
             labelled_steps=labelled.cast(pl.Int64).sum(),
             novice_mse=(error * error).filter(labelled).mean(),
         )
