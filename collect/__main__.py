@@ -17,7 +17,6 @@ from collections.abc import Sequence
 
 from rgdagger.cli import add_common_args, add_drive_args, config_overrides, run_main
 from rgdagger.collect.rules import make_rule
-from rgdagger.collect.session import DriveJob, run_drive
 from rgdagger.config import load_config
 
 WORLDS = {
@@ -63,6 +62,9 @@ def build_parser() -> argparse.ArgumentParser:
 def collect_main(argv: Sequence[str] | None = None) -> int:
     """Parse, load the config, drive, print the one-line summary."""
     args = build_parser().parse_args(argv)
+    # the session loads the log stack (cv2, mcap, polars): not needed for --help or a bad flag
+    from rgdagger.collect.session import DriveJob, run_drive
+
     cfg = load_config(args.config, config_overrides(args))
     make_rule(args.algo, cfg.rules)  # unknown names fail before anything is driven
     job = DriveJob(args.algo, args.iteration, args.kind, args.novice)

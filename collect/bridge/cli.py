@@ -181,7 +181,7 @@ COMMANDS: dict[str, Subcommand] = {
 
 
 TOOL = SubcommandTool(
-    "rgdagger-bridge",
+    "python -m rgdagger.collect.bridge",
     f"The TCP bridge between the toolkit and a simulator (protocol {PROTOCOL_VERSION}, "
     "see docs/BRIDGE_PROTOCOL.md).",
     COMMANDS,
