@@ -83,7 +83,7 @@ class RoadPainter:
                 dashes = self.dashes(sc, pose, a, b)
                 if dashes is not None:
                     # The stub wants a sequence of polygons; cv2 takes an (m, 4, 2) array as one.
-                    cv2.fillPoly(out, dashes, sc.centre, cv2.LINE_AA, SHIFT)  # type: ignore[call-overload]
+                    cv2.fillPoly(out, dashes, sc.centre, cv2.LINE_AA, SHIFT)  # type: ignore[call-overload]  # cv2 stubs
 
     def polygons(self, sc: Scene, fwd: np.ndarray, left: np.ndarray) -> dict[str, list[np.ndarray]]:
         """Projected, near-clipped road/marking/kerb polygons by role from the window's

@@ -33,7 +33,8 @@ def _offset_lines(track: Track, offsets: list[float]) -> np.ndarray:
 
 
 def _rgb(colour: np.ndarray) -> tuple[int, int, int]:
-    return tuple(round(float(c)) for c in colour)  # type: ignore[return-value]
+    r, g, b = (round(float(c)) for c in colour)
+    return r, g, b
 
 
 def _window_offsets(spacing: float, reach_m: float) -> np.ndarray:

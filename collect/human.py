@@ -259,7 +259,8 @@ class LiveSession:
         self.controller = "human (key)" if forced else "human (rule)" if by_rule else "novice"
         self.last_decision, self.last_ctx = decision, ctx
         if decision.expert_controls:
-            applied = float(decision.expert_steer)  # type: ignore[arg-type]
+            assert decision.expert_steer is not None  # Decision: control implies a query
+            applied = float(decision.expert_steer)
         else:
             applied = float(ctx.novice_mean) if ctx.novice_mean is not None else 0.0
         self.applied = max(-1.0, min(1.0, applied))

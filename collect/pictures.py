@@ -130,7 +130,7 @@ def plot_track_topdown(
             colours = np.full(len(segs), CONTROLLER_COLOURS["expert"])
             handles.append(Line2D([], [], color=colours[0], lw=2, label="path"))
         # The stub wants a sequence of segments; matplotlib documents an (N, 2, 2) array too.
-        ax.add_collection(LineCollection(segs, colors=list(colours), linewidths=1.6))  # type: ignore[arg-type]
+        ax.add_collection(LineCollection(segs, colors=list(colours), linewidths=1.6))  # type: ignore[arg-type]  # stubs: a list; an array works
     if falls_xy is not None and len(falls_xy):
         falls = np.asarray(falls_xy, float).reshape(-1, 2)
         ax.plot(falls[:, 0], falls[:, 1], "x", color="red", ms=8, mew=2)

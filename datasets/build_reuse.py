@@ -34,7 +34,8 @@ def reuse_dir(reuse: str | os.PathLike | bool | None, out: Path) -> Path | None:
         return out if (out / "dataset.json").is_file() else None
     if reuse in (False, None):
         return None
-    return Path(reuse)  # type: ignore[arg-type]
+    assert not isinstance(reuse, bool)  # True and False were handled above
+    return Path(reuse)
 
 
 def previous_frames(

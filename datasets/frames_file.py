@@ -97,7 +97,7 @@ def _pwritev_all(fd: int, buffers: list[np.ndarray], pos: int) -> None:
     """Write ``buffers`` back to back at ``pos``; a short write (or a system without
     ``pwritev``) finishes with plain ``pwrite`` calls."""
     # numpy's stubs declare ndarray.__buffer__ only for Python >= 3.12; arrays are buffers.
-    done = os.pwritev(fd, buffers, pos) if hasattr(os, "pwritev") else 0  # type: ignore[arg-type]
+    done = os.pwritev(fd, buffers, pos) if hasattr(os, "pwritev") else 0  # type: ignore[arg-type]  # numpy: no __buffer__ stub < 3.12
     total = sum(b.nbytes for b in buffers)
     if done < total:
         rest = memoryview(b"".join(buffers))[done:]  # type: ignore[arg-type]  # as above

@@ -46,7 +46,8 @@ def _ns(seconds: float) -> int:
     return round(seconds * 1e9)
 
 
-def _partial_path(path: Path) -> Path:
+def partial_path(path: Path) -> Path:
+    """``NAME.partial``: where a log (or a replay) is written until it is complete."""
     return path.with_name(path.name + ".partial")
 
 
@@ -74,7 +75,7 @@ class LogWriter:
     ) -> None:
         self.cfg = cfg or LogConfig()
         self.path = Path(path)
-        self.partial_path = _partial_path(self.path)
+        self.partial_path = partial_path(self.path)
         self._clock = clock
         if novice is None or isinstance(novice, NoviceCheckpoint):
             ckpt = novice
@@ -193,14 +194,13 @@ class LogWriter:
 
     def _event_bytes(self, kind: str, step: int, detail: str, sim_time: float):
         """(sequence, bytes) of the next event."""
-        ev = DriveEvent(kind, sim_time, self._track_index, step, detail)  # type: ignore[arg-type]
+        ev = DriveEvent(kind, sim_time, self._track_index, step, detail)  # type: ignore[arg-type]  # str kind
         self._events += 1
         return self._events - 1, self._encode_event(ev)
 
     def _event(self, kind: str, t: int, pub: int, step: int, detail: str, sim_time: float):
-        ev = DriveEvent(kind, sim_time, self._track_index, step, detail)  # type: ignore[arg-type]
-        self._mcap.add_message(self._event_id, self._events, t, pub, self._encode_event(ev))
-        self._events += 1
+        seq, data = self._event_bytes(kind, step, detail, sim_time)
+        self._mcap.add_message(self._event_id, seq, t, pub, data)
 
     # -- tracks and events ---------------------------------------------------------------------
     def begin_track(self, track: Track, track_index: int, sim_time: float) -> None:

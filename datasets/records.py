@@ -183,7 +183,7 @@ def event_from_proto(msg: pb.DriveEvent) -> DriveEvent:
     if msg.kind not in EVENT_NAMES:
         raise ValueError(f"unknown event kind code {msg.kind}")
     return DriveEvent(
-        kind=EVENT_NAMES[msg.kind],  # type: ignore[arg-type]
+        kind=EVENT_NAMES[msg.kind],  # type: ignore[arg-type]  # the names are the EventKinds
         sim_time=msg.sim_time,
         track_index=msg.track_index,
         step=msg.step,
@@ -393,7 +393,7 @@ class RoadRecord:
     def to_track(self) -> Track:
         """The Track (for geometry, maps and re-scoring without the generator)."""
         return Track(
-            track_id=self.track_id, kind=self.kind, seed=self.seed,  # type: ignore[arg-type]
+            track_id=self.track_id, kind=self.kind, seed=self.seed,  # type: ignore[arg-type]  # logged str
             points=self.centre, heading=self.heading, width=self.width, theme=self.theme,
             spacing=self.spacing,
         )  # fmt: skip

@@ -375,7 +375,7 @@ def select(
     """Plan and apply selection ``name`` with filters ``cfg`` on an index frame."""
     if index.height == 0:
         raise DataError("no step matches: the logs hold no steps")
-    newest = int(index["iteration"].max())  # type: ignore[arg-type]
+    newest = int(index["iteration"].max())  # type: ignore[arg-type]  # an int column's max
     return apply_selection(index, plan_selection(name, cfg, newest_iteration=newest, extra=extra))
 
 

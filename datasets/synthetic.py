@@ -73,7 +73,7 @@ def synthetic_steps(
             i = min(k * 2, len(track.points) - 1)
             yield StepRecord(
                 track_index=ti, track_id=track.track_id, step=step, track_step=k,
-                sim_time=round(step * dt, 9), controller=controller,  # type: ignore[arg-type]
+                sim_time=round(step * dt, 9), controller=controller,  # type: ignore[arg-type]  # expert/novice
                 expert_queried=queried, expert_steer=expert, novice_mean=novice,
                 novice_var=var, applied_steer=float(applied),
                 novice_p_unsafe=float(rng.uniform()) if iteration > 0 and k % 2 else None,

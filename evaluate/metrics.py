@@ -410,7 +410,8 @@ def aggregate_seeds(
     return _sort_groups(out, by)
 
 
-def _exclude(frame: pl.DataFrame, exclude_iterations: Collection[int]) -> pl.DataFrame:
+def without_iterations(frame: pl.DataFrame, exclude_iterations: Collection[int]) -> pl.DataFrame:
+    """``frame`` without the rows of ``exclude_iterations`` (the base iteration, by default)."""
     if not exclude_iterations:
         return frame
     return frame.filter(~pl.col("iteration").is_in(list(exclude_iterations)))
@@ -428,7 +429,7 @@ def expert_time_totals(
     summed = [v for v in TRAIN_VALUES if v != "mean_takeover_s"]
     _require(train, ["algorithm", "seed", "iteration", *summed], "expert time totals")
     out = (
-        _exclude(train, exclude_iterations)
+        without_iterations(train, exclude_iterations)
         .group_by(["algorithm", "seed"])
         .agg(pl.len().cast(pl.Int64).alias("iterations"), *[pl.col(v).sum() for v in summed])
         .with_columns(
@@ -456,7 +457,7 @@ def falls_per_seed(
     """
     _require(test, ["algorithm", "seed", "iteration", "falls"], "falls per seed")
     out = (
-        _exclude(test, exclude_iterations)
+        without_iterations(test, exclude_iterations)
         .group_by(["algorithm", "seed"])
         .agg(
             models=pl.len().cast(pl.Int64),

@@ -30,6 +30,7 @@ from rgdagger.evaluate.metrics import (
     display_name,
     expert_time_totals,
     falls_per_seed,
+    without_iterations,
 )
 
 FIGSIZE: tuple[float, float] = (8.0, 4.5)
@@ -101,17 +102,13 @@ def _seeds_label(n: int) -> str:
 
 def _iterations_note(frame: pl.DataFrame, exclude_iterations: Collection[int], what: str) -> str:
     """E.g. "sum over iterations 1-10 (0 left out)" for the x label of a totals chart."""
-    its = sorted(set(_exclude(frame, exclude_iterations).get_column("iteration").to_list()))
+    its = sorted(
+        set(without_iterations(frame, exclude_iterations).get_column("iteration").to_list())
+    )
     span = f"{its[0]}-{its[-1]}" if len(its) > 1 else ", ".join(map(str, its))
     left = sorted(set(exclude_iterations) & set(frame.get_column("iteration").to_list()))
     out = f"sum over {what} {span}"
     return out + (f" ({', '.join(map(str, left))} left out)" if left else "")
-
-
-def _exclude(frame: pl.DataFrame, exclude_iterations: Collection[int]) -> pl.DataFrame:
-    if not exclude_iterations:
-        return frame
-    return frame.filter(~pl.col("iteration").is_in(list(exclude_iterations)))
 
 
 def plot_expert_time_per_iteration(
@@ -122,7 +119,7 @@ def plot_expert_time_per_iteration(
     The base iteration is left out by default (its 1200 s would flatten the rest).
     """
     fig, ax = _new_figure()
-    agg = aggregate_seeds(_exclude(train, exclude_iterations), ["t_full", "t_limited"])
+    agg = aggregate_seeds(without_iterations(train, exclude_iterations), ["t_full", "t_limited"])
     if agg.is_empty():
         _empty(ax, "no training drives")
         return _save(fig, path)
@@ -249,7 +246,7 @@ def plot_falls_per_model(
 ) -> Path:
     """Figure 4.3: falls on the test track per model iteration per algorithm (0 included)."""
     fig, ax = _new_figure()
-    agg = aggregate_seeds(_exclude(test, exclude_iterations), ["falls"])
+    agg = aggregate_seeds(without_iterations(test, exclude_iterations), ["falls"])
     if agg.is_empty():
         _empty(ax, "no test drives")
         return _save(fig, path)

@@ -40,6 +40,7 @@ import rerun as rr
 import rerun.blueprint as rrb
 
 from rgdagger.datasets.log import LogReader, LogWarning
+from rgdagger.datasets.log_writer import partial_path
 from rgdagger.datasets.records import DriveEvent, RoadRecord
 from rgdagger.errors import LogError
 from rgdagger.evaluate.entities import (
@@ -423,10 +424,6 @@ class Sinks:
     grpc_url: str | None = None
 
 
-def _partial(path: Path) -> Path:
-    return path.with_name(path.name + ".partial")
-
-
 def open_recording(
     name: str, sinks: list, blueprint: rrb.Blueprint | None, recording_id: str | None = None
 ) -> rr.RecordingStream:
@@ -492,7 +489,7 @@ def replay_logs(
         return sinks.rrd / default_name if sinks.rrd.is_dir() else sinks.rrd
 
     def start(name: str, target: Path | None) -> tuple[rr.RecordingStream, Path | None]:
-        partial = _partial(target) if target is not None else None
+        partial = partial_path(target) if target is not None else None
         if partial is not None:
             partial.parent.mkdir(parents=True, exist_ok=True)
         out = [rr.FileSink(partial)] if partial is not None else []

@@ -118,7 +118,7 @@ def track_from_header(f: HeaderFields, track_id: str) -> Track:
     try:
         return Track(
             track_id=track_id,
-            kind=kind,  # type: ignore[arg-type]
+            kind=kind,  # type: ignore[arg-type]  # checked against the choices above
             seed=f.integer("seed", default=0),
             points=centre,
             heading=heading,
@@ -337,7 +337,7 @@ class ObservationMsg:
             track_index=f.integer("track_index"),
             step=f.integer("step"),
             time=f.number("time", lo=0.0),
-            state=_state_from(f.obj("state")),  # type: ignore[arg-type]
+            state=_state_from(f.obj("state")),  # type: ignore[arg-type]  # obj() is never None here
             fall=f.boolean("fall", False),
             done=done,
             signals=signals,

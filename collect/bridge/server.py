@@ -150,7 +150,7 @@ class RemoteWorld:
         if self._frame_step != obs.step:
             self._frame = decode_image(obs.image, obs.payload, self._frame)
             self._frame_step = obs.step
-        return self._frame  # type: ignore[return-value]
+        return self._frame  # type: ignore[return-value]  # set by the decode above
 
     def network_input(self, frame: np.ndarray) -> np.ndarray:
         return generic_network_input(frame)
@@ -182,7 +182,7 @@ class RemoteWorld:
             self._applied,
             new.fall_state,
             fall_proj,
-            reason,  # type: ignore[arg-type]
+            reason,  # type: ignore[arg-type]  # one of the StepOutcome reasons, as sent
         )
 
     def expert_view(self) -> ExpertView:
@@ -266,7 +266,7 @@ class BridgeConnection:
 
     def wrap_rule(self, rule: Rule) -> Rule:
         """``rule``, reporting who controls each step (a ``run_drive`` rule_wrapper)."""
-        return ControlTap(rule, self._on_decision)  # type: ignore[return-value]
+        return ControlTap(rule, self._on_decision)  # type: ignore[return-value]  # forwards Rule
 
     def _on_decision(self, decision: Decision) -> None:
         self.controller = decision.controller
