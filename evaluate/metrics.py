@@ -15,15 +15,16 @@ Definitions (thesis section 3.7):
   file. The first step of a track is never a switch, whoever drives it, and neither is a
   change across a gap in the step numbers.
 
-Expert time and switches follow ``rgdagger.datasets.control`` (the one definition the writer's
-events, the collection summary and the re-scoring use too); here the flags are derived from
-the controller sequence.
 - ``mean_takeover_s``: the mean length in seconds of the expert-control runs that began with
   a takeover (``takeover_s / takeovers``); a run is cut at the end of its track. An
   expert run that opens a track (e.g. Behavior Cloning) or follows a step gap is not a
   takeover and not counted. Null when there was no takeover.
 - distance: ``sum(speed * dt)`` in metres (speed in m/s). A fall puts the car back on the
   road, so the path through x/y would include the jump; speed times time does not.
+
+Expert time and switches follow ``rgdagger.datasets.control`` (the one definition the writer's
+events, the collection summary and the re-scoring use too); here the flags are derived from
+the controller sequence.
 - falls per km: ``falls / (distance_m / 1000)``.
 - novice MSE: mean of ``(novice_mean - expert_steer)**2`` over the steps where both are
   present (the expert's label is null where it was not queried — never 0).
