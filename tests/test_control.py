@@ -151,3 +151,35 @@ def test_writer_events_metrics_rescore_and_summary_agree_on_several_tracks(tmp_p
     assert summary.t_full == time.t_full == res.t_full == pytest.approx(row["t_full"])
     assert summary.t_limited == time.t_limited == res.t_limited == pytest.approx(row["t_limited"])
     assert time.expert_steps == (steps["controller"] == "expert").sum() > 0
+
+
+def test_a_gap_left_by_lost_steps_is_no_switch_for_metrics_or_rescore(tmp_path):
+    """Steps lost from a damaged log (a gap in the step numbers) end a track for every
+    counter: a controller change across the gap is no takeover for the metrics, the
+    re-scoring's logged counts and the one definition alike."""
+    path = tmp_path / "hg.mcap"
+    _write_hg_log(path)
+    with LogReader(path) as reader:
+        steps, meta = reader.steps_frame(), reader.metadata
+    expert = (steps["controller"] == "expert").to_numpy()
+    # the first takeover inside a track, and lose the novice steps just before it
+    takeover = next(
+        i for i in range(1, len(expert))
+        if expert[i] and not expert[i - 1] and steps["track_step"][i] >= 3
+    )  # fmt: skip
+    damaged = pl.concat([steps[: takeover - 2], steps[takeover:]])
+    assert damaged["step"][takeover - 2] - damaged["step"][takeover - 3] == 3  # the gap
+    want = control_switches(
+        damaged["controller"] == "expert", damaged["track_index"], damaged["step"]
+    )
+    assert (want.takeovers, want.handbacks) == (EXPECTED[0] - 1, EXPECTED[1])
+    index = damaged.with_columns(
+        file=pl.lit(str(path)), algorithm=pl.lit(meta.algorithm), seed=pl.lit(meta.seed),
+        iteration=pl.lit(meta.iteration), kind=pl.lit("train"),
+    )  # fmt: skip
+    row = train_metrics(index).row(0, named=True)
+    assert (row["takeovers"], row["handbacks"]) == (want.takeovers, want.handbacks)
+    _, logged = logged_control(damaged, meta.dt)
+    assert (logged.takeovers, logged.handbacks) == (want.takeovers, want.handbacks)
+    res = rescore_rule(damaged, HGDAgger(), meta.iteration, None, meta.dt)
+    assert res.steps == damaged.height
