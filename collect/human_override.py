@@ -9,11 +9,9 @@ drive without a human.
 from __future__ import annotations
 
 from collections.abc import Callable
-from typing import Generic, TypeVar
 
-from rgdagger.algorithms import Algorithm, LabelSteps, NoviceVariant
 from rgdagger.collect.human_input import HumanInput
-from rgdagger.collect.rule_types import Decision, Rule, RuleContext, UniformSource
+from rgdagger.collect.rule_types import Decision, Rule, RuleContext, UniformSource, WrappedRule
 
 __all__ = ["DecisionHook", "HumanOverride"]
 
@@ -22,23 +20,7 @@ DecisionHook = Callable[[RuleContext, Decision, Decision, bool], None]
 the take-over key forced it): the live session's window, alert and counts."""
 
 
-V = TypeVar("V")
-
-
-class _FromWrapped(Generic[V]):
-    """A rule attribute (class-level on :class:`Rule`) that :class:`HumanOverride` reads from
-    the rule it wraps."""
-
-    def __set_name__(self, owner: type, attr: str) -> None:
-        self.attr = attr
-
-    def __get__(self, obj: HumanOverride | None, owner: type | None = None) -> V:
-        if obj is None:
-            raise AttributeError(f"{self.attr}: read from the rule a HumanOverride wraps")
-        return getattr(obj.rule, self.attr)
-
-
-class HumanOverride(Rule):
+class HumanOverride(WrappedRule):
     """A rule wrapped with the human's take-over key (HG-DAgger style).
 
     While the key is held or latched: ``Decision(True, True, human steer, inputs of the wrapped
@@ -46,18 +28,8 @@ class HumanOverride(Rule):
     way, so its draws and logged inputs are those of a drive without a human.
     """
 
-    spec = _FromWrapped[Algorithm]()
-    name = _FromWrapped[str]()
-    title = _FromWrapped[str]()
-    variant = _FromWrapped[NoviceVariant]()
-    label_steps = _FromWrapped[LabelSteps]()
-    needs_novice = _FromWrapped[bool]()
-    needs_novice_variance = _FromWrapped[bool]()
-    needs_novice_p_unsafe = _FromWrapped[bool]()
-    draws_per_step = _FromWrapped[int]()
-
     def __init__(self, rule: Rule, human: HumanInput, on_decision: DecisionHook) -> None:
-        self.rule = rule
+        super().__init__(rule)
         self._human = human
         self._on_decision = on_decision
 
@@ -76,6 +48,3 @@ class HumanOverride(Rule):
         raise NotImplementedError(
             "a human's take-over key is not in the log's inputs: re-score the wrapped rule"
         )
-
-    def __repr__(self) -> str:
-        return f"HumanOverride({self.rule!r})"

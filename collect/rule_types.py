@@ -14,7 +14,7 @@ import math
 from abc import ABC, abstractmethod
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import Any, ClassVar, Literal, Protocol
+from typing import Any, ClassVar, Generic, Literal, Protocol, TypeVar
 
 import numpy as np
 
@@ -243,6 +243,53 @@ class Rule(ABC):
                 f"novice); novice_var is None at iteration {ctx.iteration}"
             )
         return float(ctx.novice_var)
+
+
+V = TypeVar("V")
+
+
+class _FromWrapped(Generic[V]):
+    """A class-level :class:`Rule` attribute that a :class:`WrappedRule` reads from its rule."""
+
+    def __set_name__(self, owner: type, attr: str) -> None:
+        self.attr = attr
+
+    def __get__(self, obj: WrappedRule | None, owner: type | None = None) -> V:
+        if obj is None:
+            raise AttributeError(f"{self.attr}: read from the rule a WrappedRule wraps")
+        return getattr(obj.rule, self.attr)
+
+
+class WrappedRule(Rule):
+    """A rule on top of another (the live human's take-over key, the bridge's control tap): it
+    is what the wrapped rule is (spec, novice needs, draws) and decides as it does unless the
+    subclass says otherwise; ``decide_arrays`` re-scores the wrapped rule."""
+
+    spec = _FromWrapped[Algorithm]()
+    name = _FromWrapped[str]()
+    title = _FromWrapped[str]()
+    variant = _FromWrapped[NoviceVariant]()
+    label_steps = _FromWrapped[LabelSteps]()
+    needs_novice = _FromWrapped[bool]()
+    needs_novice_variance = _FromWrapped[bool]()
+    needs_novice_p_unsafe = _FromWrapped[bool]()
+    draws_per_step = _FromWrapped[int]()
+
+    def __init__(self, rule: Rule) -> None:
+        self.rule = rule
+
+    def decide(
+        self, ctx: RuleContext, query_expert: Callable[[], float], rng: UniformSource
+    ) -> Decision:
+        return self.rule.decide(ctx, query_expert, rng)
+
+    def decide_arrays(
+        self, steps: StepArrays, expert: np.ndarray, z: np.ndarray, starts: np.ndarray
+    ) -> RuleArrays:
+        return self.rule.decide_arrays(steps, expert, z, starts)
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}({self.rule!r})"
 
 
 # ------------------------------------------------------- the same inputs as logged columns

@@ -18,6 +18,7 @@ from rgdagger.collect.rule_types import (
     RuleInputError,
     RuleInputs,
     StepArrays,
+    WrappedRule,
 )
 from rgdagger.collect.rules import (
     RULES,
@@ -147,6 +148,21 @@ def test_each_rule_carries_its_algorithm():
     assert NoviceOnly.spec is TEST_DRIVE and NoviceOnly().label_steps == "queried"
     assert (RULES["ensemble"].variant, RULES["rg_doubt"].variant) == ("ensemble", "ensemble")
     assert (RULES["safe"].variant, RULES["rg"].variant) == ("safe", "single")
+
+
+def test_a_wrapped_rule_is_its_rule_and_decides_as_it_does():
+    inner = make_rule("rg_doubt")
+    wrapped = WrappedRule(inner)
+    for attr in ("spec", "name", "title", "variant", "label_steps", "needs_novice",
+                 "needs_novice_variance", "needs_novice_p_unsafe", "draws_per_step"):  # fmt: skip
+        assert getattr(wrapped, attr) == getattr(inner, attr), attr
+    columns = random_columns(40, seed=7)
+    steps = StepArrays.from_columns(columns, 2)
+    labels, zs = [0.1] * 40, np.linspace(0.01, 0.99, 40)
+    got = replay_arrays(wrapped, steps, labels, z=zs)
+    want = replay_arrays(inner, steps, labels, z=zs)
+    np.testing.assert_array_equal(got.expert_controls, want.expert_controls)
+    assert got.expert_controls.any() and not got.expert_controls.all()
 
 
 def test_rule_is_abstract_over_decide_and_decide_arrays():

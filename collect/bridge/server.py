@@ -54,7 +54,7 @@ from rgdagger.collect.camera import Camera
 from rgdagger.collect.experts import ExpertView
 from rgdagger.collect.geometry import Projection, TrackGeometry
 from rgdagger.collect.rollout import DriveSummary
-from rgdagger.collect.rule_types import Decision, Rule
+from rgdagger.collect.rule_types import Decision, Rule, RuleContext, UniformSource, WrappedRule
 from rgdagger.collect.session import DriveJob, run_drive
 from rgdagger.collect.signals import Signals, lane_span_m, signal_lane, signal_orient
 from rgdagger.collect.sim import Observation, StepOutcome
@@ -68,18 +68,17 @@ log = logging.getLogger("rgdagger.bridge")
 T = TypeVar("T")
 
 
-class ControlTap:
+class ControlTap(WrappedRule):
     """Wraps a decision rule to report each decision (who controls) to a callback."""
 
     def __init__(self, rule: Rule, on_decision: Callable[[Decision], None]) -> None:
-        self._rule = rule
+        super().__init__(rule)
         self._on_decision = on_decision
 
-    def __getattr__(self, name: str):
-        return getattr(self._rule, name)
-
-    def decide(self, ctx, query_expert, rng):
-        decision = self._rule.decide(ctx, query_expert, rng)
+    def decide(
+        self, ctx: RuleContext, query_expert: Callable[[], float], rng: UniformSource
+    ) -> Decision:
+        decision = self.rule.decide(ctx, query_expert, rng)
         self._on_decision(decision)
         return decision
 
@@ -266,7 +265,7 @@ class BridgeConnection:
 
     def wrap_rule(self, rule: Rule) -> Rule:
         """``rule``, reporting who controls each step (a ``run_drive`` rule_wrapper)."""
-        return ControlTap(rule, self._on_decision)  # type: ignore[return-value]  # forwards Rule
+        return ControlTap(rule, self._on_decision)
 
     def _on_decision(self, decision: Decision) -> None:
         self.controller = decision.controller
