@@ -12,6 +12,8 @@ CONFIG ?= configs/quick.toml
 RUNS   ?= runs
 ALGO   ?= rg
 N      ?= 1
+EXECUTOR ?= make
+RAY_ADDRESS ?=
 EXPERIMENT = $(MAKE) --no-print-directory -f experiment.mk CONFIG=$(CONFIG) RUNS=$(RUNS) PY=$(PY)
 
 .PHONY: setup test lint demo bench clean experiment iter report replay look
@@ -41,9 +43,15 @@ demo: $(STAMP)
 	@echo "report:  $(RUNS)/quick/report/report.md (tables in report/tables, plots in report/plots)"
 	@echo "replay:  rerun $(RUNS)/quick/replay/rg_seed0.rrd"
 
-# Every algorithm, iteration and seed of CONFIG, then its report.
+# Every algorithm, iteration and seed of CONFIG, then its report. EXECUTOR=ray runs the same
+# plan on Ray: a local one, or the cluster at RAY_ADDRESS (auto, HOST:PORT, ray://HOST:PORT).
 experiment: $(STAMP)
+ifeq ($(EXECUTOR),ray)
+	$(PY) -m rgdagger.experiment run --config $(CONFIG) --set experiment.runs_dir=$(RUNS) \
+		--executor ray $(if $(RAY_ADDRESS),--address $(RAY_ADDRESS)) experiment report
+else
 	$(EXPERIMENT) -j2 experiment report
+endif
 
 # One iteration of one algorithm (and everything it needs): make iter ALGO=rg N=3
 iter: $(STAMP)

@@ -1,4 +1,4 @@
-# The experiment's make rules, generated from a config (see rgdagger/experiment.py).
+# The experiment's make rules, generated from a config's plan (see rgdagger/experiment/).
 # Driven from the Makefile: `make experiment`, `make iter ALGO=rg N=3`, `make report`, ...
 CONFIG ?= configs/quick.toml
 RUNS ?= runs
@@ -11,5 +11,5 @@ RUN_DIR := $(RUNS)/$(basename $(notdir $(CONFIG)))
 
 include $(RUN_DIR)/targets.mk
 
-$(RUN_DIR)/targets.mk: $(CONFIG) rgdagger/experiment.py
+$(RUN_DIR)/targets.mk: $(CONFIG) $(wildcard rgdagger/experiment/plan.py rgdagger/experiment/makefile.py)
 	$(PY) -m rgdagger.experiment makefile --config $(CONFIG) --set experiment.runs_dir=$(RUNS) --out $@

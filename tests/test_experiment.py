@@ -66,9 +66,7 @@ def test_every_planned_file_exists(run):
     cfg_path, runs, _ = run
     cfg = load_config(cfg_path, [f"experiment.runs_dir={runs}"])
     p = plan(cfg, str(cfg_path))
-    missing = [t.path for t in p.targets if t.path.endswith((".mcap", ".safetensors", ".json",
-                                                              ".md")) and "replay" not in t.path
-               and not Path(t.path).exists()]  # fmt: skip
+    missing = [n.output for n in p.nodes if n.kind != "replay" and not Path(n.output).exists()]
     assert not missing
     assert not list(Path(p.run_dir).rglob("*.partial*"))
     assert not list(Path(p.run_dir).rglob(".*.tmp"))  # atomic_write's temporaries
@@ -159,11 +157,11 @@ def test_each_algorithm_trains_the_novice_variant_of_its_spec():
         "ensemble": "--members 10",
         "safe": "--members 1 --safety-head",
     }
-    targets = {t.path: t for t in p.targets}
+    nodes = {n.output: n for n in p.nodes}
     seed = f"{p.run_dir}/seed_0"
     for name, algo in ALGORITHMS.items():
         base = f"{seed}/base/novice_{algo.variant}.safetensors"
-        assert base in targets[f"{seed}/{name}/iter_00/test.mcap"].deps, name
-        command = targets[f"{seed}/{name}/iter_01/novice.safetensors"].command
+        assert base in nodes[f"{seed}/{name}/iter_00/test.mcap"].inputs, name
+        command = " ".join(nodes[f"{seed}/{name}/iter_01/novice.safetensors"].args)
         assert command.endswith(members[algo.variant]) or f"{members[algo.variant]} " in command
         assert ("--safety-head" in command) == (algo.variant == "safe"), name

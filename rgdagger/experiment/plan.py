@@ -1,9 +1,8 @@
-"""The thesis's experiment as make rules: every file of a run, what it needs, what makes it.
+"""The thesis's experiment as a plan: every file of a run, what it needs, what makes it.
 
-    python -m rgdagger.experiment makefile --config configs/quick.toml --out runs/quick/targets.mk
-
-``experiment.mk`` includes the generated rules, so ``make`` knows what is done, redoes only
-what changed, and an iteration is one target. Per seed, under ``runs/<config name>/seed_<s>/``:
+The plan is the one description of a run that both executors read: make (through the
+generated ``targets.mk``, on one machine) and Ray (``rgdagger-experiment run --executor ray``,
+across machines). Per seed, under ``runs/<config name>/seed_<s>/``:
 
     base/drive.mcap              iteration 0: the expert alone on the base track (shared)
     base/data/                   D0, a training set (frames.npy + manifest.parquet)
@@ -20,23 +19,16 @@ changes: a changed training setting retrains, a changed simulator setting re-dri
 
 from __future__ import annotations
 
-import argparse
-import hashlib
 import json
-import shlex
-import sys
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 from rgdagger.algorithms import ALGORITHMS, BASE, NoviceVariant
-from rgdagger.atomic import atomic_write
-from rgdagger.cli import add_common_args, run_main
-from rgdagger.config import Config, config_dict, load_config
-from rgdagger.errors import ConfigError
+from rgdagger.config import Config, config_dict
 
-PY = "$(PY)"
+NodeKind = Literal["drive", "test", "data", "train", "report", "replay"]
 QUIET = "--no-progress"
 """Every planned command runs without a progress bar."""
 STAMP_SECTIONS = {
@@ -48,23 +40,52 @@ STAMP_SECTIONS = {
 
 
 @dataclass(frozen=True)
-class Target:
-    """One make rule: the file, the files it needs, the command that makes it."""
+class Node:
+    """One step of a run: the file it makes, the files it needs, the command that makes it.
 
-    path: str
-    deps: tuple[str, ...]
-    command: str
-    folder: str | None = None
-    """Folder to create first (default: the target's own folder)."""
+    ``args`` follow the Python interpreter (``-m rgdagger.collect ...``); every path in them
+    is spelled out (no make variables), so make and Ray run the very same command.
+    """
+
+    kind: NodeKind
+    output: str
+    """The file the node makes (a training set: its dataset.json)."""
+    inputs: tuple[str, ...]
+    """Files it reads: other nodes' outputs and the config stamps."""
+    args: tuple[str, ...]
+    folder: str
+    """Folder to create before the command runs."""
+    threads: int = 1
+    """Intra-op threads (OMP_NUM_THREADS) and CPUs the node is given by either executor."""
+    members: int = 1
+    """Networks trained or run at once (the ensemble's size): a weight for cost estimates."""
 
 
 @dataclass(frozen=True)
 class Plan:
-    """Every target of a run plus the phony aliases (iter-<algo>-<n>, experiment, ...)."""
+    """Every node of a run plus the named goals (iter-<algo>-<n>, experiment, report, ...)."""
 
     run_dir: str
-    targets: tuple[Target, ...]
+    nodes: tuple[Node, ...]
     aliases: dict[str, tuple[str, ...]]
+
+    def producers(self) -> dict[str, Node]:
+        """Output path -> the node that makes it."""
+        return {n.output: n for n in self.nodes}
+
+    def goal_outputs(self, goals: Sequence[str]) -> list[str]:
+        """The outputs named by ``goals`` (aliases or output paths), in order, without repeats."""
+        made = self.producers()
+        out: list[str] = []
+        for goal in goals:
+            if goal in self.aliases:
+                out += self.aliases[goal]
+            elif goal in made:
+                out.append(goal)
+            else:
+                known = ", ".join(sorted(self.aliases))
+                raise KeyError(f"unknown goal {goal!r} (aliases: {known}, or any planned file)")
+        return list(dict.fromkeys(out))
 
 
 def run_dir(config_path: str | Path, cfg: Config) -> str:
@@ -73,7 +94,7 @@ def run_dir(config_path: str | Path, cfg: Config) -> str:
 
 
 def plan(cfg: Config, config_path: str) -> Plan:
-    """All targets of the experiment described by ``cfg``: per seed the base (iteration 0)
+    """All nodes of the experiment described by ``cfg``: per seed the base (iteration 0)
     and one chain of iterations per algorithm, then the report over every log and a Rerun
     replay of each algorithm's drives."""
     planner = _Planner(cfg, config_path)
@@ -105,26 +126,26 @@ class _Base:
 
 
 class _Planner:
-    """The targets and aliases of one plan, collected in the order they are planned."""
+    """The nodes and aliases of one plan, collected in the order they are planned."""
 
     def __init__(self, cfg: Config, config_path: str) -> None:
         self.cfg = cfg
         self.root = run_dir(config_path, cfg)
-        self.conf = shlex.quote(str(config_path))
+        self.conf = str(config_path)
         self.stamps = {k: f"{self.root}/stamps/{k}.json" for k in STAMP_SECTIONS}
-        self.targets: list[Target] = []
+        self.nodes: list[Node] = []
         self.aliases: dict[str, list[str]] = {"experiment": [], "drives": []}
 
     def plan(self) -> Plan:
         aliases = {k: tuple(v) for k, v in self.aliases.items()}
-        return Plan(self.root, tuple(self.targets), aliases)
+        return Plan(self.root, tuple(self.nodes), aliases)
 
     # --- the DAG, top to bottom -----------------------------------------------------------------
     def base_targets(self, seed: int) -> _Base:
         """Iteration 0 of a seed: the expert drives the base track, D0 is built from that
         drive (the bc selection), and pi_0 is trained on D0 for each novice variant."""
         base = self.base_dir(seed)
-        drive = self.drive(seed, f"{base}/drive.mcap", "rgdagger.collect", 0, "drives")
+        drive = self.drive(seed, f"{base}/drive.mcap", "drive", 0, "drives")
         d0 = self.data(seed, f"{base}/data", [drive], "bc", reuse=None)
         variants = sorted({ALGORITHMS[a].variant for a in self.cfg.experiment.algorithms})
         novices = {
@@ -142,9 +163,8 @@ class _Planner:
         self.test_drive(seed, algo, 0, novice)
         for i in range(1, self.cfg.experiment.iterations + 1):
             d = self.iteration_dir(seed, algo, i)
-            drive = self.drive(
-                seed, f"{d}/drive.mcap", "rgdagger.collect", i, "drives", algo=algo, novice=novice
-            )
+            drive = self.drive(seed, f"{d}/drive.mcap", "drive", i, "drives", algo=algo,
+                               novice=novice)  # fmt: skip
             logs.append(drive)
             data_json = self.data(seed, f"{d}/data", logs, algo, reuse=data_dir)
             novice = self.novice(seed, f"{d}/novice.safetensors", data_json, variant, init=novice)
@@ -152,72 +172,70 @@ class _Planner:
             self.test_drive(seed, algo, i, novice)
 
     def test_drive(self, seed: int, algo: str, i: int, novice: str) -> str:
-        """pi_i on the held-out test track: a target of iter-<algo>-<i> and experiment."""
+        """pi_i on the held-out test track: a goal of iter-<algo>-<i> and experiment."""
         out = f"{self.iteration_dir(seed, algo, i)}/test.mcap"
         return self.drive(
-            seed, out, "rgdagger.evaluate drive", i, f"iter-{algo}-{i}", "experiment",
-            algo=algo, novice=novice,
-        )  # fmt: skip
+            seed, out, "test", i, f"iter-{algo}-{i}", "experiment", algo=algo, novice=novice
+        )
 
     def report_target(self) -> None:
         """The report over every drive and test drive of every seed."""
-        report = f"{self.root}/report/report.md"
-        logs = tuple(self.aliases["drives"] + self.aliases["experiment"])
-        cmd = f"{PY} -m rgdagger.evaluate report --config {self.conf} --out $(dir $@) $^"
-        self.add(Target(report, logs, cmd))
-        self.aliases["report"] = [report]
+        folder = f"{self.root}/report"
+        logs = tuple(dict.fromkeys(self.aliases["drives"] + self.aliases["experiment"]))
+        args = ("-m", "rgdagger.evaluate", "report", "--config", self.conf, "--out", f"{folder}/")
+        self.add(Node("report", f"{folder}/report.md", logs, args + logs, folder), "report")
 
     def replay_targets(self) -> None:
         """One Rerun recording per algorithm: the first seed's drives, base to last iteration."""
         seed = self.cfg.seeds[0]
-        replays = []
         for algo in self.cfg.experiment.algorithms:
-            logs = [f"{self.base_dir(seed)}/drive.mcap"] + [
-                f"{self.iteration_dir(seed, algo, i)}/drive.mcap"
-                for i in range(1, self.cfg.experiment.iterations + 1)
-            ]
+            iterations = range(1, self.cfg.experiment.iterations + 1)
+            chain = (f"{self.iteration_dir(seed, algo, i)}/drive.mcap" for i in iterations)
+            logs = (f"{self.base_dir(seed)}/drive.mcap", *chain)
             rrd = f"{self.root}/replay/{algo}_seed{seed}.rrd"
-            cmd = f"{PY} -m rgdagger.evaluate replay --session --quiet --rrd $@ $^"
-            replays.append(self.add(Target(rrd, tuple(logs), cmd)))
-        self.aliases["replay"] = replays
+            args = ("-m", "rgdagger.evaluate", "replay", "--session", "--quiet", "--rrd", rrd)
+            self.add(Node("replay", rrd, logs, args + logs, str(Path(rrd).parent)), "replay")
 
-    # --- one target of each kind ----------------------------------------------------------------
+    # --- one node of each kind ------------------------------------------------------------------
     def drive(
-        self, seed: int, out: str, command: str, iteration: int, *aliases: str,
-        algo: str | None = None, novice: str | None = None,
+        self, seed: int, out: str, kind: Literal["drive", "test"], iteration: int,
+        *aliases: str, algo: str | None = None, novice: str | None = None,
     ) -> str:  # fmt: skip
-        """A drive's log, made by ``command`` (a collection or a test drive) with the novice
+        """A drive's log: a collection (``drive``) or a test drive (``test``) with the novice
         ``novice`` (none: the expert drives alone), listed under ``aliases``."""
-        flags = ([f"--algo {algo}"] if algo else []) + [f"--iteration {iteration}"]
-        flags += [f"--novice {novice}"] if novice else []
-        deps = ((novice,) if novice else ()) + (self.stamps["drive"],)
-        cmd = f"{PY} -m {command} {self.common(seed)} {' '.join(flags)} --out $@ {QUIET}"
-        return self.add(Target(out, deps, cmd), *aliases)
+        module = {"drive": ("rgdagger.collect",), "test": ("rgdagger.evaluate", "drive")}[kind]
+        flags = (("--algo", algo) if algo else ()) + ("--iteration", str(iteration))
+        flags += ("--novice", novice) if novice else ()
+        inputs = ((novice,) if novice else ()) + (self.stamps["drive"],)
+        args = ("-m", *module, *self.common(seed), *flags, "--out", out, QUIET)
+        return self.add(Node(kind, out, inputs, args, str(Path(out).parent)), *aliases)
 
     def data(self, seed: int, out_dir: str, logs: list[str], select: str, reuse: str | None) -> str:
         """A training set built from ``logs`` by the ``select`` selection, reusing the frames
         already decoded into ``reuse`` (the previous iteration's set); its dataset.json."""
-        members = self.cfg.experiment.ensemble_members
-        cmd = (f"{PY} -m rgdagger.datasets build {self.common(seed)} --logs {' '.join(logs)} "
-               f"--select {select} --members {members} --parts {members} "
-               f"--out {out_dir} {QUIET}"
-               + (f" --reuse {reuse}" if reuse else ""))  # fmt: skip
-        deps = (*logs, self.stamps["data"]) + ((f"{reuse}/dataset.json",) if reuse else ())
-        target = Target(f"{out_dir}/dataset.json", deps, cmd, folder=str(Path(out_dir).parent))
-        return self.add(target)
+        members = str(self.cfg.experiment.ensemble_members)
+        args = ("-m", "rgdagger.datasets", "build", *self.common(seed), "--logs", *logs,
+                "--select", select, "--members", members, "--parts", members,
+                "--out", out_dir, QUIET) + (("--reuse", reuse) if reuse else ())  # fmt: skip
+        inputs = (*logs, self.stamps["data"]) + ((f"{reuse}/dataset.json",) if reuse else ())
+        node = Node("data", f"{out_dir}/dataset.json", inputs, args, str(Path(out_dir).parent))
+        return self.add(node)
 
     def novice(
         self, seed: int, out: str, data_json: str, variant: NoviceVariant, init: str | None
     ) -> str:
         """A novice of ``variant`` trained on a set, warm-started from ``init`` when the
         config says so."""
-        members = self.cfg.experiment.ensemble_members
-        flags = {"single": "--members 1", "ensemble": f"--members {members}",
-                 "safe": "--members 1 --safety-head"}[variant]  # fmt: skip
-        warm = f" --warm-start {init}" if init and self.cfg.train.warm_start else ""
-        deps = (data_json, self.stamps["train"]) + ((init,) if init and warm else ())
-        cmd = f"{PY} -m rgdagger.train {self.common(seed)} --data $(dir $<) --out $@ {flags}{warm}"
-        return self.add(Target(out, deps, cmd))
+        members = self.cfg.experiment.ensemble_members if variant == "ensemble" else 1
+        flags = ("--members", str(members)) + (("--safety-head",) if variant == "safe" else ())
+        warm = ("--warm-start", init) if init and self.cfg.train.warm_start else ()
+        inputs = (data_json, self.stamps["train"]) + ((init,) if warm and init else ())
+        data = str(Path(data_json).parent)
+        args = ("-m", "rgdagger.train", *self.common(seed), "--data", data, "--out", out,
+                *flags, *warm)  # fmt: skip
+        threads = self.cfg.train.threads or 1
+        node = Node("train", out, inputs, args, str(Path(out).parent), threads, members)
+        return self.add(node)
 
     # --- paths and the shared flags -------------------------------------------------------------
     def base_dir(self, seed: int) -> str:
@@ -226,34 +244,15 @@ class _Planner:
     def iteration_dir(self, seed: int, algo: str, i: int) -> str:
         return f"{self.root}/seed_{seed}/{algo}/iter_{i:02d}"
 
-    def common(self, seed: int) -> str:
-        return f"--config {self.conf} --seed {seed}"
+    def common(self, seed: int) -> tuple[str, ...]:
+        return ("--config", self.conf, "--seed", str(seed))
 
-    def add(self, target: Target, *aliases: str) -> str:
-        """Plan ``target``, list it under each of ``aliases``; its path."""
-        self.targets.append(target)
+    def add(self, node: Node, *aliases: str) -> str:
+        """Plan ``node``, list its output under each of ``aliases``; its output."""
+        self.nodes.append(node)
         for name in aliases:
-            self.aliases.setdefault(name, []).append(target.path)
-        return target.path
-
-
-def render_makefile(p: Plan) -> str:
-    """The plan as make rules (each command runs with the outputs' folder created)."""
-    lines = [
-        "# Generated by `python -m rgdagger.experiment makefile`; do not edit.",
-        f"RUN_DIR := {p.run_dir}",
-        f".PHONY: {' '.join(sorted(p.aliases))}",
-        "",
-    ]
-    for name, deps in p.aliases.items():
-        lines.append(f"{name}: {' '.join(deps)}")
-    lines.append("")
-    for t in p.targets:
-        lines.append(f"{t.path}: {' '.join(t.deps)}")
-        lines.append(f"\t@mkdir -p {t.folder or '$(dir $@)'}")
-        lines.append(f"\t{t.command}")
-        lines.append("")
-    return "\n".join(lines)
+            self.aliases.setdefault(name, []).append(node.output)
+        return node.output
 
 
 def section_fingerprints(cfg: Config) -> dict[str, str]:
@@ -270,52 +269,3 @@ def section_fingerprints(cfg: Config) -> dict[str, str]:
         name: json.dumps({k: value(k) for k in keys}, sort_keys=True, indent=1)
         for name, keys in STAMP_SECTIONS.items()
     }
-
-
-def write_if_changed(path: Path, text: str) -> bool:
-    """Write ``text`` atomically unless the file already holds it (keeps its mtime)."""
-    if path.exists() and path.read_text() == text:
-        return False
-    with atomic_write(path) as tmp:
-        tmp.write_text(text)
-    return True
-
-
-def makefile_main(argv: Sequence[str] | None = None) -> int:
-    """Write the rules and the section stamps of a config's experiment."""
-    parser = argparse.ArgumentParser(
-        prog="python -m rgdagger.experiment", description=__doc__.splitlines()[0]
-    )
-    parser.add_argument(
-        "action",
-        choices=["makefile", "plan"],
-        help="makefile: write the rules; plan: list every target",
-    )
-    parser.add_argument("--out", type=Path, default=None, help="where to write the rules")
-    add_common_args(parser)
-    args = parser.parse_args(argv)
-    if args.config is None:
-        raise ConfigError("--config FILE is required (e.g. configs/quick.toml)")
-    cfg = load_config(args.config, args.overrides)
-    p = plan(cfg, args.config)
-    if args.action == "plan":
-        for t in p.targets:
-            print(t.path)
-        return 0
-    for name, text in section_fingerprints(cfg).items():
-        write_if_changed(Path(p.run_dir) / "stamps" / f"{name}.json", text)
-    out = args.out or Path(p.run_dir) / "targets.mk"
-    write_if_changed(out, render_makefile(p))
-    out.touch()  # newer than the config: make re-reads it once, then it is up to date
-    digest = hashlib.sha256(out.read_bytes()).hexdigest()[:12]
-    print(f"{out}: {len(p.targets)} targets (rules {digest})", file=sys.stderr)
-    return 0
-
-
-def main(argv: Sequence[str] | None = None) -> int:
-    """Entry point with the shared error handling."""
-    return run_main(makefile_main, argv)
-
-
-if __name__ == "__main__":
-    sys.exit(main())

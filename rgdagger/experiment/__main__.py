@@ -1,0 +1,216 @@
+"""``rgdagger-experiment COMMAND``: the experiment's plan, its make rules, and running it.
+
+    rgdagger-experiment makefile --config configs/quick.toml      # runs/quick/targets.mk
+    rgdagger-experiment plan --config configs/quick.toml          # every node, one per line
+    rgdagger-experiment run --config configs/quick.toml --executor ray [--address auto]
+    rgdagger-experiment plan --config C --timings runs/c/timings.csv --cpus 10 40
+
+``make experiment`` runs the make executor; ``make experiment EXECUTOR=ray`` this command.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import hashlib
+import os
+import subprocess
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+from rgdagger.cli import Subcommand, SubcommandTool
+from rgdagger.config import Config, load_config
+from rgdagger.errors import ConfigError
+from rgdagger.experiment.makefile import render_makefile, write_if_changed, write_stamps
+from rgdagger.experiment.plan import Plan, plan
+from rgdagger.experiment.schedule import critical_path, list_schedule, needed, stale
+
+ROOT = Path(__file__).resolve().parents[2]
+"""The repository root: where experiment.mk lives and make runs."""
+DEFAULT_GOALS = ("experiment", "report")
+
+
+def _load(args: argparse.Namespace) -> tuple[Config, Plan]:
+    if args.config is None:
+        raise ConfigError("--config FILE is required (e.g. configs/quick.toml)")
+    cfg = load_config(args.config, args.overrides)
+    return cfg, plan(cfg, args.config)
+
+
+# --- makefile ---------------------------------------------------------------------------------
+def _makefile_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--out", type=Path, default=None, help="where to write the rules")
+
+
+def _makefile(args: argparse.Namespace) -> int:
+    """Write the rules and the section stamps of a config's experiment."""
+    cfg, p = _load(args)
+    write_stamps(cfg, p)
+    out = args.out or Path(p.run_dir) / "targets.mk"
+    write_if_changed(out, render_makefile(p))
+    out.touch()  # newer than the config: make re-reads it once, then it is up to date
+    digest = hashlib.sha256(out.read_bytes()).hexdigest()[:12]
+    print(f"{out}: {len(p.nodes)} targets (rules {digest})", file=sys.stderr)
+    return 0
+
+
+# --- plan -------------------------------------------------------------------------------------
+def _plan_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("goals", nargs="*", default=[], help="aliases or files (default: all)")
+    p.add_argument(
+        "--timings", type=Path, default=None, metavar="CSV",
+        help="a run's timings.csv: print the critical path and the run's length on --cpus",
+    )  # fmt: skip
+    p.add_argument("--cpus", type=int, nargs="+", default=[2], metavar="N",
+                   help="CPU counts to estimate the run's length for (with --timings)")  # fmt: skip
+
+
+def read_timings(path: Path) -> dict[str, float]:
+    """output -> seconds from a timings.csv (the last run of each output)."""
+    try:
+        with open(path, newline="") as fh:
+            return {row["output"]: float(row["seconds"]) for row in csv.DictReader(fh)}
+    except (KeyError, ValueError) as e:
+        raise ConfigError(f"{path}: not a timings.csv ({e})") from None
+
+
+def _plan(args: argparse.Namespace) -> int:
+    """List the nodes (kind, output); with --timings, the critical path and run lengths."""
+    _, p = _load(args)
+    nodes = needed(p, args.goals) if args.goals else list(p.nodes)
+    if args.timings is None:
+        for n in nodes:
+            print(f"{n.kind}\t{n.output}")
+        return 0
+    seconds = read_timings(args.timings)
+    missing = [n.output for n in nodes if n.output not in seconds]
+    if missing:
+        raise ConfigError(f"{args.timings} has no time for {len(missing)} nodes, e.g. {missing[0]}")
+    length, path = critical_path(nodes, seconds)
+    work = sum(seconds[n.output] * max(1, n.threads) for n in nodes)
+    print(f"nodes: {len(nodes)}; work: {work:.0f} CPU-s; critical path: {length:.0f} s "
+          f"over {len(path)} nodes")  # fmt: skip
+    for cpus in args.cpus:
+        makespan, _ = list_schedule(nodes, seconds, cpus)
+        print(f"{cpus} CPUs: {makespan:.0f} s ({length / makespan:.2f} of the critical path)")
+    return 0
+
+
+# --- run --------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class RunOptions:
+    """How ``run`` executes the plan (the config says what the plan is)."""
+
+    goals: tuple[str, ...] = DEFAULT_GOALS
+    executor: str = "make"
+    """make: this machine, ``make -j JOBS``; ray: a Ray cluster (or a local one)."""
+    address: str | None = None
+    """Ray: ``auto``, ``HOST:PORT`` or ``ray://HOST:PORT``; none: start a local Ray."""
+    jobs: int | None = None
+    """make: -j JOBS; a local Ray: its CPUs (default: this machine's cores)."""
+    dashboard: bool = False
+    """Ray's dashboard (local Ray: on 127.0.0.1 only)."""
+    max_retries: int = 3
+    """Ray: retries of a task whose worker or node died (a failing command is not retried)."""
+    progress: bool = True
+
+    @classmethod
+    def from_args(cls, args: argparse.Namespace) -> RunOptions:
+        if args.jobs is not None and args.jobs < 1:
+            raise ConfigError(f"--jobs must be >= 1, got {args.jobs}")
+        if args.address and args.executor != "ray":
+            raise ConfigError("--address needs --executor ray")
+        return cls(tuple(args.goals) or DEFAULT_GOALS, args.executor, args.address or None,
+                   args.jobs, args.dashboard, args.max_retries, not args.no_progress)  # fmt: skip
+
+
+def _run_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("goals", nargs="*", default=[], metavar="GOAL",
+                   help="aliases (experiment, report, replay, iter-ALGO-N, drives) or files "
+                   "(default: experiment report)")  # fmt: skip
+    p.add_argument("--executor", choices=["make", "ray"], default="make")
+    p.add_argument(
+        "--address",
+        default=None,
+        help="Ray cluster: auto, HOST:PORT or ray://HOST:PORT (default: local Ray)",
+    )
+    p.add_argument(
+        "-j",
+        "--jobs",
+        type=int,
+        default=None,
+        help="make -j / a local Ray's CPUs (default: the machine's cores)",
+    )
+    p.add_argument("--dashboard", action="store_true", help="Ray's dashboard (localhost)")
+    p.add_argument(
+        "--max-retries",
+        type=int,
+        default=3,
+        help="Ray: retries of a task whose worker or node died",
+    )
+    p.add_argument("--no-progress", action="store_true", help="no progress view")
+
+
+def _run(args: argparse.Namespace) -> int:
+    opts = RunOptions.from_args(args)
+    cfg, p = _load(args)
+    if opts.executor == "make":
+        return _run_make(args, cfg, opts)
+    return _run_ray(cfg, p, opts)
+
+
+def _run_make(args: argparse.Namespace, cfg: Config, opts: RunOptions) -> int:
+    """experiment.mk with this config, the same goals and -j."""
+    if args.overrides:
+        raise ConfigError("--set applies to --executor ray only; put make's values in the config")
+    jobs = opts.jobs or os.cpu_count() or 1
+    cmd = ["make", "--no-print-directory", "-f", str(ROOT / "experiment.mk"), f"-j{jobs}",
+           f"CONFIG={args.config}", f"RUNS={cfg.experiment.runs_dir}",
+           f"PY={sys.executable}", *opts.goals]  # fmt: skip
+    return subprocess.call(cmd)
+
+
+def _run_ray(cfg: Config, p: Plan, opts: RunOptions) -> int:
+    """Write the stamps, find what is stale and run it on Ray."""
+    from rgdagger.experiment.progress import ProgressView  # (tqdm)
+    from rgdagger.experiment.ray_executor import run_on_ray  # (ray)
+
+    try:
+        goals = needed(p, opts.goals)
+    except KeyError as e:
+        raise ConfigError(str(e.args[0])) from None
+    write_stamps(cfg, p)
+    todo = stale(goals, _mtime_ns)
+    print(f"{len(todo)} of {len(goals)} tasks to run", file=sys.stderr)
+    if not todo:
+        return 0
+    with ProgressView(len(todo), enabled=opts.progress) as view:
+        run_on_ray(todo, cwd=Path.cwd(), address=opts.address, cpus=opts.jobs,
+                   dashboard=opts.dashboard, max_retries=opts.max_retries,
+                   timings=Path(p.run_dir) / "timings.csv", progress=view.update)  # fmt: skip
+    return 0
+
+
+def _mtime_ns(path: str) -> int | None:
+    try:
+        return os.stat(path).st_mtime_ns
+    except FileNotFoundError:
+        return None
+
+
+TOOL = SubcommandTool(
+    prog="rgdagger-experiment",
+    description=__doc__.splitlines()[0],
+    commands={
+        "makefile": Subcommand("write targets.mk and the config stamps", _makefile_args,
+                               _makefile, config=True),
+        "plan": Subcommand("list the plan's nodes, or time it from a timings.csv", _plan_args,
+                           _plan, config=True),
+        "run": Subcommand("run the plan with make or on Ray", _run_args, _run, config=True),
+    },
+)  # fmt: skip
+main = TOOL.main
+
+if __name__ == "__main__":
+    sys.exit(main())

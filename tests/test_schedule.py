@@ -1,0 +1,193 @@
+"""The plan, its make rules and the scheduling arithmetic, without running anything."""
+
+from __future__ import annotations
+
+import re
+import shlex
+
+import pytest
+
+from rgdagger.config import load_config
+from rgdagger.experiment.makefile import render_makefile
+from rgdagger.experiment.plan import Node, Plan, plan
+from rgdagger.experiment.ray_executor import RayRun, Timing, write_timings
+from rgdagger.experiment.schedule import (
+    Costs,
+    Tally,
+    bottom_levels,
+    critical_path,
+    list_schedule,
+    needed,
+    stale,
+    time_left,
+)
+
+
+def quick_plan() -> Plan:
+    cfg = load_config("configs/quick.toml", ["experiment.seeds=[0, 1]"])
+    return plan(cfg, "configs/quick.toml")
+
+
+def parse_makefile(text: str) -> dict[str, tuple[list[str], list[str]]]:
+    """target -> (prerequisites, the recipe's command words after the interpreter)."""
+    rules: dict[str, tuple[list[str], list[str]]] = {}
+    lines = text.splitlines()
+    for i, line in enumerate(lines):
+        m = re.match(r"^(\S+): ?(.*)$", line)
+        if not m or line.startswith((".PHONY", "RUN_DIR")) or i + 2 >= len(lines):
+            continue
+        if not lines[i + 2].startswith("\t"):
+            continue  # an alias: no recipe
+        words = shlex.split(lines[i + 2].strip().replace("$$", "$"))
+        rules[m.group(1)] = (m.group(2).split(), words[words.index("$(PY)") + 1 :])
+    return rules
+
+
+def test_the_makefile_has_exactly_the_plans_nodes_edges_and_commands():
+    p = quick_plan()
+    rules = parse_makefile(render_makefile(p))
+    assert set(rules) == {n.output for n in p.nodes}
+    for n in p.nodes:
+        deps, args = rules[n.output]
+        assert deps == list(n.inputs), n.output
+        assert args == list(n.args), n.output
+        assert "$@" not in " ".join(n.args) and "$^" not in " ".join(n.args)
+    aliases = dict(re.findall(r"^(iter-\S+|experiment|report|replay|drives): (.*)$",
+                              render_makefile(p), re.M))  # fmt: skip
+    assert {k: tuple(v.split()) for k, v in aliases.items()} == p.aliases
+
+
+def test_a_dollar_or_a_space_in_a_path_survives_make_and_the_shell():
+    node = Node("drive", "runs/a b/$x.mcap", (), ("-m", "m", "--out", "runs/a b/$x.mcap"), "r")
+    text = render_makefile(Plan("runs", (node,), {}))
+    assert "'runs/a b/$$x.mcap'" in text  # make turns $$ into $, the shell keeps the quotes
+
+
+def test_threads_are_pinned_for_every_node_by_the_plan():
+    p = quick_plan()
+    kinds = {n.kind: n.threads for n in p.nodes}
+    assert kinds == {"drive": 1, "test": 1, "data": 1, "train": 1, "report": 1, "replay": 1}
+    assert "OMP_NUM_THREADS=1 MKL_NUM_THREADS=1 $(PY) -m rgdagger.collect" in render_makefile(p)
+    ensemble = [n for n in p.nodes if n.kind == "train" and "/ensemble/" in n.output]
+    assert ensemble and all(n.members == 3 for n in ensemble)  # quick.toml: 3 members
+
+
+def test_a_goal_needs_its_chain_and_nothing_else():
+    p = quick_plan()
+    root = f"{p.run_dir}/seed_1"
+    got = [n.output for n in needed(p, ["iter-rg-1"])]  # iter-rg-1 spans every seed
+    assert set(got) == {
+        f"{s}/{f}"
+        for s in (f"{p.run_dir}/seed_0", root)
+        for f in ("base/drive.mcap", "base/data/dataset.json", "base/novice_single.safetensors",
+                  "rg/iter_01/drive.mcap", "rg/iter_01/data/dataset.json",
+                  "rg/iter_01/novice.safetensors", "rg/iter_01/test.mcap")
+    }  # fmt: skip
+    order = {n.output: i for i, n in enumerate(p.nodes)}
+    assert [order[o] for o in got] == sorted(order[o] for o in got)
+    with pytest.raises(KeyError, match="unknown goal 'iter-zz-1'"):
+        needed(p, ["iter-zz-1"])
+
+
+def chain() -> list[Node]:
+    """a -> b -> d, a -> c -> d; plus the stamp s that a reads."""
+    return [
+        Node("drive", "a", ("s",), (), "."),
+        Node("data", "b", ("a",), (), "."),
+        Node("train", "c", ("a",), (), ".", members=3),
+        Node("test", "d", ("b", "c"), (), "."),
+    ]
+
+
+def test_stale_follows_make():
+    nodes = chain()
+    t = {"s": 1, "a": 2, "b": 3, "c": 3, "d": 4}
+    assert stale(nodes, t.get) == []
+    assert [n.output for n in stale(nodes, {**t, "c": None}.get)] == ["c", "d"]
+    assert [n.output for n in stale(nodes, {**t, "s": 9}.get)] == ["a", "b", "c", "d"]
+    assert [n.output for n in stale(nodes, {**t, "b": 5}.get)] == ["d"]  # b newer than d
+    assert [n.output for n in stale(nodes, {"s": 1}.get)] == ["a", "b", "c", "d"]
+    with pytest.raises(FileNotFoundError, match=r"s \(needed by a\) does not exist"):
+        stale(nodes, {}.get)
+
+
+def test_bottom_levels_critical_path_and_list_schedule_by_hand():
+    nodes = chain()
+    secs = {"a": 2.0, "b": 1.0, "c": 5.0, "d": 1.0}
+    assert bottom_levels(nodes, lambda n: secs[n.output]) == {"d": 1, "c": 6, "b": 2, "a": 8}
+    assert critical_path(nodes, secs) == (8.0, ["a", "c", "d"])
+    # one CPU: everything in a row; two: b runs beside c, the chain a-c-d bounds it
+    assert list_schedule(nodes, secs, 1)[0] == 9.0
+    makespan, start = list_schedule(nodes, secs, 2)
+    assert makespan == 8.0 and start == {"a": 0.0, "c": 2.0, "b": 2.0, "d": 7.0}
+
+
+def test_a_wide_node_waits_for_room_and_never_deadlocks():
+    nodes = [Node("train", "w", (), (), ".", threads=4), Node("drive", "x", (), (), ".")]
+    secs = {"w": 3.0, "x": 1.0}
+    # the wide node is capped at the machine (2 CPUs) and runs first (higher level)
+    assert list_schedule(nodes, secs, 2) == (4.0, {"w": 0.0, "x": 3.0})
+
+
+def test_costs_are_measured_means_per_kind_and_per_member():
+    nodes = chain()
+    costs = Costs()
+    costs.measured(nodes[2], 30.0)  # 3 members: 10 s each
+    costs.measured(Node("train", "e", (), (), "."), 20.0)
+    assert costs.seconds["train"] == 15.0 and costs.of(nodes[2]) == 45.0
+    costs.seconds.update(drive=2.0, data=1.0, test=1.0)
+    # left: chain a(2) c(15*3=45) d(1) = 48; work 49 over 2 CPUs = 24.5; running adds 5
+    assert time_left(nodes, costs, 2) == 48.0
+    assert time_left(nodes, costs, 2, running_left=5.0) == 53.0
+    assert time_left([], costs, 2, running_left=3.0) == 3.0
+
+
+def test_tally_moves_tasks_and_prints_in_kind_order():
+    t = Tally.of(chain())
+    t.move("train", t.left, t.running)
+    t.move("drive", t.left, t.done)
+    assert t.line() == "drive 1/1 · test 0/1 · data 0/1 · train 0/1 (1 running)"
+    t.move("train", t.running, t.failed)
+    assert "train 0/1 (1 failed)" in t.line()
+
+
+def test_the_ray_run_submits_the_critical_path_first_within_the_cpus():
+    nodes = [*chain(), Node("drive", "z", ("s",), (), ".")]
+    run = RayRun(nodes, cpus=lambda: 1.0, gpus=False)
+    first = run.next_ready()
+    assert first is not None and first.output == "a"  # a starts the longest chain
+    run.started("ref-a", first)
+    assert run.next_ready() is None  # the one CPU is busy
+    run.finished("ref-a", {"rc": 0, "seconds": 1.0, "start": 0.0, "host": "h", "stderr": ""}, None)
+    order = []
+    while (n := run.next_ready()) is not None:
+        order.append(n.output)
+        run.started(f"ref-{n.output}", n)
+        run.finished(f"ref-{n.output}", {"rc": 0, "seconds": 1.0, "start": 0.0, "host": "h",
+                                         "stderr": ""}, None)  # fmt: skip
+    assert order == ["c", "b", "d", "z"] and not run.failure
+
+
+def test_a_failed_task_stops_new_submissions_and_keeps_its_message():
+    nodes = chain()
+    run = RayRun(nodes, cpus=lambda: 4.0, gpus=True)
+    a = run.next_ready()
+    assert a is not None and run.options(a) == {"num_cpus": 1, "name": "a"}
+    assert run.options(nodes[2])["num_gpus"] == 1  # training gets the GPU when there is one
+    run.started("r", a)
+    run.finished("r", {"rc": 2, "seconds": 0.1, "start": 0.0, "host": "h",
+                       "stderr": "error: a.mcap: not an MCAP file\n"}, None)  # fmt: skip
+    assert run.failure == "a: exit status 2\nerror: a.mcap: not an MCAP file"
+    assert run.next_ready() is None and run.tally.failed == {"drive": 1}
+
+
+def test_timings_csv_keeps_earlier_rows_and_replaces_rerun_ones(tmp_path):
+    path = tmp_path / "timings.csv"
+    first = [Timing("a", "drive", 1.0, 10.0, "h1"), Timing("b", "data", 2.0, 11.0, "h1")]
+    write_timings(path, first)
+    write_timings(path, [Timing("b", "data", 3.5, 20.0, "h2")])
+    assert path.read_text().splitlines() == [
+        "output,kind,seconds,started,host",
+        "a,drive,1.000,10.000,h1",
+        "b,data,3.500,20.000,h2",
+    ]
