@@ -191,3 +191,59 @@ def test_timings_csv_keeps_earlier_rows_and_replaces_rerun_ones(tmp_path):
         "a,drive,1.000,10.000,h1",
         "b,data,3.500,20.000,h2",
     ]
+
+
+def test_one_measured_seed_stands_in_for_the_others():
+    from rgdagger.experiment.__main__ import seed_stand_ins
+
+    got = seed_stand_ins({"r/seed_0/a": 2.0, "r/report.md": 1.0},
+                         ["r/seed_0/a", "r/seed_7/a", "r/seed_7/b", "r/report.md"])  # fmt: skip
+    assert got == {"r/seed_0/a": 2.0, "r/seed_7/a": 2.0, "r/report.md": 1.0}
+
+
+@pytest.mark.parametrize(
+    ("argv", "message"),
+    [
+        (["run", "--config", "configs/quick.toml", "--address", "auto"],
+         "--address needs --executor ray"),
+        (["run", "--config", "configs/quick.toml", "--set", "train.epochs=1"],
+         "--set applies to --executor ray only"),
+        (["run", "--config", "configs/quick.toml", "--executor", "ray", "iter-zz-9"],
+         "unknown goal 'iter-zz-9'"),
+        (["run", "--config", "configs/quick.toml", "-j", "0"], "--jobs must be >= 1"),
+        (["plan"], "--config FILE is required"),
+    ],
+)  # fmt: skip
+def test_run_refuses_bad_options_with_one_line(argv, message, capsys):
+    from rgdagger.experiment.__main__ import main
+
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert message in err and "Traceback" not in err
+
+
+def test_plan_with_timings_prints_the_critical_path_and_run_lengths(tmp_path, capsys):
+    from rgdagger.experiment.__main__ import main
+
+    cfg = load_config("configs/quick.toml", ["experiment.seeds=[0, 1]"])
+    p = plan(cfg, "configs/quick.toml")
+    rows = ["output,kind,seconds,started,host"]
+    rows += [
+        f"{n.output},{n.kind},{2.0 if n.kind == 'train' else 1.0},0,h"
+        for n in p.nodes
+        if "/seed_1/" not in n.output
+    ]  # fmt: skip (seed 1 takes seed 0's times)
+    (tmp_path / "t.csv").write_text("\n".join(rows) + "\n")
+    argv = ["plan", "--config", "configs/quick.toml", "--set", "experiment.seeds=[0, 1]",
+            "--timings", str(tmp_path / "t.csv"), "--cpus", "1", "1000"]  # fmt: skip
+    assert main(argv) == 0
+    out = capsys.readouterr().out.splitlines()
+    work = sum(2.0 if n.kind == "train" else 1.0 for n in p.nodes)
+    # the longest chain: base drive, D0, pi_0 (1+1+2), two iterations of drive, data, train
+    # (2 x 4), the last test drive and the report (1+1): 14 s over 11 nodes
+    assert (
+        out[0]
+        == f"nodes: {len(p.nodes)}; work: {work:.0f} CPU-s; critical path: 14 s over 11 nodes"
+    )
+    assert out[1] == f"1 CPUs: {work:.0f} s ({14 / work:.2f} of the critical path)"
+    assert out[2] == "1000 CPUs: 14 s (1.00 of the critical path)"

@@ -14,6 +14,7 @@ import argparse
 import csv
 import hashlib
 import os
+import re
 import subprocess
 import sys
 from dataclasses import dataclass
@@ -60,7 +61,8 @@ def _plan_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("goals", nargs="*", default=[], help="aliases or files (default: all)")
     p.add_argument(
         "--timings", type=Path, default=None, metavar="CSV",
-        help="a run's timings.csv: print the critical path and the run's length on --cpus",
+        help="a run's timings.csv: print the critical path and the run's length on --cpus "
+        "(a seed it lacks takes the times of a seed it has)",
     )  # fmt: skip
     p.add_argument("--cpus", type=int, nargs="+", default=[2], metavar="N",
                    help="CPU counts to estimate the run's length for (with --timings)")  # fmt: skip
@@ -75,6 +77,25 @@ def read_timings(path: Path) -> dict[str, float]:
         raise ConfigError(f"{path}: not a timings.csv ({e})") from None
 
 
+SEED_DIR = re.compile(r"/seed_\d+/")
+
+
+def seed_stand_ins(seconds: dict[str, float], outputs: list[str]) -> dict[str, float]:
+    """``seconds`` plus, for an output of an unmeasured seed, the time of the same node of a
+    measured seed (the first in the file): one seed's run sizes a many-seed plan."""
+    measured = {m.group(0) for o in seconds if (m := SEED_DIR.search(o))}
+    out = dict(seconds)
+    for o in outputs:
+        if o in out or not SEED_DIR.search(o):
+            continue
+        for seed_dir in sorted(measured):
+            stand_in = SEED_DIR.sub(seed_dir, o, count=1)
+            if stand_in in seconds:
+                out[o] = seconds[stand_in]
+                break
+    return out
+
+
 def _plan(args: argparse.Namespace) -> int:
     """List the nodes (kind, output); with --timings, the critical path and run lengths."""
     _, p = _load(args)
@@ -83,7 +104,7 @@ def _plan(args: argparse.Namespace) -> int:
         for n in nodes:
             print(f"{n.kind}\t{n.output}")
         return 0
-    seconds = read_timings(args.timings)
+    seconds = seed_stand_ins(read_timings(args.timings), [n.output for n in nodes])
     missing = [n.output for n in nodes if n.output not in seconds]
     if missing:
         raise ConfigError(f"{args.timings} has no time for {len(missing)} nodes, e.g. {missing[0]}")
