@@ -43,6 +43,8 @@ TASK_ENV = {"RERUN_ANALYTICS": "off", "PYTHONHASHSEED": "0", "RAY_USAGE_STATS_EN
 """What experiment.mk exports to every command, plus Ray's usage statistics off."""
 OBJECT_STORE_BYTES = 100 * 2**20
 """A local Ray's object store: tasks pass paths and small dicts, never frames."""
+TIMINGS_EVERY_S = 10.0
+"""How often a run rewrites timings.csv while it runs."""
 STDERR_TAIL = 4000
 """Characters of a failed command's stderr kept for the error message."""
 
@@ -230,8 +232,19 @@ def run_on_ray(
         task = ray.remote(run_node_command)
         gpus = ray.cluster_resources().get("GPU", 0) > 0
         run = RayRun(nodes, lambda: ray.cluster_resources().get("CPU", 1.0), gpus)
+        written = time.time()
+
+        def tick(run: RayRun) -> None:
+            """The progress view; timings.csv every few seconds (a killed run keeps them)."""
+            nonlocal written
+            if progress is not None:
+                progress(run)
+            if timings is not None and time.time() - written > TIMINGS_EVERY_S:
+                write_timings(timings, run.timings)
+                written = time.time()
+
         try:
-            _drive(ray, task, run, str(cwd), max_retries, progress)
+            _drive(ray, task, run, str(cwd), max_retries, tick)
         finally:
             if timings is not None:
                 write_timings(timings, run.timings)
@@ -244,7 +257,9 @@ def run_on_ray(
     return run
 
 
-def _drive(ray: Any, task: Any, run: RayRun, cwd: str, retries: int, progress: Any) -> None:
+def _drive(
+    ray: Any, task: Any, run: RayRun, cwd: str, retries: int, tick: Callable[[RayRun], None]
+) -> None:
     """Submit ready nodes while there is room, collect finished ones, until nothing is left
     (or, after a failure, until the running ones have finished)."""
     while run.ready or run.running:
@@ -260,5 +275,4 @@ def _drive(ray: Any, task: Any, run: RayRun, cwd: str, retries: int, progress: A
                 run.finished(ref, ray.get(ref), None)
             except ray.exceptions.RayError as e:  # worker or node lost after every retry
                 run.finished(ref, None, f"{type(e).__name__}: {str(e).splitlines()[0]}")
-        if progress is not None:
-            progress(run)
+        tick(run)
