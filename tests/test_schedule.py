@@ -8,6 +8,7 @@ import shlex
 import pytest
 
 from rgdagger.config import load_config
+from rgdagger.experiment.__main__ import Measured, main, seed_stand_ins
 from rgdagger.experiment.makefile import render_makefile
 from rgdagger.experiment.plan import Node, Plan, plan
 from rgdagger.experiment.ray_executor import RayRun, Timing, write_timings
@@ -187,18 +188,17 @@ def test_timings_csv_keeps_earlier_rows_and_replaces_rerun_ones(tmp_path):
     write_timings(path, first)
     write_timings(path, [Timing("b", "data", 3.5, 20.0, "h2")])
     assert path.read_text().splitlines() == [
-        "output,kind,seconds,started,host",
-        "a,drive,1.000,10.000,h1",
-        "b,data,3.500,20.000,h2",
+        "output,kind,seconds,started,host,members",
+        "a,drive,1.000,10.000,h1,1",
+        "b,data,3.500,20.000,h2,1",
     ]
 
 
 def test_one_measured_seed_stands_in_for_the_others():
-    from rgdagger.experiment.__main__ import seed_stand_ins
-
-    got = seed_stand_ins({"r/seed_0/a": 2.0, "r/report.md": 1.0},
-                         ["r/seed_0/a", "r/seed_7/a", "r/seed_7/b", "r/report.md"])  # fmt: skip
-    assert got == {"r/seed_0/a": 2.0, "r/seed_7/a": 2.0, "r/report.md": 1.0}
+    a, r = Measured("drive", 2.0, 1), Measured("report", 1.0, 1)
+    got = seed_stand_ins({"seed_0/a": a, "report/report.md": r},
+                         ["seed_0/a", "seed_7/a", "seed_7/b", "report/report.md"])  # fmt: skip
+    assert got == {"seed_0/a": a, "seed_7/a": a, "report/report.md": r}
 
 
 @pytest.mark.parametrize(
@@ -215,25 +215,19 @@ def test_one_measured_seed_stands_in_for_the_others():
     ],
 )  # fmt: skip
 def test_run_refuses_bad_options_with_one_line(argv, message, capsys):
-    from rgdagger.experiment.__main__ import main
-
     assert main(argv) == 2
     err = capsys.readouterr().err
     assert message in err and "Traceback" not in err
 
 
 def test_plan_with_timings_prints_the_critical_path_and_run_lengths(tmp_path, capsys):
-    from rgdagger.experiment.__main__ import main
-
     cfg = load_config("configs/quick.toml", ["experiment.seeds=[0, 1]"])
     p = plan(cfg, "configs/quick.toml")
-    rows = ["output,kind,seconds,started,host"]
-    rows += [
-        f"{n.output},{n.kind},{2.0 if n.kind == 'train' else 1.0},0,h"
-        for n in p.nodes
-        if "/seed_1/" not in n.output
-    ]  # fmt: skip (seed 1 takes seed 0's times)
-    (tmp_path / "t.csv").write_text("\n".join(rows) + "\n")
+    run = p.run_dir + "/"
+    rows = ["output,kind,seconds,started,host,members"]
+    rows += [f"{n.output.removeprefix(run)},{n.kind},{2.0 if n.kind == 'train' else 1.0},0,h,"
+             f"{n.members}" for n in p.nodes if "/seed_1/" not in n.output]  # fmt: skip
+    (tmp_path / "t.csv").write_text("\n".join(rows) + "\n")  # seed 1 takes seed 0's times
     argv = ["plan", "--config", "configs/quick.toml", "--set", "experiment.seeds=[0, 1]",
             "--timings", str(tmp_path / "t.csv"), "--cpus", "1", "1000"]  # fmt: skip
     assert main(argv) == 0
@@ -247,3 +241,10 @@ def test_plan_with_timings_prints_the_critical_path_and_run_lengths(tmp_path, ca
     )
     assert out[1] == f"1 CPUs: {work:.0f} s ({14 / work:.2f} of the critical path)"
     assert out[2] == "1000 CPUs: 14 s (1.00 of the critical path)"
+    # the same times for a plan with twice the ensemble (3 -> 6 members) and --scale train=3:
+    # the ensemble's trainings take 2 x 3 x 2 s = 12 s, so the chain is 1+1+12 + 2x14 + 2 = 44
+    argv += ["--set", "experiment.ensemble_members=6", "--scale", "train=3"]
+    assert main(argv) == 0
+    assert "critical path: 44 s over 11 nodes" in capsys.readouterr().out
+    assert main([*argv, "--scale", "trian=3"]) == 2
+    assert "kind one of drive, test, data, train" in capsys.readouterr().err

@@ -25,7 +25,13 @@ from rgdagger.config import Config, load_config
 from rgdagger.errors import ConfigError
 from rgdagger.experiment.makefile import render_makefile, write_if_changed, write_stamps
 from rgdagger.experiment.plan import Plan, plan
-from rgdagger.experiment.schedule import critical_path, list_schedule, needed, stale
+from rgdagger.experiment.schedule import (
+    DEFAULT_SECONDS,
+    critical_path,
+    list_schedule,
+    needed,
+    stale,
+)
 
 ROOT = Path(__file__).resolve().parents[2]
 """The repository root: where experiment.mk lives and make runs."""
@@ -61,39 +67,76 @@ def _plan_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("goals", nargs="*", default=[], help="aliases or files (default: all)")
     p.add_argument(
         "--timings", type=Path, default=None, metavar="CSV",
-        help="a run's timings.csv: print the critical path and the run's length on --cpus "
-        "(a seed it lacks takes the times of a seed it has)",
+        help="a run's timings.csv (this config's or one of the same shape): print the "
+        "critical path and the run's length on --cpus (a seed it lacks takes the times of a "
+        "seed it has)",
+    )  # fmt: skip
+    p.add_argument(
+        "--scale", nargs="+", default=[], metavar="KIND=F",
+        help="with --timings: multiply a kind's measured times (e.g. train=6 for a config "
+        "with six times the training work; a training's members are scaled apart)",
     )  # fmt: skip
     p.add_argument("--cpus", type=int, nargs="+", default=[2], metavar="N",
                    help="CPU counts to estimate the run's length for (with --timings)")  # fmt: skip
 
 
-def read_timings(path: Path) -> dict[str, float]:
-    """output -> seconds from a timings.csv (the last run of each output)."""
+@dataclass(frozen=True)
+class Measured:
+    """One node's measured time, as a timings.csv row gives it."""
+
+    kind: str
+    seconds: float
+    members: int
+
+
+def read_timings(path: Path) -> dict[str, Measured]:
+    """Output, relative to the run folder holding the file -> its measured time (the latest
+    run of each output). Relative names let one config's times stand in for another's."""
+    run = str(path.parent) + "/"
     try:
         with open(path, newline="") as fh:
-            return {row["output"]: float(row["seconds"]) for row in csv.DictReader(fh)}
+            return {
+                row["output"].removeprefix(run): Measured(
+                    row["kind"], float(row["seconds"]), int(row.get("members") or 1)
+                )
+                for row in csv.DictReader(fh)
+            }
     except (KeyError, ValueError) as e:
         raise ConfigError(f"{path}: not a timings.csv ({e})") from None
 
 
-SEED_DIR = re.compile(r"/seed_\d+/")
+SEED_DIR = re.compile(r"^seed_\d+/")
 
 
-def seed_stand_ins(seconds: dict[str, float], outputs: list[str]) -> dict[str, float]:
-    """``seconds`` plus, for an output of an unmeasured seed, the time of the same node of a
-    measured seed (the first in the file): one seed's run sizes a many-seed plan."""
-    measured = {m.group(0) for o in seconds if (m := SEED_DIR.search(o))}
-    out = dict(seconds)
+def seed_stand_ins(measured: dict[str, Measured], outputs: list[str]) -> dict[str, Measured]:
+    """``measured`` plus, for an output of an unmeasured seed, the time of the same node of a
+    measured seed (the lowest): one seed's run sizes a many-seed plan."""
+    seeds = sorted({m.group(0) for o in measured if (m := SEED_DIR.match(o))})
+    out = dict(measured)
     for o in outputs:
-        if o in out or not SEED_DIR.search(o):
+        if o in out or not SEED_DIR.match(o):
             continue
-        for seed_dir in sorted(measured):
+        for seed_dir in seeds:
             stand_in = SEED_DIR.sub(seed_dir, o, count=1)
-            if stand_in in seconds:
-                out[o] = seconds[stand_in]
+            if stand_in in measured:
+                out[o] = measured[stand_in]
                 break
     return out
+
+
+def parse_scales(items: list[str]) -> dict[str, float]:
+    """``KIND=FACTOR`` pairs (``--scale train=6``)."""
+    scales: dict[str, float] = {}
+    for item in items:
+        kind, _, factor = item.partition("=")
+        try:
+            scales[kind] = float(factor)
+        except ValueError:
+            raise ConfigError(f"--scale {item!r}: expected KIND=FACTOR, e.g. train=6") from None
+        if kind not in DEFAULT_SECONDS or scales[kind] <= 0:
+            raise ConfigError(f"--scale {item!r}: kind one of {', '.join(DEFAULT_SECONDS)}, "
+                              "factor > 0")  # fmt: skip
+    return scales
 
 
 def _plan(args: argparse.Namespace) -> int:
@@ -104,10 +147,18 @@ def _plan(args: argparse.Namespace) -> int:
         for n in nodes:
             print(f"{n.kind}\t{n.output}")
         return 0
-    seconds = seed_stand_ins(read_timings(args.timings), [n.output for n in nodes])
-    missing = [n.output for n in nodes if n.output not in seconds]
+    scales = parse_scales(args.scale)
+    run = p.run_dir + "/"
+    rel = {n.output: n.output.removeprefix(run) for n in nodes}
+    measured = seed_stand_ins(read_timings(args.timings), list(rel.values()))
+    missing = [o for o in rel.values() if o not in measured]
     if missing:
         raise ConfigError(f"{args.timings} has no time for {len(missing)} nodes, e.g. {missing[0]}")
+    seconds = {}
+    for n in nodes:
+        m = measured[rel[n.output]]
+        per_member = n.members / m.members if n.kind == "train" else 1.0
+        seconds[n.output] = m.seconds * scales.get(n.kind, 1.0) * per_member
     length, path = critical_path(nodes, seconds)
     work = sum(seconds[n.output] * max(1, n.threads) for n in nodes)
     print(f"nodes: {len(nodes)}; work: {work:.0f} CPU-s; critical path: {length:.0f} s "

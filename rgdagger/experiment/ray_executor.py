@@ -90,6 +90,8 @@ class Timing:
     seconds: float
     start: float
     host: str
+    members: int = 1
+    """Networks the node trained or ran: what scales a training's time to another size."""
 
 
 @dataclass
@@ -155,8 +157,9 @@ class RayRun:
         assert result is not None
         self.tally.move(node.kind, self.tally.running, self.tally.done)
         self.costs.measured(node, result["seconds"])
+        r = result
         self.timings.append(
-            Timing(node.output, node.kind, result["seconds"], result["start"], result["host"])
+            Timing(node.output, node.kind, r["seconds"], r["start"], r["host"], node.members)
         )
         for user in self.users[node.output]:
             self.waiting[user].discard(node.output)
@@ -175,7 +178,7 @@ class RayRun:
         return time_left(left, self.costs, int(self.cpus()), running_left)
 
 
-TIMING_FIELDS = ("output", "kind", "seconds", "started", "host")
+TIMING_FIELDS = ("output", "kind", "seconds", "started", "host", "members")
 
 
 def write_timings(path: Path, timings: Sequence[Timing]) -> None:
@@ -189,7 +192,8 @@ def write_timings(path: Path, timings: Sequence[Timing]) -> None:
             rows = {r["output"]: r for r in csv.DictReader(fh) if "output" in r}
     for t in timings:
         rows[t.output] = {"output": t.output, "kind": t.kind, "seconds": f"{t.seconds:.3f}",
-                          "started": f"{t.start:.3f}", "host": t.host}  # fmt: skip
+                          "started": f"{t.start:.3f}", "host": t.host,
+                          "members": str(t.members)}  # fmt: skip
     buf = io.StringIO()
     w = csv.DictWriter(buf, TIMING_FIELDS, lineterminator="\n", extrasaction="ignore")
     w.writeheader()
