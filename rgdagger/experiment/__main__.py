@@ -15,6 +15,7 @@ import csv
 import hashlib
 import os
 import re
+import signal
 import subprocess
 import sys
 from dataclasses import dataclass
@@ -257,11 +258,16 @@ def _run_ray(cfg: Config, p: Plan, opts: RunOptions) -> int:
     print(f"{len(todo)} of {len(goals)} tasks to run", file=sys.stderr)
     if not todo:
         return 0
+    signal.signal(signal.SIGTERM, _interrupt)  # a killed run ends as Ctrl-C does: timings kept
     with ProgressView(len(todo), enabled=opts.progress) as view:
         run_on_ray(todo, cwd=Path.cwd(), address=opts.address, cpus=opts.jobs,
                    dashboard=opts.dashboard, max_retries=opts.max_retries,
                    timings=Path(p.run_dir) / "timings.csv", progress=view.update)  # fmt: skip
     return 0
+
+
+def _interrupt(signum: int, frame: object) -> None:
+    raise KeyboardInterrupt
 
 
 def _mtime_ns(path: str) -> int | None:
