@@ -29,21 +29,8 @@ from pathlib import Path
 from bench import row
 
 ROOT = Path(__file__).resolve().parents[1]
-TINY = """
-seed = 3
-[tracks]
-base_seconds = 40.0
-train_tracks = 1
-train_seconds = 6.0
-test_seconds = 6.0
-[train]
-epochs = 2
-threads = 1
-[experiment]
-algorithms = ["bc", "rg"]
-iterations = 2
-ensemble_members = 2
-"""
+TINY = (ROOT / "configs/tiny.toml").read_text()
+"""The test config (two algorithms, two iterations): 22 tasks."""
 SCALE = 0.05
 """Sleep seconds per expected second of a node (schedule.DEFAULT_SECONDS)."""
 ENV = {"RERUN_ANALYTICS": "off", "RAY_USAGE_STATS_ENABLED": "0", "OMP_NUM_THREADS": "1"}

@@ -22,21 +22,7 @@ from rgdagger.datasets.log import LogReader
 from rgdagger.experiment import plan, section_fingerprints
 
 ROOT = Path(__file__).resolve().parents[1]
-TINY = """
-seed = 3
-[tracks]
-base_seconds = 40.0
-train_tracks = 1
-train_seconds = 6.0
-test_seconds = 6.0
-[train]
-epochs = 2
-threads = 1
-[experiment]
-algorithms = ["bc", "rg"]
-iterations = 2
-ensemble_members = 2
-"""
+TINY = (ROOT / "configs/tiny.toml").read_text()
 
 pytestmark = pytest.mark.skipif(shutil.which("make") is None, reason="needs GNU make")
 
