@@ -82,8 +82,8 @@ def _check_replay_args(args: argparse.Namespace) -> None:
 def _replay_run(args: argparse.Namespace) -> int:
     from rgdagger.datasets.index import find_logs  # cv2, mcap (the log reader): not for --help
     from rgdagger.evaluate import replay  # rerun: only replay needs it
-    from rgdagger.evaluate.entities import log_stem  # rerun, as above
-    from rgdagger.evaluate.viewer import start_server  # rerun, as above
+    from rgdagger.view.entities import log_stem  # rerun, as above
+    from rgdagger.view.viewer import start_server  # rerun, as above
 
     _check_replay_args(args)
     logs = find_logs(args.logs)

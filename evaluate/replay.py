@@ -1,24 +1,10 @@
 """Replay session logs (MCAP) into Rerun: an .rrd file, a spawned viewer or a served one.
 
-One log becomes, under an entity root (``/`` for one recording per log; ``iter_NN/<stem>``,
-e.g. ``iter_03/drive``, in a session recording of several logs):
-
-- ``camera``: the driver view as ``rr.EncodedImage``, the JPEG/PNG bytes exactly as logged;
-- ``steering/{expert,novice,applied}`` scalar series (expert and novice only where they exist:
-  a ``Clear`` ends a line where the value goes missing, so gaps show as gaps, never as 0),
-  ``steering/falls`` markers;
-- ``signals/{signal_lane,signal_orient}``, ``geometry/{boundary_distance,heading_error_deg}``,
-  ``rule/*`` (the decision rule's inputs, where it used them);
-- ``controller/in_control`` and ``controller/expert_queried`` as coloured state lanes;
-- ``events``: falls, resets, takeovers, handbacks, track starts/ends as ``rr.TextLog``;
-- ``log``: a Markdown card of the file's metadata;
-- ``map``: per track (logged at its first step) the road edges and centreline, the path
-  coloured by controller and the falls; per step the car (an arrow). ``map`` carries a mirror
-  transform (y up), so the top-down view is not flipped by the 2D view's y-down convention.
-
-Timelines: ``step`` (sequence), ``sim_time`` (duration) and ``wall_time`` (timestamp).
-Steps are sent in batches with ``send_columns`` (columnar, one chunk per entity and batch):
-frames are read from the log batch by batch, so memory does not grow with the log.
+A log's entities, timelines and blueprint are those of ``rgdagger.view`` (the entity tree is in
+``rgdagger.view.sender``'s docstring): this module reads a log batch by batch and feeds the one
+producer, :class:`~rgdagger.view.sender.EntitySender`, which the live view of a drive
+(``--rerun``) feeds step by step. Frames are read from the log batch by batch, so memory does
+not grow with the log.
 """
 
 from __future__ import annotations
@@ -41,33 +27,16 @@ import rerun.blueprint as rrb
 
 from rgdagger.datasets.log import LogReader, LogWarning
 from rgdagger.datasets.log_writer import partial_path
-from rgdagger.datasets.records import DriveEvent, RoadRecord
 from rgdagger.errors import LogError
-from rgdagger.evaluate.entities import (
+from rgdagger.view.entities import (
     APPLICATION_ID,
-    APPLIED_COLOUR,
-    CAR_ARROW_M,
-    CONTROLLER_COLOURS,
-    EVENT_STYLE,
-    EXPERT_COLOUR,
-    FALL_COLOUR,
-    NOT_QUERIED_COLOUR,
-    NOVICE_COLOUR,
-    QUERIED_COLOUR,
-    ROAD_CENTRE_COLOUR,
-    ROAD_EDGE_COLOUR,
-    SERIES,
-    Entities,
-    change_rows,
-    controller_runs,
-    gap_rows,
     log_stem,
     media_type,
     replay_blueprint,
-    rgba,
     session_root,
 )
-from rgdagger.evaluate.viewer import spawn_viewer
+from rgdagger.view.sender import STEP_COLUMNS, At, EntitySender
+from rgdagger.view.viewer import spawn_viewer
 
 # =============================================================================================
 # replay of one log
@@ -103,95 +72,47 @@ class ReplayStats:
         )
 
 
-def _indexes(step: np.ndarray, sim: np.ndarray, wall: np.ndarray) -> list[rr.TimeColumn]:
-    """The three timelines of per-step data: step (sequence), sim_time, wall_time."""
-    return [
-        rr.TimeColumn("step", sequence=step),
-        rr.TimeColumn("sim_time", duration=sim),
-        rr.TimeColumn("wall_time", timestamp=wall),
-    ]
-
-
 class _LogReplay:
-    """Sends one reader's contents to one recording stream (see ``replay_log``)."""
+    """Feeds one reader's contents to an :class:`EntitySender` (see ``replay_log``)."""
 
     def __init__(self, reader: LogReader, rec: rr.RecordingStream, root: str, batch: int):
         if batch < 1:
             raise ValueError(f"batch_steps must be >= 1, got {batch}")
         self.reader = reader
-        self.rec = rec
-        self.e = Entities(root)
         self.batch = batch
         self.steps = reader.steps_frame()
-        self.series = [s for s in SERIES if s.column in self.steps.columns]
-        self._carry = {s.entity: False for s in self.series}
-        self._prev_controller: str | None = None
-        self._prev_queried: str | None = None
+        self.out = EntitySender(rec, root, self.steps.columns)
         self._frame_steps = np.asarray(reader.frame_steps(), dtype=np.int64)
-        self._media: str | None = None
-        self.frames = 0
 
     def send(self) -> ReplayStats:
         t0 = time.perf_counter()
-        self._static()
+        reader, out, n = self.reader, self.out, self.steps.height
+        out.static()
+        out.card(reader.name, reader.metadata, n, reader.report.complete)
         self._maps()
-        n = self.steps.height
         for start in range(0, n, self.batch):
-            self._batch(self.steps.slice(start, self.batch))
-        events = self.reader.events()
-        self._events(events)
+            df = self.steps.slice(start, self.batch)
+            cols = {c: df[c].cast(pl.Float64).to_numpy() for c in self._series_columns()}
+            cols |= {c: df[c].to_numpy() for c in STEP_COLUMNS}
+            out.steps(cols)
+            self._camera(cols["step"], cols["sim_time"], cols["wall_time"])
+        events = reader.events()
+        ids = {r.track_index: r.track_id for r in reader.tracks()}
+        for start in range(0, len(events), self.batch):
+            out.events(events[start : start + self.batch], ids)
         return ReplayStats(
-            source=self.reader.name,
-            root=self.e.base,
+            source=reader.name,
+            root=out.e.base,
             steps=n,
-            frames=self.frames,
+            frames=out.frames,
             events=len(events),
-            tracks=len(self.reader.tracks()),
-            complete=self.reader.report.complete,
+            tracks=len(reader.tracks()),
+            complete=reader.report.complete,
             seconds=time.perf_counter() - t0,
         )
 
-    # -- static styling and metadata -----------------------------------------------------------
-    def _static(self) -> None:
-        rec, e = self.rec, self.e
-        for s in self.series:
-            rec.log(e[s.entity], rr.SeriesLines(colors=s.colour, names=s.name, widths=s.width),
-                    static=True)  # fmt: skip
-        rec.log(
-            e["steering/falls"],
-            rr.SeriesPoints(colors=FALL_COLOUR, names="fall", markers="cross", marker_sizes=6.0),
-            static=True,
-        )
-        rec.log(
-            e["controller/in_control"],
-            rr.StateConfiguration(values=["expert", "novice"], labels=["expert", "novice"],
-                                  colors=rgba([EXPERT_COLOUR, NOVICE_COLOUR])),
-            static=True,
-        )  # fmt: skip
-        rec.log(
-            e["controller/expert_queried"],
-            rr.StateConfiguration(values=["queried", "not queried"],
-                                  labels=["expert queried", "not queried"],
-                                  colors=rgba([QUERIED_COLOUR, NOT_QUERIED_COLOUR])),
-            static=True,
-        )  # fmt: skip
-        # The map is y-up; the 2D view is y-down: mirror it once, here.
-        rec.log(e.map, rr.Transform3D(scale=[1.0, -1.0, 1.0]), static=True)
-        meta = self.reader.metadata
-        rec.log(
-            e["log"],
-            rr.TextDocument(_describe(self.reader), media_type="text/markdown"),
-            static=True,
-        )
-        rec.send_property(
-            "log" if e.base == "/" else "log_" + e.base.strip("/").replace("/", "_"),
-            rr.AnyValues(
-                source=self.reader.name, algorithm=meta.algorithm, iteration=meta.iteration,
-                seed=meta.seed, dt=meta.dt, schema_version=meta.schema_version,
-                tool_version=meta.tool_version, novice_sha256=meta.novice_sha256 or "none",
-                steps=self.steps.height, complete=self.reader.report.complete,
-            ),
-        )  # fmt: skip
+    def _series_columns(self) -> list[str]:
+        return [s.column for s in self.out.series]
 
     # -- per track: road, path, falls ----------------------------------------------------------
     def _maps(self) -> None:
@@ -205,119 +126,21 @@ class _LogReplay:
         bounds = np.flatnonzero(np.diff(track)) + 1
         starts = np.concatenate([[0], bounds])
         ends = np.concatenate([bounds, [len(track)]])
-        xy = np.stack([cols["x"].to_numpy(), cols["y"].to_numpy()], axis=1).astype(np.float32)
+        xy = np.stack([cols["x"].to_numpy(), cols["y"].to_numpy()], axis=1)
         controller = cols["controller"].to_numpy()
         fall = cols["fall"].to_numpy()
         step = cols["step"].to_numpy()
         sim = cols["sim_time"].to_numpy()
         wall = cols["wall_time"].to_numpy()
         for a, b in zip(starts, ends, strict=True):
-            index = _indexes(step[a : a + 1], sim[a : a + 1], wall[a : a + 1])
+            at = At(int(step[a]), float(sim[a]), float(wall[a]))
             road = roads.get(int(track[a]))
             if road is not None:
-                self._road(road, index)
-            self._path(xy[a:b], controller[a:b], fall[a:b], index)
+                label = f"{road.track_id} ({road.theme})"
+                self.out.road(road.left, road.right, road.centre, label, at)
+            self.out.path(xy[a:b], controller[a:b], fall[a:b], at)
 
-    def _road(self, road: RoadRecord, index: list) -> None:
-        strips = [road.left.astype(np.float32), road.right.astype(np.float32),
-                  road.centre.astype(np.float32)]  # fmt: skip
-        self.rec.send_columns(
-            self.e["map/road"],
-            indexes=index,
-            columns=rr.LineStrips2D.columns(
-                strips=strips,
-                colors=rgba([ROAD_EDGE_COLOUR, ROAD_EDGE_COLOUR, ROAD_CENTRE_COLOUR]),
-                radii=[0.15, 0.15, 0.06],
-                labels=["", "", f"{road.track_id} ({road.theme})"],
-            ).partition([3]),
-        )
-
-    def _path(self, xy: np.ndarray, controller: np.ndarray, fall: np.ndarray, index: list) -> None:
-        strips, colours = [], []
-        for a, b in controller_runs(controller):
-            strips.append(xy[a : min(b + 1, len(xy))])  # join the next run's first point
-            colours.append(CONTROLLER_COLOURS.get(str(controller[a]), APPLIED_COLOUR))
-        if strips:
-            self.rec.send_columns(
-                self.e["map/path"],
-                indexes=index,
-                columns=rr.LineStrips2D.columns(
-                    strips=strips, colors=rgba(colours), radii=np.full(len(strips), 0.35)
-                ).partition([len(strips)]),
-            )
-        falls = xy[fall.astype(bool)]
-        self.rec.send_columns(
-            self.e["map/falls"],
-            indexes=index,
-            columns=rr.Points2D.columns(
-                positions=falls, colors=rgba([FALL_COLOUR] * len(falls)),
-                radii=np.full(len(falls), 1.0),
-            ).partition([len(falls)]),
-        )  # fmt: skip
-
-    # -- per batch of steps --------------------------------------------------------------------
-    def _batch(self, df: pl.DataFrame) -> None:
-        rec, e = self.rec, self.e
-        step = df["step"].to_numpy()
-        sim = df["sim_time"].to_numpy()
-        wall = df["wall_time"].to_numpy()
-        full = _indexes(step, sim, wall)
-        for s in self.series:
-            values = df[s.column].cast(pl.Float64).to_numpy()
-            rows, clears, self._carry[s.entity] = gap_rows(~np.isnan(values),
-                                                           self._carry[s.entity])  # fmt: skip
-            if len(rows) == len(values):
-                rec.send_columns(e[s.entity], indexes=full,
-                                 columns=rr.Scalars.columns(scalars=values * s.scale))  # fmt: skip
-                continue
-            if len(rows):
-                rec.send_columns(
-                    e[s.entity], indexes=_indexes(step[rows], sim[rows], wall[rows]),
-                    columns=rr.Scalars.columns(scalars=values[rows] * s.scale),
-                )  # fmt: skip
-            if len(clears):
-                rec.send_columns(
-                    e[s.entity], indexes=_indexes(step[clears], sim[clears], wall[clears]),
-                    columns=rr.Clear.columns(is_recursive=[False] * len(clears)),
-                )  # fmt: skip
-        fall = np.flatnonzero(df["fall"].to_numpy())
-        if len(fall):
-            applied = df["applied_steer"].to_numpy()
-            rec.send_columns(
-                e["steering/falls"], indexes=_indexes(step[fall], sim[fall], wall[fall]),
-                columns=rr.Scalars.columns(scalars=applied[fall]),
-            )  # fmt: skip
-        controller = df["controller"].to_numpy()
-        self._prev_controller = self._states(
-            "controller/in_control", controller, self._prev_controller, step, sim, wall
-        )
-        queried = np.where(df["expert_queried"].to_numpy(), "queried", "not queried")
-        self._prev_queried = self._states(
-            "controller/expert_queried", queried, self._prev_queried, step, sim, wall
-        )
-        self._car(df, controller, full)
-        self._camera(step, sim, wall)
-
-    def _states(self, entity, labels, previous, step, sim, wall) -> str | None:
-        rows = change_rows(labels, previous)
-        if len(rows):
-            self.rec.send_columns(
-                self.e[entity], indexes=_indexes(step[rows], sim[rows], wall[rows]),
-                columns=rr.StateChange.columns(state=[str(v) for v in labels[rows]]),
-            )  # fmt: skip
-        return str(labels[-1]) if len(labels) else previous
-
-    def _car(self, df: pl.DataFrame, controller: np.ndarray, index: list) -> None:
-        x, y, yaw = df["x"].to_numpy(), df["y"].to_numpy(), df["yaw"].to_numpy()
-        origins = np.stack([x, y], axis=1).astype(np.float32)
-        vectors = (CAR_ARROW_M * np.stack([np.cos(yaw), np.sin(yaw)], axis=1)).astype(np.float32)
-        colours = np.where(controller == "expert", EXPERT_COLOUR, NOVICE_COLOUR).astype(np.uint32)
-        self.rec.send_columns(
-            self.e["map/car"], indexes=index,
-            columns=rr.Arrows2D.columns(origins=origins, vectors=vectors, colors=colours,
-                                        radii=np.full(len(x), 0.4, np.float32)),
-        )  # fmt: skip
-
+    # -- camera frames of a batch --------------------------------------------------------------
     def _camera(self, step: np.ndarray, sim: np.ndarray, wall: np.ndarray) -> None:
         rows = np.flatnonzero(np.isin(step, self._frame_steps, assume_unique=True))
         if not len(rows):
@@ -338,67 +161,9 @@ class _LogReplay:
             blobs.append(bytes(reader.frame_bytes(s)))
             types.append(mime)
             keep.append(i)
-        if not keep:
-            return
-        keep_a = np.asarray(keep)
-        uniform = all(t == types[0] for t in types)
-        if uniform and self._media in (None, types[0]):
-            if self._media is None:
-                self._media = types[0]
-                self.rec.log(self.e.camera, rr.EncodedImage.from_fields(media_type=self._media),
-                             static=True)  # fmt: skip
-            columns = rr.EncodedImage.columns(blob=blobs)
-        else:  # mixed formats (not written by LogWriter, but readable): a type per frame
-            columns = rr.EncodedImage.columns(blob=blobs, media_type=types)
-        self.rec.send_columns(
-            self.e.camera,
-            indexes=_indexes(step[keep_a], sim[keep_a], wall[keep_a]),
-            columns=columns,
-        )
-        self.frames += len(keep)
-
-    # -- events --------------------------------------------------------------------------------
-    def _events(self, events: list[DriveEvent]) -> None:
-        if not events:
-            return
-        ids = {r.track_index: r.track_id for r in self.reader.tracks()}
-        for start in range(0, len(events), self.batch):
-            chunk = events[start : start + self.batch]
-            texts, levels, colours = [], [], []
-            for ev in chunk:
-                level, colour = EVENT_STYLE.get(ev.kind, ("INFO", None))
-                track = ids.get(ev.track_index, str(ev.track_index))
-                detail = f": {ev.detail}" if ev.detail else ""
-                texts.append(f"{ev.kind} (track {ev.track_index} {track}, step {ev.step}){detail}")
-                levels.append(level)
-                colours.append(colour if colour is not None else APPLIED_COLOUR)
-            self.rec.send_columns(
-                self.e.events,
-                indexes=[
-                    rr.TimeColumn("step", sequence=[ev.step for ev in chunk]),
-                    rr.TimeColumn("sim_time", duration=np.array([ev.sim_time for ev in chunk])),
-                ],
-                columns=rr.TextLog.columns(text=texts, level=levels, color=rgba(colours)),
-            )
-
-
-def _describe(reader: LogReader) -> str:
-    """A Markdown card of the log (shown in the viewer's log view)."""
-    meta = reader.metadata
-    rows = [
-        ("file", reader.name),
-        ("algorithm", meta.algorithm),
-        ("iteration", meta.iteration),
-        ("seed", meta.seed),
-        ("control period", f"{meta.dt} s"),
-        ("steps", len(reader)),
-        ("tracks", ", ".join(t.track_id for t in meta.tracks) or "-"),
-        ("novice", meta.novice_sha256[:12] or "none"),
-        ("schema / tool", f"{meta.schema_version} / {meta.tool_version}"),
-        ("complete", reader.report.complete),
-    ]
-    lines = ["| | |", "| --- | --- |", *(f"| {k} | {v} |" for k, v in rows)]
-    return "\n".join(lines)
+        if keep:
+            k = np.asarray(keep)
+            self.out.frames_of(step[k], sim[k], wall[k], blobs, types)
 
 
 def replay_log(

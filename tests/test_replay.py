@@ -22,8 +22,10 @@ from rgdagger.datasets.log import LogReader
 from rgdagger.datasets.synthetic import write_synthetic_log
 from rgdagger.errors import LogError
 from rgdagger.evaluate import __main__ as cli
-from rgdagger.evaluate import replay, viewer
-from rgdagger.evaluate.entities import (
+from rgdagger.evaluate import replay
+from rgdagger.evaluate.replay import Sinks, replay_logs
+from rgdagger.view import viewer
+from rgdagger.view.entities import (
     change_rows,
     controller_runs,
     gap_rows,
@@ -31,7 +33,6 @@ from rgdagger.evaluate.entities import (
     media_type,
     session_root,
 )
-from rgdagger.evaluate.replay import Sinks, replay_logs
 
 RERUN = str(Path(viewer.rerun_cli()))
 ENV = {**os.environ, "RERUN_ANALYTICS": "off"}

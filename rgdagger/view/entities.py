@@ -1,6 +1,7 @@
-"""What a log becomes in Rerun: entity paths, colours, the scalar series, and the pure helpers
-that turn step columns into runs and gaps (no I/O). The replay (``replay``) sends them; a
-live view of a drive would send the same (see replay's docstring for the entity tree)."""
+"""What a drive becomes in Rerun: entity paths, colours, the scalar series, the blueprint, and
+the pure helpers that turn step columns into runs and gaps (no I/O). ``sender`` sends them, for
+the replay of a log (``rgdagger.evaluate.replay``) and the live view of a drive
+(``rgdagger.view.live``) alike; the entity tree is described in ``sender``'s docstring."""
 
 from __future__ import annotations
 
@@ -17,7 +18,7 @@ import rerun as rr
 import rerun.blueprint as rrb
 
 APPLICATION_ID = "rgdagger"
-"""Rerun application id of every replay (blueprints are per application)."""
+"""Rerun application id of every replay and live view (blueprints are per application)."""
 
 EXPERT_COLOUR = 0xE69F00FF
 """Orange (Okabe-Ito): the expert, wherever a controller is drawn."""
