@@ -27,6 +27,7 @@ from rgdagger.collect.vehicle import VehicleState
 from rgdagger.collect.world import World
 from rgdagger.datasets.control import ExpertTime, control_switches, expert_time
 from rgdagger.datasets.log import DriveEvent, LogWriter, StepRecord
+from rgdagger.datasets.track import Track
 
 
 class NoviceLike(Protocol):
@@ -121,6 +122,18 @@ class DriveSummary:
 ProgressHook = Callable[[DriveSummary], None]
 
 
+class DriveObserver(Protocol):
+    """Sees the drive as it is driven, after the log writer at each point (a live Rerun view,
+    ``rgdagger.view.live.LiveView``). It must not raise or wait: the drive does not wait for
+    it, and what it does never changes the drive or its log."""
+
+    def begin_track(self, track: Track, track_index: int, sim_time: float) -> None: ...
+
+    def step(self, record: StepRecord, frame: np.ndarray) -> None: ...
+
+    def end_track(self, sim_time: float) -> None: ...
+
+
 def drive(
     worlds: Iterable[World],
     *,
@@ -135,6 +148,7 @@ def drive(
     on_step: ProgressHook | None = None,
     clock: Callable[[], float] = time.time,
     pace: Callable[[float], None] | None = None,
+    observer: DriveObserver | None = None,
 ) -> DriveSummary:
     """Drive ``worlds`` (one per track, e.g. :class:`SimWorld`) end to end; log every step.
 
@@ -142,14 +156,15 @@ def drive(
     ``rng`` feeds the rule's draws, ``expert_rng`` the (simulated) expert; both are consumed
     in step order, so the same seeds give the same drive. The expert is asked (``act(view,
     True)``: it is engaged this step) only when the rule queries it. ``pace`` (real-time
-    sleep for a live human) is called once per step with the step's sim time.
+    sleep for a live human) is called once per step with the step's sim time. ``observer``
+    sees every track start, step (its log record and frame) and track end as it happens.
     """
     summary = DriveSummary(dt=dt)
     t0_wall = time.perf_counter()
     loop = _Loop(
         dt=dt, rule=rule, expert=expert, novice=novice, iteration=iteration, rng=rng,
         expert_rng=expert_rng, writer=writer, on_step=on_step, clock=clock, pace=pace,
-        summary=summary,
+        summary=summary, observer=observer,
     )  # fmt: skip
     sim_offset = 0.0
     for track_index, world in enumerate(worlds):
@@ -174,6 +189,7 @@ class _Loop:
     clock: Callable[[], float]
     pace: Callable[[float], None] | None
     summary: DriveSummary
+    observer: DriveObserver | None = None
     step: int = 0
     """The drive's next step (global across tracks)."""
 
@@ -186,8 +202,11 @@ class _Loop:
         obs = world.reset()
         state, signals = obs.state, obs.signals
         self.expert.reset(track, self.expert_rng)
+        observer = self.observer
         if writer is not None:
             writer.begin_track(track, track_index, sim_offset)
+        if observer is not None:
+            observer.begin_track(track, track_index, sim_offset)
         expert_in_control = False
         first_step = self.step
         track_steps = track_falls = 0
@@ -200,12 +219,15 @@ class _Loop:
             decision = rule.decide(ctx, query_expert, self.rng)
             applied = _applied_steer(rule, decision, ctx)
             result = world.step(applied)
-            if writer is not None:
+            if writer is not None or observer is not None:
                 record = _step_record(
                     track_index, track.track_id, self.step, track_steps, sim_time,
                     ctx, decision, applied, state, result.fall, self.clock(),
                 )  # fmt: skip
-                _log_step(writer, record, frame, dt)
+                if writer is not None:
+                    _log_step(writer, record, frame, dt)
+                if observer is not None:
+                    observer.step(record, frame)
             expert_in_control = decision.expert_controls
             summary.add_step(track_index, decision, result.fall)
             track_falls += result.fall
@@ -221,6 +243,8 @@ class _Loop:
         sim_end = sim_offset + track_steps * dt
         if writer is not None:
             writer.end_track(sim_end)
+        if observer is not None:
+            observer.end_track(sim_end)
         summary.end_track(track.track_id, track_steps, track_falls, first_step)
         return sim_end
 

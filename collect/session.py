@@ -7,11 +7,12 @@ drive the held-out test tracks with the novice alone (the expert only labels).
 
 from __future__ import annotations
 
+import time
 import zlib
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal
+from typing import Literal, Protocol
 
 import numpy as np
 from tqdm import tqdm
@@ -19,14 +20,15 @@ from tqdm import tqdm
 from rgdagger.algorithms import BASE
 from rgdagger.collect.camera import Camera
 from rgdagger.collect.experts import Expert, make_expert
-from rgdagger.collect.rollout import DriveSummary, drive
+from rgdagger.collect.rollout import DriveObserver, DriveSummary, drive
 from rgdagger.collect.rule_types import Rule
 from rgdagger.collect.rules import NoviceOnly, check_novice, make_rule
 from rgdagger.collect.tracks import make_track
 from rgdagger.collect.world import SimWorld, World
 from rgdagger.config import Config, config_dict
+from rgdagger.config.datasets import LogConfig
 from rgdagger.datasets.log import LogWriter
-from rgdagger.datasets.records import RunMetadata, TrackInfo
+from rgdagger.datasets.records import DriveEvent, RunMetadata, TrackInfo
 from rgdagger.datasets.track import Track
 from rgdagger.errors import CheckpointError, ConfigError
 
@@ -101,6 +103,17 @@ class DriveJob:
         return self.algorithm
 
 
+class LiveObserver(DriveObserver, Protocol):
+    """A drive's observer that also sees the drive begin and end and every event the log gets
+    (``--rerun``: ``rgdagger.view.live.LiveView``, made by the command that drives)."""
+
+    def begin_drive(self, metadata: RunMetadata, path: Path, log_cfg: LogConfig) -> None: ...
+
+    def event(self, event: DriveEvent) -> None: ...
+
+    def end_drive(self, complete: bool) -> None: ...
+
+
 WorldFactory = Callable[[Config, list[tuple[Track, float]], "Camera | None"], Iterable[World]]
 """(config, planned (track, seconds) pairs, camera) -> the worlds to drive, one per track."""
 
@@ -136,6 +149,8 @@ def run_drive(
     pace: Callable[[float], None] | None = None,
     worlds: WorldFactory | None = None,
     rule_wrapper: Callable[[Rule], Rule] | None = None,
+    live: LiveObserver | None = None,
+    clock: Callable[[], float] = time.time,
 ) -> DriveSummary:
     """Drive ``job`` and write its log to ``out`` (``out.partial`` until complete).
 
@@ -143,6 +158,8 @@ def run_drive(
     one (a live human, a remote expert), ``pace`` is called once per step (real-time pacing),
     ``worlds`` builds the worlds to drive from the planned tracks (an outside simulator;
     default: :class:`SimWorld`), ``rule_wrapper`` wraps the rule (e.g. a human's take-over key).
+    ``live`` watches the drive as it goes (``--rerun``); the log is written as without it.
+    ``clock`` is the wall clock of the log's wall-time fields.
     """
     if Path(out).is_dir():
         raise ConfigError(f"--out {out}: is a folder; give the log's file name (e.g. drive.mcap)")
@@ -183,7 +200,12 @@ def run_drive(
     bar = _progress(total, f"{job.kind} {job.logged_algorithm} iter {job.iteration}", progress)
     out = Path(out)
     world_iter = (worlds or sim_worlds)(cfg, tracks, camera)  # fails before any file is made
-    writer = LogWriter(out, meta, cfg.log, novice=job.novice)
+    writer = LogWriter(
+        out, meta, cfg.log, novice=job.novice, clock=clock,
+        on_event=live.event if live is not None else None,
+    )  # fmt: skip
+    if live is not None:
+        live.begin_drive(writer.metadata, out, cfg.log)
     try:
         summary = drive(
             world_iter,
@@ -196,14 +218,20 @@ def run_drive(
             expert_rng=expert_rng(cfg.seed, job.logged_algorithm, job.iteration, job.kind),
             writer=writer,
             on_step=bar,
+            clock=clock,
             pace=pace,
+            observer=live,
         )
     except BaseException:
         writer.abort()
+        if live is not None:
+            live.end_drive(complete=False)
         raise
     finally:
         bar.close()
     writer.close()
+    if live is not None:
+        live.end_drive(complete=True)
     return summary
 
 

@@ -61,7 +61,8 @@ class LogWriter:
     controller changes inside a track) itself.
 
     Input is checked at the call (ValueError, and nothing is written). ``clock`` (wall clock,
-    s) is injectable: with a fixed clock the same records give the same bytes.
+    s) is injectable: with a fixed clock the same records give the same bytes. ``on_event``
+    is called with every event written, derived or given (a live view shows them).
     """
 
     def __init__(
@@ -72,8 +73,10 @@ class LogWriter:
         *,
         novice: NoviceCheckpoint | str | os.PathLike | None = None,
         clock: Callable[[], float] = time.time,
+        on_event: Callable[[DriveEvent], None] | None = None,
     ) -> None:
         self.cfg = cfg or LogConfig()
+        self._on_event = on_event
         self.path = Path(path)
         self.partial_path = partial_path(self.path)
         self._clock = clock
@@ -195,6 +198,8 @@ class LogWriter:
     def _event_bytes(self, kind: str, step: int, detail: str, sim_time: float):
         """(sequence, bytes) of the next event."""
         ev = DriveEvent(kind, sim_time, self._track_index, step, detail)  # type: ignore[arg-type]  # str kind
+        if self._on_event is not None:
+            self._on_event(ev)
         self._events += 1
         return self._events - 1, self._encode_event(ev)
 
@@ -260,6 +265,8 @@ class LogWriter:
         self._advance(t)
         self._mcap.add_message(self._event_id, self._events, t, self._publish_ns(), data)
         self._events += 1
+        if self._on_event is not None:
+            self._on_event(event)
 
     # -- steps ---------------------------------------------------------------------------------
     def write_step(self, rec: StepRecord, frame: np.ndarray | bytes | None = None) -> None:

@@ -12,7 +12,6 @@ from __future__ import annotations
 import math
 import os
 import time
-import uuid
 import warnings
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
@@ -23,19 +22,17 @@ os.environ.setdefault("RERUN_ANALYTICS", "off")  # before rerun is imported
 import numpy as np
 import polars as pl
 import rerun as rr
-import rerun.blueprint as rrb
 
 from rgdagger.datasets.log import LogReader, LogWarning
 from rgdagger.datasets.log_writer import partial_path
 from rgdagger.errors import LogError
 from rgdagger.view.entities import (
-    APPLICATION_ID,
     log_stem,
     media_type,
     replay_blueprint,
     session_root,
 )
-from rgdagger.view.sender import STEP_COLUMNS, At, EntitySender
+from rgdagger.view.sender import STEP_COLUMNS, At, EntitySender, open_recording
 from rgdagger.view.viewer import spawn_viewer
 
 # =============================================================================================
@@ -187,18 +184,6 @@ class Sinks:
     spawn: bool = False
     viewer_port: int = 9876
     grpc_url: str | None = None
-
-
-def open_recording(
-    name: str, sinks: list, blueprint: rrb.Blueprint | None, recording_id: str | None = None
-) -> rr.RecordingStream:
-    """A new recording stream (own id, application ``rgdagger``) sending to ``sinks``."""
-    rec = rr.RecordingStream(APPLICATION_ID, recording_id=recording_id or uuid.uuid4().hex)
-    rec.set_sinks(*sinks, default_blueprint=blueprint)
-    if blueprint is not None:
-        rec.send_blueprint(blueprint, make_active=True, make_default=True)
-    rec.send_recording_name(name)
-    return rec
 
 
 def _finish(rec: rr.RecordingStream, partial: Path | None, final: Path | None) -> None:

@@ -27,6 +27,7 @@ series, the last controller), so one batch of N steps and N batches of one send 
 from __future__ import annotations
 
 import os
+import uuid
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 
@@ -34,9 +35,11 @@ os.environ.setdefault("RERUN_ANALYTICS", "off")  # before rerun is imported
 
 import numpy as np
 import rerun as rr
+import rerun.blueprint as rrb
 
 from rgdagger.datasets.records import DriveEvent, RunMetadata
 from rgdagger.view.entities import (
+    APPLICATION_ID,
     APPLIED_COLOUR,
     CAR_ARROW_M,
     CONTROLLER_COLOURS,
@@ -81,6 +84,18 @@ def indexes(step: np.ndarray, sim: np.ndarray, wall: np.ndarray) -> list[rr.Time
         rr.TimeColumn("sim_time", duration=sim),
         rr.TimeColumn("wall_time", timestamp=wall),
     ]
+
+
+def open_recording(
+    name: str, sinks: list, blueprint: rrb.Blueprint | None, recording_id: str | None = None
+) -> rr.RecordingStream:
+    """A new recording stream (own id, application ``rgdagger``) sending to ``sinks``."""
+    rec = rr.RecordingStream(APPLICATION_ID, recording_id=recording_id or uuid.uuid4().hex)
+    rec.set_sinks(*sinks, default_blueprint=blueprint)
+    if blueprint is not None:
+        rec.send_blueprint(blueprint, make_active=True, make_default=True)
+    rec.send_recording_name(name)
+    return rec
 
 
 def describe(name: str, meta: RunMetadata, steps: int, complete: bool) -> str:

@@ -1,5 +1,5 @@
-"""Rerun viewers for replays: the ``rerun`` executable, a spawned native viewer, and a served
-web viewer (bound to localhost unless told otherwise)."""
+"""Rerun viewers for replays and live views: the ``rerun`` executable, a spawned native viewer,
+and a served web viewer (bound to localhost unless told otherwise)."""
 
 from __future__ import annotations
 
@@ -32,9 +32,29 @@ def rerun_cli() -> str:
     return found
 
 
-def spawn_viewer(port: int) -> None:
-    """Start a native viewer on ``port`` (reused if one is already listening)."""
-    rr.spawn(port=port, connect=False, executable_path=rerun_cli())
+def spawn_viewer(port: int, memory_limit: str = "75%") -> None:
+    """Start a native viewer on ``port`` (reused if one is already listening) that keeps at
+    most ``memory_limit`` (dropping the oldest data beyond it)."""
+    rr.spawn(port=port, connect=False, memory_limit=memory_limit, executable_path=rerun_cli())
+
+
+def missing_display() -> str | None:
+    """Why a native viewer cannot open a window here (no X11 or Wayland display on Linux),
+    else None."""
+    if sys.platform.startswith("linux") and not (
+        os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")
+    ):
+        return "no display (DISPLAY and WAYLAND_DISPLAY are unset)"
+    return None
+
+
+def port_open(host: str, port: int, timeout_s: float = 0.5) -> bool:
+    """Whether ``host:port`` accepts a TCP connection now."""
+    try:
+        with socket.create_connection((host, port), timeout=timeout_s):
+            return True
+    except OSError:
+        return False
 
 
 def wait_for_port(host: str, port: int, timeout_s: float = 15.0,
