@@ -72,19 +72,29 @@ def collect_main(argv: Sequence[str] | None = None) -> int:
     factory = WORLDS[args.world]
     if factory is not None:
         hooks["worlds"] = _load(factory)
-    live = None
-    if args.expert_source == "live":
-        from rgdagger.collect.human import LiveSession  # lazy: pygame-ce, an optional extra
+    view = None
+    if args.rerun is not None:
+        from rgdagger.view.live import open_live  # rerun: only a live view needs it
 
-        live = LiveSession(cfg)
-        hooks |= {"expert": live.expert, "pace": live.pace, "rule_wrapper": live.wrap_rule}
+        view = open_live(args)
+    live = None
     try:
+        if args.expert_source == "live":
+            from rgdagger.collect.human import LiveSession  # lazy: pygame-ce, an optional extra
+
+            live = LiveSession(cfg)
+            hooks |= {"expert": live.expert, "pace": live.pace, "rule_wrapper": live.wrap_rule}
+            if view is not None:
+                live.on_alert = view.alert  # the window's TAKE OVER moments, as events
         summary = run_drive(
-            cfg, job, args.out, progress=not args.no_progress and sys.stderr.isatty(), **hooks
-        )
+            cfg, job, args.out, progress=not args.no_progress and sys.stderr.isatty(),
+            live=view, **hooks,
+        )  # fmt: skip
     finally:
         if live is not None:
             live.close()
+        if view is not None:
+            view.close()
     print(f"{args.out}: {summary.line()}")
     return 0
 

@@ -151,6 +151,8 @@ class LiveSession:
         """Falls so far (predicted from the applied steering, as the simulator does)."""
         self.alerts: list[int] = []
         """Steps at which the rule handed control to the human (the takeover alert fired)."""
+        self.on_alert: Callable[[int], None] | None = None
+        """Called with the step of each TAKE OVER alert (a live Rerun view shows it)."""
         self.beeps = 0
         """Alert beeps actually played (0 without an audio device)."""
         self.forced_steps = 0
@@ -254,6 +256,8 @@ class LiveSession:
         if by_rule and not self._prev_by_rule:
             self.alerts.append(self.step)
             self._alert()
+            if self.on_alert is not None:
+                self.on_alert(self.step)
         self._prev_by_rule = by_rule
         self.forced_steps += forced
         self.controller = "human (key)" if forced else "human (rule)" if by_rule else "novice"

@@ -145,7 +145,17 @@ def _drive_run(args: argparse.Namespace) -> int:
     cfg = load_config(args.config, config_overrides(args))
     make_rule(args.algo, cfg.rules)  # an unknown algorithm name fails before driving
     job = DriveJob(args.algo, args.iteration, "test", args.novice)
-    summary = run_drive(cfg, job, args.out, progress=not args.no_progress and sys.stderr.isatty())
+    view = None
+    if args.rerun is not None:
+        from rgdagger.view.live import open_live  # rerun: only a live view needs it
+
+        view = open_live(args)
+    try:
+        progress = not args.no_progress and sys.stderr.isatty()
+        summary = run_drive(cfg, job, args.out, progress=progress, live=view)
+    finally:
+        if view is not None:
+            view.close()
     km = summary.steps * cfg.sim.dt * cfg.sim.speed_ms / 1000.0
     print(
         f"{args.out}: test drive of {args.algo} iteration {args.iteration}: "

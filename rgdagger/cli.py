@@ -36,6 +36,30 @@ def add_common_args(parser: argparse.ArgumentParser, *, config: bool = True) -> 
         )
 
 
+RERUN_MODES = ("serve", "spawn", "connect")
+"""The live Rerun views of a drive (``--rerun MODE[=ADDR]``, ``rgdagger.view.live``)."""
+
+
+class RerunOption(NamedTuple):
+    """``--rerun MODE[=ADDR]``, parsed: the mode and its address (None: the default)."""
+
+    mode: str
+    addr: str | None
+
+
+def rerun_option(text: str) -> RerunOption:
+    """Parse ``serve``, ``spawn``, ``connect`` with an optional ``=ADDR`` (argparse's type)."""
+    mode, sep, addr = text.partition("=")
+    if mode not in RERUN_MODES:
+        raise argparse.ArgumentTypeError(
+            f"{text!r}: give serve, spawn or connect, optionally with =ADDR "
+            f"(serve=HOST:PORT, spawn=PORT, connect=URL or HOST:PORT)"
+        )
+    if sep and not addr:
+        raise argparse.ArgumentTypeError(f"{text!r}: an empty address after '='")
+    return RerunOption(mode, addr or None)
+
+
 class _DriveHelp(NamedTuple):
     algo: str
     iteration: str
@@ -70,7 +94,8 @@ def add_drive_args(
     parser: argparse.ArgumentParser, *, kinds: tuple[str, ...] = ("train",), seed: bool = True
 ) -> None:
     """Add the arguments of one drive: --algo, --iteration, --novice, --out, --no-progress,
-    and --seed (``seed``) and --kind (when ``kinds`` has both).
+    the live view (--rerun, --rerun-web-port, --rerun-memory-limit), and --seed (``seed``)
+    and --kind (when ``kinds`` has both).
 
     ``kinds`` are the drives the command makes: ``("train",)`` a collection (iteration >= 1
     needs --novice), ``("test",)`` a held-out test drive (--novice required), ``("train",
@@ -111,6 +136,25 @@ def add_drive_args(
     if seed:
         parser.add_argument("--seed", type=int, default=None, help="override the config's seed")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    parser.add_argument(
+        "--rerun",
+        type=rerun_option,
+        default=None,
+        metavar="serve|spawn|connect[=ADDR]",
+        help="watch the drive live in Rerun (the replay's entities and layout; the log is the "
+        "same as without it): serve[=HOST:PORT] a web viewer on localhost (gRPC port 9876), "
+        "spawn[=PORT] a native viewer, connect[=URL] to a running one "
+        "(default rerun+http://127.0.0.1:9876/proxy)",
+    )
+    parser.add_argument(
+        "--rerun-web-port", type=int, default=9090, metavar="PORT",
+        help="web viewer port of --rerun serve (default 9090)",
+    )  # fmt: skip
+    parser.add_argument(
+        "--rerun-memory-limit", default="1GiB", metavar="SIZE",
+        help="what the viewer side keeps, oldest dropped first (--rerun serve: the server; "
+        "spawn: the viewer; e.g. 500MiB, 25%%; default 1GiB)",
+    )  # fmt: skip
 
 
 def config_overrides(args: argparse.Namespace) -> list[str]:

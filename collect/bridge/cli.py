@@ -28,6 +28,7 @@ from rgdagger.collect.bridge.transport import (
     DEFAULT_PORT,
     DEFAULT_TIMEOUT_S,
 )
+from rgdagger.collect.rollout import DriveSummary
 from rgdagger.collect.rules import make_rule
 from rgdagger.collect.session import DriveJob
 from rgdagger.config import Config, load_config
@@ -115,6 +116,21 @@ def _serve_run(args: argparse.Namespace) -> int:
         log.warning(
             "listening on %s: any host that reaches it can drive (no authentication)", args.bind
         )
+    view = None
+    if args.rerun is not None:
+        from rgdagger.view.live import open_live  # rerun: only a live view needs it
+
+        view = open_live(args)
+    try:
+        summary = _serve(args, cfg, job, view)
+    finally:
+        if view is not None:
+            view.close()
+    print(f"{args.out}: {summary.line()}")
+    return 0
+
+
+def _serve(args: argparse.Namespace, cfg: Config, job: DriveJob, view) -> DriveSummary:
     with BridgeServer(
         args.bind,
         args.port,
@@ -124,11 +140,10 @@ def _serve_run(args: argparse.Namespace) -> int:
         host, port = server.address
         print(f"listening on {host}:{port} (protocol {PROTOCOL_VERSION})", flush=True)
         progress = not args.no_progress and sys.stderr.isatty()
-        summary = server.drive(
-            cfg, job, args.out, progress=progress, accept_timeout_s=args.accept_timeout
-        )
-    print(f"{args.out}: {summary.line()}")
-    return 0
+        return server.drive(
+            cfg, job, args.out, progress=progress, accept_timeout_s=args.accept_timeout,
+            live=view,
+        )  # fmt: skip
 
 
 # --- client -----------------------------------------------------------------------------------

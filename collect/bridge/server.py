@@ -55,7 +55,7 @@ from rgdagger.collect.experts import ExpertView
 from rgdagger.collect.geometry import Projection, TrackGeometry
 from rgdagger.collect.rollout import DriveSummary
 from rgdagger.collect.rule_types import Decision, Rule, RuleContext, UniformSource, WrappedRule
-from rgdagger.collect.session import DriveJob, run_drive
+from rgdagger.collect.session import DriveJob, LiveObserver, run_drive
 from rgdagger.collect.signals import Signals, lane_span_m, signal_lane, signal_orient
 from rgdagger.collect.sim import Observation, StepOutcome
 from rgdagger.collect.world import generic_network_input
@@ -287,9 +287,11 @@ class BridgeConnection:
             yield RemoteWorld(self, index, start.track or track, seconds, cfg.sim.dt, cfg.signals)
 
     def drive(
-        self, cfg: Config, job: DriveJob, out: str | Path, *, progress: bool = False
-    ) -> DriveSummary:
-        """``run_drive`` over this connection; says BYE with the summary when done."""
+        self, cfg: Config, job: DriveJob, out: str | Path, *, progress: bool = False,
+        live: LiveObserver | None = None,
+    ) -> DriveSummary:  # fmt: skip
+        """``run_drive`` over this connection (``live``: watched as it goes, ``--rerun``);
+        says BYE with the summary when done."""
         summary = run_drive(
             cfg,
             job,
@@ -298,6 +300,7 @@ class BridgeConnection:
             worlds=self.worlds,
             expert=self.expert,
             rule_wrapper=self.wrap_rule,
+            live=live,
         )
         self.bye(
             {
@@ -445,10 +448,12 @@ class BridgeServer:
         *,
         progress: bool = False,
         accept_timeout_s: float | None = None,
+        live: LiveObserver | None = None,
     ) -> DriveSummary:
-        """Drive ``job`` with the next simulator that completes it; the log goes to ``out``."""
+        """Drive ``job`` with the next simulator that completes it; the log goes to ``out``.
+        ``live`` watches each client's drive (a new recording per client)."""
         return self.serve(
-            lambda conn: conn.drive(cfg, job, out, progress=progress),
+            lambda conn: conn.drive(cfg, job, out, progress=progress, live=live),
             accept_timeout_s=accept_timeout_s,
         )
 

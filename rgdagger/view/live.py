@@ -120,6 +120,19 @@ class LiveView:
     path of the track being driven. ``clock``: wall clock of the batching (monotonic s).
     """
 
+    meta: RunMetadata | None
+    _rows: list[StepRecord]
+    _blobs: list[bytes | None]
+    _events: list[DriveEvent]
+    _texts: list[tuple[int, float, str, tuple[str, int | None]]]
+    _alert_steps: set[int]
+    _track: tuple[int, Track, np.ndarray, np.ndarray] | None
+    _track_ids: dict[int, str]
+    _at: At | None
+    _path_xy: list[tuple[float, float]]
+    _path_ctrl: list[str]
+    _path_fall: list[bool]
+
     def __init__(
         self,
         sinks: Callable[[], list[Any]],
@@ -291,9 +304,9 @@ class LiveView:
         """The drive ended (``complete``: its log was closed, not aborted): the rest goes out,
         with the final card."""
         self._flush(final_path=self._track is not None)
-        steps = self._steps_total
-        if self.out is not None:
-            self._guard(lambda: self.out.card(self.name, self.meta, steps, complete))  # type: ignore[union-attr]  # set with the recording
+        out, meta, steps = self.out, self.meta, self._steps_total
+        if out is not None and meta is not None:
+            self._guard(lambda: out.card(self.name, meta, steps, complete))
 
     def close(self) -> None:
         """Flush what is left (waiting at most ``close_timeout_s``), end the recording and
@@ -311,20 +324,20 @@ class LiveView:
 
     # -- internals -----------------------------------------------------------------------------
     def _reset_drive(self) -> None:
-        self.meta: RunMetadata | None = None
+        self.meta = None
         self.name = ""
-        self._rows: list[StepRecord] = []
-        self._blobs: list[bytes | None] = []
-        self._events: list[DriveEvent] = []
-        self._texts: list[tuple[int, float, str, tuple[str, int | None]]] = []
-        self._alert_steps: set[int] = set()
-        self._track: tuple[int, Track, np.ndarray, np.ndarray] | None = None
-        self._track_ids: dict[int, str] = {}
-        self._at: At | None = None
+        self._rows = []
+        self._blobs = []
+        self._events = []
+        self._texts = []
+        self._alert_steps = set()
+        self._track = None
+        self._track_ids = {}
+        self._at = None
         self._pending_road = False
-        self._path_xy: list[tuple[float, float]] = []
-        self._path_ctrl: list[str] = []
-        self._path_fall: list[bool] = []
+        self._path_xy = []
+        self._path_ctrl = []
+        self._path_fall = []
         self._path_sent = 0
         self._steps_total = 0
         self._last_flush = self._clock()
@@ -440,3 +453,13 @@ class LiveView:
             rec.disconnect()
         else:  # the viewer is gone: the SDK would wait for it; let it do so in the background
             threading.Thread(target=rec.disconnect, name="rerun-live-close", daemon=True).start()
+
+
+def open_live(args: Any) -> LiveView | None:
+    """The live view the drive arguments ask for (``rgdagger.cli.add_drive_args``: --rerun,
+    --rerun-web-port, --rerun-memory-limit); None without --rerun."""
+    option = getattr(args, "rerun", None)
+    if option is None:
+        return None
+    return LiveView.open(option.mode, option.addr, web_port=args.rerun_web_port,
+                         memory_limit=args.rerun_memory_limit)  # fmt: skip
