@@ -281,3 +281,30 @@ def test_take_over_alerts_of_a_live_human_session_are_events(tmp_path, single_ck
     assert sorted(s for s, line in lines if line == ALERT_TEXT) == [4, 9]
     # the log's own takeover events are there as in the replay, beside the alerts
     assert sorted(s for s, line in lines if line.startswith("takeover")) == [4, 9]
+
+
+def test_a_bridge_drive_is_watched_live_like_its_replay(tmp_path, tiny_cfg, single_ckpt):
+    import threading
+
+    from rgdagger.collect.bridge.client import ReferenceSimulator
+    from rgdagger.collect.bridge.server import BridgeServer
+
+    job = DriveJob("rg", 1, "train", single_ckpt)
+    log, live_rrd, replay_rrd = tmp_path / "b.mcap", tmp_path / "live.rrd", tmp_path / "r.rrd"
+    box: dict = {}
+    with LiveView(lambda: [rr.FileSink(live_rrd)]) as live, BridgeServer(timeout_s=10) as server:
+
+        def run() -> None:
+            try:
+                box["summary"] = server.drive(tiny_cfg, job, log, accept_timeout_s=30, live=live)
+            except BaseException as exc:  # surfaced below
+                box["error"] = exc
+
+        thread = threading.Thread(target=run, daemon=True)
+        thread.start()
+        ReferenceSimulator(tiny_cfg).run(*server.address, timeout_s=30)
+        thread.join(30)
+    assert "error" not in box, box.get("error")
+    assert live.failed is None and live.steps_sent == box["summary"].steps == 60
+    replay_logs([log], Sinks(rrd=replay_rrd))
+    assert view_rows(live_rrd) == view_rows(replay_rrd)
