@@ -2,7 +2,11 @@
 
 The loop should cost little next to what it drives: the rows give collection steps per
 second and the share of a step spent in the simulator + camera and in the novice, each
-measured alone on the same poses in the same run.
+measured alone on the same poses in the same run. The live view's rows: a whole collection
+(``run_drive``, log written) with ``--rerun serve`` against the same collection without it
+(goal: at least 0.9 of its steps/s), and the memory the serving side (the ``rerun
+--serve-web`` server and its viewer binary) holds after a 1,200 s drive with the default
+limit.
 
     python -m bench.bench_collect
 """
@@ -101,6 +105,7 @@ def main(quick: bool = False) -> list[dict]:
                 "bound": f"x (simulator + camera + expert) + novice alone "
                          f"({(sim_step + t_novice) * 1e3:.3f} ms/step; the loop is the rest)",
             })  # fmt: skip
+        rows += live_rows(quick, tmp, novices["1 network"])
     for r in rows:
         print(
             f"| {r['metric']} | {r['value']:,.0f} {r['unit']} | {r['ratio']:.2f} | {r['bound']} |"
@@ -110,3 +115,97 @@ def main(quick: bool = False) -> list[dict]:
 
 if __name__ == "__main__":
     main()
+
+
+def _rss_bytes(pid: int) -> int:
+    """Resident memory of a process and its children (Linux /proc), bytes."""
+    import os
+
+    total, todo, seen = 0, [pid], set()
+    while todo:
+        p = todo.pop()
+        if p in seen:
+            continue
+        seen.add(p)
+        try:
+            with open(f"/proc/{p}/status") as fh:
+                for line in fh:
+                    if line.startswith("VmRSS:"):
+                        total += int(line.split()[1]) * 1024
+            for task in os.listdir(f"/proc/{p}/task"):
+                with open(f"/proc/{p}/task/{task}/children") as fh:
+                    todo += [int(c) for c in fh.read().split()]
+        except OSError:
+            continue
+    return total
+
+
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def live_rows(quick: bool, tmp: str, one_network_ckpt) -> list[dict]:
+    """Collection steps/s with --rerun serve against without (RG, one network, 66x200), and
+    the serving side's memory after a 1,200 s drive."""
+    from rgdagger.collect.session import DriveJob, run_drive
+    from rgdagger.config import load_config
+    from rgdagger.view.live import DEFAULT_MEMORY_LIMIT, LiveView
+
+    del one_network_ckpt  # the loaded novice; run_drive loads its own from the file
+    ckpt = Path(tmp) / "one.safetensors"
+    cfg = load_config(overrides=["tracks.train_tracks=2", "tracks.train_seconds=60"])
+    job = DriveJob("rg", 1, "train", ckpt)
+    out = Path(tmp) / "drive.mcap"
+    quiet = dict(announce=lambda line: None)
+    live = LiveView.open("serve", f"127.0.0.1:{_free_port()}", web_port=_free_port(), **quiet)
+    try:
+        run_drive(cfg, job, out, progress=False)  # warm-up
+        plain, watched = [], []
+        for _ in range(3 if quick else 5):  # alternating, so load drifts hit both alike
+            t0 = time.perf_counter()
+            steps = run_drive(cfg, job, out, progress=False).steps
+            plain.append(time.perf_counter() - t0)
+            t0 = time.perf_counter()
+            run_drive(cfg, job, out, progress=False, live=live)
+            watched.append(time.perf_counter() - t0)
+        failed = live.failed
+    finally:
+        live.close()
+    t_plain, t_live = statistics.median(plain), statistics.median(watched)
+    rows = [{
+        "bench": "collect", "metric": "rg with a 1 network, --rerun serve, steps/s",
+        "value": steps / t_live, "unit": "steps/s", "ratio": t_plain / t_live,
+        "bound": f"of the same collection without --rerun ({steps / t_plain:,.0f} steps/s; "
+                 f"goal >= 0.9){'; live view failed: ' + failed if failed else ''}",
+    }]  # fmt: skip
+    # the serving side after a 1,200 s drive (6,000 steps; the expert alone, as its data is
+    # the same as with a novice: one frame and the series per step)
+    cfg = load_config(overrides=["tracks.base_seconds=1200"])
+    live = LiveView.open("serve", f"127.0.0.1:{_free_port()}", web_port=_free_port(), **quiet)
+    try:
+        assert live.server is not None
+        idle = _rss_bytes(live.server.process.pid)
+        summary = run_drive(cfg, DriveJob("bc", 0), out, progress=False, live=live)
+        live.end_drive(True)
+        assert live.rec is not None
+        live.rec.flush(timeout_sec=30)
+        time.sleep(1.0)
+        held = _rss_bytes(live.server.process.pid)
+    finally:
+        live.close()
+    rrd = Path(tmp) / "drive.rrd"
+    from rgdagger.evaluate.replay import Sinks, replay_logs
+
+    replay_logs([out], Sinks(rrd=rrd))
+    rows.append({
+        "bench": "collect", "metric": f"--rerun serve: server memory after a "
+                                      f"{summary.steps * cfg.sim.dt:,.0f} s drive",
+        "value": held / 2**20, "unit": "MiB", "ratio": (held - idle) / rrd.stat().st_size,
+        "bound": f"x the drive's replay .rrd ({rrd.stat().st_size / 2**20:.1f} MiB); idle "
+                 f"server {idle / 2**20:.0f} MiB; limit {DEFAULT_MEMORY_LIMIT}",
+    })  # fmt: skip
+    return rows

@@ -26,6 +26,7 @@ from rgdagger.collect.rule_types import Decision, Rule, RuleContext, SignalsLike
 from rgdagger.collect.vehicle import VehicleState
 from rgdagger.collect.world import World
 from rgdagger.datasets.control import ExpertTime, control_switches, expert_time
+from rgdagger.datasets.imagecodec import FrameEncoder
 from rgdagger.datasets.log import DriveEvent, LogWriter, StepRecord
 from rgdagger.datasets.track import Track
 
@@ -129,7 +130,9 @@ class DriveObserver(Protocol):
 
     def begin_track(self, track: Track, track_index: int, sim_time: float) -> None: ...
 
-    def step(self, record: StepRecord, frame: np.ndarray) -> None: ...
+    def step(self, record: StepRecord, frame: np.ndarray | bytes) -> None:
+        """One step: its log record and its frame (with a log writer: the bytes it logs)."""
+        ...
 
     def end_track(self, sim_time: float) -> None: ...
 
@@ -203,6 +206,11 @@ class _Loop:
         state, signals = obs.state, obs.signals
         self.expert.reset(track, self.expert_rng)
         observer = self.observer
+        # watched and logged: the frame is encoded once, here, and both get the same bytes
+        encoder = None
+        if observer is not None and writer is not None:
+            cfg = writer.cfg
+            encoder = FrameEncoder(cfg.image_format, cfg.jpeg_quality, cfg.png_compression)
         if writer is not None:
             writer.begin_track(track, track_index, sim_offset)
         if observer is not None:
@@ -224,10 +232,11 @@ class _Loop:
                     track_index, track.track_id, self.step, track_steps, sim_time,
                     ctx, decision, applied, state, result.fall, self.clock(),
                 )  # fmt: skip
+                data = frame if encoder is None else encoder.encode(frame)
                 if writer is not None:
-                    _log_step(writer, record, frame, dt)
+                    _log_step(writer, record, data, dt)
                 if observer is not None:
-                    observer.step(record, frame)
+                    observer.step(record, data)
             expert_in_control = decision.expert_controls
             summary.add_step(track_index, decision, result.fall)
             track_falls += result.fall
@@ -331,7 +340,7 @@ def _step_record(
     )
 
 
-def _log_step(writer: LogWriter, record: StepRecord, frame: np.ndarray, dt: float) -> None:
+def _log_step(writer: LogWriter, record: StepRecord, frame: np.ndarray | bytes, dt: float) -> None:
     """Write the step and its frame; after a fall, the reset event at the step's end."""
     writer.write_step(record, frame)
     if record.fall:

@@ -7,7 +7,9 @@ and each track's start and end, and sends them through the replay's own producer
 and blueprint of a later ``rgdagger-evaluate replay`` of the same log.
 
 The drive never waits for the viewer. Steps are buffered and sent as one columnar batch every
-``flush_s`` seconds of wall time (at 5 Hz that is every step; at 500 steps/s about 50 steps);
+``flush_s`` seconds of wall time (at 5 Hz every step; at 500 steps/s about 100 steps: a batch
+costs about the same whatever its length, so the view's share of a step falls as the drive
+gets faster);
 sending only hands the batch to the Rerun SDK, whose own threads encode and transmit it. What a
 slow viewer cannot take, Rerun's memory limit drops on the viewer side (the server's
 ``--server-memory-limit`` for ``serve``, the viewer's ``--memory-limit`` for ``spawn``). A
@@ -141,7 +143,7 @@ class LiveView:
         server: Server | None = None,
         where: str = "the Rerun viewer",
         window_s: float | None = 30.0,
-        flush_s: float = 0.1,
+        flush_s: float = 0.2,
         max_batch: int = 512,
         path_every: int = 25,
         close_timeout_s: float = 2.0,
@@ -263,13 +265,17 @@ class LiveView:
         self._path_xy, self._path_ctrl, self._path_fall = [], [], []
         self._path_sent = 0
 
-    def step(self, record: StepRecord, frame: np.ndarray | None) -> None:
-        """One step as driven (after the log writer has it)."""
+    def step(self, record: StepRecord, frame: np.ndarray | bytes | None) -> None:
+        """One step as driven (after the log writer has it): its record and its frame, the
+        bytes the log got (an RGB array is encoded as the log would)."""
         if self.failed is not None or self._gone.is_set():
             self._check()
             return
         try:
-            blob = self._encoder.encode(frame) if frame is not None else None
+            if frame is None or isinstance(frame, bytes):
+                blob = frame
+            else:
+                blob = self._encoder.encode(frame)
         except Exception as exc:  # a frame the log writer would refuse too; not the view's job
             self._fail(f"frame of step {record.step}: {exc}")
             return
