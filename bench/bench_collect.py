@@ -140,6 +140,25 @@ def _rss_bytes(pid: int) -> int:
     return total
 
 
+def _cpu_seconds(pid: int) -> float:
+    """CPU seconds (user + system) of a process and its children so far (Linux /proc)."""
+    import os
+
+    total, todo = 0.0, [pid]
+    while todo:
+        p = todo.pop()
+        try:
+            with open(f"/proc/{p}/stat") as fh:
+                fields = fh.read().rsplit(")", 1)[1].split()
+            total += (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+            for task in os.listdir(f"/proc/{p}/task"):
+                with open(f"/proc/{p}/task/{task}/children") as fh:
+                    todo += [int(c) for c in fh.read().split()]
+        except OSError:
+            continue
+    return total
+
+
 def _free_port() -> int:
     import socket
 
@@ -162,25 +181,36 @@ def live_rows(quick: bool, tmp: str, one_network_ckpt) -> list[dict]:
     out = Path(tmp) / "drive.mcap"
     quiet = dict(announce=lambda line: None)
     live = LiveView.open("serve", f"127.0.0.1:{_free_port()}", web_port=_free_port(), **quiet)
+    assert live.server is not None
+    server = live.server.process.pid
     try:
         run_drive(cfg, job, out, progress=False)  # warm-up
-        plain, watched = [], []
+        plain, watched, cpu_plain, cpu_watched, sending = [], [], [], [], []
         for _ in range(3 if quick else 5):  # alternating, so load drifts hit both alike
-            t0 = time.perf_counter()
+            c0, t0 = time.process_time(), time.perf_counter()
             steps = run_drive(cfg, job, out, progress=False).steps
             plain.append(time.perf_counter() - t0)
-            t0 = time.perf_counter()
+            cpu_plain.append(time.process_time() - c0)
+            s0, c0, t0 = _cpu_seconds(server), time.process_time(), time.perf_counter()
+            sent = live.send_seconds
             run_drive(cfg, job, out, progress=False, live=live)
             watched.append(time.perf_counter() - t0)
+            sending.append((live.send_seconds - sent) / watched[-1])
+            # the drive's process (its threads: the SDK's too) and the server it feeds
+            cpu_watched.append(time.process_time() - c0 + _cpu_seconds(server) - s0)
         failed = live.failed
     finally:
         live.close()
     t_plain, t_live = statistics.median(plain), statistics.median(watched)
+    c_plain, c_live = statistics.median(cpu_plain), statistics.median(cpu_watched)
     rows = [{
         "bench": "collect", "metric": "rg with a 1 network, --rerun serve, steps/s",
         "value": steps / t_live, "unit": "steps/s", "ratio": t_plain / t_live,
         "bound": f"of the same collection without --rerun ({steps / t_plain:,.0f} steps/s; "
-                 f"goal >= 0.9){'; live view failed: ' + failed if failed else ''}",
+                 f"goal >= 0.9); CPU per step {c_live / steps * 1e3:.2f} ms (drive + server) vs "
+                 f"{c_plain / steps * 1e3:.2f} ms: {c_plain / c_live:.2f}; sending took "
+                 f"{statistics.median(sending):.1%} of the drive's time"
+                 f"{'; live view failed: ' + failed if failed else ''}",
     }]  # fmt: skip
     # the serving side after a 1,200 s drive (6,000 steps; the expert alone, as its data is
     # the same as with a novice: one frame and the series per step)

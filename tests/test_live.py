@@ -102,7 +102,7 @@ def test_live_stream_shows_what_the_replay_of_its_log_shows(tmp_path, tiny_cfg, 
     log, live_rrd, replay_rrd = tmp_path / "drive.mcap", tmp_path / "live.rrd", tmp_path / "r.rrd"
     # tiny batches and path updates: many sends must add up to the replay's one
     summary, live = _live_drive(tiny_cfg, job, log, live_rrd, flush_s=0.0, max_batch=7,
-                                path_every=5)  # fmt: skip
+                                max_share=1.0, path_every=5)  # fmt: skip
     assert live.failed is None and live.steps_sent == summary.steps == 60
     assert live.batches >= 60 // 7
     replay_logs([log], Sinks(rrd=replay_rrd), batch_steps=512)
@@ -144,7 +144,8 @@ def test_a_viewer_that_goes_away_mid_drive_is_a_warning(tmp_path, tiny_cfg, sing
     run_drive(tiny_cfg, job, plain, progress=False, clock=_clock())
     lines: list[str] = []
     live = LiveView.open("serve", f"127.0.0.1:{_free_port()}", web_port=_free_port(),
-                         announce=lines.append, watch_s=0.05, flush_s=0.0)  # fmt: skip
+                         announce=lines.append, watch_s=0.05, flush_s=0.0,
+                         max_share=1.0)  # fmt: skip
     assert "127.0.0.1" in lines[0] and "http://127.0.0.1:" in lines[0]
     server = live.server
     assert server is not None and server.bind == "127.0.0.1"

@@ -7,9 +7,10 @@ and each track's start and end, and sends them through the replay's own producer
 and blueprint of a later ``rgdagger-evaluate replay`` of the same log.
 
 The drive never waits for the viewer. Steps are buffered and sent as one columnar batch every
-``flush_s`` seconds of wall time (at 5 Hz every step; at 500 steps/s about 100 steps: a batch
-costs about the same whatever its length, so the view's share of a step falls as the drive
-gets faster);
+``flush_s`` seconds of wall time (at 5 Hz every step; at 500 steps/s about 100 steps), or
+later when sending took long: a batch costs about the same whatever its length (a few ms, one
+``send_columns`` per entity), so the view waits 1/``max_share`` (20) times the last send's cost
+before the next and takes at most about 5% of the drive's time;
 sending only hands the batch to the Rerun SDK, whose own threads encode and transmit it. What a
 slow viewer cannot take, Rerun's memory limit drops on the viewer side (the server's
 ``--server-memory-limit`` for ``serve``, the viewer's ``--memory-limit`` for ``spawn``). A
@@ -117,9 +118,12 @@ class LiveView:
 
     ``sinks`` makes the recording's sinks (called once per drive: a bridge may start a drive
     again with its next client); ``alive`` says whether the viewer is still there (polled by
-    the watchdog; None: not watched); ``server`` is stopped on :meth:`close`. ``flush_s``: the
-    longest a step waits before it is sent; ``path_every``: steps between re-sends of the
-    path of the track being driven. ``clock``: wall clock of the batching (monotonic s).
+    the watchdog; None: not watched); ``server`` is stopped on :meth:`close`. ``flush_s``: how
+    long steps gather before they are sent; ``max_share``: the most of the drive's wall time
+    the sending may take (after a send that took c seconds, the next waits at least
+    c / max_share: on a loaded machine batches grow instead of the drive slowing);
+    ``max_batch``: steps that are sent at once whatever the time; ``path_every``: steps between
+    re-sends of the path of the track being driven. ``clock``: wall clock of the batching.
     """
 
     meta: RunMetadata | None
@@ -144,7 +148,8 @@ class LiveView:
         where: str = "the Rerun viewer",
         window_s: float | None = 30.0,
         flush_s: float = 0.2,
-        max_batch: int = 512,
+        max_share: float = 0.05,
+        max_batch: int = 4096,
         path_every: int = 25,
         close_timeout_s: float = 2.0,
         watch_s: float = 0.5,
@@ -156,6 +161,7 @@ class LiveView:
         self.where = where
         self.window_s = window_s
         self.flush_s = flush_s
+        self.max_share = max_share
         self.max_batch = max(1, int(max_batch))
         self.path_every = max(1, int(path_every))
         self.close_timeout_s = close_timeout_s
@@ -167,6 +173,9 @@ class LiveView:
         """Why the view stopped sending (the viewer went away, an error), else None."""
         self.steps_sent = 0
         self.batches = 0
+        self.send_seconds = 0.0
+        """Wall time spent sending (the view's cost to the drive)."""
+        self._wait = flush_s
         self._gone = threading.Event()
         self._stop = threading.Event()
         self._watchdog: threading.Thread | None = None
@@ -290,7 +299,8 @@ class LiveView:
         if record.step in self._alert_steps:
             self._alert_steps.discard(record.step)
             self._texts.append((record.step, record.sim_time, ALERT_TEXT, ALERT_STYLE))
-        if len(self._rows) >= self.max_batch or self._clock() - self._last_flush >= self.flush_s:
+        waited = self._clock() - self._last_flush
+        if len(self._rows) >= self.max_batch or waited >= self._wait:
             self._flush()
 
     def event(self, event: DriveEvent) -> None:
@@ -350,16 +360,20 @@ class LiveView:
 
     def _flush(self, final_path: bool = False) -> None:
         """Send the buffered steps, frames, events and (when due) the path."""
-        self._last_flush = self._clock()
+        start = self._clock()
         rows, blobs, events, texts = self._rows, self._blobs, self._events, self._texts
         self._steps_total += len(rows)
         self._rows, self._blobs, self._events, self._texts = [], [], [], []
         if self.out is None or self.failed is not None:
+            self._last_flush = start
             return
         if self._gone.is_set():
             self._check()
             return
         self._guard(lambda: self._send(rows, blobs, events, texts, final_path))
+        self._last_flush = end = self._clock()
+        self.send_seconds += end - start
+        self._wait = max(self.flush_s, (end - start) / self.max_share)
 
     def _send(self, rows, blobs, events, texts, final_path: bool) -> None:
         out = self.out
