@@ -213,29 +213,34 @@ def live_rows(quick: bool, tmp: str, one_network_ckpt) -> list[dict]:
                  f"{'; live view failed: ' + failed if failed else ''}",
     }]  # fmt: skip
     # the serving side after a 1,200 s drive (6,000 steps; the expert alone, as its data is
-    # the same as with a novice: one frame and the series per step)
+    # the same as with a novice: one frame and the series per step), with the default limit
+    # and with a small one (the server drops the oldest data beyond it)
     cfg = load_config(overrides=["tracks.base_seconds=1200"])
-    live = LiveView.open("serve", f"127.0.0.1:{_free_port()}", web_port=_free_port(), **quiet)
-    try:
-        assert live.server is not None
-        idle = _rss_bytes(live.server.process.pid)
-        summary = run_drive(cfg, DriveJob("bc", 0), out, progress=False, live=live)
-        live.end_drive(True)
-        assert live.rec is not None
-        live.rec.flush(timeout_sec=30)
-        time.sleep(1.0)
-        held = _rss_bytes(live.server.process.pid)
-    finally:
-        live.close()
-    rrd = Path(tmp) / "drive.rrd"
     from rgdagger.evaluate.replay import Sinks, replay_logs
 
-    replay_logs([out], Sinks(rrd=rrd))
-    rows.append({
-        "bench": "collect", "metric": f"--rerun serve: server memory after a "
-                                      f"{summary.steps * cfg.sim.dt:,.0f} s drive",
-        "value": held / 2**20, "unit": "MiB", "ratio": (held - idle) / rrd.stat().st_size,
-        "bound": f"x the drive's replay .rrd ({rrd.stat().st_size / 2**20:.1f} MiB); idle "
-                 f"server {idle / 2**20:.0f} MiB; limit {DEFAULT_MEMORY_LIMIT}",
-    })  # fmt: skip
+    rrd = Path(tmp) / "drive.rrd"
+    for limit in (DEFAULT_MEMORY_LIMIT, "16MiB"):
+        live = LiveView.open("serve", f"127.0.0.1:{_free_port()}", web_port=_free_port(),
+                             memory_limit=limit, **quiet)  # fmt: skip
+        try:
+            assert live.server is not None
+            idle = _rss_bytes(live.server.process.pid)
+            summary = run_drive(cfg, DriveJob("bc", 0), out, progress=False, live=live)
+            assert live.rec is not None
+            live.rec.flush(timeout_sec=30)
+            time.sleep(1.0)
+            held = _rss_bytes(live.server.process.pid)
+        finally:
+            live.close()
+        if not rrd.exists():
+            replay_logs([out], Sinks(rrd=rrd))
+        size = rrd.stat().st_size
+        rows.append({
+            "bench": "collect",
+            "metric": f"--rerun serve: server memory after a {summary.steps * cfg.sim.dt:,.0f} s "
+                      f"drive, limit {limit}",
+            "value": held / 2**20, "unit": "MiB", "ratio": (held - idle) / size,
+            "bound": f"x the drive's replay .rrd ({size / 2**20:.1f} MiB) above the idle "
+                     f"server ({idle / 2**20:.0f} MiB RSS)",
+        })  # fmt: skip
     return rows
