@@ -11,7 +11,8 @@ into the ordinary collection loop through its three hooks (``rgdagger-collect --
 - ``session.wrap_rule``: wraps the decision rule. While the take-over key is held (or latched)
   the human drives, HG-DAgger style, whatever the rule says; the rule still decides every step
   (its draws and inputs are logged as usual). When the rule itself hands control to the human,
-  the window flashes "TAKE OVER" and a short beep sounds.
+  the window flashes "TAKE OVER" and a short beep sounds (and ``session.on_alert``, when set,
+  gets the step: ``--rerun`` shows it as an event).
 
 Sign convention: steering > 0 turns left (``rgdagger.collect.human_input``, the wheel and the
 gamepad axis).
