@@ -305,7 +305,8 @@ class LiveView:
 
     def event(self, event: DriveEvent) -> None:
         """An event the log writer wrote (its ``on_event``)."""
-        self._events.append(event)
+        if self.failed is None:
+            self._events.append(event)
 
     def alert(self, step: int) -> None:
         """A live human's TAKE OVER alert at ``step`` (the step being decided)."""
