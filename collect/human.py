@@ -11,7 +11,8 @@ into the ordinary collection loop through its three hooks (``rgdagger-collect --
 - ``session.wrap_rule``: wraps the decision rule. While the take-over key is held (or latched)
   the human drives, HG-DAgger style, whatever the rule says; the rule still decides every step
   (its draws and inputs are logged as usual). When the rule itself hands control to the human,
-  the window flashes "TAKE OVER" and a short beep sounds.
+  the window flashes "TAKE OVER" and a short beep sounds (and ``session.on_alert``, when set,
+  gets the step: ``--rerun`` shows it as an event).
 
 Sign convention: steering > 0 turns left (``rgdagger.collect.human_input``, the wheel and the
 gamepad axis).
@@ -151,6 +152,8 @@ class LiveSession:
         """Falls so far (predicted from the applied steering, as the simulator does)."""
         self.alerts: list[int] = []
         """Steps at which the rule handed control to the human (the takeover alert fired)."""
+        self.on_alert: Callable[[int], None] | None = None
+        """Called with the step of each TAKE OVER alert (a live Rerun view shows it)."""
         self.beeps = 0
         """Alert beeps actually played (0 without an audio device)."""
         self.forced_steps = 0
@@ -254,6 +257,8 @@ class LiveSession:
         if by_rule and not self._prev_by_rule:
             self.alerts.append(self.step)
             self._alert()
+            if self.on_alert is not None:
+                self.on_alert(self.step)
         self._prev_by_rule = by_rule
         self.forced_steps += forced
         self.controller = "human (key)" if forced else "human (rule)" if by_rule else "novice"
