@@ -43,7 +43,7 @@ from typing import ClassVar
 
 import numpy as np
 
-from rgdagger.algorithms import ALGORITHMS, TEST_DRIVE, Algorithm
+from rgdagger.algorithms import ALGORITHMS, TEST_DRIVE, Algorithm, split_variant
 from rgdagger.collect.rule_arrays import first_bad
 from rgdagger.collect.rule_types import (
     NO_INPUTS,
@@ -198,16 +198,19 @@ class EnsembleDAgger(Rule):
         return controls, queried, {"discrepancy": discrepancy, "doubt": var}
 
 
-def _rg_probability(signals: SignalsLike) -> float:
+def _rg_probability(signals: SignalsLike, scale: float = 1.0) -> float:
+    """min(1, scale · max(signalLane, signalOrient)); scale 1 gives the larger signal as is."""
     lane = _probability("signal_lane", signals.signal_lane)
     orient = _probability("signal_orient", signals.signal_orient)
-    return lane if lane >= orient else orient
+    p = lane if lane >= orient else orient
+    return p if scale == 1.0 else min(1.0, scale * p)
 
 
-def _rg_probability_arrays(steps: StepArrays) -> np.ndarray:
+def _rg_probability_arrays(steps: StepArrays, scale: float = 1.0) -> np.ndarray:
     lane = _probability_column(steps, "signal_lane")
     orient = _probability_column(steps, "signal_orient")
-    return np.maximum(lane, orient)
+    p = np.maximum(lane, orient)
+    return p if scale == 1.0 else np.minimum(1.0, scale * p)
 
 
 @dataclass(frozen=True, slots=True)
@@ -215,17 +218,24 @@ class RGDAgger(Rule):
     """Thesis Algorithm 4: the expert drives when z ≤ signalLane or z ≤ signalOrient.
 
     "z ≤ a or z ≤ b" is "z ≤ max(a, b)", logged as ``p``. The expert is queried only then.
+    ``scale`` (``rules.rg_scale``) scales both probability tables at once, clipped at 1:
+    p = min(1, scale · max(a, b)), the one knob an expert-time budget sets (1: the tables).
     """
 
+    scale: float = 1.0
     spec: ClassVar[Algorithm] = ALGORITHMS["rg"]
     draws_per_step: ClassVar[int] = 1
+
+    @classmethod
+    def from_config(cls, cfg: RulesConfig) -> RGDAgger:
+        return cls(scale=cfg.rg_scale)
 
     def decide(
         self, ctx: RuleContext, query_expert: Callable[[], float], rng: UniformSource
     ) -> Decision:
         """Draw z (every step), hand control over when z ≤ p (p > 0)."""
         self._mean(ctx)
-        p = _rg_probability(ctx.signals)
+        p = _rg_probability(ctx.signals, self.scale)
         z = float(rng.random())
         if _hits(z, p):
             return Decision(True, True, _ask(query_expert), RuleInputs(z=z, p=p))
@@ -234,7 +244,7 @@ class RGDAgger(Rule):
     def decide_arrays(
         self, steps: StepArrays, expert: np.ndarray, z: np.ndarray, starts: np.ndarray
     ) -> RuleArrays:
-        p = _rg_probability_arrays(steps)
+        p = _rg_probability_arrays(steps, self.scale)
         controls = _hits_arrays(z, p)
         return controls, controls, {"z": z, "p": p}
 
@@ -342,20 +352,22 @@ class RGDoubtDAgger(Rule):
     """RG-DAgger with doubt (the thesis's future work, chapter 6).
 
     p = max(signalLane, signalOrient) is scaled by the novice's unfamiliarity with the state,
-    ``f = max(floor, min(1, var / doubt_scale))``, and the expert drives when z ≤ p·f. A state
+    ``f = max(floor, min(1, var / doubt_scale))``, and the expert drives when z ≤ p·f
+    (p with RG-DAgger's ``scale``: min(1, scale · max(signals))). A state
     the novice has learned (low variance) stops handing control over. A missing variance is an
     error, not a silent fall-back to plain RG: use ``rg`` for a single network.
     """
 
     doubt_scale: float = 0.02
     floor: float = 0.0
+    scale: float = 1.0
     spec: ClassVar[Algorithm] = ALGORITHMS["rg_doubt"]
     needs_novice_variance: ClassVar[bool] = True
     draws_per_step: ClassVar[int] = 1
 
     @classmethod
     def from_config(cls, cfg: RulesConfig) -> RGDoubtDAgger:
-        return cls(doubt_scale=cfg.doubt_scale, floor=cfg.doubt_floor)
+        return cls(doubt_scale=cfg.doubt_scale, floor=cfg.doubt_floor, scale=cfg.rg_scale)
 
     def familiarity_factor(self, var: float) -> float:
         """f = max(floor, min(1, var / doubt_scale))."""
@@ -367,7 +379,7 @@ class RGDoubtDAgger(Rule):
         """Draw z (every step), hand control over when z ≤ p·f (p·f > 0)."""
         self._mean(ctx)
         var = self._var(ctx)
-        p = _rg_probability(ctx.signals) * self.familiarity_factor(var)
+        p = _rg_probability(ctx.signals, self.scale) * self.familiarity_factor(var)
         z = float(rng.random())
         inputs = RuleInputs(z=z, doubt=var, p=p)
         if _hits(z, p):
@@ -379,7 +391,7 @@ class RGDoubtDAgger(Rule):
     ) -> RuleArrays:
         var = steps.novice_var
         factor = np.maximum(self.floor, np.minimum(1.0, var / self.doubt_scale))
-        p = _rg_probability_arrays(steps) * factor
+        p = _rg_probability_arrays(steps, self.scale) * factor
         controls = _hits_arrays(z, p)
         return controls, controls, {"z": z, "doubt": var, "p": p}
 
@@ -420,9 +432,12 @@ RULES: dict[str, type[Rule]] = {
 
 
 def make_rule(name: str, cfg: RulesConfig | None = None) -> Rule:
-    """The rule called ``name`` with its hyperparameters from ``cfg`` (defaults: Table 3.1)."""
+    """The rule called ``name`` with its hyperparameters from ``cfg`` (defaults: Table 3.1).
+
+    A budget variant's name (``ensemble@10``) gives its algorithm's rule: the variant's
+    thresholds come from its config (the calibration's ``[rules]`` fragment), not its name."""
     try:
-        cls = RULES[name]
+        cls = RULES[split_variant(name)[0] if isinstance(name, str) else name]
     except (KeyError, TypeError):
         raise ConfigError(
             f"unknown decision rule {name!r}; known rules: {', '.join(RULES)}"

@@ -207,7 +207,9 @@ def _filter_args(p: argparse.ArgumentParser) -> None:
 
 
 def _config_tables(args: argparse.Namespace) -> dict:
-    data = configlib.read_toml(args.config) if args.config else {}
+    data: dict = {}
+    for path in configlib.config_paths(args.config):  # --config given more than once: merged
+        data = configlib.merge(data, configlib.read_toml(path))
     tables = {k: dict(data.get(k, {})) for k in ("select", "build")}
     for text in args.overrides:
         key, value = configlib.parse_override(text)

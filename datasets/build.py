@@ -50,6 +50,7 @@ import numpy as np
 import polars as pl
 
 from rgdagger import __version__, configlib
+from rgdagger.algorithms import split_variant
 from rgdagger.config.datasets import BuildConfig, SelectConfig
 from rgdagger.datasets.bootstrap import Bootstrap, make_bootstrap
 from rgdagger.datasets.build_result import BuildResult, BuildWarning
@@ -280,7 +281,8 @@ def _dataset_info(
 
 
 def _warn_algorithms(logs: Sequence[LogSummary], name: str) -> None:
-    other = [s for s in logs if s.iteration > 0 and s.kind == "train" and s.algorithm != name]
+    other = [s for s in logs if s.iteration > 0 and s.kind == "train"
+             and split_variant(s.algorithm)[0] != name]  # a budget variant is its algorithm's  # fmt: skip
     if other:
         names = ", ".join(f"{s.file} ({s.algorithm})" for s in other)
         warnings.warn(

@@ -243,6 +243,55 @@ def pl_basename(table):
     )
 
 
+# --- calibrate --------------------------------------------------------------------------------
+def _calibrate_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("logs", nargs="+", metavar="LOG", help="logs (or folders) to calibrate on")
+    p.add_argument(
+        "--rule", action="append", required=True, metavar="NAME",
+        help=f"the rule to calibrate ({', '.join(RULES)}; repeatable)",
+    )  # fmt: skip
+    p.add_argument(
+        "--budget", type=float, required=True, metavar="F",
+        help="share of the steps the expert should control (t_full / drive time), e.g. 0.1",
+    )  # fmt: skip
+    p.add_argument(
+        "--iteration", type=int, default=None, metavar="N",
+        help="the DAgger iteration the values are for (Vanilla's β_N; default: the logs')",
+    )  # fmt: skip
+    p.add_argument(
+        "--novice", type=Path, default=None, metavar="CKPT",
+        help="score this novice on the logged frames instead of the logged novice outputs",
+    )  # fmt: skip
+    p.add_argument(
+        "--out", type=Path, default=None, metavar="FILE.toml",
+        help="write the [rules] fragment here, and FILE.md / FILE.csv beside it "
+        "(default: the fragment on stdout, the table on stderr)",
+    )  # fmt: skip
+
+
+def _calibrate_run(args: argparse.Namespace) -> int:
+    from rgdagger.datasets.index import find_logs  # cv2, mcap: the log reader
+    from rgdagger.evaluate.calibrate import calibrate_logs, fragment_text, write_calibration
+    from rgdagger.evaluate.tables import frame_markdown  # matplotlib: the plots
+
+    cfg = load_config(args.config, args.overrides)
+    logs = find_logs(args.logs, include_partial=False)
+    run = calibrate_logs(
+        logs, args.rule, args.budget, cfg, iteration=args.iteration, novice=args.novice
+    )
+    text = fragment_text(run, logs, args.budget)
+    table = frame_markdown(run.table.drop("note"))
+    cost = ", ".join(f"{k} {v:.2f} s" for k, v in run.seconds.items())
+    if args.out is None:
+        print(table, file=sys.stderr, end="")
+        print(text, end="")
+    else:
+        written = write_calibration(run, args.out, text)
+        print(table, end="")
+        print(f"{', '.join(map(str, written))} ({cost})")
+    return 0
+
+
 COMMANDS: dict[str, Subcommand] = {
     "drive": Subcommand(
         "drive a model on the held-out test track(s); log it", _drive_args, _drive_run, True
@@ -254,6 +303,12 @@ COMMANDS: dict[str, Subcommand] = {
         "what another rule or novice would have done on logged drives",
         _rescore_args,
         _rescore_run,
+        True,
+    ),
+    "calibrate": Subcommand(
+        "a rule's thresholds for an expert-time budget, from logs ([rules] TOML + table)",
+        _calibrate_args,
+        _calibrate_run,
         True,
     ),
     "replay": Subcommand(

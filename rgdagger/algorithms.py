@@ -53,3 +53,40 @@ TEST_DRIVE = Algorithm("test", "Test drive", label_steps="queried")
 
 BASE = "base"
 """The expert-only iteration 0 (D0 and pi_0), shared by every algorithm of a seed."""
+
+CALIBRATED: tuple[str, ...] = ("vanilla", "ensemble", "rg", "safe", "rg_doubt")
+"""Algorithms with a threshold that an expert-time budget can set (``rgdagger-evaluate
+calibrate``, ``rules.target_rate``, ``experiment.budgets``). Behavior Cloning has none (the
+expert always drives) and HG-DAgger's gate is the expert's own judgement, not a rule's."""
+
+VARIANT_SEP = "@"
+"""``ensemble@10``: Ensemble DAgger calibrated to 10% expert time, a variant of its own."""
+
+
+def budget_variant(algorithm: str, budget: float) -> str:
+    """The variant name of ``algorithm`` at ``budget`` (a fraction): ``ensemble@10`` for 0.1.
+
+    The budget is spelled in percent without a ``%`` sign, because the name is also the runs
+    folder, and ``%`` in a make target makes a pattern rule."""
+    percent = f"{budget * 100:.6g}"
+    return f"{algorithm}{VARIANT_SEP}{percent}"
+
+
+def split_variant(name: str) -> tuple[str, float | None]:
+    """(algorithm, budget fraction or None) of a name: ``ensemble@10`` -> (ensemble, 0.1)."""
+    base, sep, percent = name.partition(VARIANT_SEP)
+    if not sep:
+        return name, None
+    try:
+        return base, float(percent) / 100.0
+    except ValueError:
+        return name, None
+
+
+def algorithm_of(name: str) -> Algorithm | None:
+    """The algorithm of a name or a budget variant (its title gains " @10%"); None if unknown."""
+    base, budget = split_variant(name)
+    spec = ALGORITHMS.get(base)
+    if spec is None or budget is None:
+        return spec
+    return Algorithm(name, f"{spec.title} @{budget * 100:.6g}%", spec.variant, spec.label_steps)

@@ -24,8 +24,10 @@ def add_common_args(parser: argparse.ArgumentParser, *, config: bool = True) -> 
     )
     if config:
         parser.add_argument(
-            "--config", metavar="FILE", default=None, help="TOML config (defaults built in)"
-        )
+            "--config", metavar="FILE", default=None, action="append",
+            help="TOML config (defaults built in); repeatable: a later file (e.g. the [rules] "
+            "fragment of `rgdagger-evaluate calibrate`) is merged over the earlier ones",
+        )  # fmt: skip
         parser.add_argument(
             "--set",
             dest="overrides",

@@ -210,18 +210,35 @@ def merge(base: Mapping[str, Any], extra: Mapping[str, Any]) -> dict[str, Any]:
     return out
 
 
-def load(cls: type[T], path: str | Path | None = None, overrides: Sequence[str] = ()) -> T:
-    """Defaults, then the TOML file, then ``--set`` overrides, checked against ``cls``."""
-    data: dict[str, Any] = to_dict(cls()) if path is None else read_toml(path)
-    if path is not None:
-        data = merge(to_dict(cls()), data)
+ConfigPaths = str | Path | Sequence[str | Path] | None
+"""One config file, several (merged in order, the later over the earlier: ``--config`` given
+more than once), or none."""
+
+
+def config_paths(path: ConfigPaths) -> list[Path]:
+    """``path`` as a list of files (empty: the built-in defaults alone)."""
+    if path is None:
+        return []
+    if isinstance(path, (str, Path)):
+        return [Path(path)]
+    return [Path(p) for p in path]
+
+
+def load(cls: type[T], path: ConfigPaths = None, overrides: Sequence[str] = ()) -> T:
+    """Defaults, then the TOML file(s) in order, then ``--set`` overrides, checked against
+    ``cls``."""
+    paths = config_paths(path)
+    data: dict[str, Any] = to_dict(cls())
+    for p in paths:
+        data = merge(data, read_toml(p))
     for text in overrides:
         key, value = parse_override(text)
         _set_dotted(data, key, value)
     try:
         return from_dict(cls, data, where="")
     except ConfigError as exc:
-        raise ConfigError(f"{path if path is not None else 'config'}: {exc}") from None
+        where = " + ".join(map(str, paths)) if paths else "config"
+        raise ConfigError(f"{where}: {exc}") from None
 
 
 def replace(obj: T, **changes: Any) -> T:

@@ -30,7 +30,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from rgdagger.algorithms import ALGORITHMS, BASE, NoviceVariant
+from rgdagger.algorithms import ALGORITHMS, BASE, CALIBRATED, NoviceVariant, budget_variant
 from rgdagger.atomic import atomic_write
 from rgdagger.cli import add_common_args, run_main
 from rgdagger.config import Config, config_dict, load_config
@@ -81,6 +81,8 @@ def plan(cfg: Config, config_path: str) -> Plan:
         base = planner.base_targets(seed)
         for algo in _chain_order(cfg.experiment.algorithms):
             planner.iteration_targets(seed, algo, base)
+            for budget in cfg.experiment.budgets if algo in CALIBRATED else ():
+                planner.iteration_targets(seed, algo, base, budget=budget)
     planner.report_target()
     planner.replay_targets()
     return planner.plan()
@@ -133,23 +135,48 @@ class _Planner:
         }
         return _Base(drive, f"{base}/data", novices)
 
-    def iteration_targets(self, seed: int, algo: str, base: _Base) -> None:
+    def iteration_targets(
+        self, seed: int, algo: str, base: _Base, budget: float | None = None
+    ) -> None:
         """One algorithm's chain: pi_0 is tested (iteration 0); iteration i drives with
         pi_{i-1} and the algorithm's rule, aggregates D_i from every drive so far, trains
-        pi_i on it (warm-started from pi_{i-1}) and tests pi_i."""
+        pi_i on it (warm-started from pi_{i-1}) and tests pi_i. With an expert-time
+        ``budget`` (the variant ``algo@<percent>``) or ``rules.target_rate``, the rule's
+        thresholds of iteration i are calibrated first (``calib.toml``) from the previous
+        drive, scored by pi_{i-1}, and layered over the config of the drive."""
         variant = ALGORITHMS[algo].variant
+        name = budget_variant(algo, budget) if budget is not None else algo
+        if budget is None and algo in CALIBRATED and self.cfg.rules.target_rate > 0:
+            budget = self.cfg.rules.target_rate
         novice, data_dir, logs = base.novices[variant], base.data, [base.drive]
-        self.test_drive(seed, algo, 0, novice)
+        self.test_drive(seed, name, 0, novice)
         for i in range(1, self.cfg.experiment.iterations + 1):
-            d = self.iteration_dir(seed, algo, i)
+            d = self.iteration_dir(seed, name, i)
+            extra = ""
+            if budget is not None:
+                calib = self.calibration(f"{d}/calib.toml", logs[-1], algo, budget, i, novice)
+                extra = f"--config {calib} --set rules.target_rate={budget!r}"
             drive = self.drive(
-                seed, f"{d}/drive.mcap", "rgdagger.collect", i, "drives", algo=algo, novice=novice
-            )
+                seed, f"{d}/drive.mcap", "rgdagger.collect", i, "drives", algo=name,
+                novice=novice, extra=extra,
+            )  # fmt: skip
             logs.append(drive)
             data_json = self.data(seed, f"{d}/data", logs, algo, reuse=data_dir)
             novice = self.novice(seed, f"{d}/novice.safetensors", data_json, variant, init=novice)
             data_dir = f"{d}/data"
-            self.test_drive(seed, algo, i, novice)
+            self.test_drive(seed, name, i, novice)
+
+    def calibration(
+        self, out: str, log: str, algo: str, budget: float, i: int, novice: str
+    ) -> str:
+        """Iteration i's ``[rules]`` fragment for ``budget``: the previous drive ``log``
+        scored by pi_{i-1} (``novice``) where the rule reads novice outputs."""
+        scored = ALGORITHMS[algo].variant != "single"  # ensemble, safe and rg_doubt read it
+        flags = f" --novice {novice}" if scored else ""
+        deps = (log, self.stamps["drive"]) + ((novice,) if scored else ())
+        cmd = (f"{PY} -m rgdagger.evaluate calibrate {log} --rule {algo} --budget {budget!r} "
+               f"--iteration {i}{flags} --config {self.conf} --out $@")  # fmt: skip
+        return self.add(Target(out, deps, cmd))
 
     def test_drive(self, seed: int, algo: str, i: int, novice: str) -> str:
         """pi_i on the held-out test track: a target of iter-<algo>-<i> and experiment."""
@@ -184,13 +211,16 @@ class _Planner:
     # --- one target of each kind ----------------------------------------------------------------
     def drive(
         self, seed: int, out: str, command: str, iteration: int, *aliases: str,
-        algo: str | None = None, novice: str | None = None,
+        algo: str | None = None, novice: str | None = None, extra: str = "",
     ) -> str:  # fmt: skip
         """A drive's log, made by ``command`` (a collection or a test drive) with the novice
-        ``novice`` (none: the expert drives alone), listed under ``aliases``."""
+        ``novice`` (none: the expert drives alone), listed under ``aliases``; ``extra``: more
+        flags (a calibrated drive's ``--config calib.toml``, a dependency too)."""
         flags = ([f"--algo {algo}"] if algo else []) + [f"--iteration {iteration}"]
         flags += [f"--novice {novice}"] if novice else []
-        deps = ((novice,) if novice else ()) + (self.stamps["drive"],)
+        flags += [extra] if extra else []
+        calib = tuple(w for w in extra.split() if w.endswith("calib.toml"))
+        deps = ((novice,) if novice else ()) + calib + (self.stamps["drive"],)
         cmd = f"{PY} -m {command} {self.common(seed)} {' '.join(flags)} --out $@ {QUIET}"
         return self.add(Target(out, deps, cmd), *aliases)
 
@@ -294,10 +324,10 @@ def makefile_main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--out", type=Path, default=None, help="where to write the rules")
     add_common_args(parser)
     args = parser.parse_args(argv)
-    if args.config is None:
-        raise ConfigError("--config FILE is required (e.g. configs/quick.toml)")
+    if args.config is None or len(args.config) != 1:
+        raise ConfigError("--config FILE is required, once (e.g. configs/quick.toml)")
     cfg = load_config(args.config, args.overrides)
-    p = plan(cfg, args.config)
+    p = plan(cfg, args.config[0])
     if args.action == "plan":
         for t in p.targets:
             print(t.path)

@@ -40,6 +40,11 @@ class ExperimentConfig:
     """Members of the ensemble novice (Ensemble DAgger, RG-doubt) and bootstrap draws."""
     runs_dir: str = "runs"
     """Where runs go: <runs_dir>/<config file stem>/seed_<s>/..."""
+    budgets: tuple[float, ...] = ()
+    """Expert-time budgets (shares of the drive time, e.g. [0.05, 0.1, 0.2]): every calibrated
+    algorithm (vanilla, ensemble, rg, safe, rg_doubt) also runs at each budget as a variant of
+    its own, ``<algo>@<percent>`` (ensemble@10), its thresholds set before every iteration from
+    the previous drive (see rules.target_rate)."""
 
     def __post_init__(self) -> None:
         unknown = [a for a in self.algorithms if a not in ALGORITHMS]
@@ -51,6 +56,11 @@ class ExperimentConfig:
             raise ValueError(f"experiment.iterations must be >= 0, got {self.iterations!r}")
         if len(set(self.seeds)) != len(self.seeds):
             raise ValueError(f"experiment.seeds must be distinct: {self.seeds}")
+        for b in self.budgets:
+            if not (isinstance(b, (int, float)) and 0.0 < b < 1.0):
+                raise ValueError(f"experiment.budgets: {b!r} is not a share in (0, 1)")
+        if len(set(self.budgets)) != len(self.budgets):
+            raise ValueError(f"experiment.budgets must be distinct: {self.budgets}")
         if not isinstance(self.ensemble_members, int) or self.ensemble_members < 2:
             raise ValueError("experiment.ensemble_members must be an integer >= 2")
 
@@ -91,9 +101,10 @@ class Config:
 
 
 def load_config(
-    path: str | Path | None = None, overrides: list[str] | tuple[str, ...] = ()
+    path: configlib.ConfigPaths = None, overrides: list[str] | tuple[str, ...] = ()
 ) -> Config:
-    """Built-in defaults, then ``path`` (TOML), then ``--set`` overrides."""
+    """Built-in defaults, then ``path`` (TOML; several files merge in order), then ``--set``
+    overrides."""
     return configlib.load(Config, path, overrides)
 
 

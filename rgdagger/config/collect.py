@@ -271,13 +271,23 @@ class RulesConfig:
     doubt_floor: float = 0.0
     """RG-doubt: smallest familiarity factor; the share of the RG probability kept even in the
     most familiar states (0: a state the novice is sure of never hands control over)."""
+    rg_scale: float = 1.0
+    """RG-DAgger and RG-doubt: one scale on the probLane/probOrient tables, p = min(1, rg_scale ·
+    max(signalLane, signalOrient)); the tables' shape is kept. 1: the tables as they are
+    (``rgdagger-evaluate calibrate`` sets it for an expert-time budget)."""
+    target_rate: float = 0.0
+    """Expert-time budget: the share of each drive's steps the expert should control. When
+    above 0, the experiment calibrates the rule's threshold before every iteration i >= 1 from
+    the previous drive (a calibration target, ``calib.toml``); 0: the thresholds above as set."""
 
     def __post_init__(self) -> None:
         for name in ("beta0", "lam", "hg_release", "safe_threshold", "doubt_floor"):
             v = getattr(self, name)
             if not (math.isfinite(v) and 0.0 <= v <= 1.0):
                 raise ValueError(f"rules.{name} must be in [0, 1], got {v!r}")
-        for name in ("tau", "chi", "hg_offset_m", "hg_heading_deg", "doubt_scale"):
+        if not (math.isfinite(self.target_rate) and 0.0 <= self.target_rate < 1.0):
+            raise ValueError(f"rules.target_rate must be in [0, 1), got {self.target_rate!r}")
+        for name in ("tau", "chi", "hg_offset_m", "hg_heading_deg", "doubt_scale", "rg_scale"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise ValueError(f"rules.{name} must be positive, got {v!r}")
