@@ -146,8 +146,7 @@ def _need(name: str, column: np.ndarray, rule: str, what: str) -> np.ndarray:
     missing = int(np.count_nonzero(np.isnan(column)))
     if missing:
         raise MissingInputs(
-            f"calibrate {rule}: the logs lack {name} at {missing} of {len(column)} steps "
-            f"({what})"
+            f"calibrate {rule}: the logs lack {name} at {missing} of {len(column)} steps ({what})"
         )
     return column
 
@@ -207,14 +206,14 @@ def calibrate(
         )  # fmt: skip
     if rule == "safe":
         p = _need("novice_p_unsafe", steps.novice_p_unsafe, rule, _P_UNSAFE)
-        k = int(round(budget * n))
+        k = round(budget * n)
         thr = threshold_above(p, k)
         thr = min(1.0, max(0.0, thr))
-        achieved = int(np.count_nonzero(p > thr))
+        hits = int(np.count_nonzero(p > thr))
         note = "the (k+1)-th largest P(unsafe), k = round(F·n)"
-        if achieved < k:
-            note += f"; tied values: {achieved} of the {k} steps wanted exceed it"
-        return Calibration(rule, budget, {"safe_threshold": thr}, achieved / n, n, note)
+        if hits < k:
+            note += f"; tied values: {hits} of the {k} steps wanted exceed it"
+        return Calibration(rule, budget, {"safe_threshold": thr}, hits / n, n, note)
     # rg, rg_doubt: the larger signal, scaled
     lane, orient = steps.signal_lane, steps.signal_orient
     for name, col in (("signal_lane", lane), ("signal_orient", orient)):

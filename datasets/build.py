@@ -281,8 +281,9 @@ def _dataset_info(
 
 
 def _warn_algorithms(logs: Sequence[LogSummary], name: str) -> None:
+    # a budget variant (rg@10) is its algorithm's
     other = [s for s in logs if s.iteration > 0 and s.kind == "train"
-             and split_variant(s.algorithm)[0] != name]  # a budget variant is its algorithm's  # fmt: skip
+             and split_variant(s.algorithm)[0] != name]  # fmt: skip
     if other:
         names = ", ".join(f"{s.file} ({s.algorithm})" for s in other)
         warnings.warn(

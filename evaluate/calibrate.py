@@ -105,7 +105,7 @@ def read_logs(logs: Sequence[Path], novice_path: Path | None = None) -> tuple[li
                 scoring += time.perf_counter() - t0
         finally:
             reader.close()
-        steps = StepArrays.from_columns(columns, int(meta.iteration))  # type: ignore[arg-type]
+        steps = StepArrays.from_columns(columns, int(meta.iteration))
         out.append(
             _Logged(
                 Path(path), meta.algorithm, int(meta.iteration), int(meta.seed),
@@ -119,9 +119,7 @@ def read_logs(logs: Sequence[Path], novice_path: Path | None = None) -> tuple[li
 
 def _concat(logged: list[_Logged]) -> tuple[StepArrays, np.ndarray]:
     names = StepArrays.__dataclass_fields__
-    steps = StepArrays(
-        **{k: np.concatenate([getattr(x.steps, k) for x in logged]) for k in names}
-    )
+    steps = StepArrays(**{k: np.concatenate([getattr(x.steps, k) for x in logged]) for k in names})
     return steps, np.concatenate([x.expert for x in logged])
 
 

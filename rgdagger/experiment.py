@@ -166,9 +166,7 @@ class _Planner:
             data_dir = f"{d}/data"
             self.test_drive(seed, name, i, novice)
 
-    def calibration(
-        self, out: str, log: str, algo: str, budget: float, i: int, novice: str
-    ) -> str:
+    def calibration(self, out: str, log: str, algo: str, budget: float, i: int, novice: str) -> str:
         """Iteration i's ``[rules]`` fragment for ``budget``: the previous drive ``log``
         scored by pi_{i-1} (``novice``) where the rule reads novice outputs."""
         scored = ALGORITHMS[algo].variant != "single"  # ensemble, safe and rg_doubt read it

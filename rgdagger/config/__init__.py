@@ -9,7 +9,6 @@ whole resolved config, so any file can be traced to the settings and seed that m
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any
 
 from rgdagger import configlib
