@@ -195,6 +195,13 @@ def _rescore_args(p: argparse.ArgumentParser) -> None:
         help="the rule's z: rebuilt from the drive's seed, or the logged rule_z",
     )
     p.add_argument(
+        "--rules",
+        choices=("config", "logged"),
+        default="config",
+        help="the rule's hyperparameters: the config's [rules], or each log's own (the "
+        "thresholds a calibrated drive ran with)",
+    )
+    p.add_argument(
         "--checkpoint",
         type=Path,
         default=None,
@@ -229,6 +236,7 @@ def _rescore_run(args: argparse.Namespace) -> int:
         checkpoint=args.checkpoint,
         attached=args.attached,
         out=args.out,
+        rules=args.rules,
     )
     print(frame_markdown(table.with_columns(pl_basename(table))), end="")
     return 0

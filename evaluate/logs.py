@@ -19,7 +19,7 @@ from rgdagger.datasets.index import file_kind
 from rgdagger.datasets.log import LogReader
 from rgdagger.datasets.network_input import to_network_input
 from rgdagger.errors import DataError
-from rgdagger.evaluate.rescore import logged_control, novice_error, rescore_rule
+from rgdagger.evaluate.rescore import logged_control, logged_rules, novice_error, rescore_rule
 from rgdagger.evaluate.tables import frame_markdown
 
 
@@ -86,9 +86,11 @@ def rescore_logs(
     checkpoint: Path | None = None,
     attached: bool = False,
     out: Path | None = None,
+    rules: str = "config",
 ) -> pl.DataFrame:
-    """One row per log: logged expert time and switches, and what ``rule`` (with ``cfg.rules``)
-    and/or a novice would have done. Writes rescore.md/.csv to ``out`` when given."""
+    """One row per log: logged expert time and switches, and what ``rule`` (with ``cfg.rules``,
+    or with ``rules="logged"`` each log's own ``[rules]``) and/or a novice would have done.
+    Writes rescore.md/.csv to ``out`` when given."""
 
     chosen = make_rule(rule, cfg.rules) if rule is not None else None
     fixed = None
@@ -119,6 +121,8 @@ def rescore_logs(
                     raise DataError(f"{path}: rule_z is not logged at every step; use --draws seed")
                 z = steps["rule_z"].to_numpy()
             rng = rule_rng(meta.seed, meta.algorithm, meta.iteration, kind)
+            if rules == "logged":  # the thresholds the drive ran with (a calibrated drive's)
+                chosen = make_rule(chosen.name, logged_rules(meta.config, where=str(path)))
             res = rescore_rule(steps, chosen, meta.iteration, rng, dt, z=z, where=str(path))
             row |= {
                 "rule": chosen.name, "t_full": res.t_full, "t_limited": res.t_limited,

@@ -17,13 +17,17 @@ visited, which is what the thesis's expert-time comparison is about.
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import polars as pl
 
+from rgdagger import configlib
 from rgdagger.collect.rule_arrays import replay_arrays
 from rgdagger.collect.rule_types import Rule, RuleInputError, StepArrays
+from rgdagger.config.collect import RulesConfig
 from rgdagger.datasets.control import (
     ExpertTime,
     Switches,
@@ -31,7 +35,7 @@ from rgdagger.datasets.control import (
     expert_time,
     track_starts,
 )
-from rgdagger.errors import DataError
+from rgdagger.errors import ConfigError, DataError
 
 
 @dataclass(frozen=True)
@@ -109,3 +113,15 @@ def novice_error(predicted: np.ndarray, labels: np.ndarray) -> dict[str, float]:
     err = predicted[ok] - labels[ok]
     return {"labelled": int(ok.sum()), "mse": float(np.mean(err**2)),
             "mae": float(np.mean(np.abs(err)))}  # fmt: skip
+
+
+def logged_rules(config: Mapping[str, Any], where: str = "log") -> RulesConfig:
+    """The ``[rules]`` a drive ran with, from its log's metadata (the resolved config).
+
+    A calibrated drive's thresholds are set before the drive and constant through it, so the
+    metadata's config holds the threshold in force at every step; with the drive's own seed
+    they reproduce its controller sequence (``rescore --rules logged``)."""
+    rules = config.get("rules")
+    if not isinstance(rules, Mapping):
+        raise ConfigError(f"{where}: the log's metadata has no [rules] config")
+    return configlib.from_dict(RulesConfig, rules, where=f"{where}: rules")

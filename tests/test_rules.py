@@ -716,10 +716,14 @@ def random_columns(n: int, seed: int) -> dict[str, list]:
     }
 
 
-@pytest.mark.parametrize("name", list(RULES))
-def test_replay_arrays_matches_replay_rule(name):
+SCALED = RulesConfig(rg_scale=2.5)
+
+
+@pytest.mark.parametrize(("name", "cfg"), [(n, None) for n in RULES] + [("rg", SCALED),
+                                           ("rg_doubt", SCALED)])  # fmt: skip
+def test_replay_arrays_matches_replay_rule(name, cfg):
     n = 400
-    rule = make_rule(name)
+    rule = make_rule(name, cfg)
     columns = random_columns(n, seed=21)
     iterations = list(np.random.default_rng(22).integers(0, 11, n))
     labels = list(np.random.default_rng(23).uniform(-1, 1, n))
@@ -803,6 +807,9 @@ EDGE_RULES = [make_rule(name) for name in RULES] + [
     VanillaDAgger(beta0=0.0),
     EnsembleDAgger(tau=0.25),
     HGDAgger(release=1.0),
+    RGDAgger(scale=2.5),
+    RGDAgger(scale=0.5),
+    RGDoubtDAgger(scale=3.0, floor=0.25),
 ]
 
 
@@ -824,3 +831,26 @@ def test_replay_arrays_matches_replay_rule_on_the_edges(rule):
         assert experts == 0
     else:
         assert 0 < experts < len(EDGE_ROWS)  # the rows straddle this rule's edges
+
+
+@pytest.mark.parametrize(
+    ("scale", "lane", "orient", "p"),
+    [(1.0, 0.3, 0.1, 0.3), (2.0, 0.3, 0.1, 0.6), (2.0, 0.6, 0.1, 1.0), (0.5, 0.1, 0.4, 0.2),
+     (4.0, 0.0, 0.0, 0.0)],
+)  # fmt: skip
+def test_rg_scale_by_hand(scale, lane, orient, p):
+    """p = min(1, scale · max(lane, orient)): logged as rule_p, compared with z; a variant's
+    name gives its algorithm's rule with the config's scale."""
+    rule = make_rule("rg@10", RulesConfig(rg_scale=scale))
+    assert rule == RGDAgger(scale=scale)
+    d = rule.decide(
+        ctx(signal_lane=lane, signal_orient=orient), CountingExpert(0.1), FixedDraws(0.5)
+    )
+    assert d.inputs.p == pytest.approx(p)
+    assert d.expert_controls == (p >= 0.5)
+    doubt = make_rule("rg_doubt", RulesConfig(rg_scale=scale, doubt_scale=0.02))
+    half = doubt.decide(ctx(var=0.01, signal_lane=lane, signal_orient=orient),
+                        CountingExpert(0.1), FixedDraws(0.5))  # fmt: skip
+    assert half.inputs.p == pytest.approx(p * 0.5)
+    with pytest.raises(ConfigError, match="rg_scale must be positive"):
+        configlib.from_dict(RulesConfig, {"rg_scale": 0.0})
