@@ -171,6 +171,9 @@ def _report_run(args: argparse.Namespace) -> int:
     train, test = split_index(index.frame)
     seeds = sorted(set(index.frame["seed"].unique().to_list()))
     path = write_report(args.out, train, test, config_dict(cfg), seeds)
+    from rgdagger.evaluate.budgets import write_budget_report  # matplotlib, as above
+
+    write_budget_report(args.out, train, test, config_dict(cfg))  # its section of report.md
     maps = write_drive_maps(logs, args.out / "maps")
     print(
         f"{path}: {len(logs)} logs, {index.frame.height} steps, seeds {seeds}, "

@@ -46,7 +46,7 @@ from functools import lru_cache
 
 import polars as pl
 
-from rgdagger.algorithms import ALGORITHMS
+from rgdagger.algorithms import ALGORITHMS, algorithm_of, split_variant
 from rgdagger.datasets.control import control_switches, expert_time
 from rgdagger.errors import DataError
 
@@ -100,16 +100,24 @@ TEST_VALUES: tuple[str, ...] = (
 
 
 def display_name(algorithm: str) -> str:
-    """The thesis's name of an algorithm key (``rg`` -> ``RG-DAgger``); unknown keys as is."""
-    spec = ALGORITHMS.get(algorithm)
+    """The thesis's name of an algorithm key (``rg`` -> ``RG-DAgger``, a budget variant
+    ``rg@10`` -> ``RG-DAgger @10%``); unknown keys as is."""
+    spec = algorithm_of(algorithm)
     return spec.title if spec is not None else algorithm
 
 
 def algorithm_order(algorithms: Collection[str]) -> list[str]:
-    """Algorithms in report order: the known ones as in ``rgdagger.algorithms.ALGORITHMS``,
-    then the others sorted."""
-    known = [a for a in ALGORITHMS if a in algorithms]
-    return known + sorted(set(algorithms) - set(ALGORITHMS))
+    """Algorithms in report order: the known ones as in ``rgdagger.algorithms.ALGORITHMS``
+    (each budget variant after its algorithm, by budget), then the others sorted."""
+    known = list(ALGORITHMS)
+
+    def key(name: str) -> tuple[int, int, float, str]:
+        base, budget = split_variant(name)
+        if base not in ALGORITHMS:
+            return (1, 0, 0.0, name)
+        return (0, known.index(base), -1.0 if budget is None else budget, name)
+
+    return sorted(set(algorithms), key=key)
 
 
 # --- Student t -------------------------------------------------------------------------------

@@ -6,6 +6,11 @@ from __future__ import annotations
 
 import csv
 import math
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -34,6 +39,7 @@ from rgdagger.evaluate.rescore import logged_rules, rescore_rule
 from rgdagger.train.novice import init_novice
 
 NAN = math.nan
+ROOT = Path(__file__).resolve().parents[1]
 
 
 def steps(n: int, **columns) -> StepArrays:
@@ -240,3 +246,95 @@ def test_fragment_values_are_validated_as_config(tmp_path):
     with pytest.raises(ConfigError, match="rg_scale must be positive"):
         load_config(["configs/quick.toml", bad])
     assert configlib.config_paths(None) == []
+
+
+# --- the plan and a tiny experiment with budgets ----------------------------------------------
+
+
+def test_plan_runs_every_calibrated_algorithm_at_each_budget():
+    from rgdagger.experiment import plan
+
+    cfg = load_config(overrides=['experiment.algorithms=["bc", "rg", "hg", "ensemble"]',
+                                 "experiment.iterations=2",
+                                 "experiment.budgets=[0.05, 0.2]"])  # fmt: skip
+    targets = {t.path: t for t in plan(cfg, "configs/x.toml").targets}
+    seed = "runs/x/seed_0"
+    chains = {p.split("/")[3] for p in targets if p.startswith(f"{seed}/") and "/iter_" in p}
+    assert chains == {"bc", "rg", "hg", "ensemble", "rg@5", "rg@20", "ensemble@5", "ensemble@20"}
+    calib = targets[f"{seed}/ensemble@20/iter_02/calib.toml"]
+    assert calib.deps[0] == f"{seed}/ensemble@20/iter_01/drive.mcap"  # the previous drive
+    assert f"{seed}/ensemble@20/iter_01/novice.safetensors" in calib.deps  # scored by pi_1
+    assert "--rule ensemble --budget 0.2 --iteration 2 --novice" in calib.command
+    first = targets[f"{seed}/rg@5/iter_01/calib.toml"]
+    assert first.deps[0] == f"{seed}/base/drive.mcap" and "--novice" not in first.command
+    drive = targets[f"{seed}/rg@5/iter_01/drive.mcap"]
+    assert f"{seed}/rg@5/iter_01/calib.toml" in drive.deps
+    assert "--algo rg@5 " in drive.command and "--set rules.target_rate=0.05" in drive.command
+    data = targets[f"{seed}/rg@5/iter_01/data/dataset.json"]
+    assert "--select rg " in data.command  # the variant's labels are its algorithm's
+    assert not any(p.endswith("calib.toml") for p in targets if "/rg/" in p or "/bc/" in p)
+    # rules.target_rate alone calibrates the calibrated algorithms' own chains
+    rate = load_config(overrides=['experiment.algorithms=["bc", "rg"]', "rules.target_rate=0.1",
+                                  "experiment.iterations=1"])  # fmt: skip
+    paths = {t.path for t in plan(rate, "configs/x.toml").targets}
+    assert f"{seed}/rg/iter_01/calib.toml" in paths and f"{seed}/bc/iter_01/calib.toml" not in paths
+    with pytest.raises(ConfigError, match="not a share"):
+        load_config(overrides=["experiment.budgets=[1.5]"])
+
+
+TINY_EXPERIMENT = """
+seed = 3
+[tracks]
+base_seconds = 40.0
+train_tracks = 1
+train_seconds = 6.0
+test_seconds = 6.0
+[train]
+epochs = 2
+threads = 1
+[experiment]
+algorithms = ["bc", "rg"]
+iterations = 2
+ensemble_members = 2
+budgets = [0.2]
+"""
+
+
+@pytest.mark.skipif(shutil.which("make") is None, reason="needs GNU make")
+def test_tiny_experiment_with_budgets_writes_the_tradeoff(tmp_path):
+    cfg = tmp_path / "tiny.toml"
+    cfg.write_text(TINY_EXPERIMENT)
+    runs = tmp_path / "runs"
+    cmd = ["make", "--no-print-directory", "-f", "experiment.mk", f"CONFIG={cfg}",
+           f"RUNS={runs}", f"PY={sys.executable}", "experiment", "report"]  # fmt: skip
+    env = {**os.environ, "RERUN_ANALYTICS": "off", "OMP_NUM_THREADS": "1"}
+    proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, env=env)
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    exp = runs / "tiny"
+    report = exp / "report"
+    assert (report / "plots/tradeoff_falls_vs_expert_time.png").stat().st_size > 10_000
+    text = (report / "report.md").read_text()
+    assert "## Equal expert-time budgets" in text and "RG-DAgger @20%" in text
+    assert "Table 4.1" in text  # the thesis's tables keep their place
+    rows = list(csv.DictReader((report / "tables/budget_achieved.csv").open()))
+    assert [(r["algorithm"], int(r["iteration"])) for r in rows] == [("rg@20", 1), ("rg@20", 2)]
+    for r in rows:
+        i = int(r["iteration"])
+        drive = exp / f"seed_3/rg@20/iter_{i:02d}/drive.mcap"
+        reader = LogReader(drive)
+        frame, meta = reader.steps_frame(), reader.metadata
+        share = float((frame["controller"] == "expert").mean())
+        assert float(r["realised_mean"]) == pytest.approx(share)
+        assert float(r["target_mean"]) == 0.2
+        # the drive ran with its calib.toml's thresholds, recorded in its metadata
+        frag = load_config([exp / f"seed_3/rg@20/iter_{i:02d}/calib.toml"])
+        assert meta.config["rules"]["rg_scale"] == frag.rules.rg_scale
+        assert meta.config["rules"]["target_rate"] == 0.2
+        res = rescore_rule(frame, make_rule(meta.algorithm, logged_rules(meta.config)), i,
+                           rule_rng(meta.seed, meta.algorithm, i), meta.dt)  # fmt: skip
+        assert res.agreement == 1.0
+    trade = list(csv.DictReader((report / "tables/tradeoff_falls_vs_expert_time.csv").open()))
+    by = {(r["algorithm"], int(r["iteration"])): r for r in trade}
+    assert set(by) == {(a, i) for a in ("bc", "rg", "rg@20") for i in (0, 1, 2)}
+    assert float(by[("bc", 2)]["expert_s_mean"]) == pytest.approx(12.0)  # 2 drives of 6 s
+    assert float(by[("rg@20", 0)]["expert_s_mean"]) == 0.0
