@@ -13,8 +13,10 @@ import numpy as np
 
 from bench import median_time
 from rgdagger.collect.rule_arrays import replay_arrays
+from rgdagger.collect.rule_calibration import calibrate
 from rgdagger.collect.rule_types import RuleContext, StepArrays
 from rgdagger.collect.rules import RULES, make_rule
+from rgdagger.config.collect import RulesConfig
 
 # The scalar per-step replay is test support (the reference the tests pin replay_arrays to);
 # it lives in the tests, which `python -m bench` reaches from the repository root.
@@ -140,6 +142,24 @@ def main(quick: bool = False) -> list[dict]:
                 "unit": "steps/s",
                 "ratio": t / base,
                 "bound": "time vs bare loop",
+            }
+        )
+    # calibration to a budget: the pure search over the same columns, against one replay
+    expert = np.asarray(labels, dtype=np.float64)
+    for name in ("ensemble", "rg", "rg_doubt", "safe"):
+        rule = make_rule(name)
+        t_replay = median_time(lambda rule=rule: replay_arrays(rule, steps, labels, z=zs), repeats)
+        t = median_time(
+            lambda name=name: calibrate(name, steps, expert, 0.1, RulesConfig(), 3), repeats
+        )
+        rows.append(
+            {
+                "bench": "rules",
+                "metric": f"calibrate {name} to a 10% budget (search)",
+                "value": n / t,
+                "unit": "steps/s",
+                "ratio": t / t_replay,
+                "bound": "time vs one replay_arrays pass of the rule",
             }
         )
     print("| metric | value | unit | ratio | bound |\n|---|---|---|---|---|")
