@@ -161,3 +161,13 @@ def test_rescore_crops_large_frames(tmp_path):
     pred = load_novice(ckpt).predict_batch(frames).mean
     labels = reader.steps_frame()["expert_steer"].to_numpy()
     assert table["checkpoint_mse"][0] == pytest.approx(float(np.mean((pred - labels) ** 2)))
+
+
+def test_rescore_with_the_logged_rules_ignores_the_command_config(logs):
+    """--rules logged: each log's own [rules] (a calibrated drive's thresholds), not the
+    command's; with the drive's seed it reproduces the log."""
+    other = load_config(overrides=["rules.rg_scale=3.0"])
+    mine = rescore_logs([logs["rg"]], other, rule="rg", rules="logged")
+    assert mine["agreement"][0] == 1.0
+    theirs = rescore_logs([logs["rg"]], other, rule="rg")
+    assert theirs["agreement"][0] < 1.0 and theirs["t_full"][0] > mine["t_full"][0]
