@@ -166,8 +166,8 @@ def test_rescore_crops_large_frames(tmp_path):
 def test_rescore_with_the_logged_rules_ignores_the_command_config(logs):
     """--rules logged: each log's own [rules] (a calibrated drive's thresholds), not the
     command's; with the drive's seed it reproduces the log."""
-    other = load_config(overrides=["rules.rg_scale=3.0"])
-    mine = rescore_logs([logs["rg"]], other, rule="rg", rules="logged")
+    other = load_config(overrides=["rules.beta0=1.0", "rules.lam=1.0"])
+    mine = rescore_logs([logs["vanilla"]], other, rule="vanilla", rules="logged")
     assert mine["agreement"][0] == 1.0
-    theirs = rescore_logs([logs["rg"]], other, rule="rg")
+    theirs = rescore_logs([logs["vanilla"]], other, rule="vanilla")
     assert theirs["agreement"][0] < 1.0 and theirs["t_full"][0] > mine["t_full"][0]
