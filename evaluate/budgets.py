@@ -170,7 +170,7 @@ def plot_tradeoff(per_seed: pl.DataFrame, path: Path) -> Path:
         )  # fmt: skip
     if agg.is_empty():
         ax.text(0.5, 0.5, "no test drives", ha="center", va="center", transform=ax.transAxes)
-    n = int(agg.get_column("n_seeds").max() or 0) if not agg.is_empty() else 0
+    n = max(agg.get_column("n_seeds").to_list(), default=0)
     ax.set_xlabel("expert time spent up to the model, t_full (s)")
     ax.set_ylabel("falls per km (test track)")
     ax.set_xlim(left=0)
