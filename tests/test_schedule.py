@@ -247,4 +247,4 @@ def test_plan_with_timings_prints_the_critical_path_and_run_lengths(tmp_path, ca
     assert main(argv) == 0
     assert "critical path: 44 s over 11 nodes" in capsys.readouterr().out
     assert main([*argv, "--scale", "trian=3"]) == 2
-    assert "kind one of drive, test, data, train" in capsys.readouterr().err
+    assert "kind one of calib, drive, test, data, train" in capsys.readouterr().err

@@ -40,10 +40,11 @@ DEFAULT_GOALS = ("experiment", "report")
 
 
 def _load(args: argparse.Namespace) -> tuple[Config, Plan]:
-    if args.config is None:
-        raise ConfigError("--config FILE is required (e.g. configs/quick.toml)")
+    """The config (one file: its name is the run's) and its plan."""
+    if args.config is None or len(args.config) != 1:
+        raise ConfigError("--config FILE is required, once (e.g. configs/quick.toml)")
     cfg = load_config(args.config, args.overrides)
-    return cfg, plan(cfg, args.config)
+    return cfg, plan(cfg, args.config[0])
 
 
 # --- makefile ---------------------------------------------------------------------------------
@@ -239,7 +240,7 @@ def _run_make(args: argparse.Namespace, cfg: Config, opts: RunOptions) -> int:
         raise ConfigError("--set applies to --executor ray only; put make's values in the config")
     jobs = opts.jobs or os.cpu_count() or 1
     cmd = ["make", "--no-print-directory", "-f", str(ROOT / "experiment.mk"), f"-j{jobs}",
-           f"CONFIG={args.config}", f"RUNS={cfg.experiment.runs_dir}",
+           f"CONFIG={args.config[0]}", f"RUNS={cfg.experiment.runs_dir}",
            f"PY={sys.executable}", *opts.goals]  # fmt: skip
     return subprocess.call(cmd)
 

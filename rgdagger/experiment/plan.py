@@ -25,10 +25,10 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
 
-from rgdagger.algorithms import ALGORITHMS, BASE, NoviceVariant
+from rgdagger.algorithms import ALGORITHMS, BASE, CALIBRATED, NoviceVariant, budget_variant
 from rgdagger.config import Config, config_dict
 
-NodeKind = Literal["drive", "test", "data", "train", "report", "replay"]
+NodeKind = Literal["calib", "drive", "test", "data", "train", "report", "replay"]
 QUIET = "--no-progress"
 """Every planned command runs without a progress bar."""
 STAMP_SECTIONS = {
@@ -102,6 +102,8 @@ def plan(cfg: Config, config_path: str) -> Plan:
         base = planner.base_targets(seed)
         for algo in _chain_order(cfg.experiment.algorithms):
             planner.iteration_targets(seed, algo, base)
+            for budget in cfg.experiment.budgets if algo in CALIBRATED else ():
+                planner.iteration_targets(seed, algo, base, budget=budget)
     planner.report_target()
     planner.replay_targets()
     return planner.plan()
@@ -154,22 +156,44 @@ class _Planner:
         }
         return _Base(drive, f"{base}/data", novices)
 
-    def iteration_targets(self, seed: int, algo: str, base: _Base) -> None:
+    def iteration_targets(
+        self, seed: int, algo: str, base: _Base, budget: float | None = None
+    ) -> None:
         """One algorithm's chain: pi_0 is tested (iteration 0); iteration i drives with
         pi_{i-1} and the algorithm's rule, aggregates D_i from every drive so far, trains
-        pi_i on it (warm-started from pi_{i-1}) and tests pi_i."""
+        pi_i on it (warm-started from pi_{i-1}) and tests pi_i. With an expert-time
+        ``budget`` (the variant ``algo@<percent>``) or ``rules.target_rate``, the rule's
+        thresholds of iteration i are calibrated first (``calib.toml``) from the previous
+        drive, scored by pi_{i-1}, and layered over the config of the drive."""
         variant = ALGORITHMS[algo].variant
+        name = budget_variant(algo, budget) if budget is not None else algo
+        if budget is None and algo in CALIBRATED and self.cfg.rules.target_rate > 0:
+            budget = self.cfg.rules.target_rate
         novice, data_dir, logs = base.novices[variant], base.data, [base.drive]
-        self.test_drive(seed, algo, 0, novice)
+        self.test_drive(seed, name, 0, novice)
         for i in range(1, self.cfg.experiment.iterations + 1):
-            d = self.iteration_dir(seed, algo, i)
-            drive = self.drive(seed, f"{d}/drive.mcap", "drive", i, "drives", algo=algo,
-                               novice=novice)  # fmt: skip
+            d = self.iteration_dir(seed, name, i)
+            calib = None
+            if budget is not None:
+                calib = self.calibration(f"{d}/calib.toml", logs[-1], algo, budget, i, novice)
+            drive = self.drive(seed, f"{d}/drive.mcap", "drive", i, "drives", algo=name,
+                               novice=novice, calib=(calib, budget))  # fmt: skip
             logs.append(drive)
             data_json = self.data(seed, f"{d}/data", logs, algo, reuse=data_dir)
             novice = self.novice(seed, f"{d}/novice.safetensors", data_json, variant, init=novice)
             data_dir = f"{d}/data"
-            self.test_drive(seed, algo, i, novice)
+            self.test_drive(seed, name, i, novice)
+
+    def calibration(self, out: str, log: str, algo: str, budget: float, i: int, novice: str) -> str:
+        """Iteration i's ``[rules]`` fragment for ``budget``: the previous drive ``log``
+        scored by pi_{i-1} (``novice``) where the rule reads novice outputs."""
+        scored = ALGORITHMS[algo].variant != "single"  # ensemble, safe and rg_doubt read it
+        inputs = (log, self.stamps["drive"]) + ((novice,) if scored else ())
+        args = ("-m", "rgdagger.evaluate", "calibrate", log, "--rule", algo,
+                "--budget", repr(budget), "--iteration", str(i),
+                *(("--novice", novice) if scored else ()), "--config", self.conf,
+                "--out", out)  # fmt: skip
+        return self.add(Node("calib", out, inputs, args, str(Path(out).parent)))
 
     def test_drive(self, seed: int, algo: str, i: int, novice: str) -> str:
         """pi_i on the held-out test track: a goal of iter-<algo>-<i> and experiment."""
@@ -200,13 +224,19 @@ class _Planner:
     def drive(
         self, seed: int, out: str, kind: Literal["drive", "test"], iteration: int,
         *aliases: str, algo: str | None = None, novice: str | None = None,
+        calib: tuple[str | None, float | None] = (None, None),
     ) -> str:  # fmt: skip
         """A drive's log: a collection (``drive``) or a test drive (``test``) with the novice
-        ``novice`` (none: the expert drives alone), listed under ``aliases``."""
+        ``novice`` (none: the expert drives alone), listed under ``aliases``; ``calib``: a
+        calibrated drive's ``[rules]`` fragment (layered over the config) and its budget."""
         module = {"drive": ("rgdagger.collect",), "test": ("rgdagger.evaluate", "drive")}[kind]
         flags = (("--algo", algo) if algo else ()) + ("--iteration", str(iteration))
         flags += ("--novice", novice) if novice else ()
-        inputs = ((novice,) if novice else ()) + (self.stamps["drive"],)
+        fragment, budget = calib
+        if fragment is not None:
+            flags += ("--config", fragment, "--set", f"rules.target_rate={budget!r}")
+        inputs = ((novice,) if novice else ()) + ((fragment,) if fragment else ())
+        inputs += (self.stamps["drive"],)
         args = ("-m", *module, *self.common(seed), *flags, "--out", out, QUIET)
         return self.add(Node(kind, out, inputs, args, str(Path(out).parent)), *aliases)
 
