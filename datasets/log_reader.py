@@ -141,20 +141,26 @@ class LogReader:
         self.metadata: RunMetadata = RunMetadata.from_mcap(records[0].metadata, name)
         self._declared = {c.topic: c for c in log_channels.CHANNELS}
         self._check_channels(sc.channels)
-        problems: list[str] = []
-        if sc.problem:
-            problems.append(sc.problem)
+        problems: list[str] = list(sc.problems)
         self._counts: dict[int, int] = {}
+        self._chunk_counts: dict[int, dict[int, int]] = {}  # chunk -> channel -> messages
         self._decoders = {c.topic: c.decoder() for c in self._declared.values() if c.decoder}
         self._good_chunks: list[int] = []
         self._bad_chunks = 0
+        library = sc.header.library if sc.header else ""
+        self._require_crc = library.startswith("rgdagger/")  # our writer always stores one
+        unindexed = self._check_chunk_index(problems)
         batch: list[tuple[int, bytes]] = []
         batch_bytes = 0
         for ref in sc.chunks:
-            try:
-                data = mcapio.read_chunk(self._buf, ref)
-            except mcapio.ChunkCorrupt as exc:
-                problems.append(f"chunk {ref.number} at byte {ref.offset} is corrupted: {exc}")
+            why = unindexed.get(ref.number)
+            if why is None:
+                try:
+                    data = mcapio.read_chunk(self._buf, ref, require_crc=self._require_crc)
+                except mcapio.ChunkCorrupt as exc:
+                    why = str(exc)
+            if why is not None:
+                problems.append(f"chunk {ref.number} at byte {ref.offset} is corrupted: {why}")
                 self._bad_chunks += 1
                 continue
             batch.append((ref.number, data))
@@ -172,6 +178,8 @@ class LogReader:
         for att in sc.attachments:
             if not att.crc_ok:
                 problems.append(f"attachment {att.name!r} at byte {att.offset} fails its CRC")
+        self._check_counts(problems)
+        self._check_step_numbers(problems)
         complete = sc.footer and not problems
         self.report = ReadReport(
             file_size=sc.size,
@@ -224,9 +232,100 @@ class LogReader:
         bad_list = list(bad)
         for decoder, owner in owners:
             decoder.keep(~np.isin(owner, bad_list))
+        key = recs.chunk[is_msg] * 65536 + recs.channel[is_msg]  # channel ids are u16
+        keys, n = np.unique(key, return_counts=True)
+        for i in range(len(batch)):
+            if i not in bad:
+                self._chunk_counts[int(numbers[i])] = {}
+        for k, count in zip(keys.tolist(), n.tolist(), strict=True):
+            counts = self._chunk_counts.get(int(numbers[k // 65536]))
+            if counts is not None and k // 65536 not in bad:
+                counts[k % 65536] = count
         good_msg = is_msg & ~np.isin(recs.chunk, bad_list) & (topic != "")
         for cid, count in zip(*np.unique(recs.channel[good_msg], return_counts=True), strict=True):
             self._counts[int(cid)] = self._counts.get(int(cid), 0) + int(count)
+
+    def _check_chunk_index(self, problems: list[str]) -> dict[int, str]:
+        """Chunk number -> why it is not read, for the chunks that a CRC-verified summary's
+        chunk index does not vouch for (absent from it, or disagreeing with it on where the
+        chunk ends, its times, sizes or compression): a chunk whose bytes changed yet still
+        pass their CRC (e.g. a zeroed CRC) is caught here. Indexed chunks the walk did not
+        find are added to ``problems``."""
+        summary = self._scan.summary
+        if summary is None or not summary.crc_ok or summary.problem or not summary.chunk_indexes:
+            return {}
+        index = {ci.chunk_start_offset: ci for ci in summary.chunk_indexes}
+        out: dict[int, str] = {}
+        for ref in self._scan.chunks:
+            ci = index.pop(ref.offset, None)
+            if ci is None:
+                out[ref.number] = "not in the summary's chunk index"
+                continue
+            fields = (
+                ("length", ci.chunk_length, ref.data_end - ref.offset),
+                ("start time", ci.message_start_time, ref.start_time),
+                ("end time", ci.message_end_time, ref.end_time),
+                ("uncompressed size", ci.uncompressed_size, ref.uncompressed_size),
+                ("compressed size", ci.compressed_size, ref.data_end - ref.data_start),
+                ("compression", ci.compression, ref.compression),
+            )
+            wrong = [f"{name} {mine!r}, the index says {want!r}" for name, want, mine in fields
+                     if want != mine]  # fmt: skip
+            if wrong:
+                out[ref.number] = "disagrees with the summary's chunk index (" + ", ".join(
+                    wrong) + ")"  # fmt: skip
+        for offset in sorted(index):
+            problems.append(
+                f"the chunk index lists a chunk at byte {offset} that could not be read"
+            )
+        return out
+
+    def _check_counts(self, problems: list[str]) -> None:
+        """Each chunk's messages against its message indexes, and every message read against
+        the summary's statistics: a disagreement is damage (the chunk's records, verified by
+        its CRC, are kept; the count says what is missing)."""
+        sc = self._scan
+        for number in self._good_chunks:
+            index = sc.message_indexes.get(number)
+            counts = self._chunk_counts.get(number, {})
+            if index is not None and index != counts:
+                ref = sc.chunks[number]
+                problems.append(
+                    f"chunk {ref.number} at byte {ref.offset}: its message indexes list "
+                    f"{sum(index.values())} messages, the chunk holds {sum(counts.values())}"
+                )
+        summary = sc.summary
+        stats = summary.statistics if summary is not None and summary.crc_ok else None
+        if stats is None or summary is None or summary.problem:
+            return
+        if stats.chunk_count != len(sc.chunks):
+            problems.append(
+                f"the summary counts {stats.chunk_count} chunks, the file holds {len(sc.chunks)}"
+            )
+        read = sum(self._counts.values())
+        listed = {k: v for k, v in stats.channel_message_counts.items() if v}
+        if stats.message_count != read or listed != {k: v for k, v in self._counts.items() if v}:
+            lost = []
+            for cid, want in sorted(listed.items()):
+                got = self._counts.get(cid, 0)
+                if got != want:
+                    channel = sc.channels.get(cid)
+                    lost.append(f"{channel.topic if channel else cid} {got} of {want}")
+            problems.append(
+                f"the summary counts {stats.message_count} messages, {read} were read"
+                + (f" ({', '.join(lost)})" if lost else "")
+            )
+
+    def _check_step_numbers(self, problems: list[str]) -> None:
+        """Steps are numbered 0, 1, 2, ... in file order: a gap is lost steps, said as such,
+        unless ``recover`` wrote this file and recorded exactly those gaps."""
+        gaps = step_gaps(self._step_columns.values["step"])
+        if not gaps:
+            return
+        recovery = [m for m in self._scan.metadata if m.name == RECOVERY_METADATA]
+        if recovery and recovery[-1].metadata.get("missing_steps") == gaps:
+            return
+        problems.append(f"steps missing: {gaps}")
 
     def _topics(self, joined, recs: mcapio.ChunkRecords, bad: dict[int, str]) -> np.ndarray:
         """The topic of every record ('' for non-messages); channels and schemas defined inside
@@ -401,7 +500,8 @@ class LogReader:
         if data is None:
             if self._buf is None:
                 raise LogError(f"{self.name}: the reader is closed")
-            data = mcapio.read_chunk(self._buf, self._scan.chunks[number])
+            ref = self._scan.chunks[number]
+            data = mcapio.read_chunk(self._buf, ref, require_crc=self._require_crc)
             self._cache[number] = data
             if len(self._cache) > 2:
                 self._cache.popitem(last=False)
@@ -449,7 +549,7 @@ class LogReader:
         """(chunk, decompressed data) of every chunk that read cleanly (for ``recover``)."""
         for number in self._good_chunks:
             ref = self._scan.chunks[number]
-            yield ref, mcapio.read_chunk(self._buf, ref)
+            yield ref, mcapio.read_chunk(self._buf, ref, require_crc=self._require_crc)
 
     @property
     def scan(self) -> mcapio.Scan:
@@ -508,6 +608,27 @@ def steps_to_frame(steps: StepColumns | list[StepRecord], dt: float) -> pl.DataF
         handback=(changed & (pl.col("controller") == "novice")).fill_null(False),
         dt=pl.lit(float(dt), dtype=pl.Float64),
     )
+
+
+RECOVERY_METADATA = "rgdagger.recovery"
+"""The metadata record ``recover`` adds: what it kept, and the step gaps it left."""
+
+
+def step_gaps(steps) -> str:
+    """The gaps in step numbers 0, 1, 2, ... as text ("0-4, 10, step 9 follows step 12"),
+    '' when there is none; the end of a cut file is no gap (nothing says where it ended)."""
+    steps = np.asarray(steps, dtype=np.int64)
+    if not len(steps):
+        return ""
+    prev = np.concatenate(([-1], steps[:-1]))
+    parts = []
+    for i in np.flatnonzero(steps - prev != 1).tolist():
+        lo, hi = int(prev[i]) + 1, int(steps[i]) - 1
+        if hi < lo:
+            parts.append(f"step {int(steps[i])} follows step {int(prev[i])}")
+        else:
+            parts.append(f"{lo}-{hi}" if hi > lo else f"{lo}")
+    return ", ".join(parts)
 
 
 def read_metadata(source: str | os.PathLike | BinaryIO) -> RunMetadata:

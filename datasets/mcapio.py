@@ -19,7 +19,17 @@ import numpy as np
 import zstandard
 from mcap.data_stream import ReadDataStream
 from mcap.opcode import Opcode
-from mcap.records import Attachment, Channel, Header, Metadata, Schema
+from mcap.records import (
+    Attachment,
+    AttachmentIndex,
+    Channel,
+    ChunkIndex,
+    Header,
+    Metadata,
+    MetadataIndex,
+    Schema,
+    Statistics,
+)
 
 MAGIC = b"\x89MCAP0\r\n"
 _RECORD_HEAD = struct.Struct("<BQ")  # opcode, body length
@@ -60,6 +70,26 @@ class AttachmentRef:
 
 
 @dataclass
+class Summary:
+    """The summary section a file's footer points at, as far as it parses, CRC checked."""
+
+    start: int
+    footer: int
+    """Offset of the Footer record."""
+    crc_ok: bool
+    """The footer's summary CRC matches (or is 0: not computed, as the spec allows)."""
+    verified: bool = False
+    """A CRC was stored and matches: the summary's records are as they were written."""
+    schemas: dict[int, Schema] = field(default_factory=dict)
+    channels: dict[int, Channel] = field(default_factory=dict)
+    statistics: Statistics | None = None
+    chunk_indexes: list[ChunkIndex] = field(default_factory=list)
+    record_offsets: list[int] = field(default_factory=list)
+    """Offsets of the data-section records the indexes name (chunks, metadata, attachments)."""
+    problem: str | None = None
+
+
+@dataclass
 class Scan:
     """The top-level structure of an MCAP file, as far as it could be read."""
 
@@ -70,15 +100,28 @@ class Scan:
     metadata: list[Metadata] = field(default_factory=list)
     attachments: list[AttachmentRef] = field(default_factory=list)
     chunks: list[ChunkRef] = field(default_factory=list)
+    message_indexes: dict[int, dict[int, int]] = field(default_factory=dict)
+    """Chunk number -> {channel id: entries} of the MessageIndex records that follow it."""
+    summary: Summary | None = None
+    """The summary section, when the file ends with a footer and closing magic."""
     data_end: bool = False
     footer: bool = False
     end: int = 0
     """Offset just past the last complete record read."""
-    problem: str | None = None
-    """Why the file is not complete (truncation, trailing garbage), or None."""
+    problems: list[str] = field(default_factory=list)
+    """Why the file is not complete (truncation, damage skipped over, trailing garbage)."""
+
+    @property
+    def problem(self) -> str | None:
+        """The problems in one line, or None."""
+        return "; ".join(self.problems) if self.problems else None
 
 
 _OPCODE_NAMES = {op.value: op.name.title().replace("_", "") for op in Opcode}
+_KNOWN_OPCODES = frozenset(op.value for op in Opcode)
+_FOOTER = struct.Struct("<BQQQI")  # opcode, length (20), summary start, offsets start, crc
+_DATA_END_SIZE = 9 + 4
+_COMPRESSIONS = ("zstd", "lz4", "")
 
 
 def _record_name(opcode: int) -> str:
@@ -92,18 +135,126 @@ def _parse(cls, buf, start: int, end: int):
 def _parse_chunk(number: int, buf, offset: int, start: int, end: int) -> ChunkRef:
     t0, t1, usize, crc, clen = struct.unpack_from("<QQQII", buf, start)
     pos = start + 32
+    if pos + clen + 8 > end:
+        raise ValueError("compression name overruns the chunk")
     compression = bytes(buf[pos : pos + clen]).decode("utf-8")
     pos += clen
     (rlen,) = struct.unpack_from("<Q", buf, pos)
     pos += 8
-    if pos + rlen > end:
-        raise ValueError("chunk records overrun the chunk")
+    if pos + rlen != end:  # the records fill the rest of the chunk record, exactly
+        raise ValueError(
+            f"its records are {rlen} bytes long, the record leaves {end - pos} for them"
+        )
+    if t1 < t0:
+        raise ValueError(f"its end time {t1} is before its start time {t0}")
     return ChunkRef(number, offset, t0, t1, compression, usize, crc, pos, pos + rlen)
 
 
+def _read_summary(buf, size: int) -> Summary | None:
+    """The footer at the end of ``buf`` and the summary section it points at (None when the
+    file does not end with a footer and the closing magic)."""
+    at = size - len(MAGIC) - _FOOTER.size
+    if at < len(MAGIC) or bytes(buf[size - len(MAGIC) :]) != MAGIC:
+        return None
+    opcode, length, start, offsets_start, crc = _FOOTER.unpack_from(buf, at)
+    if opcode != Opcode.FOOTER or length != _FOOTER.size - 9:
+        return None
+    if start == 0:  # no summary section
+        return Summary(start=at, footer=at, crc_ok=True)
+    if not len(MAGIC) <= start <= at or not (offsets_start == 0 or start <= offsets_start <= at):
+        return Summary(
+            start=at, footer=at, crc_ok=False,
+            problem=f"the footer points at a summary section outside the file (byte {start})",
+        )  # fmt: skip
+    actual = zlib.crc32(buf[start : at + _FOOTER.size - 4])
+    if crc and actual != crc:
+        return Summary(
+            start=at, footer=at, crc_ok=False,
+            problem=f"the summary section fails its CRC (stored 0x{crc:08x}, computed "
+            f"0x{actual:08x}): its schemas, channels and indexes are not used",
+        )  # fmt: skip
+    summary = Summary(start=start, footer=at, crc_ok=True, verified=bool(crc))
+    pos = start
+    try:
+        while pos < at:
+            opcode, length = _RECORD_HEAD.unpack_from(buf, pos)
+            body, end = pos + 9, pos + 9 + length
+            if end > at:
+                raise ValueError(f"a record at byte {pos} overruns the summary")
+            if opcode == Opcode.SCHEMA:
+                schema = _parse(Schema, buf, body, end)
+                summary.schemas[schema.id] = schema
+            elif opcode == Opcode.CHANNEL:
+                channel = _parse(Channel, buf, body, end)
+                summary.channels[channel.id] = channel
+            elif opcode == Opcode.STATISTICS:
+                summary.statistics = _parse(Statistics, buf, body, end)
+            elif opcode == Opcode.CHUNK_INDEX:
+                index = _parse(ChunkIndex, buf, body, end)
+                summary.chunk_indexes.append(index)
+                summary.record_offsets.append(index.chunk_start_offset)
+            elif opcode == Opcode.ATTACHMENT_INDEX:
+                summary.record_offsets.append(_parse(AttachmentIndex, buf, body, end).offset)
+            elif opcode == Opcode.METADATA_INDEX:
+                summary.record_offsets.append(_parse(MetadataIndex, buf, body, end).offset)
+            pos = end
+    except Exception as exc:
+        summary.problem = f"the summary section does not parse ({exc})"
+    summary.record_offsets.sort()
+    return summary
+
+
+def _plausible_chunk(buf, pos: int, limit: int) -> ChunkRef | None:
+    """The chunk record at ``pos`` if its header is self-consistent and its data decompresses
+    to records matching its CRC (a non-zero one), else None: how a reader finds its way back
+    into a file after a damaged range."""
+    if pos + 9 + 40 > limit or buf[pos] != Opcode.CHUNK:
+        return None
+    (length,) = struct.unpack_from("<Q", buf, pos + 1)
+    if pos + 9 + length > limit:
+        return None
+    try:
+        ref = _parse_chunk(-1, buf, pos, pos + 9, pos + 9 + length)
+    except (ValueError, UnicodeDecodeError, struct.error):
+        return None
+    if ref.compression not in _COMPRESSIONS or ref.crc == 0:
+        return None
+    try:
+        read_chunk(buf, ref)
+    except ChunkCorrupt:
+        return None
+    return ref
+
+
+def _resync(buf, pos: int, limit: int, hints: list[int]) -> int | None:
+    """Where reading can go on after a damaged record at ``pos``: the next record an intact
+    summary indexes, else the next chunk record found by scanning forward and verified by its
+    CRC; None when there is none before ``limit``."""
+    for hint in hints:
+        if hint > pos and hint + 9 <= limit:
+            (length,) = struct.unpack_from("<Q", buf, hint + 1)
+            if hint + 9 + length <= limit:
+                return hint
+    at = pos + 1
+    while True:
+        at = buf.find(b"\x06", at, limit)
+        if at < 0:
+            return None
+        if _plausible_chunk(buf, at, limit) is not None:
+            return at
+        at += 1
+
+
 def scan(buf) -> Scan:
-    """Walk the top-level records of ``buf`` (bytes or mmap), stopping at the footer or at the
-    first record that does not fit in the file. Raises ValueError if ``buf`` is not MCAP."""
+    """Walk the top-level records of ``buf`` (bytes or mmap).
+
+    A file ending in a footer has its summary section read first (CRC checked: see
+    ``Scan.summary``), and the data section is walked up to it. A record that does not fit, is
+    unknown to the spec (or, in an rgdagger file, to rgdagger) or does not parse is damage: it
+    is reported in ``problems`` and the walk goes on at the next record the summary indexes, or
+    (no usable summary) at the next chunk record whose CRC verifies. Data-section schemas and
+    channels win over the summary's unless the summary's CRC verifies them. Raises ValueError if
+    ``buf`` is not MCAP."""
     size = len(buf)
     if size == 0:
         raise ValueError("empty file, not an MCAP log")
@@ -111,69 +262,145 @@ def scan(buf) -> Scan:
         head = bytes(buf[:8])
         raise ValueError(f"not an MCAP file (starts with {head!r}, expected {MAGIC!r})")
     result = Scan(size=size, end=len(MAGIC))
+    summary = result.summary = _read_summary(buf, size)
+    if summary is not None and summary.problem:
+        result.problems.append(summary.problem)
+    usable = summary is not None and summary.crc_ok and summary.problem is None
+    limit = summary.start if summary is not None and usable else size
+    if summary is not None and not usable:
+        limit = summary.footer
+    hints = summary.record_offsets if usable and summary is not None else []
+    if usable and summary is not None and summary.start >= len(MAGIC) + _DATA_END_SIZE:
+        hints = sorted([*hints, summary.start - _DATA_END_SIZE])
     pos = len(MAGIC)
+    last_chunk: int | None = None
     while True:
-        if pos + _RECORD_HEAD.size > size:
-            if pos == size:
-                result.problem = f"file ends after {size} bytes with no footer"
+        if pos >= limit:
+            if summary is None:
+                result.problems.append(f"file ends after {size} bytes with no footer")
             else:
-                result.problem = f"file ends inside a record header at byte {pos} of {size}"
-            return result
-        opcode, length = _RECORD_HEAD.unpack_from(buf, pos)
-        body = pos + _RECORD_HEAD.size
-        end = body + length
-        if opcode in _SKIPPED and end <= size:  # message indexes: most records, none needed
-            result.end = pos = end
-            continue
-        if end > size:
-            result.problem = (
-                f"file ends inside a {_record_name(opcode)} record "
-                f"(byte {pos}, {length} bytes long) at byte {size}"
-            )
-            return result
-        try:
-            if opcode == Opcode.HEADER:
-                result.header = _parse(Header, buf, body, end)
-            elif opcode == Opcode.SCHEMA:
-                schema = _parse(Schema, buf, body, end)
-                result.schemas[schema.id] = schema
-            elif opcode == Opcode.CHANNEL:
-                channel = _parse(Channel, buf, body, end)
-                result.channels.setdefault(channel.id, channel)
-            elif opcode == Opcode.CHUNK and not result.data_end:
-                result.chunks.append(_parse_chunk(len(result.chunks), buf, pos, body, end))
-            elif opcode == Opcode.METADATA and not result.data_end:
-                result.metadata.append(_parse(Metadata, buf, body, end))
-            elif opcode == Opcode.ATTACHMENT and not result.data_end:
-                att = _parse(Attachment, buf, body, end)
-                (stored,) = struct.unpack_from("<I", buf, end - 4)
-                crc_ok = stored == 0 or stored == zlib.crc32(buf[body : end - 4])
-                result.attachments.append(
-                    AttachmentRef(
-                        pos, att.name, att.media_type, att.log_time, att.create_time,
-                        bytes(att.data), crc_ok,
-                    )
-                )  # fmt: skip
-            elif opcode == Opcode.DATA_END:
-                result.data_end = True
-            elif opcode == Opcode.FOOTER:
                 result.footer = True
-                result.end = end
-                if end + len(MAGIC) > size or bytes(buf[end : end + len(MAGIC)]) != MAGIC:
-                    result.problem = f"no closing magic after the footer at byte {pos}"
-                elif end + len(MAGIC) != size:
-                    result.problem = f"{size - end - len(MAGIC)} stray bytes after the end"
+                result.end = size
+            break
+        why = None
+        opcode = -1
+        if pos + _RECORD_HEAD.size > limit:
+            if summary is None:
+                result.problems.append(f"file ends inside a record header at byte {pos} of {size}")
+                break
+            why = f"a record header at byte {pos} overruns the data section"
+        else:
+            opcode, length = _RECORD_HEAD.unpack_from(buf, pos)
+            body = pos + _RECORD_HEAD.size
+            end = body + length
+            ours = result.header is not None and result.header.library.startswith("rgdagger/")
+            if end > limit:
+                if summary is None and _resync(buf, pos, limit, []) is None:
+                    result.problems.append(
+                        f"file ends inside a {_record_name(opcode)} record "
+                        f"(byte {pos}, {length} bytes long) at byte {size}"
+                    )
+                    break
+                why = (
+                    f"{_record_name(opcode)} record at byte {pos} ({length} bytes long) "
+                    f"overruns the {'file' if summary is None else 'data section'}"
+                )
+            elif opcode == 0 or (ours and opcode not in _KNOWN_OPCODES):
+                why = f"{_record_name(opcode)} record at byte {pos}"
+            else:
+                try:
+                    last_chunk = _walk_record(result, buf, opcode, pos, body, end, last_chunk)
+                except _EndOfFile:
+                    break
+                except Exception as exc:  # a record whose body does not parse: damage
+                    why = f"{_record_name(opcode)} record at byte {pos} is malformed ({exc})"
                 else:
-                    result.end = size
-                return result
-        except Exception as exc:  # a record whose body does not parse: the file is damaged
-            result.problem = f"{_record_name(opcode)} record at byte {pos} is malformed ({exc})"
-            return result
+                    result.end = pos = end
+                    continue
+        last_chunk = None
+        nxt = _resync(buf, pos, limit, hints)
+        if nxt is None:
+            result.problems.append(f"{why}; nothing readable after it")
+            break
+        result.problems.append(f"{why}; skipped bytes {pos}-{nxt}")
+        pos = nxt
+    if summary is not None and usable:
+        _merge_summary(result, summary)
+    return result
+
+
+class _EndOfFile(Exception):
+    """A footer met in the walk (a file without one at its very end): stop."""
+
+
+def _walk_record(result: Scan, buf, opcode: int, pos: int, body: int, end: int, last_chunk):
+    """Read one data-section record into ``result``; returns the chunk number that the next
+    MessageIndex records belong to (None after any other record)."""
+    if opcode == Opcode.MESSAGE_INDEX:
+        if last_chunk is None:
+            return None  # an index not after its chunk: nothing to check it against
+        channel, rlen = struct.unpack_from("<HI", buf, body)
+        if rlen != end - body - 6 or rlen % 16:
+            raise ValueError(f"its entries are {rlen} bytes, the record has {end - body - 6}")
+        counts = result.message_indexes.setdefault(last_chunk, {})
+        counts[channel] = counts.get(channel, 0) + rlen // 16
+        return last_chunk
+    if opcode == Opcode.HEADER:
+        result.header = _parse(Header, buf, body, end)
+    elif opcode == Opcode.SCHEMA:
+        schema = _parse(Schema, buf, body, end)
+        if not result.data_end:
+            result.schemas.setdefault(schema.id, schema)
+    elif opcode == Opcode.CHANNEL:
+        channel = _parse(Channel, buf, body, end)
+        if not result.data_end:
+            result.channels.setdefault(channel.id, channel)
+    elif opcode == Opcode.CHUNK and not result.data_end:
+        result.chunks.append(_parse_chunk(len(result.chunks), buf, pos, body, end))
+        return len(result.chunks) - 1
+    elif opcode == Opcode.METADATA and not result.data_end:
+        result.metadata.append(_parse(Metadata, buf, body, end))
+    elif opcode == Opcode.ATTACHMENT and not result.data_end:
+        att = _parse(Attachment, buf, body, end)
+        (stored,) = struct.unpack_from("<I", buf, end - 4)
+        crc_ok = stored == 0 or stored == zlib.crc32(buf[body : end - 4])
+        result.attachments.append(
+            AttachmentRef(
+                pos, att.name, att.media_type, att.log_time, att.create_time,
+                bytes(att.data), crc_ok,
+            )
+        )  # fmt: skip
+    elif opcode == Opcode.DATA_END:
+        result.data_end = True
+    elif opcode == Opcode.FOOTER:  # only met when the file does not end with it
+        result.footer = True
+        size = result.size
+        if end + len(MAGIC) > size or bytes(buf[end : end + len(MAGIC)]) != MAGIC:
+            result.problems.append(f"no closing magic after the footer at byte {pos}")
+        else:
+            result.problems.append(f"{size - end - len(MAGIC)} stray bytes after the end")
         result.end = end
-        pos = end
+        raise _EndOfFile
+    return None
 
 
-_SKIPPED = frozenset({int(Opcode.MESSAGE_INDEX)})
+def _merge_summary(result: Scan, summary: Summary) -> None:
+    """Take the verified summary's schemas and channels: a data-section copy that differs is
+    damaged (the data section has no CRC over them) and is replaced, with a problem noted."""
+    for what, ours, theirs in (
+        ("schema", result.schemas, summary.schemas),
+        ("channel", result.channels, summary.channels),
+    ):
+        for key, record in theirs.items():
+            mine = ours.get(key)
+            if mine is not None and mine != record and summary.crc_ok:
+                result.problems.append(
+                    f"{what} {key} in the data section differs from the summary's "
+                    f"(CRC-verified) copy, which is used"
+                )
+            ours[key] = record
+
+
 _local = threading.local()
 
 
@@ -186,8 +413,10 @@ def _zstd() -> zstandard.ZstdDecompressor:
     return dctx
 
 
-def read_chunk(buf, ref: ChunkRef) -> bytes:
-    """Decompress one chunk and check its CRC; raises ChunkCorrupt with the reason."""
+def read_chunk(buf, ref: ChunkRef, *, require_crc: bool = False) -> bytes:
+    """Decompress one chunk and check its CRC; raises ChunkCorrupt with the reason. A CRC of 0
+    means "not computed" to the spec; with ``require_crc`` (files of a writer that always
+    stores one) it must then be the CRC of the records (an all-zero header is damage)."""
     raw = bytes(buf[ref.data_start : ref.data_end])
     try:
         if ref.compression == "zstd":
@@ -206,9 +435,13 @@ def read_chunk(buf, ref: ChunkRef) -> bytes:
         raise ChunkCorrupt(
             f"decompresses to {len(data)} bytes, the record says {ref.uncompressed_size}"
         )
-    if ref.crc:
+    if require_crc and not data:
+        raise ChunkCorrupt("holds no records (a writer that stores CRCs writes no empty chunk)")
+    if ref.crc or require_crc:
         actual = zlib.crc32(data)
         if actual != ref.crc:
+            if not ref.crc:
+                raise ChunkCorrupt(f"no CRC stored (its records' CRC is 0x{actual:08x})")
             raise ChunkCorrupt(f"CRC mismatch (stored 0x{ref.crc:08x}, computed 0x{actual:08x})")
     return data
 

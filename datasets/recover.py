@@ -16,11 +16,12 @@ from pathlib import Path
 from rgdagger import __version__
 from rgdagger.atomic import atomic_write
 from rgdagger.datasets import mcapio
-from rgdagger.datasets.log_reader import LogReader, LogWarning
+from rgdagger.datasets.log_channels import CHANNEL_SCHEMA_KEY, CHANNELS, STEPS
+from rgdagger.datasets.log_reader import RECOVERY_METADATA, LogReader, LogWarning, step_gaps
 from rgdagger.datasets.mcap_writer import McapFileWriter
+from rgdagger.datasets.records import SCHEMA_VERSION
 from rgdagger.errors import LogError
 
-RECOVERY_METADATA = "rgdagger.recovery"
 PARTIAL_SUFFIX = ".partial"
 
 
@@ -54,6 +55,47 @@ def default_output(path: str | os.PathLike) -> Path:
     return path.with_name(f"{path.stem}.recovered{path.suffix or '.mcap'}")
 
 
+def _schema_decodes(name: str, data: bytes) -> bool:
+    """Whether ``data`` is a FileDescriptorSet that defines message ``name`` (what a reader
+    decoding by the embedded schema, e.g. Foxglove, needs of it)."""
+    from google.protobuf import descriptor_pb2, descriptor_pool
+
+    try:
+        fds = descriptor_pb2.FileDescriptorSet.FromString(data)
+        pool = descriptor_pool.DescriptorPool()
+        for fd in fds.file:
+            pool.Add(fd)
+        pool.FindMessageTypeByName(name)
+    except Exception:
+        return False
+    return True
+
+
+def _schema_data(src: Path, scan: mcapio.Scan, sid: int) -> tuple[bytes, str]:
+    """The bytes to write for schema ``sid`` and a note when they are not the file's: a copy
+    the summary's CRC verifies is kept; otherwise, for a channel of this project at this schema
+    version, the project's own schema (the data section has no CRC over its schemas); a copy
+    of another version is kept only if it still decodes. Never an unverified copy as is."""
+    schema = scan.schemas[sid]
+    summary = scan.summary
+    if summary is not None and summary.verified and summary.schemas.get(sid) == schema:
+        return schema.data, ""
+    users = [c for c in scan.channels.values() if c.schema_id == sid]
+    for channel in users:
+        declared = next((c for c in CHANNELS if c.topic == channel.topic), None)
+        version = channel.metadata.get(CHANNEL_SCHEMA_KEY)
+        ours = declared is not None and declared.schema_name == schema.name
+        if declared is not None and ours and version == SCHEMA_VERSION:
+            own = declared.schema_data()
+            return own, "" if own == schema.data else f"schema {sid} replaced by rgdagger's own"
+    if schema.encoding == "protobuf" and _schema_decodes(schema.name, schema.data):
+        return schema.data, ""
+    raise LogError(
+        f"{src}: schema {sid} ({schema.name!r}) cannot be verified (no CRC-checked summary) and "
+        f"does not decode: recovering would write a file other tools cannot read"
+    )
+
+
 def recover(
     path: str | os.PathLike, output: str | os.PathLike | None = None, *, force: bool = False
 ) -> RecoverResult:
@@ -71,6 +113,7 @@ def recover(
         scan = reader.scan
         report = reader.report
         kept = 0
+        notes: list[str] = []
         with atomic_write(out, fsync=True) as tmp, open(tmp, "wb") as fh:
             header = scan.header
             writer = McapFileWriter(
@@ -79,7 +122,10 @@ def recover(
                 profile=header.profile if header else "",
             )
             for sid, schema in sorted(scan.schemas.items()):
-                writer.add_schema(schema.name, schema.encoding, schema.data, id=sid)
+                data, note = _schema_data(src, scan, sid)
+                if note:
+                    notes.append(note)
+                writer.add_schema(schema.name, schema.encoding, data, id=sid)
             for cid, channel in sorted(scan.channels.items()):
                 writer.add_channel(
                     channel.topic, channel.message_encoding, channel.schema_id,
@@ -108,7 +154,9 @@ def recover(
                     "chunks_kept": str(kept),
                     "chunks_lost": str(report.chunks_bad),
                     "steps": str(len(reader)),
+                    "missing_steps": step_gaps(reader.channel_data(STEPS.topic).values["step"]),
                     "problems": "; ".join(report.problems),
+                    "schemas": "; ".join(notes),
                 },
             )
             writer.finish()

@@ -1,0 +1,270 @@
+"""A file whose parts disagree is damaged and says so: the chunk index, the message indexes,
+the statistics and the step numbers are checked against the chunks, the summary against its
+CRC; reading goes on past a damaged range; ``recover`` writes what an independent reader takes.
+"""
+
+from __future__ import annotations
+
+import struct
+import warnings
+from pathlib import Path
+
+import pytest
+from mcap.reader import make_reader
+from mcap_protobuf.decoder import DecoderFactory
+
+from rgdagger.datasets import mcapio
+from rgdagger.datasets.log import LogReader, LogWarning
+from rgdagger.datasets.mcap_writer import McapFileWriter
+from rgdagger.datasets.recover import recover
+from rgdagger.datasets.synthetic import write_synthetic_log
+from rgdagger.errors import LogError
+
+STEPS_PER_CHUNK = 5
+
+
+@pytest.fixture(scope="module")
+def good(tmp_path_factory) -> Path:
+    return write_synthetic_log(tmp_path_factory.mktemp("log") / "drive.mcap", steps_per_track=20)
+
+
+@pytest.fixture(scope="module")
+def good_steps(good):
+    with LogReader(good) as r:
+        return r.steps()
+
+
+def _chunks(path: Path) -> list[mcapio.ChunkRef]:
+    with LogReader(path) as r:
+        return list(r.scan.chunks)
+
+
+def _summary_start(data: bytes) -> int:
+    footer = len(data) - 8 - 29
+    return struct.unpack_from("<Q", data, footer + 9)[0]
+
+
+def _write(path: Path, data: bytes | bytearray) -> Path:
+    path.write_bytes(bytes(data))
+    return path
+
+
+def _without(good_steps, *chunks: int):
+    lost = {c * STEPS_PER_CHUNK + i for c in chunks for i in range(STEPS_PER_CHUNK)}
+    return [s for s in good_steps if s.step not in lost]
+
+
+def independent_read(path: Path) -> int:
+    """Read every message with the ``mcap`` package (CRCs validated) and decode each with its
+    embedded protobuf schema (mcap_protobuf); returns the message count."""
+    with open(path, "rb") as fh:
+        reader = make_reader(fh, validate_crcs=True, decoder_factories=[DecoderFactory()])
+        summary = reader.get_summary()
+        assert summary is not None and summary.statistics is not None
+        n = 0
+        for _schema, _channel, _message, decoded in reader.iter_decoded_messages():
+            assert decoded is not None
+            n += 1
+        assert n == summary.statistics.message_count
+        return n
+
+
+# --- the cases of the issue ----------------------------------------------------------------
+
+
+def test_a_chunk_zeroed_after_its_header_is_damage(good, good_steps, tmp_path):
+    """The chunk reads as an empty one with CRC 0: the chunk index, the message indexes, the
+    statistics and the step numbers all say otherwise."""
+    ref = _chunks(good)[2]
+    data = bytearray(good.read_bytes())
+    data[ref.offset + 9 : ref.offset + 49] = bytes(40)
+    bad = _write(tmp_path / "bad.mcap", data)
+    with pytest.raises(LogError) as exc:
+        LogReader(bad)
+    msg = str(exc.value)
+    assert f"record at byte {ref.offset} is malformed" in msg  # its records do not fill it
+    assert "steps missing: 10-14" in msg and "the summary counts" in msg
+    with pytest.warns(LogWarning, match=f"byte {ref.offset}"):
+        r = LogReader(bad, allow_damaged=True)
+    assert r.steps() == _without(good_steps, 2) and not r.report.complete
+
+
+def test_an_empty_zero_crc_chunk_without_a_summary_is_damage(good, good_steps, tmp_path):
+    """The same in a file cut before its summary (a crash's .partial): our writer writes no
+    empty chunk and always a CRC."""
+    ref = _chunks(good)[2]
+    data = bytearray(good.read_bytes())
+    data[ref.offset + 9 : ref.offset + 49] = bytes(40)
+    cut = _write(tmp_path / "bad.mcap.partial", data[: _summary_start(bytes(data)) - 13])
+    with pytest.warns(LogWarning, match=r"record at byte \d+ is malformed.*steps missing: 10-14"):
+        r = LogReader(cut)
+    assert r.steps() == _without(good_steps, 2)
+
+
+def test_a_flipped_byte_in_the_summary_fails_its_crc(good, good_steps, tmp_path):
+    data = bytearray(good.read_bytes())
+    at = _summary_start(bytes(data)) + 40  # inside the first summary schema
+    data[at] ^= 0x10
+    bad = _write(tmp_path / "bad.mcap", data)
+    with pytest.raises(LogError, match="the summary section fails its CRC"):
+        LogReader(bad)
+    with pytest.warns(LogWarning, match="summary section fails its CRC"):
+        r = LogReader(bad, allow_damaged=True)
+    assert r.steps() == good_steps
+    good_schemas = {k: v.data for k, v in _scan(good).schemas.items()}
+    assert {k: v.data for k, v in r.scan.schemas.items()} == good_schemas  # data-section copies
+    r.close()
+    out = recover(bad).output
+    assert independent_read(out) == independent_read(good)
+    with LogReader(out) as fixed:
+        assert fixed.report.complete and fixed.steps() == good_steps
+
+
+def _scan(path: Path) -> mcapio.Scan:
+    return mcapio.scan(path.read_bytes())
+
+
+def test_a_damaged_data_section_schema_is_replaced_by_the_verified_summary_copy(good, tmp_path):
+    sc = _scan(good)
+    schema = sc.schemas[1]
+    data = bytearray(good.read_bytes())
+    at = bytes(data).index(schema.data)
+    data[at + 20] ^= 0x01
+    bad = _write(tmp_path / "bad.mcap", data)
+    with pytest.raises(LogError, match="schema 1 in the data section differs from the summary"):
+        LogReader(bad)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", LogWarning)
+        out = recover(bad).output
+    with LogReader(out) as r:
+        assert r.scan.schemas[1].data == schema.data
+    independent_read(out)
+
+
+def test_recover_never_copies_an_unverified_schema(good, tmp_path):
+    """A .partial (no summary to verify against) whose schema was damaged: recover writes the
+    project's own schema for the project's channels, and other tools decode the result."""
+    sc = _scan(good)
+    data = bytearray(good.read_bytes())
+    at = bytes(data).index(sc.schemas[2].data)
+    data[at + 30] ^= 0x40
+    cut = _write(tmp_path / "d.mcap.partial", data[: _summary_start(bytes(data)) - 13])
+    out = recover(cut).output
+    assert independent_read(out) == independent_read(good)
+    with LogReader(out) as r:
+        assert {k: v.data for k, v in r.scan.schemas.items()} == {
+            k: v.data for k, v in sc.schemas.items()
+        }
+
+
+def _rewrite(good: Path, out: Path, *, before_finish=None, before_flush=None) -> Path:
+    """Copy ``good`` chunk by chunk with valid CRCs, letting a hook tamper with the writer's
+    bookkeeping (message indexes, statistics, chunk index) before it is written."""
+    with LogReader(good) as r, open(out, "wb") as fh:
+        scan = r.scan
+        w = McapFileWriter(fh, library=scan.header.library)
+        for sid, schema in sorted(scan.schemas.items()):
+            w.add_schema(schema.name, schema.encoding, schema.data, id=sid)
+        for cid, ch in sorted(scan.channels.items()):
+            w.add_channel(ch.topic, ch.message_encoding, ch.schema_id, ch.metadata, id=cid)
+        for record in scan.metadata:
+            w.add_metadata(record.name, record.metadata)
+        for ref, data in r.raw_good_chunks():
+            for cid, seq, t, pub, s, e in mcapio.parse_chunk_records(data, {}, {}):
+                w.add_message(cid, seq, t, pub, data[s:e])
+            if before_flush is not None:
+                before_flush(w, ref.number)
+            w.flush_chunk()
+        if before_finish is not None:
+            before_finish(w)
+        w.finish()
+    return out
+
+
+def test_statistics_that_disagree_with_the_chunks_are_damage(good, good_steps, tmp_path):
+    def more(w):
+        w._message_count += 3
+        w._channel_counts[1] += 3
+
+    bad = _rewrite(good, tmp_path / "bad.mcap", before_finish=more)
+    with pytest.raises(LogError, match=r"the summary counts \d+ messages, \d+ were read"):
+        LogReader(bad)
+
+
+def test_a_chunk_the_chunk_index_does_not_list_is_not_read(good, good_steps, tmp_path):
+    bad = _rewrite(good, tmp_path / "bad.mcap", before_finish=lambda w: w._chunk_indexes.pop(3))
+    with pytest.raises(LogError, match=r"chunk 3 at byte \d+ is corrupted: not in the summary"):
+        LogReader(bad)
+    with pytest.warns(LogWarning):
+        r = LogReader(bad, allow_damaged=True)
+    assert r.steps() == _without(good_steps, 3)
+
+
+def test_a_chunk_index_entry_that_disagrees_drops_its_chunk(good, good_steps, tmp_path):
+    def shift(w):
+        ci = w._chunk_indexes[4]
+        ci.message_end_time += 1
+
+    bad = _rewrite(good, tmp_path / "bad.mcap", before_finish=shift)
+    with pytest.raises(LogError, match=r"chunk 4 .* disagrees with the summary's chunk index"):
+        LogReader(bad)
+
+
+def test_message_indexes_that_disagree_with_their_chunk_are_damage(good, good_steps, tmp_path):
+    def drop_one(w, number):
+        if number == 1:
+            entries = w._chunk_index[1]
+            del entries[-2:]
+
+    bad = _rewrite(good, tmp_path / "bad.mcap", before_flush=drop_one)
+    with pytest.raises(LogError, match=r"chunk 1 at byte \d+: its message indexes list"):
+        LogReader(bad)
+    with pytest.warns(LogWarning):
+        r = LogReader(bad, allow_damaged=True)
+    assert r.steps() == good_steps  # the chunk's records verify by their CRC: kept
+
+
+# --- reading on past damage ----------------------------------------------------------------
+
+
+def test_a_zeroed_range_across_records_reads_on_from_the_chunk_index(good, good_steps, tmp_path):
+    refs = _chunks(good)
+    data = bytearray(good.read_bytes())
+    a = (refs[3].data_start + refs[3].data_end) // 2
+    b = (refs[4].data_start + refs[4].data_end) // 2
+    data[a:b] = bytes(b - a)
+    bad = _write(tmp_path / "bad.mcap", data)
+    with pytest.raises(LogError, match=r"skipped bytes \d+-\d+"):
+        LogReader(bad)
+    with pytest.warns(LogWarning):
+        r = LogReader(bad, allow_damaged=True)
+    assert r.steps() == _without(good_steps, 3, 4)
+    for step in r.frame_steps():
+        assert r.frame(step).shape == (66, 200, 3)
+
+
+def test_without_a_summary_reading_scans_for_the_next_verified_chunk(good, good_steps, tmp_path):
+    refs = _chunks(good)
+    data = bytearray(good.read_bytes())
+    a = (refs[3].data_start + refs[3].data_end) // 2
+    b = (refs[4].data_start + refs[4].data_end) // 2
+    data[a:b] = bytes(b - a)
+    cut = _write(tmp_path / "d.mcap.partial", data[: refs[-1].data_end - 10])  # last chunk cut
+    with pytest.warns(LogWarning, match=r"skipped bytes \d+-\d+"):
+        r = LogReader(cut)
+    assert r.steps() == _without(good_steps, 3, 4, len(refs) - 1)
+    r.close()
+    out = recover(cut).output
+    with LogReader(out) as fixed:
+        assert fixed.report.complete and fixed.steps() == _without(good_steps, 3, 4, len(refs) - 1)
+    independent_read(out)
+
+
+def test_a_flipped_length_field_reads_on(good, good_steps, tmp_path):
+    ref = _chunks(good)[5]
+    data = bytearray(good.read_bytes())
+    data[ref.offset + 6] ^= 0x20  # the chunk record's length now overruns the file
+    bad = _write(tmp_path / "bad.mcap", data)
+    with pytest.warns(LogWarning):
+        r = LogReader(bad, allow_damaged=True)
+    assert r.steps() == _without(good_steps, 5)
