@@ -12,7 +12,7 @@ import sys
 from collections.abc import Sequence
 
 from rgdagger import configlib
-from rgdagger.cli import Subcommand, SubcommandTool
+from rgdagger.cli import Subcommand, SubcommandTool, add_strict_arg
 from rgdagger.config.datasets import BuildConfig
 from rgdagger.datasets import select as sel
 from rgdagger.errors import ConfigError, RgDaggerError
@@ -51,11 +51,7 @@ def _for_each(args: argparse.Namespace, names: Sequence[str], report, sep: str =
 def _info_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("files", nargs="+", metavar="FILE", help="MCAP logs (.mcap or .mcap.partial)")
     p.add_argument("--json", action="store_true", help="print one JSON object per file")
-    p.add_argument(
-        "--strict",
-        action="store_true",
-        help="treat .partial files like complete ones (damage is an error, not a warning)",
-    )
+    add_strict_arg(p)
 
 
 def _info_run(args: argparse.Namespace) -> int:
@@ -63,7 +59,7 @@ def _info_run(args: argparse.Namespace) -> int:
     from rgdagger.datasets.log import LogReader  # cv2, mcap: log stack
 
     def report(name: str) -> tuple[str, bool]:
-        with LogReader(name, allow_damaged=False if args.strict else None) as reader:
+        with LogReader(name, allow_damaged=not args.strict) as reader:
             summary = summarize(reader)
         text = json.dumps(summary, sort_keys=True) if args.json else format_summary(summary)
         return text, True
@@ -98,6 +94,7 @@ def _cache_args(p: argparse.ArgumentParser) -> None:
         help="index cache (default: $RGDAGGER_CACHE_DIR/index or ~/.cache/rgdagger/index)",
     )  # fmt: skip
     p.add_argument("--no-cache", action="store_true", help="neither read nor write the cache")
+    add_strict_arg(p)
 
 
 def _index_args(p: argparse.ArgumentParser) -> None:
@@ -109,7 +106,9 @@ def _index_args(p: argparse.ArgumentParser) -> None:
 def _index_run(args: argparse.Namespace) -> int:
     from rgdagger.datasets.index import index_logs, write_index  # cv2, mcap: log stack
 
-    index = index_logs(args.logs, cache_dir=args.cache_dir, use_cache=not args.no_cache)
+    index = index_logs(
+        args.logs, cache_dir=args.cache_dir, use_cache=not args.no_cache, strict=args.strict
+    )
     for s in index.logs:
         state = "cached" if s.cached else "indexed"
         print(f"{s.file}: {s.steps} steps, {s.algorithm} iteration {s.iteration} ({s.kind}), "
@@ -249,7 +248,9 @@ def _select_run(args: argparse.Namespace) -> int:
     from rgdagger.datasets.index import LogIndex, index_logs, write_index  # cv2, mcap: log stack
 
     cfg = _select_config(args, _config_tables(args)["select"])
-    index = index_logs(args.logs, cache_dir=args.cache_dir, use_cache=not args.no_cache)
+    index = index_logs(
+        args.logs, cache_dir=args.cache_dir, use_cache=not args.no_cache, strict=args.strict
+    )
     result = sel.select(index.frame, args.selection, cfg)
     print(result.report())
     if args.out:
@@ -292,7 +293,7 @@ def _build_run(args: argparse.Namespace) -> int:
     reuse = False if args.no_reuse else (args.reuse if args.reuse is not None else True)
     result = build_dataset(
         args.logs, args.out, args.selection, cfg, build_cfg, reuse=reuse,
-        cache_dir=args.cache_dir, use_cache=not args.no_cache,
+        cache_dir=args.cache_dir, use_cache=not args.no_cache, strict=args.strict,
         progress=not args.no_progress and sys.stderr.isatty(),
     )  # fmt: skip
     print(result.summary())

@@ -145,19 +145,21 @@ def build_dataset(
     reuse: str | os.PathLike | bool | None = True,
     cache_dir: str | os.PathLike | None = None,
     use_cache: bool = True,
+    strict: bool = False,
     progress: bool = False,
     extra: Sequence[tuple[str, pl.Expr]] = (),
 ) -> BuildResult:
     """Index ``logs``, select with ``select_name`` + ``select_cfg``, write the set to ``out``.
 
     ``reuse``: a previous set's directory whose decoded frames are copied; True (default) uses
-    ``out`` when it already holds a set; False or None decodes everything.
+    ``out`` when it already holds a set; False or None decodes everything. ``strict``: a
+    damaged log is an error (default: its verified chunks are used, with a warning).
     """
     out = Path(out)
     select_cfg = select_cfg or SelectConfig()
     build_cfg = build_cfg or BuildConfig()
     _check_out(out)
-    index = index_logs(logs, cache_dir=cache_dir, use_cache=use_cache)
+    index = index_logs(logs, cache_dir=cache_dir, use_cache=use_cache, strict=strict)
     newest = max(s.iteration for s in index.logs)
     selection = plan_selection(select_name, select_cfg, newest_iteration=newest, extra=extra)
     result = apply_selection(index.frame, selection)

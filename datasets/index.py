@@ -241,9 +241,10 @@ def index_log(
     *,
     cache_dir: str | os.PathLike | None = None,
     use_cache: bool = True,
+    strict: bool = False,
 ) -> tuple[pl.DataFrame, LogSummary]:
     """Index one log: (rows, summary). A damaged log gives its good chunks' rows and an
-    IndexWarning (every time, cached or not)."""
+    IndexWarning (every time, cached or not), or with ``strict`` a LogError."""
     path = Path(path)
     if not path.is_file():
         raise LogError(f"{path}: no such log file")
@@ -279,6 +280,8 @@ def index_log(
         problems=tuple(info["problems"]),
         cached=cached,
     )
+    if summary.problems and strict:
+        raise LogError(f"{path}: damaged log ({'; '.join(summary.problems)})")
     if summary.problems:
         warnings.warn(
             f"{path}: damaged log, indexed its good chunks only ({summary.steps} steps): "
@@ -336,14 +339,16 @@ def index_logs(
     *,
     cache_dir: str | os.PathLike | None = None,
     use_cache: bool = True,
+    strict: bool = False,
 ) -> LogIndex:
-    """Index several logs into one frame (rows in input order, then step order)."""
+    """Index several logs into one frame (rows in input order, then step order); ``strict``
+    refuses a damaged log (see :func:`index_log`)."""
     if not paths:
         raise DataError("no logs given to index")
     seen: dict[str, str] = {}
     frames, logs = [], []
     for p in paths:
-        frame, summary = index_log(p, cache_dir=cache_dir, use_cache=use_cache)
+        frame, summary = index_log(p, cache_dir=cache_dir, use_cache=use_cache, strict=strict)
         if summary.sha256 in seen:
             raise DataError(
                 f"{p}: same content (sha256 {summary.sha256[:12]}) as {seen[summary.sha256]}; "

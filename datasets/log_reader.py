@@ -34,6 +34,7 @@ from rgdagger.datasets.log_channels import (
 from rgdagger.datasets.records import (
     METADATA_NAME,
     SCHEMA_MAJOR,
+    SCHEMA_VERSION,
     STEP_FIELDS,
     Attachment,
     DriveEvent,
@@ -136,6 +137,11 @@ class LogReader:
             raise LogError(f"{name}: {exc}") from None
         self._scan = sc
         records = [m for m in sc.metadata if m.name == METADATA_NAME]
+        if not records and METADATA_NAME in sc.bad_metadata:
+            raise LogError(
+                f"{name}: damaged log: its '{METADATA_NAME}' metadata record fails its CRC, so "
+                f"what run it is (algorithm, seed, dt, tracks) cannot be trusted"
+            )
         if not records:
             self._raise_not_ours(sc)
         self.metadata: RunMetadata = RunMetadata.from_mcap(records[0].metadata, name)
@@ -144,6 +150,7 @@ class LogReader:
         problems: list[str] = list(sc.problems)
         self._counts: dict[int, int] = {}
         self._chunk_counts: dict[int, dict[int, int]] = {}  # chunk -> channel -> messages
+        self._index_rows: list[np.ndarray] = []  # (chunk, channel, log_time, offset) read
         self._decoders = {c.topic: c.decoder() for c in self._declared.values() if c.decoder}
         self._good_chunks: list[int] = []
         self._bad_chunks = 0
@@ -179,6 +186,10 @@ class LogReader:
             if not att.crc_ok:
                 problems.append(f"attachment {att.name!r} at byte {att.offset} fails its CRC")
         self._check_counts(problems)
+        if self._require_crc and self.metadata.schema_version == SCHEMA_VERSION:
+            have = {c.topic for c in sc.channels.values()}
+            for topic in sorted(set(self._declared) - have):
+                problems.append(f"channel {topic} is missing (every rgdagger log has it)")
         self._check_step_numbers(problems)
         complete = sc.footer and not problems
         self.report = ReadReport(
@@ -232,6 +243,14 @@ class LogReader:
         bad_list = list(bad)
         for decoder, owner in owners:
             decoder.keep(~np.isin(owner, bad_list))
+        good_rows = is_msg & ~np.isin(recs.chunk, list(bad))
+        owner = recs.chunk[good_rows]
+        self._index_rows.append(
+            np.stack([
+                numbers[owner], recs.channel[good_rows], recs.log_time[good_rows],
+                recs.start[good_rows] - 9 - mcapio.MESSAGE_FIELDS.size - bounds[owner],
+            ], axis=1)
+        )  # fmt: skip
         key = recs.chunk[is_msg] * 65536 + recs.channel[is_msg]  # channel ids are u16
         keys, n = np.unique(key, return_counts=True)
         for i in range(len(batch)):
@@ -285,15 +304,15 @@ class LogReader:
         the summary's statistics: a disagreement is damage (the chunk's records, verified by
         its CRC, are kept; the count says what is missing)."""
         sc = self._scan
-        for number in self._good_chunks:
-            index = sc.message_indexes.get(number)
+        for number in self._index_mismatches():
+            ref = sc.chunks[number]
+            index = sc.message_indexes.get(number, {})
             counts = self._chunk_counts.get(number, {})
-            if index is not None and index != counts:
-                ref = sc.chunks[number]
-                problems.append(
-                    f"chunk {ref.number} at byte {ref.offset}: its message indexes list "
-                    f"{sum(index.values())} messages, the chunk holds {sum(counts.values())}"
-                )
+            problems.append(
+                f"chunk {ref.number} at byte {ref.offset}: its message indexes ("
+                f"{sum(index.values())} entries) disagree with its {sum(counts.values())} "
+                f"messages"
+            )
         summary = sc.summary
         stats = summary.statistics if summary is not None and summary.crc_ok else None
         if stats is None or summary is None or summary.problem:
@@ -315,6 +334,28 @@ class LogReader:
                 f"the summary counts {stats.message_count} messages, {read} were read"
                 + (f" ({', '.join(lost)})" if lost else "")
             )
+
+    def _index_mismatches(self) -> list[int]:
+        """Good chunks whose MessageIndex entries are not exactly their messages' (channel,
+        log_time, offset) triples (chunks without indexes are not checked: other writers may
+        leave them out)."""
+        sc = self._scan
+        spans = [s for s in sc.message_index_spans if s[0] in self._chunk_counts]
+        read = np.concatenate(self._index_rows) if self._index_rows else np.zeros((0, 4), int)
+        indexed = {s[0] for s in spans}
+        read = read[np.isin(read[:, 0], list(indexed))] if len(read) else read
+        parts = [read]
+        for number, channel, a, b in spans:
+            pairs = np.frombuffer(bytes(self._buf[a:b]), dtype="<u8").reshape(-1, 2)
+            rows = np.empty((len(pairs), 4), dtype=np.int64)
+            rows[:, 0], rows[:, 1] = number, channel
+            rows[:, 2:] = pairs.view(np.int64)
+            parts.append(rows)
+        both = np.concatenate(parts)
+        if not len(both):
+            return []
+        keys, counts = np.unique(both, axis=0, return_counts=True)
+        return sorted(set(keys[counts != 2, 0].tolist()))
 
     def _check_step_numbers(self, problems: list[str]) -> None:
         """Steps are numbered 0, 1, 2, ... in file order: a gap is lost steps, said as such,

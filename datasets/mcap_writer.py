@@ -40,7 +40,7 @@ from mcap.records import (
     SummaryOffset,
 )
 
-from rgdagger.datasets.mcapio import MAGIC, MESSAGE_FIELDS
+from rgdagger.datasets.mcapio import MAGIC, MESSAGE_FIELDS, METADATA_CRC_KEY, metadata_crc
 
 _MESSAGE_HEAD = struct.Struct("<BQHIQQ")  # opcode, length, channel, sequence, log, publish
 _MESSAGE_FIXED = MESSAGE_FIELDS.size
@@ -140,8 +140,12 @@ class McapFileWriter:
         return channel.id
 
     def add_metadata(self, name: str, data: dict[str, str]) -> None:
+        """Write a Metadata record with a CRC32 of its map under ``METADATA_CRC_KEY`` (the
+        format has none over metadata; readers of other tools see one more key)."""
+        data = {k: v for k, v in data.items() if k != METADATA_CRC_KEY}
+        data[METADATA_CRC_KEY] = metadata_crc(data)
         builder = RecordBuilder()
-        Metadata(name=name, metadata=dict(data)).write(builder)
+        Metadata(name=name, metadata=data).write(builder)
         raw = builder.end()
         self._metadata_indexes.append(MetadataIndex(offset=self._pos, length=len(raw), name=name))
         self._write(raw)

@@ -8,6 +8,7 @@ what it could still read, and opening a log walks the records of many chunks at 
 from __future__ import annotations
 
 import io
+import json
 import struct
 import threading
 import zlib
@@ -32,6 +33,8 @@ from mcap.records import (
 )
 
 MAGIC = b"\x89MCAP0\r\n"
+METADATA_CRC_KEY = "crc32"
+"""Key of the CRC32 our writer adds to each metadata record (MCAP has no CRC over metadata)."""
 _RECORD_HEAD = struct.Struct("<BQ")  # opcode, body length
 MESSAGE_FIELDS = struct.Struct("<HIQQ")  # channel, sequence, log_time, publish_time
 _MESSAGE_FIXED = MESSAGE_FIELDS.size
@@ -100,8 +103,13 @@ class Scan:
     metadata: list[Metadata] = field(default_factory=list)
     attachments: list[AttachmentRef] = field(default_factory=list)
     chunks: list[ChunkRef] = field(default_factory=list)
+    bad_metadata: list[str] = field(default_factory=list)
+    """Names of metadata records left out because they fail their CRC."""
     message_indexes: dict[int, dict[int, int]] = field(default_factory=dict)
     """Chunk number -> {channel id: entries} of the MessageIndex records that follow it."""
+    message_index_spans: list[tuple[int, int, int, int]] = field(default_factory=list)
+    """(chunk number, channel id, start, end) of each MessageIndex record's entries in the
+    file: (log_time, offset) pairs, u64 each."""
     summary: Summary | None = None
     """The summary section, when the file ends with a footer and closing magic."""
     data_end: bool = False
@@ -115,6 +123,18 @@ class Scan:
     def problem(self) -> str | None:
         """The problems in one line, or None."""
         return "; ".join(self.problems) if self.problems else None
+
+
+def metadata_crc(data: dict[str, str]) -> str:
+    """The CRC32 (8 hex digits) of a metadata map's other keys and values, in key order."""
+    items = sorted((k, v) for k, v in data.items() if k != METADATA_CRC_KEY)
+    return f"{zlib.crc32(json.dumps(items, separators=(',', ':')).encode()):08x}"
+
+
+def metadata_crc_ok(data: dict[str, str]) -> bool:
+    """True unless the map carries a CRC that does not match (other writers add none)."""
+    stored = data.get(METADATA_CRC_KEY)
+    return stored is None or stored == metadata_crc(data)
 
 
 _OPCODE_NAMES = {op.value: op.name.title().replace("_", "") for op in Opcode}
@@ -344,6 +364,7 @@ def _walk_record(result: Scan, buf, opcode: int, pos: int, body: int, end: int, 
             raise ValueError(f"its entries are {rlen} bytes, the record has {end - body - 6}")
         counts = result.message_indexes.setdefault(last_chunk, {})
         counts[channel] = counts.get(channel, 0) + rlen // 16
+        result.message_index_spans.append((last_chunk, channel, body + 6, end))
         return last_chunk
     if opcode == Opcode.HEADER:
         result.header = _parse(Header, buf, body, end)
@@ -359,7 +380,12 @@ def _walk_record(result: Scan, buf, opcode: int, pos: int, body: int, end: int, 
         result.chunks.append(_parse_chunk(len(result.chunks), buf, pos, body, end))
         return len(result.chunks) - 1
     elif opcode == Opcode.METADATA and not result.data_end:
-        result.metadata.append(_parse(Metadata, buf, body, end))
+        record = _parse(Metadata, buf, body, end)
+        if metadata_crc_ok(record.metadata):
+            result.metadata.append(record)
+        else:
+            result.bad_metadata.append(record.name)
+            result.problems.append(f"metadata record {record.name!r} at byte {pos} fails its CRC")
     elif opcode == Opcode.ATTACHMENT and not result.data_end:
         att = _parse(Attachment, buf, body, end)
         (stored,) = struct.unpack_from("<I", buf, end - 4)

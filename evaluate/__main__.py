@@ -14,7 +14,13 @@ import time
 from pathlib import Path
 from urllib.parse import quote
 
-from rgdagger.cli import Subcommand, SubcommandTool, add_drive_args, config_overrides
+from rgdagger.cli import (
+    Subcommand,
+    SubcommandTool,
+    add_drive_args,
+    add_strict_arg,
+    config_overrides,
+)
 from rgdagger.collect.rules import RULES, make_rule
 from rgdagger.config import config_dict, load_config
 from rgdagger.errors import ConfigError
@@ -58,10 +64,7 @@ def _replay_args(p: argparse.ArgumentParser) -> None:
         "--window", type=float, default=30.0, metavar="SECONDS",
         help="history the plots show behind the time cursor (0: the whole log)",
     )  # fmt: skip
-    p.add_argument(
-        "--strict", action="store_true",
-        help="refuse damaged or incomplete logs (default: replay what is readable, warn)",
-    )  # fmt: skip
+    add_strict_arg(p)
     p.add_argument("--batch-steps", type=int, default=512, help="steps per columnar chunk")
     p.add_argument("--quiet", action="store_true", help="no per-log summary lines")
 
@@ -158,6 +161,7 @@ def _drive_run(args: argparse.Namespace) -> int:
 def _report_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("logs", nargs="+", metavar="LOG", help="drive and test logs, or folders")
     p.add_argument("--out", type=Path, required=True, metavar="DIR", help="report folder")
+    add_strict_arg(p)
 
 
 def _report_run(args: argparse.Namespace) -> int:
@@ -167,11 +171,11 @@ def _report_run(args: argparse.Namespace) -> int:
 
     cfg = load_config(args.config, args.overrides)
     logs = find_logs(args.logs, include_partial=False)
-    index = index_logs(logs)
+    index = index_logs(logs, strict=args.strict)
     train, test = split_index(index.frame)
     seeds = sorted(set(index.frame["seed"].unique().to_list()))
     path = write_report(args.out, train, test, config_dict(cfg), seeds)
-    maps = write_drive_maps(logs, args.out / "maps")
+    maps = write_drive_maps(logs, args.out / "maps")  # damage: index_logs warned or refused
     print(
         f"{path}: {len(logs)} logs, {index.frame.height} steps, seeds {seeds}, "
         f"{len(maps)} drive maps in {args.out / 'maps'}"
@@ -211,6 +215,7 @@ def _rescore_args(p: argparse.ArgumentParser) -> None:
         metavar="DIR",
         help="write rescore.md and rescore.csv here",
     )
+    add_strict_arg(p)
 
 
 def _rescore_run(args: argparse.Namespace) -> int:
@@ -229,6 +234,7 @@ def _rescore_run(args: argparse.Namespace) -> int:
         checkpoint=args.checkpoint,
         attached=args.attached,
         out=args.out,
+        strict=args.strict,
     )
     print(frame_markdown(table.with_columns(pl_basename(table))), end="")
     return 0

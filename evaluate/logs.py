@@ -3,6 +3,7 @@ logged frames), re-scoring tables out. The tables themselves are built in ``tabl
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -16,7 +17,7 @@ from rgdagger.collect.rules import make_rule
 from rgdagger.collect.session import rule_rng
 from rgdagger.config import Config
 from rgdagger.datasets.index import file_kind
-from rgdagger.datasets.log import LogReader
+from rgdagger.datasets.log import LogReader, LogWarning, read_metadata
 from rgdagger.datasets.network_input import to_network_input
 from rgdagger.errors import DataError
 from rgdagger.evaluate.rescore import logged_control, novice_error, rescore_rule
@@ -42,16 +43,16 @@ def write_drive_maps(logs: Sequence[Path], out_dir: Path) -> list[Path]:
     the path coloured by who drove, the falls (``out_dir/<algo>_iter_NN.png``)."""
     newest: dict[str, tuple[int, Path]] = {}
     for path in logs:
-        reader = LogReader(path)
-        meta = reader.metadata
-        reader.close()
+        meta = read_metadata(path)
         if meta.kind != "train" or meta.algorithm == BASE:
             continue
         if meta.iteration >= newest.get(meta.algorithm, (-1, path))[0]:
             newest[meta.algorithm] = (meta.iteration, Path(path))
     written = []
     for algo, (iteration, path) in sorted(newest.items()):
-        reader = LogReader(path)
+        with warnings.catch_warnings():  # the index has said what it skipped
+            warnings.simplefilter("ignore", LogWarning)
+            reader = LogReader(path, allow_damaged=True)
         steps = reader.steps_frame().filter(pl.col("track_index") == 0)
         road = next(r for r in reader.tracks() if r.track_index == 0)
         falls = steps.filter(pl.col("fall")).select("x", "y").to_numpy()
@@ -86,6 +87,7 @@ def rescore_logs(
     checkpoint: Path | None = None,
     attached: bool = False,
     out: Path | None = None,
+    strict: bool = False,
 ) -> pl.DataFrame:
     """One row per log: logged expert time and switches, and what ``rule`` (with ``cfg.rules``)
     and/or a novice would have done. Writes rescore.md/.csv to ``out`` when given."""
@@ -98,7 +100,7 @@ def rescore_logs(
         fixed = load_novice(checkpoint)
     rows = []
     for path in logs:
-        reader = LogReader(path)
+        reader = LogReader(path, allow_damaged=not strict)  # damage: warned, or refused
         meta = reader.metadata
         steps = reader.steps_frame()
         if steps.height == 0:

@@ -113,6 +113,17 @@ def add_drive_args(
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
+STRICT_HELP = (
+    "refuse any damaged or incomplete log (default: read what verifies, and warn what was skipped)"
+)
+"""The one wording of --strict: every command that reads logs takes it, with this meaning."""
+
+
+def add_strict_arg(parser: argparse.ArgumentParser) -> None:
+    """Add --strict (see STRICT_HELP): the damage policy shared by every log-reading command."""
+    parser.add_argument("--strict", action="store_true", help=STRICT_HELP)
+
+
 def config_overrides(args: argparse.Namespace) -> list[str]:
     """The --set overrides, then ``seed=S`` when --seed S was given (it wins)."""
     return [*args.overrides, *([f"seed={args.seed}"] if args.seed is not None else [])]

@@ -217,7 +217,9 @@ def test_message_indexes_that_disagree_with_their_chunk_are_damage(good, good_st
             del entries[-2:]
 
     bad = _rewrite(good, tmp_path / "bad.mcap", before_flush=drop_one)
-    with pytest.raises(LogError, match=r"chunk 1 at byte \d+: its message indexes list"):
+    with pytest.raises(
+        LogError, match=r"chunk 1 at byte \d+: its message indexes \(\d+ entries\) disagree"
+    ):
         LogReader(bad)
     with pytest.warns(LogWarning):
         r = LogReader(bad, allow_damaged=True)
