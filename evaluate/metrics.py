@@ -282,11 +282,23 @@ def _control_columns(steps: pl.DataFrame) -> pl.DataFrame:
 _DT = pl.col("dt").cast(pl.Float64)
 
 
+def _seconds(mask: pl.Expr | None = None) -> pl.Expr:
+    """Seconds of the group's steps (where ``mask``): their count times dt, exact whatever the
+    rows' order or chunking (a float sum of 0.2 s steps gives 39.99999999999999 or
+    40.000000000000085 by order, so the same logs gave other CSVs); a group mixing control
+    periods falls back to the sum of dt. Rounded to the ns (the log's clock): 142 x 0.2 is
+    28.400000000000002 in binary, 28.4 here."""
+    n = pl.len() if mask is None else mask.cast(pl.Int64).sum()
+    summed = _DT.sum() if mask is None else _DT.filter(mask).sum()
+    single = n.cast(pl.Float64) * _DT.first()
+    return pl.when(_DT.n_unique() <= 1).then(single).otherwise(summed).round(9)
+
+
 def _drive_aggregates() -> dict[str, pl.Expr]:
     """What every drive's row has: its steps, seconds driven, distance and falls."""
     return {
         "steps": pl.len().cast(pl.Int64),
-        "drive_s": _DT.sum(),
+        "drive_s": _seconds(),
         "distance_m": (pl.col("speed").cast(pl.Float64) * _DT).sum(),
         "falls": pl.col("fall").cast(pl.Int64).sum(),
     }
@@ -303,17 +315,16 @@ def train_metrics(index: pl.DataFrame) -> pl.DataFrame:
     steps = _of_kind(index, TRAIN_KIND, TRAIN_COLUMNS)
     _check_controller(steps, what)
     steps = _control_columns(_in_step_order(steps))
-    dt = _DT
     out = (
         steps.lazy()
         .group_by(list(GROUP_KEYS))
         .agg(
             **_drive_aggregates(),
-            t_full=dt.filter(pl.col("_expert")).sum(),
-            t_limited=dt.filter(pl.col("_queried")).sum(),
+            t_full=_seconds(pl.col("_expert")),
+            t_limited=_seconds(pl.col("_queried")),
             takeovers=pl.col("_takeover").cast(pl.Int64).sum(),
             handbacks=pl.col("_handback").cast(pl.Int64).sum(),
-            takeover_s=dt.filter(pl.col("_after_takeover")).sum(),
+            takeover_s=_seconds(pl.col("_after_takeover")),
         )
         .with_columns(switches=pl.col("takeovers") + pl.col("handbacks"))
         .with_columns(
