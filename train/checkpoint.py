@@ -65,8 +65,6 @@ def new_checkpoint(
     """A new checkpoint with its card: what made it (``kind``: 'random-init', 'trained'), the
     seed, config, training set, metrics and parameter count, plus ``extra`` fields (a trained
     card's ``tau`` and ``init``); ``encode`` adds the format, member count and weights hash."""
-    per = sum(math.prod(shape) for shape in PARAM_SHAPES.values())
-    networks = int(steer[PARAM_NAMES[0]].shape[0]) + int(safety is not None)
     card = {
         "rgdagger_version": __version__,
         "architecture": ARCHITECTURE,
@@ -74,11 +72,17 @@ def new_checkpoint(
         "seed": seed,
         "config": dict(config),
         "dataset": None if dataset is None else dict(dataset),
-        "parameter_count": {"member": per, "total": per * networks},
+        "parameter_count": parameter_count(int(steer[PARAM_NAMES[0]].shape[0]), safety is not None),
         "metrics": dict(metrics or {}),
         **extra,
     }
     return Checkpoint(steer=steer, safety=safety, card=card)
+
+
+def parameter_count(members: int, safety: bool) -> dict[str, int]:
+    """The card's ``parameter_count``: of one network, and of all (members + safety head)."""
+    per = sum(math.prod(shape) for shape in PARAM_SHAPES.values())
+    return {"member": per, "total": per * (members + int(safety))}
 
 
 def card_path(weights: str | Path) -> Path:
@@ -101,6 +105,8 @@ def encode(ckpt: Checkpoint) -> tuple[bytes, bytes]:
     # must give the same bytes (and sha256)
     weights = save(tensors, metadata={"format": f"{CARD_FORMAT}/{CARD_VERSION}"})
     card = dict(ckpt.card)
+    card.setdefault("architecture", ARCHITECTURE)
+    card.setdefault("parameter_count", parameter_count(ckpt.members, ckpt.safety is not None))
     card.update(
         format=CARD_FORMAT,
         format_version=CARD_VERSION,
@@ -168,17 +174,46 @@ def decode(weights: bytes, card_bytes: bytes, where: str = "checkpoint") -> Chec
         tensors = load(weights)
     except Exception as exc:  # safetensors raises its own error type for damaged files
         raise CheckpointError(f"{where}: damaged safetensors file: {exc}") from None
+    unknown = sorted(k for k in tensors if k.partition(".")[0] not in ("steer", "safety"))
+    if unknown:
+        raise CheckpointError(
+            f"{where}: unexpected tensor(s) {', '.join(unknown)} (a checkpoint holds steer.* "
+            f"and, with a safety head, safety.* only)"
+        )
     steer = _group(tensors, "steer", where)
-    safety = _group(tensors, "safety", where) if card.get("safety_head") else None
+    safety = _group(tensors, "safety", where)
     if steer is None:
         raise CheckpointError(f"{where}: no steer.* tensors")
     if card.get("safety_head") and safety is None:
         raise CheckpointError(f"{where}: the card says safety_head but no safety.* tensors")
+    if safety is not None and not card.get("safety_head"):
+        raise CheckpointError(f"{where}: safety.* tensors, but the card's safety_head is false")
+    if safety is not None and int(safety[PARAM_NAMES[0]].shape[0]) != 1:
+        raise CheckpointError(f"{where}: safety.* tensors must hold one network")
     ckpt = Checkpoint(steer=steer, safety=safety, card=card)
+    if card.get("architecture") != ARCHITECTURE:
+        raise CheckpointError(
+            f"{where}: the card's architecture is {card.get('architecture')!r}, this network is "
+            f"{ARCHITECTURE!r}"
+        )
     if card.get("members") != ckpt.members:
         raise CheckpointError(
             f"{where}: the card says {card.get('members')} members, the weights hold {ckpt.members}"
         )
+    counts = parameter_count(ckpt.members, safety is not None)
+    if card.get("parameter_count") != counts:
+        raise CheckpointError(
+            f"{where}: the card's parameter_count is {card.get('parameter_count')!r}, the "
+            f"weights hold {counts!r}"
+        )
+    for prefix, group in (("steer", steer), ("safety", safety or {})):
+        for name, t in group.items():
+            if not bool(torch.isfinite(t).all()):
+                bad = int((~torch.isfinite(t)).sum())
+                raise CheckpointError(
+                    f"{where}: tensor {prefix}.{name} holds {bad} non-finite value(s) (NaN or "
+                    f"inf): the weights are unusable"
+                )
     return ckpt
 
 

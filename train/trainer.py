@@ -337,6 +337,7 @@ def fit(
             bar.update(1)
         train = (total / n).tolist()
         val = eval_loss(net, reader, val_rows, loss, pos_weight).tolist() if len(val_rows) else None
+        _check_finite(desc, epoch, train, val)
         if val is not None:
             bar.set_postfix(loss=f"{np.mean(train):.4f}", val=f"{np.mean(val):.4f}")
         if keeper.record(net, epoch, n, train, val):
@@ -348,6 +349,19 @@ def fit(
     net.load_stacked(keeper.best)
     net.eval()
     return keeper.hists
+
+
+def _check_finite(desc: str, epoch: int, train: list[float], val: list[float] | None) -> None:
+    """Stop training on a non-finite loss (DataError): NaN weights would be saved as a
+    checkpoint that drives nothing, with exit status 0."""
+    for what, losses in (("training", train), ("validation", val or [])):
+        bad = [m for m, v in enumerate(losses) if not math.isfinite(v)]
+        if bad:
+            raise DataError(
+                f"{desc}: the {what} loss of member(s) {bad} is {losses[bad[0]]} at epoch "
+                f"{epoch + 1}: training diverged or its input holds NaN/inf (the initial "
+                f"weights, the frames or the labels); no checkpoint written"
+            )
 
 
 # --- the whole job -------------------------------------------------------------------------

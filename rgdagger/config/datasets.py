@@ -132,8 +132,8 @@ class BuildConfig:
     set between machines (one sha256 pass: about 25 µs per 66x200 frame of CPU)."""
 
     def __post_init__(self) -> None:
-        if self.members < 0:
-            raise ValueError(f"build.members must be >= 0, got {self.members!r}")
+        if self.members < 1:  # 0 wrote a set no ensemble can train on, with exit status 0
+            raise ValueError(f"build.members must be >= 1, got {self.members!r}")
         if self.parts < 1:
             raise ValueError(f"build.parts must be >= 1, got {self.parts!r}")
         if not 0 < self.member_fraction <= 1:
