@@ -22,6 +22,7 @@ from rgdagger.collect.experts import Expert, make_expert
 from rgdagger.collect.rollout import DriveSummary, drive
 from rgdagger.collect.rule_types import Rule
 from rgdagger.collect.rules import NoviceOnly, check_novice, make_rule
+from rgdagger.collect.themes import get_theme
 from rgdagger.collect.tracks import make_track
 from rgdagger.collect.world import SimWorld, World
 from rgdagger.config import Config, config_dict
@@ -182,6 +183,8 @@ def run_drive(
     total = sum(max(1, round(sec / cfg.sim.dt)) for _, sec in tracks)
     bar = _progress(total, f"{job.kind} {job.logged_algorithm} iter {job.iteration}", progress)
     out = Path(out)
+    for name in cfg.tracks.themes:  # a config error found once driving has begun would
+        get_theme(name)  # leave a .partial behind: look the drive's names up first
     world_iter = (worlds or sim_worlds)(cfg, tracks, camera)  # fails before any file is made
     writer = LogWriter(out, meta, cfg.log, novice=job.novice)
     try:

@@ -21,6 +21,7 @@ from typing import BinaryIO, cast
 import numpy as np
 
 from rgdagger import __version__
+from rgdagger.atomic import as_output_error, output_problem
 from rgdagger.config.datasets import LogConfig
 from rgdagger.datasets import log_channels
 from rgdagger.datasets.control import control_switches
@@ -36,6 +37,7 @@ from rgdagger.datasets.records import (
     StepRecord,
 )
 from rgdagger.datasets.track import Track
+from rgdagger.errors import OutputError
 
 AUTOMATIC_EVENTS = frozenset({"track_start", "track_end", "fall", "takeover", "handback"})
 """Events the writer derives itself (from begin_track/end_track and the step records)."""
@@ -100,8 +102,11 @@ class LogWriter:
         self._encoders = {c.topic: c.encoder(self.cfg) for c in channels}
         self._chunk_ns = max(_ns(self.cfg.chunk_seconds) - _CHUNK_SLACK_NS, 1)
         self._chunk_max_bytes = int(self.cfg.chunk_max_mib * 2**20)
-        self.partial_path.parent.mkdir(parents=True, exist_ok=True)
-        self._fh: BinaryIO | None = open(self.partial_path, "wb")  # noqa: SIM115
+        try:
+            self.partial_path.parent.mkdir(parents=True, exist_ok=True)
+            self._fh: BinaryIO | None = open(self.partial_path, "wb")  # noqa: SIM115
+        except OSError as exc:
+            raise as_output_error(exc, self.partial_path) from exc
         try:
             self._mcap = McapFileWriter(
                 self._fh,
@@ -129,9 +134,12 @@ class LogWriter:
                     create_time=created_ns,
                 )  # fmt: skip
             self._mcap.flush()
-        except BaseException:
-            self._fh.close()
-            self.partial_path.unlink(missing_ok=True)
+        except BaseException as exc:
+            with contextlib.suppress(OSError):
+                self._fh.close()
+            self.partial_path.unlink(missing_ok=True)  # nothing driven yet: nothing to keep
+            if isinstance(exc, OSError):
+                raise as_output_error(exc, self.partial_path) from exc
             raise
         # (channel id, encoder) of the messages written with each step, each track
         pairs = {c.topic: (self._channel[c.topic], self._encoders[c.topic]) for c in channels}
@@ -150,6 +158,7 @@ class LogWriter:
         self._last_sim_time = 0.0
         self._events = 0
         self._closed = False
+        self._broken = False
 
     # -- state ---------------------------------------------------------------------------------
     def _check_open(self) -> None:
@@ -183,7 +192,22 @@ class LogWriter:
         if start is not None and (
             t - start >= self._chunk_ns or mcap.chunk_bytes >= self._chunk_max_bytes
         ):
-            mcap.flush_chunk()
+            try:
+                mcap.flush_chunk()
+            except OSError as exc:
+                raise self._write_failed(exc) from exc
+
+    def _write_failed(self, exc: OSError) -> OSError:
+        """The error of a failed write: an OutputError that names the ``.partial`` and says
+        that the steps already in it are kept (it is data) and how to make it whole."""
+        self._broken = True
+        problem = output_problem(exc, self.partial_path, whole=False)
+        if problem is None:
+            return exc
+        return OutputError(
+            f"{problem}; the steps written before it are kept in {self.partial_path}: make "
+            f"room, then `rgdagger-datasets recover {self.partial_path}`"
+        )
 
     def _emit_step(self, t, step, pub, items, events) -> None:
         self._tick(t)
@@ -342,13 +366,16 @@ class LogWriter:
             return self.path
         if self._track is not None:
             self.end_track()
-        self._mcap.finish()
-        assert self._fh is not None
-        with contextlib.suppress(OSError):
-            os.fsync(self._fh.fileno())
-        self._fh.close()
-        self._closed = True
-        os.replace(self.partial_path, self.path)
+        try:
+            self._mcap.finish()
+            assert self._fh is not None
+            with contextlib.suppress(OSError):
+                os.fsync(self._fh.fileno())
+            self._fh.close()
+            self._closed = True
+            os.replace(self.partial_path, self.path)
+        except OSError as exc:
+            raise self._write_failed(exc) from exc
         return self.path
 
     def abort(self) -> Path:
@@ -359,9 +386,13 @@ class LogWriter:
         self._closed = True
         assert self._fh is not None
         try:
-            self._mcap.flush_chunk()
+            if not self._broken:  # after a failed write the disk is full: keep what is there
+                self._mcap.flush_chunk()
+        except OSError:
+            pass  # the error that stopped the drive is the one to report
         finally:
-            self._fh.close()
+            with contextlib.suppress(OSError):
+                self._fh.close()
         return self.partial_path
 
     def __enter__(self) -> LogWriter:

@@ -413,18 +413,18 @@ def _walk_record(result: Scan, buf, opcode: int, pos: int, body: int, end: int, 
 def _merge_summary(result: Scan, summary: Summary) -> None:
     """Take the verified summary's schemas and channels: a data-section copy that differs is
     damaged (the data section has no CRC over them) and is replaced, with a problem noted."""
-    for what, ours, theirs in (
-        ("schema", result.schemas, summary.schemas),
-        ("channel", result.channels, summary.channels),
-    ):
-        for key, record in theirs.items():
-            mine = ours.get(key)
-            if mine is not None and mine != record and summary.crc_ok:
-                result.problems.append(
-                    f"{what} {key} in the data section differs from the summary's "
-                    f"(CRC-verified) copy, which is used"
-                )
-            ours[key] = record
+    for key, schema in summary.schemas.items():
+        if result.schemas.get(key, schema) != schema:
+            result.problems.append(_differs("schema", key))
+        result.schemas[key] = schema
+    for key, channel in summary.channels.items():
+        if result.channels.get(key, channel) != channel:
+            result.problems.append(_differs("channel", key))
+        result.channels[key] = channel
+
+
+def _differs(what: str, key: int) -> str:
+    return f"{what} {key} in the data section differs from the summary's copy, which is used"
 
 
 _local = threading.local()

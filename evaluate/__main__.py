@@ -14,6 +14,7 @@ import time
 from pathlib import Path
 from urllib.parse import quote
 
+from rgdagger.atomic import atomic_folder
 from rgdagger.cli import (
     Subcommand,
     SubcommandTool,
@@ -169,13 +170,17 @@ def _report_run(args: argparse.Namespace) -> int:
     from rgdagger.evaluate.logs import split_index, write_drive_maps  # matplotlib: the maps
     from rgdagger.evaluate.tables import write_report  # matplotlib: the plots
 
+    if args.out.exists() and not args.out.is_dir():
+        raise ConfigError(f"{args.out}: the report folder is an existing file")
+
     cfg = load_config(args.config, args.overrides)
     logs = find_logs(args.logs, include_partial=False)
     index = index_logs(logs, strict=args.strict)
     train, test = split_index(index.frame)
     seeds = sorted(set(index.frame["seed"].unique().to_list()))
-    path = write_report(args.out, train, test, config_dict(cfg), seeds)
-    maps = write_drive_maps(logs, args.out / "maps")  # damage: index_logs warned or refused
+    with atomic_folder(args.out) as tmp:  # no half a report under --out (a full disk)
+        path = args.out / write_report(tmp, train, test, config_dict(cfg), seeds).name
+        maps = write_drive_maps(logs, tmp / "maps")  # damage: index_logs warned or refused
     print(
         f"{path}: {len(logs)} logs, {index.frame.height} steps, seeds {seeds}, "
         f"{len(maps)} drive maps in {args.out / 'maps'}"

@@ -23,6 +23,8 @@ frames are read from the log batch by batch, so memory does not grow with the lo
 
 from __future__ import annotations
 
+import contextlib
+import errno
 import math
 import os
 import time
@@ -39,6 +41,7 @@ import polars as pl
 import rerun as rr
 import rerun.blueprint as rrb
 
+from rgdagger.atomic import as_output_error
 from rgdagger.datasets.log import LogReader, LogWarning
 from rgdagger.datasets.log_writer import partial_path
 from rgdagger.datasets.records import DriveEvent, RoadRecord
@@ -436,12 +439,49 @@ def open_recording(
     return rec
 
 
+class RrdFile:
+    """The .rrd of a recording written by this process, not by Rerun's file sink: Rerun encodes
+    into ``rr.binary_stream`` and ``finish`` writes the bytes to ``NAME.partial`` and renames
+    it, so a full or read-only disk is an OSError here, named and reported. With Rerun's file
+    sink its file-writer thread dies on ENOSPC and a later flush or disconnect can wait forever
+    (replay to a full disk hung). The cost: the recording is held in memory until it ends
+    (about the size of the .rrd; reading the stream in pieces gives a file Rerun rejects)."""
+
+    def __init__(self, rec: rr.RecordingStream, partial: Path, final: Path) -> None:
+        self.partial, self.final = partial, final
+        self._stream = rr.binary_stream(recording=rec)
+        self.partial.touch()  # a read-only or missing folder fails now, before any work
+
+    def finish(self) -> None:
+        """Write the recording, rename it into place; OutputError (naming it) on failure."""
+        data = self._stream.read(flush=True) or b""
+        try:
+            with open(self.partial, "wb") as fh:
+                fh.write(data)
+            os.replace(self.partial, self.final)
+        except OSError as exc:
+            self.partial.unlink(missing_ok=True)
+            raise as_output_error(exc, self.final) from exc
+
+    def abandon(self) -> None:
+        """Drop the recording and remove the .partial."""
+        self.partial.unlink(missing_ok=True)
+
+
 def _finish(rec: rr.RecordingStream, partial: Path | None, final: Path | None) -> None:
     """Flush, close the file sink (writes the footer) and rename the .partial into place."""
+    writer = _WRITERS.pop(id(rec), None)
+    if writer is not None:
+        writer.finish()
+        return
     rec.flush()
     rec.disconnect()
     if partial is not None and final is not None:
         os.replace(partial, final)
+
+
+_WRITERS: dict[int, RrdFile] = {}
+"""The RrdFile of each recording that writes a file by itself (by ``id`` of the stream)."""
 
 
 def _unique(name: str, taken: set[str]) -> str:
@@ -490,10 +530,22 @@ def replay_logs(
 
     def start(name: str, target: Path | None) -> tuple[rr.RecordingStream, Path | None]:
         partial = partial_path(target) if target is not None else None
-        if partial is not None:
+        if partial is None or target is None:
+            return open_recording(name, [make() for make in live], None), partial
+        try:
             partial.parent.mkdir(parents=True, exist_ok=True)
-        out = [rr.FileSink(partial)] if partial is not None else []
-        return open_recording(name, out + [make() for make in live], None), partial
+            if target.is_dir():
+                raise IsADirectoryError(errno.EISDIR, "Is a directory", str(target))
+            if live:  # a file and a viewer: Rerun's file sink beside the live one
+                partial.touch()  # a read-only or full file system fails here, not in Rerun
+                return open_recording(
+                    name, [rr.FileSink(partial), *(make() for make in live)], None
+                ), partial  # fmt: skip
+            rec = open_recording(name, [], None)
+            _WRITERS[id(rec)] = RrdFile(rec, partial, target)
+        except OSError as exc:
+            raise as_output_error(exc, target) from exc
+        return rec, partial
 
     stats: list[ReplayStats] = []
     if session:
@@ -511,10 +563,10 @@ def replay_logs(
                         replay_blueprint(roots, names=names, window_s=window_s, dt=meta.dt)
                     )
                     stats.append(replay_log(reader, rec, root=roots[-1], batch_steps=batch_steps))
+            _finish(rec, partial, target)
         except BaseException:
             _abandon(rec, partial)
             raise
-        _finish(rec, partial, target)
         out = str(target) if target is not None else None
         stats = [replace(st, output=out) for st in stats]
         if progress is not None:
@@ -539,10 +591,10 @@ def replay_logs(
                                      window_s=window_s, dt=meta.dt)
                 )  # fmt: skip
                 stats.append(replay_log(reader, rec, batch_steps=batch_steps))
+                _finish(rec, partial, target)
             except BaseException:
                 _abandon(rec, partial)
                 raise
-        _finish(rec, partial, target)
         stats[-1] = replace(stats[-1], output=str(target) if target is not None else None)
         if progress:
             progress(stats[-1])
@@ -550,8 +602,13 @@ def replay_logs(
 
 
 def _abandon(rec: rr.RecordingStream, partial: Path | None) -> None:
+    writer = _WRITERS.pop(id(rec), None)
+    if writer is not None:
+        writer.abandon()
+        return
     try:
-        rec.disconnect()
+        with contextlib.suppress(RuntimeError):  # a sink that already failed
+            rec.disconnect()
     finally:
         if partial is not None:
             partial.unlink(missing_ok=True)

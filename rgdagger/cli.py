@@ -14,6 +14,7 @@ from pathlib import Path
 from typing import NamedTuple
 
 from rgdagger.algorithms import ALGORITHMS
+from rgdagger.atomic import output_problem
 from rgdagger.errors import RgDaggerError
 
 
@@ -148,10 +149,22 @@ def run_main(
             raise
         print("interrupted", file=sys.stderr)
         return 130
-    except (RgDaggerError, FileNotFoundError, PermissionError, IsADirectoryError) as exc:
+    except (RgDaggerError, FileNotFoundError, PermissionError) as exc:
         if debug:
             raise
         print(f"error: {exc}", file=sys.stderr)
+        return 2
+    except OSError as exc:  # a full disk, a read-only one, a folder or file in the way
+        problem = output_problem(exc)
+        if debug or problem is None:
+            if debug:
+                raise
+            print(
+                f"internal error: {type(exc).__name__}: {exc} (run with --debug for the traceback)",
+                file=sys.stderr,
+            )
+            return 1
+        print(f"error: {problem}", file=sys.stderr)
         return 2
     except Exception as exc:  # an internal bug: say so, point at --debug
         if debug:

@@ -21,3 +21,8 @@ class CheckpointError(RgDaggerError):
 
 class DataError(RgDaggerError):
     """A training set or a selection is empty or inconsistent."""
+
+
+class OutputError(RgDaggerError, OSError):
+    """An output cannot be written: no space left, a read-only file system, a folder or a file
+    in the way. The message names the output (and the space free where it matters)."""
