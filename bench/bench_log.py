@@ -9,7 +9,10 @@
 - overhead: a collection-like loop (a fixed 0.5 ms of CPU work per step standing in for
   simulate + render, then build the step record and write it with its frame) against the same
   loop without logging; the target is at most 1.15 at 66x200; the same ratio with
-  ``Camera.render`` as the work, and for the real ``drive()`` loop.
+  ``Camera.render`` as the work, and for the real ``drive()`` loop;
+- crash loss: a paced writer in a child process, SIGKILLed at a seeded random moment; the child
+  counts each step on its stdout before writing it (the step in flight counts as lost), the
+  parent reads the .partial: steps lost, max over the trials, against chunk_seconds / dt.
 
 Frames are camera renders (realistic JPEG sizes). Medians of several repeats, ratios from one
 run.
@@ -209,6 +212,7 @@ def main(quick: bool = False) -> list[dict]:
                           "target <= 1.15"}
             )  # fmt: skip
         rows += _real_loop_rows(Path(tmp), repeats)
+        rows += _crash_loss_rows(Path(tmp), 10 if quick else 30)
     print(markdown(rows))
     return rows
 
@@ -251,6 +255,78 @@ def _real_loop_rows(tmp: Path, repeats: int) -> list[dict]:
          "value": (lg - b) / steps * 1e6, "unit": "us/step", "ratio": lg / b,
          "bound": f"drive() without a writer ({b / steps * 1e3:.3f} ms/step, {steps} steps); "
                   "target <= 1.15"}
+    ]  # fmt: skip
+
+
+_CRASH_CHILD = """
+import sys, time
+from rgdagger.config.datasets import LogConfig
+from rgdagger.datasets.log import LogWriter
+from rgdagger.datasets.records import RunMetadata, TrackInfo
+from rgdagger.datasets.synthetic import arc_track, synthetic_frame, synthetic_steps
+path, pace = sys.argv[1], float(sys.argv[2])
+tracks = [arc_track(i, 5) for i in range(4)]
+meta = RunMetadata(algorithm="rg", iteration=0, seed=5, dt=0.2,
+                   tracks=tuple(TrackInfo.of(t) for t in tracks))
+w = LogWriter(path, meta, LogConfig(chunk_seconds=1.0))
+records = synthetic_steps(tracks, 60, 0.2, seed=5, iteration=0)
+out = sys.stdout
+for ti, track in enumerate(tracks):
+    w.begin_track(track, ti, ti * 60 * 0.2)
+    for _ in range(60):
+        rec = next(records)
+        out.write(f"{rec.step}\\n"); out.flush()  # counted before it is written: in flight
+        time.sleep(pace)
+        w.write_step(rec, synthetic_frame(rec.step))
+time.sleep(60)
+"""
+
+
+def _crash_loss_rows(tmp: Path, trials: int) -> list[dict]:
+    """Steps a SIGKILL at a random moment loses: counted by the child, read from .partial."""
+    import os
+    import random
+    import signal
+    import subprocess
+    import warnings
+
+    from rgdagger.datasets.log import LogWarning
+
+    rng = random.Random(19)
+    pace = 0.004
+    worst, losses = 0, []
+    for trial in range(trials):
+        path = tmp / f"crash{trial}.mcap"
+        env = {**os.environ, "OMP_NUM_THREADS": "1"}
+        proc = subprocess.Popen(
+            [sys.executable, "-c", _CRASH_CHILD, str(path), str(pace)],
+            stdout=subprocess.PIPE, text=True, env=env,
+        )  # fmt: skip
+        assert proc.stdout is not None
+        target = rng.randrange(8, 200)  # kill after this many steps were counted, mid-step
+        counted = -1
+        for line in proc.stdout:
+            counted = int(line)
+            if counted >= target:
+                time.sleep(rng.random() * pace)
+                break
+        proc.send_signal(signal.SIGKILL)
+        proc.wait()
+        for line in proc.stdout:  # steps counted before the kill landed
+            counted = int(line)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", LogWarning)
+            with LogReader(path.with_name(path.name + ".partial"), allow_damaged=True) as r:
+                kept = len(r)
+        lost = counted + 1 - kept
+        losses.append(lost)
+        worst = max(worst, lost)
+    bound = round(1.0 / DT)
+    return [
+        {"bench": "log", "metric": f"crash loss: steps lost to a SIGKILL (max of {trials})",
+         "value": worst, "unit": "steps", "ratio": worst / bound,
+         "bound": f"chunk_seconds 1.0 / dt {DT} = {bound} steps (1 s); median "
+                  f"{statistics.median(losses):g} steps; target <= 1.0"}
     ]  # fmt: skip
 
 

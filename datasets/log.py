@@ -12,7 +12,7 @@ Channels (all protobuf, schemas embedded as FileDescriptorSets; declared in ``lo
 ``log_time`` is the simulation clock in ns (monotonic; tracks laid end to end), ``publish_time``
 the wall clock; the MCAP ``sequence`` of per-step messages is the global step index. Writing goes
 to ``NAME.partial``, renamed to ``NAME`` on a clean close; chunks close every
-``LogConfig.chunk_seconds`` of simulation time, so a killed writer loses at most about that much.
+``LogConfig.chunk_seconds`` of simulation time, so a killed writer loses at most that much.
 
 This module is the log's public face: the writer (``log_writer``), the reader (``log_reader``),
 the channel declarations (``log_channels``) and the record types (``records``).

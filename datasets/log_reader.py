@@ -34,7 +34,6 @@ from rgdagger.datasets.log_channels import (
 from rgdagger.datasets.records import (
     METADATA_NAME,
     SCHEMA_MAJOR,
-    SCHEMA_VERSION,
     STEP_FIELDS,
     Attachment,
     DriveEvent,
@@ -46,6 +45,12 @@ from rgdagger.datasets.records import (
 )
 from rgdagger.datasets.step_columns import StepColumns
 from rgdagger.errors import LogError
+
+BASE_TOPICS = frozenset(
+    {"/camera/front", "/drive/step", "/drive/event", "/vehicle/pose", "/map/road"}
+)
+"""The channels of schema 1.0, which every 1.x rgdagger log has (a minor version may add
+channels, so a declared channel missing from an older file is no damage; one of these is)."""
 
 
 class LogWarning(UserWarning):
@@ -186,9 +191,9 @@ class LogReader:
             if not att.crc_ok:
                 problems.append(f"attachment {att.name!r} at byte {att.offset} fails its CRC")
         self._check_counts(problems)
-        if self._require_crc and self.metadata.schema_version == SCHEMA_VERSION:
+        if self._require_crc:
             have = {c.topic for c in sc.channels.values()}
-            for topic in sorted(set(self._declared) - have):
+            for topic in sorted(BASE_TOPICS - have):
                 problems.append(f"channel {topic} is missing (every rgdagger log has it)")
         self._check_step_numbers(problems)
         complete = sc.footer and not problems

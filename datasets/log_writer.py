@@ -4,8 +4,9 @@ What goes on which channel is declared in ``log_channels`` (the writer registers
 channel, then encodes each step's messages with the step channels' encoders); the writer adds
 the events it derives (track start/end, fall, takeover, handback), the metadata record and the
 novice's attachments. ``log_time`` is the simulation clock in ns, ``publish_time`` the wall
-clock; chunks close every ``LogConfig.chunk_seconds`` of simulation time, so a killed writer
-loses at most about that much.
+clock; a chunk is written as soon as one more step would leave more than
+``LogConfig.chunk_seconds`` of driving unwritten, so a killed writer loses at most that much
+(the open chunk's steps and the step in flight; at dt 0.2 s and 1 s: 4 + 1 steps).
 """
 
 from __future__ import annotations
@@ -101,6 +102,8 @@ class LogWriter:
         # encoders first: a bad config (e.g. an unknown image format) opens no file
         self._encoders = {c.topic: c.encoder(self.cfg) for c in channels}
         self._chunk_ns = max(_ns(self.cfg.chunk_seconds) - _CHUNK_SLACK_NS, 1)
+        self._loss_ns = 2 * _ns(metadata.dt)  # the last buffered step and the one in flight
+        self._loss_limit_ns = _ns(self.cfg.chunk_seconds) + _CHUNK_SLACK_NS
         self._chunk_max_bytes = int(self.cfg.chunk_max_mib * 2**20)
         try:
             self.partial_path.parent.mkdir(parents=True, exist_ok=True)
@@ -215,6 +218,15 @@ class LogWriter:
         mcap.add_messages(step, t, pub, items)
         for seq, data in events:
             mcap.add_message(self._event_id, seq, t, pub, data)
+        # the crash-loss bound, by construction: a kill now loses the open chunk's steps and
+        # the step in flight, (t - start) + 2 dt of driving; write the chunk now if the next
+        # step would take that past chunk_seconds (not when that step comes: 1.2 s were lost)
+        start = mcap.chunk_start_time
+        if start is not None and t - start + self._loss_ns > self._loss_limit_ns:
+            try:
+                mcap.flush_chunk()
+            except OSError as exc:
+                raise self._write_failed(exc) from exc
 
     def _event_bytes(self, kind: str, step: int, detail: str, sim_time: float):
         """(sequence, bytes) of the next event."""

@@ -43,8 +43,19 @@ class RecoverResult:
         return (
             f"{self.output}: recovered {self.steps} steps in {self.chunks_kept} chunks from "
             f"{self.source} ({state}; {self.chunks_lost} corrupted chunk(s) dropped, "
-            f"{self.bytes_read} of {self.file_size} bytes usable)"
+            f"{self.bytes_read} of {self.file_size} bytes usable). {self.source} is left as it "
+            f"was: {self.next_step()}"
         )
+
+    def next_step(self) -> str:
+        """What to do with the source now that the output exists."""
+        if self.source.name.endswith(PARTIAL_SUFFIX):
+            return (
+                "delete it once the recovered log reads as you expect (folders given to "
+                "report, replay and rescore skip a .partial beside its complete log; index "
+                "and build read it only when named)"
+            )
+        return "keep it, or replace it with the recovered log once that reads as you expect"
 
 
 def default_output(path: str | os.PathLike) -> Path:

@@ -318,7 +318,7 @@ def test_chunks_close_on_simulation_time(tmp_path):
     path = tmp_path / "d.mcap"
     _drive(path, n_tracks=1, steps=25, cfg=LogConfig(chunk_seconds=1.0))
     with LogReader(path) as r:
-        assert r.report.chunks == 5  # 25 steps of 0.2 s
+        assert r.report.chunks == 6  # 25 steps of 0.2 s, 5 a chunk; the track_end event
     _drive(path, n_tracks=1, steps=25, cfg=LogConfig(chunk_seconds=0.4))
     with LogReader(path) as r:
         assert r.report.chunks == 13

@@ -31,6 +31,9 @@ def good(tmp_path_factory) -> Path:
 @pytest.fixture(scope="module")
 def good_steps(good):
     with LogReader(good) as r:
+        _CHUNKS[:] = [list(r.scan.chunks)]
+        _STEP_CHUNK.update({s: r.channel_data("/camera/front").locate(s)[0]
+                            for s in r.frame_steps()})  # fmt: skip
         return r.steps()
 
 
@@ -50,8 +53,15 @@ def _write(path: Path, data: bytes | bytearray) -> Path:
 
 
 def _without(good_steps, *chunks: int):
-    lost = {c * STEPS_PER_CHUNK + i for c in chunks for i in range(STEPS_PER_CHUNK)}
-    return [s for s in good_steps if s.step not in lost]
+    """The good log's steps but those of ``chunks`` (negative: from the end); a step's chunk
+    is its frame's (written with it)."""
+    n = len(_CHUNKS[0])
+    lost = {c % n for c in chunks}
+    return [s for s in good_steps if _STEP_CHUNK[s.step] not in lost]
+
+
+_STEP_CHUNK: dict[int, int] = {}
+_CHUNKS: list[list[mcapio.ChunkRef]] = []
 
 
 def independent_read(path: Path) -> int:
@@ -83,7 +93,7 @@ def test_a_chunk_zeroed_after_its_header_is_damage(good, good_steps, tmp_path):
         LogReader(bad)
     msg = str(exc.value)
     assert f"record at byte {ref.offset} is malformed" in msg  # its records do not fill it
-    assert "steps missing: 10-14" in msg and "the summary counts" in msg
+    assert "steps missing: 10-14" in msg and "the summary counts" in msg  # chunk 2: 10-14
     with pytest.warns(LogWarning, match=f"byte {ref.offset}"):
         r = LogReader(bad, allow_damaged=True)
     assert r.steps() == _without(good_steps, 2) and not r.report.complete
@@ -254,11 +264,11 @@ def test_without_a_summary_reading_scans_for_the_next_verified_chunk(good, good_
     cut = _write(tmp_path / "d.mcap.partial", data[: refs[-1].data_end - 10])  # last chunk cut
     with pytest.warns(LogWarning, match=r"skipped bytes \d+-\d+"):
         r = LogReader(cut)
-    assert r.steps() == _without(good_steps, 3, 4, len(refs) - 1)
+    assert r.steps() == _without(good_steps, 3, 4, -1)
     r.close()
     out = recover(cut).output
     with LogReader(out) as fixed:
-        assert fixed.report.complete and fixed.steps() == _without(good_steps, 3, 4, len(refs) - 1)
+        assert fixed.report.complete and fixed.steps() == _without(good_steps, 3, 4, -1)
     independent_read(out)
 
 
@@ -270,3 +280,11 @@ def test_a_flipped_length_field_reads_on(good, good_steps, tmp_path):
     with pytest.warns(LogWarning):
         r = LogReader(bad, allow_damaged=True)
     assert r.steps() == _without(good_steps, 5)
+
+
+def test_recover_says_what_to_do_with_the_partial(good, tmp_path):
+    data = good.read_bytes()
+    partial = _write(tmp_path / "d.mcap.partial", data[: len(data) // 2])
+    text = recover(partial).summary()
+    assert f"{partial} is left as it was: delete it once the recovered log reads" in text
+    assert partial.exists() and (tmp_path / "d.mcap").exists()

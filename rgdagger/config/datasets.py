@@ -19,7 +19,8 @@ class LogConfig:
     png_compression: int = 3
     """PNG zlib level, 0-9 (higher: smaller and slower)."""
     chunk_seconds: float = 1.0
-    """Target sim-time per zstd chunk: a crash loses at most about this much driving."""
+    """Sim-time per zstd chunk: a killed drive loses at most this much driving (the open
+    chunk's steps and the step in flight; a chunk is written when one more step would pass it)."""
     chunk_max_mib: float = 16.0
     """A chunk also closes when it holds this many MiB (large frames, long steps)."""
     zstd_level: int = 1
