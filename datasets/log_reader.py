@@ -343,24 +343,29 @@ class LogReader:
     def _index_mismatches(self) -> list[int]:
         """Good chunks whose MessageIndex entries are not exactly their messages' (channel,
         log_time, offset) triples (chunks without indexes are not checked: other writers may
-        leave them out)."""
+        leave them out). Both sides are sorted by (chunk, offset) and compared as arrays."""
         sc = self._scan
         spans = [s for s in sc.message_index_spans if s[0] in self._chunk_counts]
-        read = np.concatenate(self._index_rows) if self._index_rows else np.zeros((0, 4), int)
-        indexed = {s[0] for s in spans}
-        read = read[np.isin(read[:, 0], list(indexed))] if len(read) else read
-        parts = [read]
-        for number, channel, a, b in spans:
-            pairs = np.frombuffer(bytes(self._buf[a:b]), dtype="<u8").reshape(-1, 2)
-            rows = np.empty((len(pairs), 4), dtype=np.int64)
-            rows[:, 0], rows[:, 1] = number, channel
-            rows[:, 2:] = pairs.view(np.int64)
-            parts.append(rows)
-        both = np.concatenate(parts)
-        if not len(both):
+        if not spans:
             return []
-        keys, counts = np.unique(both, axis=0, return_counts=True)
-        return sorted(set(keys[counts != 2, 0].tolist()))
+        span = np.asarray(spans, dtype=np.int64)
+        raw = b"".join(bytes(self._buf[a:b]) for _, _, a, b in spans)
+        pairs = np.frombuffer(raw, dtype="<u8").reshape(-1, 2).view(np.int64)
+        n = (span[:, 3] - span[:, 2]) // 16
+        indexed = np.stack(
+            [np.repeat(span[:, 0], n), np.repeat(span[:, 1], n), pairs[:, 0], pairs[:, 1]], axis=1
+        )
+        read = np.concatenate(self._index_rows) if self._index_rows else np.zeros((0, 4), int)
+        read = read[np.isin(read[:, 0], np.unique(span[:, 0]))]
+        a, b = (x[np.argsort((x[:, 0] << 32) + x[:, 3], kind="stable")] for x in (indexed, read))
+        if len(a) == len(b) and np.array_equal(a, b):
+            return []
+        chunks = int(max(a[:, 0].max(initial=0), b[:, 0].max(initial=0))) + 1
+        wrong = np.bincount(a[:, 0], minlength=chunks) != np.bincount(b[:, 0], minlength=chunks)
+        same = ~wrong[a[:, 0]], ~wrong[b[:, 0]]
+        a, b = a[same[0]], b[same[1]]  # equal counts: compare row by row
+        differ = np.flatnonzero((a != b).any(axis=1))
+        return sorted(set(np.flatnonzero(wrong).tolist()) | set(a[differ, 0].tolist()))
 
     def _check_step_numbers(self, problems: list[str]) -> None:
         """Steps are numbered 0, 1, 2, ... in file order: a gap is lost steps, said as such,

@@ -210,7 +210,7 @@ def _read_summary(buf, size: int) -> Summary | None:
             elif opcode == Opcode.STATISTICS:
                 summary.statistics = _parse(Statistics, buf, body, end)
             elif opcode == Opcode.CHUNK_INDEX:
-                index = _parse(ChunkIndex, buf, body, end)
+                index = _chunk_index(buf, body, end)
                 summary.chunk_indexes.append(index)
                 summary.record_offsets.append(index.chunk_start_offset)
             elif opcode == Opcode.ATTACHMENT_INDEX:
@@ -222,6 +222,34 @@ def _read_summary(buf, size: int) -> Summary | None:
         summary.problem = f"the summary section does not parse ({exc})"
     summary.record_offsets.sort()
     return summary
+
+
+_CHUNK_INDEX_HEAD = struct.Struct("<QQQQI")
+
+
+def _chunk_index(buf, start: int, end: int) -> ChunkIndex:
+    """A ChunkIndex record body, parsed with struct (the library's reader costs ~50 us each:
+    most of opening a long log)."""
+    t0, t1, offset, length, map_len = _CHUNK_INDEX_HEAD.unpack_from(buf, start)
+    pos = start + _CHUNK_INDEX_HEAD.size
+    if map_len % 10 or pos + map_len + 12 > end:
+        raise ValueError("malformed chunk index")
+    offsets = {}
+    for i in range(map_len // 10):
+        channel, at = struct.unpack_from("<HQ", buf, pos + 10 * i)
+        offsets[channel] = at
+    pos += map_len
+    index_length, clen = struct.unpack_from("<QI", buf, pos)
+    pos += 12
+    if pos + clen + 16 != end:
+        raise ValueError("malformed chunk index")
+    compression = bytes(buf[pos : pos + clen]).decode("utf-8")
+    compressed, uncompressed = struct.unpack_from("<QQ", buf, pos + clen)
+    return ChunkIndex(
+        message_start_time=t0, message_end_time=t1, chunk_start_offset=offset,
+        chunk_length=length, message_index_offsets=offsets, message_index_length=index_length,
+        compression=compression, compressed_size=compressed, uncompressed_size=uncompressed,
+    )  # fmt: skip
 
 
 def _plausible_chunk(buf, pos: int, limit: int) -> ChunkRef | None:
