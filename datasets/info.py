@@ -39,6 +39,7 @@ def summarize(reader: LogReader) -> dict[str, Any]:
     return {
         "file": reader.name,
         "complete": report.complete,
+        "damaged": report.damaged and reader.scan.footer,
         "problems": list(report.problems),
         "schema_version": meta.schema_version,
         "tool_version": meta.tool_version,
@@ -73,7 +74,8 @@ def _pct(part: int, whole: int) -> str:
 
 def format_summary(s: dict[str, Any]) -> str:
     """The human-readable ``info`` text of ``summarize``'s output."""
-    state = "complete" if s["complete"] else "INCOMPLETE: " + "; ".join(s["problems"])
+    kind = "DAMAGED" if s.get("damaged") else "INCOMPLETE"
+    state = "complete" if s["complete"] else f"{kind}: " + "; ".join(s["problems"])
     novice = s["novice_sha256"][:16] + "..." if s["novice_sha256"] else "none (expert only)"
     files = ", ".join(f"{name} {size} B" for name, size in s["attachments"].items())
     attached = f"  (attached: {files})" if files else ""

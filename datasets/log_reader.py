@@ -402,8 +402,11 @@ class LogReader:
         times = self._step_columns.values["sim_time"]
         r = self.report
         span = f" ({times[0]:.1f}-{times[-1]:.1f} s)" if len(times) else ""
+        summary = self._scan.summary
+        stats = summary.statistics if summary is not None and summary.verified else None
+        chunks = max(r.chunks, stats.chunk_count) if stats is not None else r.chunks
         return (
-            f"{len(times)} steps{span} in {r.chunks - r.chunks_bad} of {r.chunks} chunks "
+            f"{len(times)} steps{span} in {r.chunks - r.chunks_bad} of {chunks} chunks "
             f"(bytes 0-{r.bytes_read} of {r.file_size})"
         )
 

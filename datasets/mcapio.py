@@ -366,6 +366,10 @@ def scan(buf) -> Scan:
                     result.end = pos = end
                     continue
         last_chunk = None
+        if result.data_end:  # past the data section: the summary's records (unverified here)
+            if summary is None or summary.crc_ok:
+                result.problems.append(f"{why} (in the summary section)")
+            break
         nxt = _resync(buf, pos, limit, hints)
         if nxt is None:
             result.problems.append(f"{why}; nothing readable after it")

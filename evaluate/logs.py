@@ -39,7 +39,7 @@ def split_index(frame: pl.DataFrame) -> tuple[pl.DataFrame, pl.DataFrame]:
 
 
 def write_drive_maps(logs: Sequence[Path], out_dir: Path) -> list[Path]:
-    """A top-down map per algorithm of its newest training drive's first track: the road,
+    """A top-down map per algorithm of its newest training drive's first (readable) track: the road,
     the path coloured by who drove, the falls (``out_dir/<algo>_iter_NN.png``)."""
     newest: dict[str, tuple[int, Path]] = {}
     for path in logs:
@@ -53,8 +53,14 @@ def write_drive_maps(logs: Sequence[Path], out_dir: Path) -> list[Path]:
         with warnings.catch_warnings():  # the index has said what it skipped
             warnings.simplefilter("ignore", LogWarning)
             reader = LogReader(path, allow_damaged=True)
-        steps = reader.steps_frame().filter(pl.col("track_index") == 0)
-        road = next(r for r in reader.tracks() if r.track_index == 0)
+        roads = {r.track_index: r for r in reader.tracks()}
+        frame = reader.steps_frame()
+        first = [i for i in frame["track_index"].unique(maintain_order=True) if i in roads]
+        if not first:  # a damaged log lost every road it has steps for (the index warned)
+            reader.close()
+            continue
+        steps = frame.filter(pl.col("track_index") == first[0])
+        road = roads[first[0]]
         falls = steps.filter(pl.col("fall")).select("x", "y").to_numpy()
         out = out_dir / f"{algo}_iter_{iteration:02d}.png"
         plot_track_topdown(

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import random
+import shutil
 import warnings
 from pathlib import Path
 
@@ -20,7 +21,7 @@ from rgdagger.datasets.__main__ import main as datasets_main
 from rgdagger.datasets.log import LogReader, LogWarning
 from rgdagger.datasets.synthetic import write_synthetic_log
 from rgdagger.errors import LogError
-from tests.test_log_integrity import independent_read
+from tests.test_log_integrity import independent_read, rerun_check
 
 SEED = 19
 N_COPIES = 240
@@ -153,6 +154,12 @@ def test_every_command_on_damaged_copies_reads_right_or_says_why(good, truth, tm
 
     good_info, good_index = _good_outputs(good, tmp_path, capsys)
     good_rows = {row["step"]: row for row in good_index.to_dicts()}
+    good_dir = tmp_path / "good-report"
+    assert evaluate_main(["report", str(good), "--out", str(good_dir)]) == 0
+    capsys.readouterr()
+    good_report = [  # sources.csv names the file and its sha256, which differ
+        p.relative_to(good_dir) for p in good_dir.rglob("*.csv") if p.name != "sources.csv"
+    ]
     outcomes: dict[str, dict[str, int]] = {}
 
     def count(command: str, what: str) -> None:
@@ -200,6 +207,8 @@ def test_every_command_on_damaged_copies_reads_right_or_says_why(good, truth, tm
             count("recover", "error")
         else:
             independent_read(fixed)
+            if int(name[:3]) % 12 == 0:
+                rerun_check(fixed)  # and Rerun's importer
             with LogReader(fixed) as r:  # complete and undamaged, a subset of the good log
                 assert r.report.complete, name
                 got = r.steps()
@@ -229,6 +238,18 @@ def test_every_command_on_damaged_copies_reads_right_or_says_why(good, truth, tm
                 assert code == 2, err
             for p in sorted(ds.glob("*")) if ds.exists() else []:
                 p.unlink()
+            report = tmp_path / "report"
+            code, out, err = _run(evaluate_main, ["report", str(path), "--out", str(report)],
+                                  capsys)  # fmt: skip
+            if code == 0:
+                if "warning: " not in err:  # nothing skipped: the good log's report
+                    for f in good_report:
+                        assert (report / f).read_bytes() == (good_dir / f).read_bytes(), name
+                count("report", "ok")
+                shutil.rmtree(report)
+            else:
+                _refused(code, err, path)
+                count("report", "error")
             rrd = tmp_path / "r.rrd"
             code, out, err = _run(
                 evaluate_main, ["replay", str(path), "--rrd", str(rrd), "--quiet"], capsys

@@ -5,7 +5,10 @@ CRC; reading goes on past a damaged range; ``recover`` writes what an independen
 
 from __future__ import annotations
 
+import os
 import struct
+import subprocess
+import sys
 import warnings
 from pathlib import Path
 
@@ -288,3 +291,28 @@ def test_recover_says_what_to_do_with_the_partial(good, tmp_path):
     text = recover(partial).summary()
     assert f"{partial} is left as it was: delete it once the recovered log reads" in text
     assert partial.exists() and (tmp_path / "d.mcap").exists()
+
+
+RERUN = Path(sys.executable).with_name("rerun")
+
+
+def rerun_check(path: Path) -> None:
+    """Rerun's MCAP importer (the Rust ``mcap`` crate) takes the file: ``rerun mcap check``."""
+    if not RERUN.exists():
+        pytest.skip("the rerun CLI is not installed beside this Python")
+    env = {**os.environ, "RERUN_ANALYTICS": "off"}
+    done = subprocess.run([str(RERUN), "mcap", "check", str(path)], capture_output=True,
+                          text=True, timeout=120, env=env)  # fmt: skip
+    assert done.returncode == 0, done.stdout[-1500:] + done.stderr[-1500:]
+
+
+def test_rerun_rejects_the_damaged_summary_and_takes_the_recovered_file(good, tmp_path):
+    data = bytearray(good.read_bytes())
+    data[_summary_start(bytes(data)) + 40] ^= 0x10
+    bad = _write(tmp_path / "bad.mcap", data)
+    with pytest.raises(AssertionError):
+        rerun_check(bad)  # the check can fail: it does on the damaged file
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", LogWarning)
+        out = recover(bad).output
+    rerun_check(out)
