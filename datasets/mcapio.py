@@ -376,6 +376,8 @@ def scan(buf) -> Scan:
             break
         result.problems.append(f"{why}; skipped bytes {pos}-{nxt}")
         pos = nxt
+    if summary is not None:  # it ends in a footer, whatever was damaged before it
+        result.footer = True
     if summary is not None and usable:
         _merge_summary(result, summary)
     return result
