@@ -316,3 +316,34 @@ def test_rerun_rejects_the_damaged_summary_and_takes_the_recovered_file(good, tm
         warnings.simplefilter("ignore", LogWarning)
         out = recover(bad).output
     rerun_check(out)
+
+
+def test_one_policy_for_every_command(good, tmp_path, capsys):
+    """A damaged log (one corrupted chunk): every command reads the rest and warns, naming
+    the file; with --strict every command refuses it."""
+    from rgdagger.datasets.__main__ import main as datasets_main
+    from rgdagger.evaluate.__main__ import main as evaluate_main
+
+    ref = _chunks(good)[2]
+    data = bytearray(good.read_bytes())
+    data[ref.data_start + 30] ^= 0xFF
+    bad = _write(tmp_path / "bad.mcap", data)
+    commands = [
+        (datasets_main, ["info", str(bad)]),
+        (datasets_main, ["index", str(bad), "--no-cache"]),
+        (datasets_main, ["select", str(bad), "--select", "rg", "--no-cache"]),
+        (datasets_main, ["build", "--logs", str(bad), "--select", "rg", "--no-cache",
+                         "--no-progress", "--out", str(tmp_path / "ds")]),
+        (evaluate_main, ["report", str(bad), "--out", str(tmp_path / "report")]),
+        (evaluate_main, ["rescore", str(bad), "--rule", "rg"]),
+        (evaluate_main, ["replay", str(bad), "--rrd", str(tmp_path / "r.rrd"), "--quiet"]),
+    ]  # fmt: skip
+    for main, argv in commands:
+        code = main(argv)
+        # rescore reads the log, then needs expert labels the synthetic drive lacks: exit 2
+        assert code == (2 if argv[0] == "rescore" else 0), argv
+        err = capsys.readouterr().err
+        assert f"warning: {bad}: damaged log" in err and "chunk 2" in err, (argv, err)
+        assert main([*argv, "--strict"]) == 2, argv
+        err = capsys.readouterr().err
+        assert err.startswith(f"error: {bad}: damaged log"), (argv, err)
