@@ -46,6 +46,12 @@ from rgdagger.datasets.records import (
 from rgdagger.datasets.step_columns import StepColumns
 from rgdagger.errors import LogError
 
+BASE_TOPICS = frozenset(
+    {"/camera/front", "/drive/step", "/drive/event", "/vehicle/pose", "/map/road"}
+)
+"""The channels of schema 1.0, which every 1.x rgdagger log has (a minor version may add
+channels, so a declared channel missing from an older file is no damage; one of these is)."""
+
 
 class LogWarning(UserWarning):
     """A log was read although it is incomplete or damaged (the message says how much)."""
@@ -136,25 +142,37 @@ class LogReader:
             raise LogError(f"{name}: {exc}") from None
         self._scan = sc
         records = [m for m in sc.metadata if m.name == METADATA_NAME]
+        if not records and METADATA_NAME in sc.bad_metadata:
+            raise LogError(
+                f"{name}: damaged log: its '{METADATA_NAME}' metadata record fails its CRC, so "
+                f"what run it is (algorithm, seed, dt, tracks) cannot be trusted"
+            )
         if not records:
             self._raise_not_ours(sc)
         self.metadata: RunMetadata = RunMetadata.from_mcap(records[0].metadata, name)
         self._declared = {c.topic: c for c in log_channels.CHANNELS}
         self._check_channels(sc.channels)
-        problems: list[str] = []
-        if sc.problem:
-            problems.append(sc.problem)
+        problems: list[str] = list(sc.problems)
         self._counts: dict[int, int] = {}
+        self._chunk_counts: dict[int, dict[int, int]] = {}  # chunk -> channel -> messages
+        self._index_rows: list[np.ndarray] = []  # (chunk, channel, log_time, offset) read
         self._decoders = {c.topic: c.decoder() for c in self._declared.values() if c.decoder}
         self._good_chunks: list[int] = []
         self._bad_chunks = 0
+        library = sc.header.library if sc.header else ""
+        self._require_crc = library.startswith("rgdagger/")  # our writer always stores one
+        unindexed = self._check_chunk_index(problems)
         batch: list[tuple[int, bytes]] = []
         batch_bytes = 0
         for ref in sc.chunks:
-            try:
-                data = mcapio.read_chunk(self._buf, ref)
-            except mcapio.ChunkCorrupt as exc:
-                problems.append(f"chunk {ref.number} at byte {ref.offset} is corrupted: {exc}")
+            why = unindexed.get(ref.number)
+            if why is None:
+                try:
+                    data = mcapio.read_chunk(self._buf, ref, require_crc=self._require_crc)
+                except mcapio.ChunkCorrupt as exc:
+                    why = str(exc)
+            if why is not None:
+                problems.append(f"chunk {ref.number} at byte {ref.offset} is corrupted: {why}")
                 self._bad_chunks += 1
                 continue
             batch.append((ref.number, data))
@@ -172,6 +190,12 @@ class LogReader:
         for att in sc.attachments:
             if not att.crc_ok:
                 problems.append(f"attachment {att.name!r} at byte {att.offset} fails its CRC")
+        self._check_counts(problems)
+        if self._require_crc:
+            have = {c.topic for c in sc.channels.values()}
+            for topic in sorted(BASE_TOPICS - have):
+                problems.append(f"channel {topic} is missing (every rgdagger log has it)")
+        self._check_step_numbers(problems)
         complete = sc.footer and not problems
         self.report = ReadReport(
             file_size=sc.size,
@@ -224,9 +248,135 @@ class LogReader:
         bad_list = list(bad)
         for decoder, owner in owners:
             decoder.keep(~np.isin(owner, bad_list))
+        good_rows = is_msg & ~np.isin(recs.chunk, list(bad))
+        owner = recs.chunk[good_rows]
+        self._index_rows.append(
+            np.stack([
+                numbers[owner], recs.channel[good_rows], recs.log_time[good_rows],
+                recs.start[good_rows] - 9 - mcapio.MESSAGE_FIELDS.size - bounds[owner],
+            ], axis=1)
+        )  # fmt: skip
+        key = recs.chunk[is_msg] * 65536 + recs.channel[is_msg]  # channel ids are u16
+        keys, n = np.unique(key, return_counts=True)
+        for i in range(len(batch)):
+            if i not in bad:
+                self._chunk_counts[int(numbers[i])] = {}
+        for k, count in zip(keys.tolist(), n.tolist(), strict=True):
+            counts = self._chunk_counts.get(int(numbers[k // 65536]))
+            if counts is not None and k // 65536 not in bad:
+                counts[k % 65536] = count
         good_msg = is_msg & ~np.isin(recs.chunk, bad_list) & (topic != "")
         for cid, count in zip(*np.unique(recs.channel[good_msg], return_counts=True), strict=True):
             self._counts[int(cid)] = self._counts.get(int(cid), 0) + int(count)
+
+    def _check_chunk_index(self, problems: list[str]) -> dict[int, str]:
+        """Chunk number -> why it is not read, for the chunks that a CRC-verified summary's
+        chunk index does not vouch for (absent from it, or disagreeing with it on where the
+        chunk ends, its times, sizes or compression): a chunk whose bytes changed yet still
+        pass their CRC (e.g. a zeroed CRC) is caught here. Indexed chunks the walk did not
+        find are added to ``problems``."""
+        summary = self._scan.summary
+        if summary is None or not summary.crc_ok or summary.problem or not summary.chunk_indexes:
+            return {}
+        index = {ci.chunk_start_offset: ci for ci in summary.chunk_indexes}
+        out: dict[int, str] = {}
+        for ref in self._scan.chunks:
+            ci = index.pop(ref.offset, None)
+            if ci is None:
+                out[ref.number] = "not in the summary's chunk index"
+                continue
+            fields = (
+                ("length", ci.chunk_length, ref.data_end - ref.offset),
+                ("start time", ci.message_start_time, ref.start_time),
+                ("end time", ci.message_end_time, ref.end_time),
+                ("uncompressed size", ci.uncompressed_size, ref.uncompressed_size),
+                ("compressed size", ci.compressed_size, ref.data_end - ref.data_start),
+                ("compression", ci.compression, ref.compression),
+            )
+            wrong = [f"{name} {mine!r}, the index says {want!r}" for name, want, mine in fields
+                     if want != mine]  # fmt: skip
+            if wrong:
+                out[ref.number] = "disagrees with the summary's chunk index (" + ", ".join(
+                    wrong) + ")"  # fmt: skip
+        for offset in sorted(index):
+            problems.append(
+                f"the chunk index lists a chunk at byte {offset} that could not be read"
+            )
+        return out
+
+    def _check_counts(self, problems: list[str]) -> None:
+        """Each chunk's messages against its message indexes, and every message read against
+        the summary's statistics: a disagreement is damage (the chunk's records, verified by
+        its CRC, are kept; the count says what is missing)."""
+        sc = self._scan
+        for number in self._index_mismatches():
+            ref = sc.chunks[number]
+            index = sc.message_indexes.get(number, {})
+            counts = self._chunk_counts.get(number, {})
+            problems.append(
+                f"chunk {ref.number} at byte {ref.offset}: its message indexes ("
+                f"{sum(index.values())} entries) disagree with its {sum(counts.values())} "
+                f"messages"
+            )
+        summary = sc.summary
+        stats = summary.statistics if summary is not None and summary.crc_ok else None
+        if stats is None or summary is None or summary.problem:
+            return
+        if stats.chunk_count != len(sc.chunks):
+            problems.append(
+                f"the summary counts {stats.chunk_count} chunks, the file holds {len(sc.chunks)}"
+            )
+        read = sum(self._counts.values())
+        listed = {k: v for k, v in stats.channel_message_counts.items() if v}
+        if stats.message_count != read or listed != {k: v for k, v in self._counts.items() if v}:
+            lost = []
+            for cid, want in sorted(listed.items()):
+                got = self._counts.get(cid, 0)
+                if got != want:
+                    channel = sc.channels.get(cid)
+                    lost.append(f"{channel.topic if channel else cid} {got} of {want}")
+            problems.append(
+                f"the summary counts {stats.message_count} messages, {read} were read"
+                + (f" ({', '.join(lost)})" if lost else "")
+            )
+
+    def _index_mismatches(self) -> list[int]:
+        """Good chunks whose MessageIndex entries are not exactly their messages' (channel,
+        log_time, offset) triples (chunks without indexes are not checked: other writers may
+        leave them out). Both sides are sorted by (chunk, offset) and compared as arrays."""
+        sc = self._scan
+        spans = [s for s in sc.message_index_spans if s[0] in self._chunk_counts]
+        if not spans:
+            return []
+        span = np.asarray(spans, dtype=np.int64)
+        raw = b"".join(bytes(self._buf[a:b]) for _, _, a, b in spans)
+        pairs = np.frombuffer(raw, dtype="<u8").reshape(-1, 2).view(np.int64)
+        n = (span[:, 3] - span[:, 2]) // 16
+        indexed = np.stack(
+            [np.repeat(span[:, 0], n), np.repeat(span[:, 1], n), pairs[:, 0], pairs[:, 1]], axis=1
+        )
+        read = np.concatenate(self._index_rows) if self._index_rows else np.zeros((0, 4), int)
+        read = read[np.isin(read[:, 0], np.unique(span[:, 0]))]
+        a, b = (x[np.argsort((x[:, 0] << 32) + x[:, 3], kind="stable")] for x in (indexed, read))
+        if len(a) == len(b) and np.array_equal(a, b):
+            return []
+        chunks = int(max(a[:, 0].max(initial=0), b[:, 0].max(initial=0))) + 1
+        wrong = np.bincount(a[:, 0], minlength=chunks) != np.bincount(b[:, 0], minlength=chunks)
+        same = ~wrong[a[:, 0]], ~wrong[b[:, 0]]
+        a, b = a[same[0]], b[same[1]]  # equal counts: compare row by row
+        differ = np.flatnonzero((a != b).any(axis=1))
+        return sorted(set(np.flatnonzero(wrong).tolist()) | set(a[differ, 0].tolist()))
+
+    def _check_step_numbers(self, problems: list[str]) -> None:
+        """Steps are numbered 0, 1, 2, ... in file order: a gap is lost steps, said as such,
+        unless ``recover`` wrote this file and recorded exactly those gaps."""
+        gaps = step_gaps(self._step_columns.values["step"])
+        if not gaps:
+            return
+        recovery = [m for m in self._scan.metadata if m.name == RECOVERY_METADATA]
+        if recovery and recovery[-1].metadata.get("missing_steps") == gaps:
+            return
+        problems.append(f"steps missing: {gaps}")
 
     def _topics(self, joined, recs: mcapio.ChunkRecords, bad: dict[int, str]) -> np.ndarray:
         """The topic of every record ('' for non-messages); channels and schemas defined inside
@@ -252,8 +402,11 @@ class LogReader:
         times = self._step_columns.values["sim_time"]
         r = self.report
         span = f" ({times[0]:.1f}-{times[-1]:.1f} s)" if len(times) else ""
+        summary = self._scan.summary
+        stats = summary.statistics if summary is not None and summary.verified else None
+        chunks = max(r.chunks, stats.chunk_count) if stats is not None else r.chunks
         return (
-            f"{len(times)} steps{span} in {r.chunks - r.chunks_bad} of {r.chunks} chunks "
+            f"{len(times)} steps{span} in {r.chunks - r.chunks_bad} of {chunks} chunks "
             f"(bytes 0-{r.bytes_read} of {r.file_size})"
         )
 
@@ -401,7 +554,8 @@ class LogReader:
         if data is None:
             if self._buf is None:
                 raise LogError(f"{self.name}: the reader is closed")
-            data = mcapio.read_chunk(self._buf, self._scan.chunks[number])
+            ref = self._scan.chunks[number]
+            data = mcapio.read_chunk(self._buf, ref, require_crc=self._require_crc)
             self._cache[number] = data
             if len(self._cache) > 2:
                 self._cache.popitem(last=False)
@@ -449,7 +603,7 @@ class LogReader:
         """(chunk, decompressed data) of every chunk that read cleanly (for ``recover``)."""
         for number in self._good_chunks:
             ref = self._scan.chunks[number]
-            yield ref, mcapio.read_chunk(self._buf, ref)
+            yield ref, mcapio.read_chunk(self._buf, ref, require_crc=self._require_crc)
 
     @property
     def scan(self) -> mcapio.Scan:
@@ -508,6 +662,27 @@ def steps_to_frame(steps: StepColumns | list[StepRecord], dt: float) -> pl.DataF
         handback=(changed & (pl.col("controller") == "novice")).fill_null(False),
         dt=pl.lit(float(dt), dtype=pl.Float64),
     )
+
+
+RECOVERY_METADATA = "rgdagger.recovery"
+"""The metadata record ``recover`` adds: what it kept, and the step gaps it left."""
+
+
+def step_gaps(steps) -> str:
+    """The gaps in step numbers 0, 1, 2, ... as text ("0-4, 10, step 9 follows step 12"),
+    '' when there is none; the end of a cut file is no gap (nothing says where it ended)."""
+    steps = np.asarray(steps, dtype=np.int64)
+    if not len(steps):
+        return ""
+    prev = np.concatenate(([-1], steps[:-1]))
+    parts = []
+    for i in np.flatnonzero(steps - prev != 1).tolist():
+        lo, hi = int(prev[i]) + 1, int(steps[i]) - 1
+        if hi < lo:
+            parts.append(f"step {int(steps[i])} follows step {int(prev[i])}")
+        else:
+            parts.append(f"{lo}-{hi}" if hi > lo else f"{lo}")
+    return ", ".join(parts)
 
 
 def read_metadata(source: str | os.PathLike | BinaryIO) -> RunMetadata:

@@ -4,8 +4,9 @@ What goes on which channel is declared in ``log_channels`` (the writer registers
 channel, then encodes each step's messages with the step channels' encoders); the writer adds
 the events it derives (track start/end, fall, takeover, handback), the metadata record and the
 novice's attachments. ``log_time`` is the simulation clock in ns, ``publish_time`` the wall
-clock; chunks close every ``LogConfig.chunk_seconds`` of simulation time, so a killed writer
-loses at most about that much.
+clock; a chunk is written as soon as one more step would leave more than
+``LogConfig.chunk_seconds`` of driving unwritten, so a killed writer loses at most that much
+(the open chunk's steps and the step in flight; at dt 0.2 s and 1 s: 4 + 1 steps).
 """
 
 from __future__ import annotations
@@ -21,6 +22,7 @@ from typing import BinaryIO, cast
 import numpy as np
 
 from rgdagger import __version__
+from rgdagger.atomic import as_output_error, output_problem
 from rgdagger.config.datasets import LogConfig
 from rgdagger.datasets import log_channels
 from rgdagger.datasets.control import control_switches
@@ -36,6 +38,7 @@ from rgdagger.datasets.records import (
     StepRecord,
 )
 from rgdagger.datasets.track import Track
+from rgdagger.errors import OutputError
 
 AUTOMATIC_EVENTS = frozenset({"track_start", "track_end", "fall", "takeover", "handback"})
 """Events the writer derives itself (from begin_track/end_track and the step records)."""
@@ -102,9 +105,14 @@ class LogWriter:
         # encoders first: a bad config (e.g. an unknown image format) opens no file
         self._encoders = {c.topic: c.encoder(self.cfg) for c in channels}
         self._chunk_ns = max(_ns(self.cfg.chunk_seconds) - _CHUNK_SLACK_NS, 1)
+        self._loss_ns = 2 * _ns(metadata.dt)  # the last buffered step and the one in flight
+        self._loss_limit_ns = _ns(self.cfg.chunk_seconds) + _CHUNK_SLACK_NS
         self._chunk_max_bytes = int(self.cfg.chunk_max_mib * 2**20)
-        self.partial_path.parent.mkdir(parents=True, exist_ok=True)
-        self._fh: BinaryIO | None = open(self.partial_path, "wb")  # noqa: SIM115
+        try:
+            self.partial_path.parent.mkdir(parents=True, exist_ok=True)
+            self._fh: BinaryIO | None = open(self.partial_path, "wb")  # noqa: SIM115
+        except OSError as exc:
+            raise as_output_error(exc, self.partial_path) from exc
         try:
             self._mcap = McapFileWriter(
                 self._fh,
@@ -132,9 +140,12 @@ class LogWriter:
                     create_time=created_ns,
                 )  # fmt: skip
             self._mcap.flush()
-        except BaseException:
-            self._fh.close()
-            self.partial_path.unlink(missing_ok=True)
+        except BaseException as exc:
+            with contextlib.suppress(OSError):
+                self._fh.close()
+            self.partial_path.unlink(missing_ok=True)  # nothing driven yet: nothing to keep
+            if isinstance(exc, OSError):
+                raise as_output_error(exc, self.partial_path) from exc
             raise
         # (channel id, encoder) of the messages written with each step, each track
         pairs = {c.topic: (self._channel[c.topic], self._encoders[c.topic]) for c in channels}
@@ -153,6 +164,7 @@ class LogWriter:
         self._last_sim_time = 0.0
         self._events = 0
         self._closed = False
+        self._broken = False
 
     # -- state ---------------------------------------------------------------------------------
     def _check_open(self) -> None:
@@ -186,7 +198,22 @@ class LogWriter:
         if start is not None and (
             t - start >= self._chunk_ns or mcap.chunk_bytes >= self._chunk_max_bytes
         ):
-            mcap.flush_chunk()
+            try:
+                mcap.flush_chunk()
+            except OSError as exc:
+                raise self._write_failed(exc) from exc
+
+    def _write_failed(self, exc: OSError) -> OSError:
+        """The error of a failed write: an OutputError that names the ``.partial`` and says
+        that the steps already in it are kept (it is data) and how to make it whole."""
+        self._broken = True
+        problem = output_problem(exc, self.partial_path, whole=False)
+        if problem is None:
+            return exc
+        return OutputError(
+            f"{problem}; the steps written before it are kept in {self.partial_path}: make "
+            f"room, then `rgdagger-datasets recover {self.partial_path}`"
+        )
 
     def _emit_step(self, t, step, pub, items, events) -> None:
         self._tick(t)
@@ -194,6 +221,15 @@ class LogWriter:
         mcap.add_messages(step, t, pub, items)
         for seq, data in events:
             mcap.add_message(self._event_id, seq, t, pub, data)
+        # the crash-loss bound, by construction: a kill now loses the open chunk's steps and
+        # the step in flight, (t - start) + 2 dt of driving; write the chunk now if the next
+        # step would take that past chunk_seconds (not when that step comes: 1.2 s were lost)
+        start = mcap.chunk_start_time
+        if start is not None and t - start + self._loss_ns > self._loss_limit_ns:
+            try:
+                mcap.flush_chunk()
+            except OSError as exc:
+                raise self._write_failed(exc) from exc
 
     def _event_bytes(self, kind: str, step: int, detail: str, sim_time: float):
         """(sequence, bytes) of the next event."""
@@ -349,13 +385,16 @@ class LogWriter:
             return self.path
         if self._track is not None:
             self.end_track()
-        self._mcap.finish()
-        assert self._fh is not None
-        with contextlib.suppress(OSError):
-            os.fsync(self._fh.fileno())
-        self._fh.close()
-        self._closed = True
-        os.replace(self.partial_path, self.path)
+        try:
+            self._mcap.finish()
+            assert self._fh is not None
+            with contextlib.suppress(OSError):
+                os.fsync(self._fh.fileno())
+            self._fh.close()
+            self._closed = True
+            os.replace(self.partial_path, self.path)
+        except OSError as exc:
+            raise self._write_failed(exc) from exc
         return self.path
 
     def abort(self) -> Path:
@@ -366,9 +405,13 @@ class LogWriter:
         self._closed = True
         assert self._fh is not None
         try:
-            self._mcap.flush_chunk()
+            if not self._broken:  # after a failed write the disk is full: keep what is there
+                self._mcap.flush_chunk()
+        except OSError:
+            pass  # the error that stopped the drive is the one to report
         finally:
-            self._fh.close()
+            with contextlib.suppress(OSError):
+                self._fh.close()
         return self.partial_path
 
     def __enter__(self) -> LogWriter:

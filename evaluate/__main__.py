@@ -14,7 +14,14 @@ import time
 from pathlib import Path
 from urllib.parse import quote
 
-from rgdagger.cli import Subcommand, SubcommandTool, add_drive_args, config_overrides
+from rgdagger.atomic import atomic_folder
+from rgdagger.cli import (
+    Subcommand,
+    SubcommandTool,
+    add_drive_args,
+    add_strict_arg,
+    config_overrides,
+)
 from rgdagger.collect.rules import RULES, make_rule
 from rgdagger.config import config_dict, load_config
 from rgdagger.errors import ConfigError
@@ -58,10 +65,7 @@ def _replay_args(p: argparse.ArgumentParser) -> None:
         "--window", type=float, default=30.0, metavar="SECONDS",
         help="history the plots show behind the time cursor (0: the whole log)",
     )  # fmt: skip
-    p.add_argument(
-        "--strict", action="store_true",
-        help="refuse damaged or incomplete logs (default: replay what is readable, warn)",
-    )  # fmt: skip
+    add_strict_arg(p)
     p.add_argument("--batch-steps", type=int, default=512, help="steps per columnar chunk")
     p.add_argument("--quiet", action="store_true", help="no per-log summary lines")
 
@@ -168,6 +172,7 @@ def _drive_run(args: argparse.Namespace) -> int:
 def _report_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("logs", nargs="+", metavar="LOG", help="drive and test logs, or folders")
     p.add_argument("--out", type=Path, required=True, metavar="DIR", help="report folder")
+    add_strict_arg(p)
 
 
 def _report_run(args: argparse.Namespace) -> int:
@@ -175,16 +180,20 @@ def _report_run(args: argparse.Namespace) -> int:
     from rgdagger.evaluate.logs import split_index, write_drive_maps  # matplotlib: the maps
     from rgdagger.evaluate.tables import write_report  # matplotlib: the plots
 
+    if args.out.exists() and not args.out.is_dir():
+        raise ConfigError(f"{args.out}: the report folder is an existing file")
+
     cfg = load_config(args.config, args.overrides)
     logs = find_logs(args.logs, include_partial=False)
-    index = index_logs(logs)
+    index = index_logs(logs, strict=args.strict)
     train, test = split_index(index.frame)
     seeds = sorted(set(index.frame["seed"].unique().to_list()))
-    path = write_report(args.out, train, test, config_dict(cfg), seeds)
     from rgdagger.evaluate.budgets import write_budget_report  # matplotlib, as above
 
-    write_budget_report(args.out, train, test, config_dict(cfg))  # its section of report.md
-    maps = write_drive_maps(logs, args.out / "maps")
+    with atomic_folder(args.out) as tmp:  # no half a report under --out (a full disk)
+        path = args.out / write_report(tmp, train, test, config_dict(cfg), seeds).name
+        write_budget_report(tmp, train, test, config_dict(cfg))  # its section of report.md
+        maps = write_drive_maps(logs, tmp / "maps")  # damage: index_logs warned or refused
     print(
         f"{path}: {len(logs)} logs, {index.frame.height} steps, seeds {seeds}, "
         f"{len(maps)} drive maps in {args.out / 'maps'}"
@@ -231,6 +240,7 @@ def _rescore_args(p: argparse.ArgumentParser) -> None:
         metavar="DIR",
         help="write rescore.md and rescore.csv here",
     )
+    add_strict_arg(p)
 
 
 def _rescore_run(args: argparse.Namespace) -> int:
@@ -250,6 +260,7 @@ def _rescore_run(args: argparse.Namespace) -> int:
         attached=args.attached,
         out=args.out,
         rules=args.rules,
+        strict=args.strict,
     )
     print(frame_markdown(table.with_columns(pl_basename(table))), end="")
     return 0

@@ -14,6 +14,7 @@ from pathlib import Path
 from typing import NamedTuple
 
 from rgdagger.algorithms import ALGORITHMS
+from rgdagger.atomic import output_problem
 from rgdagger.errors import RgDaggerError
 
 
@@ -159,6 +160,17 @@ def add_drive_args(
     )  # fmt: skip
 
 
+STRICT_HELP = (
+    "refuse any damaged or incomplete log (default: read what verifies, and warn what was skipped)"
+)
+"""The one wording of --strict: every command that reads logs takes it, with this meaning."""
+
+
+def add_strict_arg(parser: argparse.ArgumentParser) -> None:
+    """Add --strict (see STRICT_HELP): the damage policy shared by every log-reading command."""
+    parser.add_argument("--strict", action="store_true", help=STRICT_HELP)
+
+
 def config_overrides(args: argparse.Namespace) -> list[str]:
     """The --set overrides, then ``seed=S`` when --seed S was given (it wins)."""
     return [*args.overrides, *([f"seed={args.seed}"] if args.seed is not None else [])]
@@ -183,10 +195,22 @@ def run_main(
             raise
         print("interrupted", file=sys.stderr)
         return 130
-    except (RgDaggerError, FileNotFoundError, PermissionError, IsADirectoryError) as exc:
+    except (RgDaggerError, FileNotFoundError, PermissionError) as exc:
         if debug:
             raise
         print(f"error: {exc}", file=sys.stderr)
+        return 2
+    except OSError as exc:  # a full disk, a read-only one, a folder or file in the way
+        problem = output_problem(exc)
+        if debug or problem is None:
+            if debug:
+                raise
+            print(
+                f"internal error: {type(exc).__name__}: {exc} (run with --debug for the traceback)",
+                file=sys.stderr,
+            )
+            return 1
+        print(f"error: {problem}", file=sys.stderr)
         return 2
     except Exception as exc:  # an internal bug: say so, point at --debug
         if debug:

@@ -19,7 +19,8 @@ class LogConfig:
     png_compression: int = 3
     """PNG zlib level, 0-9 (higher: smaller and slower)."""
     chunk_seconds: float = 1.0
-    """Target sim-time per zstd chunk: a crash loses at most about this much driving."""
+    """Sim-time per zstd chunk: a killed drive loses at most this much driving (the open
+    chunk's steps and the step in flight; a chunk is written when one more step would pass it)."""
     chunk_max_mib: float = 16.0
     """A chunk also closes when it holds this many MiB (large frames, long steps)."""
     zstd_level: int = 1
@@ -132,8 +133,8 @@ class BuildConfig:
     set between machines (one sha256 pass: about 25 µs per 66x200 frame of CPU)."""
 
     def __post_init__(self) -> None:
-        if self.members < 0:
-            raise ValueError(f"build.members must be >= 0, got {self.members!r}")
+        if self.members < 1:  # 0 wrote a set no ensemble can train on, with exit status 0
+            raise ValueError(f"build.members must be >= 1, got {self.members!r}")
         if self.parts < 1:
             raise ValueError(f"build.parts must be >= 1, got {self.parts!r}")
         if not 0 < self.member_fraction <= 1:
