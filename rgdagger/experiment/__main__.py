@@ -66,7 +66,12 @@ def _makefile(args: argparse.Namespace) -> int:
 
 # --- plan -------------------------------------------------------------------------------------
 def _plan_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("goals", nargs="*", default=[], help="aliases or files (default: all)")
+    p.add_argument(
+        "goals",
+        nargs="*",
+        default=[],
+        help="aliases or files (default: all; with --timings: experiment report)",
+    )
     p.add_argument(
         "--timings", type=Path, default=None, metavar="CSV",
         help="a run's timings.csv (this config's or one of the same shape): print the "
@@ -144,7 +149,8 @@ def parse_scales(items: list[str]) -> dict[str, float]:
 def _plan(args: argparse.Namespace) -> int:
     """List the nodes (kind, output); with --timings, the critical path and run lengths."""
     _, p = _load(args)
-    nodes = needed(p, args.goals) if args.goals else list(p.nodes)
+    goals = args.goals or (DEFAULT_GOALS if args.timings else ())
+    nodes = needed(p, goals) if goals else list(p.nodes)
     if args.timings is None:
         for n in nodes:
             print(f"{n.kind}\t{n.output}")
