@@ -293,6 +293,7 @@ def replay_logs(
                 ), partial  # fmt: skip
             rec = open_recording(name, [], None)
             _WRITERS[id(rec)] = RrdFile(rec, partial, target)
+            rec.send_recording_name(name)  # what was sent before the stream existed is lost
         except OSError as exc:
             raise as_output_error(exc, target) from exc
         return rec, partial
