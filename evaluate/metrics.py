@@ -40,15 +40,15 @@ and shared by every algorithm, as in the thesis.
 
 from __future__ import annotations
 
-import math
-from collections.abc import Collection, Sequence
-from functools import lru_cache
+from collections.abc import Collection, Mapping, Sequence
 
+import numpy as np
 import polars as pl
 
 from rgdagger.algorithms import ALGORITHMS
 from rgdagger.datasets.control import control_switches, expert_time
 from rgdagger.errors import DataError
+from rgdagger.evaluate import stats
 
 BASE_ITERATIONS: tuple[int, ...] = (0,)
 """Iterations left out of totals by default: the expert-only base track shared by all."""
@@ -110,104 +110,6 @@ def algorithm_order(algorithms: Collection[str]) -> list[str]:
     then the others sorted."""
     known = [a for a in ALGORITHMS if a in algorithms]
     return known + sorted(set(algorithms) - set(ALGORITHMS))
-
-
-# --- Student t -------------------------------------------------------------------------------
-
-
-def _betacf(a: float, b: float, x: float) -> float:
-    """Continued fraction of the regularized incomplete beta function (modified Lentz)."""
-    tiny = 1e-300
-    qab, qap, qam = a + b, a + 1.0, a - 1.0
-    c, d = 1.0, 1.0 - qab * x / qap
-    d = 1.0 / (d if abs(d) > tiny else tiny)
-    h = d
-    for m in range(1, 400):
-        m2 = 2 * m
-        for aa in (
-            m * (b - m) * x / ((qam + m2) * (a + m2)),
-            -(a + m) * (qab + m) * x / ((a + m2) * (qap + m2)),
-        ):
-            d = 1.0 + aa * d
-            d = 1.0 / (d if abs(d) > tiny else tiny)
-            c = 1.0 + aa / c
-            c = c if abs(c) > tiny else tiny
-            h *= d * c
-        if abs(d * c - 1.0) < 1e-15:
-            break
-    return h
-
-
-def _betainc(a: float, b: float, x: float) -> float:
-    """Regularized incomplete beta I_x(a, b) for 0 <= x <= 1."""
-    if x <= 0.0:
-        return 0.0
-    if x >= 1.0:
-        return 1.0
-    log_front = (
-        math.lgamma(a + b) - math.lgamma(a) - math.lgamma(b) + a * math.log(x) + b * math.log1p(-x)
-    )
-    if x < (a + 1.0) / (a + b + 2.0):
-        return math.exp(log_front) * _betacf(a, b, x) / a
-    return 1.0 - math.exp(log_front) * _betacf(b, a, 1.0 - x) / b
-
-
-def student_t_cdf(t: float, df: float) -> float:
-    """P(T <= t) for Student's t with `df` degrees of freedom."""
-    if df <= 0:
-        raise ValueError(f"degrees of freedom must be positive, got {df!r}")
-    tail = 0.5 * _betainc(df / 2.0, 0.5, df / (df + t * t))
-    return 1.0 - tail if t >= 0 else tail
-
-
-@lru_cache(maxsize=256)
-def student_t_ppf(p: float, df: float) -> float:
-    """The p-quantile of Student's t with `df` degrees of freedom (bisection on the CDF).
-
-    No SciPy needed; accurate to about 1e-12 (df = 2, p = 0.975: 4.30265272975).
-    """
-    if not 0.0 < p < 1.0:
-        raise ValueError(f"quantile level must be in (0, 1), got {p!r}")
-    if df <= 0:
-        raise ValueError(f"degrees of freedom must be positive, got {df!r}")
-    if p < 0.5:
-        return -student_t_ppf(1.0 - p, df)
-    if p == 0.5:
-        return 0.0
-    hi = 1.0
-    while student_t_cdf(hi, df) < p:
-        hi *= 2.0
-    lo = 0.0
-    for _ in range(200):
-        mid = 0.5 * (lo + hi)
-        if student_t_cdf(mid, df) < p:
-            lo = mid
-        else:
-            hi = mid
-        if hi - lo <= 1e-13 * hi:
-            break
-    return 0.5 * (lo + hi)
-
-
-def ci_half_width(std: float | None, n: int, confidence: float = 0.95) -> float | None:
-    """Half-width of the Student-t confidence interval of a mean of `n` samples.
-
-    None when there is no interval: fewer than two samples or no standard deviation.
-    """
-    if n < 2 or std is None or not math.isfinite(std):
-        return None
-    return student_t_ppf(0.5 + confidence / 2.0, n - 1) * std / math.sqrt(n)
-
-
-def ci_suffix(confidence: float) -> str:
-    """Column suffix of a confidence interval: ``ci95`` for 0.95."""
-    _check_confidence(confidence)
-    return f"ci{round(confidence * 100):d}"
-
-
-def _check_confidence(confidence: float) -> None:
-    if not 0.0 < confidence < 1.0:
-        raise ValueError(f"confidence must be in (0, 1), got {confidence!r}")
 
 
 # --- per-drive metrics -----------------------------------------------------------------------
@@ -370,46 +272,247 @@ def _sort_groups(frame: pl.DataFrame, keys: Sequence[str] = GROUP_KEYS) -> pl.Da
 
 # --- aggregation -----------------------------------------------------------------------------
 
+STAT_SUFFIXES: tuple[str, ...] = (
+    "mean",
+    "std",
+    "iqm",
+    "mean_low",
+    "mean_high",
+    "iqm_low",
+    "iqm_high",
+)
+"""The columns `aggregate_seeds` gives each value ``v``: ``v_mean``, ``v_std``, ..."""
+
+
+def stat_columns(value: str) -> list[str]:
+    """The aggregate columns of one value, in order (``v_mean``, ``v_std``, ``v_iqm``, ...)."""
+    return [f"{value}_{s}" for s in STAT_SUFFIXES]
+
+
+Bounds = tuple[float, float] | Mapping[str, tuple[float, float]]
+
+
+def _bounds_of(bounds: Bounds, value: str) -> tuple[float, float]:
+    if isinstance(bounds, Mapping):
+        return bounds.get(value, stats.UNBOUNDED)
+    return bounds
+
+
+def _missing(x: np.ndarray) -> np.ndarray:
+    return np.isnan(x)
+
 
 def aggregate_seeds(
     per_seed: pl.DataFrame,
     values: Sequence[str],
     by: Sequence[str] = ("algorithm", "iteration"),
-    confidence: float = 0.95,
+    confidence: float = stats.CONFIDENCE,
+    *,
+    strata: str | None = None,
+    method: str = stats.BOOTSTRAP,
+    resamples: int = stats.RESAMPLES,
+    seed: int = stats.SEED,
+    bounds: Bounds = stats.NONNEGATIVE,
 ) -> pl.DataFrame:
-    """Mean, std and confidence interval over seeds of per-seed rows.
+    """Aggregate values over seeds per group: the report's one over-seed aggregation.
 
-    Output: the `by` columns, ``n_seeds`` (rows in the group) and for each value ``v``:
-    ``v_mean``, ``v_std`` (sample std, ddof = 1) and ``v_ci95`` (the half-width of the
-    Student-t interval; the suffix follows `confidence`). Std and interval are null with fewer
-    than two non-null samples (one seed: no interval). Nulls in a value are skipped.
+    `per_seed` has a row per seed and group (``seed`` column; without one each row is a unit),
+    or with `strata` (e.g. ``"iteration"``: the models) a row per seed, stratum and group.
+    Output: the `by` columns, ``n_seeds`` (distinct seeds in the group), ``resamples`` (0
+    where there is no bootstrap interval) and for each value ``v`` (`stat_columns`):
+
+    - ``v_mean``, ``v_iqm``: over all of the group's non-null values (pooled over strata);
+    - ``v_std``: sample std (ddof = 1) over seeds of each seed's mean (null with one seed);
+    - ``v_mean_low/high``, ``v_iqm_low/high``: the `confidence` interval, by `method`:
+      ``"bootstrap"`` (default) a stratified percentile bootstrap of `resamples` resamples of
+      the seeds (seeded by `seed` and the group's key: deterministic and independent of row
+      order and of the other groups); ``"student-t"`` the Student-t interval of the mean
+      (``v_iqm_low/high`` null). Null with fewer than two seeds.
+
+    `bounds` is the values' range (one for all, or per value; default non-negative): an
+    interval never leaves it. Nulls and NaN in a value are left out of that value.
     """
-    suffix = ci_suffix(confidence)
-    _require(per_seed, [*by, *values], "aggregate over seeds")
-    stats = per_seed.group_by(list(by)).agg(
-        pl.len().cast(pl.Int64).alias("n_seeds"),
-        *[pl.col(v).cast(pl.Float64).mean().alias(f"{v}_mean") for v in values],
-        *[pl.col(v).cast(pl.Float64).std(ddof=1).alias(f"{v}_std") for v in values],
-        *[pl.col(v).count().cast(pl.Int64).alias(f"_n_{v}") for v in values],
-    )
-    counts = {
-        int(n) for v in values for n in stats.get_column(f"_n_{v}").unique().drop_nulls().to_list()
-    }
-    quantile = {
-        n: (student_t_ppf(0.5 + confidence / 2.0, n - 1) / math.sqrt(n) if n >= 2 else None)
-        for n in counts
-    }
-    ci = [
-        (
-            pl.col(f"_n_{v}").replace_strict(quantile, default=None, return_dtype=pl.Float64)
-            * pl.col(f"{v}_std")
-        ).alias(f"{v}_{suffix}")
-        for v in values
-    ]
-    columns = [c for v in values for c in (f"{v}_mean", f"{v}_std", f"{v}_{suffix}")]
-    out = stats.with_columns(ci).select(*by, "n_seeds", *columns)
-    return _sort_groups(out, by)
+    stats.check_method(method)
+    stats.check_confidence(confidence)
+    stats.check_resamples(resamples)
+    keys = list(by)
+    unit = "seed" if "seed" in per_seed.columns and "seed" not in keys else None
+    if strata is not None and unit is None:
+        raise DataError("aggregate over seeds: strata need a seed column")
+    _require(per_seed, [*keys, *values, *([strata] if strata else [])], "aggregate over seeds")
+    order = [*keys, *([strata] if strata else []), *([unit] if unit else [])]
+    frame = per_seed.select(*{c: None for c in [*order, *values]}).sort(order, nulls_last=True)
+    rows = []
+    for key, part in frame.partition_by(keys, maintain_order=True, as_dict=True).items():
+        row: dict[str, object] = dict(zip(keys, key, strict=True))
+        units = part.get_column(unit).to_numpy() if unit else np.arange(part.height)
+        layers = part.get_column(strata).to_numpy() if strata else np.zeros(part.height)
+        row["n_seeds"] = int(np.unique(units).size)
+        row["resamples"] = 0
+        cache: dict[bytes, np.ndarray] = {}
+        for v in values:
+            x = part.get_column(v).cast(pl.Float64).fill_null(float("nan")).to_numpy()
+            est, drawn = _aggregate_value(
+                x, units, layers, key, cache, method, resamples, confidence, seed,
+                _bounds_of(bounds, v),
+            )  # fmt: skip
+            row |= {f"{v}_{s}": est[s] for s in STAT_SUFFIXES}
+            row["resamples"] = max(int(row["resamples"]), drawn)  # type: ignore[call-overload]  # set above as int
+        rows.append(row)
+    schema: dict[str, pl.DataType | type[pl.DataType]] = {k: per_seed.schema[k] for k in keys}
+    schema |= {"n_seeds": pl.Int64, "resamples": pl.Int64}
+    schema |= {c: pl.Float64 for v in values for c in stat_columns(v)}
+    return _sort_groups(pl.DataFrame(rows, schema=schema, orient="row"), keys)
 
+
+def _aggregate_value(
+    x: np.ndarray,
+    units: np.ndarray,
+    layers: np.ndarray,
+    key: tuple,
+    cache: dict[bytes, np.ndarray],
+    method: str,
+    resamples: int,
+    confidence: float,
+    seed: int,
+    bounds: tuple[float, float],
+) -> tuple[dict[str, float | None], int]:
+    """One value of one group: its `STAT_SUFFIXES` and the resamples drawn (0 for none)."""
+    out: dict[str, float | None] = dict.fromkeys(STAT_SUFFIXES)
+    ok = ~_missing(x)
+    if not ok.any():
+        return out, 0
+    xs, us, ls = x[ok], units[ok], layers[ok]
+    seed_ids, inverse = np.unique(us, return_inverse=True)
+    per_unit = np.bincount(inverse, weights=xs) / np.bincount(inverse)
+    lo, hi = bounds
+    out["mean"] = min(max(float(xs.mean()), lo), hi)
+    out["iqm"] = min(max(stats.iqm(xs), lo), hi)
+    out["std"] = float(per_unit.std(ddof=1)) if per_unit.size > 1 else None
+    if seed_ids.size < 2:
+        return out, 0
+    if method == stats.STUDENT_T:
+        half = stats.ci_half_width(out["std"], per_unit.size, confidence)
+        if half is not None:
+            centre = float(xs.mean())
+            out["mean_low"] = min(max(centre - half, lo), hi)
+            out["mean_high"] = min(max(centre + half, lo), hi)
+        return out, 0
+    strata = np.unique(ls)
+    sizes = [int((ls == s).sum()) for s in strata]
+    if min(sizes) < 2:
+        return out, 0
+    signature = ok.tobytes()
+    counts = cache.get(signature)
+    if counts is None:
+        rng = stats.key_rng(seed, *key, "units", *[f"{a}:{b}" for a, b in zip(ls, us, strict=True)])
+        counts = cache[signature] = stats.stratified_counts(rng, sizes, resamples)
+    # rows are sorted by (stratum, seed): the stratified counts line up with xs
+    for name, replicates in (("mean", stats.mean_replicates), ("iqm", stats.iqm_replicates)):
+        low, high = stats.percentile_interval(replicates(xs, counts), confidence, bounds)
+        out[f"{name}_low"], out[f"{name}_high"] = low, high
+    return out, resamples
+
+
+IMPROVEMENT_COLUMNS: tuple[str, ...] = (
+    "x",
+    "y",
+    "p",
+    "p_low",
+    "p_high",
+    "models",
+    "seeds_x",
+    "seeds_y",
+    "resamples",
+)
+"""Columns of `improvement_matrix`: P(x's value < y's value) for an ordered pair."""
+
+
+def improvement_matrix(
+    per_model: pl.DataFrame,
+    value: str = "falls",
+    exclude_iterations: Collection[int] = BASE_ITERATIONS,
+    confidence: float = stats.CONFIDENCE,
+    *,
+    resamples: int = stats.RESAMPLES,
+    seed: int = stats.SEED,
+) -> pl.DataFrame:
+    """The probability of improvement for every ordered pair of algorithms (x, y), x != y:
+    ``p`` = P(x's `value` < y's) on a model (lower is better: falls), the Mann-Whitney
+    statistic per model (ties half) averaged over the models both have, with its
+    percentile-bootstrap interval (each algorithm's seeds resampled per model on their own,
+    seeded by `seed` and the algorithm and model). ``p`` of (y, x) is ``1 - p`` of (x, y).
+
+    `per_model` is `eval_metrics` output (a row per algorithm, seed, model iteration); the
+    base model is left out by default. No interval (null) unless each common model has at
+    least two seeds of each algorithm; ``p`` is null when the two share no model.
+    """
+    stats.check_confidence(confidence)
+    stats.check_resamples(resamples)
+    _require(per_model, ["algorithm", "seed", "iteration", value], "probability of improvement")
+    frame = without_iterations(per_model, exclude_iterations).filter(
+        pl.col(value).is_not_null() & ~pl.col(value).cast(pl.Float64).is_nan()
+    )
+    frame = frame.sort("algorithm", "iteration", "seed")
+    samples: dict[str, dict[int, tuple[np.ndarray, tuple[int, ...]]]] = {}
+    for (alg, it), part in frame.partition_by(
+        ["algorithm", "iteration"], maintain_order=True, as_dict=True
+    ).items():
+        samples.setdefault(str(alg), {})[int(it)] = (  # type: ignore[call-overload]  # polars key
+            part.get_column(value).cast(pl.Float64).to_numpy(),
+            tuple(int(s) for s in part.get_column("seed").to_list()),
+        )
+    counts: dict[tuple[str, int], np.ndarray] = {}
+
+    def counts_of(alg: str, it: int) -> np.ndarray:
+        if (alg, it) not in counts:
+            x, seeds = samples[alg][it]
+            rng = stats.key_rng(seed, "improvement", value, alg, it, *seeds)
+            counts[(alg, it)] = stats.resample_counts(rng, x.size, resamples)
+        return counts[(alg, it)]
+
+    algs = algorithm_order(samples)
+    rows: list[dict[str, object]] = []
+    for i, a in enumerate(algs):
+        for b in algs[i + 1 :]:
+            models = sorted(set(samples[a]) & set(samples[b]))
+            row: dict[str, object] = dict.fromkeys(IMPROVEMENT_COLUMNS)
+            row |= {"x": a, "y": b, "models": len(models), "resamples": 0}
+            row["seeds_x"] = len({s for m in models for s in samples[a][m][1]})
+            row["seeds_y"] = len({s for m in models for s in samples[b][m][1]})
+            if models:
+                xs = [samples[a][m][0] for m in models]
+                ys = [samples[b][m][0] for m in models]
+                row["p"] = stats.improvement_probability(xs, ys)
+                if min(v.size for v in (*xs, *ys)) >= 2:
+                    reps = stats.improvement_replicates(
+                        xs, ys, [counts_of(a, m) for m in models], [counts_of(b, m) for m in models]
+                    )
+                    row["p_low"], row["p_high"] = stats.percentile_interval(
+                        reps, confidence, stats.PROBABILITY
+                    )
+                    row["resamples"] = resamples
+            rows.append(row)
+            flipped = row | {"x": b, "y": a, "seeds_x": row["seeds_y"], "seeds_y": row["seeds_x"]}
+            if row["p"] is not None:
+                flipped["p"] = 1.0 - float(row["p"])  # type: ignore[arg-type]  # set above
+            if row["p_low"] is not None:
+                flipped["p_low"] = 1.0 - float(row["p_high"])  # type: ignore[arg-type]  # with p_low
+                flipped["p_high"] = 1.0 - float(row["p_low"])  # type: ignore[arg-type]  # set above
+            rows.append(flipped)
+    schema = {
+        "x": pl.String, "y": pl.String, "p": pl.Float64, "p_low": pl.Float64,
+        "p_high": pl.Float64, "models": pl.Int64, "seeds_x": pl.Int64, "seeds_y": pl.Int64,
+        "resamples": pl.Int64,
+    }  # fmt: skip
+    out = pl.DataFrame(rows, schema=schema, orient="row")
+    rank = {a: k for k, a in enumerate(algs)}
+    if out.is_empty():
+        return out
+    return out.sort(
+        pl.col("x").replace_strict(rank, return_dtype=pl.Int64),
+        pl.col("y").replace_strict(rank, return_dtype=pl.Int64),
+    )
 
 def without_iterations(frame: pl.DataFrame, exclude_iterations: Collection[int]) -> pl.DataFrame:
     """``frame`` without the rows of ``exclude_iterations`` (the base iteration, by default)."""
