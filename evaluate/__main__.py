@@ -158,11 +158,21 @@ def _drive_run(args: argparse.Namespace) -> int:
 def _report_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("logs", nargs="+", metavar="LOG", help="drive and test logs, or folders")
     p.add_argument("--out", type=Path, required=True, metavar="DIR", help="report folder")
+    p.add_argument(
+        "--intervals",
+        choices=("bootstrap", "student-t"),
+        default="bootstrap",
+        help="intervals over seeds: percentile bootstrap of mean and IQM (default), or the "
+        "Student-t interval of the mean",
+    )
+    p.add_argument("--resamples", type=int, default=10_000, metavar="N", help="bootstrap resamples")
+    p.add_argument("--stats-seed", type=int, default=0, metavar="S", help="bootstrap seed")
 
 
 def _report_run(args: argparse.Namespace) -> int:
     from rgdagger.datasets.index import find_logs, index_logs  # cv2, mcap: the log reader
     from rgdagger.evaluate.logs import split_index, write_drive_maps  # matplotlib: the maps
+    from rgdagger.evaluate.stats import IntervalSpec
     from rgdagger.evaluate.tables import write_report  # matplotlib: the plots
 
     cfg = load_config(args.config, args.overrides)
@@ -170,7 +180,11 @@ def _report_run(args: argparse.Namespace) -> int:
     index = index_logs(logs)
     train, test = split_index(index.frame)
     seeds = sorted(set(index.frame["seed"].unique().to_list()))
-    path = write_report(args.out, train, test, config_dict(cfg), seeds)
+    try:
+        spec = IntervalSpec(args.intervals, resamples=args.resamples, seed=args.stats_seed)
+    except ValueError as exc:
+        raise ConfigError(f"report: {exc}") from None
+    path = write_report(args.out, train, test, config_dict(cfg), seeds, spec=spec)
     maps = write_drive_maps(logs, args.out / "maps")
     print(
         f"{path}: {len(logs)} logs, {index.frame.height} steps, seeds {seeds}, "

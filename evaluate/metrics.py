@@ -29,9 +29,13 @@ the controller sequence.
 - novice MSE: mean of ``(novice_mean - expert_steer)**2`` over the steps where both are
   present (the expert's label is null where it was not queried — never 0).
 
-Aggregation over seeds gives the mean, the sample standard deviation (ddof = 1) and the
-half-width of a Student-t confidence interval (``t_{(1+c)/2, n-1} * std / sqrt(n)``). With one
-seed the standard deviation and the interval are absent (null).
+Aggregation over seeds (`aggregate_seeds`, the one over-seed aggregation every table uses)
+gives the mean, the interquartile mean, the sample standard deviation over seeds (ddof = 1) and
+95% percentile-bootstrap intervals of mean and IQM (seeded, stratified by model where a table
+pools models; `rgdagger.evaluate.stats`), or with ``method="student-t"`` the Student-t interval
+of the mean; intervals stay inside the quantity's range (non-negative by default). With one seed
+the standard deviation and the intervals are absent (null). `improvement_matrix` gives the
+probability of improvement (falls per model) for every pair of algorithms.
 
 Totals over iterations (Table 4.1, Figures 4.2 and 4.4, Table 4.3) leave out iteration 0 by
 default (``exclude_iterations=BASE_ITERATIONS``): the base track is driven by the expert alone
@@ -348,7 +352,7 @@ def aggregate_seeds(
         units = part.get_column(unit).to_numpy() if unit else np.arange(part.height)
         layers = part.get_column(strata).to_numpy() if strata else np.zeros(part.height)
         row["n_seeds"] = int(np.unique(units).size)
-        row["resamples"] = 0
+        most = 0
         cache: dict[bytes, np.ndarray] = {}
         for v in values:
             x = part.get_column(v).cast(pl.Float64).fill_null(float("nan")).to_numpy()
@@ -357,8 +361,8 @@ def aggregate_seeds(
                 _bounds_of(bounds, v),
             )  # fmt: skip
             row |= {f"{v}_{s}": est[s] for s in STAT_SUFFIXES}
-            row["resamples"] = max(int(row["resamples"]), drawn)  # type: ignore[call-overload]  # set above as int
-        rows.append(row)
+            most = max(most, drawn)
+        rows.append(row | {"resamples": most})
     schema: dict[str, pl.DataType | type[pl.DataType]] = {k: per_seed.schema[k] for k in keys}
     schema |= {"n_seeds": pl.Int64, "resamples": pl.Int64}
     schema |= {c: pl.Float64 for v in values for c in stat_columns(v)}
@@ -458,7 +462,7 @@ def improvement_matrix(
     for (alg, it), part in frame.partition_by(
         ["algorithm", "iteration"], maintain_order=True, as_dict=True
     ).items():
-        samples.setdefault(str(alg), {})[int(it)] = (  # type: ignore[call-overload]  # polars key
+        samples.setdefault(str(alg), {})[int(it)] = (
             part.get_column(value).cast(pl.Float64).to_numpy(),
             tuple(int(s) for s in part.get_column("seed").to_list()),
         )
@@ -476,30 +480,30 @@ def improvement_matrix(
     for i, a in enumerate(algs):
         for b in algs[i + 1 :]:
             models = sorted(set(samples[a]) & set(samples[b]))
-            row: dict[str, object] = dict.fromkeys(IMPROVEMENT_COLUMNS)
-            row |= {"x": a, "y": b, "models": len(models), "resamples": 0}
-            row["seeds_x"] = len({s for m in models for s in samples[a][m][1]})
-            row["seeds_y"] = len({s for m in models for s in samples[b][m][1]})
+            p = low = high = None
+            drawn = 0
             if models:
                 xs = [samples[a][m][0] for m in models]
                 ys = [samples[b][m][0] for m in models]
-                row["p"] = stats.improvement_probability(xs, ys)
+                p = stats.improvement_probability(xs, ys)
                 if min(v.size for v in (*xs, *ys)) >= 2:
                     reps = stats.improvement_replicates(
                         xs, ys, [counts_of(a, m) for m in models], [counts_of(b, m) for m in models]
                     )
-                    row["p_low"], row["p_high"] = stats.percentile_interval(
-                        reps, confidence, stats.PROBABILITY
-                    )
-                    row["resamples"] = resamples
-            rows.append(row)
-            flipped = row | {"x": b, "y": a, "seeds_x": row["seeds_y"], "seeds_y": row["seeds_x"]}
-            if row["p"] is not None:
-                flipped["p"] = 1.0 - float(row["p"])  # type: ignore[arg-type]  # set above
-            if row["p_low"] is not None:
-                flipped["p_low"] = 1.0 - float(row["p_high"])  # type: ignore[arg-type]  # with p_low
-                flipped["p_high"] = 1.0 - float(row["p_low"])  # type: ignore[arg-type]  # set above
-            rows.append(flipped)
+                    low, high = stats.percentile_interval(reps, confidence, stats.PROBABILITY)
+                    drawn = resamples
+            seeds_a = len({s for m in models for s in samples[a][m][1]})
+            seeds_b = len({s for m in models for s in samples[b][m][1]})
+            rows.append(
+                {"x": a, "y": b, "p": p, "p_low": low, "p_high": high, "models": len(models),
+                 "seeds_x": seeds_a, "seeds_y": seeds_b, "resamples": drawn}
+            )  # fmt: skip
+            rows.append(
+                {"x": b, "y": a, "p": None if p is None else 1.0 - p,
+                 "p_low": None if high is None else 1.0 - high,
+                 "p_high": None if low is None else 1.0 - low, "models": len(models),
+                 "seeds_x": seeds_b, "seeds_y": seeds_a, "resamples": drawn}
+            )  # fmt: skip
     schema = {
         "x": pl.String, "y": pl.String, "p": pl.Float64, "p_low": pl.Float64,
         "p_high": pl.Float64, "models": pl.Int64, "seeds_x": pl.Int64, "seeds_y": pl.Int64,
@@ -513,6 +517,7 @@ def improvement_matrix(
         pl.col("x").replace_strict(rank, return_dtype=pl.Int64),
         pl.col("y").replace_strict(rank, return_dtype=pl.Int64),
     )
+
 
 def without_iterations(frame: pl.DataFrame, exclude_iterations: Collection[int]) -> pl.DataFrame:
     """``frame`` without the rows of ``exclude_iterations`` (the base iteration, by default)."""

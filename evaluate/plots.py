@@ -3,8 +3,11 @@
 Inputs are the per-drive metrics of `rgdagger.evaluate.metrics` (`train_metrics`,
 `eval_metrics`). Figures are drawn on the Agg canvas directly (`Figure` +
 `FigureCanvasAgg`), so importing this module does not touch pyplot or the global backend.
-Values are means over seeds; with several seeds, error bars show ±1
-standard deviation over seeds. Every figure is `FIGSIZE` inches at `DPI` (so
+Values are means over seeds; with several seeds, whiskers show the interval of the mean
+over seeds (by default the 95% percentile bootstrap, `rgdagger.evaluate.stats`), and the bar
+charts (Figures 4.2 and 4.4) show each seed's value as a point over its bar, so the spread is
+there to see. The probability-of-improvement matrix (falls per model, every pair of
+algorithms) is a figure of its own. Every figure is `FIGSIZE` inches at `DPI` (so
 ``FIGSIZE * DPI`` pixels) and is written to a temporary name, then renamed.
 """
 
@@ -24,14 +27,18 @@ from matplotlib.lines import Line2D
 
 from rgdagger.algorithms import ALGORITHMS
 from rgdagger.atomic import atomic_write
+from rgdagger.evaluate import stats
 from rgdagger.evaluate.metrics import (
     BASE_ITERATIONS,
     aggregate_seeds,
+    algorithm_order,
     display_name,
     expert_time_totals,
     falls_per_seed,
+    improvement_matrix,
     without_iterations,
 )
+from rgdagger.evaluate.stats import DEFAULT_INTERVALS, IntervalSpec
 
 FIGSIZE: tuple[float, float] = (8.0, 4.5)
 """Figure size in inches."""
@@ -43,6 +50,7 @@ FIGURE_FILES: dict[str, str] = {
     "fig_4_2": "fig_4_2_total_expert_time.png",
     "fig_4_3": "fig_4_3_falls_per_model.png",
     "fig_4_4": "fig_4_4_total_falls.png",
+    "improvement": "fig_improvement_falls.png",
 }
 """File name of each figure under the plot folder."""
 
@@ -51,6 +59,7 @@ FIGURE_TITLES: dict[str, str] = {
     "fig_4_2": "Figure 4.2: Total expert time",
     "fig_4_3": "Figure 4.3: Falls per model on the test track",
     "fig_4_4": "Figure 4.4: Total falls on the test track",
+    "improvement": "Probability of improvement: P(row has fewer falls than column) per model",
 }
 """Title of each figure (also its caption in report.md)."""
 
@@ -78,11 +87,17 @@ def _save(fig: Figure, path: Path) -> Path:
     return path
 
 
-def _spread(std: pl.Series, n_seeds: pl.Series) -> np.ndarray | None:
-    """Error bar half-lengths (std over seeds) or None with a single seed everywhere."""
-    if _most(n_seeds) < 2:
+def _whiskers(part: pl.DataFrame, value: str) -> np.ndarray | None:
+    """``(2, n)`` whisker lengths below and above the mean (its interval over seeds), or None
+    with a single seed everywhere; 0 where a group has no interval."""
+    if _most(part.get_column("n_seeds")) < 2:
         return None
-    return std.fill_null(0.0).to_numpy()
+    mean = part.get_column(f"{value}_mean").fill_null(0.0).to_numpy()
+    low = part.get_column(f"{value}_mean_low").to_numpy()
+    high = part.get_column(f"{value}_mean_high").to_numpy()
+    low = np.where(np.isnan(low.astype(np.float64)), mean, low)
+    high = np.where(np.isnan(high.astype(np.float64)), mean, high)
+    return np.clip(np.stack([mean - low, high - mean]), 0.0, None)
 
 
 def _most(n_seeds: pl.Series) -> int:
@@ -96,8 +111,20 @@ def _empty(ax: Axes, message: str) -> None:
     ax.set_axis_off()
 
 
-def _seeds_label(n: int) -> str:
-    return f"mean ± std over {n} seeds" if n > 1 else "one seed"
+def _seeds_label(n: int, spec: IntervalSpec, points: bool = False) -> str:
+    if n <= 1:
+        return "one seed"
+    what = "bootstrap" if spec.method == stats.BOOTSTRAP else "Student-t"
+    return f"mean, {spec.percent}% {what} CI over {n} seeds" + ("; dots: seeds" if points else "")
+
+
+def _aggregate(
+    per_seed: pl.DataFrame, values: list[str], by: tuple[str, ...], spec: IntervalSpec
+) -> pl.DataFrame:
+    return aggregate_seeds(
+        per_seed, values, by, spec.confidence, method=spec.method, resamples=spec.resamples,
+        seed=spec.seed,
+    )  # fmt: skip
 
 
 def _iterations_note(frame: pl.DataFrame, exclude_iterations: Collection[int], what: str) -> str:
@@ -112,14 +139,20 @@ def _iterations_note(frame: pl.DataFrame, exclude_iterations: Collection[int], w
 
 
 def plot_expert_time_per_iteration(
-    train: pl.DataFrame, path: Path, exclude_iterations: Collection[int] = BASE_ITERATIONS
+    train: pl.DataFrame,
+    path: Path,
+    exclude_iterations: Collection[int] = BASE_ITERATIONS,
+    spec: IntervalSpec = DEFAULT_INTERVALS,
 ) -> Path:
     """Figure 4.1: expert time per iteration per algorithm; t_full solid, t_limited dashed.
 
     The base iteration is left out by default (its 1200 s would flatten the rest).
     """
     fig, ax = _new_figure()
-    agg = aggregate_seeds(without_iterations(train, exclude_iterations), ["t_full", "t_limited"])
+    agg = _aggregate(
+        without_iterations(train, exclude_iterations), ["t_full", "t_limited"],
+        ("algorithm", "iteration"), spec,
+    )  # fmt: skip
     if agg.is_empty():
         _empty(ax, "no training drives")
         return _save(fig, path)
@@ -132,7 +165,7 @@ def plot_expert_time_per_iteration(
             ax.errorbar(
                 it,
                 part.get_column(f"{value}_mean").to_numpy(),
-                yerr=_spread(part.get_column(f"{value}_std"), part.get_column("n_seeds")),
+                yerr=_whiskers(part, value),
                 color=algorithm_color(alg),
                 linestyle=style,
                 linewidth=3.0 if limited else 1.5,
@@ -162,7 +195,7 @@ def plot_expert_time_per_iteration(
     ax.set_xticks(np.unique(agg.get_column("iteration").to_numpy()))
     ax.set_ylim(bottom=0)
     ax.grid(alpha=0.3)
-    ax.set_title(f"{FIGURE_TITLES['fig_4_1']} ({_seeds_label(_max(agg))})")
+    ax.set_title(f"{FIGURE_TITLES['fig_4_1']} ({_seeds_label(_max(agg), spec)})", fontsize=10)
     ax.legend(handles=handles, fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))
     return _save(fig, path)
 
@@ -178,15 +211,22 @@ def _max(agg: pl.DataFrame) -> int:
 
 
 def _bars(
-    ax: Axes, agg: pl.DataFrame, values: list[tuple[str, str]], ylabel: str, note: str
+    ax: Axes,
+    agg: pl.DataFrame,
+    per_seed: pl.DataFrame,
+    values: list[tuple[str, str]],
+    ylabel: str,
+    note: str,
 ) -> None:
-    """Grouped bars: a group per algorithm, a bar per (value column, label)."""
+    """Grouped bars: a group per algorithm, a bar per (value column, label); whiskers: the
+    interval of the mean; with several seeds each seed's value (`per_seed`) as a dot."""
     algs = agg.get_column("algorithm").to_list()
     x = np.arange(len(algs))
     width = 0.8 / len(values)
+    several = _max(agg) > 1
     for j, (value, label) in enumerate(values):
         heights = agg.get_column(f"{value}_mean").fill_null(0.0).to_numpy()
-        err = _spread(agg.get_column(f"{value}_std"), agg.get_column("n_seeds"))
+        err = _whiskers(agg, value)
         centres = x + (j - (len(values) - 1) / 2) * width
         ax.bar(
             centres,
@@ -200,8 +240,14 @@ def _bars(
             edgecolor="black",
             linewidth=0.5,
             label=label,
+            error_kw={"zorder": 4},
         )
-        tops = heights + (err if err is not None else 0.0)
+        tops = heights + (err[1] if err is not None else 0.0)
+        if several:
+            _seed_points(ax, per_seed, algs, centres, value, width)
+            top_seed = per_seed.group_by("algorithm").agg(pl.col(value).cast(pl.Float64).max())
+            most = dict(top_seed.iter_rows())
+            tops = np.maximum(tops, [float(most.get(a) or 0.0) for a in algs])
         for cx, top, h in zip(centres, tops, heights, strict=True):
             ax.annotate(
                 f"{h:.0f}",
@@ -215,38 +261,72 @@ def _bars(
     ax.set_xticks(x, [display_name(a) for a in algs], fontsize=8)
     ax.set_xlabel(note, fontsize=8)
     ax.set_ylabel(ylabel)
+    ax.set_ylim(bottom=0)
     ax.grid(axis="y", alpha=0.3)
     ax.margins(y=0.12)
 
 
+def _seed_points(
+    ax: Axes,
+    per_seed: pl.DataFrame,
+    algs: list[str],
+    centres: np.ndarray,
+    value: str,
+    width: float,
+) -> None:
+    """Each seed's value as a dot over its bar, spread evenly across the bar in seed order
+    (no random jitter: the figure is the same for the same logs)."""
+    for alg, cx in zip(algs, centres, strict=True):
+        part = per_seed.filter(pl.col("algorithm") == alg).sort("seed")
+        y = part.get_column(value).cast(pl.Float64).to_numpy()
+        y = y[~np.isnan(y)]
+        if not y.size:
+            continue
+        offsets = np.linspace(-0.3, 0.3, y.size) * width if y.size > 1 else np.zeros(1)
+        ax.scatter(
+            cx + offsets, y, s=12, color="white", edgecolors="black", linewidths=0.7, zorder=5
+        )
+
+
 def plot_total_expert_time(
-    train: pl.DataFrame, path: Path, exclude_iterations: Collection[int] = BASE_ITERATIONS
+    train: pl.DataFrame,
+    path: Path,
+    exclude_iterations: Collection[int] = BASE_ITERATIONS,
+    spec: IntervalSpec = DEFAULT_INTERVALS,
 ) -> Path:
-    """Figure 4.2: total expert time per algorithm, bars for t_full and t_limited."""
+    """Figure 4.2: total expert time per algorithm, bars for t_full and t_limited, dots for
+    the seeds."""
     fig, ax = _new_figure()
     totals = expert_time_totals(train, exclude_iterations)
-    agg = aggregate_seeds(totals, ["t_full", "t_limited"], by=("algorithm",))
+    agg = _aggregate(totals, ["t_full", "t_limited"], ("algorithm",), spec)
     if agg.is_empty():
         _empty(ax, "no training drives")
         return _save(fig, path)
     _bars(
         ax,
         agg,
+        totals,
         [("t_full", "t_full (expert controls)"), ("t_limited", "t_limited (expert queried)")],
         "total expert time (s)",
         _iterations_note(train, exclude_iterations, "iterations"),
     )
     ax.legend(fontsize=8)
-    ax.set_title(f"{FIGURE_TITLES['fig_4_2']} ({_seeds_label(_max(agg))})")
+    title = _seeds_label(_max(agg), spec, points=True)
+    ax.set_title(f"{FIGURE_TITLES['fig_4_2']} ({title})", fontsize=10)
     return _save(fig, path)
 
 
 def plot_falls_per_model(
-    test: pl.DataFrame, path: Path, exclude_iterations: Collection[int] = ()
+    test: pl.DataFrame,
+    path: Path,
+    exclude_iterations: Collection[int] = (),
+    spec: IntervalSpec = DEFAULT_INTERVALS,
 ) -> Path:
     """Figure 4.3: falls on the test track per model iteration per algorithm (0 included)."""
     fig, ax = _new_figure()
-    agg = aggregate_seeds(without_iterations(test, exclude_iterations), ["falls"])
+    agg = _aggregate(
+        without_iterations(test, exclude_iterations), ["falls"], ("algorithm", "iteration"), spec
+    )
     if agg.is_empty():
         _empty(ax, "no test drives")
         return _save(fig, path)
@@ -254,7 +334,7 @@ def plot_falls_per_model(
         ax.errorbar(
             part.get_column("iteration").to_numpy() + _dodge(k, agg),
             part.get_column("falls_mean").to_numpy(),
-            yerr=_spread(part.get_column("falls_std"), part.get_column("n_seeds")),
+            yerr=_whiskers(part, "falls"),
             color=algorithm_color(alg),
             marker="o",
             markersize=4,
@@ -266,30 +346,87 @@ def plot_falls_per_model(
     ax.set_xticks(np.unique(agg.get_column("iteration").to_numpy()))
     ax.set_ylim(bottom=0)
     ax.grid(alpha=0.3)
-    ax.set_title(f"{FIGURE_TITLES['fig_4_3']} ({_seeds_label(_max(agg))})")
+    ax.set_title(f"{FIGURE_TITLES['fig_4_3']} ({_seeds_label(_max(agg), spec)})", fontsize=10)
     ax.legend(fontsize=8)
     return _save(fig, path)
 
 
 def plot_total_falls(
-    test: pl.DataFrame, path: Path, exclude_iterations: Collection[int] = BASE_ITERATIONS
+    test: pl.DataFrame,
+    path: Path,
+    exclude_iterations: Collection[int] = BASE_ITERATIONS,
+    spec: IntervalSpec = DEFAULT_INTERVALS,
 ) -> Path:
-    """Figure 4.4: total falls of all models per algorithm (base model left out by default)."""
+    """Figure 4.4: total falls of all models per algorithm (base model left out by default),
+    dots for the seeds."""
     fig, ax = _new_figure()
-    agg = aggregate_seeds(
-        falls_per_seed(test, exclude_iterations), ["total_falls"], by=("algorithm",)
-    )
+    per_seed = falls_per_seed(test, exclude_iterations)
+    agg = _aggregate(per_seed, ["total_falls"], ("algorithm",), spec)
     if agg.is_empty():
         _empty(ax, "no test drives")
         return _save(fig, path)
     _bars(
         ax,
         agg,
+        per_seed,
         [("total_falls", "total falls")],
         "total falls",
         _iterations_note(test, exclude_iterations, "models"),
     )
-    ax.set_title(f"{FIGURE_TITLES['fig_4_4']} ({_seeds_label(_max(agg))})")
+    title = _seeds_label(_max(agg), spec, points=True)
+    ax.set_title(f"{FIGURE_TITLES['fig_4_4']} ({title})", fontsize=10)
+    return _save(fig, path)
+
+
+def plot_improvement(
+    test: pl.DataFrame,
+    path: Path,
+    exclude_iterations: Collection[int] = BASE_ITERATIONS,
+    spec: IntervalSpec = DEFAULT_INTERVALS,
+) -> Path:
+    """The probability-of-improvement matrix on falls per model: cell (row X, column Y) is
+    P(X's model has fewer falls than Y's), with its interval beneath; 0.5 is white."""
+    fig, ax = _new_figure()
+    matrix = improvement_matrix(
+        test, "falls", exclude_iterations, spec.confidence, resamples=spec.resamples,
+        seed=spec.seed,
+    )  # fmt: skip
+    if matrix.is_empty():
+        _empty(ax, "fewer than two algorithms with test drives")
+        return _save(fig, path)
+    algs = algorithm_order(set(matrix.get_column("x").to_list()))
+    at = {a: i for i, a in enumerate(algs)}
+    grid = np.full((len(algs), len(algs)), np.nan)
+    labels = [[""] * len(algs) for _ in algs]
+    for r in matrix.iter_rows(named=True):
+        i, j = at[r["x"]], at[r["y"]]
+        if r["p"] is None:
+            continue
+        grid[i, j] = r["p"]
+        labels[i][j] = f"{r['p']:.2f}"
+        if r["p_low"] is not None:
+            labels[i][j] += f"\n[{r['p_low']:.2f}, {r['p_high']:.2f}]"
+    image = ax.imshow(np.ma.masked_invalid(grid), cmap="RdBu", vmin=0.0, vmax=1.0, aspect="auto")
+    for i in range(len(algs)):
+        for j in range(len(algs)):
+            if labels[i][j]:
+                dark = abs(grid[i, j] - 0.5) > 0.3
+                ax.text(j, i, labels[i][j], ha="center", va="center", fontsize=6,
+                        color="white" if dark else "black")  # fmt: skip
+    ax.set_facecolor("0.85")  # the diagonal: no algorithm is compared with itself
+    names = [display_name(a) for a in algs]
+    ax.set_xticks(range(len(algs)), names, fontsize=7, rotation=20, ha="right")
+    ax.set_yticks(range(len(algs)), names, fontsize=7)
+    ax.set_xlabel("Y (column)", fontsize=8)
+    ax.set_ylabel("X (row): P(X has fewer falls than Y)", fontsize=8)
+    fig.colorbar(image, ax=ax, fraction=0.04)
+    seeds = int(max([0, *matrix.get_column("seeds_x").to_list()]))
+    note = (
+        "one seed: no intervals"
+        if seeds <= 1
+        else f"{spec.percent}% bootstrap CI, {spec.resamples:,} resamples, {seeds} seeds"
+    )
+    ax.set_title(f"P(row has fewer falls than column) per model ({note})", fontsize=9)
     return _save(fig, path)
 
 
@@ -298,20 +435,28 @@ def write_plots(
     test: pl.DataFrame,
     out_dir: Path,
     exclude_iterations: Collection[int] = BASE_ITERATIONS,
+    spec: IntervalSpec = DEFAULT_INTERVALS,
 ) -> dict[str, Path]:
-    """All four figures into `out_dir` (figures of an empty side are skipped); key -> path."""
+    """All figures into `out_dir` (figures of an empty side are skipped, the improvement
+    matrix with fewer than two algorithms); key -> path."""
     out_dir = Path(out_dir)
     written: dict[str, Path] = {}
     if not train.is_empty():
         written["fig_4_1"] = plot_expert_time_per_iteration(
-            train, out_dir / FIGURE_FILES["fig_4_1"], exclude_iterations
+            train, out_dir / FIGURE_FILES["fig_4_1"], exclude_iterations, spec
         )
         written["fig_4_2"] = plot_total_expert_time(
-            train, out_dir / FIGURE_FILES["fig_4_2"], exclude_iterations
+            train, out_dir / FIGURE_FILES["fig_4_2"], exclude_iterations, spec
         )
     if not test.is_empty():
-        written["fig_4_3"] = plot_falls_per_model(test, out_dir / FIGURE_FILES["fig_4_3"])
-        written["fig_4_4"] = plot_total_falls(
-            test, out_dir / FIGURE_FILES["fig_4_4"], exclude_iterations
+        written["fig_4_3"] = plot_falls_per_model(
+            test, out_dir / FIGURE_FILES["fig_4_3"], spec=spec
         )
+        written["fig_4_4"] = plot_total_falls(
+            test, out_dir / FIGURE_FILES["fig_4_4"], exclude_iterations, spec
+        )
+        if test.get_column("algorithm").n_unique() > 1:
+            written["improvement"] = plot_improvement(
+                test, out_dir / FIGURE_FILES["improvement"], exclude_iterations, spec
+            )
     return written

@@ -370,9 +370,7 @@ def probability_of_improvement(
         return Estimate(point)
     cx = [resample_counts(x_rng, x.size, resamples) for x in xs]
     cy = [resample_counts(y_rng, y.size, resamples) for y in ys]
-    low, high = percentile_interval(
-        improvement_replicates(xs, ys, cx, cy), confidence, PROBABILITY
-    )
+    low, high = percentile_interval(improvement_replicates(xs, ys, cx, cy), confidence, PROBABILITY)
     return Estimate(point, low, high)
 
 
@@ -406,3 +404,7 @@ class IntervalSpec:
             f"{self.percent}% percentile-bootstrap intervals "
             f"({self.resamples:,} resamples of the seeds)"
         )
+
+
+DEFAULT_INTERVALS = IntervalSpec()
+"""The report's intervals: 95% percentile bootstrap, `RESAMPLES` resamples, seed `SEED`."""

@@ -8,16 +8,22 @@ Tables (thesis chapter 4), each written as ``tables/<name>.md`` and ``tables/<na
   algorithm x {t_full, t_limited}.
 - ``table_4_3_falls``: a row per algorithm: mean and standard deviation of the falls of its
   models (base model left out by default), as in the thesis; with several seeds also the
-  spread of that mean over seeds and its 95% confidence interval.
+  mean and IQM of falls per model with intervals stratified by model, and the seed count.
 - ``falls_per_model``: a row per model iteration, a column per algorithm (Fig. 4.3's data).
 - ``control_switches``: takeovers, handbacks, switches and mean takeover length per algorithm.
 - ``test_drives``: per algorithm and model: distance, falls, falls per km, novice MSE.
+- ``probability_of_improvement``: P(X has fewer falls than Y) per model for every pair of
+  algorithms, with its interval (the CSV: every ordered pair, the matrix of the figure).
 - ``sources``: the logs the report was made from, with their SHA-256.
 
-Numbers are means over seeds; with several seeds the Markdown shows ``mean ± std`` and the
-CSV has ``<col>_std`` and ``<col>_ci95`` (Student-t half-width) next to each mean column
-(null with one seed). CSV column names use the algorithm keys (``bc``, ``rg`` ...), Markdown
-the thesis's names.
+Numbers over seeds come from `metrics.aggregate_seeds`: with several seeds Tables 4.1, 4.3 and
+the test drives show mean and interquartile mean (IQM) with 95% percentile-bootstrap intervals
+(`stats.IntervalSpec`: the method, Student t as the named alternative, the resample count and
+the seed), the number of seeds and the resample count; Table 4.2, falls per model and control
+switches show ``mean ± std`` and have the intervals in their CSV (``<col>_std``,
+``<col>_iqm``, ``<col>_mean_low`` ...). With one seed there is no interval, and the captions
+say so. CSV column names use the algorithm keys (``bc``, ``rg`` ...), Markdown the thesis's
+names.
 """
 
 from __future__ import annotations
@@ -32,18 +38,21 @@ import polars as pl
 
 from rgdagger.atomic import atomic_write, write_text_atomic
 from rgdagger.errors import DataError
-from rgdagger.evaluate import plots
+from rgdagger.evaluate import plots, stats
 from rgdagger.evaluate.metrics import (
     BASE_ITERATIONS,
+    STAT_SUFFIXES,
     aggregate_seeds,
     algorithm_order,
-    ci_suffix,
     display_name,
     eval_metrics,
     expert_time_totals,
     falls_per_seed,
+    improvement_matrix,
     train_metrics,
+    without_iterations,
 )
+from rgdagger.evaluate.stats import DEFAULT_INTERVALS, IntervalSpec
 
 MISSING = "–"
 """How an absent number (null, NaN) is shown in Markdown."""
@@ -80,13 +89,38 @@ def format_mean(mean: float | None, std: float | None, decimals: int = 2) -> str
     return f"{float(mean):.{decimals}f} ± {format_number(std, decimals)}"
 
 
-def format_interval(mean: float | None, half_width: float | None, decimals: int = 2) -> str:
-    """``[low, high]`` of a confidence interval, or `MISSING` when there is none."""
-    if mean is None or half_width is None or not math.isfinite(half_width):
+def _finite(value: float | None) -> bool:
+    return value is not None and math.isfinite(value)
+
+
+def _format_together(values: Sequence[float | None], decimals: int) -> list[str]:
+    """Numbers shown side by side: all with `decimals` places unless all are whole numbers
+    (tiny and missing ones as `format_number` shows them)."""
+    texts = [format_number(v, decimals) for v in values]
+    if all("." not in t and "e" not in t for t in texts):
+        return texts
+    return [
+        t if v is None or "e" in t or t == MISSING else f"{float(v):.{decimals}f}"
+        for v, t in zip(values, texts, strict=True)
+    ]
+
+
+def format_interval(low: float | None, high: float | None, decimals: int = 2) -> str:
+    """``[low, high]`` of an interval, or `MISSING` when there is none."""
+    if not (_finite(low) and _finite(high)):
         return MISSING
-    low = format_number(mean - half_width, decimals)
-    high = format_number(mean + half_width, decimals)
-    return f"[{low}, {high}]"
+    lo, hi = _format_together([low, high], decimals)
+    return f"[{lo}, {hi}]"
+
+
+def format_estimate(
+    value: float | None, low: float | None, high: float | None, decimals: int = 2
+) -> str:
+    """``value [low, high]``, or the value alone when there is no interval."""
+    if not (_finite(low) and _finite(high)):
+        return format_number(value, decimals)
+    v, lo, hi = _format_together([value, low, high], decimals)
+    return f"{v} [{lo}, {hi}]"
 
 
 def _escape(cell: str) -> str:
@@ -140,12 +174,26 @@ class Table:
     """The Markdown table (without title and caption)."""
 
 
-def _seed_note(n_seeds: int, confidence: float) -> str:
+def _seed_note(n_seeds: int, spec: IntervalSpec, *, stratified: bool = False) -> str:
+    """What a table's intervals are, or that there are none (one seed)."""
     if n_seeds <= 1:
-        return "one seed: no standard deviation or confidence interval over seeds"
-    return (
-        f"mean ± std over {n_seeds} seeds; {round(confidence * 100)}% Student-t confidence "
-        "intervals in the CSV"
+        return "one seed: intervals over seeds are unavailable"
+    if spec.method == stats.STUDENT_T:
+        text = f"{n_seeds} seeds; mean with {spec.describe()} over seeds (IQM without one)"
+    else:
+        strata = ", stratified by model" if stratified else ""
+        text = f"{n_seeds} seeds; mean and IQM with {spec.describe()}{strata}"
+    if n_seeds < stats.FEW_SEEDS:
+        text += f"; fewer than {stats.FEW_SEEDS} seeds: rough intervals"
+    return text
+
+
+def _spread_note(n_seeds: int, spec: IntervalSpec) -> str:
+    """The note of a table that shows mean ± std in Markdown and the intervals in its CSV."""
+    if n_seeds <= 1:
+        return "one seed: no spread; intervals over seeds are unavailable"
+    return f"mean ± std over {n_seeds} seeds; the CSV has the IQM and {spec.describe()}" + (
+        f" (fewer than {stats.FEW_SEEDS} seeds: rough)" if n_seeds < stats.FEW_SEEDS else ""
     )
 
 
@@ -161,77 +209,112 @@ def _max_seeds(frame: pl.DataFrame) -> int:
     return int(most) if isinstance(most, int | float) else 0
 
 
-def _wide(
-    agg: pl.DataFrame,
-    index: str,
+def _resamples(frame: pl.DataFrame) -> int:
+    most = frame.get_column("resamples").max() if not frame.is_empty() else None
+    return int(most) if isinstance(most, int | float) else 0
+
+
+def _aggregate(
+    per_seed: pl.DataFrame,
     values: Sequence[str],
-    suffix: str,
-    column: Callable[[str, str], str],
+    by: Sequence[str],
+    spec: IntervalSpec,
+    strata: str | None = None,
 ) -> pl.DataFrame:
-    """Long aggregate (algorithm, index, v_mean, v_std, v_ci) -> a row per index value and
-    columns `column(alg, v)`, `column(alg, v)_std`, `column(alg, v)_<suffix>` per algorithm."""
+    return aggregate_seeds(
+        per_seed, values, by, spec.confidence, strata=strata, method=spec.method,
+        resamples=spec.resamples, seed=spec.seed,
+    )  # fmt: skip
+
+
+def _stat_renames(value: str, name: str) -> dict[str, str]:
+    """``v_mean`` -> ``name``, ``v_<stat>`` -> ``name_<stat>`` for the other statistics."""
+    return {f"{value}_{s}": (name if s == "mean" else f"{name}_{s}") for s in STAT_SUFFIXES}
+
+
+def _wide(
+    agg: pl.DataFrame, index: str, values: Sequence[str], column: Callable[[str, str], str]
+) -> pl.DataFrame:
+    """Long aggregate (algorithm, index, v_<stat>) -> a row per index value and columns
+    `column(alg, v)` (the mean) and `column(alg, v)_<stat>` per algorithm and statistic."""
     keys = agg.select(index).unique().sort(index)
     for alg in algorithm_order(agg.get_column("algorithm").unique().to_list()):
         part = agg.filter(pl.col("algorithm") == alg)
         renames: dict[str, str] = {}
         for v in values:
-            name = column(alg, v)
-            renames[f"{v}_mean"] = name
-            renames[f"{v}_std"] = f"{name}_std"
-            renames[f"{v}_{suffix}"] = f"{name}_{suffix}"
+            renames |= _stat_renames(v, column(alg, v))
         keys = keys.join(part.select(index, *renames).rename(renames), on=index, how="left")
     return keys
+
+
+def _interval_rows(
+    label: str, cells: Sequence[dict[str, float | None]], spec: IntervalSpec
+) -> list[list[str]]:
+    """The two Markdown rows of a value's intervals: the mean's and the IQM's."""
+    pct = spec.percent
+    return [
+        [
+            f"{label}: mean, {pct}% CI",
+            *[format_interval(c["mean_low"], c["mean_high"]) for c in cells],
+        ],
+        [
+            f"{label}: IQM [{pct}% CI]",
+            *[format_estimate(c["iqm"], c["iqm_low"], c["iqm_high"]) for c in cells],
+        ],
+    ]  # fmt: skip
 
 
 def total_expert_time_table(
     train: pl.DataFrame,
     exclude_iterations: Collection[int] = BASE_ITERATIONS,
-    confidence: float = 0.95,
+    spec: IntervalSpec = DEFAULT_INTERVALS,
 ) -> Table:
-    """Table 4.1: total t_limited and t_full per algorithm (seconds, summed over iterations)."""
-    suffix = ci_suffix(confidence)
-    agg = aggregate_seeds(
-        expert_time_totals(train, exclude_iterations),
-        ["t_limited", "t_full"],
-        by=("algorithm",),
-        confidence=confidence,
-    )
+    """Table 4.1: total t_limited and t_full per algorithm (seconds, summed over iterations),
+    with mean and IQM intervals over seeds when there are several."""
+    modes = ("t_limited", "t_full")
+    agg = _aggregate(expert_time_totals(train, exclude_iterations), modes, ("algorithm",), spec)
     algs = agg.get_column("algorithm").to_list()
-    data: dict[str, list] = {"mode": ["t_limited", "t_full"]}
+    data: dict[str, list] = {"mode": list(modes)}
     for row in agg.iter_rows(named=True):
         a = row["algorithm"]
-        data[a] = [row["t_limited_mean"], row["t_full_mean"]]
-        data[f"{a}_std"] = [row["t_limited_std"], row["t_full_std"]]
-        data[f"{a}_{suffix}"] = [row[f"t_limited_{suffix}"], row[f"t_full_{suffix}"]]
-    frame = pl.DataFrame(data, schema={k: (pl.String if k == "mode" else pl.Float64) for k in data})
+        for s in STAT_SUFFIXES:
+            data[a if s == "mean" else f"{a}_{s}"] = [row[f"{m}_{s}"] for m in modes]
+        data[f"{a}_n_seeds"] = [row["n_seeds"]] * len(modes)
+    data["resamples"] = [_resamples(agg)] * len(modes)
+    schema = {
+        k: pl.String if k == "mode" else pl.Int64 if k.endswith(("n_seeds", "resamples"))
+        else pl.Float64
+        for k in data
+    }  # fmt: skip
+    frame = pl.DataFrame(data, schema=schema)
     n_seeds = _max_seeds(agg)
-    rows = []
-    for i, mode in enumerate(("t_limited", "t_full")):
-        rows.append([mode, *[format_mean(data[a][i], data[f"{a}_std"][i]) for a in algs]])
+    by_alg = {r["algorithm"]: r for r in agg.iter_rows(named=True)}
+    rows = [
+        [m, *[format_mean(by_alg[a][f"{m}_mean"], by_alg[a][f"{m}_std"]) for a in algs]]
+        for m in modes
+    ]
     if n_seeds > 1:
-        for i, mode in enumerate(("t_limited", "t_full")):
-            rows.append(
-                [
-                    f"{mode} {round(confidence * 100)}% CI",
-                    *[format_interval(data[a][i], data[f"{a}_{suffix}"][i]) for a in algs],
-                ]
-            )
+        for m in modes:
+            cells = [{s: by_alg[a][f"{m}_{s}"] for s in STAT_SUFFIXES} for a in algs]
+            rows += _interval_rows(m, cells, spec)
+        rows.append(["Seeds", *[str(by_alg[a]["n_seeds"]) for a in algs]])
     markdown = markdown_table(["Mode", *[display_name(a) for a in algs]], rows)
     caption = (
         f"Total expert time in seconds, summed over the training iterations; "
-        f"{_excluded_note(exclude_iterations)}; {_seed_note(n_seeds, confidence)}."
+        f"{_excluded_note(exclude_iterations)}; {_seed_note(n_seeds, spec)}."
     )
     return Table(
         "table_4_1_total_expert_time", "Table 4.1: Total expert time", caption, frame, markdown
     )
 
 
-def expert_time_per_iteration_table(train: pl.DataFrame, confidence: float = 0.95) -> Table:
+def expert_time_per_iteration_table(
+    train: pl.DataFrame, spec: IntervalSpec = DEFAULT_INTERVALS
+) -> Table:
     """Table 4.2: t_full and t_limited per iteration (rows) and algorithm (columns)."""
-    suffix = ci_suffix(confidence)
     values = ["t_full", "t_limited"]
-    agg = aggregate_seeds(train, values, by=("algorithm", "iteration"), confidence=confidence)
-    frame = _wide(agg, "iteration", values, suffix, lambda a, v: f"{a}_{v}")
+    agg = _aggregate(train, values, ("algorithm", "iteration"), spec)
+    frame = _wide(agg, "iteration", values, lambda a, v: f"{a}_{v}")
     algs = algorithm_order(agg.get_column("algorithm").unique().to_list())
     headers = ["Iteration"] + [f"{display_name(a)} {v}" for a in algs for v in values]
     rows = [
@@ -241,7 +324,7 @@ def expert_time_per_iteration_table(train: pl.DataFrame, confidence: float = 0.9
     ]
     caption = (
         "Expert time in seconds per DAgger iteration (iteration 0: the base track); "
-        f"{_seed_note(_max_seeds(agg), confidence)}."
+        f"{_spread_note(_max_seeds(agg), spec)}."
     )
     return Table(
         "table_4_2_expert_time_per_iteration",
@@ -255,45 +338,60 @@ def expert_time_per_iteration_table(train: pl.DataFrame, confidence: float = 0.9
 def falls_summary_table(
     test: pl.DataFrame,
     exclude_iterations: Collection[int] = BASE_ITERATIONS,
-    confidence: float = 0.95,
+    spec: IntervalSpec = DEFAULT_INTERVALS,
 ) -> Table:
-    """Table 4.3: mean and standard deviation of the falls of each algorithm's models."""
-    suffix = ci_suffix(confidence)
-    values = ["models", "mean_falls", "std_falls", "total_falls"]
-    agg = aggregate_seeds(
-        falls_per_seed(test, exclude_iterations), values, by=("algorithm",), confidence=confidence
-    )
+    """Table 4.3: mean and standard deviation of the falls of each algorithm's models, and
+    with several seeds the mean and IQM of falls per model with intervals stratified by model
+    (each model's seeds resampled on their own)."""
+    per_seed = falls_per_seed(test, exclude_iterations)
+    thesis = _aggregate(per_seed, ["models", "std_falls", "total_falls"], ("algorithm",), spec)
+    pooled = _aggregate(
+        without_iterations(test, exclude_iterations), ["falls"], ("algorithm",), spec,
+        strata="iteration",
+    )  # fmt: skip
+    agg = thesis.join(pooled.drop("n_seeds", "resamples"), on="algorithm", how="left")
     frame = agg.select(
         "algorithm",
         pl.col("algorithm").map_elements(display_name, return_dtype=pl.String).alias("name"),
         "n_seeds",
         pl.col("models_mean").alias("models"),
-        pl.col("mean_falls_mean").alias("mean_falls"),
+        pl.col("falls_mean").alias("mean_falls"),
         pl.col("std_falls_mean").alias("std_falls"),
-        pl.col("mean_falls_std").alias("mean_falls_std_over_seeds"),
-        pl.col(f"mean_falls_{suffix}").alias(f"mean_falls_{suffix}"),
+        pl.col("falls_std").alias("mean_falls_std_over_seeds"),
+        pl.col("falls_mean_low").alias("mean_falls_low"),
+        pl.col("falls_mean_high").alias("mean_falls_high"),
+        pl.col("falls_iqm").alias("iqm_falls"),
+        pl.col("falls_iqm_low").alias("iqm_falls_low"),
+        pl.col("falls_iqm_high").alias("iqm_falls_high"),
         pl.col("total_falls_mean").alias("total_falls"),
         pl.col("total_falls_std").alias("total_falls_std_over_seeds"),
-        pl.col(f"total_falls_{suffix}").alias(f"total_falls_{suffix}"),
+        pl.col("total_falls_mean_low").alias("total_falls_low"),
+        pl.col("total_falls_mean_high").alias("total_falls_high"),
+        pl.col("total_falls_iqm").alias("total_falls_iqm"),
+        pl.col("total_falls_iqm_low").alias("total_falls_iqm_low"),
+        pl.col("total_falls_iqm_high").alias("total_falls_iqm_high"),
+        pl.lit(_resamples(pooled), pl.Int64).alias("resamples"),
     )
     n_seeds = _max_seeds(agg)
     headers = ["DAgger variant", "Mean (Average)", "Standard deviation"]
     if n_seeds > 1:
-        headers += ["Mean: std over seeds", f"Mean: {round(confidence * 100)}% CI", "Seeds"]
+        pct = spec.percent
+        headers += [f"Mean: {pct}% CI", f"IQM [{pct}% CI]", "Seeds"]
     rows = []
     for r in frame.iter_rows(named=True):
         row = [r["name"], format_number(r["mean_falls"]), format_number(r["std_falls"])]
         if n_seeds > 1:
             row += [
-                format_number(r["mean_falls_std_over_seeds"]),
-                format_interval(r["mean_falls"], r[f"mean_falls_{suffix}"]),
+                format_interval(r["mean_falls_low"], r["mean_falls_high"]),
+                format_estimate(r["iqm_falls"], r["iqm_falls_low"], r["iqm_falls_high"]),
                 str(r["n_seeds"]),
             ]
         rows.append(row)
     caption = (
-        "Falls per model on the test track: mean and standard deviation (ddof = 1) over the "
-        f"models of each seed, averaged over seeds; {_excluded_note(exclude_iterations)}"
-        f"; {_seed_note(n_seeds, confidence)}."
+        "Falls per model on the test track: mean over the models and seeds, and the standard "
+        "deviation (ddof = 1) over the models of each seed averaged over seeds, as in the "
+        f"thesis; {_excluded_note(exclude_iterations)}; "
+        f"{_seed_note(n_seeds, spec, stratified=True)}."
     )
     return Table(
         "table_4_3_falls",
@@ -304,11 +402,10 @@ def falls_summary_table(
     )
 
 
-def falls_per_model_table(test: pl.DataFrame, confidence: float = 0.95) -> Table:
+def falls_per_model_table(test: pl.DataFrame, spec: IntervalSpec = DEFAULT_INTERVALS) -> Table:
     """Falls of each model (rows: model iteration) per algorithm (columns): Fig. 4.3's data."""
-    suffix = ci_suffix(confidence)
-    agg = aggregate_seeds(test, ["falls"], by=("algorithm", "iteration"), confidence=confidence)
-    frame = _wide(agg, "iteration", ["falls"], suffix, lambda a, v: a)
+    agg = _aggregate(test, ["falls"], ("algorithm", "iteration"), spec)
+    frame = _wide(agg, "iteration", ["falls"], lambda a, v: a)
     algs = algorithm_order(agg.get_column("algorithm").unique().to_list())
     rows = [
         [str(r["iteration"]), *[format_mean(r[a], r[f"{a}_std"]) for a in algs]]
@@ -316,7 +413,7 @@ def falls_per_model_table(test: pl.DataFrame, confidence: float = 0.95) -> Table
     ]
     caption = (
         "Falls on the test track of the model trained after each iteration; "
-        f"{_seed_note(_max_seeds(agg), confidence)}."
+        f"{_spread_note(_max_seeds(agg), spec)}."
     )
     return Table(
         "falls_per_model",
@@ -334,25 +431,41 @@ def _long_table(
     name: str,
     title: str,
     caption: str,
+    spec: IntervalSpec | None = None,
 ) -> Table:
-    """A table with a row per `keys` and a cell per (value, header, decimals) of `columns`."""
+    """A table with a row per `keys` and a cell per (value, header, decimals) of `columns`:
+    ``mean ± std``, or with `spec` and several seeds the mean and the IQM with intervals."""
     frame = agg.with_columns(
         pl.col("algorithm").map_elements(display_name, return_dtype=pl.String).alias("name")
     ).select(*keys, "name", pl.exclude(*keys, "name"))
+    intervals = spec is not None and _max_seeds(agg) > 1
     headers = ["Algorithm", *[k.capitalize() for k in keys if k != "algorithm"]]
-    headers += [h for _, h, _ in columns]
-    rows = [
-        [r["name"], *[str(r[k]) for k in keys if k != "algorithm"]]
-        + [format_mean(r[f"{v}_mean"], r[f"{v}_std"], d) for v, _, d in columns]
-        for r in frame.iter_rows(named=True)
-    ]
+    if intervals:
+        pct = spec.percent if spec is not None else 0
+        for _, h, _ in columns:
+            headers += [f"{h}: mean [{pct}% CI]", f"{h}: IQM [{pct}% CI]"]
+        headers.append("Seeds")
+    else:
+        headers += [h for _, h, _ in columns]
+    rows = []
+    for r in frame.iter_rows(named=True):
+        row = [r["name"], *[str(r[k]) for k in keys if k != "algorithm"]]
+        for v, _, d in columns:
+            if intervals:
+                row += [
+                    format_estimate(r[f"{v}_mean"], r[f"{v}_mean_low"], r[f"{v}_mean_high"], d),
+                    format_estimate(r[f"{v}_iqm"], r[f"{v}_iqm_low"], r[f"{v}_iqm_high"], d),
+                ]
+            else:
+                row.append(format_mean(r[f"{v}_mean"], r[f"{v}_std"], d))
+        rows.append(row + ([str(r["n_seeds"])] if intervals else []))
     return Table(name, title, caption, frame, markdown_table(headers, rows))
 
 
 def control_switches_table(
     train: pl.DataFrame,
     exclude_iterations: Collection[int] = BASE_ITERATIONS,
-    confidence: float = 0.95,
+    spec: IntervalSpec = DEFAULT_INTERVALS,
 ) -> Table:
     """A human expert's burden per algorithm: takeovers, handbacks, switches, takeover length."""
     columns = [
@@ -362,39 +475,102 @@ def control_switches_table(
         ("mean_takeover_s", "Mean takeover (s)", 2),
         ("t_full", "t_full (s)", 2),
     ]
-    agg = aggregate_seeds(
-        expert_time_totals(train, exclude_iterations),
-        [c for c, _, _ in columns],
-        by=("algorithm",),
-        confidence=confidence,
-    )
+    agg = _aggregate(
+        expert_time_totals(train, exclude_iterations), [c for c, _, _ in columns],
+        ("algorithm",), spec,
+    )  # fmt: skip
     caption = (
         "Control switches in the training drives, summed over iterations: a takeover hands "
         "control to the expert, a handback returns it (never at a track's first step); the "
         "mean takeover is the expert time after takeovers per takeover; "
-        f"{_excluded_note(exclude_iterations)}; {_seed_note(_max_seeds(agg), confidence)}."
+        f"{_excluded_note(exclude_iterations)}; {_spread_note(_max_seeds(agg), spec)}."
     )
     return _long_table(agg, ["algorithm"], columns, "control_switches", "Control switches", caption)
 
 
-def eval_drives_table(test: pl.DataFrame, confidence: float = 0.95) -> Table:
-    """Per algorithm and model: distance, falls, falls per km and novice MSE on the test drive."""
+def eval_drives_table(test: pl.DataFrame, spec: IntervalSpec = DEFAULT_INTERVALS) -> Table:
+    """Per algorithm and model: distance, falls, falls per km and novice MSE on the test drive,
+    with mean and IQM intervals over seeds when there are several."""
     columns = [
         ("distance_m", "Distance (m)", 1),
         ("falls", "Falls", 2),
         ("falls_per_km", "Falls per km", 3),
         ("novice_mse", "Novice MSE", 4),
     ]
-    agg = aggregate_seeds(
-        test, [c for c, _, _ in columns], by=("algorithm", "iteration"), confidence=confidence
-    )
+    agg = _aggregate(test, [c for c, _, _ in columns], ("algorithm", "iteration"), spec)
     caption = (
         "Test drives per model: the novice drives; the MSE is of the novice's steering "
         "against the expert's labels where the expert was queried; "
-        f"{_seed_note(_max_seeds(agg), confidence)}."
+        f"{_seed_note(_max_seeds(agg), spec)}."
     )
     return _long_table(
-        agg, ["algorithm", "iteration"], columns, "test_drives", "Test drives", caption
+        agg, ["algorithm", "iteration"], columns, "test_drives", "Test drives", caption, spec
+    )
+
+
+def improvement_table(
+    test: pl.DataFrame,
+    exclude_iterations: Collection[int] = BASE_ITERATIONS,
+    spec: IntervalSpec = DEFAULT_INTERVALS,
+) -> Table:
+    """The probability of improvement on falls per model for every pair of algorithms.
+
+    The CSV has every ordered pair (the matrix of the figure); the Markdown each pair once,
+    the one with fewer falls first ("X has fewer falls than Y with probability p").
+    """
+    matrix = improvement_matrix(
+        test, "falls", exclude_iterations, spec.confidence, resamples=spec.resamples,
+        seed=spec.seed,
+    )  # fmt: skip
+    frame = matrix.with_columns(
+        pl.col("x").map_elements(display_name, return_dtype=pl.String).alias("x_name"),
+        pl.col("y").map_elements(display_name, return_dtype=pl.String).alias("y_name"),
+    )
+    algs = algorithm_order(set(matrix.get_column("x").to_list()))
+    rank = {a: i for i, a in enumerate(algs)}
+    rows = []
+    for r in frame.iter_rows(named=True):
+        p = r["p"]
+        first = p is not None and (p > 0.5 or (p == 0.5 and rank[r["x"]] < rank[r["y"]]))
+        if not first:
+            continue
+        rows.append(
+            [
+                r["x_name"], r["y_name"], format_number(p),
+                format_interval(r["p_low"], r["p_high"]), str(r["models"]),
+                f"{r['seeds_x']}, {r['seeds_y']}",
+            ]
+        )  # fmt: skip
+    pct = spec.percent
+    headers = ["X", "Y", "P(X has fewer falls than Y)", f"{pct}% CI", "Models", "Seeds (X, Y)"]
+    align = ["l", "l", "r", "r", "r", "r"]
+    seeds = int(max([0, *matrix.get_column("seeds_x").to_list()]))
+    if seeds <= 1:  # no interval to show: leave its column out
+        headers, align = headers[:3] + headers[4:], align[:3] + align[4:]
+        rows = [row[:3] + row[4:] for row in rows]
+    if seeds <= 1:
+        note = "one seed: intervals over seeds are unavailable"
+    else:
+        note = (
+            f"{pct}% percentile-bootstrap intervals ({spec.resamples:,} resamples of each "
+            "algorithm's seeds, per model)"
+        )
+        if seeds < stats.FEW_SEEDS:
+            note += f"; fewer than {stats.FEW_SEEDS} seeds: rough intervals"
+    caption = (
+        "Probability of improvement on falls: the chance that X's model has fewer falls than "
+        "Y's model of the same iteration, over the seeds of each (the Mann-Whitney statistic "
+        "U / (n_X n_Y), ties counted half), averaged over the models both have; 0.5 is no "
+        "difference, and P(Y < X) = 1 - P(X < Y). Each pair once, the one with fewer "
+        f"falls first (the CSV has every ordered pair); {_excluded_note(exclude_iterations)}; "
+        f"{note}."
+    )
+    return Table(
+        "probability_of_improvement",
+        "Probability of improvement: falls per model",
+        caption,
+        frame,
+        markdown_table(headers, rows, align),
     )
 
 
@@ -445,23 +621,25 @@ def build_tables(
     train: pl.DataFrame,
     test: pl.DataFrame,
     exclude_iterations: Collection[int] = BASE_ITERATIONS,
-    confidence: float = 0.95,
+    spec: IntervalSpec = DEFAULT_INTERVALS,
 ) -> list[Table]:
     """All report tables from per-drive metrics (`train_metrics` / `eval_metrics` output);
     tables of an empty side are left out."""
     tables: list[Table] = []
     if not train.is_empty():
         tables += [
-            total_expert_time_table(train, exclude_iterations, confidence),
-            expert_time_per_iteration_table(train, confidence),
-            control_switches_table(train, exclude_iterations, confidence),
+            total_expert_time_table(train, exclude_iterations, spec),
+            expert_time_per_iteration_table(train, spec),
+            control_switches_table(train, exclude_iterations, spec),
         ]
     if not test.is_empty():
         tables += [
-            falls_summary_table(test, exclude_iterations, confidence),
-            falls_per_model_table(test, confidence),
-            eval_drives_table(test, confidence),
+            falls_summary_table(test, exclude_iterations, spec),
+            falls_per_model_table(test, spec),
+            eval_drives_table(test, spec),
         ]
+        if test.get_column("algorithm").n_unique() > 1:
+            tables.append(improvement_table(test, exclude_iterations, spec))
     return tables
 
 
@@ -473,6 +651,45 @@ def _config_block(config: dict) -> str:
     return "```json\n" + json.dumps(config, indent=2, sort_keys=True, default=str) + "\n```\n"
 
 
+def statistics_note(seed_counts: Sequence[int], spec: IntervalSpec) -> str:
+    """The report's paragraph on its statistics: seeds as the unit of replication, how the
+    intervals are made, and a warning when fewer than `stats.FEW_SEEDS` seeds back them."""
+    fewest = min(seed_counts) if seed_counts else 0
+    most = max(seed_counts) if seed_counts else 0
+    text = (
+        "Statistics: seeds are the unit of replication (each seed is a whole run: its own "
+        "base drive, models and test drives); the models and drives of one seed are not "
+        "independent samples. "
+    )
+    if most <= 1:
+        return text + (
+            "**One seed: intervals over seeds are unavailable**; the tables give that run's "
+            "values, and they say nothing about the spread between runs.\n"
+        )
+    if spec.method == stats.STUDENT_T:
+        text += f"Intervals: {spec.describe()} over seeds, clipped to the quantity's range. "
+    else:
+        text += (
+            f"Intervals: {spec.describe()}, seeded (the same logs give the same report); "
+            "the mean and the interquartile mean (IQM, the mean of the middle half) of each "
+            "quantity, resampled within each model where a table pools models. A percentile "
+            "interval never leaves the quantity's range (no negative falls or seconds). "
+        )
+    text += (
+        "The probability of improvement P(X has fewer falls than Y) compares the falls of "
+        "two algorithms' models over seeds, model by model.\n"
+    )
+    if fewest < stats.FEW_SEEDS:
+        count = f"{fewest}" if fewest == most else f"{fewest} to {most}"
+        text += (
+            f"\n> **Warning: {count} seeds back these intervals** (fewer than "
+            f"{stats.FEW_SEEDS}). A bootstrap over so few seeds can only recombine the values "
+            "seen and comes out too narrow; read the intervals as a description of these "
+            "seeds, not as a guarantee.\n"
+        )
+    return text
+
+
 def write_report(
     out_dir: Path,
     train_index: pl.DataFrame,
@@ -481,12 +698,13 @@ def write_report(
     seeds: Sequence[int],
     *,
     exclude_iterations: Collection[int] = BASE_ITERATIONS,
-    confidence: float = 0.95,
+    spec: IntervalSpec = DEFAULT_INTERVALS,
 ) -> Path:
     """Write tables (tables/*.md, *.csv), plots (plots/*.png) and ``report.md``; return its path.
 
     `train_index` and `test_index` are step indexes (rows of other kinds are ignored, so one
-    index holding both works for both). `config` and `seeds` are recorded in the report.
+    index holding both works for both). `config` and `seeds` are recorded in the report;
+    `spec` says how the intervals over seeds are made. The same logs give the same bytes.
     Raises DataError when neither index has a drive.
     """
     if Path(out_dir).exists() and not Path(out_dir).is_dir():
@@ -496,7 +714,7 @@ def write_report(
     test = eval_metrics(test_index)
     if train.is_empty() and test.is_empty():
         raise DataError("report: the index has no training drives and no test drives")
-    tables = build_tables(train, test, exclude_iterations, confidence)
+    tables = build_tables(train, test, exclude_iterations, spec)
     sources = sources_table(_rows_of_kind(train_index, "train"), _rows_of_kind(test_index, "test"))
     table_dir, plot_dir = out_dir / "tables", out_dir / "plots"
     for table in [*tables, sources]:
@@ -504,7 +722,7 @@ def write_report(
     for name, frame in (("train_metrics", train), ("test_metrics", test)):
         with atomic_write(table_dir / f"{name}.csv") as tmp:
             frame.write_csv(tmp)
-    figures = plots.write_plots(train, test, plot_dir, exclude_iterations)
+    figures = plots.write_plots(train, test, plot_dir, exclude_iterations, spec)
 
     data_seeds = sorted(
         set(train.get_column("seed").to_list()) | set(test.get_column("seed").to_list())
@@ -515,12 +733,17 @@ def write_report(
     )
     if sorted(seeds) != data_seeds:
         seeds_line += f" Seeds found in the logs: {', '.join(str(s) for s in data_seeds)}."
+    seed_counts = [
+        int(n)
+        for frame in (train, test)
+        if not frame.is_empty()
+        for n in frame.group_by("algorithm").agg(pl.col("seed").n_unique()).get_column("seed")
+    ]
     lines = [
         "# RG-DAgger evaluation report\n",
         seeds_line + "\n",
-        f"Totals: {_excluded_note(exclude_iterations)}. "
-        f"Confidence intervals: {round(confidence * 100)}% Student t over seeds "
-        "(none with a single seed).\n",
+        f"Totals: {_excluded_note(exclude_iterations)}.\n",
+        statistics_note(seed_counts, spec),
         "Per-drive metrics: [train_metrics.csv](tables/train_metrics.csv), "
         "[test_metrics.csv](tables/test_metrics.csv).\n",
         "## Tables\n",

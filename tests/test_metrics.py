@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import polars as pl
 import pytest
 
@@ -193,30 +194,7 @@ def test_empty_index_gives_empty_frame_with_columns():
     assert m.eval_metrics(index).columns == [*m.GROUP_KEYS, *m.TEST_VALUES]
 
 
-# --- Student t and aggregation ---------------------------------------------------------------
-
-
-def test_student_t_quantiles():
-    for p in (0.9, 0.975, 0.995):
-        assert m.student_t_ppf(p, 1) == pytest.approx(math.tan(math.pi * (p - 0.5)), rel=1e-10)
-        assert m.student_t_ppf(p, 2) == pytest.approx(
-            (2 * p - 1) / math.sqrt(2 * p * (1 - p)), rel=1e-10
-        )
-    assert m.student_t_ppf(0.975, 9) == pytest.approx(2.262157162798, rel=1e-9)
-    assert m.student_t_ppf(0.975, 1e7) == pytest.approx(1.959964, abs=1e-5)
-    assert m.student_t_ppf(0.025, 4) == pytest.approx(-m.student_t_ppf(0.975, 4))
-    assert m.student_t_cdf(m.student_t_ppf(0.8, 5), 5) == pytest.approx(0.8, abs=1e-12)
-    with pytest.raises(ValueError, match="quantile"):
-        m.student_t_ppf(1.0, 3)
-    with pytest.raises(ValueError, match="degrees"):
-        m.student_t_ppf(0.9, 0)
-
-
-def test_ci_half_width():
-    assert m.ci_half_width(1.0, 3) == pytest.approx(2.4841377118, rel=1e-9)
-    assert m.ci_half_width(1.0, 1) is None
-    assert m.ci_half_width(None, 5) is None
-    assert m.ci_suffix(0.95) == "ci95" and m.ci_suffix(0.9) == "ci90"
+# --- aggregation over seeds ------------------------------------------------------------------
 
 
 def test_aggregate_seeds_known_sample():
@@ -230,27 +208,120 @@ def test_aggregate_seeds_known_sample():
         }
     )
     out = m.aggregate_seeds(per_seed, ["t_full", "mse"])
+    assert out.columns == [
+        "algorithm", "iteration", "n_seeds", "resamples",
+        *m.stat_columns("t_full"), *m.stat_columns("mse"),
+    ]  # fmt: skip
     assert out.get_column("algorithm").to_list() == ["bc", "rg"]
     bc, rg = out.rows(named=True)
-    assert rg["n_seeds"] == 3
-    assert rg["t_full_mean"] == pytest.approx(2.0)
+    assert rg["n_seeds"] == 3 and rg["resamples"] == 10_000
+    assert rg["t_full_mean"] == pytest.approx(2.0) and rg["t_full_iqm"] == pytest.approx(2.0)
     assert rg["t_full_std"] == pytest.approx(1.0)
-    assert rg["t_full_ci95"] == pytest.approx(4.302652729749 / math.sqrt(3), rel=1e-9)
-    # mse: nulls skipped, n = 2: mean 1, std sqrt(0.5), t(0.975, 1) * std / sqrt(2)
+    # [1, 2, 3]: a resample of three 1s (or 3s) has probability 1/27 = 3.7% > 2.5%, so the
+    # percentile interval of 10,000 resamples runs from the smallest to the largest value.
+    assert (rg["t_full_mean_low"], rg["t_full_mean_high"]) == (1.0, 3.0)
+    assert (rg["t_full_iqm_low"], rg["t_full_iqm_high"]) == (1.0, 3.0)
+    # mse: the null is left out, n = 2: [0.5, 1.5], each extreme with probability 1/4
     assert rg["mse_mean"] == pytest.approx(1.0)
     assert rg["mse_std"] == pytest.approx(math.sqrt(0.5))
-    assert rg["mse_ci95"] == pytest.approx(12.706204736174 * math.sqrt(0.5) / math.sqrt(2))
+    assert (rg["mse_mean_low"], rg["mse_mean_high"]) == (0.5, 1.5)
     # one seed: the mean only, no spread and no interval
-    assert bc["n_seeds"] == 1 and bc["t_full_mean"] == 30.0
-    assert bc["t_full_std"] is None and bc["t_full_ci95"] is None
+    assert bc["n_seeds"] == 1 and bc["t_full_mean"] == 30.0 and bc["resamples"] == 0
+    assert bc["t_full_std"] is None and bc["t_full_mean_low"] is None
+    assert bc["t_full_iqm"] == 30.0 and bc["t_full_iqm_high"] is None
 
 
-def test_aggregate_seeds_other_confidence():
+def test_aggregate_seeds_student_t_option_is_clipped_at_zero():
     per_seed = pl.DataFrame({"algorithm": ["rg"] * 3, "iteration": [1] * 3, "v": [1, 2, 3]})
-    out = m.aggregate_seeds(per_seed, ["v"], confidence=0.9)
-    assert out.get_column("v_ci90")[0] == pytest.approx(m.student_t_ppf(0.95, 2) / math.sqrt(3))
+    out = m.aggregate_seeds(per_seed, ["v"], method="student-t").row(0, named=True)
+    half = 4.302652729749 / math.sqrt(3)  # t(0.975, 2) * std 1 / sqrt(3) = 2.484
+    assert out["v_mean_low"] == 0.0  # 2 - 2.484 < 0: a count cannot be negative
+    assert out["v_mean_high"] == pytest.approx(2.0 + half, rel=1e-9)
+    assert out["v_iqm_low"] is None and out["resamples"] == 0
+    free = m.aggregate_seeds(per_seed, ["v"], method="student-t", bounds=(-math.inf, math.inf))
+    assert free.get_column("v_mean_low")[0] == pytest.approx(2.0 - half, rel=1e-9)
+    ninety = m.aggregate_seeds(per_seed, ["v"], confidence=0.9, method="student-t").row(
+        0, named=True
+    )
+    assert ninety["v_mean_high"] == pytest.approx(
+        2.0 + m.stats.student_t_ppf(0.95, 2) / math.sqrt(3)
+    )
     with pytest.raises(ValueError, match="confidence"):
         m.aggregate_seeds(per_seed, ["v"], confidence=95)
+    with pytest.raises(ValueError, match="method"):
+        m.aggregate_seeds(per_seed, ["v"], method="bca")
+
+
+def test_aggregate_seeds_is_deterministic_and_independent_of_other_groups():
+    rng = np.random.default_rng(4)
+    per_seed = pl.DataFrame(
+        {
+            "algorithm": np.repeat(["rg", "vanilla", "bc"], 6),
+            "iteration": np.ones(18, np.int64),
+            "seed": np.tile(np.arange(6), 3),
+            "falls": rng.exponential(3.0, 18),  # continuous: every resample count shows
+        }
+    )
+    out = m.aggregate_seeds(per_seed, ["falls"])
+    assert out.equals(
+        m.aggregate_seeds(per_seed.sample(fraction=1.0, shuffle=True, seed=1), ["falls"])
+    )
+    alone = m.aggregate_seeds(per_seed.filter(pl.col("algorithm") == "rg"), ["falls"])
+    assert alone.row(0) == out.filter(pl.col("algorithm") == "rg").row(0)
+    other = m.aggregate_seeds(per_seed, ["falls"], seed=1)
+    assert not other.equals(out)  # the seed is the bootstrap's
+    for row in out.iter_rows(named=True):
+        assert 0 <= row["falls_mean_low"] <= row["falls_mean"] <= row["falls_mean_high"]
+
+
+def test_aggregate_seeds_stratified_over_models():
+    # rg: models 1 and 2 over seeds 0..2; pooled mean of [1, 2, 2, 3, 0, 1] and its IQM
+    # (6 values, one cut at each end: mean(1, 1, 2, 2)); std over seeds of the seed means
+    # (1.5, 2.5, 0.5) = 1.
+    test = pl.DataFrame(
+        {
+            "algorithm": ["rg"] * 6,
+            "seed": [0, 0, 1, 1, 2, 2],
+            "iteration": [1, 2] * 3,
+            "falls": [1, 2, 2, 3, 0, 1],
+        }
+    )
+    row = m.aggregate_seeds(test, ["falls"], by=("algorithm",), strata="iteration").row(
+        0, named=True
+    )
+    assert row["n_seeds"] == 3
+    assert row["falls_mean"] == pytest.approx(1.5) and row["falls_iqm"] == pytest.approx(1.5)
+    assert row["falls_std"] == pytest.approx(1.0)
+    # every resample keeps three falls of model 1 (from {0, 1, 2}) and three of model 2
+    # (from {1, 2, 3}): the pooled mean lies in [(0*3 + 1*3)/6, (2*3 + 3*3)/6] = [0.5, 2.5]
+    assert 0.5 <= row["falls_mean_low"] < 1.5 < row["falls_mean_high"] <= 2.5
+    with pytest.raises(DataError, match="seed"):
+        m.aggregate_seeds(test.drop("seed"), ["falls"], by=("algorithm",), strata="iteration")
+
+
+def test_improvement_matrix_hand_computed():
+    # model 1: rg falls [0, 1], vanilla [1, 3] -> pairs 0<1, 0<3, 1=1 (half), 1<3: 3.5 / 4
+    # model 2: rg [2, 2], vanilla [2, 2] -> all ties: 0.5. Mean over models: 0.6875.
+    test = pl.DataFrame(
+        {
+            "algorithm": ["rg"] * 4 + ["vanilla"] * 4 + ["rg", "vanilla"],
+            "seed": [0, 0, 1, 1] * 2 + [0, 0],
+            "iteration": [1, 2, 1, 2] * 2 + [0, 0],
+            "falls": [0, 2, 1, 2, 1, 2, 3, 2, 9, 0],
+        }
+    )
+    out = m.improvement_matrix(test)  # the base model (iteration 0) is left out
+    assert out.columns == list(m.IMPROVEMENT_COLUMNS)
+    assert out.select("x", "y").rows() == [("vanilla", "rg"), ("rg", "vanilla")]
+    back, forth = out.rows(named=True)
+    assert forth["p"] == pytest.approx(0.6875) and back["p"] == pytest.approx(0.3125)
+    assert forth["models"] == 2 and forth["seeds_x"] == 2 and forth["resamples"] == 10_000
+    assert 0.0 <= forth["p_low"] <= forth["p"] <= forth["p_high"] <= 1.0
+    assert back["p_low"] == pytest.approx(1 - forth["p_high"])
+    assert back["p_high"] == pytest.approx(1 - forth["p_low"])
+    with_base = m.improvement_matrix(test, exclude_iterations=()).row(1, named=True)
+    assert with_base["models"] == 3  # model 0 has one seed each: no interval
+    assert with_base["p"] == pytest.approx((0.875 + 0.5 + 0.0) / 3) and with_base["p_low"] is None
 
 
 def _per_drive(rows: list[tuple[str, int, int, float, float]]) -> pl.DataFrame:

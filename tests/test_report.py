@@ -10,10 +10,22 @@ from pathlib import Path
 import polars as pl
 import pytest
 
+from rgdagger.datasets.index import index_logs
+from rgdagger.datasets.log import LogWriter
+from rgdagger.datasets.records import RunMetadata, TrackInfo
+from rgdagger.datasets.synthetic import (
+    arc_track,
+    synthetic_frame,
+    synthetic_steps,
+    write_synthetic_log,
+)
+from rgdagger.datasets.track import Track
 from rgdagger.errors import DataError
 from rgdagger.evaluate import plots
 from rgdagger.evaluate import tables as r
+from rgdagger.evaluate.logs import split_index
 from rgdagger.evaluate.metrics import eval_metrics, train_metrics
+from rgdagger.evaluate.stats import IntervalSpec
 
 DT = 0.2
 SPEED = 20.0 / 3.6
@@ -86,8 +98,12 @@ def test_format_number():
     assert r.format_mean(2.0, 1.0) == "2 ± 1"
     assert r.format_mean(2.5, None) == "2.50"
     assert r.format_mean(1392.0, 3.61) == "1392.00 ± 3.61"
-    assert r.format_interval(2.0, 0.5) == "[1.50, 2.50]"
+    assert r.format_interval(1.5, 2.5) == "[1.50, 2.50]"
+    assert r.format_interval(2.0, 2.5) == "[2.00, 2.50]"  # side by side: the same decimals
+    assert r.format_interval(2.0, 4.0) == "[2, 4]"
     assert r.format_interval(2.0, None) == r.MISSING
+    assert r.format_estimate(1.4, 1.0, 1.8) == "1.40 [1.00, 1.80]"
+    assert r.format_estimate(3.0, None, None) == "3"
 
 
 def test_markdown_table():
@@ -108,12 +124,31 @@ def test_table_4_1_numbers(three_seeds):
     # rg, seed s: 0.2 * ((s + 1) + (s + 2)) -> 1.0, 1.4, 1.8: mean 1.4, std 0.4
     assert frame.get_column("rg").to_list() == pytest.approx([1.4, 1.4])
     assert frame.get_column("rg_std").to_list() == pytest.approx([0.4, 0.4])
-    assert frame.get_column("rg_ci95")[1] == pytest.approx(T975_2 * 0.4 / math.sqrt(3))
+    # three seeds: a resample of one value thrice has probability 1/27 > 2.5%, so the
+    # bootstrap interval runs from the smallest to the largest seed
+    assert frame.get_column("rg_mean_low").to_list() == pytest.approx([1.0, 1.0])
+    assert frame.get_column("rg_mean_high").to_list() == pytest.approx([1.8, 1.8])
+    assert frame.get_column("rg_iqm").to_list() == pytest.approx([1.4, 1.4])  # n < 4: the mean
+    assert frame.get_column("rg_n_seeds").to_list() == [3, 3]
+    assert frame.get_column("resamples").to_list() == [10_000, 10_000]
     md = table.markdown
     assert md.splitlines()[0] == "| Mode | Behavior Cloning | RG-DAgger |"
     assert "| t_full | 4 ± 0 | 1.40 ± 0.40 |" in md
-    assert "t_full 95% CI" in md and "[0.41, 2.39]" in md
+    assert "| t_full: mean, 95% CI | [4, 4] | [1.00, 1.80] |" in md
+    assert "| t_full: IQM [95% CI] | 4 [4, 4] | 1.40 [1.00, 1.80] |" in md
+    assert "| Seeds | 3 | 3 |" in md
     assert "3 seeds" in table.caption and "iteration(s) 0 left out" in table.caption
+    assert "10,000 resamples" in table.caption and "fewer than 5 seeds" in table.caption
+
+
+def test_table_4_1_student_t_option(three_seeds):
+    train, _ = three_seeds
+    table = r.total_expert_time_table(train, spec=IntervalSpec("student-t"))
+    low = table.frame.get_column("rg_mean_low")[1]
+    assert low == pytest.approx(1.4 - T975_2 * 0.4 / math.sqrt(3))
+    assert "| t_full: mean, 95% CI | [4, 4] | [0.41, 2.39] |" in table.markdown
+    assert "Student-t" in table.caption
+    assert table.frame.get_column("resamples").to_list() == [0, 0]
 
 
 def test_table_4_1_with_base_included(three_seeds):
@@ -128,13 +163,20 @@ def test_one_seed_has_no_spread_or_interval():
     table = r.total_expert_time_table(train_metrics(index))
     assert table.frame.get_column("rg").to_list() == pytest.approx([1.4, 1.4])
     assert table.frame.get_column("rg_std").null_count() == 2
-    assert table.frame.get_column("rg_ci95").null_count() == 2
+    assert table.frame.get_column("rg_mean_low").null_count() == 2
     assert "CI" not in table.markdown and "±" not in table.markdown
-    assert "one seed" in table.caption
+    assert "[" not in table.markdown
+    assert "one seed: intervals over seeds are unavailable" in table.caption
     falls = r.falls_summary_table(eval_metrics(index))
     assert falls.markdown.splitlines()[0] == (
         "| DAgger variant | Mean (Average) | Standard deviation |"
     )
+    assert "unavailable" in falls.caption
+    drives = r.eval_drives_table(eval_metrics(index))
+    assert "[" not in drives.markdown and "unavailable" in drives.caption
+    poi = r.improvement_table(eval_metrics(index))
+    assert "| RG-DAgger | Behavior Cloning | 1 | 2 | 1, 1 |" in poi.markdown
+    assert "unavailable" in poi.caption
 
 
 def test_table_4_2_numbers(three_seeds):
@@ -147,7 +189,11 @@ def test_table_4_2_numbers(three_seeds):
     assert frame.get_column("rg_t_full").to_list() == pytest.approx([2.0, 0.6, 0.8])
     assert frame.get_column("rg_t_limited").to_list() == pytest.approx([2.0, 0.6, 0.8])
     assert frame.get_column("rg_t_full_std")[1] == pytest.approx(0.2)
-    assert "rg_t_full_ci95" in frame.columns
+    # iteration 1, seeds 0.4, 0.6, 0.8 s: the interval runs from the least to the most
+    assert (
+        frame.get_column("rg_t_full_mean_low")[1],
+        frame.get_column("rg_t_full_mean_high")[1],
+    ) == pytest.approx((0.4, 0.8))
     assert "| 1 | 2 ± 0 | 2 ± 0 | 0.60 ± 0.20 | 0.60 ± 0.20 |" in table.markdown
 
 
@@ -161,12 +207,35 @@ def test_table_4_3_numbers(three_seeds):
     assert rg["mean_falls"] == pytest.approx(3.5)
     assert rg["std_falls"] == pytest.approx(math.sqrt(0.5))
     assert rg["mean_falls_std_over_seeds"] == pytest.approx(1.0)
-    assert rg["mean_falls_ci95"] == pytest.approx(T975_2 / math.sqrt(3))
+    # pooled falls [2, 3, 4] (model 1) and [3, 4, 5] (model 2): IQM cuts one at each end ->
+    # mean(3, 3, 4, 4); each model's three seeds are resampled on their own, so the mean of
+    # a resample lies in [(2*3 + 3*3)/6, (4*3 + 5*3)/6] = [2.5, 4.5]
+    assert rg["iqm_falls"] == pytest.approx(3.5)
+    assert 2.5 <= rg["mean_falls_low"] < 3.5 < rg["mean_falls_high"] <= 4.5
+    assert 2.5 <= rg["iqm_falls_low"] < 3.5 < rg["iqm_falls_high"] <= 4.5
     assert rg["total_falls"] == pytest.approx(7.0)
+    # totals 5, 7, 9 over three seeds: from the smallest to the largest (see Table 4.1)
+    assert (rg["total_falls_low"], rg["total_falls_high"]) == (5.0, 9.0)
+    assert rg["resamples"] == 10_000
     # bc: models fall 9, 8 in every seed
     assert rows["bc"]["mean_falls"] == pytest.approx(8.5)
     assert rows["bc"]["mean_falls_std_over_seeds"] == pytest.approx(0.0)
-    assert "| RG-DAgger | 3.50 | 0.71 | 1 | [1.02, 5.98] | 3 |" in table.markdown
+    assert (rows["bc"]["mean_falls_low"], rows["bc"]["mean_falls_high"]) == (8.5, 8.5)
+    line = next(x for x in table.markdown.splitlines() if x.startswith("| RG-DAgger"))
+    assert line.startswith("| RG-DAgger | 3.50 | 0.71 | [") and line.endswith("| 3 |")
+    assert "stratified by model" in table.caption
+    t = r.falls_summary_table(test, spec=IntervalSpec("student-t"))
+    assert "| RG-DAgger | 3.50 | 0.71 | [1.02, 5.98] | 3.50 | 3 |" in t.markdown
+
+
+def test_probability_of_improvement_table(three_seeds):
+    _, test = three_seeds
+    table = r.improvement_table(test)
+    # models 1, 2: rg falls s + i (2..5), bc 10 - i (9, 8): rg always has fewer
+    assert "| RG-DAgger | Behavior Cloning | 1 | [1, 1] | 2 | 3, 3 |" in table.markdown
+    pairs = {(x, y): p for x, y, p in table.frame.select("x", "y", "p").rows()}
+    assert pairs == {("bc", "rg"): 0.0, ("rg", "bc"): 1.0}
+    assert "ties counted half" in table.caption
 
 
 def test_falls_per_model_and_test_drive_tables(three_seeds):
@@ -213,7 +282,10 @@ def test_write_report(tmp_path):
     assert "Seeds: 1, 2, 3 (3 seeds)." in text and "Seeds found" not in text
     assert '"beta0": 0.75' in text
     links = re.findall(r"\]\(([^)]+)\)", text)
-    assert len(links) >= 2 * 7 + 4 + 2
+    assert len(links) >= 2 * 8 + len(plots.FIGURE_FILES) + 2
+    assert "seeds are the unit of replication" in text
+    assert "**Warning: 3 seeds back these intervals**" in text
+    assert "10,000 resamples" in text and "probability_of_improvement.csv" in text
     for link in links:
         assert (out.parent / link).is_file(), link
     for key, name in plots.FIGURE_FILES.items():
@@ -230,6 +302,77 @@ def test_write_report(tmp_path):
     assert sources.height == 2 * 2 * 3 * 3  # algorithms x kinds x iterations x seeds
     leftovers = [p for p in out.parent.rglob("*") if p.name.startswith(".")]
     assert leftovers == []
+
+
+def test_report_is_byte_identical_for_the_same_logs(tmp_path):
+    # (the logs in another order and the index cache: the test below, on real logs)
+    index = synthetic_index((1, 2, 3))
+    first = r.write_report(tmp_path / "a", index, index, {}, seeds=[1, 2, 3]).parent
+    second = r.write_report(tmp_path / "b", index, index, {}, seeds=[1, 2, 3]).parent
+    assert _tree(first) == _tree(second)
+    other = r.write_report(tmp_path / "c", index, index, {}, seeds=[1, 2, 3],
+                           spec=IntervalSpec(seed=1)).parent  # fmt: skip
+    assert _tree(other).keys() == _tree(first).keys()
+
+
+def _tree(root: Path) -> dict[str, bytes]:
+    return {p.relative_to(root).as_posix(): p.read_bytes() for p in sorted(root.rglob("*"))
+            if p.is_file()}  # fmt: skip
+
+
+def test_report_from_logs_is_the_same_whatever_the_index_cache(tmp_path):
+    logs = []
+    for seed in (0, 1):
+        for alg in ("rg", "vanilla"):
+            for it in (1, 2):
+                logs.append(write_synthetic_log(tmp_path / "logs" / f"{alg}_{seed}_{it}.mcap",
+                            n_tracks=1, steps_per_track=12, seed=seed, iteration=it,
+                            algorithm=alg))  # fmt: skip
+                logs.append(_test_log(tmp_path / "logs" / f"{alg}_{seed}_{it}_test.mcap",
+                                      alg, seed, it))  # fmt: skip
+    cache = tmp_path / "cache"
+    trees = []
+    for name, paths, kwargs in (
+        ("none", logs, {"use_cache": False}),
+        ("cold", logs, {"cache_dir": cache}),
+        ("warm", list(reversed(logs)), {"cache_dir": cache}),
+    ):
+        index = index_logs(paths, **kwargs)
+        assert all(s.cached for s in index.logs) == (name == "warm")
+        train, test = split_index(index.frame)
+        out = r.write_report(tmp_path / name, train, test, {}, seeds=[0, 1]).parent
+        trees.append(_tree(out))
+    assert trees[0] == trees[1] == trees[2]
+    assert b"probability_of_improvement" in trees[0]["report.md"]
+
+
+def _test_log(path: Path, algorithm: str, seed: int, iteration: int) -> Path:
+    """A test drive's log (one track of kind 'test') with some falls."""
+    arc = arc_track(0, seed)
+    track = Track(f"test-{seed:04d}", "test", seed, arc.points, arc.heading, arc.width, arc.theme)
+    meta = RunMetadata(algorithm=algorithm, iteration=iteration, seed=seed, dt=0.2,
+                       tracks=(TrackInfo.of(track),))  # fmt: skip
+    with LogWriter(path, meta, clock=lambda: 1.7e9) as w:
+        w.begin_track(track, 0, 0.0)
+        for rec in synthetic_steps([track], 15, 0.2, seed=seed + 10 * iteration, iteration=0):
+            w.write_step(rec, synthetic_frame(rec.step))
+    return path
+
+
+def test_five_seeds_have_no_warning(tmp_path):
+    index = synthetic_index((1, 2, 3, 4, 5))
+    text = r.write_report(tmp_path, index, index, {}, seeds=[1, 2, 3, 4, 5]).read_text()
+    assert "5 seeds" in text and "Warning" not in text and "rough" not in text
+
+
+def test_one_seed_report_says_intervals_are_unavailable(tmp_path):
+    index = synthetic_index((2,))
+    out = r.write_report(tmp_path, index, index, {}, seeds=[2])
+    text = out.read_text()
+    assert "**One seed: intervals over seeds are unavailable**" in text
+    assert "95% CI" not in text and "IQM" not in text.split("## Tables")[1].split("## Figures")[0]
+    csv = pl.read_csv(tmp_path / "tables" / "table_4_3_falls.csv")
+    assert csv.get_column("mean_falls_low").null_count() == csv.height
 
 
 def test_write_report_one_side_and_errors(tmp_path):
