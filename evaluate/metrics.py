@@ -44,6 +44,7 @@ and shared by every algorithm, as in the thesis.
 
 from __future__ import annotations
 
+import itertools
 from collections.abc import Collection, Mapping, Sequence
 
 import numpy as np
@@ -320,18 +321,19 @@ def aggregate_seeds(
 ) -> pl.DataFrame:
     """Aggregate values over seeds per group: the report's one over-seed aggregation.
 
-    `per_seed` has a row per seed and group (``seed`` column; without one each row is a unit),
-    or with `strata` (e.g. ``"iteration"``: the models) a row per seed, stratum and group.
-    Output: the `by` columns, ``n_seeds`` (distinct seeds in the group), ``resamples`` (0
-    where there is no bootstrap interval) and for each value ``v`` (`stat_columns`):
+    `per_seed` has a row per seed and group (a ``seed`` column; without one each row is a
+    seed), or with `strata` (e.g. ``"iteration"``: the models) a row per seed, stratum and
+    group. Output: the `by` columns, ``n_seeds`` (distinct seeds in the group), ``resamples``
+    (0 where there is no bootstrap interval) and for each value ``v`` (`stat_columns`):
 
-    - ``v_mean``, ``v_iqm``: over all of the group's non-null values (pooled over strata);
+    - ``v_mean``, ``v_iqm``: over the seeds' values (several rows of one seed without strata:
+      their mean), with `strata` over all of the group's values, pooled over the strata;
     - ``v_std``: sample std (ddof = 1) over seeds of each seed's mean (null with one seed);
     - ``v_mean_low/high``, ``v_iqm_low/high``: the `confidence` interval, by `method`:
-      ``"bootstrap"`` (default) a stratified percentile bootstrap of `resamples` resamples of
-      the seeds (seeded by `seed` and the group's key: deterministic and independent of row
-      order and of the other groups); ``"student-t"`` the Student-t interval of the mean
-      (``v_iqm_low/high`` null). Null with fewer than two seeds.
+      ``"bootstrap"`` (default) a percentile bootstrap of `resamples` resamples of the seeds,
+      within each stratum on their own (seeded by `seed`: the same numbers whatever the row
+      order and whatever other groups there are); ``"student-t"`` the Student-t interval of
+      the mean (``v_iqm_low/high`` null). Null with fewer than two seeds.
 
     `bounds` is the values' range (one for all, or per value; default non-negative): an
     interval never leaves it. Nulls and NaN in a value are left out of that value.
@@ -345,77 +347,109 @@ def aggregate_seeds(
         raise DataError("aggregate over seeds: strata need a seed column")
     _require(per_seed, [*keys, *values, *([strata] if strata else [])], "aggregate over seeds")
     order = [*keys, *([strata] if strata else []), *([unit] if unit else [])]
-    frame = per_seed.select(*{c: None for c in [*order, *values]}).sort(order, nulls_last=True)
-    rows = []
-    for key, part in frame.partition_by(keys, maintain_order=True, as_dict=True).items():
-        row: dict[str, object] = dict(zip(keys, key, strict=True))
-        units = part.get_column(unit).to_numpy() if unit else np.arange(part.height)
-        layers = part.get_column(strata).to_numpy() if strata else np.zeros(part.height)
+    frame = per_seed.select(*dict.fromkeys([*order, *values])).sort(order, nulls_last=True)
+    rows: list[dict[str, object]] = []
+    pending: list[tuple[int, str, np.ndarray, tuple[float, float]]] = []
+    # groups as slices of numpy columns (the frame is sorted by the keys): one pass, no
+    # per-group polars frames
+    starts = _group_starts(frame, keys)
+    all_units = frame.get_column(unit).to_numpy() if unit else np.arange(frame.height)
+    all_layers = frame.get_column(strata).to_numpy() if strata else None
+    columns = {
+        v: frame.get_column(v).cast(pl.Float64).fill_null(float("nan")).to_numpy() for v in values
+    }
+    key_rows = frame.select(keys).rows()
+    for start, stop in itertools.pairwise([*starts, frame.height]):
+        row: dict[str, object] = dict(zip(keys, key_rows[start], strict=True))
+        units = all_units[start:stop]
+        layers = all_layers[start:stop] if all_layers is not None else None
         row["n_seeds"] = int(np.unique(units).size)
-        most = 0
-        cache: dict[bytes, np.ndarray] = {}
+        row["resamples"] = 0
         for v in values:
-            x = part.get_column(v).cast(pl.Float64).fill_null(float("nan")).to_numpy()
-            est, drawn = _aggregate_value(
-                x, units, layers, key, cache, method, resamples, confidence, seed,
-                _bounds_of(bounds, v),
-            )  # fmt: skip
+            x = columns[v][start:stop]
+            limits = _bounds_of(bounds, v)
+            est, sample = _point_and_t(x, units, layers, method, confidence, limits)
             row |= {f"{v}_{s}": est[s] for s in STAT_SUFFIXES}
-            most = max(most, drawn)
-        rows.append(row | {"resamples": most})
+            if sample is None:
+                continue
+            if layers is None:
+                pending.append((len(rows), v, sample, limits))
+                continue
+            ok = ~np.isnan(x)
+            names = np.unique(layers[ok])
+            strat = stats.bootstrap_estimates(
+                [x[ok & (layers == s)] for s in names], seed=seed, key=("strata",),
+                stratum_keys=[str(s) for s in names], resamples=resamples,
+                confidence=confidence, bounds=limits,
+            )  # fmt: skip
+            if strat["mean"].has_interval:
+                row |= _interval_columns(v, strat)
+                row["resamples"] = resamples
+        rows.append(row)
+    many = stats.bootstrap_many(
+        [p[2] for p in pending], [p[3] for p in pending], seed=seed, key=("units",),
+        resamples=resamples, confidence=confidence,
+    )  # fmt: skip
+    for (i, v, _, _), interval in zip(pending, many, strict=True):
+        rows[i] |= _interval_columns(v, interval) | {"resamples": resamples}
     schema: dict[str, pl.DataType | type[pl.DataType]] = {k: per_seed.schema[k] for k in keys}
     schema |= {"n_seeds": pl.Int64, "resamples": pl.Int64}
     schema |= {c: pl.Float64 for v in values for c in stat_columns(v)}
     return _sort_groups(pl.DataFrame(rows, schema=schema, orient="row"), keys)
 
 
-def _aggregate_value(
+def _group_starts(frame: pl.DataFrame, keys: Sequence[str]) -> list[int]:
+    """First row of each run of equal `keys` in a frame sorted by them."""
+    if frame.is_empty():
+        return []
+    run = frame.select(pl.struct(keys).rle_id()).to_series().to_numpy()
+    return [0, *(np.flatnonzero(np.diff(run)) + 1).tolist()]
+
+
+def _interval_columns(value: str, est: dict[str, stats.Estimate]) -> dict[str, object]:
+    return {
+        f"{value}_mean_low": est["mean"].low,
+        f"{value}_mean_high": est["mean"].high,
+        f"{value}_iqm_low": est["iqm"].low,
+        f"{value}_iqm_high": est["iqm"].high,
+    }
+
+
+def _point_and_t(
     x: np.ndarray,
     units: np.ndarray,
-    layers: np.ndarray,
-    key: tuple,
-    cache: dict[bytes, np.ndarray],
+    layers: np.ndarray | None,
     method: str,
-    resamples: int,
     confidence: float,
-    seed: int,
     bounds: tuple[float, float],
-) -> tuple[dict[str, float | None], int]:
-    """One value of one group: its `STAT_SUFFIXES` and the resamples drawn (0 for none)."""
+) -> tuple[dict[str, float | None], np.ndarray | None]:
+    """One value of one group: mean, IQM, std (and with Student t its interval), and the
+    sample to bootstrap (None when there is no bootstrap interval to make)."""
     out: dict[str, float | None] = dict.fromkeys(STAT_SUFFIXES)
-    ok = ~_missing(x)
+    ok = ~np.isnan(x)
     if not ok.any():
-        return out, 0
-    xs, us, ls = x[ok], units[ok], layers[ok]
-    seed_ids, inverse = np.unique(us, return_inverse=True)
-    per_unit = np.bincount(inverse, weights=xs) / np.bincount(inverse)
+        return out, None
+    xs, us = x[ok], units[ok]
+    if layers is None and (us.size < 2 or bool((us[1:] > us[:-1]).all())):
+        seed_ids, per_unit = us, xs  # a row per seed (sorted): the usual case, no grouping
+    else:
+        seed_ids, inverse = np.unique(us, return_inverse=True)
+        per_unit = np.bincount(inverse, weights=xs) / np.bincount(inverse)
+    sample = xs if layers is not None else per_unit
     lo, hi = bounds
-    out["mean"] = min(max(float(xs.mean()), lo), hi)
-    out["iqm"] = min(max(stats.iqm(xs), lo), hi)
+    out["mean"] = min(max(float(sample.mean()), lo), hi)
+    out["iqm"] = min(max(stats.iqm(sample), lo), hi)
     out["std"] = float(per_unit.std(ddof=1)) if per_unit.size > 1 else None
     if seed_ids.size < 2:
-        return out, 0
+        return out, None
     if method == stats.STUDENT_T:
         half = stats.ci_half_width(out["std"], per_unit.size, confidence)
         if half is not None:
-            centre = float(xs.mean())
+            centre = float(sample.mean())
             out["mean_low"] = min(max(centre - half, lo), hi)
             out["mean_high"] = min(max(centre + half, lo), hi)
-        return out, 0
-    strata = np.unique(ls)
-    sizes = [int((ls == s).sum()) for s in strata]
-    if min(sizes) < 2:
-        return out, 0
-    signature = ok.tobytes()
-    counts = cache.get(signature)
-    if counts is None:
-        rng = stats.key_rng(seed, *key, "units", *[f"{a}:{b}" for a, b in zip(ls, us, strict=True)])
-        counts = cache[signature] = stats.stratified_counts(rng, sizes, resamples)
-    # rows are sorted by (stratum, seed): the stratified counts line up with xs
-    for name, replicates in (("mean", stats.mean_replicates), ("iqm", stats.iqm_replicates)):
-        low, high = stats.percentile_interval(replicates(xs, counts), confidence, bounds)
-        out[f"{name}_low"], out[f"{name}_high"] = low, high
-    return out, resamples
+        return out, None
+    return out, sample
 
 
 IMPROVEMENT_COLUMNS: tuple[str, ...] = (
@@ -466,15 +500,6 @@ def improvement_matrix(
             part.get_column(value).cast(pl.Float64).to_numpy(),
             tuple(int(s) for s in part.get_column("seed").to_list()),
         )
-    counts: dict[tuple[str, int], np.ndarray] = {}
-
-    def counts_of(alg: str, it: int) -> np.ndarray:
-        if (alg, it) not in counts:
-            x, seeds = samples[alg][it]
-            rng = stats.key_rng(seed, "improvement", value, alg, it, *seeds)
-            counts[(alg, it)] = stats.resample_counts(rng, x.size, resamples)
-        return counts[(alg, it)]
-
     algs = algorithm_order(samples)
     rows: list[dict[str, object]] = []
     for i, a in enumerate(algs):
@@ -485,13 +510,12 @@ def improvement_matrix(
             if models:
                 xs = [samples[a][m][0] for m in models]
                 ys = [samples[b][m][0] for m in models]
-                p = stats.improvement_probability(xs, ys)
-                if min(v.size for v in (*xs, *ys)) >= 2:
-                    reps = stats.improvement_replicates(
-                        xs, ys, [counts_of(a, m) for m in models], [counts_of(b, m) for m in models]
-                    )
-                    low, high = stats.percentile_interval(reps, confidence, stats.PROBABILITY)
-                    drawn = resamples
+                est = stats.probability_of_improvement(
+                    xs, ys, seed=seed, key=("improvement", value), stratum_keys=models,
+                    resamples=resamples, confidence=confidence,
+                )  # fmt: skip
+                p, low, high = est.value, est.low, est.high
+                drawn = resamples if est.has_interval else 0
             seeds_a = len({s for m in models for s in samples[a][m][1]})
             seeds_b = len({s for m in models for s in samples[b][m][1]})
             rows.append(

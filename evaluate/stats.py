@@ -21,22 +21,30 @@ their `rliable` library, whose conventions these follow):
   ``x < y``, ties counted half; the mean of that over the strata. Its interval resamples X's
   and Y's seeds independently within each stratum. ``P(Y < X) = 1 - P(X < Y)``.
 
-Every resample is drawn from a generator seeded by ``(seed, key)`` (`key_rng`): the same data
-give the same intervals, bit for bit, whatever order the rows came in and whatever other groups
-are present. Resamples are drawn as counts (how often each unit is drawn), so a statistic over
-all resamples is one matrix product: ``resamples x units`` numbers per group.
+Resamples are drawn as counts (how often each unit is drawn), from a generator seeded by
+``(seed, key, n)`` (`shared_counts`, cached): the same data give the same intervals, bit for
+bit, whatever order the rows came in and whatever other groups are present. The counts of a
+resample are exchangeable across its units, so every stratum of ``n`` units under one key
+shares one ``resamples x n`` matrix, its j-th column given to the stratum's j-th smallest value;
+the statistics of all groups of one size are then two matrix products (`bootstrap_many`).
+Strata and the two sides of a probability of improvement get counts of their own keys, so they
+are resampled independently of each other.
 """
 
 from __future__ import annotations
 
 import hashlib
 import math
-from collections.abc import Sequence
+from collections import OrderedDict
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from functools import lru_cache
+from typing import TypeVar, cast
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
+
+_T = TypeVar("_T")
 
 RESAMPLES = 10_000
 """Bootstrap resamples per interval (the report's default)."""
@@ -111,12 +119,78 @@ def resample_counts(rng: np.random.Generator, n: int, resamples: int) -> NDArray
     return np.bincount(flat, minlength=resamples * n).reshape(resamples, n).astype(np.int64)
 
 
-def stratified_counts(
-    rng: np.random.Generator, sizes: Sequence[int], resamples: int
-) -> NDArray[np.int64]:
-    """``(resamples, sum(sizes))``: each stratum resampled to its own size, strata in order."""
-    parts = [resample_counts(rng, int(n), resamples) for n in sizes]
-    return np.concatenate(parts, axis=1) if parts else np.zeros((resamples, 0), np.int64)
+@lru_cache(maxsize=128)
+def shared_counts(seed: int, resamples: int, n: int, *key: object) -> NDArray[np.float64]:
+    """The resample counts of every stratum of `n` units under `key` (read-only, cached, as
+    floats: small integers, exact), from ``key_rng(seed, "counts", n, *key)``; column j
+    belongs to the j-th smallest value."""
+    counts = resample_counts(key_rng(seed, "counts", n, *key), n, resamples).astype(np.float64)
+    counts.flags.writeable = False
+    return counts
+
+
+@lru_cache(maxsize=64)
+def _joined_counts(
+    seed: int, resamples: int, sizes: tuple[int, ...], keys: tuple[tuple[object, ...], ...]
+) -> NDArray[np.float64]:
+    """``(resamples, sum(sizes))``: the `shared_counts` of each stratum side by side."""
+    joined = np.concatenate(
+        [shared_counts(seed, resamples, n, *k) for n, k in zip(sizes, keys, strict=True)], axis=1
+    )
+    joined.flags.writeable = False
+    return joined
+
+
+@lru_cache(maxsize=64)
+def _stacked_counts(
+    seed: int, resamples: int, n: int, keys: tuple[tuple[object, ...], ...]
+) -> NDArray[np.float64]:
+    """``(strata, resamples, n)``: the `shared_counts` of equal-sized strata, stacked."""
+    stacked = np.stack([shared_counts(seed, resamples, n, *k) for k in keys])
+    stacked.flags.writeable = False
+    return stacked
+
+
+@dataclass(frozen=True)
+class _Patterns:
+    """The distinct rows of a counts matrix (few when `n` is small: 10 for three units, 126
+    for five) with how often each occurs, and their IQM weights."""
+
+    counts: NDArray[np.float64]
+    times: NDArray[np.int64] | None
+    """Occurrences of each row; None when the rows are the resamples themselves."""
+    iqm: NDArray[np.float64]
+
+
+@lru_cache(maxsize=128)
+def _shared_patterns(seed: int, resamples: int, n: int, *key: object) -> _Patterns:
+    counts = shared_counts(seed, resamples, n, *key)
+    if 2 * math.comb(2 * n - 1, n) > resamples:  # as many distinct resamples as resamples
+        return _Patterns(counts, None, iqm_weights(counts))
+    rows, times = np.unique(counts, axis=0, return_counts=True)
+    if 2 * rows.shape[0] > resamples:
+        return _Patterns(counts, None, iqm_weights(counts))
+    return _Patterns(rows, times.astype(np.int64), iqm_weights(rows))
+
+
+def _weighted_row_quantiles(
+    values: NDArray[np.float64], times: NDArray[np.int64], confidence: float
+) -> NDArray[np.float64]:
+    """``(rows, 2)``: `_row_quantiles` of rows whose j-th value occurs ``times[j]`` times,
+    without expanding them (the same linear interpolation between order statistics)."""
+    total = int(times.sum())
+    order = np.argsort(values, axis=1, kind="stable")
+    ranked = np.take_along_axis(values, order, axis=1)
+    upto = np.cumsum(times[order], axis=1)  # expanded positions [upto - times, upto)
+    out = np.empty((values.shape[0], 2))
+    rows = np.arange(values.shape[0])
+    for j, level in enumerate(((1.0 - confidence) / 2.0, (1.0 + confidence) / 2.0)):
+        h = (total - 1) * level
+        lo = math.floor(h)
+        at_lo = (upto <= lo).sum(axis=1)  # sorted index of the value at expanded position lo
+        at_hi = (upto <= min(lo + 1, total - 1)).sum(axis=1)
+        out[:, j] = _lerp(ranked[rows, at_lo], ranked[rows, at_hi], h - lo)
+    return out
 
 
 # --- statistics -------------------------------------------------------------------------------
@@ -136,23 +210,55 @@ def iqm(values: ArrayLike) -> float:
     return float(x[k : x.size - k].mean())
 
 
-def mean_replicates(values: NDArray[np.float64], counts: NDArray[np.int64]) -> NDArray[np.float64]:
-    """The mean of each resample: ``counts @ values / n`` (`counts` from `resample_counts`)."""
-    return (counts.astype(np.float64) @ values) / values.size
+def mean_replicates(
+    values: NDArray[np.float64], counts: NDArray[np.int64] | NDArray[np.float64]
+) -> NDArray[np.float64]:
+    """The mean of each resample: ``counts @ values / n`` (`counts` as `resample_counts`)."""
+    return (np.asarray(counts, np.float64) @ values) / values.size
 
 
-def iqm_replicates(values: NDArray[np.float64], counts: NDArray[np.int64]) -> NDArray[np.float64]:
-    """The IQM of each resample, without expanding it: in sorted order, unit j fills the
-    positions ``[C_{j-1}, C_j)`` of the resample (C the running count), of which those in
-    ``[k, n - k)`` count."""
-    n = values.size
+def iqm_weights(sorted_counts: NDArray[np.int64] | NDArray[np.float64]) -> NDArray[np.float64]:
+    """Per resample, the weight of each value (in sorted order) in the resample's IQM: value
+    j fills the positions ``[C_{j-1}, C_j)`` of the sorted resample (C the running count), of
+    which those in ``[k, n - k)`` count; divided by ``n - 2k``. The weights of a row sum to 1."""
+    n = sorted_counts.shape[1]
     k = trim_count(n)
+    upto = np.cumsum(np.asarray(sorted_counts, np.float64), axis=1)
+    before = upto - sorted_counts  # in place from here: these are resamples x units
+    np.maximum(before, k, out=before)
+    np.minimum(upto, n - k, out=upto)
+    upto -= before
+    np.maximum(upto, 0.0, out=upto)
+    upto /= max(n - 2 * k, 1)
+    return upto
+
+
+def iqm_replicates(
+    values: NDArray[np.float64], counts: NDArray[np.int64] | NDArray[np.float64]
+) -> NDArray[np.float64]:
+    """The IQM of each resample (`counts` of `values`, in any order), without expanding it."""
     order = np.argsort(values, kind="stable")
-    v, c = values[order], counts[:, order]
-    upto = np.cumsum(c, axis=1)
-    before = upto - c
-    weight = np.clip(np.minimum(upto, n - k) - np.maximum(before, k), 0, None)
-    return (weight.astype(np.float64) @ v) / (n - 2 * k)
+    return iqm_weights(counts[:, order]) @ values[order]
+
+
+def _lerp(a: NDArray[np.float64], b: NDArray[np.float64], t: float) -> NDArray[np.float64]:
+    """numpy's linear interpolation between neighbouring order statistics (``np.quantile``'s
+    default method, with its rounding: from the nearer end)."""
+    return b - (b - a) * (1.0 - t) if t >= 0.5 else a + (b - a) * t
+
+
+def _row_quantiles(replicates: NDArray[np.float64], confidence: float) -> NDArray[np.float64]:
+    """``(rows, 2)``: the two percentile bounds of each row of replicates, as ``np.quantile``
+    (linear) gives them; rows sorted in one go (numpy's vectorised sort beats a partition
+    for these sizes)."""
+    ranked = np.sort(replicates, axis=1)
+    last = ranked.shape[1] - 1
+    out = np.empty((ranked.shape[0], 2))
+    for j, level in enumerate(((1.0 - confidence) / 2.0, (1.0 + confidence) / 2.0)):
+        h = last * level
+        lo = math.floor(h)
+        out[:, j] = _lerp(ranked[:, lo], ranked[:, min(lo + 1, last)], h - lo)
+    return out
 
 
 def percentile_interval(
@@ -170,43 +276,158 @@ def percentile_interval(
 STATISTICS = ("mean", "iqm")
 
 
+_MEMO: OrderedDict[tuple, object] = OrderedDict()
+_MEMO_SIZE = 20_000
+"""Results by their exact inputs (the values' bytes among them): a report asks for the same
+interval several times (a table and its figure, falls in two tables); an input is a handful
+of numbers, so the key is small and a hit is exact."""
+
+
+def _remember(key: tuple, value: _T) -> _T:
+    _MEMO[key] = value
+    if len(_MEMO) > _MEMO_SIZE:
+        _MEMO.popitem(last=False)
+    return value
+
+
+def _remembered(key: tuple, compute: Callable[[], _T]) -> _T:
+    if key in _MEMO:
+        _MEMO.move_to_end(key)
+        return cast(_T, _MEMO[key])  # stored by this key's compute
+    return _remember(key, compute())
+
+
+def _estimate(point: float, low: float, high: float, bounds: tuple[float, float]) -> Estimate:
+    lo, hi = bounds
+    return Estimate(min(max(point, lo), hi), min(max(low, lo), hi), min(max(high, lo), hi))
+
+
+def _check_values(values: NDArray[np.float64]) -> None:
+    if not np.isfinite(values).all():
+        raise ValueError("bootstrap values must be finite (leave missing values out)")
+
+
+def bootstrap_many(
+    samples: Sequence[ArrayLike],
+    bounds: Sequence[tuple[float, float]] | None = None,
+    *,
+    seed: int = SEED,
+    key: Sequence[object] = (),
+    resamples: int = RESAMPLES,
+    confidence: float = CONFIDENCE,
+) -> list[dict[str, Estimate]]:
+    """Mean and IQM, each with its percentile-bootstrap interval, of many samples at once
+    (each sample: one value per unit, one stratum). Samples of one size share the counts of
+    `key`: their replicates are two matrix products. No interval for a sample of one unit;
+    `Estimate(None)` for an empty one. `bounds` per sample (default: unbounded)."""
+    check_resamples(resamples)
+    check_confidence(confidence)
+    arrays = [np.sort(np.asarray(x, np.float64).ravel()) for x in samples]
+    limits = list(bounds) if bounds is not None else [UNBOUNDED] * len(arrays)
+    if len(limits) != len(arrays):
+        raise ValueError(f"{len(arrays)} samples but {len(limits)} bounds")
+    out: list[dict[str, Estimate]] = [{} for _ in arrays]
+    by_size: dict[int, list[int]] = {}
+    setting = ("many", seed, resamples, confidence, tuple(key))
+    for i, x in enumerate(arrays):
+        _check_values(x)
+        hit = _MEMO.get((*setting, limits[i], x.tobytes()))
+        if hit is not None:
+            out[i] = cast(dict[str, Estimate], hit)  # stored below for this key
+        elif x.size == 0:
+            out[i] = {"mean": Estimate(None), "iqm": Estimate(None)}
+        elif x.size == 1:
+            lo, hi = limits[i]
+            v = min(max(float(x[0]), lo), hi)
+            out[i] = {"mean": Estimate(v), "iqm": Estimate(v)}
+        else:
+            by_size.setdefault(x.size, []).append(i)
+    for n, members in sorted(by_size.items()):
+        patterns = _shared_patterns(seed, resamples, n, *key)
+        table = np.stack([arrays[i] for i in members])  # (members, n), each row sorted
+        mean_reps = table @ patterns.counts.T / n
+        iqm_reps = mean_reps if trim_count(n) == 0 else table @ patterns.iqm.T  # n < 4: same
+        if patterns.times is None:
+            means, iqms = (
+                _row_quantiles(mean_reps, confidence),
+                _row_quantiles(iqm_reps, confidence),
+            )
+        else:  # few distinct resamples: their replicates once each, weighted
+            means = _weighted_row_quantiles(mean_reps, patterns.times, confidence)
+            iqms = _weighted_row_quantiles(iqm_reps, patterns.times, confidence)
+        for row, i in enumerate(members):
+            x = arrays[i]
+            out[i] = {
+                "mean": _estimate(float(x.mean()), means[row, 0], means[row, 1], limits[i]),
+                "iqm": _estimate(iqm(x), iqms[row, 0], iqms[row, 1], limits[i]),
+            }
+            _remember((*setting, limits[i], x.tobytes()), out[i])
+    return out
+
+
 def bootstrap_estimates(
     strata: Sequence[ArrayLike],
-    rng: np.random.Generator,
     *,
-    statistics: Sequence[str] = STATISTICS,
+    seed: int = SEED,
+    key: Sequence[object] = (),
+    stratum_keys: Sequence[object] | None = None,
     resamples: int = RESAMPLES,
     confidence: float = CONFIDENCE,
     bounds: tuple[float, float] = UNBOUNDED,
 ) -> dict[str, Estimate]:
-    """Mean and/or IQM of the pooled values with stratified percentile-bootstrap intervals.
+    """Mean and IQM of the pooled values with stratified percentile-bootstrap intervals.
 
     `strata`: the values of each stratum, one per unit (seed). The point estimates are over
-    all values; the interval resamples each stratum's units, to its own size. No interval
-    (``low``/``high`` None) unless every non-empty stratum has at least two units.
+    all values; the interval resamples each stratum's units on their own, to the stratum's
+    size, with the counts of ``(*key, stratum key)`` (`stratum_keys`, default the position).
+    No interval unless every non-empty stratum has at least two units.
     """
     check_resamples(resamples)
-    parts = [np.asarray(s, np.float64).ravel() for s in strata]
-    parts = [p for p in parts if p.size]
-    if not parts:
-        return {s: Estimate(None) for s in statistics}
-    values = np.concatenate(parts)
-    if not np.isfinite(values).all():
-        raise ValueError("bootstrap values must be finite (leave missing values out)")
-    point = {"mean": float(values.mean()), "iqm": iqm(values)}
-    unknown = set(statistics) - set(point)
-    if unknown:
-        raise ValueError(f"unknown statistic(s) {sorted(unknown)}; known: {', '.join(point)}")
+    names = list(stratum_keys) if stratum_keys is not None else list(range(len(strata)))
+    if len(names) != len(strata):
+        raise ValueError(f"{len(strata)} strata but {len(names)} stratum keys")
+    arrays = [np.asarray(x, np.float64).ravel() for x in strata]
+    memo = ("strata", seed, resamples, confidence, tuple(key), tuple(names), bounds,
+            tuple(x.tobytes() for x in arrays))  # fmt: skip
+    return _remembered(
+        memo,
+        lambda: _stratified(arrays, names, seed, key, resamples, confidence, bounds),
+    )
+
+
+def _stratified(
+    strata: Sequence[NDArray[np.float64]],
+    names: Sequence[object],
+    seed: int,
+    key: Sequence[object],
+    resamples: int,
+    confidence: float,
+    bounds: tuple[float, float],
+) -> dict[str, Estimate]:
+    parts = [
+        (np.sort(np.asarray(x, np.float64).ravel()), k) for x, k in zip(strata, names, strict=True)
+    ]
+    parts = [(x, k) for x, k in parts if x.size]
+    if len(parts) <= 1:
+        single = [parts[0][0]] if parts else [np.zeros(0)]
+        stratum = [*key, parts[0][1]] if parts else list(key)
+        return bootstrap_many(single, [bounds], seed=seed, key=stratum, resamples=resamples,
+                              confidence=confidence)[0]  # fmt: skip
+    values = np.concatenate([x for x, _ in parts])
+    _check_values(values)
     lo, hi = bounds
-    if min(p.size for p in parts) < 2:
-        return {s: Estimate(min(max(point[s], lo), hi)) for s in statistics}
-    counts = stratified_counts(rng, [p.size for p in parts], resamples)
-    replicate = {"mean": mean_replicates, "iqm": iqm_replicates}
-    out = {}
-    for s in statistics:
-        low, high = percentile_interval(replicate[s](values, counts), confidence, bounds)
-        out[s] = Estimate(min(max(point[s], lo), hi), low, high)
-    return out
+    point = {"mean": float(values.mean()), "iqm": iqm(values)}
+    if min(x.size for x, _ in parts) < 2:
+        return {s: Estimate(min(max(v, lo), hi)) for s, v in point.items()}
+    counts = _joined_counts(
+        seed, resamples, tuple(x.size for x, _ in parts), tuple((*key, k) for _, k in parts)
+    )
+    reps = np.stack([mean_replicates(values, counts), iqm_replicates(values, counts)])
+    (m_lo, m_hi), (i_lo, i_hi) = _row_quantiles(reps, confidence)
+    return {
+        "mean": _estimate(point["mean"], m_lo, m_hi, bounds),
+        "iqm": _estimate(point["iqm"], i_lo, i_hi, bounds),
+    }
 
 
 # --- Student t --------------------------------------------------------------------------------
@@ -339,14 +560,23 @@ def improvement_probability(x_strata: Sequence[ArrayLike], y_strata: Sequence[Ar
 def improvement_replicates(
     x_strata: Sequence[NDArray[np.float64]],
     y_strata: Sequence[NDArray[np.float64]],
-    x_counts: Sequence[NDArray[np.int64]],
-    y_counts: Sequence[NDArray[np.int64]],
+    x_counts: Sequence[NDArray[np.int64]] | Sequence[NDArray[np.float64]] | NDArray[np.float64],
+    y_counts: Sequence[NDArray[np.int64]] | Sequence[NDArray[np.float64]] | NDArray[np.float64],
 ) -> NDArray[np.float64]:
-    """P(X < Y) of each resample, given each stratum's resample counts of X and of Y: per
-    stratum ``(c_x K c_y) / (n_x n_y)``, a sum of halves and so exact in floating point."""
+    """P(X < Y) of each resample, given each stratum's resample counts of X and of Y (a list,
+    or stacked ``(strata, resamples, n)``): per stratum ``(c_x K c_y) / (n_x n_y)``, a sum of
+    halves and so exact in floating point."""
+    shapes = {(x.size, y.size) for x, y in zip(x_strata, y_strata, strict=True)}
+    if len(shapes) == 1:  # one batched product over the strata
+        (nx, ny), t = shapes.pop(), len(x_strata)
+        kernel = np.stack([_less_kernel(x, y) for x, y in zip(x_strata, y_strata, strict=True)])
+        cx = np.asarray(x_counts, np.float64)  # (t, resamples, nx); no copy when stacked
+        cy = np.asarray(y_counts, np.float64)
+        pairs = (np.matmul(cx, kernel) * cy).sum(axis=2)  # (t, resamples)
+        return pairs.sum(axis=0) / (nx * ny * t)
     total = np.zeros(x_counts[0].shape[0], np.float64)
     for x, y, cx, cy in zip(x_strata, y_strata, x_counts, y_counts, strict=True):
-        pairs = ((cx.astype(np.float64) @ _less_kernel(x, y)) * cy).sum(axis=1)
+        pairs = ((np.asarray(cx, np.float64) @ _less_kernel(x, y)) * cy).sum(axis=1)
         total += pairs / (x.size * y.size)
     return total / len(x_strata)
 
@@ -354,22 +584,49 @@ def improvement_replicates(
 def probability_of_improvement(
     x_strata: Sequence[ArrayLike],
     y_strata: Sequence[ArrayLike],
-    x_rng: np.random.Generator,
-    y_rng: np.random.Generator,
     *,
+    seed: int = SEED,
+    key: Sequence[object] = (),
+    stratum_keys: Sequence[object] | None = None,
     resamples: int = RESAMPLES,
     confidence: float = CONFIDENCE,
 ) -> Estimate:
-    """P(X < Y) with its percentile-bootstrap interval (X's and Y's units resampled on their
-    own, within each stratum); no interval unless each stratum has two units on each side."""
+    """P(X < Y) with its percentile-bootstrap interval: X's and Y's units resampled on their
+    own within each stratum (the counts of ``(*key, "x" or "y", stratum key)``); no interval
+    unless each stratum has two units on each side."""
     check_resamples(resamples)
-    xs = [np.asarray(s, np.float64).ravel() for s in x_strata]
-    ys = [np.asarray(s, np.float64).ravel() for s in y_strata]
+    xs = [np.sort(np.asarray(v, np.float64).ravel()) for v in x_strata]
+    ys = [np.sort(np.asarray(v, np.float64).ravel()) for v in y_strata]
+    names = list(stratum_keys) if stratum_keys is not None else list(range(len(xs)))
+    memo = ("improvement", seed, resamples, confidence, tuple(key), tuple(names),
+            tuple(x.tobytes() for x in xs), tuple(y.tobytes() for y in ys))  # fmt: skip
+    return _remembered(memo, lambda: _improvement(xs, ys, names, seed, key, resamples, confidence))
+
+
+def _improvement(
+    xs: Sequence[NDArray[np.float64]],
+    ys: Sequence[NDArray[np.float64]],
+    names: Sequence[object],
+    seed: int,
+    key: Sequence[object],
+    resamples: int,
+    confidence: float,
+) -> Estimate:
     point = improvement_probability(xs, ys)
     if min(min(x.size for x in xs), min(y.size for y in ys)) < 2:
         return Estimate(point)
-    cx = [resample_counts(x_rng, x.size, resamples) for x in xs]
-    cy = [resample_counts(y_rng, y.size, resamples) for y in ys]
+    nx, ny = {x.size for x in xs}, {y.size for y in ys}
+    if len(nx) == 1 and len(ny) == 1:  # equal strata: counts stacked once and cached
+        cx: Sequence[NDArray[np.float64]] | NDArray[np.float64] = _stacked_counts(
+            seed, resamples, nx.pop(), tuple((*key, "x", k) for k in names)
+        )
+        cy: Sequence[NDArray[np.float64]] | NDArray[np.float64] = _stacked_counts(
+            seed, resamples, ny.pop(), tuple((*key, "y", k) for k in names)
+        )
+    else:
+        zx, zy = zip(xs, names, strict=True), zip(ys, names, strict=True)
+        cx = [shared_counts(seed, resamples, x.size, *key, "x", k) for x, k in zx]
+        cy = [shared_counts(seed, resamples, y.size, *key, "y", k) for y, k in zy]
     low, high = percentile_interval(improvement_replicates(xs, ys, cx, cy), confidence, PROBABILITY)
     return Estimate(point, low, high)
 
@@ -408,3 +665,10 @@ class IntervalSpec:
 
 DEFAULT_INTERVALS = IntervalSpec()
 """The report's intervals: 95% percentile bootstrap, `RESAMPLES` resamples, seed `SEED`."""
+
+
+def clear_caches() -> None:
+    """Forget the remembered results and the shared counts (benchmarks time a cold start)."""
+    _MEMO.clear()
+    for cached in (shared_counts, _joined_counts, _stacked_counts, _shared_patterns):
+        cached.cache_clear()

@@ -27,8 +27,9 @@ def test_resample_counts_are_the_drawn_indices():
     draws = np.random.default_rng(7).integers(0, 5, size=(400, 5))
     assert counts.shape == (400, 5) and (counts.sum(axis=1) == 5).all()
     assert (counts == np.stack([np.bincount(d, minlength=5) for d in draws])).all()
-    strat = s.stratified_counts(np.random.default_rng(1), [2, 3], 50)
-    assert (strat[:, :2].sum(axis=1) == 2).all() and (strat[:, 2:].sum(axis=1) == 3).all()
+    shared = s.shared_counts(0, 400, 5, "k")
+    assert shared is s.shared_counts(0, 400, 5, "k") and not shared.flags.writeable
+    assert (shared == s.resample_counts(s.key_rng(0, "counts", 5, "k"), 5, 400)).all()
 
 
 def test_replicates_on_a_fixed_resample_set():
@@ -72,17 +73,19 @@ def test_percentile_interval_interpolates_and_respects_bounds():
 def test_bootstrap_of_two_values_by_hand():
     # [0, 4]: a resample's mean is 0 (p 1/4), 2 (1/2) or 4 (1/4), so the 2.5% and 97.5%
     # quantiles of 10,000 resamples are 0 and 4 exactly.
-    est = s.bootstrap_estimates([[0.0, 4.0]], np.random.default_rng(0), resamples=10_000)
+    est = s.bootstrap_estimates([[0.0, 4.0]], resamples=10_000)
     assert est["mean"] == s.Estimate(2.0, 0.0, 4.0)
     assert est["iqm"] == s.Estimate(2.0, 0.0, 4.0)  # n = 2: nothing cut
 
 
 def test_bootstrap_matches_a_loop_over_the_same_draws():
     x = np.array([3.0, 0.0, 7.5, 1.0, 2.0, 9.0])
-    est = s.bootstrap_estimates([x], np.random.default_rng(11), resamples=3000, confidence=0.9)
-    draws = np.random.default_rng(11).integers(0, x.size, size=(3000, x.size))
-    means = x[draws].mean(axis=1)
-    iqms = np.array([s.iqm(x[d]) for d in draws])
+    est = s.bootstrap_estimates([x], seed=11, key=("a",), resamples=3000, confidence=0.9)
+    # the counts of key ("a", stratum 0) at n = 6, the j-th drawn unit being the j-th smallest
+    draws = s.key_rng(11, "counts", 6, "a", 0).integers(0, x.size, size=(3000, x.size))
+    ranked = np.sort(x)
+    means = ranked[draws].mean(axis=1)
+    iqms = np.array([s.iqm(ranked[d]) for d in draws])
     assert (est["mean"].low, est["mean"].high) == pytest.approx(
         tuple(np.quantile(means, [0.05, 0.95]))
     )
@@ -96,10 +99,9 @@ def test_bootstrap_matches_a_loop_over_the_same_draws():
 
 def test_stratified_bootstrap_resamples_each_stratum_on_its_own():
     a, b = np.array([0.0, 1.0, 2.0]), np.array([10.0, 20.0])
-    est = s.bootstrap_estimates([a, b], np.random.default_rng(5), statistics=["mean"],
-                                resamples=2000)  # fmt: skip
-    rng = np.random.default_rng(5)
-    da, db = rng.integers(0, 3, size=(2000, 3)), rng.integers(0, 2, size=(2000, 2))
+    est = s.bootstrap_estimates([a, b], seed=5, stratum_keys=["m1", "m2"], resamples=2000)
+    da = s.key_rng(5, "counts", 3, "m1").integers(0, 3, size=(2000, 3))  # own stream each
+    db = s.key_rng(5, "counts", 2, "m2").integers(0, 2, size=(2000, 2))
     pooled = np.concatenate([a[da], b[db]], axis=1).mean(axis=1)
     assert (est["mean"].low, est["mean"].high) == pytest.approx(
         tuple(np.quantile(pooled, [0.025, 0.975]))
@@ -110,15 +112,34 @@ def test_stratified_bootstrap_resamples_each_stratum_on_its_own():
 
 
 def test_no_interval_with_one_seed_and_bad_input():
-    one = s.bootstrap_estimates([[3.0]], np.random.default_rng(0))
+    one = s.bootstrap_estimates([[3.0]])
     assert one["mean"] == s.Estimate(3.0) and not one["mean"].has_interval
-    assert s.bootstrap_estimates([[]], np.random.default_rng(0))["iqm"] == s.Estimate(None)
+    assert s.bootstrap_estimates([[]])["iqm"] == s.Estimate(None)
+    assert s.bootstrap_estimates([[1.0, 2.0], [5.0]])["mean"] == s.Estimate(8.0 / 3)
     with pytest.raises(ValueError, match="finite"):
-        s.bootstrap_estimates([[1.0, math.nan]], np.random.default_rng(0))
+        s.bootstrap_estimates([[1.0, math.nan]])
     with pytest.raises(ValueError, match="resamples"):
-        s.bootstrap_estimates([[1.0, 2.0]], np.random.default_rng(0), resamples=0)
-    with pytest.raises(ValueError, match="statistic"):
-        s.bootstrap_estimates([[1.0, 2.0]], np.random.default_rng(0), statistics=["median"])
+        s.bootstrap_estimates([[1.0, 2.0]], resamples=0)
+    with pytest.raises(ValueError, match="stratum keys"):
+        s.bootstrap_estimates([[1.0, 2.0]], stratum_keys=["a", "b"])
+
+
+def test_bootstrap_many_is_each_sample_on_its_own():
+    rng = np.random.default_rng(8)
+    samples = [rng.exponential(1.0, n) for n in (5, 3, 5, 1, 0, 8)]
+    many = s.bootstrap_many(samples, seed=3, key=("k",), resamples=2000)
+    for x, est in zip(samples, many, strict=True):
+        if x.size == 0:
+            assert est["mean"] == s.Estimate(None)
+            continue
+        alone = s.bootstrap_estimates([x], seed=3, key=("k",), stratum_keys=[None],
+                                      resamples=2000)  # fmt: skip
+        assert est["mean"].value == pytest.approx(alone["mean"].value)
+        assert est["mean"].has_interval == (x.size > 1)
+    # same key, same size: the same counts, so a sample's interval does not depend on the
+    # others (and not on their order)
+    again = s.bootstrap_many(samples[::-1], seed=3, key=("k",), resamples=2000)[::-1]
+    assert again == many
 
 
 def test_nonnegative_quantities_never_get_a_negative_bound():
@@ -126,8 +147,7 @@ def test_nonnegative_quantities_never_get_a_negative_bound():
     for trial in range(200):
         n = int(rng.integers(2, 8))
         falls = rng.poisson(0.4, n).astype(float)  # mostly zeros: the hard case for t
-        est = s.bootstrap_estimates([falls], s.key_rng(0, trial), resamples=500,
-                                    bounds=s.NONNEGATIVE)  # fmt: skip
+        est = s.bootstrap_estimates([falls], key=(trial,), resamples=500, bounds=s.NONNEGATIVE)
         for e in est.values():
             assert e.low is not None and e.high is not None
             assert 0.0 <= e.low <= e.high
@@ -185,14 +205,12 @@ def test_improvement_replicates_on_fixed_resamples():
 
 def test_probability_of_improvement_interval():
     x, y = [0.0, 1.0, 1.0, 2.0], [2.0, 3.0, 2.0, 5.0]
-    est = s.probability_of_improvement([x], [y], s.key_rng(0, "x"), s.key_rng(0, "y"),
-                                       resamples=4000)  # fmt: skip
+    est = s.probability_of_improvement([x], [y], resamples=4000)
     assert est.value == pytest.approx(s.improvement_probability([x], [y]))
     assert 0.0 <= est.low <= est.value <= est.high == 1.0  # x is never worse: the top is 1
-    back = s.probability_of_improvement([y], [x], s.key_rng(0, "x"), s.key_rng(0, "y"),
-                                        resamples=4000)  # fmt: skip
+    back = s.probability_of_improvement([y], [x], resamples=4000)
     assert back.value == pytest.approx(1.0 - est.value)
-    one = s.probability_of_improvement([[1.0]], [[2.0, 3.0]], s.key_rng(0), s.key_rng(1))
+    one = s.probability_of_improvement([[1.0]], [[2.0, 3.0]])
     assert one == s.Estimate(1.0)
 
 
@@ -230,3 +248,20 @@ def test_interval_spec_checks_and_describes():
         s.IntervalSpec("bca")
     with pytest.raises(ValueError, match="resamples"):
         s.IntervalSpec(resamples=0)
+
+
+def test_few_units_give_the_same_intervals_as_the_expanded_resamples():
+    # three units: 10 distinct resamples, weighted instead of expanded; numpy's quantiles of
+    # the expanded replicates are the reference
+    for n, x in ((3, [0.0, 1.5, 4.0]), (5, [2.0, 2.0, 3.0, 7.0, 1.0])):
+        est = s.bootstrap_many([x], seed=2, key=("few",), resamples=5000, confidence=0.9)[0]
+        counts = s.shared_counts(2, 5000, n, "few")
+        ranked = np.sort(np.asarray(x))
+        means = counts @ ranked / n
+        iqms = s.iqm_weights(counts) @ ranked
+        assert (est["mean"].low, est["mean"].high) == pytest.approx(
+            tuple(np.quantile(means, [0.05, 0.95])), abs=1e-12
+        )
+        assert (est["iqm"].low, est["iqm"].high) == pytest.approx(
+            tuple(np.quantile(iqms, [0.05, 0.95])), abs=1e-12
+        )
