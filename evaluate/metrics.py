@@ -479,7 +479,7 @@ def improvement_matrix(
     ``p`` = P(x's `value` < y's) on a model (lower is better: falls), the Mann-Whitney
     statistic per model (ties half) averaged over the models both have, with its
     percentile-bootstrap interval (each algorithm's seeds resampled per model on their own,
-    seeded by `seed` and the algorithm and model). ``p`` of (y, x) is ``1 - p`` of (x, y).
+    seeded by `seed`, the side and the model). ``p`` of (y, x) is ``1 - p`` of (x, y).
 
     `per_model` is `eval_metrics` output (a row per algorithm, seed, model iteration); the
     base model is left out by default. No interval (null) unless each common model has at

@@ -23,6 +23,7 @@ from rgdagger.datasets.track import Track
 from rgdagger.errors import DataError
 from rgdagger.evaluate import plots
 from rgdagger.evaluate import tables as r
+from rgdagger.evaluate.__main__ import main as evaluate_cli
 from rgdagger.evaluate.logs import split_index
 from rgdagger.evaluate.metrics import eval_metrics, train_metrics
 from rgdagger.evaluate.stats import IntervalSpec
@@ -394,3 +395,23 @@ def test_plot_one_seed_and_empty(tmp_path):
     assert png_size(path) == (800, 450)
     empty = plots.plot_total_falls(eval_metrics(index.clear()), tmp_path / "e.png")
     assert empty.stat().st_size > 0
+
+
+def test_report_command_interval_options(tmp_path, capsys):
+    logs = tmp_path / "logs"
+    for seed in (0, 1):
+        for alg in ("rg", "vanilla"):
+            write_synthetic_log(logs / f"{alg}_{seed}.mcap", n_tracks=1, steps_per_track=10,
+                                seed=seed, iteration=1, algorithm=alg)  # fmt: skip
+            _test_log(logs / f"{alg}_{seed}_test.mcap", alg, seed, 1)
+    rc = evaluate_cli(["report", str(logs), "--out", str(tmp_path / "t"), "--intervals",
+                       "student-t"])  # fmt: skip
+    assert rc == 0, capsys.readouterr().err
+    text = (tmp_path / "t" / "report.md").read_text()
+    assert "95% Student-t intervals of the mean over seeds" in text
+    rc = evaluate_cli(["report", str(logs), "--out", str(tmp_path / "b"), "--resamples", "500"])
+    assert rc == 0
+    assert "500 resamples" in (tmp_path / "b" / "report.md").read_text()
+    rc = evaluate_cli(["report", str(logs), "--out", str(tmp_path / "x"), "--resamples", "0"])
+    assert rc == 2 and "resamples must be a positive integer" in capsys.readouterr().err
+    assert not (tmp_path / "x").exists()
