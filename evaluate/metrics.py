@@ -46,6 +46,7 @@ from __future__ import annotations
 
 import itertools
 from collections.abc import Collection, Mapping, Sequence
+from typing import Final
 
 import numpy as np
 import polars as pl
@@ -188,6 +189,11 @@ def _control_columns(steps: pl.DataFrame) -> pl.DataFrame:
 
 _DT = pl.col("dt").cast(pl.Float64)
 
+DETERMINISTIC_ENGINE: Final = "in-memory"
+"""The polars engine of the per-drive sums: the default (streaming) engine adds a group's
+floats in an order that changes from run to run (the last bits of a sum of seconds or metres),
+and the report must be the same bytes for the same logs."""
+
 
 def _drive_aggregates() -> dict[str, pl.Expr]:
     """What every drive's row has: its steps, seconds driven, distance and falls."""
@@ -229,7 +235,7 @@ def train_metrics(index: pl.DataFrame) -> pl.DataFrame:
             .otherwise(None)
         )
         .select(*GROUP_KEYS, *TRAIN_VALUES)
-        .collect()
+        .collect(engine=DETERMINISTIC_ENGINE)
     )
     return _sort_groups(out)
 
@@ -258,7 +264,7 @@ def eval_metrics(index: pl.DataFrame) -> pl.DataFrame:
             .otherwise(None)
         )
         .select(*GROUP_KEYS, *TEST_VALUES)
-        .collect()
+        .collect(engine=DETERMINISTIC_ENGINE)
     )
     return _sort_groups(out)
 
