@@ -144,21 +144,29 @@ def _check_controller(steps: pl.DataFrame, what: str) -> None:
 
 
 def _in_step_order(steps: pl.DataFrame) -> pl.DataFrame:
-    """The steps with ``_block`` (an integer id per contiguous run of one file), in step
-    order within each file: as the reader writes them (then no sort is needed), else sorted.
+    """The steps with ``_block`` (an integer id per contiguous run of one drive: a file under
+    one algorithm), in step order within each drive: as the reader writes them (then no sort
+    is needed), else sorted.
+
+    A drive is the file *and* the algorithm: the shared base drive is one file that the
+    report gives to every algorithm (`logs.split_index`), and its copies must not merge into
+    one run of steps (they did, and the sort then interleaved them: iteration 0's switches
+    depended on the order the logs came in).
     """
-    block = pl.col("file").rle_id().alias("_block")
+    drive = pl.struct("file", "algorithm") if "algorithm" in steps.columns else pl.col("file")
+    block = drive.rle_id().alias("_block")
     steps = steps.with_columns(block)
     check = steps.select(
         ordered=((pl.col("step").diff() > 0) | (pl.col("_block").diff() != 0))
         .fill_null(True)
         .all(),
         blocks=pl.col("_block").max(),
-        files=pl.col("file").n_unique(),
+        files=drive.n_unique(),
     ).row(0, named=True)
     if check["ordered"] and (check["blocks"] is None or check["blocks"] + 1 == check["files"]):
         return steps
-    return steps.sort(["file", "step"]).with_columns(block)
+    keys = ["file", "algorithm", "step"] if "algorithm" in steps.columns else ["file", "step"]
+    return steps.sort(keys).with_columns(block)
 
 
 def _control_columns(steps: pl.DataFrame) -> pl.DataFrame:

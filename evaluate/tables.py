@@ -584,9 +584,12 @@ def sources_table(*indexes: pl.DataFrame) -> Table:
         for ix in indexes
         if not ix.is_empty()
     ]
+    frame = pl.concat(parts, how="diagonal_relaxed").unique() if parts else None
     frame = (
-        pl.concat(parts, how="diagonal_relaxed").unique().sort("file")
-        if parts
+        # every column in the sort: the shared base drive is one file under every algorithm,
+        # and rows that tie on the file alone came out in a different order each run
+        frame.sort(["file", *[c for c in frame.columns if c != "file"]])
+        if frame is not None
         else (pl.DataFrame(schema={c: pl.String for c in SOURCE_COLUMNS}))
     )
     headers = list(frame.columns)

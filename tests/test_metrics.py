@@ -421,3 +421,17 @@ def test_switches_match_the_reader_flags():
     assert row["handbacks"] == index.get_column("handback").sum() > 0
     expert = index.filter(pl.col("controller") == "expert").get_column("dt").sum()
     assert row["t_full"] == pytest.approx(expert)
+
+
+def test_copies_of_the_shared_base_drive_stay_apart():
+    # split_index gives the one base file to every algorithm: the copies sit side by side
+    # with the same file name and must count as separate drives, in either order.
+    base = make_drive(["NNEENE"], algorithm="rg", iteration=0, file="base.mcap")
+    alone = m.train_metrics(base).row(0, named=True)
+    assert (alone["takeovers"], alone["handbacks"]) == (2, 1)
+    copies = [base, base.with_columns(pl.lit("vanilla").alias("algorithm"))]
+    for frames in (copies, copies[::-1]):
+        out = m.train_metrics(pl.concat(frames))
+        assert out.get_column("takeovers").to_list() == [2, 2]
+        assert out.get_column("handbacks").to_list() == [1, 1]
+        assert out.get_column("t_full").to_list() == pytest.approx([0.6, 0.6])

@@ -324,6 +324,9 @@ def _tree(root: Path) -> dict[str, bytes]:
 def test_report_from_logs_is_the_same_whatever_the_index_cache(tmp_path):
     logs = []
     for seed in (0, 1):
+        # the shared base drive: one file that every algorithm's rows point to
+        logs.append(write_synthetic_log(tmp_path / "logs" / f"base_{seed}.mcap", n_tracks=1,
+                    steps_per_track=12, seed=seed, iteration=0, algorithm="base"))  # fmt: skip
         for alg in ("rg", "vanilla"):
             for it in (1, 2):
                 logs.append(write_synthetic_log(tmp_path / "logs" / f"{alg}_{seed}_{it}.mcap",
