@@ -173,11 +173,21 @@ def _report_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("logs", nargs="+", metavar="LOG", help="drive and test logs, or folders")
     p.add_argument("--out", type=Path, required=True, metavar="DIR", help="report folder")
     add_strict_arg(p)
+    p.add_argument(
+        "--intervals",
+        choices=("bootstrap", "student-t"),
+        default="bootstrap",
+        help="intervals over seeds: percentile bootstrap of mean and IQM (default), or the "
+        "Student-t interval of the mean",
+    )
+    p.add_argument("--resamples", type=int, default=10_000, metavar="N", help="bootstrap resamples")
+    p.add_argument("--stats-seed", type=int, default=0, metavar="S", help="bootstrap seed")
 
 
 def _report_run(args: argparse.Namespace) -> int:
     from rgdagger.datasets.index import find_logs, index_logs  # cv2, mcap: the log reader
     from rgdagger.evaluate.logs import split_index, write_drive_maps  # matplotlib: the maps
+    from rgdagger.evaluate.stats import IntervalSpec
     from rgdagger.evaluate.tables import write_report  # matplotlib: the plots
 
     if args.out.exists() and not args.out.is_dir():
@@ -188,10 +198,14 @@ def _report_run(args: argparse.Namespace) -> int:
     index = index_logs(logs, strict=args.strict)
     train, test = split_index(index.frame)
     seeds = sorted(set(index.frame["seed"].unique().to_list()))
+    try:
+        spec = IntervalSpec(args.intervals, resamples=args.resamples, seed=args.stats_seed)
+    except ValueError as exc:
+        raise ConfigError(f"report: {exc}") from None
     from rgdagger.evaluate.budgets import write_budget_report  # matplotlib, as above
 
     with atomic_folder(args.out) as tmp:  # no half a report under --out (a full disk)
-        path = args.out / write_report(tmp, train, test, config_dict(cfg), seeds).name
+        path = args.out / write_report(tmp, train, test, config_dict(cfg), seeds, spec=spec).name
         write_budget_report(tmp, train, test, config_dict(cfg))  # its section of report.md
         maps = write_drive_maps(logs, tmp / "maps")  # damage: index_logs warned or refused
     print(

@@ -33,9 +33,10 @@ from rgdagger.algorithms import CALIBRATED, split_variant
 from rgdagger.atomic import atomic_write, write_text_atomic
 from rgdagger.evaluate.metrics import aggregate_seeds, display_name, eval_metrics, train_metrics
 from rgdagger.evaluate.plots import DPI, FIGSIZE, algorithm_color
+from rgdagger.evaluate.stats import NONNEGATIVE, UNBOUNDED
 from rgdagger.evaluate.tables import (
     Table,
-    format_interval,
+    format_estimate,
     format_number,
     markdown_table,
     write_table,
@@ -103,10 +104,10 @@ def budget_per_seed(train: pl.DataFrame, target_rate: float = 0.0) -> pl.DataFra
 
 
 def _cell(row: Mapping[str, Any], value: str, decimals: int = 2) -> str:
-    mean = row[f"{value}_mean"]
-    ci = row[f"{value}_ci95"]
-    text = format_number(mean, decimals)
-    return text if ci is None else f"{text} {format_interval(mean, ci, decimals)}"
+    """``mean [low, high]``: the mean over seeds and its 95% bootstrap interval."""
+    return format_estimate(
+        row[f"{value}_mean"], row[f"{value}_mean_low"], row[f"{value}_mean_high"], decimals
+    )
 
 
 def tradeoff_table(per_seed: pl.DataFrame) -> Table:
@@ -121,14 +122,18 @@ def tradeoff_table(per_seed: pl.DataFrame) -> Table:
     caption = (
         "Expert time: t_full summed over the drives 1..i that model i was trained on (the "
         "shared base drive not counted); falls on the held-out test track; means over seeds "
-        "with the 95% Student-t interval in brackets (none with one seed)."
+        "with the 95% percentile-bootstrap interval in brackets (none with one seed)."
     )
     return Table(TRADEOFF, "Falls against expert time", caption, agg, markdown_table(headers, rows))
 
 
 def budget_table(per_seed: pl.DataFrame) -> Table:
     """Achieved against target budget per calibrated algorithm and iteration, and overall."""
-    agg = aggregate_seeds(per_seed, ["target", "realised", "gap"])
+    agg = aggregate_seeds(
+        per_seed,
+        ["target", "realised", "gap"],
+        bounds={"target": NONNEGATIVE, "realised": NONNEGATIVE, "gap": UNBOUNDED},
+    )  # fmt: skip (a gap may be below 0)
     rows = [
         [display_name(r["algorithm"]), str(r["iteration"]), str(r["n_seeds"]),
          format_number(r["target_mean"], 3), _cell(r, "realised", 3),
@@ -157,8 +162,15 @@ def plot_tradeoff(per_seed: pl.DataFrame, path: Path) -> Path:
         base, budget = split_variant(str(alg))
 
         def err(col: str, part: pl.DataFrame = part) -> np.ndarray | None:
-            ci = part.get_column(f"{col}_ci95")
-            return None if ci.null_count() == len(ci) else ci.fill_null(0.0).to_numpy()
+            """Asymmetric error bars: mean - low, high - mean (none without intervals)."""
+            low, high = part.get_column(f"{col}_mean_low"), part.get_column(f"{col}_mean_high")
+            if low.null_count() == len(low):
+                return None
+            mean = part.get_column(f"{col}_mean").to_numpy().astype(float)
+            lo = np.nan_to_num(low.to_numpy().astype(float), nan=0.0)
+            hi = np.nan_to_num(high.to_numpy().astype(float), nan=0.0)
+            known = ~np.isnan(low.to_numpy().astype(float))
+            return np.vstack([np.where(known, mean - lo, 0.0), np.where(known, hi - mean, 0.0)])
 
         ax.errorbar(
             part.get_column("expert_s_mean").to_numpy(),

@@ -29,9 +29,13 @@ the controller sequence.
 - novice MSE: mean of ``(novice_mean - expert_steer)**2`` over the steps where both are
   present (the expert's label is null where it was not queried — never 0).
 
-Aggregation over seeds gives the mean, the sample standard deviation (ddof = 1) and the
-half-width of a Student-t confidence interval (``t_{(1+c)/2, n-1} * std / sqrt(n)``). With one
-seed the standard deviation and the interval are absent (null).
+Aggregation over seeds (`aggregate_seeds`, the one over-seed aggregation every table uses)
+gives the mean, the interquartile mean, the sample standard deviation over seeds (ddof = 1) and
+95% percentile-bootstrap intervals of mean and IQM (seeded, stratified by model where a table
+pools models; `rgdagger.evaluate.stats`), or with ``method="student-t"`` the Student-t interval
+of the mean; intervals stay inside the quantity's range (non-negative by default). With one seed
+the standard deviation and the intervals are absent (null). `improvement_matrix` gives the
+probability of improvement (falls per model) for every pair of algorithms.
 
 Totals over iterations (Table 4.1, Figures 4.2 and 4.4, Table 4.3) leave out iteration 0 by
 default (``exclude_iterations=BASE_ITERATIONS``): the base track is driven by the expert alone
@@ -40,15 +44,17 @@ and shared by every algorithm, as in the thesis.
 
 from __future__ import annotations
 
-import math
-from collections.abc import Collection, Sequence
-from functools import lru_cache
+import itertools
+from collections.abc import Collection, Mapping, Sequence
+from typing import Final
 
+import numpy as np
 import polars as pl
 
 from rgdagger.algorithms import ALGORITHMS, algorithm_of, split_variant
 from rgdagger.datasets.control import control_switches, expert_time
 from rgdagger.errors import DataError
+from rgdagger.evaluate import stats
 
 BASE_ITERATIONS: tuple[int, ...] = (0,)
 """Iterations left out of totals by default: the expert-only base track shared by all."""
@@ -120,104 +126,6 @@ def algorithm_order(algorithms: Collection[str]) -> list[str]:
     return sorted(set(algorithms), key=key)
 
 
-# --- Student t -------------------------------------------------------------------------------
-
-
-def _betacf(a: float, b: float, x: float) -> float:
-    """Continued fraction of the regularized incomplete beta function (modified Lentz)."""
-    tiny = 1e-300
-    qab, qap, qam = a + b, a + 1.0, a - 1.0
-    c, d = 1.0, 1.0 - qab * x / qap
-    d = 1.0 / (d if abs(d) > tiny else tiny)
-    h = d
-    for m in range(1, 400):
-        m2 = 2 * m
-        for aa in (
-            m * (b - m) * x / ((qam + m2) * (a + m2)),
-            -(a + m) * (qab + m) * x / ((a + m2) * (qap + m2)),
-        ):
-            d = 1.0 + aa * d
-            d = 1.0 / (d if abs(d) > tiny else tiny)
-            c = 1.0 + aa / c
-            c = c if abs(c) > tiny else tiny
-            h *= d * c
-        if abs(d * c - 1.0) < 1e-15:
-            break
-    return h
-
-
-def _betainc(a: float, b: float, x: float) -> float:
-    """Regularized incomplete beta I_x(a, b) for 0 <= x <= 1."""
-    if x <= 0.0:
-        return 0.0
-    if x >= 1.0:
-        return 1.0
-    log_front = (
-        math.lgamma(a + b) - math.lgamma(a) - math.lgamma(b) + a * math.log(x) + b * math.log1p(-x)
-    )
-    if x < (a + 1.0) / (a + b + 2.0):
-        return math.exp(log_front) * _betacf(a, b, x) / a
-    return 1.0 - math.exp(log_front) * _betacf(b, a, 1.0 - x) / b
-
-
-def student_t_cdf(t: float, df: float) -> float:
-    """P(T <= t) for Student's t with `df` degrees of freedom."""
-    if df <= 0:
-        raise ValueError(f"degrees of freedom must be positive, got {df!r}")
-    tail = 0.5 * _betainc(df / 2.0, 0.5, df / (df + t * t))
-    return 1.0 - tail if t >= 0 else tail
-
-
-@lru_cache(maxsize=256)
-def student_t_ppf(p: float, df: float) -> float:
-    """The p-quantile of Student's t with `df` degrees of freedom (bisection on the CDF).
-
-    No SciPy needed; accurate to about 1e-12 (df = 2, p = 0.975: 4.30265272975).
-    """
-    if not 0.0 < p < 1.0:
-        raise ValueError(f"quantile level must be in (0, 1), got {p!r}")
-    if df <= 0:
-        raise ValueError(f"degrees of freedom must be positive, got {df!r}")
-    if p < 0.5:
-        return -student_t_ppf(1.0 - p, df)
-    if p == 0.5:
-        return 0.0
-    hi = 1.0
-    while student_t_cdf(hi, df) < p:
-        hi *= 2.0
-    lo = 0.0
-    for _ in range(200):
-        mid = 0.5 * (lo + hi)
-        if student_t_cdf(mid, df) < p:
-            lo = mid
-        else:
-            hi = mid
-        if hi - lo <= 1e-13 * hi:
-            break
-    return 0.5 * (lo + hi)
-
-
-def ci_half_width(std: float | None, n: int, confidence: float = 0.95) -> float | None:
-    """Half-width of the Student-t confidence interval of a mean of `n` samples.
-
-    None when there is no interval: fewer than two samples or no standard deviation.
-    """
-    if n < 2 or std is None or not math.isfinite(std):
-        return None
-    return student_t_ppf(0.5 + confidence / 2.0, n - 1) * std / math.sqrt(n)
-
-
-def ci_suffix(confidence: float) -> str:
-    """Column suffix of a confidence interval: ``ci95`` for 0.95."""
-    _check_confidence(confidence)
-    return f"ci{round(confidence * 100):d}"
-
-
-def _check_confidence(confidence: float) -> None:
-    if not 0.0 < confidence < 1.0:
-        raise ValueError(f"confidence must be in (0, 1), got {confidence!r}")
-
-
 # --- per-drive metrics -----------------------------------------------------------------------
 
 
@@ -244,21 +152,29 @@ def _check_controller(steps: pl.DataFrame, what: str) -> None:
 
 
 def _in_step_order(steps: pl.DataFrame) -> pl.DataFrame:
-    """The steps with ``_block`` (an integer id per contiguous run of one file), in step
-    order within each file: as the reader writes them (then no sort is needed), else sorted.
+    """The steps with ``_block`` (an integer id per contiguous run of one drive: a file under
+    one algorithm), in step order within each drive: as the reader writes them (then no sort
+    is needed), else sorted.
+
+    A drive is the file *and* the algorithm: the shared base drive is one file that the
+    report gives to every algorithm (`logs.split_index`), and its copies must not merge into
+    one run of steps (they did, and the sort then interleaved them: iteration 0's switches
+    depended on the order the logs came in).
     """
-    block = pl.col("file").rle_id().alias("_block")
+    drive = pl.struct("file", "algorithm") if "algorithm" in steps.columns else pl.col("file")
+    block = drive.rle_id().alias("_block")
     steps = steps.with_columns(block)
     check = steps.select(
         ordered=((pl.col("step").diff() > 0) | (pl.col("_block").diff() != 0))
         .fill_null(True)
         .all(),
         blocks=pl.col("_block").max(),
-        files=pl.col("file").n_unique(),
+        files=drive.n_unique(),
     ).row(0, named=True)
     if check["ordered"] and (check["blocks"] is None or check["blocks"] + 1 == check["files"]):
         return steps
-    return steps.sort(["file", "step"]).with_columns(block)
+    keys = ["file", "algorithm", "step"] if "algorithm" in steps.columns else ["file", "step"]
+    return steps.sort(keys).with_columns(block)
 
 
 def _control_columns(steps: pl.DataFrame) -> pl.DataFrame:
@@ -288,6 +204,11 @@ def _control_columns(steps: pl.DataFrame) -> pl.DataFrame:
 
 
 _DT = pl.col("dt").cast(pl.Float64)
+
+DETERMINISTIC_ENGINE: Final = "in-memory"
+"""The polars engine of the per-drive sums: the default (streaming) engine adds a group's
+floats in an order that changes from run to run (the last bits of a sum of seconds or metres),
+and the report must be the same bytes for the same logs."""
 
 
 def _seconds(mask: pl.Expr | None = None) -> pl.Expr:
@@ -341,7 +262,7 @@ def train_metrics(index: pl.DataFrame) -> pl.DataFrame:
             .otherwise(None)
         )
         .select(*GROUP_KEYS, *TRAIN_VALUES)
-        .collect()
+        .collect(engine=DETERMINISTIC_ENGINE)
     )
     return _sort_groups(out)
 
@@ -370,7 +291,7 @@ def eval_metrics(index: pl.DataFrame) -> pl.DataFrame:
             .otherwise(None)
         )
         .select(*GROUP_KEYS, *TEST_VALUES)
-        .collect()
+        .collect(engine=DETERMINISTIC_ENGINE)
     )
     return _sort_groups(out)
 
@@ -389,45 +310,270 @@ def _sort_groups(frame: pl.DataFrame, keys: Sequence[str] = GROUP_KEYS) -> pl.Da
 
 # --- aggregation -----------------------------------------------------------------------------
 
+STAT_SUFFIXES: tuple[str, ...] = (
+    "mean",
+    "std",
+    "iqm",
+    "mean_low",
+    "mean_high",
+    "iqm_low",
+    "iqm_high",
+)
+"""The columns `aggregate_seeds` gives each value ``v``: ``v_mean``, ``v_std``, ..."""
+
+
+def stat_columns(value: str) -> list[str]:
+    """The aggregate columns of one value, in order (``v_mean``, ``v_std``, ``v_iqm``, ...)."""
+    return [f"{value}_{s}" for s in STAT_SUFFIXES]
+
+
+Bounds = tuple[float, float] | Mapping[str, tuple[float, float]]
+
+
+def _bounds_of(bounds: Bounds, value: str) -> tuple[float, float]:
+    if isinstance(bounds, Mapping):
+        return bounds.get(value, stats.UNBOUNDED)
+    return bounds
+
+
+def _missing(x: np.ndarray) -> np.ndarray:
+    return np.isnan(x)
+
 
 def aggregate_seeds(
     per_seed: pl.DataFrame,
     values: Sequence[str],
     by: Sequence[str] = ("algorithm", "iteration"),
-    confidence: float = 0.95,
+    confidence: float = stats.CONFIDENCE,
+    *,
+    strata: str | None = None,
+    method: str = stats.BOOTSTRAP,
+    resamples: int = stats.RESAMPLES,
+    seed: int = stats.SEED,
+    bounds: Bounds = stats.NONNEGATIVE,
 ) -> pl.DataFrame:
-    """Mean, std and confidence interval over seeds of per-seed rows.
+    """Aggregate values over seeds per group: the report's one over-seed aggregation.
 
-    Output: the `by` columns, ``n_seeds`` (rows in the group) and for each value ``v``:
-    ``v_mean``, ``v_std`` (sample std, ddof = 1) and ``v_ci95`` (the half-width of the
-    Student-t interval; the suffix follows `confidence`). Std and interval are null with fewer
-    than two non-null samples (one seed: no interval). Nulls in a value are skipped.
+    `per_seed` has a row per seed and group (a ``seed`` column; without one each row is a
+    seed), or with `strata` (e.g. ``"iteration"``: the models) a row per seed, stratum and
+    group. Output: the `by` columns, ``n_seeds`` (distinct seeds in the group), ``resamples``
+    (0 where there is no bootstrap interval) and for each value ``v`` (`stat_columns`):
+
+    - ``v_mean``, ``v_iqm``: over the seeds' values (several rows of one seed without strata:
+      their mean), with `strata` over all of the group's values, pooled over the strata;
+    - ``v_std``: sample std (ddof = 1) over seeds of each seed's mean (null with one seed);
+    - ``v_mean_low/high``, ``v_iqm_low/high``: the `confidence` interval, by `method`:
+      ``"bootstrap"`` (default) a percentile bootstrap of `resamples` resamples of the seeds,
+      within each stratum on their own (seeded by `seed`: the same numbers whatever the row
+      order and whatever other groups there are); ``"student-t"`` the Student-t interval of
+      the mean (``v_iqm_low/high`` null). Null with fewer than two seeds.
+
+    `bounds` is the values' range (one for all, or per value; default non-negative): an
+    interval never leaves it. Nulls and NaN in a value are left out of that value.
     """
-    suffix = ci_suffix(confidence)
-    _require(per_seed, [*by, *values], "aggregate over seeds")
-    stats = per_seed.group_by(list(by)).agg(
-        pl.len().cast(pl.Int64).alias("n_seeds"),
-        *[pl.col(v).cast(pl.Float64).mean().alias(f"{v}_mean") for v in values],
-        *[pl.col(v).cast(pl.Float64).std(ddof=1).alias(f"{v}_std") for v in values],
-        *[pl.col(v).count().cast(pl.Int64).alias(f"_n_{v}") for v in values],
+    stats.check_method(method)
+    stats.check_confidence(confidence)
+    stats.check_resamples(resamples)
+    keys = list(by)
+    unit = "seed" if "seed" in per_seed.columns and "seed" not in keys else None
+    if strata is not None and unit is None:
+        raise DataError("aggregate over seeds: strata need a seed column")
+    _require(per_seed, [*keys, *values, *([strata] if strata else [])], "aggregate over seeds")
+    order = [*keys, *([strata] if strata else []), *([unit] if unit else [])]
+    frame = per_seed.select(*dict.fromkeys([*order, *values])).sort(order, nulls_last=True)
+    rows: list[dict[str, object]] = []
+    pending: list[tuple[int, str, np.ndarray, tuple[float, float]]] = []
+    # groups as slices of numpy columns (the frame is sorted by the keys): one pass, no
+    # per-group polars frames
+    starts = _group_starts(frame, keys)
+    all_units = frame.get_column(unit).to_numpy() if unit else np.arange(frame.height)
+    all_layers = frame.get_column(strata).to_numpy() if strata else None
+    columns = {
+        v: frame.get_column(v).cast(pl.Float64).fill_null(float("nan")).to_numpy() for v in values
+    }
+    key_rows = frame.select(keys).rows()
+    for start, stop in itertools.pairwise([*starts, frame.height]):
+        row: dict[str, object] = dict(zip(keys, key_rows[start], strict=True))
+        units = all_units[start:stop]
+        layers = all_layers[start:stop] if all_layers is not None else None
+        row["n_seeds"] = int(np.unique(units).size)
+        row["resamples"] = 0
+        for v in values:
+            x = columns[v][start:stop]
+            limits = _bounds_of(bounds, v)
+            est, sample = _point_and_t(x, units, layers, method, confidence, limits)
+            row |= {f"{v}_{s}": est[s] for s in STAT_SUFFIXES}
+            if sample is None:
+                continue
+            if layers is None:
+                pending.append((len(rows), v, sample, limits))
+                continue
+            ok = ~np.isnan(x)
+            names = np.unique(layers[ok])
+            strat = stats.bootstrap_estimates(
+                [x[ok & (layers == s)] for s in names], seed=seed, key=("strata",),
+                stratum_keys=[str(s) for s in names], resamples=resamples,
+                confidence=confidence, bounds=limits,
+            )  # fmt: skip
+            if strat["mean"].has_interval:
+                row |= _interval_columns(v, strat)
+                row["resamples"] = resamples
+        rows.append(row)
+    many = stats.bootstrap_many(
+        [p[2] for p in pending], [p[3] for p in pending], seed=seed, key=("units",),
+        resamples=resamples, confidence=confidence,
+    )  # fmt: skip
+    for (i, v, _, _), interval in zip(pending, many, strict=True):
+        rows[i] |= _interval_columns(v, interval) | {"resamples": resamples}
+    schema: dict[str, pl.DataType | type[pl.DataType]] = {k: per_seed.schema[k] for k in keys}
+    schema |= {"n_seeds": pl.Int64, "resamples": pl.Int64}
+    schema |= {c: pl.Float64 for v in values for c in stat_columns(v)}
+    return _sort_groups(pl.DataFrame(rows, schema=schema, orient="row"), keys)
+
+
+def _group_starts(frame: pl.DataFrame, keys: Sequence[str]) -> list[int]:
+    """First row of each run of equal `keys` in a frame sorted by them."""
+    if frame.is_empty():
+        return []
+    run = frame.select(pl.struct(keys).rle_id()).to_series().to_numpy()
+    return [0, *(np.flatnonzero(np.diff(run)) + 1).tolist()]
+
+
+def _interval_columns(value: str, est: dict[str, stats.Estimate]) -> dict[str, object]:
+    return {
+        f"{value}_mean_low": est["mean"].low,
+        f"{value}_mean_high": est["mean"].high,
+        f"{value}_iqm_low": est["iqm"].low,
+        f"{value}_iqm_high": est["iqm"].high,
+    }
+
+
+def _point_and_t(
+    x: np.ndarray,
+    units: np.ndarray,
+    layers: np.ndarray | None,
+    method: str,
+    confidence: float,
+    bounds: tuple[float, float],
+) -> tuple[dict[str, float | None], np.ndarray | None]:
+    """One value of one group: mean, IQM, std (and with Student t its interval), and the
+    sample to bootstrap (None when there is no bootstrap interval to make)."""
+    out: dict[str, float | None] = dict.fromkeys(STAT_SUFFIXES)
+    ok = ~np.isnan(x)
+    if not ok.any():
+        return out, None
+    xs, us = x[ok], units[ok]
+    if layers is None and (us.size < 2 or bool((us[1:] > us[:-1]).all())):
+        seed_ids, per_unit = us, xs  # a row per seed (sorted): the usual case, no grouping
+    else:
+        seed_ids, inverse = np.unique(us, return_inverse=True)
+        per_unit = np.bincount(inverse, weights=xs) / np.bincount(inverse)
+    sample = xs if layers is not None else per_unit
+    lo, hi = bounds
+    out["mean"] = min(max(float(sample.mean()), lo), hi)
+    out["iqm"] = min(max(stats.iqm(sample), lo), hi)
+    out["std"] = float(per_unit.std(ddof=1)) if per_unit.size > 1 else None
+    if seed_ids.size < 2:
+        return out, None
+    if method == stats.STUDENT_T:
+        half = stats.ci_half_width(out["std"], per_unit.size, confidence)
+        if half is not None:
+            centre = float(sample.mean())
+            out["mean_low"] = min(max(centre - half, lo), hi)
+            out["mean_high"] = min(max(centre + half, lo), hi)
+        return out, None
+    return out, sample
+
+
+IMPROVEMENT_COLUMNS: tuple[str, ...] = (
+    "x",
+    "y",
+    "p",
+    "p_low",
+    "p_high",
+    "models",
+    "seeds_x",
+    "seeds_y",
+    "resamples",
+)
+"""Columns of `improvement_matrix`: P(x's value < y's value) for an ordered pair."""
+
+
+def improvement_matrix(
+    per_model: pl.DataFrame,
+    value: str = "falls",
+    exclude_iterations: Collection[int] = BASE_ITERATIONS,
+    confidence: float = stats.CONFIDENCE,
+    *,
+    resamples: int = stats.RESAMPLES,
+    seed: int = stats.SEED,
+) -> pl.DataFrame:
+    """The probability of improvement for every ordered pair of algorithms (x, y), x != y:
+    ``p`` = P(x's `value` < y's) on a model (lower is better: falls), the Mann-Whitney
+    statistic per model (ties half) averaged over the models both have, with its
+    percentile-bootstrap interval (each algorithm's seeds resampled per model on their own,
+    seeded by `seed`, the side and the model). ``p`` of (y, x) is ``1 - p`` of (x, y).
+
+    `per_model` is `eval_metrics` output (a row per algorithm, seed, model iteration); the
+    base model is left out by default. No interval (null) unless each common model has at
+    least two seeds of each algorithm; ``p`` is null when the two share no model.
+    """
+    stats.check_confidence(confidence)
+    stats.check_resamples(resamples)
+    _require(per_model, ["algorithm", "seed", "iteration", value], "probability of improvement")
+    frame = without_iterations(per_model, exclude_iterations).filter(
+        pl.col(value).is_not_null() & ~pl.col(value).cast(pl.Float64).is_nan()
     )
-    counts = {
-        int(n) for v in values for n in stats.get_column(f"_n_{v}").unique().drop_nulls().to_list()
-    }
-    quantile = {
-        n: (student_t_ppf(0.5 + confidence / 2.0, n - 1) / math.sqrt(n) if n >= 2 else None)
-        for n in counts
-    }
-    ci = [
-        (
-            pl.col(f"_n_{v}").replace_strict(quantile, default=None, return_dtype=pl.Float64)
-            * pl.col(f"{v}_std")
-        ).alias(f"{v}_{suffix}")
-        for v in values
-    ]
-    columns = [c for v in values for c in (f"{v}_mean", f"{v}_std", f"{v}_{suffix}")]
-    out = stats.with_columns(ci).select(*by, "n_seeds", *columns)
-    return _sort_groups(out, by)
+    frame = frame.sort("algorithm", "iteration", "seed")
+    samples: dict[str, dict[int, tuple[np.ndarray, tuple[int, ...]]]] = {}
+    for (alg, it), part in frame.partition_by(
+        ["algorithm", "iteration"], maintain_order=True, as_dict=True
+    ).items():
+        samples.setdefault(str(alg), {})[int(it)] = (
+            part.get_column(value).cast(pl.Float64).to_numpy(),
+            tuple(int(s) for s in part.get_column("seed").to_list()),
+        )
+    algs = algorithm_order(samples)
+    rows: list[dict[str, object]] = []
+    for i, a in enumerate(algs):
+        for b in algs[i + 1 :]:
+            models = sorted(set(samples[a]) & set(samples[b]))
+            p = low = high = None
+            drawn = 0
+            if models:
+                xs = [samples[a][m][0] for m in models]
+                ys = [samples[b][m][0] for m in models]
+                est = stats.probability_of_improvement(
+                    xs, ys, seed=seed, key=("improvement", value), stratum_keys=models,
+                    resamples=resamples, confidence=confidence,
+                )  # fmt: skip
+                p, low, high = est.value, est.low, est.high
+                drawn = resamples if est.has_interval else 0
+            seeds_a = len({s for m in models for s in samples[a][m][1]})
+            seeds_b = len({s for m in models for s in samples[b][m][1]})
+            rows.append(
+                {"x": a, "y": b, "p": p, "p_low": low, "p_high": high, "models": len(models),
+                 "seeds_x": seeds_a, "seeds_y": seeds_b, "resamples": drawn}
+            )  # fmt: skip
+            rows.append(
+                {"x": b, "y": a, "p": None if p is None else 1.0 - p,
+                 "p_low": None if high is None else 1.0 - high,
+                 "p_high": None if low is None else 1.0 - low, "models": len(models),
+                 "seeds_x": seeds_b, "seeds_y": seeds_a, "resamples": drawn}
+            )  # fmt: skip
+    schema = {
+        "x": pl.String, "y": pl.String, "p": pl.Float64, "p_low": pl.Float64,
+        "p_high": pl.Float64, "models": pl.Int64, "seeds_x": pl.Int64, "seeds_y": pl.Int64,
+        "resamples": pl.Int64,
+    }  # fmt: skip
+    out = pl.DataFrame(rows, schema=schema, orient="row")
+    rank = {a: k for k, a in enumerate(algs)}
+    if out.is_empty():
+        return out
+    return out.sort(
+        pl.col("x").replace_strict(rank, return_dtype=pl.Int64),
+        pl.col("y").replace_strict(rank, return_dtype=pl.Int64),
+    )
 
 
 def without_iterations(frame: pl.DataFrame, exclude_iterations: Collection[int]) -> pl.DataFrame:
