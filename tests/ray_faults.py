@@ -50,17 +50,18 @@ def parent(pid: int) -> int:
     return int(Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[1])
 
 
-def saboteur(cluster: Cluster, events: dict, stop: threading.Event) -> None:
+def saboteur(cluster: Cluster, runs: str, events: dict, stop: threading.Event) -> None:
     """SIGKILL the worker of the first training task; then remove the node running the
-    first iteration's drive, while it drives."""
+    first iteration's drive, while it drives. Only this run's commands (their arguments name
+    ``runs``): other runs on the machine are left alone."""
     while not stop.is_set() and "removed_node" not in events:
         if "killed_worker" not in events:
-            for _, worker in children("-m rgdagger.train"):
+            for _, worker in children("-m rgdagger.train", runs):
                 os.kill(worker, signal.SIGKILL)
                 events["killed_worker"] = worker
                 break
         else:
-            for _, worker in children("-m rgdagger.collect", "--iteration 1"):
+            for _, worker in children("-m rgdagger.collect", "--iteration 1", runs):
                 try:
                     raylet = parent(worker)
                 except (OSError, ValueError, IndexError):
@@ -84,7 +85,7 @@ def main(config: str, runs: str, goal: str) -> int:
     cluster.wait_for_nodes()
     events: dict = {}
     stop = threading.Event()
-    thread = threading.Thread(target=saboteur, args=(cluster, events, stop), daemon=True)
+    thread = threading.Thread(target=saboteur, args=(cluster, runs, events, stop), daemon=True)
     thread.start()
     try:
         run = run_on_ray(todo, cwd=Path.cwd(), address=cluster.address, max_retries=3)
