@@ -238,8 +238,7 @@ def test_plan_with_timings_prints_the_critical_path_and_run_lengths(tmp_path, ca
     # the longest chain: base drive, D0, pi_0 (1+1+2), two iterations of drive, data, train
     # (2 x 4), the last test drive and the report (1+1): 14 s over 11 nodes
     assert (
-        out[0]
-        == f"nodes: {len(goals)}; work: {work:.0f} CPU-s; critical path: 14 s over 11 nodes"
+        out[0] == f"nodes: {len(goals)}; work: {work:.0f} CPU-s; critical path: 14 s over 11 nodes"
     )
     assert out[1] == f"1 CPUs: {work:.0f} s ({14 / work:.2f} of the critical path)"
     assert out[2] == "1000 CPUs: 14 s (1.00 of the critical path)"
