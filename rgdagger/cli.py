@@ -201,25 +201,26 @@ def run_main(
         print(f"error: {exc}", file=sys.stderr)
         return 2
     except OSError as exc:  # a full disk, a read-only one, a folder or file in the way
+        if debug:
+            raise
         problem = output_problem(exc)
-        if debug or problem is None:
-            if debug:
-                raise
-            print(
-                f"internal error: {type(exc).__name__}: {exc} (run with --debug for the traceback)",
-                file=sys.stderr,
-            )
-            return 1
+        if problem is None:
+            return _internal_error(exc)
         print(f"error: {problem}", file=sys.stderr)
         return 2
     except Exception as exc:  # an internal bug: say so, point at --debug
         if debug:
             raise
-        print(
-            f"internal error: {type(exc).__name__}: {exc} (run with --debug for the traceback)",
-            file=sys.stderr,
-        )
-        return 1
+        return _internal_error(exc)
+
+
+def _internal_error(exc: BaseException) -> int:
+    """An internal bug: one line that says so and points at --debug; exit status 1."""
+    print(
+        f"internal error: {type(exc).__name__}: {exc} (run with --debug for the traceback)",
+        file=sys.stderr,
+    )
+    return 1
 
 
 class Subcommand(NamedTuple):

@@ -20,7 +20,6 @@ from mcap_protobuf.writer import Writer as ProtobufWriter
 
 import rgdagger.datasets.log as log
 import rgdagger.datasets.log_writer as log_writer
-from rgdagger.datasets import mcapio
 from rgdagger.datasets.__main__ import main as datasets_main
 from rgdagger.datasets.log import LogReader, LogWarning
 from rgdagger.datasets.mcap_writer import McapFileWriter
@@ -33,6 +32,7 @@ from rgdagger.datasets.synthetic import (
     write_synthetic_log,
 )
 from rgdagger.errors import LogError
+from tests.log_copies import rewrite
 
 STEPS_PER_CHUNK = 5  # dt 0.2 s, chunk_seconds 1.0
 
@@ -193,26 +193,6 @@ def test_corrupted_chunk_data_is_an_error(good, tmp_path):
         LogReader(bad)
 
 
-def _rewrite_with(good: Path, out: Path, edit) -> Path:
-    """Copy ``good`` message by message into a new file (same chunks, valid CRCs), with
-    ``edit(topic, seq, data) -> data`` applied to every message."""
-    with LogReader(good) as r, open(out, "wb") as fh:
-        scan = r.scan
-        w = McapFileWriter(fh, library=scan.header.library)
-        for sid, schema in sorted(scan.schemas.items()):
-            w.add_schema(schema.name, schema.encoding, schema.data, id=sid)
-        for cid, ch in sorted(scan.channels.items()):
-            w.add_channel(ch.topic, ch.message_encoding, ch.schema_id, ch.metadata, id=cid)
-        for record in scan.metadata:
-            w.add_metadata(record.name, record.metadata)
-        for _ref, data in r.raw_good_chunks():
-            for cid, seq, t, pub, s, e in mcapio.parse_chunk_records(data, {}, {}):
-                w.add_message(cid, seq, t, pub, edit(scan.channels[cid].topic, seq, data[s:e]))
-            w.flush_chunk()
-        w.finish()
-    return out
-
-
 @pytest.mark.parametrize(
     ("topic", "head", "tail", "what"),
     [
@@ -228,9 +208,9 @@ def _rewrite_with(good: Path, out: Path, edit) -> Path:
 def test_a_message_that_does_not_decode_drops_its_chunk(good, good_steps, tmp_path, topic, head,
                                                         tail, what):  # fmt: skip
     bad_step = 2 * STEPS_PER_CHUNK + 1  # in chunk 2; the CRC of the rewritten chunk is valid
-    bad = _rewrite_with(
+    bad = rewrite(
         good, tmp_path / "bad.mcap",
-        lambda t, seq, data: head + data + tail if (t, seq) == (topic, bad_step) else data,
+        edit=lambda t, seq, data: head + data + tail if (t, seq) == (topic, bad_step) else data,
     )  # fmt: skip
     with pytest.raises(LogError, match=rf"chunk 2 at byte \d+ is corrupted: .*{what}"):
         LogReader(bad)
@@ -246,15 +226,14 @@ def test_the_first_message_that_does_not_decode_names_the_chunks_problem(good, t
     """Two bad messages in one chunk, on two channels: the error names the first in the file
     (the frame of step 11 comes before the record of step 12), whatever the channel order."""
     broken = {(log.TOPIC_CAMERA, 11): b"\x12\x7f", (log.TOPIC_STEP, 12): b"\x2b"}
-    bad = _rewrite_with(
-        good, tmp_path / "bad.mcap", lambda t, seq, data: data + broken.get((t, seq), b"")
-    )
+    bad = rewrite(good, tmp_path / "bad.mcap",
+                  edit=lambda t, seq, data: data + broken.get((t, seq), b""))  # fmt: skip
     with pytest.raises(LogError, match=r"chunk 2 at byte \d+ is corrupted: a camera frame does"):
         LogReader(bad)
 
 
 def test_a_faithful_rewrite_reads_the_same(good, good_steps, tmp_path):
-    same = _rewrite_with(good, tmp_path / "same.mcap", lambda t, seq, data: data)
+    same = rewrite(good, tmp_path / "same.mcap", edit=lambda t, seq, data: data)
     with LogReader(same) as r:
         assert r.steps() == good_steps
         assert r.report.complete

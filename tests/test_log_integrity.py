@@ -18,10 +18,10 @@ from mcap_protobuf.decoder import DecoderFactory
 
 from rgdagger.datasets import mcapio
 from rgdagger.datasets.log import LogReader, LogWarning
-from rgdagger.datasets.mcap_writer import McapFileWriter
 from rgdagger.datasets.recover import recover
 from rgdagger.datasets.synthetic import write_synthetic_log
 from rgdagger.errors import LogError
+from tests.log_copies import rewrite
 
 STEPS_PER_CHUNK = 5
 
@@ -170,42 +170,18 @@ def test_recover_never_copies_an_unverified_schema(good, tmp_path):
         }
 
 
-def _rewrite(good: Path, out: Path, *, before_finish=None, before_flush=None) -> Path:
-    """Copy ``good`` chunk by chunk with valid CRCs, letting a hook tamper with the writer's
-    bookkeeping (message indexes, statistics, chunk index) before it is written."""
-    with LogReader(good) as r, open(out, "wb") as fh:
-        scan = r.scan
-        w = McapFileWriter(fh, library=scan.header.library)
-        for sid, schema in sorted(scan.schemas.items()):
-            w.add_schema(schema.name, schema.encoding, schema.data, id=sid)
-        for cid, ch in sorted(scan.channels.items()):
-            w.add_channel(ch.topic, ch.message_encoding, ch.schema_id, ch.metadata, id=cid)
-        for record in scan.metadata:
-            w.add_metadata(record.name, record.metadata)
-        for ref, data in r.raw_good_chunks():
-            for cid, seq, t, pub, s, e in mcapio.parse_chunk_records(data, {}, {}):
-                w.add_message(cid, seq, t, pub, data[s:e])
-            if before_flush is not None:
-                before_flush(w, ref.number)
-            w.flush_chunk()
-        if before_finish is not None:
-            before_finish(w)
-        w.finish()
-    return out
-
-
 def test_statistics_that_disagree_with_the_chunks_are_damage(good, good_steps, tmp_path):
     def more(w):
         w._message_count += 3
         w._channel_counts[1] += 3
 
-    bad = _rewrite(good, tmp_path / "bad.mcap", before_finish=more)
+    bad = rewrite(good, tmp_path / "bad.mcap", before_finish=more)
     with pytest.raises(LogError, match=r"the summary counts \d+ messages, \d+ were read"):
         LogReader(bad)
 
 
 def test_a_chunk_the_chunk_index_does_not_list_is_not_read(good, good_steps, tmp_path):
-    bad = _rewrite(good, tmp_path / "bad.mcap", before_finish=lambda w: w._chunk_indexes.pop(3))
+    bad = rewrite(good, tmp_path / "bad.mcap", before_finish=lambda w: w._chunk_indexes.pop(3))
     with pytest.raises(LogError, match=r"chunk 3 at byte \d+ is corrupted: not in the summary"):
         LogReader(bad)
     with pytest.warns(LogWarning):
@@ -218,7 +194,7 @@ def test_a_chunk_index_entry_that_disagrees_drops_its_chunk(good, good_steps, tm
         ci = w._chunk_indexes[4]
         ci.message_end_time += 1
 
-    bad = _rewrite(good, tmp_path / "bad.mcap", before_finish=shift)
+    bad = rewrite(good, tmp_path / "bad.mcap", before_finish=shift)
     with pytest.raises(LogError, match=r"chunk 4 .* disagrees with the summary's chunk index"):
         LogReader(bad)
 
@@ -229,7 +205,7 @@ def test_message_indexes_that_disagree_with_their_chunk_are_damage(good, good_st
             entries = w._chunk_index[1]
             del entries[-2:]
 
-    bad = _rewrite(good, tmp_path / "bad.mcap", before_flush=drop_one)
+    bad = rewrite(good, tmp_path / "bad.mcap", before_flush=drop_one)
     with pytest.raises(
         LogError, match=r"chunk 1 at byte \d+: its message indexes \(\d+ entries\) disagree"
     ):
