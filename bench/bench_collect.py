@@ -13,9 +13,11 @@ limit.
 
 from __future__ import annotations
 
+import os
 import statistics
 import tempfile
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -117,24 +119,31 @@ if __name__ == "__main__":
     main()
 
 
-def _rss_bytes(pid: int) -> int:
-    """Resident memory of a process and its children (Linux /proc), bytes."""
-    import os
-
-    total, todo, seen = 0, [pid], set()
+def _process_tree(pid: int) -> Iterator[int]:
+    """``pid`` and every descendant still alive (Linux /proc), each once."""
+    todo, seen = [pid], set()
     while todo:
         p = todo.pop()
         if p in seen:
             continue
         seen.add(p)
+        yield p
         try:
-            with open(f"/proc/{p}/status") as fh:
-                for line in fh:
-                    if line.startswith("VmRSS:"):
-                        total += int(line.split()[1]) * 1024
             for task in os.listdir(f"/proc/{p}/task"):
                 with open(f"/proc/{p}/task/{task}/children") as fh:
                     todo += [int(c) for c in fh.read().split()]
+        except OSError:
+            continue
+
+
+def _rss_bytes(pid: int) -> int:
+    """Resident memory of a process and its children (Linux /proc), bytes."""
+    total = 0
+    for p in _process_tree(pid):
+        try:
+            with open(f"/proc/{p}/status") as fh:
+                total += sum(int(line.split()[1]) * 1024 for line in fh
+                             if line.startswith("VmRSS:"))  # fmt: skip
         except OSError:
             continue
     return total
@@ -142,20 +151,14 @@ def _rss_bytes(pid: int) -> int:
 
 def _cpu_seconds(pid: int) -> float:
     """CPU seconds (user + system) of a process and its children so far (Linux /proc)."""
-    import os
-
-    total, todo = 0.0, [pid]
-    while todo:
-        p = todo.pop()
+    total = 0.0
+    for p in _process_tree(pid):
         try:
             with open(f"/proc/{p}/stat") as fh:
                 fields = fh.read().rsplit(")", 1)[1].split()
-            total += (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
-            for task in os.listdir(f"/proc/{p}/task"):
-                with open(f"/proc/{p}/task/{task}/children") as fh:
-                    todo += [int(c) for c in fh.read().split()]
         except OSError:
             continue
+        total += (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
     return total
 
 
