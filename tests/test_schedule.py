@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import re
 import shlex
+import sys
 
 import pytest
 
@@ -249,3 +250,37 @@ def test_plan_with_timings_prints_the_critical_path_and_run_lengths(tmp_path, ca
     assert "critical path: 44 s over 11 nodes" in capsys.readouterr().out
     assert main([*argv, "--scale", "trian=3"]) == 2
     assert "kind one of calib, drive, test, data, train" in capsys.readouterr().err
+
+
+class _FakeRay:
+    """Stands in for the ray module: records what ray_session asks of it."""
+
+    def __init__(self) -> None:
+        self.calls: list[dict] = []
+        self.shut = False
+
+    def init(self, **kwargs) -> None:
+        self.calls.append(kwargs)
+
+    def shutdown(self) -> None:
+        self.shut = True
+
+
+def test_a_local_run_starts_its_own_ray_and_never_joins_a_cluster_it_finds(monkeypatch):
+    from rgdagger.experiment.ray_executor import ray_session
+
+    fake = _FakeRay()
+    monkeypatch.setitem(sys.modules, "ray", fake)
+    monkeypatch.setenv("RAY_ADDRESS", "10.0.0.1:6379")  # what another session left behind
+    with ray_session(None, 2, dashboard=False):
+        pass
+    with ray_session("auto", None, dashboard=True):
+        pass
+    local, cluster = fake.calls
+    assert local["address"] == "local" and local["num_cpus"] == 2
+    assert local["include_dashboard"] is False and "dashboard_host" not in local
+    assert cluster["address"] == "auto" and "num_cpus" not in cluster  # the cluster's own
+    assert fake.shut
+    with ray_session(None, None, dashboard=True):
+        pass
+    assert fake.calls[-1]["dashboard_host"] == "127.0.0.1"  # the dashboard on localhost only

@@ -213,8 +213,8 @@ def ray_session(address: str | None, cpus: int | None, dashboard: bool) -> Itera
     kwargs: dict[str, Any] = {"log_to_driver": False, "logging_level": logging.WARNING}
     if address:
         kwargs["address"] = address  # the cluster's own dashboard settings apply
-    else:
-        kwargs.update(num_cpus=cpus, object_store_memory=OBJECT_STORE_BYTES,
+    else:  # "local": a Ray of our own, never a cluster found in RAY_ADDRESS or /tmp/ray
+        kwargs.update(address="local", num_cpus=cpus, object_store_memory=OBJECT_STORE_BYTES,
                       include_dashboard=dashboard)  # fmt: skip
         if dashboard:
             kwargs["dashboard_host"] = "127.0.0.1"
