@@ -5,6 +5,7 @@ CRC; reading goes on past a damaged range; ``recover`` writes what an independen
 
 from __future__ import annotations
 
+import gc
 import os
 import struct
 import subprocess
@@ -315,6 +316,7 @@ def test_one_policy_for_every_command(good, tmp_path, capsys):
         (evaluate_main, ["replay", str(bad), "--rrd", str(tmp_path / "r.rrd"), "--quiet"]),
     ]  # fmt: skip
     for main, argv in commands:
+        gc.collect()  # readers other tests left open warn now, not inside the command's output
         code = main(argv)
         # rescore reads the log, then needs expert labels the synthetic drive lacks: exit 2
         assert code == (2 if argv[0] == "rescore" else 0), argv
@@ -322,4 +324,5 @@ def test_one_policy_for_every_command(good, tmp_path, capsys):
         assert f"warning: {bad}: damaged log" in err and "chunk 2" in err, (argv, err)
         assert main([*argv, "--strict"]) == 2, argv
         err = capsys.readouterr().err
-        assert err.startswith(f"error: {bad}: damaged log"), (argv, err)
+        errors = [line for line in err.splitlines() if line.startswith("error:")]
+        assert len(errors) == 1 and errors[0].startswith(f"error: {bad}: damaged log"), (argv, err)
