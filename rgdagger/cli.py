@@ -262,6 +262,9 @@ class SubcommandTool:
         args = self.build_parser().parse_args(argv)
         with warnings.catch_warnings():
             warnings.simplefilter("always")
+            # a file the garbage collector closes is the developer's business, as in Python's
+            # default filters, not a warning the user must read (--debug shows them)
+            warnings.simplefilter("default" if args.debug else "ignore", ResourceWarning)
             if not args.debug:
                 warnings.showwarning = _show_warning
             return int(args._run(args) or 0)

@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import argparse
+import warnings
 from pathlib import Path
 
 import pytest
@@ -54,3 +55,17 @@ def test_drive_help_names_every_algorithm_and_kind(kinds):
     assert ("--kind" in text) == (len(kinds) > 1)
     assert ("the model to test" in text) == ("test" in kinds)
     assert ("the previous iteration's novice" in text) == ("train" in kinds)
+
+
+def test_a_file_closed_by_the_garbage_collector_is_no_warning_for_the_user(capsys):
+    from rgdagger.cli import Subcommand, SubcommandTool
+
+    def leak(args) -> int:
+        warnings.warn("unclosed file <_io.BufferedReader name='x'>", ResourceWarning, stacklevel=1)
+        warnings.warn("a damaged log", UserWarning, stacklevel=1)
+        return 0
+
+    tool = SubcommandTool("t", "test", {"go": Subcommand("go", lambda p: None, leak)})
+    assert tool.main(["go"]) == 0
+    err = capsys.readouterr().err
+    assert err == "warning: a damaged log\n"
