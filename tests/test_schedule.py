@@ -10,7 +10,7 @@ import pytest
 
 from rgdagger.config import load_config
 from rgdagger.experiment.__main__ import Measured, main, seed_stand_ins
-from rgdagger.experiment.makefile import render_makefile
+from rgdagger.experiment.makefile import recipe, render_makefile
 from rgdagger.experiment.plan import Node, Plan, plan
 from rgdagger.experiment.ray_executor import RayRun, Timing, write_timings
 from rgdagger.experiment.schedule import (
@@ -72,6 +72,11 @@ def test_threads_are_pinned_for_every_node_by_the_plan():
     assert "OMP_NUM_THREADS=1 MKL_NUM_THREADS=1 $(PY) -m rgdagger.collect" in render_makefile(p)
     ensemble = [n for n in p.nodes if n.kind == "train" and "/ensemble/" in n.output]
     assert ensemble and all(n.members == 3 for n in ensemble)  # quick.toml: 3 members
+    # train.threads = 0 (one per core): the training is left to torch's default, unpinned,
+    # and a scheduler still reserves one CPU for it
+    cfg = load_config("configs/quick.toml", ["train.threads=0"])
+    train = next(n for n in plan(cfg, "configs/quick.toml").nodes if n.kind == "train")
+    assert train.threads == 0 and train.cpus == 1 and not recipe(train).startswith("OMP")
 
 
 def test_a_goal_needs_its_chain_and_nothing_else():

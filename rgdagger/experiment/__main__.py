@@ -168,7 +168,7 @@ def _plan(args: argparse.Namespace) -> int:
         per_member = n.members / m.members if n.kind == "train" else 1.0
         seconds[n.output] = m.seconds * scales.get(n.kind, 1.0) * per_member
     length, path = critical_path(nodes, seconds)
-    work = sum(seconds[n.output] * max(1, n.threads) for n in nodes)
+    work = sum(seconds[n.output] * n.cpus for n in nodes)
     print(f"nodes: {len(nodes)}; work: {work:.0f} CPU-s; critical path: {length:.0f} s "
           f"over {len(path)} nodes")  # fmt: skip
     for cpus in args.cpus:

@@ -56,9 +56,15 @@ class Node:
     folder: str
     """Folder to create before the command runs."""
     threads: int = 1
-    """Intra-op threads (OMP_NUM_THREADS) and CPUs the node is given by either executor."""
+    """Intra-op threads (OMP_NUM_THREADS) both executors give the node; 0: the library's
+    default (``train.threads = 0``, one per core), left unpinned."""
     members: int = 1
     """Networks trained or run at once (the ensemble's size): a weight for cost estimates."""
+
+    @property
+    def cpus(self) -> int:
+        """CPUs a scheduler reserves for the node: its threads, at least one."""
+        return max(1, self.threads)
 
 
 @dataclass(frozen=True)
@@ -263,8 +269,8 @@ class _Planner:
         data = str(Path(data_json).parent)
         args = ("-m", "rgdagger.train", *self.common(seed), "--data", data, "--out", out,
                 *flags, *warm)  # fmt: skip
-        threads = self.cfg.train.threads or 1
-        node = Node("train", out, inputs, args, str(Path(out).parent), threads, members)
+        node = Node("train", out, inputs, args, str(Path(out).parent), self.cfg.train.threads,
+                    members)  # fmt: skip
         return self.add(node)
 
     # --- paths and the shared flags -------------------------------------------------------------

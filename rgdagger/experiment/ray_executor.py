@@ -117,12 +117,9 @@ class RayRun:
         self.ended: set[str] = set()
         """Outputs whose task finished (well or not)."""
 
-    def cpus_of(self, node: Node) -> int:
-        return max(1, node.threads)
-
     def options(self, node: Node) -> dict[str, Any]:
         """Ray resources: one CPU per thread; a GPU for training when the cluster has one."""
-        opts: dict[str, Any] = {"num_cpus": self.cpus_of(node), "name": node.output}
+        opts: dict[str, Any] = {"num_cpus": node.cpus, "name": node.output}
         if node.kind == "train" and self.gpus:
             opts["num_gpus"] = 1
         return opts
@@ -134,8 +131,8 @@ class RayRun:
             return None
         self.ready.sort(key=lambda o: self.level[o])
         node = self.by_out[self.ready[-1]]
-        busy = sum(self.cpus_of(n) for n, _ in self.running.values())
-        if self.running and busy + self.cpus_of(node) > self.cpus():
+        busy = sum(n.cpus for n, _ in self.running.values())
+        if self.running and busy + node.cpus > self.cpus():
             return None
         self.ready.pop()
         return node
@@ -157,10 +154,8 @@ class RayRun:
         assert result is not None
         self.tally.move(node.kind, self.tally.running, self.tally.done)
         self.costs.measured(node, result["seconds"])
-        r = result
-        self.timings.append(
-            Timing(node.output, node.kind, r["seconds"], r["start"], r["host"], node.members)
-        )
+        self.timings.append(Timing(node.output, node.kind, result["seconds"], result["start"],
+                                   result["host"], node.members))  # fmt: skip
         for user in self.users[node.output]:
             self.waiting[user].discard(node.output)
             if not self.waiting[user]:

@@ -133,7 +133,7 @@ def list_schedule(
     nodes: Sequence[Node], seconds: Mapping[str, float], cpus: int
 ) -> tuple[float, dict[str, float]]:
     """Simulate ``cpus`` CPUs running ``nodes`` highest bottom level first, each node taking
-    ``max(1, threads)`` CPUs for ``seconds[output]``: the run's length and each node's start.
+    its ``Node.cpus`` for ``seconds[output]``: the run's length and each node's start.
 
     This is the policy the Ray executor follows, so its makespan is what a cluster of that
     size gives, up to scheduling overhead; ``critical_path`` is the bound it approaches.
@@ -148,7 +148,7 @@ def list_schedule(
     free, now, start = cpus, 0.0, {}
     while ready or running:
         while ready:
-            need = min(cpus, max(1, by_out[ready[0][1]].threads))
+            need = min(cpus, by_out[ready[0][1]].cpus)
             if need > free:
                 break
             _, out = heapq.heappop(ready)
@@ -156,7 +156,7 @@ def list_schedule(
             start[out] = now
             heapq.heappush(running, (now + seconds[out], out))
         now, out = heapq.heappop(running)
-        free += min(cpus, max(1, by_out[out].threads))
+        free += min(cpus, by_out[out].cpus)
         for u in users[out]:
             deps[u].discard(out)
             if not deps[u]:
@@ -206,5 +206,5 @@ def time_left(
     if not remaining:
         return running_left
     level = bottom_levels(remaining, costs.of)
-    work = sum(costs.of(n) * max(1, n.threads) for n in remaining)
+    work = sum(costs.of(n) * n.cpus for n in remaining)
     return max(running_left + max(level.values()), work / max(1, cpus))
