@@ -340,3 +340,73 @@ def test_cli_errors_are_one_line(tmp_path, capsys):
     assert rc == 2 and "pickle" in err
     rc = train_cli(["--data", str(data), "--out", str(tmp_path / "y.pt")])
     assert rc == 2 and ".safetensors" in capsys.readouterr().err
+
+
+# --- an ensemble's members as separate tasks -------------------------------------------------
+
+
+def _same_except_timing(a: dict, b: dict) -> None:
+    """Cards' metrics agree but for what a clock, a thread count or the path measured."""
+    skip = {"seconds", "member_samples_per_second", "member_path", "threads", "threads_from",
+            "member_threads"}  # fmt: skip
+
+    def timeless(m: dict) -> dict:
+        hists = [{k: v for k, v in h.items() if k != "seconds"} for h in m["members"]]
+        return {**{k: v for k, v in m.items() if k not in skip}, "members": hists}
+
+    assert timeless(a) == timeless(b)
+
+
+@pytest.mark.parametrize("warm_start", [False, True])
+def test_members_as_tasks_then_merged_equal_one_process(tiny, warm_start):
+    cfg = dataclasses.replace(FAST, members=3)
+    init = train_novice(tiny, cfg, seed=1).checkpoint if warm_start else None
+    whole = train_novice(tiny, cfg, seed=2, init=init).checkpoint
+    parts = [train_novice(tiny, cfg, seed=2, init=init, member=k).checkpoint for k in (2, 0, 1)]
+    assert [p.members for p in parts] == [1, 1, 1]
+    assert parts[0].card["kind"] == "member" and parts[0].card["member"] == {"index": 2, "of": 3}
+    merged = trainer.merge_members(tiny, parts, cfg, seed=2, init=init)  # any order of parts
+    for name, t in whole.steer.items():
+        assert torch.equal(merged.checkpoint.steer[name], t), name  # bit for bit
+    _same_except_timing(merged.metrics, whole.card["metrics"])
+    assert merged.checkpoint.card["init"] == whole.card["init"]
+    assert merged.metrics["member_path"] == "tasks"
+    assert merged.metrics["member_threads"] == [1, 1, 1]
+
+
+def test_merge_refuses_wrong_parts(tiny, tmp_path):
+    cfg = dataclasses.replace(FAST, members=2)
+    p0 = train_novice(tiny, cfg, seed=0, member=0).checkpoint
+    p1 = train_novice(tiny, cfg, seed=0, member=1).checkpoint
+    other_seed = train_novice(tiny, cfg, seed=9, member=1).checkpoint
+    with pytest.raises(CheckpointError, match=r"members 0\.\.1 of 2 once each, got \[0, 0\]"):
+        trainer.merge_members(tiny, [p0, p0], cfg, seed=0)
+    with pytest.raises(CheckpointError, match="seed 9, not 0"):
+        trainer.merge_members(tiny, [p0, other_seed], cfg, seed=0)
+    whole = train_novice(tiny, cfg, seed=0).checkpoint
+    with pytest.raises(CheckpointError, match="'trained' checkpoint is not one member"):
+        trainer.merge_members(tiny, [p0, whole], cfg, seed=0)
+    other = TrainingSet.open(make_synthetic_set(tmp_path / "o", n=40, tracks=4))
+    with pytest.raises(CheckpointError, match="another training set"):
+        trainer.merge_members(other, [p0, p1], cfg, seed=0)
+    with pytest.raises(DataError, match=r"must be in 0\.\.1"):
+        train_novice(tiny, cfg, seed=0, member=2)
+    with pytest.raises(DataError, match="--members >= 2"):
+        train_novice(tiny, FAST, seed=0, member=0)
+
+
+def test_cli_member_tasks_and_merge(tiny, tmp_path, capsys):
+    flags = ["--data", str(tiny.root), "--members", "2", "--seed", "4",
+             "--set", "train.epochs=1", "--set", "train.threads=1"]  # fmt: skip
+    parts = [tmp_path / f"m{k}.safetensors" for k in range(2)]
+    for k, part in enumerate(parts):
+        assert train_cli([*flags, "--member", str(k), "--out", str(part)]) == 0
+    merged, whole = tmp_path / "merged.safetensors", tmp_path / "whole.safetensors"
+    assert train_cli([*flags, "--merge", *map(str, parts), "--out", str(merged)]) == 0
+    assert train_cli([*flags, "--out", str(whole)]) == 0
+    a, b = load_checkpoint(merged), load_checkpoint(whole)
+    assert a.card["weights_sha256"] == b.card["weights_sha256"]
+    assert a.card["metrics"]["threads"] == 1 and a.card["metrics"]["threads_from"] == "config"
+    capsys.readouterr()
+    rc = train_cli([*flags, "--member", "0", "--merge", str(parts[0]), "--out", str(merged)])
+    assert rc == 2 and "give one of them" in capsys.readouterr().err

@@ -46,6 +46,23 @@ def build_parser() -> argparse.ArgumentParser:
         help="also train the SafeDAgger classifier (train.safety_head)",
     )
     p.add_argument(
+        "--member",
+        metavar="K",
+        type=int,
+        default=None,
+        help="train only member K (0-based) of the --members ensemble: a part for --merge "
+        "(the plan trains an ensemble's members as parallel tasks this way)",
+    )
+    p.add_argument(
+        "--merge",
+        metavar="PART",
+        type=Path,
+        nargs="+",
+        default=None,
+        help="stack these --member checkpoints (every member once) into --out: the same "
+        "weights as training the members in one process",
+    )
+    p.add_argument(
         "--random-init",
         action="store_true",
         help="write a randomly initialised checkpoint (no --data needed)",
@@ -88,32 +105,44 @@ def train_main(argv: Sequence[str] | None = None) -> int:
         return 0
     if args.data is None:
         raise ConfigError("--data DIR is required (or --random-init)")
-    if cfg.train.warm_start and args.warm_start is None:
-        log.info(
-            "train.warm_start is set but no --warm-start was given (a base model): from scratch"
-        )
+    if args.member is not None and args.merge is not None:
+        raise ConfigError("--member trains one part and --merge stacks parts: give one of them")
 
     # --help and argument errors answer without these (seconds):
     from rgdagger.train.checkpoint import load_checkpoint, save_checkpoint  # torch
     from rgdagger.train.data import TrainingSet  # cv2, polars
-    from rgdagger.train.trainer import train_novice  # torch
+    from rgdagger.train.trainer import merge_members, train_novice  # torch
 
     data = TrainingSet.open(args.data)
     init = load_checkpoint(args.warm_start) if args.warm_start is not None else None
-    result = train_novice(
-        data, cfg.train, seed=cfg.seed, tau=cfg.rules.tau, init=init, config=config_dict(cfg)
-    )
+    seed, tau, conf = cfg.seed, cfg.rules.tau, config_dict(cfg)
+    if args.merge is not None:
+        parts = [load_checkpoint(p) for p in args.merge]
+        result = merge_members(data, parts, cfg.train, seed, tau, init, conf)
+    else:
+        result = train_novice(data, cfg.train, seed, tau, init, conf, member=args.member)
     save_checkpoint(args.out, result.checkpoint)
     m = result.metrics
+    if args.member is not None:
+        best = m["members"][0]["best_val_loss"]
+        log.info(
+            "wrote %s: member %d of %d, best val loss %s, %.0f samples/s (%s threads)",
+            args.out, args.member, cfg.train.members,
+            "n/a" if best is None else f"{best:.4f}",
+            m["member_samples_per_second"], m["threads"],
+        )  # fmt: skip
+        return 0
     val = m["ensemble_val_mse"]
     log.info(
-        "wrote %s: %d member(s), train MSE %.4f, val MSE %s, %.0f member-samples/s (%s)",
+        "wrote %s: %d member(s), train MSE %.4f, val MSE %s, %.0f member-samples/s (%s, "
+        "%s threads)",
         args.out,
         cfg.train.members,
         m["ensemble_train_mse"],
         "n/a" if val is None else f"{val:.4f}",
         m["member_samples_per_second"],
         m["member_path"],
+        f"{m['threads']} from {m['threads_from']}",
     )
     return 0
 

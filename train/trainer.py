@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import logging
 import math
-import os
 import time
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field, replace
@@ -29,6 +28,7 @@ from tqdm.auto import tqdm
 
 from rgdagger.config.train import TrainConfig
 from rgdagger.errors import CheckpointError, DataError
+from rgdagger.threads import Threads, apply_threads, process_threads
 from rgdagger.train.checkpoint import Checkpoint, new_checkpoint
 from rgdagger.train.data import Split, TrainingSet, member_rows, split_by_blocks
 from rgdagger.train.ensemble import StackedNet, stack_states
@@ -53,17 +53,10 @@ def resolve_device(name: str) -> torch.device:
     return torch.device(name)
 
 
-def configure_threads(threads: int) -> int:
-    """torch CPU threads: ``threads`` or one per core this process may use."""
-    if threads:
-        n = threads
-    elif hasattr(os, "sched_getaffinity"):
-        n = len(os.sched_getaffinity(0))
-    else:
-        n = os.cpu_count() or 1
-    if torch.get_num_threads() != n:
-        torch.set_num_threads(n)
-    return n
+def configure_threads(threads: int) -> Threads:
+    """torch CPU threads by the one rule (:mod:`rgdagger.threads`): ``threads`` when set,
+    else the executor's slot, else the cores shared among make's jobs, else every core."""
+    return apply_threads(process_threads(threads))
 
 
 def choose_member_path(cfg: TrainConfig, device: torch.device) -> str:
@@ -395,16 +388,19 @@ def train_steering(
     warm: list[dict[str, torch.Tensor]] | None,
     path: str,
     device: torch.device,
+    only: int | None = None,
 ) -> tuple[dict[str, torch.Tensor], list[History]]:
     """The steering members by ``path``: one stacked network of all of them ('batched'), or
-    one member after another ('sequential'); -> their stacked state and histories."""
-    if path == "batched":
+    one member after another ('sequential'); ``only``: member ``only`` alone, exactly as the
+    sequential path trains it (the plan's per-member tasks); -> their stacked state and
+    histories."""
+    if path == "batched" and only is None:
         net, rngs = init_net(seed, STEER_STREAM, range(cfg.members), cfg, device, warm)
         desc = f"{cfg.members} members (batched)"
         hists = fit(net, reader, rows, val_rows, cfg, rngs, cfg.epochs, desc=desc)
         return net.stacked_state(), hists
     states, hists = [], []
-    for m in range(cfg.members):
+    for m in range(cfg.members) if only is None else (only,):
         member_warm = None if warm is None else [warm[m]]
         net, rngs = init_net(seed, STEER_STREAM, [m], cfg, device, member_warm)
         desc = f"member {m + 1}/{cfg.members}"
@@ -462,62 +458,192 @@ def train_novice(
     tau: float = 0.8,
     init: Checkpoint | None = None,
     config: dict[str, Any] | None = None,
+    member: int | None = None,
 ) -> TrainResult:
-    """Train ``cfg.members`` steering networks (and the safety classifier if configured)."""
+    """Train ``cfg.members`` steering networks (and the safety classifier if configured).
+
+    ``member``: train only that member of the ``cfg.members`` ensemble, a checkpoint of kind
+    'member' that :func:`merge_members` stacks with its siblings into the very checkpoint
+    (same weights) one process training them all one after another would write."""
     device = resolve_device(cfg.device)
     threads = configure_threads(cfg.threads)
-    path = choose_member_path(cfg, device)
+    if member is not None:
+        _check_member(member, cfg)
+    path = "member" if member is not None else choose_member_path(cfg, device)
+    split = _split(data, cfg, seed)
+    rows = member_rows(split.train, data.parts, data.bootstrap_members, cfg.members)
+    warm = _init_members(init, cfg.members)
+    if warm and cfg.warm_epochs:
+        cfg = replace(cfg, epochs=cfg.warm_epochs)
+    reader = BatchReader(data.frames, data.labels, device)
+    what = (
+        f"member {member + 1} of {cfg.members}"
+        if member is not None
+        else f"{cfg.members} member(s)"
+    )
+    log.info(
+        "training %s on %d frames (%d val, split by %s), %s path on %s, %s threads",
+        what, len(split.train), len(split.val), split.by, path, device, threads,
+    )  # fmt: skip
+
+    t0 = time.perf_counter()
+    steer, hists = train_steering(reader, rows, split.val, cfg, seed, warm, path, device, member)
+    seconds = time.perf_counter() - t0
+    metrics: dict[str, Any] = {
+        "member_path": path,
+        "device": str(device),
+        **threads.record(),
+        "seconds": seconds,
+        "member_samples_per_second": sum(h.samples for h in hists) / max(seconds, 1e-9),
+        "split": _split_record(split),
+        "members": [asdict(h) for h in hists],
+    }
+    init_record = None if init is None else {"weights_sha256": init.card.get("weights_sha256")}
+    if member is not None:
+        ckpt = new_checkpoint(
+            steer, None, kind="member", seed=seed,
+            config=config if config is not None else {"train": asdict(cfg)},
+            dataset=_dataset_record(data), metrics=metrics, tau=tau, init=init_record,
+            member={"index": member, "of": cfg.members},
+        )  # fmt: skip
+        return TrainResult(ckpt, metrics)
+    return _finish(
+        data, split, reader, steer, metrics, cfg, seed, tau, init, init_record, config, device
+    )
+
+
+def merge_members(
+    data: TrainingSet,
+    parts: Sequence[Checkpoint],
+    cfg: TrainConfig,
+    seed: int = 0,
+    tau: float = 0.8,
+    init: Checkpoint | None = None,
+    config: dict[str, Any] | None = None,
+) -> TrainResult:
+    """The ensemble from its members' checkpoints (``train_novice(member=k)`` for every k):
+    their weights stacked in member order, the ensemble's metrics on ``data`` and, if
+    configured, the safety classifier trained on it, as ``train_novice`` would have done."""
+    device = resolve_device(cfg.device)
+    threads = configure_threads(cfg.threads)
+    cards = _check_parts(parts, data, cfg, seed)
+    order = sorted(range(len(parts)), key=lambda i: cards[i]["member"]["index"])
+    steer = {k: torch.cat([parts[i].steer[k] for i in order]) for k in PARAM_NAMES}
+    part_metrics = [cards[i]["metrics"] for i in order]
+    seconds = sum(float(m["seconds"]) for m in part_metrics)
+    samples = sum(h["samples"] for m in part_metrics for h in m["members"])
+    split = _split(data, cfg, seed)
+    if (
+        split.by != part_metrics[0]["split"]["by"]
+        or len(split.train) != part_metrics[0]["split"]["train"]
+    ):
+        raise DataError(f"{data.root}: the members were trained on another validation split")
+    metrics: dict[str, Any] = {
+        "member_path": "tasks",
+        "device": str(device),
+        **threads.record(),
+        "member_threads": [m.get("threads") for m in part_metrics],
+        "seconds": seconds,
+        "member_samples_per_second": samples / max(seconds, 1e-9),
+        "split": _split_record(split),
+        "members": [h for m in part_metrics for h in m["members"]],
+    }
+    reader = BatchReader(data.frames, data.labels, device)
+    init_record = cards[0].get("init")
+    return _finish(
+        data, split, reader, steer, metrics, cfg, seed, tau, init, init_record, config, device
+    )
+
+
+def _finish(
+    data: TrainingSet,
+    split: Split,
+    reader: BatchReader,
+    steer: dict[str, torch.Tensor],
+    metrics: dict[str, Any],
+    cfg: TrainConfig,
+    seed: int,
+    tau: float,
+    init: Checkpoint | None,
+    init_record: dict[str, Any] | None,
+    config: dict[str, Any] | None,
+    device: torch.device,
+) -> TrainResult:
+    """The ensemble's train/val MSE, the optional safety classifier, and the checkpoint."""
+    ensemble = StackedNet.from_stacked(steer).to(device)
+    mean = torch.tanh(predict_raw(ensemble, reader, np.arange(len(data)))).mean(0).cpu()
+    sq_err = (mean - reader.targets) ** 2
+    metrics["ensemble_train_mse"] = float(sq_err[split.train].mean())
+    metrics["ensemble_val_mse"] = float(sq_err[split.val].mean()) if len(split.val) else None
+    safety = None
+    if cfg.safety_head:
+        safety, metrics["safety"] = train_safety(data, split, sq_err, cfg, seed, tau, init, device)
+    ckpt = new_checkpoint(
+        steer, safety, kind="trained", seed=seed,
+        config=config if config is not None else {"train": asdict(cfg)},
+        dataset=_dataset_record(data), metrics=metrics, tau=tau, init=init_record,
+    )  # fmt: skip
+    return TrainResult(ckpt, metrics)
+
+
+def _split(data: TrainingSet, cfg: TrainConfig, seed: int) -> Split:
     split: Split = split_by_blocks(
         data.track_ids, data.steps, data.row_iterations, cfg.val_fraction, seed,
         cfg.val_block_steps,
     )  # fmt: skip
     if len(split.train) == 0:
         raise DataError(f"{data.root}: no training frames left after the validation split")
-    rows = member_rows(split.train, data.parts, data.bootstrap_members, cfg.members)
-    warm = _init_members(init, cfg.members)
-    if warm and cfg.warm_epochs:
-        cfg = replace(cfg, epochs=cfg.warm_epochs)
-    reader = BatchReader(data.frames, data.labels, device)
-    log.info(
-        "training %d member(s) on %d frames (%d val, split by %s), %s path on %s, %d threads",
-        cfg.members, len(split.train), len(split.val), split.by, path, device, threads,
-    )  # fmt: skip
+    return split
 
-    t0 = time.perf_counter()
-    steer, hists = train_steering(reader, rows, split.val, cfg, seed, warm, path, device)
-    seconds = time.perf_counter() - t0
-    ensemble = StackedNet.from_stacked(steer).to(device)
-    mean = torch.tanh(predict_raw(ensemble, reader, np.arange(len(data)))).mean(0).cpu()
-    sq_err = (mean - reader.targets) ** 2
-    metrics: dict[str, Any] = {
-        "member_path": path,
-        "device": str(device),
-        "threads": threads,
-        "seconds": seconds,
-        "member_samples_per_second": sum(h.samples for h in hists) / max(seconds, 1e-9),
-        "split": {
-            "by": split.by,
-            "train": len(split.train),
-            "val": len(split.val),
-            "val_groups": list(split.val_groups),
-        },
-        "members": [asdict(h) for h in hists],
-        "ensemble_train_mse": float(sq_err[split.train].mean()),
-        "ensemble_val_mse": float(sq_err[split.val].mean()) if len(split.val) else None,
+
+def _split_record(split: Split) -> dict[str, Any]:
+    return {
+        "by": split.by,
+        "train": len(split.train),
+        "val": len(split.val),
+        "val_groups": list(split.val_groups),
     }
-    safety = None
-    if cfg.safety_head:
-        safety, metrics["safety"] = train_safety(data, split, sq_err, cfg, seed, tau, init, device)
-    dataset = {
+
+
+def _dataset_record(data: TrainingSet) -> dict[str, Any]:
+    return {
         "path": str(data.root),
         "fingerprint": data.fingerprint,
         "n": len(data),
         "version": data.info.get("version"),
     }
-    ckpt = new_checkpoint(
-        steer, safety, kind="trained", seed=seed,
-        config=config if config is not None else {"train": asdict(cfg)},
-        dataset=dataset, metrics=metrics, tau=tau,
-        init=None if init is None else {"weights_sha256": init.card.get("weights_sha256")},
-    )  # fmt: skip
-    return TrainResult(ckpt, metrics)
+
+
+def _check_member(member: int, cfg: TrainConfig) -> None:
+    if cfg.members < 2:
+        raise DataError(f"--member {member}: one member of an ensemble needs --members >= 2")
+    if not 0 <= member < cfg.members:
+        raise DataError(
+            f"--member {member}: must be in 0..{cfg.members - 1} (--members {cfg.members})"
+        )
+    if cfg.safety_head:
+        raise DataError("--member: the safety head is trained when the members are merged")
+
+
+def _check_parts(
+    parts: Sequence[Checkpoint], data: TrainingSet, cfg: TrainConfig, seed: int
+) -> list[dict[str, Any]]:
+    """Every member 0..M-1 once, each trained on ``data`` with the same seed and start."""
+    cards = [p.card for p in parts]
+    for card in cards:
+        if card.get("kind") != "member" or not isinstance(card.get("member"), dict):
+            raise CheckpointError(f"merge: a {card.get('kind')!r} checkpoint is not one member")
+    got = sorted(int(c["member"]["index"]) for c in cards)
+    if got != list(range(cfg.members)) or any(c["member"]["of"] != cfg.members for c in cards):
+        raise CheckpointError(
+            f"merge: expected members 0..{cfg.members - 1} of {cfg.members} once each, got {got}"
+        )
+    for card in cards:
+        k = card["member"]["index"]
+        if (card.get("dataset") or {}).get("fingerprint") != data.fingerprint:
+            raise CheckpointError(f"merge: member {k} was trained on another training set")
+        if card.get("seed") != seed:
+            raise CheckpointError(f"merge: member {k} has seed {card.get('seed')}, not {seed}")
+        if card.get("init") != cards[0].get("init"):
+            raise CheckpointError(f"merge: member {k} was warm-started from another checkpoint")
+    return cards
