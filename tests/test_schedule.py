@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import csv
 import re
 import shlex
 import sys
@@ -9,10 +10,11 @@ import sys
 import pytest
 
 from rgdagger.config import load_config
+from rgdagger.experiment import timed
 from rgdagger.experiment.__main__ import Measured, main, seed_stand_ins
 from rgdagger.experiment.makefile import recipe, render_makefile
 from rgdagger.experiment.plan import Node, Plan, plan
-from rgdagger.experiment.ray_executor import RayRun, Timing, write_timings
+from rgdagger.experiment.ray_executor import RayRun
 from rgdagger.experiment.schedule import (
     Costs,
     Tally,
@@ -23,6 +25,7 @@ from rgdagger.experiment.schedule import (
     stale,
     time_left,
 )
+from rgdagger.experiment.timings import Timing, write_timings
 
 
 def quick_plan() -> Plan:
@@ -41,7 +44,11 @@ def parse_makefile(text: str) -> dict[str, tuple[list[str], list[str]]]:
         if not lines[i + 2].startswith("\t"):
             continue  # an alias: no recipe
         words = shlex.split(lines[i + 2].strip().replace("$$", "$"))
-        rules[m.group(1)] = (m.group(2).split(), words[words.index("$(PY)") + 1 :])
+        words = words[words.index("$(PY)") + 1 :]
+        timed = ["-m", "rgdagger.experiment.timed", "--timings"]
+        assert words[:3] == timed, "every recipe runs through the timing wrapper"
+        assert words[words.index("--output") + 1] == m.group(1)
+        rules[m.group(1)] = (m.group(2).split(), words[words.index("--") + 1 :])
     return rules
 
 
@@ -68,15 +75,52 @@ def test_a_dollar_or_a_space_in_a_path_survives_make_and_the_shell():
 def test_threads_are_pinned_for_every_node_by_the_plan():
     p = quick_plan()
     kinds = {n.kind: n.threads for n in p.nodes}
-    assert kinds == {"drive": 1, "test": 1, "data": 1, "train": 1, "report": 1, "replay": 1}
-    assert "OMP_NUM_THREADS=1 MKL_NUM_THREADS=1 $(PY) -m rgdagger.collect" in render_makefile(p)
-    ensemble = [n for n in p.nodes if n.kind == "train" and "/ensemble/" in n.output]
-    assert ensemble and all(n.members == 3 for n in ensemble)  # quick.toml: 3 members
+    assert kinds == {"drive": 1, "test": 1, "data": 1, "train": 1, "merge": 1, "report": 1,
+                     "replay": 1}  # fmt: skip
+    assert "OMP_NUM_THREADS=1 MKL_NUM_THREADS=1 $(PY) -m rgdagger.experiment.timed" in (
+        render_makefile(p)
+    )
     # train.threads = 0 (one per core): the training is left to torch's default, unpinned,
     # and a scheduler still reserves one CPU for it
     cfg = load_config("configs/quick.toml", ["train.threads=0"])
     train = next(n for n in plan(cfg, "configs/quick.toml").nodes if n.kind == "train")
     assert train.threads == 0 and train.cpus == 1 and not recipe(train).startswith("OMP")
+
+
+def test_an_ensemble_trains_as_one_task_per_member_then_a_merge():
+    p = quick_plan()  # quick.toml: 3 members
+    root = f"{p.run_dir}/seed_0/ensemble/iter_01"
+    made = p.producers()
+    merge = made[f"{root}/novice.safetensors"]
+    parts = [f"{root}/novice.members/m{k:02d}.safetensors" for k in range(3)]
+    assert merge.kind == "merge" and merge.inputs[-3:] == tuple(parts)
+    assert merge.args[merge.args.index("--merge") + 1 : merge.args.index("--out")] == tuple(parts)
+    prev = f"{p.run_dir}/seed_0/ensemble/iter_00"  # not a folder: the base model
+    for k, part in enumerate(parts):
+        n = made[part]
+        assert n.kind == "train" and n.members == 1 and n.folder == f"{root}/novice.members"
+        assert n.args[n.args.index("--member") + 1] == str(k)
+        assert n.inputs == merge.inputs[:-3]  # the set, the stamp, the warm start
+        assert "--warm-start" in n.args and not prev.endswith(n.output)
+    base_parts = [o for o in made if "/base/novice_ensemble.members/" in o]
+    assert len(base_parts) == 6  # two seeds x three members
+    assert not any(".members/" in o for o in made if "/rg/" in o or "/bc/" in o)  # one network
+    cfg = load_config("configs/quick.toml", ["experiment.member_tasks=false"])
+    whole = plan(cfg, "configs/quick.toml").producers()[
+        f"{p.run_dir}/seed_0/ensemble/iter_01/novice.safetensors"
+    ]
+    assert whole.kind == "train" and whole.members == 3 and "--member" not in whole.args
+
+
+def test_the_timing_wrapper_records_a_node_and_keeps_the_exit_status(tmp_path):
+    csv_path = tmp_path / "run" / "timings.csv"
+    ok = ["--timings", str(csv_path), "--kind", "train", "--output", "run/x", "--members", "3"]
+    assert timed.main([*ok, "--", "-c", "import time; time.sleep(0.2)"]) == 0
+    bad = ["--timings", str(csv_path), "--kind", "drive", "--output", "run/y"]
+    assert timed.main([*bad, "--", "-c", "raise SystemExit(7)"]) == 7
+    rows = list(csv.DictReader(csv_path.open()))
+    assert [(r["output"], r["kind"], r["members"]) for r in rows] == [("run/x", "train", "3")]
+    assert 0.2 <= float(rows[0]["seconds"]) < 5
 
 
 def test_a_goal_needs_its_chain_and_nothing_else():
@@ -241,20 +285,42 @@ def test_plan_with_timings_prints_the_critical_path_and_run_lengths(tmp_path, ca
     goals = needed(p, ["experiment", "report"])  # the default goals: the replays left out
     assert len(goals) == len(p.nodes) - 7  # one replay per algorithm of quick.toml
     work = sum(2.0 if n.kind == "train" else 1.0 for n in goals)
-    # the longest chain: base drive, D0, pi_0 (1+1+2), two iterations of drive, data, train
-    # (2 x 4), the last test drive and the report (1+1): 14 s over 11 nodes
+    # the longest chain: base drive, D0, pi_0 (a member's task, then the merge: 1+1+2+1), two
+    # iterations of drive, data, member, merge (2 x 5), the last test drive and the report
+    # (1+1): 17 s over 14 nodes
     assert (
-        out[0] == f"nodes: {len(goals)}; work: {work:.0f} CPU-s; critical path: 14 s over 11 nodes"
+        out[0] == f"nodes: {len(goals)}; work: {work:.0f} CPU-s; critical path: 17 s over 14 nodes"
     )
-    assert out[1] == f"1 CPUs: {work:.0f} s ({14 / work:.2f} of the critical path)"
-    assert out[2] == "1000 CPUs: 14 s (1.00 of the critical path)"
-    # the same times for a plan with twice the ensemble (3 -> 6 members) and --scale train=3:
-    # the ensemble's trainings take 2 x 3 x 2 s = 12 s, so the chain is 1+1+12 + 2x14 + 2 = 44
-    argv += ["--set", "experiment.ensemble_members=6", "--scale", "train=3"]
+    assert out[1] == f"1 CPUs: {work:.0f} s ({17 / work:.2f} of the critical path)"
+    assert out[2] == "1000 CPUs: 17 s (1.00 of the critical path)"
+    # the same times for a plan with twice the ensemble (3 -> 6 members: the new members take
+    # member 0's time) and --scale train=3: a member's task takes 3 x 2 s = 6 s, so the chain
+    # is 1+1+6+1 + 2 x (1+1+6+1) + 2 = 29 (the one-network chain: 1+1+6 + 2 x 8 + 2 = 26)
+    more = [*argv, "--set", "experiment.ensemble_members=6", "--scale", "train=3"]
+    assert main(more) == 0
+    assert "critical path: 29 s over 14 nodes" in capsys.readouterr().out
+    assert main([*more, "--scale", "trian=3"]) == 2
+    assert "kind one of calib, drive, test, data, train, merge" in capsys.readouterr().err
+
+
+def test_plan_sizes_member_tasks_from_a_run_that_trained_the_ensemble_in_one_task(tmp_path, capsys):
+    cfg = load_config("configs/quick.toml", ["experiment.member_tasks=false"])
+    p = plan(cfg, "configs/quick.toml")
+    run = p.run_dir + "/"
+    rows = ["output,kind,seconds,started,host,members"]
+    rows += [f"{n.output.removeprefix(run)},{n.kind},{2.0 * n.members if n.kind == 'train' else 1},"
+             f"0,h,{n.members}" for n in p.nodes]  # fmt: skip
+    (tmp_path / "t.csv").write_text("\n".join(rows) + "\n")  # the ensemble: 3 x 2 s in one task
+    argv = ["plan", "--config", "configs/quick.toml", "--timings", str(tmp_path / "t.csv"),
+            "--cpus", "1000"]  # fmt: skip
     assert main(argv) == 0
-    assert "critical path: 44 s over 11 nodes" in capsys.readouterr().out
-    assert main([*argv, "--scale", "trian=3"]) == 2
-    assert "kind one of calib, drive, test, data, train" in capsys.readouterr().err
+    out = capsys.readouterr().out.splitlines()
+    # a member: 6 s / 3 members = 2 s; the merges were never measured: 3 s each (the guess).
+    # The chain: 1+1+2+3 + 2 x (1+1+2+3) + 2 = 23 s over 14 nodes. Five merges: the shared
+    # base ensemble, and two iterations each of ensemble and rg_doubt (an ensemble novice too)
+    assert "critical path: 23 s over 14 nodes" in out[0]
+    assert out[1] == "(5 merges not measured: 3 s each)"
+    assert out[2] == "1000 CPUs: 23 s (1.00 of the critical path)"
 
 
 class _FakeRay:

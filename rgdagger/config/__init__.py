@@ -44,6 +44,11 @@ class ExperimentConfig:
     algorithm (vanilla, ensemble, rg, safe, rg_doubt) also runs at each budget as a variant of
     its own, ``<algo>@<percent>`` (ensemble@10), its thresholds set before every iteration from
     the previous drive (see rules.target_rate)."""
+    member_tasks: bool = True
+    """Train an ensemble's members as separate tasks (one per member, then a merge), so the
+    executors run them in parallel: the same weights, bit for bit, as one process training
+    them one after another (the CPU path). false: one task trains every member (on a GPU the
+    batched path, all members in one network, is faster)."""
 
     def __post_init__(self) -> None:
         unknown = [a for a in self.algorithms if a not in ALGORITHMS]

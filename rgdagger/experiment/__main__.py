@@ -131,6 +131,28 @@ def seed_stand_ins(measured: dict[str, Measured], outputs: list[str]) -> dict[st
     return out
 
 
+MEMBER_PART = re.compile(r"^(.*)\.members/m\d+\.safetensors$")
+
+
+def member_stand_ins(measured: dict[str, Measured], outputs: list[str]) -> dict[str, Measured]:
+    """``measured`` plus, for one member's task (``X.members/mKK.safetensors``) not measured,
+    the time of its first sibling (a plan with more members than the measured run), else of
+    the whole ensemble's training ``X.safetensors`` measured before the members became tasks
+    (its members weight scales it down to one)."""
+    out = dict(measured)
+    for o in outputs:
+        part = MEMBER_PART.match(o)
+        if o in out or part is None:
+            continue
+        sibling = measured.get(f"{part.group(1)}.members/m00.safetensors")
+        whole = measured.get(f"{part.group(1)}.safetensors")
+        if sibling is not None:
+            out[o] = sibling
+        elif whole is not None and whole.kind == "train":
+            out[o] = whole
+    return out
+
+
 def parse_scales(items: list[str]) -> dict[str, float]:
     """``KIND=FACTOR`` pairs (``--scale train=6``)."""
     scales: dict[str, float] = {}
@@ -158,12 +180,17 @@ def _plan(args: argparse.Namespace) -> int:
     scales = parse_scales(args.scale)
     run = p.run_dir + "/"
     rel = {n.output: n.output.removeprefix(run) for n in nodes}
-    measured = seed_stand_ins(read_timings(args.timings), list(rel.values()))
-    missing = [o for o in rel.values() if o not in measured]
+    outputs = list(rel.values())
+    measured = member_stand_ins(seed_stand_ins(read_timings(args.timings), outputs), outputs)
+    guessed = [n for n in nodes if n.kind == "merge" and _kind(measured, rel[n.output]) != "merge"]
+    missing = [o for n in nodes if (o := rel[n.output]) not in measured and n not in guessed]
     if missing:
         raise ConfigError(f"{args.timings} has no time for {len(missing)} nodes, e.g. {missing[0]}")
     seconds = {}
     for n in nodes:
+        if n in guessed:  # an ensemble measured as one task: its merge was never timed
+            seconds[n.output] = DEFAULT_SECONDS["merge"] * scales.get("merge", 1.0)
+            continue
         m = measured[rel[n.output]]
         per_member = n.members / m.members if n.kind == "train" else 1.0
         seconds[n.output] = m.seconds * scales.get(n.kind, 1.0) * per_member
@@ -171,10 +198,17 @@ def _plan(args: argparse.Namespace) -> int:
     work = sum(seconds[n.output] * n.cpus for n in nodes)
     print(f"nodes: {len(nodes)}; work: {work:.0f} CPU-s; critical path: {length:.0f} s "
           f"over {len(path)} nodes")  # fmt: skip
+    if guessed:
+        print(f"({len(guessed)} merges not measured: {DEFAULT_SECONDS['merge']:.0f} s each)")
     for cpus in args.cpus:
         makespan, _ = list_schedule(nodes, seconds, cpus)
         print(f"{cpus} CPUs: {makespan:.0f} s ({length / makespan:.2f} of the critical path)")
     return 0
+
+
+def _kind(measured: dict[str, Measured], output: str) -> str | None:
+    m = measured.get(output)
+    return None if m is None else m.kind
 
 
 # --- run --------------------------------------------------------------------------------------

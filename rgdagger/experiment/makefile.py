@@ -30,10 +30,15 @@ def _make_word(word: str) -> str:
     return shlex.quote(word).replace("$", "$$")
 
 
-def recipe(node: Node) -> str:
-    """The node's command line as make runs it."""
+def recipe(node: Node, timings: str | None = None) -> str:
+    """The node's command line as make runs it; with ``timings``, through the wrapper that
+    adds the node's time to that timings.csv (``rgdagger.experiment.timed``)."""
     env = [f"{k}={v}" for k, v in thread_env(node).items()]
-    return " ".join([*env, PY, *map(_make_word, node.args)])
+    timed: tuple[str, ...] = ()
+    if timings is not None:
+        timed = ("-m", "rgdagger.experiment.timed", "--timings", timings, "--kind", node.kind,
+                 "--output", node.output, "--members", str(node.members), "--")  # fmt: skip
+    return " ".join([*env, PY, *map(_make_word, (*timed, *node.args))])
 
 
 def render_makefile(p: Plan) -> str:
@@ -45,7 +50,7 @@ def render_makefile(p: Plan) -> str:
     for n in p.nodes:
         lines.append(f"{n.output}: {' '.join(n.inputs)}")
         lines.append(f"\t@mkdir -p {_make_word(n.folder)}")
-        lines.append(f"\t{recipe(n)}")
+        lines.append(f"\t{recipe(n, f'{p.run_dir}/timings.csv')}")
         lines.append("")
     return "\n".join(lines)
 

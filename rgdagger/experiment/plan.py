@@ -10,7 +10,8 @@ across machines). Per seed, under ``runs/<config name>/seed_<s>/``:
     <algo>/iter_00/test.mcap     pi_0 on the held-out test track
     <algo>/iter_NN/drive.mcap    iteration NN, driven by pi_{NN-1} and the algorithm's rule
     <algo>/iter_NN/data/         D_NN = D0 ∪ D_1 ∪ ... ∪ D_NN (the algorithm's selection)
-    <algo>/iter_NN/novice.*      pi_NN trained on D_NN
+    <algo>/iter_NN/novice.*      pi_NN trained on D_NN (an ensemble: merged from its members,
+                                 novice.members/mKK.*, each trained by a task of its own)
     <algo>/iter_NN/test.mcap     pi_NN on the held-out test track
 
 Config sections are fingerprinted into ``stamps/*.json``, rewritten only when their content
@@ -28,7 +29,7 @@ from typing import Any, Literal
 from rgdagger.algorithms import ALGORITHMS, BASE, CALIBRATED, NoviceVariant, budget_variant
 from rgdagger.config import Config, config_dict
 
-NodeKind = Literal["calib", "drive", "test", "data", "train", "report", "replay"]
+NodeKind = Literal["calib", "drive", "test", "data", "train", "merge", "report", "replay"]
 QUIET = "--no-progress"
 """Every planned command runs without a progress bar."""
 STAMP_SECTIONS = {
@@ -261,17 +262,27 @@ class _Planner:
         self, seed: int, out: str, data_json: str, variant: NoviceVariant, init: str | None
     ) -> str:
         """A novice of ``variant`` trained on a set, warm-started from ``init`` when the
-        config says so."""
+        config says so. An ensemble (``experiment.member_tasks``): one task per member, each
+        on its own bootstrap draw, then a merge that stacks them into ``out`` (the members are
+        independent, so the executors run them side by side: the critical path of the thesis
+        protocol is the ensemble's chain)."""
         members = self.cfg.experiment.ensemble_members if variant == "ensemble" else 1
         flags = ("--members", str(members)) + (("--safety-head",) if variant == "safe" else ())
         warm = ("--warm-start", init) if init and self.cfg.train.warm_start else ()
         inputs = (data_json, self.stamps["train"]) + ((init,) if warm and init else ())
         data = str(Path(data_json).parent)
-        args = ("-m", "rgdagger.train", *self.common(seed), "--data", data, "--out", out,
-                *flags, *warm)  # fmt: skip
-        node = Node("train", out, inputs, args, str(Path(out).parent), self.cfg.train.threads,
-                    members)  # fmt: skip
-        return self.add(node)
+        args = ("-m", "rgdagger.train", *self.common(seed), "--data", data, *flags, *warm)
+        folder, threads = str(Path(out).parent), self.cfg.train.threads
+        if members == 1 or not self.cfg.experiment.member_tasks:
+            return self.add(Node("train", out, inputs, (*args, "--out", out), folder, threads,
+                                 members))  # fmt: skip
+        stem = out.removesuffix(".safetensors")
+        parts = [f"{stem}.members/m{k:02d}.safetensors" for k in range(members)]
+        for k, part in enumerate(parts):
+            member = (*args, "--member", str(k), "--out", part)
+            self.add(Node("train", part, inputs, member, str(Path(part).parent), threads))
+        merge = (*args, "--merge", *parts, "--out", out)
+        return self.add(Node("merge", out, (*inputs, *parts), merge, folder, threads))
 
     # --- paths and the shared flags -------------------------------------------------------------
     def base_dir(self, seed: int) -> str:

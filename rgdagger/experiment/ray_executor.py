@@ -12,8 +12,6 @@ folder at the same path (a shared filesystem; see the README).
 from __future__ import annotations
 
 import contextlib
-import csv
-import io
 import logging
 import os
 import signal
@@ -26,7 +24,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from rgdagger.atomic import atomic_write
 from rgdagger.errors import RgDaggerError
 from rgdagger.experiment.makefile import thread_env
 from rgdagger.experiment.plan import Node
@@ -38,6 +35,7 @@ from rgdagger.experiment.schedule import (
     time_left,
     upstream,
 )
+from rgdagger.experiment.timings import Timing, write_timings
 
 TASK_ENV = {"RERUN_ANALYTICS": "off", "PYTHONHASHSEED": "0", "RAY_USAGE_STATS_ENABLED": "0"}
 """What experiment.mk exports to every command, plus Ray's usage statistics off."""
@@ -79,19 +77,6 @@ def run_node_command(args: Sequence[str], cwd: str, env: dict[str, str], folder:
         "host": socket.gethostname(),
         "stderr": proc.stderr[-STDERR_TAIL:],
     }
-
-
-@dataclass
-class Timing:
-    """One finished task, as timings.csv records it."""
-
-    output: str
-    kind: str
-    seconds: float
-    start: float
-    host: str
-    members: int = 1
-    """Networks the node trained or ran: what scales a training's time to another size."""
 
 
 @dataclass
@@ -171,30 +156,6 @@ class RayRun:
         busy = {n.output for n, _ in self.running.values()} | self.ended
         left = [n for n in self.nodes if n.output not in busy]
         return time_left(left, self.costs, int(self.cpus()), running_left)
-
-
-TIMING_FIELDS = ("output", "kind", "seconds", "started", "host", "members")
-
-
-def write_timings(path: Path, timings: Sequence[Timing]) -> None:
-    """timings.csv: one row per node, the latest run of each (this run's rows replace those of
-    earlier runs; the rest are kept, so a resumed run still has every node's time)."""
-    if not timings:
-        return
-    rows: dict[str, dict[str, str]] = {}
-    if path.exists():
-        with open(path, newline="") as fh:
-            rows = {r["output"]: r for r in csv.DictReader(fh) if "output" in r}
-    for t in timings:
-        rows[t.output] = {"output": t.output, "kind": t.kind, "seconds": f"{t.seconds:.3f}",
-                          "started": f"{t.start:.3f}", "host": t.host,
-                          "members": str(t.members)}  # fmt: skip
-    buf = io.StringIO()
-    w = csv.DictWriter(buf, TIMING_FIELDS, lineterminator="\n", extrasaction="ignore")
-    w.writeheader()
-    w.writerows(sorted(rows.values(), key=lambda r: float(r.get("started") or 0)))
-    with atomic_write(path) as tmp:
-        tmp.write_text(buf.getvalue())
 
 
 @contextlib.contextmanager

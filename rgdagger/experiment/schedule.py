@@ -18,8 +18,8 @@ from dataclasses import dataclass, field
 from rgdagger.experiment.plan import Node, NodeKind, Plan
 
 DEFAULT_SECONDS: dict[NodeKind, float] = {
-    "calib": 5.0, "drive": 10.0, "test": 10.0, "data": 5.0, "train": 20.0, "report": 5.0,
-    "replay": 10.0,
+    "calib": 5.0, "drive": 10.0, "test": 10.0, "data": 5.0, "train": 20.0, "merge": 3.0,
+    "report": 5.0, "replay": 10.0,
 }  # fmt: skip
 """A guess per kind before anything was measured (a train node: per member)."""
 

@@ -1,0 +1,49 @@
+"""``python -m rgdagger.experiment.timed --timings F --kind K --output O -- ARGS``: run one
+planned node's command (``python ARGS``, this interpreter) and add its time to timings.csv.
+
+Make's recipes run through it, so a make run keeps the same ``timings.csv`` as a Ray run (for
+``rgdagger-experiment plan --timings``). It stays out of the command's way: the exit status is
+the command's, a failed command records nothing, and SIGTERM/SIGINT reach the command.
+"""
+
+from __future__ import annotations
+
+import argparse
+import signal
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+
+from rgdagger.experiment.timings import Timing, write_timings
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m rgdagger.experiment.timed")
+    p.add_argument("--timings", type=Path, required=True, metavar="CSV")
+    p.add_argument("--kind", required=True)
+    p.add_argument("--output", required=True, help="the node's output (the row's key)")
+    p.add_argument("--members", type=int, default=1)
+    p.add_argument("command", nargs=argparse.REMAINDER, help="-- then the interpreter's args")
+    args = p.parse_args(argv)
+    command = args.command[1:] if args.command[:1] == ["--"] else args.command
+    if not command:
+        p.error("no command after --")
+    started, t0 = time.time(), time.perf_counter()
+    proc = subprocess.Popen([sys.executable, *command])
+    for sig in (signal.SIGTERM, signal.SIGINT, signal.SIGHUP):
+        signal.signal(sig, lambda s, _f: proc.send_signal(s))
+    rc = proc.wait()
+    if rc == 0:
+        seconds = time.perf_counter() - t0
+        host = socket.gethostname()
+        write_timings(
+            args.timings, [Timing(args.output, args.kind, seconds, started, host, args.members)]
+        )
+    return rc
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
