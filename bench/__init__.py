@@ -6,8 +6,10 @@ import statistics
 import time
 from collections.abc import Callable
 
-COLUMNS = ("bench", "metric", "value", "unit", "ratio", "bound")
-"""The fields of a benchmark row, in table order."""
+COLUMNS = ("bench", "metric", "value", "unit", "ratio", "bound", "threads")
+"""The fields of a benchmark row, in table order (``threads``: the process's intra-op
+threads, torch's and OpenCV's, that ``python -m bench`` pinned; a figure is reproducible only
+with the same setting)."""
 
 
 def _fmt(value: object) -> str:

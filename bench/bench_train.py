@@ -166,7 +166,7 @@ def ensemble_rates(
 
 
 def main(quick: bool = False) -> list[dict]:
-    threads = configure_threads(0)
+    threads = configure_threads(0).count  # python -m bench pins it (OMP_NUM_THREADS)
     device = resolve_device("auto")
     repeats = 3 if quick else 5
     rows: list[dict] = []

@@ -32,6 +32,7 @@ from rgdagger.datasets.log import LogWriter
 from rgdagger.datasets.records import DriveEvent, RunMetadata, TrackInfo
 from rgdagger.datasets.track import Track
 from rgdagger.errors import CheckpointError, ConfigError
+from rgdagger.threads import apply_threads, process_threads
 
 DriveKind = Literal["train", "test"]
 
@@ -175,6 +176,7 @@ def run_drive(
     if rule_wrapper is not None:
         rule = rule_wrapper(rule)
     novice = _load_novice(job.novice)
+    threads = apply_threads(process_threads())  # after the novice: torch is loaded by then
     if novice is not None:
         members = int(getattr(novice, "members", 1))
         check_novice(
@@ -196,6 +198,7 @@ def run_drive(
         config=config_dict(cfg),
         tracks=tuple(TrackInfo.of(t) for t, _ in tracks),
         kind=job.kind,
+        threads=str(threads),
     )
     total = sum(max(1, round(sec / cfg.sim.dt)) for _, sec in tracks)
     bar = _progress(total, f"{job.kind} {job.logged_algorithm} iter {job.iteration}", progress)

@@ -235,6 +235,9 @@ class RunMetadata:
     schema_version: str = SCHEMA_VERSION
     """Log schema version, MAJOR.MINOR."""
     created_unix: float = 0.0
+    threads: str = ""
+    """The drive's intra-op threads and the step of the thread rule that chose them
+    (``1 (make -j2)``; see rgdagger.threads): what a timing read from the log ran with."""
     """Wall clock when the file was opened, s since the epoch (set by the writer)."""
 
     def to_mcap(self) -> dict[str, str]:
@@ -253,6 +256,7 @@ class RunMetadata:
             ),
             "novice_sha256": self.novice_sha256,
             "created_unix": repr(float(self.created_unix)),
+            "threads": self.threads,
         }
 
     @classmethod
@@ -273,6 +277,7 @@ class RunMetadata:
                 tool_version=data.get("tool_version", ""),
                 schema_version=data["schema_version"],
                 created_unix=float(data.get("created_unix", "0")),
+                threads=data.get("threads", ""),
             )
         except KeyError as exc:
             raise LogError(f"{where}: metadata record '{METADATA_NAME}' lacks {exc}") from None

@@ -16,6 +16,7 @@ from rgdagger.collect.session import (
 from rgdagger.config import load_config
 from rgdagger.datasets.log import LogReader
 from rgdagger.errors import ConfigError
+from rgdagger.threads import process_threads
 
 TINY = ["tracks.train_tracks=2", "tracks.train_seconds=6", "tracks.base_seconds=8",
         "tracks.test_seconds=6"]  # fmt: skip
@@ -66,6 +67,7 @@ def test_collection_writes_a_valid_log_whose_counts_match(tmp_path, tiny_cfg, en
     assert steps.height == summary.steps == 2 * 30
     meta = reader.metadata
     assert (meta.algorithm, meta.iteration, meta.seed) == ("ensemble", 1, 0)
+    assert meta.threads == str(process_threads())  # the thread rule's answer, recorded
     assert reader.novice_checkpoint() is not None
     dt = tiny_cfg.sim.dt
     # t_full / t_limited from the log equal the rule's own counts
