@@ -28,8 +28,8 @@ from rgdagger.experiment.schedule import (
 from rgdagger.experiment.timings import Timing, write_timings
 
 
-def quick_plan() -> Plan:
-    cfg = load_config("configs/quick.toml", ["experiment.seeds=[0, 1]"])
+def quick_plan(*overrides: str) -> Plan:
+    cfg = load_config("configs/quick.toml", ["experiment.seeds=[0, 1]", *overrides])
     return plan(cfg, "configs/quick.toml")
 
 
@@ -73,7 +73,7 @@ def test_a_dollar_or_a_space_in_a_path_survives_make_and_the_shell():
 
 
 def test_threads_are_pinned_for_every_node_by_the_plan():
-    p = quick_plan()
+    p = quick_plan("experiment.member_tasks=true")
     kinds = {n.kind: n.threads for n in p.nodes}
     assert kinds == {"drive": 1, "test": 1, "data": 1, "train": 1, "merge": 1, "report": 1,
                      "replay": 1}  # fmt: skip
@@ -88,7 +88,7 @@ def test_threads_are_pinned_for_every_node_by_the_plan():
 
 
 def test_an_ensemble_trains_as_one_task_per_member_then_a_merge():
-    p = quick_plan()  # quick.toml: 3 members
+    p = quick_plan("experiment.member_tasks=true")  # quick.toml: 3 members
     root = f"{p.run_dir}/seed_0/ensemble/iter_01"
     made = p.producers()
     merge = made[f"{root}/novice.safetensors"]
@@ -105,7 +105,7 @@ def test_an_ensemble_trains_as_one_task_per_member_then_a_merge():
     base_parts = [o for o in made if "/base/novice_ensemble.members/" in o]
     assert len(base_parts) == 6  # two seeds x three members
     assert not any(".members/" in o for o in made if "/rg/" in o or "/bc/" in o)  # one network
-    cfg = load_config("configs/quick.toml", ["experiment.member_tasks=false"])
+    cfg = load_config("configs/quick.toml")  # quick.toml: member_tasks = false
     whole = plan(cfg, "configs/quick.toml").producers()[
         f"{p.run_dir}/seed_0/ensemble/iter_01/novice.safetensors"
     ]
@@ -271,7 +271,9 @@ def test_run_refuses_bad_options_with_one_line(argv, message, capsys):
 
 
 def test_plan_with_timings_prints_the_critical_path_and_run_lengths(tmp_path, capsys):
-    cfg = load_config("configs/quick.toml", ["experiment.seeds=[0, 1]"])
+    cfg = load_config(
+        "configs/quick.toml", ["experiment.seeds=[0, 1]", "experiment.member_tasks=true"]
+    )
     p = plan(cfg, "configs/quick.toml")
     run = p.run_dir + "/"
     rows = ["output,kind,seconds,started,host,members"]
@@ -279,7 +281,7 @@ def test_plan_with_timings_prints_the_critical_path_and_run_lengths(tmp_path, ca
              f"{n.members}" for n in p.nodes if "/seed_1/" not in n.output]  # fmt: skip
     (tmp_path / "t.csv").write_text("\n".join(rows) + "\n")  # seed 1 takes seed 0's times
     argv = ["plan", "--config", "configs/quick.toml", "--set", "experiment.seeds=[0, 1]",
-            "--timings", str(tmp_path / "t.csv"), "--cpus", "1", "1000"]  # fmt: skip
+            "--set", "experiment.member_tasks=true", "--timings", str(tmp_path / "t.csv"), "--cpus", "1", "1000"]  # fmt: skip
     assert main(argv) == 0
     out = capsys.readouterr().out.splitlines()
     goals = needed(p, ["experiment", "report"])  # the default goals: the replays left out
@@ -311,8 +313,8 @@ def test_plan_sizes_member_tasks_from_a_run_that_trained_the_ensemble_in_one_tas
     rows += [f"{n.output.removeprefix(run)},{n.kind},{2.0 * n.members if n.kind == 'train' else 1},"
              f"0,h,{n.members}" for n in p.nodes]  # fmt: skip
     (tmp_path / "t.csv").write_text("\n".join(rows) + "\n")  # the ensemble: 3 x 2 s in one task
-    argv = ["plan", "--config", "configs/quick.toml", "--timings", str(tmp_path / "t.csv"),
-            "--cpus", "1000"]  # fmt: skip
+    argv = ["plan", "--config", "configs/quick.toml", "--set", "experiment.member_tasks=true",
+            "--timings", str(tmp_path / "t.csv"), "--cpus", "1000"]  # fmt: skip
     assert main(argv) == 0
     out = capsys.readouterr().out.splitlines()
     # a member: 6 s / 3 members = 2 s; the merges were never measured: 3 s each (the guess).
