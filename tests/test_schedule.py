@@ -12,7 +12,7 @@ import pytest
 from rgdagger.config import load_config
 from rgdagger.experiment import timed
 from rgdagger.experiment.__main__ import Measured, main, seed_stand_ins
-from rgdagger.experiment.makefile import recipe, render_makefile
+from rgdagger.experiment.makefile import recipe, render_makefile, thread_env
 from rgdagger.experiment.plan import Node, Plan, plan
 from rgdagger.experiment.ray_executor import RayRun
 from rgdagger.experiment.schedule import (
@@ -85,6 +85,8 @@ def test_threads_are_pinned_for_every_node_by_the_plan():
     cfg = load_config("configs/quick.toml", ["train.threads=0"])
     train = next(n for n in plan(cfg, "configs/quick.toml").nodes if n.kind == "train")
     assert train.threads == 0 and train.cpus == 1 and not recipe(train).startswith("OMP")
+    assert thread_env(train) == {}  # make: the process divides the cores by make's -jN
+    assert thread_env(train, reserved=True) == {"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
 
 
 def test_an_ensemble_trains_as_one_task_per_member_then_a_merge():
@@ -281,7 +283,8 @@ def test_plan_with_timings_prints_the_critical_path_and_run_lengths(tmp_path, ca
              f"{n.members}" for n in p.nodes if "/seed_1/" not in n.output]  # fmt: skip
     (tmp_path / "t.csv").write_text("\n".join(rows) + "\n")  # seed 1 takes seed 0's times
     argv = ["plan", "--config", "configs/quick.toml", "--set", "experiment.seeds=[0, 1]",
-            "--set", "experiment.member_tasks=true", "--timings", str(tmp_path / "t.csv"), "--cpus", "1", "1000"]  # fmt: skip
+            "--set", "experiment.member_tasks=true", "--timings", str(tmp_path / "t.csv"),
+            "--cpus", "1", "1000"]  # fmt: skip
     assert main(argv) == 0
     out = capsys.readouterr().out.splitlines()
     goals = needed(p, ["experiment", "report"])  # the default goals: the replays left out

@@ -224,7 +224,7 @@ def _drive(
     (or, after a failure, until the running ones have finished)."""
     while run.ready or run.running:
         while (node := run.next_ready()) is not None:
-            env = {**TASK_ENV, **thread_env(node)}
+            env = {**TASK_ENV, **thread_env(node, reserved=True)}
             opts = {**run.options(node), "max_retries": retries, "retry_exceptions": False}
             run.started(task.options(**opts).remote(node.args, cwd, env, node.folder), node)
         if not run.running:
