@@ -35,7 +35,8 @@ class TrainConfig:
     device: str = "auto"
     """'auto' (GPU when present), 'cpu' or 'cuda'."""
     threads: int = 0
-    """CPU threads for torch; 0 = one per core."""
+    """CPU threads for torch; 0: the thread rule (rgdagger.threads): the executor's slot
+    (OMP_NUM_THREADS), else the cores shared among make's -jN jobs, else one per core."""
     channels_last: bool = True
     """channels_last memory layout for the convolutions (never slower here on CPU; 1.0-1.36x)."""
     val_block_steps: int = 100
