@@ -1,20 +1,27 @@
 """The TCP bridge's cost: control steps per second through the socket vs in-process.
 
-    .venv/bin/python -m bench.bench_bridge [--quick]
+    .venv/bin/python -m bench.bench_bridge [--quick] [--logged]   # --logged: the logged rows only
 
 The same drive (the expert alone, no log, no novice) runs with the built-in simulator
 in-process and with the reference client over 127.0.0.1 (client and server threads of one
 process, in lock-step, so the GIL is no handicap), once per frame encoding on the wire, at
 the network's 66x200 and the thesis's 480x640. The ratio is bridge steps/s over in-process
 steps/s of the same camera size (1.0: the bridge costs nothing); real time needs 5 steps/s.
+
+The logged rows drive the same way with JPEG frames on the wire and a JPEG log: with the
+simulator's bytes passed through to the log (``World.encoded_frame()``: no decode, no
+re-encode) against the old path (decode the frame, re-encode it for the log), and against
+the same drive without a log (the logging overhead). Runs alternate; values are medians.
 """
 
 from __future__ import annotations
 
 import statistics
 import sys
+import tempfile
 import threading
 import time
+from pathlib import Path
 
 import numpy as np
 
@@ -26,9 +33,10 @@ from rgdagger.collect.rollout import drive
 from rgdagger.collect.rules import make_rule
 from rgdagger.collect.session import iteration_tracks, sim_worlds
 from rgdagger.config import Config, load_config
+from rgdagger.datasets.log import LogWriter, RunMetadata, TrackInfo
 
 
-def _drive(cfg: Config, worlds, rule, expert) -> int:
+def _drive(cfg: Config, worlds, rule, expert, writer=None) -> int:
     summary = drive(
         worlds,
         dt=cfg.sim.dt,
@@ -38,6 +46,7 @@ def _drive(cfg: Config, worlds, rule, expert) -> int:
         iteration=0,
         rng=np.random.default_rng(0),
         expert_rng=np.random.default_rng(1),
+        writer=writer,
     )
     return summary.steps
 
@@ -68,6 +77,83 @@ def over_bridge(cfg: Config, frame_format: str) -> tuple[int, float]:
         return steps, time.perf_counter() - t0
 
 
+class _ReEncoded:
+    """A world as the loop saw it before pass-through: no ``encoded_frame``, so every
+    logged frame is decoded (``render``) and encoded again by the log writer."""
+
+    def __init__(self, world) -> None:
+        self._world = world
+        self.track = world.track
+
+    def reset(self):
+        return self._world.reset()
+
+    def render(self):
+        return self._world.render()
+
+    def network_input(self, frame):
+        return self._world.network_input(frame)
+
+    def step(self, steer):
+        return self._world.step(steer)
+
+    def expert_view(self):
+        return self._world.expert_view()
+
+
+LOGGED_MODES = ("pass-through", "decode+re-encode", "no log")
+
+
+def logged_bridge(cfg: Config, mode: str, folder: Path) -> tuple[int, float]:
+    """(steps, seconds) of the drive over the socket with JPEG frames, logged to a JPEG log
+    with the simulator's bytes (``pass-through``), with them decoded and re-encoded
+    (``decode+re-encode``, the path before pass-through), or not logged (``no log``)."""
+    tracks = iteration_tracks(cfg, 1)
+    client = ReferenceSimulator(cfg, frame_format="jpeg")
+    meta = RunMetadata(
+        "bc", 1, cfg.seed, cfg.sim.dt, tracks=tuple(TrackInfo.of(t) for t, _ in tracks)
+    )
+    with BridgeServer() as server:
+        t0 = time.perf_counter()
+        thread = threading.Thread(target=client.run, args=server.address, daemon=True)
+        thread.start()
+        conn = server.accept(30)
+        rule = conn.wrap_rule(make_rule("bc", cfg.rules))
+        worlds = conn.worlds(cfg, tracks)
+        if mode == "decode+re-encode":
+            worlds = (_ReEncoded(w) for w in worlds)
+        writer = None if mode == "no log" else LogWriter(folder / "drive.mcap", meta, cfg.log)
+        steps = _drive(cfg, worlds, rule, make_expert(cfg.expert, cfg.sim), writer)
+        if writer is not None:
+            writer.close()
+        conn.bye()
+        thread.join(30)
+        return steps, time.perf_counter() - t0
+
+
+def _logged_rows(cfg: Config, repeats: int, size: str) -> list[dict]:
+    """The logged rows: the modes run alternately, ``repeats`` times each; medians."""
+    rates: dict[str, list[float]] = {m: [] for m in LOGGED_MODES}
+    with tempfile.TemporaryDirectory() as tmp:
+        for _ in range(repeats):
+            for mode in LOGGED_MODES:
+                steps, seconds = logged_bridge(cfg, mode, Path(tmp))
+                rates[mode].append(steps / seconds)
+    med = {m: statistics.median(r) for m, r in rates.items()}
+    through, again, bare = med["pass-through"], med["decode+re-encode"], med["no log"]
+    return [
+        {"bench": "bridge", "metric": f"logged bridge steps/s, jpeg pass-through ({size})",
+         "value": through, "unit": "steps/s", "ratio": through / again,
+         "bound": "decode + re-encode (the path before), same run"},
+        {"bench": "bridge", "metric": f"logged bridge steps/s, jpeg decode+re-encode ({size})",
+         "value": again, "unit": "steps/s", "ratio": again / bare,
+         "bound": "the same drive without a log"},
+        {"bench": "bridge", "metric": f"logging overhead, jpeg pass-through ({size})",
+         "value": 1.0 / through - 1.0 / bare, "unit": "s/step", "ratio": through / bare,
+         "bound": "the same drive without a log"},
+    ]  # fmt: skip
+
+
 def _rate(fn, repeats: int) -> float:
     rates = []
     for _ in range(repeats):
@@ -76,7 +162,7 @@ def _rate(fn, repeats: int) -> float:
     return statistics.median(rates)
 
 
-def main(quick: bool = False) -> list[dict]:
+def main(quick: bool = False, logged_only: bool = False) -> list[dict]:
     repeats = 3 if quick else 5
     seconds = 30 if quick else 60
     sizes = [(66, 200)] if quick else [(66, 200), (480, 640)]
@@ -90,6 +176,9 @@ def main(quick: bool = False) -> list[dict]:
                 f"camera.width={w}",
             ]
         )
+        if logged_only:
+            rows += _logged_rows(cfg, repeats, f"{w}x{h}")
+            continue
         base = _rate(lambda cfg=cfg: in_process(cfg), repeats)
         rows.append(
             {"bench": "bridge", "metric": f"in-process steps/s ({w}x{h})", "value": base,
@@ -102,9 +191,10 @@ def main(quick: bool = False) -> list[dict]:
                  "value": rate, "unit": "steps/s", "ratio": rate / base,
                  "bound": "in-process, same size"}
             )  # fmt: skip
+        rows += _logged_rows(cfg, repeats, f"{w}x{h}")
     print(markdown(rows))
     return rows
 
 
 if __name__ == "__main__":
-    main(quick="--quick" in sys.argv[1:])
+    main(quick="--quick" in sys.argv[1:], logged_only="--logged" in sys.argv[1:])

@@ -2,7 +2,9 @@
 
 The loop is the only place where simulator, camera, novice, expert, rule and log meet:
 
-    frame = world.render()          what the novice sees (and the log keeps)
+    frame = world.render()          what the novice sees (and the log keeps; a world's own
+                                    JPEG, world.encoded_frame(), is logged as it is instead,
+                                    and decoded only when there is a novice to see it)
     novice = novice(frame)          mean, variance, P(unsafe)
     decision = rule(signals, novice, query_expert, rng)
     applied = expert if decision.expert_controls else novice
@@ -21,10 +23,11 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from rgdagger.collect.encoded_frames import EncodedFrameError, check_jpeg
 from rgdagger.collect.experts import Expert, ExpertView
 from rgdagger.collect.rule_types import Decision, Rule, RuleContext, SignalsLike
 from rgdagger.collect.vehicle import VehicleState
-from rgdagger.collect.world import World
+from rgdagger.collect.world import EncodedFrames, World
 from rgdagger.datasets.control import ExpertTime, control_switches, expert_time
 from rgdagger.datasets.imagecodec import FrameEncoder
 from rgdagger.datasets.log import DriveEvent, LogWriter, StepRecord
@@ -211,6 +214,14 @@ class _Loop:
         if observer is not None and writer is not None:
             cfg = writer.cfg
             encoder = FrameEncoder(cfg.image_format, cfg.jpeg_quality, cfg.png_compression)
+        # a world's own JPEG goes to a JPEG log as it is; pixels only when the novice needs them
+        jpeg_source = (
+            world
+            if writer is not None
+            and writer.cfg.image_format == "jpeg"
+            and isinstance(world, EncodedFrames)
+            else None
+        )
         if writer is not None:
             writer.begin_track(track, track_index, sim_offset)
         if observer is not None:
@@ -220,8 +231,14 @@ class _Loop:
         track_steps = track_falls = 0
         while True:
             sim_time = sim_offset + track_steps * dt
-            frame = world.render()
-            out = novice.predict(world.network_input(frame)) if novice is not None else None
+            jpeg = jpeg_source.encoded_frame() if jpeg_source is not None else None
+            frame = world.render() if jpeg is None or novice is not None else None
+            if jpeg is not None:
+                _check_world_jpeg(jpeg, frame, track.track_id, track_steps)
+            out = None
+            if novice is not None:
+                assert frame is not None  # rendered above: the novice needs pixels
+                out = novice.predict(world.network_input(frame))
             query_expert = _query_once(self.expert, world.expert_view())
             ctx = _rule_context(self.iteration, signals, out, expert_in_control)
             decision = rule.decide(ctx, query_expert, self.rng)
@@ -232,7 +249,11 @@ class _Loop:
                     track_index, track.track_id, self.step, track_steps, sim_time,
                     ctx, decision, applied, state, result.fall, self.clock(),
                 )  # fmt: skip
-                data = frame if encoder is None else encoder.encode(frame)
+                if jpeg is not None:
+                    data: np.ndarray | bytes = jpeg
+                else:
+                    assert frame is not None  # rendered: no JPEG of the world's this step
+                    data = frame if encoder is None else encoder.encode(frame)
                 if writer is not None:
                     _log_step(writer, record, data, dt)
                 if observer is not None:
@@ -256,6 +277,20 @@ class _Loop:
             observer.end_track(sim_end)
         summary.end_track(track.track_id, track_steps, track_falls, first_step)
         return sim_end
+
+
+def _check_world_jpeg(
+    data: bytes, frame: np.ndarray | None, track_id: str, track_step: int
+) -> None:
+    """A world's JPEG passes the cheap checks (and has the rendered frame's size when there is
+    one) before it is logged as it is; a ValueError naming the track and step if not."""
+    size = None if frame is None else (frame.shape[1], frame.shape[0])
+    try:
+        check_jpeg(data, *(size or (None, None)))
+    except EncodedFrameError as exc:
+        raise EncodedFrameError(
+            f"track {track_id} step {track_step}: the world's encoded_frame(): {exc}"
+        ) from None
 
 
 def _query_once(expert: Expert, view: ExpertView) -> Callable[[], float]:

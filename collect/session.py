@@ -7,6 +7,8 @@ drive the held-out test tracks with the novice alone (the expert only labels).
 
 from __future__ import annotations
 
+import dataclasses
+import math
 import time
 import zlib
 from collections.abc import Callable, Iterable, Iterator
@@ -25,12 +27,12 @@ from rgdagger.collect.rule_types import Rule
 from rgdagger.collect.rules import NoviceOnly, check_novice, make_rule
 from rgdagger.collect.themes import get_theme
 from rgdagger.collect.tracks import make_track
-from rgdagger.collect.world import SimWorld, World
+from rgdagger.collect.world import OwnTracks, SimWorld, World
 from rgdagger.config import Config, config_dict
 from rgdagger.config.datasets import LogConfig
 from rgdagger.datasets.log import LogWriter
 from rgdagger.datasets.records import DriveEvent, RunMetadata, TrackInfo
-from rgdagger.datasets.track import Track
+from rgdagger.datasets.track import Track, TrackKind
 from rgdagger.errors import CheckpointError, ConfigError
 
 DriveKind = Literal["train", "test"]
@@ -158,7 +160,10 @@ def run_drive(
     Hooks for the doors beyond the built-in simulator: ``expert`` replaces the configured
     one (a live human, a remote expert), ``pace`` is called once per step (real-time pacing),
     ``worlds`` builds the worlds to drive from the planned tracks (an outside simulator;
-    default: :class:`SimWorld`), ``rule_wrapper`` wraps the rule (e.g. a human's take-over key).
+    default: :class:`SimWorld`); a factory that offers roads of its own
+    (:class:`~rgdagger.collect.world.OwnTracks`, e.g. a simulator's map) is given those
+    instead, and they are what the log records (see :func:`drive_plan`); ``rule_wrapper``
+    wraps the rule (e.g. a human's take-over key).
     ``live`` watches the drive as it goes (``--rerun``); the log is written as without it.
     ``clock`` is the wall clock of the log's wall-time fields.
     """
@@ -186,7 +191,7 @@ def run_drive(
         )
     elif rule.needs_novice:
         check_novice(rule, has_novice=False, has_variance=False, has_p_unsafe=False)
-    tracks = held_out_tracks(cfg) if job.kind == "test" else iteration_tracks(cfg, job.iteration)
+    tracks = drive_plan(cfg, job, worlds)
     expert = expert if expert is not None else make_expert(cfg.expert, cfg.sim)
     meta = RunMetadata(
         algorithm=job.logged_algorithm,
@@ -236,6 +241,73 @@ def run_drive(
     if live is not None:
         live.end_drive(complete=True)
     return summary
+
+
+def track_kind(job: DriveJob) -> TrackKind:
+    """The kind of the roads ``job`` drives: test, base (iteration 0) or train."""
+    if job.kind == "test":
+        return "test"
+    return "base" if job.iteration == 0 else "train"
+
+
+def planned_seconds(cfg: Config, kind: TrackKind) -> float:
+    """The config's drive time of one track of ``kind``."""
+    t = cfg.tracks
+    return {"base": t.base_seconds, "train": t.train_seconds, "test": t.test_seconds}[kind]
+
+
+def drive_plan(
+    cfg: Config, job: DriveJob, worlds: WorldFactory | None = None
+) -> list[tuple[Track, float]]:
+    """(track, seconds) of what ``job`` drives: the world factory's own roads when it offers
+    them (:class:`~rgdagger.collect.world.OwnTracks`), else the toolkit's plan (the held-out
+    test tracks, or the iteration's). A world's road keeps its id, seed, geometry and theme;
+    it takes the drive's kind (the log's index tells test drives from training drives by
+    it), and a road without seconds of its own drives the config's time for that kind."""
+    if isinstance(worlds, OwnTracks):
+        kind = track_kind(job)
+        own = worlds.own_tracks(kind, planned_seconds(cfg, kind))
+        if own is not None:
+            return _checked_own_tracks(own, kind)
+    return held_out_tracks(cfg) if job.kind == "test" else iteration_tracks(cfg, job.iteration)
+
+
+def _checked_own_tracks(own, kind: TrackKind) -> list[tuple[Track, float]]:
+    plan = list(own)
+    if not plan:
+        raise ConfigError("the world offers its own tracks but the list is empty")
+    out = []
+    for i, item in enumerate(plan):
+        if not (isinstance(item, tuple) and len(item) == 2 and isinstance(item[0], Track)):
+            raise ConfigError(f"own track {i}: expected (Track, seconds), got {item!r}")
+        track, seconds = item
+        if isinstance(seconds, bool) or not isinstance(seconds, (int, float)):
+            raise ConfigError(f"own track {i} ({track.track_id}): seconds must be a number")
+        if not (math.isfinite(seconds) and seconds > 0):
+            raise ConfigError(
+                f"own track {i} ({track.track_id}): seconds must be positive, got {seconds!r}"
+            )
+        if track.kind != kind:
+            track = dataclasses.replace(track, kind=kind)
+        out.append((track, float(seconds)))
+    return out
+
+
+class OwnTrackSim:
+    """A world factory: the built-in simulator on roads of your own instead of planned ones
+    (``run_drive(cfg, job, out, worlds=OwnTrackSim([(road, seconds), ...]))``; a bare Track
+    drives the config's seconds for the drive's kind)."""
+
+    def __init__(self, tracks: Iterable[Track | tuple[Track, float]]) -> None:
+        self.tracks = list(tracks)
+
+    def own_tracks(self, kind: TrackKind, seconds: float) -> list[tuple[Track, float]]:
+        return [t if isinstance(t, tuple) else (t, seconds) for t in self.tracks]
+
+    def __call__(
+        self, cfg: Config, tracks: list[tuple[Track, float]], camera: Camera | None = None
+    ) -> Iterator[SimWorld]:
+        return sim_worlds(cfg, tracks, camera)
 
 
 class _progress:

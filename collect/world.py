@@ -3,6 +3,14 @@
 The built-in :class:`SimWorld` is our simulator plus its camera. Other worlds (a remote
 simulator over TCP, Gymnasium's CarRacing) implement the same few methods, and the loop,
 the rules and the log do not change.
+
+Two optional extras (each its own protocol, so a world without them is still a World):
+
+- :class:`EncodedFrames`: ``encoded_frame()`` gives the frame as the JPEG bytes the world
+  already has (a simulator's camera stream); the loop logs them as they are, without a
+  decode and a re-encode, and decodes them (``render``) only when the novice needs pixels.
+- :class:`OwnTracks`, on a world *factory*: the roads the world drives itself (a simulator's
+  own map); ``run_drive`` then logs and drives those instead of planning tracks.
 """
 
 from __future__ import annotations
@@ -16,7 +24,7 @@ from rgdagger.collect.experts import ExpertView
 from rgdagger.collect.sim import Observation, Simulator, StepOutcome
 from rgdagger.config.collect import SignalsConfig, SimConfig
 from rgdagger.datasets.network_input import INPUT_SHAPE, to_network_input
-from rgdagger.datasets.track import Track
+from rgdagger.datasets.track import Track, TrackKind
 
 
 @runtime_checkable
@@ -44,6 +52,29 @@ class World(Protocol):
 
     def expert_view(self) -> ExpertView:
         """The privileged state an expert acts on now."""
+        ...
+
+
+@runtime_checkable
+class EncodedFrames(Protocol):
+    """A world whose frames exist as JPEG bytes already (optional, beside :class:`World`)."""
+
+    def encoded_frame(self) -> bytes | None:
+        """The frame ``render()`` would give now, as the JPEG bytes the world has (logged as
+        they are, after the cheap checks of ``rgdagger.collect.encoded_frames.check_jpeg``);
+        None when it has none this step (the loop then renders and encodes as usual)."""
+        ...
+
+
+@runtime_checkable
+class OwnTracks(Protocol):
+    """A world factory (``run_drive(worlds=...)``) whose simulator drives roads of its own."""
+
+    def own_tracks(self, kind: TrackKind, seconds: float) -> list[tuple[Track, float]] | None:
+        """The (road, drive seconds) pairs of the drive, in order, or None to drive the
+        toolkit's plan. ``kind`` is the drive's (base, train or test: the log records it
+        for every road) and ``seconds`` the config's drive time of one such track (the
+        default for a road that has none of its own)."""
         ...
 
 

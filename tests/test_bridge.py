@@ -15,6 +15,7 @@ from importlib.metadata import entry_points
 from pathlib import Path
 
 import numpy as np
+import polars as pl
 import pytest
 
 from rgdagger.collect.bridge.cli import build_parser
@@ -30,6 +31,7 @@ from rgdagger.collect.bridge.messages import (
     ImageInfo,
     ObservationMsg,
     RoadPose,
+    Roads,
     TrackRequest,
     TrackStart,
     Welcome,
@@ -54,6 +56,7 @@ from rgdagger.collect.vehicle import VehicleState
 from rgdagger.config import load_config
 from rgdagger.datasets.imagecodec import FrameEncoder
 from rgdagger.datasets.log import LogReader
+from rgdagger.datasets.track import Track
 from rgdagger.train.novice import init_novice
 
 TINY = ["tracks.train_tracks=2", "tracks.train_seconds=4"]
@@ -524,3 +527,162 @@ def test_console_script_and_module_run_the_cli():
         [sys.executable, "-m", "rgdagger.collect.bridge", "--help"], capture_output=True, text=True
     )
     assert proc.returncode == 0 and "serve" in proc.stdout and "client" in proc.stdout
+
+
+# ------------------------------------------- a simulator's own roads, JPEG frames as they are
+
+LOOP_R, LOOP_W, LOOP_SPEED = 20.0, 4.0, 5.0
+
+
+def _loop_road(track_id: str = "loop-A") -> Track:
+    """A circle of radius 20 m driven counter-clockwise, sampled every 0.5 m of chord (so the
+    toolkit keeps it as sent): a road the toolkit never plans."""
+    dtheta = 2 * np.arcsin(0.25 / LOOP_R)
+    theta = np.arange(int(2 * np.pi / dtheta)) * dtheta
+    centre = LOOP_R * np.stack([np.cos(theta), np.sin(theta)], axis=1)
+    heading = np.arctan2(np.cos(theta), -np.sin(theta))  # the tangent, counter-clockwise
+    return Track(track_id, "train", 11, centre, heading, LOOP_W, "city", 0.5)
+
+
+def _jpegs(n: int, size=(66, 200)) -> list[bytes]:
+    """``n`` distinct JPEG frames (a gradient shifted per step)."""
+    enc = FrameEncoder("jpeg", 80)
+    y, x = np.mgrid[: size[0], : size[1]]
+    return [
+        enc.encode(np.stack([(x + 9 * k) % 256, (y * 3) % 256, np.full_like(x, 40 * k % 256)], -1)
+        .astype(np.uint8))
+        for k in range(n)
+    ]  # fmt: skip
+
+
+FALL_STEPS = (3, 7)
+"""Steps whose command puts the scripted car off the road (its next observation says fall)."""
+
+
+def _scripted_loop_sim(address, road: Track, seconds: float, frames: list[bytes], box: dict):
+    """A fake outside simulator (raw protocol 1.1, no rgdagger simulator): it drives its own
+    loop road, puts the car at radius R - 0.1 k (0.1 k m left of the centre line) at angle
+    0.05 k rad at step k, moving at 5 m/s, reports a fall after the commands of FALL_STEPS,
+    and sends frame k as the JPEG ``frames[k]``."""
+    with socket.create_connection(address, timeout=10) as sock:
+        s = MessageStream(sock, timeout_s=10)
+        s.send(Hello("1.1", "scripted-loop", False, own_roads=True).to_message())
+        box["welcome"] = Welcome.from_message(s.recv())
+        s.send(Roads(((road, seconds),)).to_message())
+        req = TrackRequest.from_message(s.recv())
+        box["request"] = req
+        s.send(TrackStart(0, road.track_id).to_message())
+        commands = []
+
+        def observation(k: int, done: bool = False) -> ObservationMsg:
+            theta, r = 0.05 * k, LOOP_R - 0.1 * k
+            st = VehicleState(r * np.cos(theta), r * np.sin(theta), theta + np.pi / 2, LOOP_SPEED)
+            fall = k - 1 in FALL_STEPS
+            if done:
+                return ObservationMsg(0, k, 0.2 * k, st, fall, True, done_reason="time")
+            return ObservationMsg(
+                0, k, 0.2 * k, st, fall, False, image=ImageInfo("jpeg", 200, 66), payload=frames[k]
+            )
+
+        s.send(observation(0).to_message())
+        n = round(seconds / req.dt)
+        for k in range(n):
+            commands.append(Command.from_message(s.recv()))
+            s.send(observation(k + 1, done=k + 1 == n).to_message())
+        box["commands"] = commands
+        box["bye"] = Bye.from_message(s.recv())
+
+
+@pytest.mark.parametrize(("kind", "algo"), [("train", "bc"), ("test", "rg")])
+def test_scripted_simulator_own_loop_is_logged_mapped_replayed_and_counted(
+    tmp_path, cfg, novice, monkeypatch, kind, algo
+):
+    """End to end: a fake simulator's own loop over the bridge -> the log records the loop
+    and the simulator's JPEG bytes as they came -> the index's metrics, the drive map and
+    the Rerun replay read them (numbers by hand)."""
+    from rerun.chunk import RrdReader
+
+    from rgdagger.collect.bridge import server as server_module
+    from rgdagger.datasets.index import index_log
+    from rgdagger.evaluate.logs import write_drive_maps
+    from rgdagger.evaluate.metrics import eval_metrics, train_metrics
+    from rgdagger.evaluate.replay import Sinks, replay_logs
+
+    jpeg_cfg = load_config(overrides=TINY)  # the default log format: jpeg
+    assert jpeg_cfg.log.image_format == "jpeg"
+    road, seconds, n = _loop_road(), 2.0, 10
+    frames = _jpegs(n + 1)
+    decodes = []
+    real_decode = server_module.decode_image
+    monkeypatch.setattr(
+        server_module, "decode_image", lambda *a: decodes.append(1) or real_decode(*a)
+    )
+    encodes = []
+    real_encode = FrameEncoder.encode
+    monkeypatch.setattr(
+        FrameEncoder, "encode", lambda self, f: encodes.append(1) or real_encode(self, f)
+    )
+    out = tmp_path / "loop.mcap"
+    job = DriveJob(algo, 1, kind, novice)
+    sim_box: dict = {}
+    with BridgeServer(timeout_s=10) as server:
+        thread, box = _serve(server, jpeg_cfg, job, out)
+        _scripted_loop_sim(server.address, road, seconds, frames, sim_box)
+        thread.join(30)
+    assert "error" not in box, box.get("error")
+    assert sim_box["welcome"].protocol == PROTOCOL_VERSION == "1.1"
+    # the toolkit drove the simulator's road (as the drive's kind), not a planned one
+    req = sim_box["request"]
+    assert req.track.track_id == "loop-A" and req.track.kind == kind and req.seconds == 2.0
+    assert np.array_equal(req.track.points, road.points)
+    assert len(sim_box["commands"]) == n == box["summary"].steps
+    # the novice saw pixels: each frame decoded once; nothing re-encoded
+    assert len(decodes) == n and encodes == []
+    with LogReader(out) as reader:
+        meta = reader.metadata
+        (info,) = meta.tracks
+        assert (info.track_id, info.kind, info.theme, info.width) == ("loop-A", kind, "city", 4.0)
+        assert info.length == pytest.approx((len(road.points) - 1) * 0.5)
+        (rec,) = reader.tracks()
+        assert np.array_equal(rec.centre, road.points) and rec.width == 4.0
+        assert np.allclose(rec.left, road.points * (1 - 2.0 / LOOP_R))  # 2 m inside the circle
+        for k in range(n):  # the simulator's bytes, as they came
+            assert bytes(reader.frame_bytes(k)) == frames[k]
+        steps = reader.steps_frame()
+        # the toolkit computed the signals from the loop: 0.1 k m left of the centre line
+        lateral = steps["lateral_offset"].to_numpy()
+        assert np.allclose(lateral, 0.1 * np.arange(n), atol=5e-3)
+        assert np.allclose(steps["boundary_distance"].to_numpy(), 2.0 - lateral, atol=1e-9)
+        assert steps.filter(pl.col("fall"))["step"].to_list() == list(FALL_STEPS)
+        assert np.allclose(
+            steps["x"].to_numpy(), (LOOP_R - 0.1 * np.arange(n)) * np.cos(0.05 * np.arange(n))
+        )
+    # metrics by hand: 10 steps of 0.2 s at 5 m/s = 10 m, 2 falls
+    index, summary = index_log(out, use_cache=False)
+    assert summary.kind == kind and summary.steps == n and summary.frames == n
+    if kind == "train":  # BC at iteration 1: the expert drives every step
+        (row,) = train_metrics(index).to_dicts()
+        assert (row["steps"], row["falls"], row["t_full"], row["t_limited"]) == (n, 2, 2.0, 2.0)
+        assert row["distance_m"] == pytest.approx(10.0) and row["switches"] == 0
+        (png,) = write_drive_maps([out], tmp_path / "maps")
+        assert png.name == "bc_iter_01.png" and png.stat().st_size > 1000
+    else:  # the novice alone
+        (row,) = eval_metrics(index).to_dicts()
+        assert (row["steps"], row["falls"]) == (n, 2)
+        assert row["distance_m"] == pytest.approx(10.0)
+        assert row["falls_per_km"] == pytest.approx(200.0)
+        assert box["summary"].t_full == 0.0
+    # the replay draws the loop and shows the simulator's JPEGs
+    rrd = tmp_path / "loop.rrd"
+    (stats,) = replay_logs([out], Sinks(rrd=rrd))
+    assert (stats.tracks, stats.frames, stats.steps) == (1, n, n)
+    strips, blobs = [], []
+    for chunk in RrdReader(rrd).stream():
+        batch = chunk.to_record_batch()
+        if chunk.entity_path == "/map/road" and "LineStrips2D:strips" in batch.schema.names:
+            strips += batch.column("LineStrips2D:strips").to_pylist()[0]
+        if chunk.entity_path == "/camera" and "EncodedImage:blob" in batch.schema.names:
+            blobs += [bytes(b[0]) for b in batch.column("EncodedImage:blob").to_pylist()]
+    assert len(strips) == 3  # left, right, centre
+    assert np.allclose(np.asarray(strips[2]), road.points, atol=1e-5)  # float32 in Rerun
+    assert blobs == frames[:n]

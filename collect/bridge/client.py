@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import socket
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -15,6 +16,7 @@ from rgdagger.collect.bridge.messages import (
     ImageInfo,
     ObservationMsg,
     RoadPose,
+    Roads,
     TrackRequest,
     TrackStart,
     Welcome,
@@ -22,11 +24,13 @@ from rgdagger.collect.bridge.messages import (
 from rgdagger.collect.bridge.protocol import (
     DEFAULT_MAX_MESSAGE_BYTES,
     IMAGE_FORMATS,
+    OWN_ROADS_MINOR,
     PROTOCOL_VERSION,
     BridgeError,
     Message,
     MsgType,
     ProtocolError,
+    parse_version,
 )
 from rgdagger.collect.bridge.transport import (
     DEFAULT_CLIENT_TIMEOUT_S,
@@ -40,6 +44,7 @@ from rgdagger.collect.experts import make_expert
 from rgdagger.collect.world import SimWorld
 from rgdagger.config import Config
 from rgdagger.datasets.imagecodec import FrameEncoder
+from rgdagger.datasets.track import Track
 
 
 @dataclass
@@ -72,7 +77,9 @@ class ReferenceSimulator:
     local socket, jpeg the smallest), state, signals and road pose. With
     ``send_expert`` it runs the config's expert itself and sends its action every step (as a
     simulator with its own joystick would); its ``in_control`` is whether the expert drove
-    the previous step.
+    the previous step. With ``roads`` ((road, seconds) pairs or bare roads: the toolkit's
+    drive time) it drives roads of its own: it lists them in ROADS (protocol 1.1) and the
+    toolkit drives and logs those instead of its plan.
     """
 
     def __init__(
@@ -82,9 +89,15 @@ class ReferenceSimulator:
         frame_format: str = "rgb",
         send_expert: bool = False,
         name: str = "rgdagger-reference",
+        roads: Sequence[Track | tuple[Track, float]] | None = None,
     ) -> None:
         if frame_format not in IMAGE_FORMATS:
             raise ValueError(f"frame format must be one of {IMAGE_FORMATS}, got {frame_format!r}")
+        if roads is not None and not roads:
+            raise ValueError("roads: give at least one road (or None for the toolkit's plan)")
+        self.roads: list[tuple[Track, float | None]] | None = (
+            None if roads is None else [r if isinstance(r, tuple) else (r, None) for r in roads]
+        )
         self.cfg = cfg
         self.frame_format = frame_format
         self.send_expert = send_expert
@@ -128,8 +141,18 @@ class ReferenceSimulator:
             stream.close()
 
     def _session(self, stream: MessageStream) -> ClientReport:
-        stream.send(Hello(PROTOCOL_VERSION, self.name, self.send_expert).to_message())
-        Welcome.from_message(stream.recv())
+        own = self.roads is not None
+        stream.send(Hello(PROTOCOL_VERSION, self.name, self.send_expert, own).to_message())
+        welcome = Welcome.from_message(stream.recv())
+        if self.roads is not None:
+            if parse_version(welcome.protocol)[1] < OWN_ROADS_MINOR:
+                raise ProtocolError(
+                    "unsupported_version",
+                    f"the toolkit speaks protocol {welcome.protocol}; a simulator's own "
+                    f"roads (ROADS) need 1.{OWN_ROADS_MINOR} or later: update the toolkit, "
+                    "or drive the tracks it requests (no roads)",
+                )
+            stream.send(Roads(tuple(self.roads)).to_message())
         report = ClientReport()
         drive: _Drive | None = None
         expert_rng = np.random.default_rng(self.cfg.seed)
@@ -158,12 +181,21 @@ class ReferenceSimulator:
                 f"the toolkit steps every {req.dt} s, this simulator's sim.dt is "
                 f"{cfg.sim.dt} s: give both sides the same config",
             )
-        world = SimWorld(req.track, cfg.sim, cfg.signals, self.camera, req.seconds)
         index = req.track_index
-        stream.send(TrackStart(index, req.track.track_id, req.track).to_message())
+        road = req.track
+        if self.roads is not None:  # our own road, as we know it (the request names it)
+            if index >= len(self.roads) or self.roads[index][0].track_id != road.track_id:
+                raise ProtocolError(
+                    "track_mismatch",
+                    f"the toolkit asked for track {index} {road.track_id!r}, not one of "
+                    "this simulator's roads in its order",
+                )
+            road = self.roads[index][0]
+        world = SimWorld(road, cfg.sim, cfg.signals, self.camera, req.seconds)
+        stream.send(TrackStart(index, road.track_id, road).to_message())
         world.reset()
         if self.expert is not None:
-            self.expert.reset(req.track, expert_rng)
+            self.expert.reset(road, expert_rng)
         stream.send(self._observation(world, index, False, False, 0.0, None, None))
         return _Drive(world, index)
 

@@ -19,6 +19,7 @@ from rgdagger.collect.bridge.protocol import (
     DEFAULT_MAX_MESSAGE_BYTES,
     IMAGE_FORMATS,
     MAX_FRAME_PIXELS,
+    MAX_ROADS,
     MIN_BODY_BYTES,
     PROTOCOL_VERSION,
     HeaderFields,
@@ -28,6 +29,7 @@ from rgdagger.collect.bridge.protocol import (
     RemoteError,
     check_version,
 )
+from rgdagger.collect.encoded_frames import EncodedFrameError, check_jpeg
 from rgdagger.collect.vehicle import VehicleState
 from rgdagger.datasets.track import Track
 
@@ -141,9 +143,18 @@ class Hello:
     simulator: str = ""
     sends_expert: bool = False
     """The simulator sends its own expert's action (joystick, AI) in every observation."""
+    own_roads: bool = False
+    """The simulator drives roads of its own and lists them in a ROADS message right after
+    WELCOME (protocol 1.1; header ``roads``, left out when false)."""
 
     def to_message(self) -> Message:
-        h = {"protocol": self.protocol, "simulator": self.simulator, "expert": self.sends_expert}
+        h: dict[str, Any] = {
+            "protocol": self.protocol,
+            "simulator": self.simulator,
+            "expert": self.sends_expert,
+        }
+        if self.own_roads:
+            h["roads"] = True
         return Message(MsgType.HELLO, h)
 
     @classmethod
@@ -154,7 +165,12 @@ class Hello:
         if "protocol" not in msg.header:
             raise f.fail("protocol", "is missing")
         check_version(msg.header["protocol"])
-        return cls(msg.header["protocol"], f.string("simulator", ""), f.boolean("expert", False))
+        return cls(
+            msg.header["protocol"],
+            f.string("simulator", ""),
+            f.boolean("expert", False),
+            f.boolean("roads", False),
+        )
 
 
 @dataclass(frozen=True)
@@ -188,6 +204,48 @@ class Welcome:
             f.integer("max_message_bytes", lo=MIN_BODY_BYTES, default=DEFAULT_MAX_MESSAGE_BYTES),
             f.number("timeout_s", default=0.0, lo=0.0),
         )
+
+
+MAX_TRACK_ID = 128
+"""Longest track id a ROADS road may have (it names the road in the log and its files)."""
+
+
+@dataclass(frozen=True)
+class Roads:
+    """The simulator's own roads (sent after WELCOME when HELLO said ``roads``): the drive's
+    plan, in order; each with its drive time (None: the config's time for the drive)."""
+
+    tracks: tuple[tuple[Track, float | None], ...]
+
+    def to_message(self) -> Message:
+        roads = []
+        for track, seconds in self.tracks:
+            road = road_header(track)
+            if seconds is not None:
+                road["seconds"] = float(seconds)
+            roads.append(road)
+        return Message(MsgType.ROADS, {"tracks": roads})
+
+    @classmethod
+    def from_message(cls, msg: Message) -> Roads:
+        _expect(msg, MsgType.ROADS)
+        f = HeaderFields(msg.header, "ROADS")
+        roads = msg.header.get("tracks")
+        if not isinstance(roads, list) or not roads:
+            raise f.fail("tracks", "must be a non-empty JSON array of roads")
+        if len(roads) > MAX_ROADS:
+            raise f.fail("tracks", f"lists {len(roads)} roads, more than {MAX_ROADS}")
+        out = []
+        for i, road in enumerate(roads):
+            if not isinstance(road, dict):
+                raise f.fail("tracks", f"[{i}] must be a JSON object, got {road!r}")
+            rf = HeaderFields(road, f"ROADS.tracks[{i}]")
+            track_id = rf.string("track_id")
+            if not track_id or len(track_id) > MAX_TRACK_ID or not track_id.isprintable():
+                raise rf.fail("track_id", f"must be 1..{MAX_TRACK_ID} printable characters")
+            seconds = rf.opt_number("seconds", lo=1e-6)
+            out.append((track_from_header(rf, track_id), seconds))
+        return cls(tuple(out))
 
 
 @dataclass(frozen=True)
@@ -377,12 +435,18 @@ def _image_info(inf: HeaderFields | None) -> ImageInfo | None:
 
 
 def _check_payload(f: HeaderFields, image: ImageInfo | None, done: bool, payload: bytes) -> None:
-    """Only a done observation may leave the image out, a payload needs an image, and a raw
-    rgb payload must be exactly width x height x 3 bytes."""
+    """Only a done observation may leave the image out, a payload needs an image, a raw rgb
+    payload must be exactly width x height x 3 bytes, and a jpeg one pass the cheap checks
+    of ``check_jpeg`` (SOI/EOI markers, the declared size, a size limit; no decode)."""
     if image is None and not done:
         raise f.fail("image", "is missing (only a done observation may leave it out)")
     if image is None and payload:
         raise f.fail("image", "is missing but the message carries a payload")
+    if image is not None and image.format == "jpeg":  # it may go to the log as it is
+        try:
+            check_jpeg(payload, image.width, image.height)
+        except EncodedFrameError as exc:
+            raise f.fail("image", f"says jpeg, but {exc}") from None
     if image is not None and image.format == "rgb":
         want = image.width * image.height * 3
         if len(payload) != want:

@@ -15,19 +15,23 @@ from typing import Any
 
 import numpy as np
 
+from rgdagger.collect.encoded_frames import MAX_FRAME_PIXELS as MAX_FRAME_PIXELS  # re-export
 from rgdagger.errors import RgDaggerError
 
-PROTOCOL_VERSION = "1.0"
-"""The protocol version this module speaks."""
+PROTOCOL_VERSION = "1.1"
+"""The protocol version this module speaks (1.1: a simulator's own roads, ROADS)."""
 PROTOCOL_MAJOR = 1
+OWN_ROADS_MINOR = 1
+"""The first minor version with ROADS (HELLO ``roads``): a 1.1 simulator checks that the
+toolkit's WELCOME says at least 1.1 before it sends its roads."""
+MAX_ROADS = 1000
+"""Most roads one ROADS message may list."""
 DEFAULT_MAX_MESSAGE_BYTES = 16 * 2**20
 """Largest message (N) a receiver accepts by default: a 1080p raw frame fits."""
 LENGTH_BYTES = 4
 MIN_BODY_BYTES = 5
 """type (1) + header length (4)."""
 IMAGE_FORMATS = ("jpeg", "png", "rgb")
-MAX_FRAME_PIXELS = 4096 * 4096
-"""Largest camera frame (width * height) accepted, whatever its encoding."""
 CONTROLLERS = ("expert", "novice")
 _U32 = struct.Struct(">I")
 _TYPE_HLEN = struct.Struct(">BI")
@@ -43,6 +47,7 @@ class MsgType(IntEnum):
     OBSERVATION = 5
     COMMAND = 6
     BYE = 7
+    ROADS = 8
     ERROR = 127
 
 

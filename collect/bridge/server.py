@@ -5,15 +5,19 @@ remote world, expert and rule tap that let ``run_drive`` drive through the socke
     summary = server.drive(cfg, job, "drive.mcap")
 
 ``drive`` accepts clients one at a time until one completes the drive; each connection is a
-:class:`BridgeConnection` whose ``worlds`` (a session ``WorldFactory``) yields one
-:class:`RemoteWorld` per planned track, so ``run_drive`` writes the same MCAP log as with the
-built-in simulator. A client that sends a malformed, oversized or late message gets an ERROR
-reply and is dropped (a half-written log stays ``.partial`` and is rewritten by the next
-client); the server goes on accepting.
+:class:`BridgeConnection`, a session ``WorldFactory`` that yields one :class:`RemoteWorld`
+per track, so ``run_drive`` writes the same MCAP log as with the built-in simulator. The
+tracks are the toolkit's plan, or the simulator's own roads when it sent them (ROADS,
+protocol 1.1: ``own_tracks``). A remote world passes a JPEG frame to the log as it came
+(``encoded_frame``) and decodes it only when the novice needs its pixels. A client that
+sends a malformed, oversized or late message gets an ERROR reply and is dropped (a
+half-written log stays ``.partial`` and is rewritten by the next client); the server goes
+on accepting.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 import socket
@@ -32,6 +36,7 @@ from rgdagger.collect.bridge.messages import (
     Command,
     Hello,
     ObservationMsg,
+    Roads,
     TrackRequest,
     TrackStart,
     Welcome,
@@ -61,7 +66,7 @@ from rgdagger.collect.sim import Observation, StepOutcome
 from rgdagger.collect.world import generic_network_input
 from rgdagger.config import Config
 from rgdagger.config.collect import SignalsConfig
-from rgdagger.datasets.track import Track
+from rgdagger.datasets.track import Track, TrackKind
 
 log = logging.getLogger("rgdagger.bridge")
 
@@ -153,6 +158,14 @@ class RemoteWorld:
 
     def network_input(self, frame: np.ndarray) -> np.ndarray:
         return generic_network_input(frame)
+
+    def encoded_frame(self) -> bytes | None:
+        """The simulator's JPEG as it came (checked when it was received: SOI/EOI, declared
+        size, size limit), to be logged without a decode; None for an rgb or png frame."""
+        obs = self._current()
+        if obs.image is None or obs.image.format != "jpeg":
+            return None
+        return obs.payload
 
     def step(self, steer: float) -> StepOutcome:
         obs = self._current()
@@ -252,7 +265,9 @@ class BridgeConnection:
     """One accepted simulator, after the handshake: worlds, expert and rule tap for
     ``run_drive``."""
 
-    def __init__(self, stream: MessageStream, hello: Hello, peer: str) -> None:
+    def __init__(
+        self, stream: MessageStream, hello: Hello, peer: str, roads: Roads | None = None
+    ) -> None:
         self.stream = stream
         self.hello = hello
         self.peer = peer
@@ -262,6 +277,8 @@ class BridgeConnection:
         """Who controls the step being decided (from the tapped rule), sent with commands."""
         self.expert: RemoteExpert | None = RemoteExpert(self) if hello.sends_expert else None
         """The simulator's expert when it sends one (HELLO expert=true), else None."""
+        self.roads: Roads | None = roads
+        """The simulator's own roads (HELLO roads=true, then ROADS), else None."""
 
     def wrap_rule(self, rule: Rule) -> Rule:
         """``rule``, reporting who controls each step (a ``run_drive`` rule_wrapper)."""
@@ -270,10 +287,25 @@ class BridgeConnection:
     def _on_decision(self, decision: Decision) -> None:
         self.controller = decision.controller
 
+    def own_tracks(self, kind: TrackKind, seconds: float) -> list[tuple[Track, float]] | None:
+        """The simulator's own roads (``OwnTracks``: ``run_drive`` drives and logs these),
+        each with its seconds or ``seconds``; None when it drives the toolkit's plan."""
+        if self.roads is None:
+            return None
+        return [(t, seconds if s is None else s) for t, s in self.roads.tracks]
+
+    def __call__(
+        self, cfg: Config, tracks: list[tuple[Track, float]], camera: Camera | None = None
+    ) -> Iterator[RemoteWorld]:
+        """A session ``WorldFactory`` (the connection itself: with :meth:`own_tracks`)."""
+        return self.worlds(cfg, tracks, camera)
+
     def worlds(
         self, cfg: Config, tracks: list[tuple[Track, float]], camera: Camera | None = None
     ) -> Iterator[RemoteWorld]:
-        """A session ``WorldFactory``: asks the simulator for each planned track in turn."""
+        """A session ``WorldFactory``: asks the simulator for each planned track in turn. A
+        road the simulator reports in TRACK is the one driven and logged; it keeps the
+        drive's kind (base, train or test)."""
         for index, (track, seconds) in enumerate(tracks):
             self.stream.send(TrackRequest(index, track, seconds, cfg.sim.dt).to_message())
             msg = self.stream.recv()
@@ -284,7 +316,10 @@ class BridgeConnection:
                     f"the simulator started track {start.track_index} {start.track_id!r}, "
                     f"the toolkit asked for track {index} {track.track_id!r}",
                 )
-            yield RemoteWorld(self, index, start.track or track, seconds, cfg.sim.dt, cfg.signals)
+            road = start.track or track
+            if road.kind != track.kind:
+                road = dataclasses.replace(road, kind=track.kind)
+            yield RemoteWorld(self, index, road, seconds, cfg.sim.dt, cfg.signals)
 
     def drive(
         self, cfg: Config, job: DriveJob, out: str | Path, *, progress: bool = False,
@@ -297,7 +332,7 @@ class BridgeConnection:
             job,
             out,
             progress=progress,
-            worlds=self.worlds,
+            worlds=self,
             expert=self.expert,
             rule_wrapper=self.wrap_rule,
             live=live,
@@ -403,11 +438,15 @@ class BridgeServer:
                         self.timeout_s,
                     ).to_message()
                 )
+                roads = Roads.from_message(stream.recv()) if hello.own_roads else None
             except BridgeError as exc:
                 self._drop(stream, exc)
                 continue
-            log.info("simulator %s connected (%s)", peer, hello.simulator or "unnamed")
-            return BridgeConnection(stream, hello, peer)
+            log.info(
+                "simulator %s connected (%s%s)", peer, hello.simulator or "unnamed",
+                "" if roads is None else f", {len(roads.tracks)} road(s) of its own",
+            )  # fmt: skip
+            return BridgeConnection(stream, hello, peer, roads)
 
     def _drop(self, stream: MessageStream, exc: BaseException) -> None:
         reply = error_reply(exc)
