@@ -49,14 +49,16 @@ from rgdagger.collect.bridge.protocol import (
 )
 from rgdagger.collect.bridge.server import BridgeConnection, BridgeServer, RemoteWorld
 from rgdagger.collect.bridge.transport import DEFAULT_HOST, MessageStream
+from rgdagger.collect.encoded_frames import EncodedFrameError, check_jpeg
 from rgdagger.collect.geometry import TrackGeometry
-from rgdagger.collect.session import DriveJob, iteration_tracks, run_drive
+from rgdagger.collect.session import DriveJob, OwnTrackSim, iteration_tracks, run_drive
 from rgdagger.collect.signals import compute_signals
 from rgdagger.collect.vehicle import VehicleState
 from rgdagger.config import load_config
 from rgdagger.datasets.imagecodec import FrameEncoder
 from rgdagger.datasets.log import LogReader
 from rgdagger.datasets.track import Track
+from rgdagger.errors import ConfigError
 from rgdagger.train.novice import init_novice
 
 TINY = ["tracks.train_tracks=2", "tracks.train_seconds=4"]
@@ -686,3 +688,227 @@ def test_scripted_simulator_own_loop_is_logged_mapped_replayed_and_counted(
     assert len(strips) == 3  # left, right, centre
     assert np.allclose(np.asarray(strips[2]), road.points, atol=1e-5)  # float32 in Rerun
     assert blobs == frames[:n]
+
+
+def test_check_jpeg_refuses_what_is_not_a_whole_jpeg_of_its_size():
+    (good,) = _jpegs(1)
+    assert check_jpeg(good, 200, 66) == (200, 66) == check_jpeg(good)
+    cases = [
+        (b"\x89PNG\r\n\x1a\n" + good[8:], r"start with SOI \(ff d8\)"),
+        (good[:-100], r"end with EOI \(ff d9\).*truncated"),
+        (b"\xff\xd8\xff\xd9", "no readable start-of-frame"),
+        (good[:-2] + bytes(200 * 66 * 3 + 64 * 1024) + b"\xff\xd9", "more than the 105136"),
+    ]
+    for data, match in cases:
+        with pytest.raises(EncodedFrameError, match=match):
+            check_jpeg(data)
+    with pytest.raises(EncodedFrameError, match="is 200x66, declared 640x480"):
+        check_jpeg(good, 640, 480)
+    # over the bridge: refused when received (bad_message), before anything is logged
+    for data, match in [(good[:-1], "EOI"), (good, "declared 100x66")]:
+        msg = _obs(image=ImageInfo("jpeg", 100 if data is good else 200, 66), payload=data)
+        with pytest.raises(ProtocolError, match=match) as err:
+            ObservationMsg.from_message(_round(msg.to_message()))
+        assert err.value.code == "bad_message"
+
+
+def test_roads_message_round_trips_and_rejects(track):
+    loop = _loop_road()
+    back = Roads.from_message(_round(Roads(((loop, 3.0), (track, None))).to_message()))
+    (a, sa), (b, sb) = back.tracks
+    assert (a.track_id, a.theme, a.width, sa, b.track_id, sb) == (
+        "loop-A", "city", 4.0, 3.0, track.track_id, None,
+    )  # fmt: skip
+    assert np.array_equal(a.points, loop.points) and np.array_equal(b.heading, track.heading)
+    road = Roads(((loop, 3.0),)).to_message().header["tracks"][0]
+    for header, match in [
+        ({"tracks": []}, "'tracks' must be a non-empty"),
+        ({"tracks": [1]}, r"\[0\] must be a JSON object"),
+        ({"tracks": [road | {"seconds": 0}]}, "'seconds' must be in"),
+        ({"tracks": [road | {"track_id": ""}]}, "'track_id' must be 1..128 printable"),
+        ({"tracks": [road | {"track_id": "a\nb"}]}, "'track_id' must be 1..128 printable"),
+        ({"tracks": [road] * 1001}, "more than 1000"),
+    ]:
+        with pytest.raises(ProtocolError, match=match):
+            Roads.from_message(Message(MsgType.ROADS, header))
+    # HELLO says roads only when it has them: a 1.0 HELLO's bytes are unchanged
+    assert "roads" not in Hello("1.0", "vbs3").to_message().header
+    assert Hello.from_message(_round(Hello(own_roads=True).to_message())).own_roads
+
+
+def test_versions_old_clients_keep_working_a_new_client_gets_a_clear_error():
+    # a 1.0 simulator (no roads) is welcomed and asked for the toolkit's tracks, as before
+    cfg = load_config(overrides=["tracks.base_seconds=0.4"])
+    with BridgeServer(timeout_s=5) as server:
+        thread, _ = _serve(server, cfg, DriveJob("bc", 0), "unused.mcap")
+        with socket.create_connection(server.address, timeout=5) as sock:
+            s = MessageStream(sock, timeout_s=5)
+            s.send(Hello("1.0", "old").to_message())
+            assert Welcome.from_message(s.recv()).protocol == "1.1"
+            req = TrackRequest.from_message(s.recv())
+            assert req.track.kind == "base" and req.seconds == 0.4
+        server.close()
+        thread.join(10)
+    # a 1.1 simulator with its own roads, at a 1.0 toolkit: it stops with a clear error
+    with socket.create_server(("127.0.0.1", 0)) as listener:
+
+        def old_toolkit():
+            conn, _ = listener.accept()
+            with conn:
+                s = MessageStream(conn, timeout_s=5)
+                Hello.from_message(s.recv())
+                s.send(Welcome("1.0", "rgdagger/old").to_message())
+                with contextlib.suppress(BridgeError):
+                    s.recv()
+
+        t = threading.Thread(target=old_toolkit, daemon=True)
+        t.start()
+        sim = ReferenceSimulator(cfg, roads=[_loop_road()])
+        with pytest.raises(ProtocolError, match=r"speaks protocol 1\.0.*need 1\.1") as err:
+            sim.run(*listener.getsockname()[:2], timeout_s=5)
+        t.join(5)
+    assert err.value.code == "unsupported_version"
+
+
+def test_reference_simulator_own_roads_equal_the_in_process_drive(tmp_path, cfg, novice):
+    """The reference client driving its own roads over the bridge writes the log that
+    ``run_drive`` writes in-process with the same roads (``OwnTrackSim``): same steps, the
+    same roads, the same (lossless) frames."""
+    roads = [(_loop_road(), 3.0), (_loop_road("loop-B"), 2.0)]
+    job = DriveJob("rg", 1, "train", novice)
+    local = run_drive(cfg, job, tmp_path / "local.mcap", progress=False, worlds=OwnTrackSim(roads))
+    with BridgeServer(timeout_s=10) as server:
+        thread, box = _serve(server, cfg, job, tmp_path / "bridge.mcap")
+        report = ReferenceSimulator(cfg, frame_format="png", roads=roads).run(
+            *server.address, timeout_s=30
+        )
+        thread.join(30)
+    assert "error" not in box, box.get("error")
+    assert report.track_ids == ["loop-A", "loop-B"] and report.steps == local.steps == 25
+    a, b = _steps(tmp_path / "local.mcap"), _steps(tmp_path / "bridge.mcap")
+    assert a.equals(b) and (a["controller"] == "novice").any()
+    ra, rb = LogReader(tmp_path / "local.mcap"), LogReader(tmp_path / "bridge.mcap")
+    assert [t.track_id for t in ra.metadata.tracks] == ["loop-A", "loop-B"]
+    assert ra.metadata.tracks == rb.metadata.tracks
+    for ta, tb in zip(ra.tracks(), rb.tracks(), strict=True):
+        assert np.array_equal(ta.centre, tb.centre) and ta.theme == tb.theme == "city"
+    for step in (0, 14, 24):
+        assert np.array_equal(ra.frame(step), rb.frame(step))
+
+
+def test_reference_jpeg_frames_reach_the_log_byte_for_byte(tmp_path, monkeypatch):
+    """JPEG frames on the wire and a JPEG log: the log holds the bytes the simulator sent
+    (the same bytes an in-process drive encodes from the same frame), and with no novice
+    nothing is decoded."""
+    from rgdagger.collect.bridge import server as server_module
+
+    jpeg_cfg = load_config(overrides=[*TINY, "tracks.base_seconds=4"])
+    job = DriveJob("bc", 0)
+    local = run_drive(jpeg_cfg, job, tmp_path / "local.mcap", progress=False)
+    sent: list[bytes] = []
+
+    class Recording(ReferenceSimulator):
+        def _observation(self, *a, **kw):
+            msg = super()._observation(*a, **kw)
+            if msg.payload:
+                sent.append(msg.payload)
+            return msg
+
+    decodes = []
+    monkeypatch.setattr(server_module, "decode_image", lambda *a: decodes.append(a))
+    with BridgeServer(timeout_s=10) as server:
+        thread, box = _serve(server, jpeg_cfg, job, tmp_path / "bridge.mcap")
+        Recording(jpeg_cfg, frame_format="jpeg").run(*server.address, timeout_s=30)
+        thread.join(30)
+    assert "error" not in box, box.get("error")
+    assert decodes == [] and len(sent) == local.steps == 20
+    ra, rb = LogReader(tmp_path / "local.mcap"), LogReader(tmp_path / "bridge.mcap")
+    assert _steps(tmp_path / "local.mcap").equals(_steps(tmp_path / "bridge.mcap"))
+    for k in range(local.steps):
+        assert bytes(rb.frame_bytes(k)) == sent[k] == bytes(ra.frame_bytes(k))
+
+
+class _JpegWorld:
+    """SimWorld with its frames as JPEG bytes too (``EncodedFrames``), counting renders."""
+
+    def __init__(self, world, bad_at: int = -1) -> None:
+        self.world, self.track, self.bad_at = world, world.track, bad_at
+        self.renders = 0
+        self.sent: list[bytes] = []
+        self._enc = FrameEncoder("jpeg", 70)
+
+    def reset(self):
+        return self.world.reset()
+
+    def render(self):
+        self.renders += 1
+        return self.world.render()
+
+    def network_input(self, frame):
+        return self.world.network_input(frame)
+
+    def step(self, steer):
+        return self.world.step(steer)
+
+    def expert_view(self):
+        return self.world.expert_view()
+
+    def encoded_frame(self):
+        data = self._enc.encode(self.world.render())
+        if len(self.sent) == self.bad_at:
+            data = data[:-2]
+        self.sent.append(data)
+        return data
+
+
+def test_in_process_world_encoded_frames_and_own_tracks(tmp_path, novice):
+    jpeg_cfg = load_config(overrides=[*TINY, "tracks.base_seconds=3"])
+    made: list[_JpegWorld] = []
+
+    class Factory(OwnTrackSim):
+        def __call__(self, cfg, tracks, camera=None):
+            for w in super().__call__(cfg, tracks, camera):
+                made.append(_JpegWorld(w))
+                yield made[-1]
+
+    loop = _loop_road()
+    out = tmp_path / "own.mcap"
+    summary = run_drive(jpeg_cfg, DriveJob("bc", 0), out, progress=False, worlds=Factory([loop]))
+    # a bare road drives the config's seconds for the drive's kind (base: 3 s, 15 steps)
+    assert summary.steps == 15 and made[0].renders == 0  # no novice: never decoded
+    with LogReader(out) as reader:
+        assert reader.metadata.tracks[0].kind == "base"  # the drive's kind
+        assert reader.tracks()[0].track_id == "loop-A"
+        assert [bytes(reader.frame_bytes(k)) for k in (0, 14)] == [
+            made[0].sent[0],
+            made[0].sent[14],
+        ]
+    # with a novice: rendered once a step for it, the JPEG still logged as it is
+    made.clear()
+    run_drive(
+        jpeg_cfg,
+        DriveJob("vanilla", 1, novice=novice),
+        out,
+        progress=False,
+        worlds=Factory([(loop, 1.0)]),
+    )
+    assert made[0].renders == 5
+    with LogReader(out) as reader:
+        assert bytes(reader.frame_bytes(4)) == made[0].sent[4]
+    # a broken JPEG names the track and step; bad plans are refused before a file is made
+    bad = tmp_path / "bad.mcap"
+
+    class BadFactory(OwnTrackSim):
+        def __call__(self, cfg, tracks, camera=None):
+            for w in super().__call__(cfg, tracks, camera):
+                yield _JpegWorld(w, bad_at=2)
+
+    with pytest.raises(EncodedFrameError, match=r"track loop-A step 2: .*EOI"):
+        run_drive(
+            jpeg_cfg, DriveJob("bc", 0), bad, progress=False, worlds=BadFactory([(loop, 1.0)])
+        )
+    for plan, match in [([], "list is empty"), ([(loop, 0.0)], "seconds must be positive"),
+                        (["road"], r"expected \(Track, seconds\)")]:  # fmt: skip
+        with pytest.raises(ConfigError, match=match):
+            run_drive(jpeg_cfg, DriveJob("bc", 0), tmp_path / "x.mcap", worlds=OwnTrackSim(plan))
+    assert not (tmp_path / "x.mcap.partial").exists()
