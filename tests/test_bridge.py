@@ -4,6 +4,7 @@ client, bad clients, equivalence with the in-process log, and the command line."
 from __future__ import annotations
 
 import contextlib
+import json
 import os
 import re
 import socket
@@ -912,3 +913,28 @@ def test_in_process_world_encoded_frames_and_own_tracks(tmp_path, novice):
         with pytest.raises(ConfigError, match=match):
             run_drive(jpeg_cfg, DriveJob("bc", 0), tmp_path / "x.mcap", worlds=OwnTrackSim(plan))
     assert not (tmp_path / "x.mcap.partial").exists()
+
+
+def test_cli_client_drives_roads_from_a_file(tmp_path, capsys):
+    loop = _loop_road()
+    road = Roads(((loop, 1.0),)).to_message().header
+    file = tmp_path / "roads.json"
+    file.write_text(json.dumps(road))
+    cfg = load_config(overrides=["tracks.base_seconds=2"])
+    with BridgeServer(timeout_s=10) as server:
+        thread, box = _serve(server, cfg, DriveJob("bc", 0), tmp_path / "own.mcap")
+        port = str(server.address[1])
+        assert bridge_cli(["client", "--port", port, "--roads", str(file)]) == 0
+        thread.join(30)
+    assert "error" not in box, box.get("error")
+    assert "drove 1 track(s), 5 steps" in capsys.readouterr().out  # its own 1 s, not 2 s
+    with LogReader(tmp_path / "own.mcap") as reader:
+        assert np.array_equal(reader.tracks()[0].centre, loop.points)
+    # a bad file is one line, exit 2, before connecting
+    for text, match in [("{", "not JSON"), ("[]", "expected a JSON object"),
+                        ('{"tracks": []}', "'tracks' must be a non-empty")]:  # fmt: skip
+        file.write_text(text)
+        assert bridge_cli(["client", "--port", "1", "--roads", str(file)]) == 2
+        assert match in capsys.readouterr().err
+    assert bridge_cli(["client", "--roads", str(tmp_path / "none.json")]) == 2
+    assert "cannot read it" in capsys.readouterr().err

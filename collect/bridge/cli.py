@@ -3,23 +3,28 @@ reference simulator). The protocol is described in ``docs/BRIDGE_PROTOCOL.md``.
 
     rgdagger-bridge serve --config C.toml --algo rg --iteration 3 \\
         --novice runs/x/rg/iter_02/novice.safetensors --out drive.mcap [--port 7447]
-    rgdagger-bridge client --config C.toml [--host 127.0.0.1] [--port 7447]
+    rgdagger-bridge client --config C.toml [--host 127.0.0.1] [--port 7447] [--roads R.json]
 """
 
 from __future__ import annotations
 
 import argparse
 import ipaddress
+import json
 import logging
 import sys
 from pathlib import Path
 
 from rgdagger.cli import Subcommand, SubcommandTool, add_drive_args
 from rgdagger.collect.bridge.client import ReferenceSimulator
+from rgdagger.collect.bridge.messages import Roads
 from rgdagger.collect.bridge.protocol import (
     DEFAULT_MAX_MESSAGE_BYTES,
     IMAGE_FORMATS,
     PROTOCOL_VERSION,
+    Message,
+    MsgType,
+    ProtocolError,
 )
 from rgdagger.collect.bridge.server import BridgeServer
 from rgdagger.collect.bridge.transport import (
@@ -32,6 +37,7 @@ from rgdagger.collect.rollout import DriveSummary
 from rgdagger.collect.rules import make_rule
 from rgdagger.collect.session import DriveJob
 from rgdagger.config import Config, load_config
+from rgdagger.datasets.track import Track
 from rgdagger.errors import CheckpointError, ConfigError
 
 log = logging.getLogger("rgdagger.bridge")
@@ -163,6 +169,15 @@ def _client_args(p: argparse.ArgumentParser) -> None:
         help="run the config's expert here and send its action every step",
     )
     p.add_argument(
+        "--roads",
+        type=Path,
+        default=None,
+        metavar="FILE.json",
+        help="drive roads of your own instead of the toolkit's tracks: a JSON file "
+        '{"tracks": [road, ...]} as in the ROADS message (docs/BRIDGE_PROTOCOL.md; '
+        "protocol 1.1)",
+    )
+    p.add_argument(
         "--timeout",
         type=float,
         default=DEFAULT_CLIENT_TIMEOUT_S,
@@ -171,9 +186,32 @@ def _client_args(p: argparse.ArgumentParser) -> None:
     )
 
 
+def load_roads(path: Path) -> list[tuple[Track, float | None]]:
+    """The roads of a ``--roads`` file (checked as a ROADS message is); ConfigError if not."""
+    try:
+        header = json.loads(path.read_text(), parse_constant=_no_constant)
+    except OSError as exc:
+        raise ConfigError(f"--roads {path}: cannot read it: {exc.strerror or exc}") from None
+    except ValueError as exc:
+        raise ConfigError(f"--roads {path}: not JSON: {exc}") from None
+    if not isinstance(header, dict):
+        raise ConfigError(f'--roads {path}: expected a JSON object {{"tracks": [...]}}')
+    try:
+        return list(Roads.from_message(Message(MsgType.ROADS, header)).tracks)
+    except ProtocolError as exc:
+        raise ConfigError(f"--roads {path}: {exc}") from None
+
+
+def _no_constant(name: str) -> float:
+    raise ValueError(f"{name} is not allowed")
+
+
 def _client_run(args: argparse.Namespace) -> int:
     cfg = _config(args)
-    client = ReferenceSimulator(cfg, frame_format=args.frame_format, send_expert=args.send_expert)
+    roads = None if args.roads is None else load_roads(args.roads)
+    client = ReferenceSimulator(
+        cfg, frame_format=args.frame_format, send_expert=args.send_expert, roads=roads
+    )
     report = client.run(args.host, args.port, timeout_s=args.timeout)
     print(
         f"drove {report.tracks} track(s), {report.steps} steps, {report.falls} falls; "

@@ -89,7 +89,7 @@ class ReferenceSimulator:
         frame_format: str = "rgb",
         send_expert: bool = False,
         name: str = "rgdagger-reference",
-        roads: Sequence[Track | tuple[Track, float]] | None = None,
+        roads: Sequence[Track | tuple[Track, float | None]] | None = None,
     ) -> None:
         if frame_format not in IMAGE_FORMATS:
             raise ValueError(f"frame format must be one of {IMAGE_FORMATS}, got {frame_format!r}")
