@@ -11,7 +11,9 @@ steps/s of the same camera size (1.0: the bridge costs nothing); real time needs
 The logged rows drive the same way with JPEG frames on the wire and a JPEG log: with the
 simulator's bytes passed through to the log (``World.encoded_frame()``: no decode, no
 re-encode) against the old path (decode the frame, re-encode it for the log), and against
-the same drive without a log (the logging overhead). Runs alternate; values are medians.
+the same drive without a log; the logging overhead is the wall time spent in the log
+writer's ``write_step`` per step, and its share of the drive. Runs alternate; values are
+medians.
 """
 
 from __future__ import annotations
@@ -104,15 +106,27 @@ class _ReEncoded:
 LOGGED_MODES = ("pass-through", "decode+re-encode", "no log")
 
 
-def logged_bridge(cfg: Config, mode: str, folder: Path) -> tuple[int, float]:
-    """(steps, seconds) of the drive over the socket with JPEG frames, logged to a JPEG log
-    with the simulator's bytes (``pass-through``), with them decoded and re-encoded
-    (``decode+re-encode``, the path before pass-through), or not logged (``no log``)."""
+class _TimedWriter(LogWriter):
+    """A log writer that keeps the wall time spent in ``write_step`` (the logging)."""
+
+    seconds = 0.0
+
+    def write_step(self, rec, frame=None) -> None:
+        t0 = time.perf_counter()
+        super().write_step(rec, frame)
+        self.seconds += time.perf_counter() - t0
+
+
+def logged_bridge(cfg: Config, mode: str, folder: Path) -> tuple[int, float, float]:
+    """(steps, seconds, seconds in write_step) of the drive over the socket with JPEG frames,
+    logged to a JPEG log with the simulator's bytes (``pass-through``), with them decoded
+    and re-encoded (``decode+re-encode``, the path before pass-through), or not logged
+    (``no log``: the loop still decodes every frame, as it renders whether or not anyone
+    looks)."""
     tracks = iteration_tracks(cfg, 1)
     client = ReferenceSimulator(cfg, frame_format="jpeg")
-    meta = RunMetadata(
-        "bc", 1, cfg.seed, cfg.sim.dt, tracks=tuple(TrackInfo.of(t) for t, _ in tracks)
-    )
+    infos = tuple(TrackInfo.of(t) for t, _ in tracks)
+    meta = RunMetadata("bc", 1, cfg.seed, cfg.sim.dt, tracks=infos)
     with BridgeServer() as server:
         t0 = time.perf_counter()
         thread = threading.Thread(target=client.run, args=server.address, daemon=True)
@@ -122,36 +136,44 @@ def logged_bridge(cfg: Config, mode: str, folder: Path) -> tuple[int, float]:
         worlds = conn.worlds(cfg, tracks)
         if mode == "decode+re-encode":
             worlds = (_ReEncoded(w) for w in worlds)
-        writer = None if mode == "no log" else LogWriter(folder / "drive.mcap", meta, cfg.log)
+        writer = None if mode == "no log" else _TimedWriter(folder / "drive.mcap", meta, cfg.log)
         steps = _drive(cfg, worlds, rule, make_expert(cfg.expert, cfg.sim), writer)
         if writer is not None:
             writer.close()
         conn.bye()
         thread.join(30)
-        return steps, time.perf_counter() - t0
+        return steps, time.perf_counter() - t0, 0.0 if writer is None else writer.seconds
 
 
 def _logged_rows(cfg: Config, repeats: int, size: str) -> list[dict]:
     """The logged rows: the modes run alternately, ``repeats`` times each; medians."""
     rates: dict[str, list[float]] = {m: [] for m in LOGGED_MODES}
+    logging: dict[str, list[float]] = {m: [] for m in LOGGED_MODES}
+    share: dict[str, list[float]] = {m: [] for m in LOGGED_MODES}
     with tempfile.TemporaryDirectory() as tmp:
         for _ in range(repeats):
             for mode in LOGGED_MODES:
-                steps, seconds = logged_bridge(cfg, mode, Path(tmp))
+                steps, seconds, in_log = logged_bridge(cfg, mode, Path(tmp))
                 rates[mode].append(steps / seconds)
+                logging[mode].append(in_log / steps)
+                share[mode].append(in_log / seconds)
     med = {m: statistics.median(r) for m, r in rates.items()}
     through, again, bare = med["pass-through"], med["decode+re-encode"], med["no log"]
-    return [
+    rows = [
         {"bench": "bridge", "metric": f"logged bridge steps/s, jpeg pass-through ({size})",
          "value": through, "unit": "steps/s", "ratio": through / again,
          "bound": "decode + re-encode (the path before), same run"},
         {"bench": "bridge", "metric": f"logged bridge steps/s, jpeg decode+re-encode ({size})",
          "value": again, "unit": "steps/s", "ratio": again / bare,
-         "bound": "the same drive without a log"},
-        {"bench": "bridge", "metric": f"logging overhead, jpeg pass-through ({size})",
-         "value": 1.0 / through - 1.0 / bare, "unit": "s/step", "ratio": through / bare,
-         "bound": "the same drive without a log"},
+         "bound": "the same drive without a log (which still decodes every frame)"},
     ]  # fmt: skip
+    for mode in ("pass-through", "decode+re-encode"):
+        rows.append(
+            {"bench": "bridge", "metric": f"logging overhead (write_step), {mode} ({size})",
+             "value": statistics.median(logging[mode]) * 1e3, "unit": "ms/step",
+             "ratio": statistics.median(share[mode]), "bound": "share of the drive's wall time"}
+        )  # fmt: skip
+    return rows
 
 
 def _rate(fn, repeats: int) -> float:
