@@ -81,17 +81,22 @@ def over_bridge(cfg: Config, frame_format: str) -> tuple[int, float]:
 
 class _ReEncoded:
     """A world as the loop saw it before pass-through: no ``encoded_frame``, so every
-    logged frame is decoded (``render``) and encoded again by the log writer."""
+    logged frame is decoded (``render``) and encoded again by the log writer. It keeps the
+    wall time of the frame work (``render``, ``encoded_frame``) in ``timer``."""
 
-    def __init__(self, world) -> None:
+    def __init__(self, world, timer: list[float]) -> None:
         self._world = world
         self.track = world.track
+        self.timer = timer
 
     def reset(self):
         return self._world.reset()
 
     def render(self):
-        return self._world.render()
+        t0 = time.perf_counter()
+        frame = self._world.render()
+        self.timer[0] += time.perf_counter() - t0
+        return frame
 
     def network_input(self, frame):
         return self._world.network_input(frame)
@@ -101,6 +106,16 @@ class _ReEncoded:
 
     def expert_view(self):
         return self._world.expert_view()
+
+
+class _PassedThrough(_ReEncoded):
+    """The remote world as it is (``encoded_frame``: pass-through), with the same timer."""
+
+    def encoded_frame(self):
+        t0 = time.perf_counter()
+        data = self._world.encoded_frame()
+        self.timer[0] += time.perf_counter() - t0
+        return data
 
 
 LOGGED_MODES = ("pass-through", "decode+re-encode", "no log")
@@ -117,8 +132,9 @@ class _TimedWriter(LogWriter):
         self.seconds += time.perf_counter() - t0
 
 
-def logged_bridge(cfg: Config, mode: str, folder: Path) -> tuple[int, float, float]:
-    """(steps, seconds, seconds in write_step) of the drive over the socket with JPEG frames,
+def logged_bridge(cfg: Config, mode: str, folder: Path) -> tuple[int, float, float, float]:
+    """(steps, seconds, seconds in write_step, seconds of the toolkit's frame work: the
+    world's render or encoded_frame, and write_step) of the drive over the socket with JPEG frames,
     logged to a JPEG log with the simulator's bytes (``pass-through``), with them decoded
     and re-encoded (``decode+re-encode``, the path before pass-through), or not logged
     (``no log``: the loop still decodes every frame, as it renders whether or not anyone
@@ -133,16 +149,17 @@ def logged_bridge(cfg: Config, mode: str, folder: Path) -> tuple[int, float, flo
         thread.start()
         conn = server.accept(30)
         rule = conn.wrap_rule(make_rule("bc", cfg.rules))
-        worlds = conn.worlds(cfg, tracks)
-        if mode == "decode+re-encode":
-            worlds = (_ReEncoded(w) for w in worlds)
+        timer = [0.0]
+        wrap = _ReEncoded if mode == "decode+re-encode" else _PassedThrough
+        worlds = (wrap(w, timer) for w in conn.worlds(cfg, tracks))
         writer = None if mode == "no log" else _TimedWriter(folder / "drive.mcap", meta, cfg.log)
         steps = _drive(cfg, worlds, rule, make_expert(cfg.expert, cfg.sim), writer)
         if writer is not None:
             writer.close()
         conn.bye()
         thread.join(30)
-        return steps, time.perf_counter() - t0, 0.0 if writer is None else writer.seconds
+        in_log = 0.0 if writer is None else writer.seconds
+        return steps, time.perf_counter() - t0, in_log, in_log + timer[0]
 
 
 def _logged_rows(cfg: Config, repeats: int, size: str) -> list[dict]:
@@ -150,10 +167,12 @@ def _logged_rows(cfg: Config, repeats: int, size: str) -> list[dict]:
     rates: dict[str, list[float]] = {m: [] for m in LOGGED_MODES}
     logging: dict[str, list[float]] = {m: [] for m in LOGGED_MODES}
     share: dict[str, list[float]] = {m: [] for m in LOGGED_MODES}
+    work: dict[str, list[float]] = {m: [] for m in LOGGED_MODES}
     with tempfile.TemporaryDirectory() as tmp:
         for _ in range(repeats):
             for mode in LOGGED_MODES:
-                steps, seconds, in_log = logged_bridge(cfg, mode, Path(tmp))
+                steps, seconds, in_log, frame_work = logged_bridge(cfg, mode, Path(tmp))
+                work[mode].append(frame_work / steps)
                 rates[mode].append(steps / seconds)
                 logging[mode].append(in_log / steps)
                 share[mode].append(in_log / seconds)
@@ -167,6 +186,12 @@ def _logged_rows(cfg: Config, repeats: int, size: str) -> list[dict]:
          "value": again, "unit": "steps/s", "ratio": again / bare,
          "bound": "the same drive without a log (which still decodes every frame)"},
     ]  # fmt: skip
+    w_through, w_again = (statistics.median(work[m]) for m in ("pass-through", "decode+re-encode"))
+    rows.append(
+        {"bench": "bridge", "metric": f"toolkit frame work per step, pass-through ({size})",
+         "value": w_through * 1e3, "unit": "ms/step", "ratio": w_through / w_again,
+         "bound": "decode + re-encode: render (decode) + write_step (encode), same run"}
+    )  # fmt: skip
     for mode in ("pass-through", "decode+re-encode"):
         rows.append(
             {"bench": "bridge", "metric": f"logging overhead (write_step), {mode} ({size})",
