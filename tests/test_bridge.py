@@ -938,3 +938,27 @@ def test_cli_client_drives_roads_from_a_file(tmp_path, capsys):
         assert match in capsys.readouterr().err
     assert bridge_cli(["client", "--roads", str(tmp_path / "none.json")]) == 2
     assert "cannot read it" in capsys.readouterr().err
+
+
+def test_a_simulator_sending_a_broken_jpeg_is_dropped_and_the_next_one_served(tmp_path):
+    """The server does not trust its peer's JPEG: a truncated frame mid-drive is ERROR
+    bad_message, that client is dropped, and the next simulator drives the log."""
+    jpeg_cfg = load_config(overrides=TINY)
+    road = _loop_road()
+    frames = _jpegs(11)
+    frames[2] = frames[2][: len(frames[2]) // 2]  # cut mid-stream: no EOI
+    out = tmp_path / "drive.mcap"
+    with BridgeServer(timeout_s=10) as server:
+        thread, box = _serve(server, jpeg_cfg, DriveJob("bc", 0), out)
+        with pytest.raises(RemoteError) as err:
+            _scripted_loop_sim(server.address, road, 2.0, frames, {})
+        assert err.value.code == "bad_message" and "EOI" in str(err.value)
+        report = ReferenceSimulator(jpeg_cfg, frame_format="jpeg", roads=[(road, 2.0)]).run(
+            *server.address, timeout_s=30
+        )
+        thread.join(30)
+    assert "error" not in box, box.get("error")
+    assert [d.code for d in server.dropped] == ["bad_message"]
+    assert report.steps == 10 and not (tmp_path / "drive.mcap.partial").exists()
+    with LogReader(out) as reader:
+        assert reader.steps_frame().height == 10 and reader.tracks()[0].track_id == "loop-A"
