@@ -94,11 +94,20 @@ class DrivingEnv(gym.Env):
         self._driven = self.cfg.sim.speed_ms * self.cfg.sim.dt
         self._sim: Simulator | None = None
         self._frame: np.ndarray | None = None
+        self._expert_action: np.ndarray | None = None
 
     @property
     def track(self) -> Track:
         """The road of the episode in progress (``reset`` draws it)."""
         return self._running().track
+
+    def expert_action(self) -> np.ndarray:
+        """The AI expert's action (1,) float32 for the last observation: the same value as
+        that step's ``info["expert_action"]``, computed once per step (a simulated human's
+        state advances once), for SB3's ``env_method`` (``rgdagger.collect.sb3.ExpertPolicy``)."""
+        self._running()
+        assert self._expert_action is not None  # reset and step set it
+        return self._expert_action.copy()
 
     def _running(self) -> Simulator:
         """The drive in progress (``reset`` starts one)."""
@@ -116,6 +125,7 @@ class DrivingEnv(gym.Env):
         sig = sim.signals
         action = np.empty(1, np.float32)
         action[0] = self._expert.act(sim.expert_view(), True)
+        self._expert_action = action
         return {
             "signal_lane": sig.signal_lane,
             "signal_orient": sig.signal_orient,

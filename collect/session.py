@@ -20,7 +20,7 @@ from tqdm import tqdm
 from rgdagger.algorithms import BASE
 from rgdagger.collect.camera import Camera
 from rgdagger.collect.experts import Expert, make_expert
-from rgdagger.collect.rollout import DriveObserver, DriveSummary, drive
+from rgdagger.collect.rollout import DriveObserver, DriveSummary, NoviceLike, drive
 from rgdagger.collect.rule_types import Rule
 from rgdagger.collect.rules import NoviceOnly, check_novice, make_rule
 from rgdagger.collect.themes import get_theme
@@ -87,6 +87,15 @@ class DriveJob:
     iteration: int
     kind: DriveKind = "train"
     novice: Path | None = None
+    """The novice checkpoint (``X.safetensors``)."""
+    policy: NoviceSource | None = None
+    """Any other :class:`NoviceSource` (an outside policy), instead of ``novice``."""
+
+    def novice_source(self) -> NoviceSource | None:
+        """Where the drive's novice comes from: ``policy``, else the checkpoint, else none."""
+        if self.policy is not None:
+            return self.policy
+        return None if self.novice is None else CheckpointSource(Path(self.novice))
 
     def rule(self, cfg: Config) -> Rule:
         """The decision rule: the expert alone at iteration 0, the novice alone in a test."""
@@ -128,15 +137,39 @@ def sim_worlds(
         yield SimWorld(track, cfg.sim, cfg.signals, camera, seconds)
 
 
-def _load_novice(path: Path | None):
-    if path is None:
-        return None
-    from rgdagger.train.novice import load_novice  # torch: only drives with a novice load it
+class NoviceSource(Protocol):
+    """Where a drive's novice comes from: our checkpoint (:class:`CheckpointSource`) or an
+    outside policy (``rgdagger.evaluate.outside.OutsidePolicy``, ``--policy``)."""
 
-    path = Path(path)
-    if not path.exists():
-        raise CheckpointError(f"{path}: novice checkpoint not found")
-    return load_novice(path)
+    @property
+    def checkpoint(self) -> Path | None:
+        """The checkpoint the log attaches (its sha256 goes into the metadata), or None."""
+        ...
+
+    def load(self) -> NoviceLike:
+        """The novice, loaded and checked (before any file of the drive is made)."""
+        ...
+
+
+@dataclass(frozen=True)
+class CheckpointSource:
+    """A novice checkpoint file (``X.safetensors`` + ``X.json``)."""
+
+    path: Path
+
+    @property
+    def checkpoint(self) -> Path:
+        return self.path
+
+    def load(self) -> NoviceLike:
+        from rgdagger.train.novice import load_novice  # torch: only drives with a novice
+
+        if not self.path.exists():
+            raise CheckpointError(f"{self.path}: novice checkpoint not found")
+        return load_novice(self.path)
+
+    def __str__(self) -> str:
+        return str(self.path)
 
 
 def run_drive(
@@ -169,12 +202,13 @@ def run_drive(
             f"iteration {job.iteration} of {job.algorithm!r} needs the previous novice: "
             f"pass --novice CHECKPOINT"
         )
-    if job.kind == "test" and job.novice is None:
+    if job.kind == "test" and job.novice_source() is None:
         raise ConfigError("a test drive needs a novice: pass --novice CHECKPOINT")
     rule = job.rule(cfg)
     if rule_wrapper is not None:
         rule = rule_wrapper(rule)
-    novice = _load_novice(job.novice)
+    source = job.novice_source()
+    novice = source.load() if source is not None else None
     if novice is not None:
         members = int(getattr(novice, "members", 1))
         check_novice(
@@ -182,7 +216,7 @@ def run_drive(
             has_novice=True,
             has_variance=members > 1,
             has_p_unsafe=bool(getattr(novice, "has_safety", False)),
-            where=str(job.novice),
+            where=str(source),
         )
     elif rule.needs_novice:
         check_novice(rule, has_novice=False, has_variance=False, has_p_unsafe=False)
@@ -204,7 +238,7 @@ def run_drive(
         get_theme(name)  # leave a .partial behind: look the drive's names up first
     world_iter = (worlds or sim_worlds)(cfg, tracks, camera)  # fails before any file is made
     writer = LogWriter(
-        out, meta, cfg.log, novice=job.novice, clock=clock,
+        out, meta, cfg.log, novice=source.checkpoint if source else None, clock=clock,
         on_event=live.event if live is not None else None,
     )  # fmt: skip
     if live is not None:

@@ -140,15 +140,41 @@ def serve_until_interrupted(server) -> None:
 
 # --- drive ------------------------------------------------------------------------------------
 def _drive_args(p: argparse.ArgumentParser) -> None:
-    add_drive_args(p, kinds=("test",))
+    add_drive_args(p, kinds=("test",), novice_required=False)
+    p.add_argument(
+        "--policy",
+        default=None,
+        metavar="MODULE:FACTORY",
+        help="drive an outside model instead of --novice: imports MODULE (the current folder "
+        "first, or a file path/to/x.py) and calls FACTORY() for an object with predict(frame) "
+        "-> steering or predict_batch(frames); this RUNS THAT CODE. --algo names its rows "
+        "(not one of ours). The protocol: README, 'Outside policies'",
+    )
+
+
+def _drive_policy(args: argparse.Namespace):
+    """--policy's outside model (None: --novice's checkpoint drives); exactly one is given."""
+    if (args.novice is None) == (args.policy is None):
+        raise ConfigError(
+            "a test drive needs a model: pass --novice CHECKPOINT or --policy MODULE:FACTORY "
+            "(one of them)"
+        )
+    if args.policy is None:
+        return None
+    from rgdagger.evaluate.outside import OutsidePolicy, check_label
+
+    check_label(args.algo)
+    return OutsidePolicy(args.policy)
 
 
 def _drive_run(args: argparse.Namespace) -> int:
     from rgdagger.collect.session import DriveJob, run_drive  # cv2, mcap: the camera, the log
 
     cfg = load_config(args.config, config_overrides(args))
-    make_rule(args.algo, cfg.rules)  # an unknown algorithm name fails before driving
-    job = DriveJob(args.algo, args.iteration, "test", args.novice)
+    policy = _drive_policy(args)
+    if policy is None:
+        make_rule(args.algo, cfg.rules)  # an unknown algorithm name fails before driving
+    job = DriveJob(args.algo, args.iteration, "test", args.novice, policy)
     view = None
     if args.rerun is not None:
         from rgdagger.view.live import open_live  # rerun: only a live view needs it

@@ -94,7 +94,11 @@ _DRIVE_HELP: dict[tuple[str, ...], _DriveHelp] = {
 
 
 def add_drive_args(
-    parser: argparse.ArgumentParser, *, kinds: tuple[str, ...] = ("train",), seed: bool = True
+    parser: argparse.ArgumentParser,
+    *,
+    kinds: tuple[str, ...] = ("train",),
+    seed: bool = True,
+    novice_required: bool | None = None,
 ) -> None:
     """Add the arguments of one drive: --algo, --iteration, --novice, --out, --no-progress,
     the live view (--rerun, --rerun-web-port, --rerun-memory-limit), and --seed (``seed``)
@@ -103,6 +107,8 @@ def add_drive_args(
     ``kinds`` are the drives the command makes: ``("train",)`` a collection (iteration >= 1
     needs --novice), ``("test",)`` a held-out test drive (--novice required), ``("train",
     "test")`` either, chosen by --kind. ``args.kind`` is set in every case.
+    ``novice_required`` overrides whether --novice is required (None: for a test drive
+    only), for a command that takes the model another way too (``--policy``).
     """
     text = _DRIVE_HELP[kinds]
     parser.add_argument(
@@ -115,7 +121,7 @@ def add_drive_args(
     parser.add_argument(
         "--novice",
         type=Path,
-        required=kinds == ("test",),
+        required=kinds == ("test",) if novice_required is None else novice_required,
         default=None,
         metavar="CHECKPOINT",
         help=f"{text.novice} (.safetensors + .json card)",

@@ -26,3 +26,8 @@ class DataError(RgDaggerError):
 class OutputError(RgDaggerError, OSError):
     """An output cannot be written: no space left, a read-only file system, a folder or a file
     in the way. The message names the output (and the space free where it matters)."""
+
+
+class PolicyError(RgDaggerError):
+    """An outside policy (``--policy MODULE:FACTORY``) cannot be imported or made, or its
+    ``predict`` breaks the protocol (not one finite steering in [-1, 1])."""

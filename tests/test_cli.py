@@ -42,8 +42,11 @@ def test_only_a_test_drive_requires_its_novice():
     base = ["--algo", "bc", "--iteration", "0", "--out", "o.mcap"]
     assert collect_parser().parse_args(base).novice is None
     assert bridge_parser().parse_args(["serve", *base]).novice is None
-    with pytest.raises(SystemExit):
-        evaluate_parser().parse_args(["drive", *base])
+    # evaluate drive takes --novice or --policy: neither is refused before anything is read
+    from rgdagger.evaluate.__main__ import main as evaluate_main
+
+    assert evaluate_parser().parse_args(["drive", *base]).novice is None
+    assert evaluate_main(["drive", *base]) == 2
 
 
 @pytest.mark.parametrize("kinds", [("train",), ("test",), ("train", "test")])
