@@ -57,14 +57,16 @@ def _layout(space: spaces.Space) -> str:
 class PilotNetExtractor(BaseFeaturesExtractor):
     """Fig. 3.3 without its output layer: (B, 66, 200, 3) images in [0, 1] -> (B, 10).
 
-    The layers are a :class:`~rgdagger.train.model.PilotNet`'s (``self.net``), so the
-    weights of one of our networks can be copied in (``net.load_state_dict``) and out.
+    The layers are a :class:`~rgdagger.train.model.PilotNet`'s (``self.net``, without its
+    output layer ``out``, whose place the policy's action head takes), so one of our
+    networks' weights can be copied in (``net.load_state_dict(state, strict=False)``) and out.
     """
 
     def __init__(self, observation_space: spaces.Box) -> None:
         super().__init__(observation_space, FEATURES)
         self.layout = _layout(observation_space)
         self.net = PilotNet()
+        del self.net.out  # Fig. 3.3's output layer is the policy's action head
 
     def forward(self, observations: torch.Tensor) -> torch.Tensor:
         x = observations if self.layout == "chw" else observations.permute(0, 3, 1, 2)
