@@ -39,6 +39,7 @@ def register_gym_env(gymnasium: Any = None) -> None:
             id=GYM_ENV_ID,
             entry_point="rgdagger.collect.gym_env:DrivingEnv",
             max_episode_steps=GYM_MAX_EPISODE_STEPS,
+            order_enforce=False,  # the env refuses step() before reset() itself
         )
 
 

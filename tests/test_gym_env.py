@@ -169,6 +169,10 @@ def test_spec_limit_is_the_longest_default_drive():
     env = gym.make(ENV_ID)
     assert env.spec.max_episode_steps == 6000
     assert env.spec.entry_point == "rgdagger.collect.gym_env:DrivingEnv"
+    # no OrderEnforcing wrapper (one layer less per step): the env refuses itself
+    assert not env.spec.order_enforce
+    with pytest.raises(RuntimeError, match=r"reset\(\) before step\(\)"):
+        env.step([0.0])
 
 
 def test_held_out_test_track_is_the_evaluate_drive_road():
