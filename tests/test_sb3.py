@@ -123,3 +123,38 @@ def test_bc_example_drives_through_evaluate_policy(tmp_path, monkeypatch):
     steps = LogReader(out).steps_frame()
     assert steps.height == 20 and (steps["controller"] == "novice").all()
     assert LogReader(out).metadata.algorithm == "sb3-bc"
+
+
+_SUBPROC = """
+from functools import partial
+
+import gymnasium as gym
+import numpy as np
+from stable_baselines3.common.vec_env import SubprocVecEnv
+
+if __name__ == "__main__":  # spawn runs this file again in each worker
+    from rgdagger.collect.sb3 import ExpertPolicy
+
+    make = partial(gym.make, "rgdagger:rgdagger/Driving-v0", duration_s=2.0)
+    venv = SubprocVecEnv([make, make], start_method="spawn")
+    policy = ExpertPolicy(venv)
+    obs = venv.reset()
+    for _ in range(3):
+        obs, _, _, infos = venv.step(policy.predict(obs)[0])
+    acts = policy.predict(obs)[0]
+    print(np.array_equal(acts, np.stack([i["expert_action"] for i in infos])))
+    venv.close()
+"""
+
+
+def test_expert_policy_through_subprocess_envs(tmp_path):
+    """``env_method`` reaches ``expert_action`` in spawned workers, under gym.make's wrappers."""
+    import subprocess
+
+    script = tmp_path / "subproc.py"
+    script.write_text(_SUBPROC)
+    done = subprocess.run(
+        [sys.executable, str(script)], capture_output=True, text=True, timeout=300
+    )
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.split() == ["True"]
