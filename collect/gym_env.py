@@ -119,7 +119,7 @@ class DrivingEnv(gym.Env):
         st = sim.state
         frame = self._camera.render(sim.track, st.x, st.y, st.yaw, hint=sim.projection.index)
         self._frame = frame  # a new array each step: observations may be kept
-        return frame if self._net else self._camera.to_network_input(frame)
+        return frame if self._net else np.ascontiguousarray(self._camera.to_network_input(frame))
 
     def _info(self, sim: Simulator, fall: bool) -> dict[str, Any]:
         sig = sim.signals

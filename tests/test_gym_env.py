@@ -231,3 +231,14 @@ def test_human_render_mode_through_make_shows_frames(monkeypatch):
         assert type(env).__name__ == "HumanRendering"
     finally:
         env.close()
+
+
+def test_a_larger_camera_gives_the_network_input_and_renders_its_own_size():
+    from rgdagger.config import load_config
+
+    cfg = load_config(overrides=["camera.width=640", "camera.height=480"])
+    env = DrivingEnv(config=cfg, duration_s=2.0, render_mode="rgb_array")
+    obs, _ = env.reset(seed=0, options={"track_index": 0})
+    assert obs.shape == (66, 200, 3) and obs.flags.c_contiguous
+    assert env.render().shape == (480, 640, 3)
+    assert env.observation_space.contains(env.step([0.0])[0])
