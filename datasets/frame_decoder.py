@@ -1,11 +1,16 @@
 """The selected frames decoded out of their logs into ``frames.npy``, in parallel tasks.
 
 Each log's camera frames are read straight from its chunks with mcapio's scanner
-(:class:`ChunkFrames`): no step record is decoded, and only the chunks whose time span holds a
-wanted frame are decompressed, a few chunks per task on a thread pool (zstd, CRC and imdecode
-release the GIL; one OpenCV thread each). A decoded frame is cropped and resized to the
-network input when larger, and goes to :class:`~rgdagger.datasets.frames_file.FramesFile` in
-small batches. :func:`decoder_identity` names what turns a logged JPEG into a frame's bytes.
+(:class:`ChunkFrames`): no step record is decoded. Frame chunks (schema 1.1: uncompressed,
+camera only) are located from their message indexes and read in place: each JPEG goes from the
+mapped file to ``cv2.imdecode`` without a copy, after its chunk's CRC (over the mapped bytes)
+has passed. Older files' chunks (frames inside the zstd step chunks) are decompressed, only
+those whose time span holds a wanted frame. Either way a few chunks make one task on a thread
+pool (zstd, CRC and imdecode release the GIL; one OpenCV thread each). A decoded frame is
+cropped and resized to the network input when larger, and goes to
+:class:`~rgdagger.datasets.frames_file.FramesFile` in small batches. A frame chunk that fails
+its CRC raises :class:`FrameChunkDamaged` (the build leaves those frames out and says so).
+:func:`decoder_identity` names what turns a logged JPEG into a frame's bytes.
 """
 
 from __future__ import annotations
@@ -28,6 +33,20 @@ from rgdagger.datasets.log_channels import TOPIC_CAMERA, decode_images
 from rgdagger.datasets.network_input import INPUT_SHAPE, to_network_input
 from rgdagger.datasets.records import METADATA_NAME, RunMetadata
 from rgdagger.errors import DataError
+
+
+class FrameChunkDamaged(DataError):
+    """A frame chunk of a log fails its CRC: its frames cannot be used."""
+
+    def __init__(self, path: str, number: int, offset: int, why: str, steps: list[int]) -> None:
+        self.path, self.number, self.offset, self.why = path, number, offset, why
+        self.steps = steps
+        """The steps whose frames the chunk holds."""
+        super().__init__(
+            f"{path}: damaged log: chunk {number} at byte {offset} (the camera frames of "
+            f"{len(steps)} steps) is corrupted: {why}"
+        )
+
 
 _IMREAD_RGB: int | None = getattr(_cv2, "IMREAD_COLOR_RGB", None)
 """OpenCV >= 4.11 decodes JPEG straight to RGB; older ones decode BGR and convert."""
@@ -85,29 +104,109 @@ class ChunkFrames:
         self.config = (
             dict(RunMetadata.from_mcap(records[0].metadata, path).config) if records else {}
         )
+        header = self.scan.header
+        self._require_crc = header is not None and header.library.startswith("rgdagger/")
+        camera = [cid for cid, c in self.scan.channels.items() if c.topic == TOPIC_CAMERA]
+        candidates = mcapio.in_place_chunks(self.scan, camera, require_crc=self._require_crc)
+        self._in_place, _ = mcapio.in_place_messages(self.buf, self.scan, candidates)
+        self._in_place_set = set(self._in_place.chunks)
 
     def tasks(
         self, steps: np.ndarray, sim_times: np.ndarray, rows: np.ndarray, chunks_per_task: int
-    ) -> list[tuple[list, dict[int, int]]]:
-        """(chunks, {step: output row}) work items covering every wanted frame."""
+    ) -> list[tuple[list, dict[int, int], dict[int, tuple[int, int]] | None]]:
+        """(chunks, {step: output row}, spans) work items covering every wanted frame: of frame
+        chunks with the spans ({step: (start, end)} in the file) of their JPEGs, read in place;
+        of other chunks (older files) with spans None, found by their time spans."""
+        out: list[tuple[list, dict[int, int], dict[int, tuple[int, int]] | None]] = []
+        steps = np.asarray(steps, dtype=np.int64)
+        rest = np.ones(len(steps), dtype=bool)
+        msgs = self._in_place
+        if len(msgs):
+            found = np.isin(msgs.sequence, steps)
+            seq, chunk = msgs.sequence[found], msgs.chunk[found]
+            image, data_field, _ = decode_images(self.buf, msgs.start[found], msgs.end[found])
+            if data_field is not None:
+                ok = image.ok & data_field.present
+                a, b = data_field.value.astype(np.int64), data_field.end
+                spans: dict[int, tuple[int, int, int]] = {}  # the last frame of a step wins
+                for s_, c, x, y in zip(seq[ok].tolist(), chunk[ok].tolist(), a[ok].tolist(),
+                                       b[ok].tolist(), strict=True):  # fmt: skip
+                    spans[s_] = (c, x, y)
+                row_of = dict(zip(steps.tolist(), rows.tolist(), strict=True))
+                by_chunk: dict[int, list[int]] = {}
+                for s_, (c, _, _) in spans.items():
+                    by_chunk.setdefault(c, []).append(s_)
+                numbers = sorted(by_chunk)
+                refs = self.scan.chunks
+                for i in range(0, len(numbers), chunks_per_task):
+                    group = numbers[i : i + chunks_per_task]
+                    wanted = {s_: row_of[s_] for c in group for s_ in by_chunk[c]}
+                    out.append(([refs[c] for c in group], wanted,
+                                {s_: spans[s_][1:] for s_ in wanted}))  # fmt: skip
+                rest = ~np.isin(steps, np.fromiter(spans, np.int64, len(spans)))
+        if rest.any():
+            out += self._chunk_tasks(steps[rest], sim_times[rest], rows[rest], chunks_per_task)
+        return out
+
+    def chunk_steps(self, number: int) -> list[int]:
+        """The steps whose frames frame chunk ``number`` holds."""
+        msgs = self._in_place
+        return msgs.sequence[msgs.chunk == number].tolist()
+
+    def _chunk_tasks(
+        self, steps: np.ndarray, sim_times: np.ndarray, rows: np.ndarray, chunks_per_task: int
+    ) -> list[tuple[list, dict[int, int], None]]:
+        """Work items over the chunks that are not frame chunks, by their time spans."""
         t = np.round(sim_times * 1e9).astype(np.int64)
         order = np.argsort(t, kind="stable")
         t_sorted = t[order]
-        chunks = self.scan.chunks
+        chunks = [c for c in self.scan.chunks if c.number not in self._in_place_set]
         starts = np.array([c.start_time for c in chunks], dtype=np.int64)
         ends = np.array([c.end_time for c in chunks], dtype=np.int64)
         lo = np.searchsorted(t_sorted, starts, "left")
         hi = np.searchsorted(t_sorted, ends, "right")
         needed = [i for i in range(len(chunks)) if hi[i] > lo[i]]
-        out = []
+        out: list[tuple[list, dict[int, int], None]] = []
         for a in range(0, len(needed), chunks_per_task):
             group = needed[a : a + chunks_per_task]
             wanted: dict[int, int] = {}
             for i in group:
                 sel = order[lo[i] : hi[i]]
                 wanted.update(zip(steps[sel].tolist(), rows[sel].tolist(), strict=True))
-            out.append(([chunks[i] for i in group], wanted))
+            out.append(([chunks[i] for i in group], wanted, None))
         return out
+
+    def decode_in_place(
+        self, refs: list, wanted: dict[int, int], spans: dict[int, tuple[int, int]],
+        out: FramesFile,
+    ) -> list[int]:  # fmt: skip
+        """Check the CRC of the frame chunks ``refs`` where they lie, then decode their wanted
+        frames straight from the mapped file and write them to ``out``; the rows filled.
+        FrameChunkDamaged when a chunk fails its CRC."""
+        for ref in refs:
+            try:
+                mcapio.check_chunk_crc(self.buf, ref, require_crc=self._require_crc)
+            except mcapio.ChunkCorrupt as exc:
+                raise FrameChunkDamaged(
+                    self.path, ref.number, ref.offset, str(exc), self.chunk_steps(ref.number)
+                ) from None
+        data = np.frombuffer(self.buf, dtype=np.uint8)
+        filled: list[int] = []
+        batch_rows: list[int] = []
+        batch: list[np.ndarray] = []
+        for seq, (a, b) in spans.items():
+            img = _decode_frame(data[a:b])
+            if img is None:
+                raise DataError(f"{self.path}: step {seq}: the frame does not decode")
+            batch_rows.append(wanted[seq])
+            batch.append(_network_frame(img))
+            if len(batch) == _WRITE_BATCH:
+                out.write_frames(batch_rows, batch)
+                filled += batch_rows
+                batch_rows, batch = [], []
+        out.write_frames(batch_rows, batch)
+        filled += batch_rows
+        return filled
 
     def decode(self, refs: list, wanted: dict[int, int], out: FramesFile) -> list[int]:
         """Decode the wanted frames found in ``refs`` and write them to ``out``; the rows.
@@ -156,7 +255,8 @@ class ChunkFrames:
         return filled
 
     def close(self) -> None:
-        self.buf.close()
+        with contextlib.suppress(BufferError):  # a view still held: unmapped when it goes
+            self.buf.close()
         self._fh.close()
 
 
@@ -222,7 +322,11 @@ def _decode_log(
     twice: set[int] = set()
     try:
         tasks = source.tasks(steps, times, rows, _CHUNKS_PER_TASK)
-        futures = [pool.submit(source.decode, refs, w, frames) for refs, w in tasks]
+        futures = [
+            pool.submit(source.decode, refs, w, frames) if spans is None
+            else pool.submit(source.decode_in_place, refs, w, spans, frames)
+            for refs, w, spans in tasks
+        ]  # fmt: skip
         for f in futures:
             got = f.result()
             seen = filled.intersection(got)
@@ -233,7 +337,7 @@ def _decode_log(
                 hasher.mark(got)
         if twice:  # every chunk that may hold them, in file order, in one task
             again = np.isin(rows, np.fromiter(twice, np.int64, len(twice)))
-            ((refs, wanted),) = source.tasks(
+            ((refs, wanted, _),) = source._chunk_tasks(
                 steps[again], times[again], rows[again], len(source.scan.chunks)
             )
             source.decode(refs, wanted, frames)

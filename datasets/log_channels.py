@@ -319,6 +319,9 @@ class Channel:
     noun: str = ""
     """What a reader's error calls one message ("a NOUN does not decode"); default
     ``TOPIC message``."""
+    frame_chunks: bool = False
+    """Its messages go into chunks of their own, uncompressed (schema 1.1: the camera), which
+    a reader that wants no frames skips without reading them."""
 
     @property
     def what(self) -> str:
@@ -348,7 +351,7 @@ def _road(data: bytes):
 
 CAMERA = Channel(
     TOPIC_CAMERA, CompressedImage, per="step", encoder=_FrameMessages,
-    decoder=FrameIndexDecoder, accessor="frame", noun="camera frame",
+    decoder=FrameIndexDecoder, accessor="frame", noun="camera frame", frame_chunks=True,
 )  # fmt: skip
 """The camera frame (JPEG or PNG) of every step that has one."""
 STEPS = Channel(

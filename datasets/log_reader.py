@@ -4,6 +4,12 @@ Opening a log scans its top-level records (``mcapio``), then decodes every decla
 messages (``log_channels``: each channel's decoder) a batch of chunks at a time; frames stay
 encoded until asked for. A damaged or incomplete file is read as far as it goes, chunk by
 chunk, and says what it lost.
+
+Frame chunks (schema 1.1: uncompressed, camera messages only) are not read on opening: their
+messages are located from their message indexes and record headers alone
+(``mcapio.in_place_messages``), so opening costs nothing per frame byte; a frame chunk's CRC
+is checked when a frame of it is first asked for, or for all of them by ``verify_frames``.
+Frames of such chunks are handed out as views of the mapped file (no copy).
 """
 
 from __future__ import annotations
@@ -14,7 +20,7 @@ import os
 import warnings
 from collections import OrderedDict
 from collections.abc import Iterable, Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any, BinaryIO
 
@@ -162,9 +168,17 @@ class LogReader:
         library = sc.header.library if sc.header else ""
         self._require_crc = library.startswith("rgdagger/")  # our writer always stores one
         unindexed = self._check_chunk_index(problems)
+        camera = [cid for cid, c in sc.channels.items() if c.topic == CAMERA.topic]
+        candidates = [n for n in mcapio.in_place_chunks(sc, camera, require_crc=self._require_crc)
+                      if n not in unindexed]  # fmt: skip
+        in_place, _ = mcapio.in_place_messages(self._buf, sc, candidates)
+        self._in_place = set(in_place.chunks)  # frame chunks: not read now
+        self._crc_checked: set[int] = set()
         batch: list[tuple[int, bytes]] = []
         batch_bytes = 0
         for ref in sc.chunks:
+            if ref.number in self._in_place:
+                continue
             why = unindexed.get(ref.number)
             if why is None:
                 try:
@@ -182,6 +196,9 @@ class LogReader:
                 batch, batch_bytes = [], 0
         if batch:
             self._decode_batch(batch, problems)
+        if len(in_place):
+            self._decode_in_place(in_place, problems)
+        self._good_chunks.sort()
         self._data = {topic: decoder.result() for topic, decoder in self._decoders.items()}
         del self._decoders
         self._step_columns: StepColumns = self._data[STEPS.topic]
@@ -268,6 +285,40 @@ class LogReader:
         good_msg = is_msg & ~np.isin(recs.chunk, bad_list) & (topic != "")
         for cid, count in zip(*np.unique(recs.channel[good_msg], return_counts=True), strict=True):
             self._counts[int(cid)] = self._counts.get(int(cid), 0) + int(count)
+
+    def _decode_in_place(self, msgs: mcapio.InPlaceMessages, problems: list[str]) -> None:
+        """Decode the camera messages of the frame chunks where they lie in the file (each
+        message's fields but not its image bytes); a chunk with a message that does not
+        decode is dropped whole, as in ``_decode_batch``."""
+        sc = self._scan
+        starts = np.array([c.data_start for c in sc.chunks], dtype=np.int64)
+        decoder = self._decoders[CAMERA.topic]
+        where = log_channels.Messages(
+            self._buf, msgs.start, msgs.end, msgs.sequence, msgs.chunk, starts[msgs.chunk]
+        )
+        ok, why = decoder.decode(where)
+        bad: dict[int, str] = {}
+        for r in np.flatnonzero(~ok).tolist():
+            reason = f"a {CAMERA.what} does not decode ({why[r] or 'bad'})"
+            bad.setdefault(int(msgs.chunk[r]), reason)
+        for number, reason in sorted(bad.items()):
+            ref = sc.chunks[number]
+            problems.append(f"chunk {number} at byte {ref.offset} is corrupted: {reason}")
+            self._bad_chunks += 1
+            self._in_place.discard(number)
+        good = ~np.isin(msgs.chunk, list(bad))
+        decoder.keep(good)
+        chunk, channel = msgs.chunk[good], msgs.channel[good]
+        rows = [chunk, channel, msgs.log_time[good], msgs.offset[good]]
+        self._index_rows.append(np.stack(rows, axis=1))
+        for number in msgs.chunks:
+            if number not in bad:
+                self._good_chunks.append(number)
+                self._chunk_counts[number] = {}
+        keys, n = np.unique(chunk * 65536 + channel, return_counts=True)
+        for k, count in zip(keys.tolist(), n.tolist(), strict=True):
+            self._chunk_counts[k // 65536][k % 65536] = count
+            self._counts[k % 65536] = self._counts.get(k % 65536, 0) + count
 
     def _check_chunk_index(self, problems: list[str]) -> dict[int, str]:
         """Chunk number -> why it is not read, for the chunks that a CRC-verified summary's
@@ -549,11 +600,25 @@ class LogReader:
         """Steps that have a camera frame, ascending."""
         return self._frames.steps()
 
-    def _chunk_data(self, number: int) -> bytes:
+    def _chunk_data(self, number: int) -> bytes | memoryview:
+        """A chunk's records: a frame chunk's where they lie in the file (its CRC checked the
+        first time), any other's decompressed (the last two kept)."""
+        if self._buf is None:
+            raise LogError(f"{self.name}: the reader is closed")
+        if number in self._in_place:
+            ref = self._scan.chunks[number]
+            if number not in self._crc_checked:
+                try:
+                    mcapio.check_chunk_crc(self._buf, ref, require_crc=self._require_crc)
+                except mcapio.ChunkCorrupt as exc:
+                    raise LogError(
+                        f"{self.name}: damaged log: chunk {number} at byte {ref.offset} "
+                        f"(camera frames) is corrupted: {exc}"
+                    ) from None
+                self._crc_checked.add(number)
+            return memoryview(self._buf)[ref.data_start : ref.data_end]
         data = self._cache.get(number)
         if data is None:
-            if self._buf is None:
-                raise LogError(f"{self.name}: the reader is closed")
             ref = self._scan.chunks[number]
             data = mcapio.read_chunk(self._buf, ref, require_crc=self._require_crc)
             self._cache[number] = data
@@ -571,7 +636,9 @@ class LogReader:
         return where
 
     def frame_bytes(self, step: int) -> memoryview:
-        """The encoded frame of ``step`` as stored (JPEG/PNG), without a copy."""
+        """The encoded frame of ``step`` as stored (JPEG/PNG), without a copy (of a frame
+        chunk: a view of the mapped file, valid while the reader is open). LogError when its
+        chunk fails its CRC (see ``verify_frames``)."""
         chunk, start, end, _ = self._locate(step)
         return memoryview(self._chunk_data(chunk))[start:end]
 
@@ -598,12 +665,65 @@ class LogReader:
         track's first step) and ``dt`` (control period, s). Missing values are null."""
         return steps_to_frame(self._step_columns, self.metadata.dt)
 
+    def frame_chunks(self) -> list[int]:
+        """Numbers of the frame chunks (schema 1.1) that opening located but did not read."""
+        return sorted(self._in_place)
+
+    def frames_of_chunk(self, number: int) -> set[int]:
+        """The steps whose frames chunk ``number`` holds (as read)."""
+        table = self._frames.table
+        return set(table[table[:, 1] == number, 0].tolist())
+
+    def verify_frames(self) -> list[str]:
+        """Check the CRC of every frame chunk not checked yet (opening reads none of them). A
+        chunk that fails is damage under the reader's policy (a LogWarning, or LogError
+        unless ``allow_damaged``): its frames are dropped (``frame_steps`` no longer lists
+        them) and ``report`` says so. Returns the new problems."""
+        if self._buf is None:
+            raise LogError(f"{self.name}: the reader is closed")
+        sc = self._scan
+        failed: list[int] = []
+        problems: list[str] = []
+        for number in sorted(self._in_place - self._crc_checked):
+            ref = sc.chunks[number]
+            try:
+                mcapio.check_chunk_crc(self._buf, ref, require_crc=self._require_crc)
+            except mcapio.ChunkCorrupt as exc:
+                failed.append(number)
+                problems.append(f"chunk {number} at byte {ref.offset} is corrupted: {exc}")
+                continue
+            self._crc_checked.add(number)
+        if not failed:
+            return []
+        table = self._frames.table
+        lost = np.isin(table[:, 1], failed)
+        self._frames = FrameIndex(table[~lost], self._frames.formats)
+        self._data[CAMERA.topic] = self._frames
+        for number in failed:
+            self._in_place.discard(number)
+            self._good_chunks.remove(number)
+            for cid, count in self._chunk_counts.pop(number, {}).items():
+                self._counts[cid] -= count
+        r = self.report
+        self.report = replace(
+            r, complete=False, chunks_bad=r.chunks_bad + len(failed),
+            problems=(*r.problems, *problems),
+        )  # fmt: skip
+        self._bad_chunks += len(failed)
+        self._damaged(problems)
+        return problems
+
     # -- lifetime ------------------------------------------------------------------------------
-    def raw_good_chunks(self) -> Iterator[tuple[mcapio.ChunkRef, bytes]]:
-        """(chunk, decompressed data) of every chunk that read cleanly (for ``recover``)."""
-        for number in self._good_chunks:
+    def raw_good_chunks(self) -> Iterator[tuple[mcapio.ChunkRef, bytes | memoryview]]:
+        """(chunk, its records) of every chunk that read cleanly (for ``recover``): a frame
+        chunk's as a view of the file, checked by ``verify_frames`` first."""
+        self.verify_frames()
+        for number in list(self._good_chunks):
             ref = self._scan.chunks[number]
-            yield ref, mcapio.read_chunk(self._buf, ref, require_crc=self._require_crc)
+            if number in self._in_place:
+                yield ref, self._chunk_data(number)
+            else:
+                yield ref, mcapio.read_chunk(self._buf, ref, require_crc=self._require_crc)
 
     @property
     def scan(self) -> mcapio.Scan:
@@ -613,7 +733,9 @@ class LogReader:
     def close(self) -> None:
         self._cache.clear()
         if self._mmap is not None:
-            self._mmap.close()
+            # frames handed out still view the map: it is unmapped when the last one goes
+            with contextlib.suppress(BufferError):
+                self._mmap.close()
             self._mmap = None
         if self._file is not None:
             self._file.close()

@@ -7,6 +7,10 @@ novice's attachments. ``log_time`` is the simulation clock in ns, ``publish_time
 clock; a chunk is written as soon as one more step would leave more than
 ``LogConfig.chunk_seconds`` of driving unwritten, so a killed writer loses at most that much
 (the open chunk's steps and the step in flight; at dt 0.2 s and 1 s: 4 + 1 steps).
+
+Schema 1.1: the camera frames go into chunks of their own, uncompressed, written just before
+the step chunk of the same steps in the same ``write`` (``mcap_writer``); ``frame_chunks=False``
+writes the 1.0 layout (frames inside the step chunks), which every reader still reads.
 """
 
 from __future__ import annotations
@@ -27,9 +31,10 @@ from rgdagger.config.datasets import LogConfig
 from rgdagger.datasets import log_channels
 from rgdagger.datasets.control import control_switches
 from rgdagger.datasets.log_channels import CHANNEL_SCHEMA_KEY, EVENTS, step_write_order
-from rgdagger.datasets.mcap_writer import McapFileWriter
+from rgdagger.datasets.mcap_writer import FRAMES, McapFileWriter
 from rgdagger.datasets.records import (
     CONTROLLER_CODES,
+    FIRST_LAYOUT_VERSION,
     METADATA_NAME,
     SCHEMA_VERSION,
     DriveEvent,
@@ -66,6 +71,8 @@ class LogWriter:
     Input is checked at the call (ValueError, and nothing is written). ``clock`` (wall clock,
     s) is injectable: with a fixed clock the same records give the same bytes. ``on_event``
     is called with every event written, derived or given (a live view shows them).
+    ``frame_chunks=False`` writes the schema-1.0 layout (frames in the zstd step chunks), for
+    tests of older files.
     """
 
     def __init__(
@@ -77,8 +84,10 @@ class LogWriter:
         novice: NoviceCheckpoint | str | os.PathLike | None = None,
         clock: Callable[[], float] = time.time,
         on_event: Callable[[DriveEvent], None] | None = None,
+        frame_chunks: bool = True,
     ) -> None:
         self.cfg = cfg or LogConfig()
+        version = SCHEMA_VERSION if frame_chunks else FIRST_LAYOUT_VERSION
         self._on_event = on_event
         self.path = Path(path)
         self.partial_path = partial_path(self.path)
@@ -98,7 +107,7 @@ class LogWriter:
             metadata,
             novice_sha256=sha,
             tool_version=__version__,
-            schema_version=SCHEMA_VERSION,
+            schema_version=version,
             created_unix=created,
         )
         channels = log_channels.CHANNELS
@@ -126,7 +135,7 @@ class LogWriter:
                     channel.schema_name, "protobuf", channel.schema_data()
                 )
                 self._channel[channel.topic] = self._mcap.add_channel(
-                    channel.topic, "protobuf", schema_id, {CHANNEL_SCHEMA_KEY: SCHEMA_VERSION}
+                    channel.topic, "protobuf", schema_id, {CHANNEL_SCHEMA_KEY: version}
                 )
             self._mcap.add_metadata(METADATA_NAME, self.metadata.to_mcap())
             if ckpt is not None:
@@ -149,7 +158,13 @@ class LogWriter:
             raise
         # (channel id, encoder) of the messages written with each step, each track
         pairs = {c.topic: (self._channel[c.topic], self._encoders[c.topic]) for c in channels}
-        self._step_encoders = [pairs[c.topic] for c in step_write_order(channels)]
+        # a step's messages: those of the step chunk, then (schema 1.1) its frame's, which go
+        # into a chunk of their own
+        order = step_write_order(channels)
+        self._step_encoders = [pairs[c.topic] for c in order
+                               if not (c.frame_chunks and frame_chunks)]  # fmt: skip
+        self._frame_encoders = [pairs[c.topic] for c in order
+                                if c.frame_chunks and frame_chunks]  # fmt: skip
         self._track_encoders = [pairs[c.topic] for c in channels if c.per == "track"]
         self._event_id, encode_event = pairs[EVENTS.topic]
         # an event always encodes (only a step's optional channels may have nothing to write)
@@ -215,10 +230,12 @@ class LogWriter:
             f"room, then `rgdagger-datasets recover {self.partial_path}`"
         )
 
-    def _emit_step(self, t, step, pub, items, events) -> None:
+    def _emit_step(self, t, step, pub, items, frames, events) -> None:
         self._tick(t)
         mcap = self._mcap
         mcap.add_messages(step, t, pub, items)
+        if frames:
+            mcap.add_messages(step, t, pub, frames, FRAMES)
         for seq, data in events:
             mcap.add_message(self._event_id, seq, t, pub, data)
         # the crash-loss bound, by construction: a kill now loses the open chunk's steps and
@@ -330,6 +347,10 @@ class LogWriter:
             (cid, data) for cid, encode in self._step_encoders
             if (data := encode(rec, frame, t)) is not None
         ]  # fmt: skip
+        frames = [
+            (cid, data) for cid, encode in self._frame_encoders
+            if (data := encode(rec, frame, t)) is not None
+        ]  # fmt: skip
         # everything above only checks and prepares: a refused step leaves no trace
         self._last_ns = t
         pub = int(self._clock() * 1e9)
@@ -350,7 +371,7 @@ class LogWriter:
         self._track_steps += 1
         self._next_step = step + 1
         self._last_sim_time = rec.sim_time
-        self._emit_step(t, step, pub, items, events)
+        self._emit_step(t, step, pub, items, frames, events)
 
     def _refuse(self, rec: StepRecord) -> None:
         """Raise the ValueError that says why ``write_step`` cannot take ``rec``."""

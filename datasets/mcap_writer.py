@@ -8,9 +8,15 @@ classes, so the layout follows the spec; the tests read our files back with the 
 package's readers, CRCs validated.
 
 Layout written: magic, Header, Schema and Channel records (outside chunks, so a file cut short
-still knows its channels), Metadata and Attachment records, then zstd Chunks each followed by
-its MessageIndex records, DataEnd, the summary (schemas, channels, statistics,
+still knows its channels), Metadata and Attachment records, then Chunks each followed by its
+MessageIndex records, DataEnd, the summary (schemas, channels, statistics,
 chunk/attachment/metadata indexes, summary offsets), Footer, magic.
+
+Two kinds of chunk can be open at once (``STEPS`` and ``FRAMES``): a message goes into the one
+its caller names, and ``flush_chunk`` writes every open chunk, frames first, in one ``write``.
+Step chunks are zstd-compressed; frame chunks (camera JPEGs, which zstd cannot shrink) are
+stored uncompressed, so a reader finds each JPEG at a fixed offset in the file and a reader
+that wants no frames skips the chunk by its index without reading it (log schema 1.1).
 """
 
 from __future__ import annotations
@@ -45,8 +51,24 @@ from rgdagger.datasets.mcapio import MAGIC, MESSAGE_FIELDS, METADATA_CRC_KEY, me
 _MESSAGE_HEAD = struct.Struct("<BQHIQQ")  # opcode, length, channel, sequence, log, publish
 _MESSAGE_FIXED = MESSAGE_FIELDS.size
 _U32_MAX = 2**32 - 1
-_CHUNK_HEAD = struct.Struct("<BQQQQII")  # opcode, length, start, end, usize, crc, len("zstd")
-_ZSTD = b"zstd"
+_CHUNK_HEAD = struct.Struct("<BQQQQII")  # opcode, length, start, end, usize, crc, len(compression)
+STEPS = 0
+"""The step chunk: everything but the frames (zstd)."""
+FRAMES = 1
+"""The frame chunk: camera frames only, stored uncompressed."""
+_COMPRESSION = ("zstd", "")
+
+
+class _OpenChunk:
+    """The records of a chunk not yet written, its message indexes and time bounds."""
+
+    __slots__ = ("data", "end", "index", "start")
+
+    def __init__(self) -> None:
+        self.data = bytearray()
+        self.index: dict[int, list[int]] = {}  # channel -> flat (log_time, offset)
+        self.start = 0
+        self.end = 0
 
 
 class McapFileWriter:
@@ -78,10 +100,8 @@ class McapFileWriter:
         self._message_count = 0
         self._start_time = 0
         self._end_time = 0
-        self._chunk = bytearray()
-        self._chunk_index: dict[int, list[int]] = {}  # channel -> flat (log_time, offset)
-        self._chunk_start = 0
-        self._chunk_end = 0
+        self._open = (_OpenChunk(), _OpenChunk())  # STEPS, FRAMES
+        self._pending = 0  # bytes of this flush's records before the one being built
         self._finished = False
         self._write(MAGIC)
         self._write_record(Header(profile=profile, library=library))
@@ -101,13 +121,14 @@ class McapFileWriter:
 
     @property
     def chunk_bytes(self) -> int:
-        """Uncompressed bytes in the chunk being built."""
-        return len(self._chunk)
+        """Uncompressed bytes in the chunks being built (both kinds)."""
+        return len(self._open[0].data) + len(self._open[1].data)
 
     @property
     def chunk_start_time(self) -> int | None:
-        """log_time of the chunk's first message, or None when the chunk is empty."""
-        return self._chunk_start if self._chunk else None
+        """log_time of the first message not yet written, or None when nothing is open."""
+        starts = [c.start for c in self._open if c.data]
+        return min(starts) if starts else None
 
     # -- records -----------------------------------------------------------------------------
     def add_schema(self, name: str, encoding: str, data: bytes, *, id: int | None = None) -> int:
@@ -172,24 +193,28 @@ class McapFileWriter:
         self._write(raw)
 
     def add_message(
-        self, channel_id: int, sequence: int, log_time: int, publish_time: int, data: bytes
-    ) -> None:
-        """Append a message to the current chunk (nothing reaches the file until a flush)."""
-        self.add_messages(sequence, log_time, publish_time, [(channel_id, data)])
+        self, channel_id: int, sequence: int, log_time: int, publish_time: int, data: bytes,
+        kind: int = STEPS,
+    ) -> None:  # fmt: skip
+        """Append a message to the open chunk of ``kind`` (nothing reaches the file until a
+        flush)."""
+        self.add_messages(sequence, log_time, publish_time, [(channel_id, data)], kind)
 
     def add_messages(
-        self, sequence: int, log_time: int, publish_time: int, items: list[tuple[int, bytes]]
-    ) -> None:
+        self, sequence: int, log_time: int, publish_time: int, items: list[tuple[int, bytes]],
+        kind: int = STEPS,
+    ) -> None:  # fmt: skip
         """Append several messages sharing sequence and times, as (channel_id, data) pairs,
-        to the current chunk; the chunk's time bounds and message indexes follow."""
-        chunk = self._chunk
+        to the open chunk of ``kind``; its time bounds and message indexes follow."""
+        open_chunk = self._open[kind]
+        chunk = open_chunk.data
         if not chunk:
-            self._chunk_start = self._chunk_end = log_time
-        elif log_time > self._chunk_end:
-            self._chunk_end = log_time
-        elif log_time < self._chunk_start:
-            self._chunk_start = log_time
-        indexes = self._chunk_index
+            open_chunk.start = open_chunk.end = log_time
+        elif log_time > open_chunk.end:
+            open_chunk.end = log_time
+        elif log_time < open_chunk.start:
+            open_chunk.start = log_time
+        indexes = open_chunk.index
         pack = _MESSAGE_HEAD.pack
         seq = sequence & _U32_MAX
         for channel_id, data in items:
@@ -203,24 +228,37 @@ class McapFileWriter:
             chunk += data
 
     def flush_chunk(self) -> None:
-        """Compress and write the current chunk and its message indexes; flush the file."""
-        chunk = self._chunk
-        if not chunk:
+        """Write the open chunks (frames first, so a step on disk has its frame on disk) and
+        their message indexes in one ``write``; flush the file."""
+        self._pending = 0
+        parts = [self._chunk_record(kind) for kind in (FRAMES, STEPS) if self._open[kind].data]
+        if not parts:
             return
+        self._write(parts[0] if len(parts) == 1 else b"".join(parts))  # all or nothing
+        self._open = (_OpenChunk(), _OpenChunk())
+        self.flush()
+
+    def _chunk_record(self, kind: int) -> bytes:
+        """The chunk record of the open chunk ``kind`` and its message indexes, to be written
+        after the ``_pending`` bytes already prepared in this flush."""
+        open_chunk = self._open[kind]
+        chunk = open_chunk.data
+        compression = _COMPRESSION[kind]
+        name = compression.encode()
         usize = len(chunk)
-        compressed = self._compressor.compress(chunk)
-        chunk_start = self._pos
+        stored = self._compressor.compress(chunk) if compression else chunk
+        chunk_start = self._pos + self._pending
         # Chunk record: start, end, uncompressed size, crc, compression, records
-        body_len = 8 + 8 + 8 + 4 + 4 + len(_ZSTD) + 8 + len(compressed)
+        body_len = 8 + 8 + 8 + 4 + 4 + len(name) + 8 + len(stored)
         head = _CHUNK_HEAD.pack(
-            Opcode.CHUNK, body_len, self._chunk_start, self._chunk_end, usize,
-            zlib.crc32(chunk), len(_ZSTD),
-        ) + _ZSTD + struct.pack("<Q", len(compressed))  # fmt: skip
+            Opcode.CHUNK, body_len, open_chunk.start, open_chunk.end, usize,
+            zlib.crc32(chunk), len(name),
+        ) + name + struct.pack("<Q", len(stored))  # fmt: skip
         chunk_length = 9 + body_len
         index_parts = []
         offsets: dict[int, int] = {}
         pos = chunk_start + chunk_length
-        for channel_id, entries in self._chunk_index.items():
+        for channel_id, entries in open_chunk.index.items():
             offsets[channel_id] = pos
             n = len(entries) // 2  # flat (log_time, offset) pairs
             part = struct.pack(
@@ -232,27 +270,26 @@ class McapFileWriter:
             self._message_count += n
         indexes = b"".join(index_parts)
         if self._chunk_indexes:
-            self._start_time = min(self._start_time, self._chunk_start)
-            self._end_time = max(self._end_time, self._chunk_end)
+            self._start_time = min(self._start_time, open_chunk.start)
+            self._end_time = max(self._end_time, open_chunk.end)
         else:
-            self._start_time, self._end_time = self._chunk_start, self._chunk_end
+            self._start_time, self._end_time = open_chunk.start, open_chunk.end
         self._chunk_indexes.append(
             ChunkIndex(
-                message_start_time=self._chunk_start,
-                message_end_time=self._chunk_end,
+                message_start_time=open_chunk.start,
+                message_end_time=open_chunk.end,
                 chunk_start_offset=chunk_start,
                 chunk_length=chunk_length,
                 message_index_offsets=offsets,
                 message_index_length=len(indexes),
-                compression="zstd",
-                compressed_size=len(compressed),
+                compression=compression,
+                compressed_size=len(stored),
                 uncompressed_size=usize,
             )
         )
-        self._write(b"".join((head, compressed, indexes)))  # one write: all or nothing
-        self._chunk = bytearray()
-        self._chunk_index = {}
-        self.flush()
+        record = b"".join((head, stored, indexes))
+        self._pending += len(record)
+        return record
 
     def flush(self) -> None:
         """Hand everything written so far to the OS (and to the disk with ``fsync``)."""

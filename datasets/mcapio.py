@@ -641,3 +641,130 @@ def chunk_record_table(joined, bounds) -> ChunkRecords:
         log_time[m] = head[:, 6:14].copy().view("<u8").ravel().view(np.int64)
         start[m] += _MESSAGE_FIXED
     return ChunkRecords(chunk, opcode, start, end, channel, sequence, log_time, bad)
+
+
+# --- frame chunks (schema 1.1): read in place, not decompressed --------------------------------
+_MESSAGE_HEAD = struct.Struct("<BQHIQQ")  # opcode, length, channel, sequence, log, publish
+
+
+@dataclass
+class InPlaceMessages:
+    """The messages of uncompressed chunks located from their message indexes, without reading
+    the chunks' data: one row per message, in (chunk, offset) order. Offsets are into the
+    file (``data_start`` of a row's chunk + the offset in its records)."""
+
+    chunk: np.ndarray
+    """Number (in the file) of each message's chunk."""
+    channel: np.ndarray
+    sequence: np.ndarray
+    log_time: np.ndarray
+    offset: np.ndarray
+    """Offset of the message record in its chunk's records (as its message index says)."""
+    start: np.ndarray
+    """File offset of the message data."""
+    end: np.ndarray
+    chunks: list[int]
+    """The chunks these are (each checked: see :func:`in_place_messages`)."""
+
+    def __len__(self) -> int:
+        return len(self.chunk)
+
+
+def in_place_chunks(scan: Scan, channel_ids, *, require_crc: bool = False) -> list[int]:
+    """The chunks that can be read in place: uncompressed, holding messages of ``channel_ids``
+    only by their message indexes (schema 1.1's frame chunks), with a CRC when
+    ``require_crc``."""
+    ids = set(channel_ids)
+    out = []
+    for ref in scan.chunks:
+        counts = scan.message_indexes.get(ref.number)
+        if (
+            ref.compression == ""
+            and counts
+            and set(counts) <= ids
+            and ref.uncompressed_size == ref.data_end - ref.data_start
+            and (ref.crc or not require_crc)
+        ):
+            out.append(ref.number)
+    return out
+
+
+def in_place_messages(buf, scan: Scan, numbers: list[int]) -> tuple[InPlaceMessages, list[int]]:
+    """Locate the messages of the uncompressed chunks ``numbers`` from their message indexes,
+    reading only each message's record header (not its data, and no CRC): (the messages of the
+    chunks that check out, the chunks that do not). A chunk checks out when the headers at its
+    index's offsets are message records on the indexed channel at the indexed log_time, and
+    those records fill the chunk exactly, back to back: then it holds those messages and
+    nothing else (its data's integrity is its CRC's, which the reader of a frame checks)."""
+    wanted = set(numbers)
+    spans = [s for s in scan.message_index_spans if s[0] in wanted]
+    empty = np.zeros(0, dtype=np.int64)
+    if not spans:
+        return InPlaceMessages(empty, empty, empty, empty, empty, empty, empty, []), sorted(wanted)
+    span = np.asarray(spans, dtype=np.int64)
+    raw = b"".join(bytes(buf[a:b]) for _, _, a, b in spans)
+    pairs = np.frombuffer(raw, dtype="<u8").reshape(-1, 2).view(np.int64)
+    n = (span[:, 3] - span[:, 2]) // 16
+    chunk = np.repeat(span[:, 0], n)
+    channel = np.repeat(span[:, 1], n)
+    log_time, offset = pairs[:, 0], pairs[:, 1]
+    order = np.lexsort((offset, chunk))
+    chunk, channel, log_time, offset = chunk[order], channel[order], log_time[order], offset[order]
+    refs = scan.chunks
+    numbers_all = np.asarray(sorted(wanted), dtype=np.int64)
+    data_start = np.array([refs[i].data_start for i in numbers_all.tolist()], dtype=np.int64)
+    data_end = np.array([refs[i].data_end for i in numbers_all.tolist()], dtype=np.int64)
+    row = np.searchsorted(numbers_all, chunk)
+    at = data_start[row] + offset
+    bad = np.zeros(len(numbers_all), dtype=bool)
+    fits = (offset >= 0) & (at + _MESSAGE_HEAD.size <= data_end[row])
+    bad[row[~fits]] = True
+    data = np.frombuffer(buf, dtype=np.uint8)
+    head = data[np.where(fits, at, 0)[:, None] + np.arange(_MESSAGE_HEAD.size)]
+    opcode = head[:, 0]
+    length = head[:, 1:9].copy().view("<u8").ravel().view(np.int64)
+    h_channel = head[:, 9:11].copy().view("<u2").ravel().astype(np.int64)
+    sequence = head[:, 11:15].copy().view("<u4").ravel().astype(np.int64)
+    h_time = head[:, 15:23].copy().view("<u8").ravel().view(np.int64)
+    end = at + 9 + length
+    ok = (
+        fits & (opcode == Opcode.MESSAGE) & (length >= _MESSAGE_FIXED) & (length >= 0)
+        & (h_channel == channel) & (h_time == log_time) & (end <= data_end[row])
+    )  # fmt: skip
+    bad[row[~ok]] = True
+    # back to back from the chunk's first byte to its last
+    first = np.r_[True, chunk[1:] != chunk[:-1]]
+    last = np.r_[chunk[1:] != chunk[:-1], True]
+    prev_end = np.r_[0, end[:-1]]
+    tiles = np.where(first, at == data_start[row], at == prev_end)
+    bad[row[~tiles]] = True
+    bad[row[last & (end != data_end[row])]] = True
+    present = np.zeros(len(numbers_all), dtype=bool)
+    present[row] = True
+    bad |= ~present
+    keep = ~bad[row]
+    good_chunks = numbers_all[~bad].tolist()
+    msgs = InPlaceMessages(
+        chunk[keep], channel[keep], sequence[keep], log_time[keep], offset[keep],
+        at[keep] + _MESSAGE_HEAD.size, end[keep], good_chunks,
+    )  # fmt: skip
+    return msgs, numbers_all[bad].tolist()
+
+
+def check_chunk_crc(buf, ref: ChunkRef, *, require_crc: bool = False) -> None:
+    """Check an uncompressed chunk's CRC where it lies (no copy; zlib releases the GIL);
+    raises ChunkCorrupt."""
+    if ref.compression != "":
+        read_chunk(buf, ref, require_crc=require_crc)
+        return
+    if not ref.crc and not require_crc:
+        return
+    view = memoryview(buf)[ref.data_start : ref.data_end]
+    try:
+        actual = zlib.crc32(view)
+    finally:
+        view.release()
+    if actual != ref.crc:
+        if not ref.crc:
+            raise ChunkCorrupt(f"no CRC stored (its records' CRC is 0x{actual:08x})")
+        raise ChunkCorrupt(f"CRC mismatch (stored 0x{ref.crc:08x}, computed 0x{actual:08x})")

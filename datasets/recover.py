@@ -2,8 +2,11 @@
 
 Everything that still reads cleanly is kept byte for byte: header, schemas, channels, metadata
 records, attachments whose CRC matches, and the messages of every intact chunk (same log and
-publish times, same sequence numbers, same chunk boundaries). A cut-off last chunk or a
-corrupted one is dropped; a ``rgdagger.recovery`` metadata record says what was kept.
+publish times, same sequence numbers, same chunk boundaries, same kind: a frame chunk of schema
+1.1 stays an uncompressed chunk of frames, a step chunk a zstd one). A cut-off last chunk or a
+corrupted one is dropped (a frame chunk is checked by its CRC too, which opening a log does not
+do); so is a frame chunk whose steps were all lost (a file cut inside the step chunk written
+after it); a ``rgdagger.recovery`` metadata record says what was kept.
 """
 
 from __future__ import annotations
@@ -18,7 +21,8 @@ from rgdagger.atomic import atomic_write
 from rgdagger.datasets import mcapio
 from rgdagger.datasets.log_channels import CHANNEL_SCHEMA_KEY, CHANNELS, STEPS
 from rgdagger.datasets.log_reader import RECOVERY_METADATA, LogReader, LogWarning, step_gaps
-from rgdagger.datasets.mcap_writer import McapFileWriter
+from rgdagger.datasets.mcap_writer import FRAMES, McapFileWriter
+from rgdagger.datasets.mcap_writer import STEPS as STEP_CHUNK
 from rgdagger.datasets.records import SCHEMA_VERSION
 from rgdagger.errors import LogError
 
@@ -121,8 +125,14 @@ def recover(
         warnings.simplefilter("ignore", LogWarning)
         reader = LogReader(src, allow_damaged=True)
     with reader:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", LogWarning)
+            reader.verify_frames()  # a frame chunk that fails its CRC is dropped with the rest
         scan = reader.scan
         report = reader.report
+        frame_chunks = set(reader.frame_chunks())
+        steps = reader.channel_data(STEPS.topic).values["step"]
+        orphans = [n for n in frame_chunks if not reader.frames_of_chunk(n) & set(steps.tolist())]
         kept = 0
         notes: list[str] = []
         with atomic_write(out, fsync=True) as tmp, open(tmp, "wb") as fh:
@@ -151,9 +161,12 @@ def recover(
                         att.name, att.media_type, att.data, log_time=att.log_time,
                         create_time=att.create_time,
                     )  # fmt: skip
-            for _ref, data in reader.raw_good_chunks():
+            for ref, data in reader.raw_good_chunks():
+                if ref.number in orphans:
+                    continue
+                kind = FRAMES if ref.compression == "" else STEP_CHUNK  # as it was
                 for cid, seq, log_time, pub, s, e in mcapio.parse_chunk_records(data, {}, {}):
-                    writer.add_message(cid, seq, log_time, pub, data[s:e])
+                    writer.add_message(cid, seq, log_time, pub, data[s:e], kind)
                 writer.flush_chunk()
                 kept += 1
             writer.add_metadata(
@@ -163,11 +176,12 @@ def recover(
                     "source_bytes": str(report.file_size),
                     "bytes_read": str(report.bytes_read),
                     "chunks_kept": str(kept),
-                    "chunks_lost": str(report.chunks_bad),
+                    "chunks_lost": str(report.chunks_bad + len(orphans)),
                     "steps": str(len(reader)),
                     "missing_steps": step_gaps(reader.channel_data(STEPS.topic).values["step"]),
                     "problems": "; ".join(report.problems),
                     "schemas": "; ".join(notes),
+                    "frame_chunks_without_steps": str(len(orphans)),
                 },
             )
             writer.finish()
@@ -176,7 +190,7 @@ def recover(
             output=out,
             steps=len(reader),
             chunks_kept=kept,
-            chunks_lost=report.chunks_bad,
+            chunks_lost=report.chunks_bad + len(orphans),
             bytes_read=report.bytes_read,
             file_size=report.file_size,
             problems=report.problems,

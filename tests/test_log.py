@@ -286,15 +286,24 @@ def test_official_mcap_reader_decodes_every_channel_from_embedded_schemas(tmp_pa
         assert set(topics) == {"/camera/front", "/drive/step", "/drive/event",
                                "/vehicle/pose", "/map/road"}  # fmt: skip
         assert summary.statistics.channel_message_counts[topics[TOPIC_STEP].id] == len(records)
-        # one chunk per second of driving at most
+        # one chunk per second of driving at most; frames in uncompressed chunks of their own
+        camera = topics[TOPIC_CAMERA].id
+        kinds = []
         for ci in summary.chunk_indexes:
             assert ci.message_end_time - ci.message_start_time < 1_000_000_000
-            assert ci.compression == "zstd"
-        log_times, steps, poses = [], [], []
+            frames_only = set(ci.message_index_offsets) == {camera}
+            assert frames_only or camera not in ci.message_index_offsets
+            assert ci.compression == ("" if frames_only else "zstd")
+            kinds.append(frames_only)
+        assert kinds[:4] == [True, False, True, False]  # a frame chunk before its steps' chunk
+        log_times: dict[str, list[int]] = {}
+        steps, poses = [], []
+        n = 0
         for _schema, channel, message, decoded in reader.iter_decoded_messages(
             log_time_order=False
         ):
-            log_times.append(message.log_time)
+            n += 1
+            log_times.setdefault(channel.topic, []).append(message.log_time)
             if channel.topic == TOPIC_STEP:
                 steps.append(decoded)
                 assert message.sequence == decoded.step
@@ -304,7 +313,8 @@ def test_official_mcap_reader_decodes_every_channel_from_embedded_schemas(tmp_pa
                 poses.append(decoded)
             elif channel.topic == TOPIC_CAMERA:
                 assert decoded.format == "jpeg" and decoded.frame_id == "camera_front"
-        assert log_times == sorted(log_times)  # monotonic in file order
+        assert n == summary.statistics.message_count
+        assert all(t == sorted(t) for t in log_times.values())  # each channel in time order
     for msg, rec in zip(steps, records, strict=True):
         assert msg.HasField("expert_steer") == rec.expert_queried  # absent, not 0
         assert msg.HasField("novice_var") == (rec.novice_var is not None)
@@ -318,10 +328,11 @@ def test_chunks_close_on_simulation_time(tmp_path):
     path = tmp_path / "d.mcap"
     _drive(path, n_tracks=1, steps=25, cfg=LogConfig(chunk_seconds=1.0))
     with LogReader(path) as r:
-        assert r.report.chunks == 6  # 25 steps of 0.2 s, 5 a chunk; the track_end event
+        # 25 steps of 0.2 s, 5 a chunk; the track_end event; each step chunk's frames before it
+        assert r.report.chunks == 6 + 5 and len(r.frame_chunks()) == 5
     _drive(path, n_tracks=1, steps=25, cfg=LogConfig(chunk_seconds=0.4))
     with LogReader(path) as r:
-        assert r.report.chunks == 13
+        assert r.report.chunks == 13 + 13 and len(r.frame_chunks()) == 13
 
 
 def test_same_inputs_same_bytes(tmp_path):

@@ -162,23 +162,65 @@ def _chunk_offsets(path: Path) -> list[int]:
         return [c.offset for c in r.scan.chunks]
 
 
-def test_corrupted_chunk_crc_is_an_error_that_says_what_else_reads(good, good_steps, tmp_path):
-    offset = _chunk_offsets(good)[2]
+def _step_chunk(path: Path, k: int):
+    """The k-th step chunk (schema 1.1: each follows the chunk of its steps' frames)."""
+    with LogReader(path) as r:
+        frames = set(r.frame_chunks())
+        return [c for c in r.scan.chunks if c.number not in frames][k]
+
+
+def _frame_chunk(path: Path, k: int):
+    with LogReader(path) as r:
+        return r.scan.chunks[r.frame_chunks()[k]]
+
+
+def _flip_crc(good: Path, out: Path, offset: int) -> Path:
     data = bytearray(good.read_bytes())
     crc_at = offset + 9 + 24  # opcode, length, start, end, uncompressed size
     (crc,) = struct.unpack_from("<I", data, crc_at)
     struct.pack_into("<I", data, crc_at, crc ^ 0xDEADBEEF)
-    bad = _copy(good, tmp_path / "bad.mcap", bytes(data))
+    return _copy(good, out, bytes(data))
+
+
+def test_corrupted_chunk_crc_is_an_error_that_says_what_else_reads(good, good_steps, tmp_path):
+    ref = _step_chunk(good, 2)
+    bad = _flip_crc(good, tmp_path / "bad.mcap", ref.offset)
     with pytest.raises(LogError) as exc:
         LogReader(bad)
     msg = str(exc.value)
-    assert f"bad.mcap: damaged log (chunk 2 at byte {offset} is corrupted: CRC mismatch" in msg
+    n, offset = ref.number, ref.offset
+    assert f"bad.mcap: damaged log (chunk {n} at byte {offset} is corrupted: CRC mismatch" in msg
     assert f"could still read {len(good_steps) - STEPS_PER_CHUNK} steps" in msg
-    with pytest.warns(LogWarning, match="chunk 2"):
+    with pytest.warns(LogWarning, match=f"chunk {n}"):
         r = LogReader(bad, allow_damaged=True)
     lost = set(range(2 * STEPS_PER_CHUNK, 3 * STEPS_PER_CHUNK))
     assert r.steps() == [s for s in good_steps if s.step not in lost]
     assert r.report.chunks_bad == 1
+
+
+def test_a_frame_chunk_is_not_read_on_opening_and_fails_its_crc_when_asked(good, good_steps,
+                                                                           tmp_path):  # fmt: skip
+    """Opening reads no frame chunk (so a wrong CRC there is not seen: the steps are all
+    there); the first frame asked for from it, or ``verify_frames``, checks it."""
+    ref = _frame_chunk(good, 2)
+    bad = _flip_crc(good, tmp_path / "bad.mcap", ref.offset)
+    lost = list(range(2 * STEPS_PER_CHUNK, 3 * STEPS_PER_CHUNK))
+    with LogReader(bad) as r:
+        assert r.steps() == good_steps and r.report.complete
+        assert r.frame(0).shape == (66, 200, 3)
+        with pytest.raises(LogError, match=rf"chunk {ref.number} at byte {ref.offset} \(camera"):
+            r.frame(lost[0])
+        with pytest.raises(LogError, match=f"damaged log .chunk {ref.number} .*CRC mismatch"):
+            r.verify_frames()
+    with (
+        pytest.warns(LogWarning, match=f"chunk {ref.number}"),
+        LogReader(bad, allow_damaged=True) as r,
+    ):
+        assert r.verify_frames() and not r.report.complete and r.report.chunks_bad == 1
+        assert r.frame_steps() == [s.step for s in good_steps if s.step not in lost]
+        assert r.steps() == good_steps  # a frame chunk's damage costs frames, not steps
+    with LogReader(good) as r:
+        assert r.verify_frames() == [] and r.report.complete
 
 
 def test_corrupted_chunk_data_is_an_error(good, tmp_path):
@@ -212,23 +254,26 @@ def test_a_message_that_does_not_decode_drops_its_chunk(good, good_steps, tmp_pa
         good, tmp_path / "bad.mcap",
         edit=lambda t, seq, data: head + data + tail if (t, seq) == (topic, bad_step) else data,
     )  # fmt: skip
-    with pytest.raises(LogError, match=rf"chunk 2 at byte \d+ is corrupted: .*{what}"):
+    camera = topic == log.TOPIC_CAMERA  # the frame chunk of steps 10-14, or their step chunk
+    n = (_frame_chunk if camera else _step_chunk)(good, 2).number
+    with pytest.raises(LogError, match=rf"chunk {n} at byte \d+ is corrupted: .*{what}"):
         LogReader(bad)
-    with pytest.warns(LogWarning, match="chunk 2"):
+    with pytest.warns(LogWarning, match=f"chunk {n}"):
         r = LogReader(bad, allow_damaged=True)
     lost = set(range(2 * STEPS_PER_CHUNK, 3 * STEPS_PER_CHUNK))
-    assert r.steps() == [s for s in good_steps if s.step not in lost]
-    assert r.frame_steps() == [s.step for s in good_steps if s.step not in lost]
+    assert r.steps() == [s for s in good_steps if camera or s.step not in lost]
+    assert r.frame_steps() == [s.step for s in good_steps if not camera or s.step not in lost]
     assert r.report.chunks_bad == 1
 
 
 def test_the_first_message_that_does_not_decode_names_the_chunks_problem(good, tmp_path):
     """Two bad messages in one chunk, on two channels: the error names the first in the file
-    (the frame of step 11 comes before the record of step 12), whatever the channel order."""
-    broken = {(log.TOPIC_CAMERA, 11): b"\x12\x7f", (log.TOPIC_STEP, 12): b"\x2b"}
+    (the road of track 1 comes before the record of step 21), whatever the channel order."""
+    broken = {(log.TOPIC_ROAD, 1): b"\x12\x7f", (log.TOPIC_STEP, 21): b"\x2b"}
     bad = rewrite(good, tmp_path / "bad.mcap",
                   edit=lambda t, seq, data: data + broken.get((t, seq), b""))  # fmt: skip
-    with pytest.raises(LogError, match=r"chunk 2 at byte \d+ is corrupted: a camera frame does"):
+    n = _step_chunk(good, 4).number  # track 1 starts at step 20
+    with pytest.raises(LogError, match=rf"chunk {n} at byte \d+ is corrupted: a /map/road"):
         LogReader(bad)
 
 
@@ -313,20 +358,28 @@ def test_sigkill_mid_drive_then_read_and_recover(tmp_path):
             assert recovery and recovery[0].metadata["steps"] == "40"
     with open(path, "rb") as fh:  # a complete, indexed file for other tools too
         summary = make_reader(fh, validate_crcs=True).get_summary()
-        assert summary is not None and len(summary.chunk_indexes) == 8
+        assert summary is not None and len(summary.chunk_indexes) == 8 + 8  # steps, frames
+        assert [c.compression for c in summary.chunk_indexes[:2]] == ["", "zstd"]
     with pytest.raises(LogError, match="already exists"):
         recover(partial)
 
 
-def test_recover_a_corrupted_file_drops_the_bad_chunk(good, good_steps, tmp_path):
-    offset = _chunk_offsets(good)[0]
+@pytest.mark.parametrize("kind", ["steps", "frames"])
+def test_recover_a_corrupted_file_drops_the_bad_chunk(good, good_steps, tmp_path, kind):
+    offset = (_step_chunk if kind == "steps" else _frame_chunk)(good, 0).offset
     data = bytearray(good.read_bytes())
     struct.pack_into("<I", data, offset + 9 + 24, 1)  # a wrong (non-zero) CRC
     bad = _copy(good, tmp_path / "bad.mcap", bytes(data))
     result = recover(bad)
-    assert result.output == tmp_path / "bad.recovered.mcap" and result.chunks_lost == 1
+    # a lost step chunk takes its frame chunk along (frames of no step are not kept)
+    assert result.output == tmp_path / "bad.recovered.mcap"
+    assert result.chunks_lost == (2 if kind == "steps" else 1)
     with LogReader(result.output) as r:
-        assert r.steps() == good_steps[STEPS_PER_CHUNK:]
+        if kind == "steps":
+            assert r.steps() == good_steps[STEPS_PER_CHUNK:]
+        else:  # the steps stay, without their frames
+            assert r.steps() == good_steps and r.frame_steps()[0] == STEPS_PER_CHUNK
+        assert r.verify_frames() == [] and r.report.complete
 
 
 def test_a_failed_recover_leaves_neither_output_nor_temporary_file(good, tmp_path, monkeypatch):

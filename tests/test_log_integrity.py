@@ -5,6 +5,7 @@ CRC; reading goes on past a damaged range; ``recover`` writes what an independen
 
 from __future__ import annotations
 
+import bisect
 import gc
 import os
 import struct
@@ -19,6 +20,7 @@ from mcap_protobuf.decoder import DecoderFactory
 
 from rgdagger.datasets import mcapio
 from rgdagger.datasets.log import LogReader, LogWarning
+from rgdagger.datasets.mcap_writer import STEPS
 from rgdagger.datasets.recover import recover
 from rgdagger.datasets.synthetic import write_synthetic_log
 from rgdagger.errors import LogError
@@ -35,15 +37,26 @@ def good(tmp_path_factory) -> Path:
 @pytest.fixture(scope="module")
 def good_steps(good):
     with LogReader(good) as r:
-        _CHUNKS[:] = [list(r.scan.chunks)]
-        _STEP_CHUNK.update({s: r.channel_data("/camera/front").locate(s)[0]
-                            for s in r.frame_steps()})  # fmt: skip
+        chunks = _chunks(good)
+        _CHUNKS[:] = [chunks]
+        ends = [c.end_time for c in chunks]  # a step is in the first chunk that ends after it
+        times = [round(s.sim_time * 1e9) for s in r.steps()]
+        _STEP_CHUNK.update({s.step: bisect.bisect_left(ends, t)
+                            for s, t in zip(r.steps(), times, strict=True)})  # fmt: skip
         return r.steps()
 
 
 def _chunks(path: Path) -> list[mcapio.ChunkRef]:
+    """The step chunks (schema 1.1 writes each second's frames in a chunk of their own,
+    before it): the chunks whose damage costs steps."""
     with LogReader(path) as r:
-        return list(r.scan.chunks)
+        frames = set(r.frame_chunks())
+        return [c for c in r.scan.chunks if c.number not in frames]
+
+
+def _frame_chunks(path: Path) -> list[mcapio.ChunkRef]:
+    with LogReader(path) as r:
+        return [r.scan.chunks[n] for n in r.frame_chunks()]
 
 
 def _summary_start(data: bytes) -> int:
@@ -57,8 +70,7 @@ def _write(path: Path, data: bytes | bytearray) -> Path:
 
 
 def _without(good_steps, *chunks: int):
-    """The good log's steps but those of ``chunks`` (negative: from the end); a step's chunk
-    is its frame's (written with it)."""
+    """The good log's steps but those of step chunks ``chunks`` (negative: from the end)."""
     n = len(_CHUNKS[0])
     lost = {c % n for c in chunks}
     return [s for s in good_steps if _STEP_CHUNK[s.step] not in lost]
@@ -182,8 +194,9 @@ def test_statistics_that_disagree_with_the_chunks_are_damage(good, good_steps, t
 
 
 def test_a_chunk_the_chunk_index_does_not_list_is_not_read(good, good_steps, tmp_path):
-    bad = rewrite(good, tmp_path / "bad.mcap", before_finish=lambda w: w._chunk_indexes.pop(3))
-    with pytest.raises(LogError, match=r"chunk 3 at byte \d+ is corrupted: not in the summary"):
+    n = _chunks(good)[3].number
+    bad = rewrite(good, tmp_path / "bad.mcap", before_finish=lambda w: w._chunk_indexes.pop(n))
+    with pytest.raises(LogError, match=rf"chunk {n} at byte \d+ is corrupted: not in the summary"):
         LogReader(bad)
     with pytest.warns(LogWarning):
         r = LogReader(bad, allow_damaged=True)
@@ -201,14 +214,17 @@ def test_a_chunk_index_entry_that_disagrees_drops_its_chunk(good, good_steps, tm
 
 
 def test_message_indexes_that_disagree_with_their_chunk_are_damage(good, good_steps, tmp_path):
+    n = _chunks(good)[1].number
+    steps = next(c for c, ch in _scan(good).channels.items() if ch.topic == "/drive/step")
+
     def drop_one(w, number):
-        if number == 1:
-            entries = w._chunk_index[1]
+        if number == n:
+            entries = w._open[STEPS].index[steps]
             del entries[-2:]
 
     bad = rewrite(good, tmp_path / "bad.mcap", before_flush=drop_one)
     with pytest.raises(
-        LogError, match=r"chunk 1 at byte \d+: its message indexes \(\d+ entries\) disagree"
+        LogError, match=rf"chunk {n} at byte \d+: its message indexes \(\d+ entries\) disagree"
     ):
         LogReader(bad)
     with pytest.warns(LogWarning):
@@ -321,7 +337,7 @@ def test_one_policy_for_every_command(good, tmp_path, capsys):
         # rescore reads the log, then needs expert labels the synthetic drive lacks: exit 2
         assert code == (2 if argv[0] == "rescore" else 0), argv
         err = capsys.readouterr().err
-        assert f"warning: {bad}: damaged log" in err and "chunk 2" in err, (argv, err)
+        assert f"warning: {bad}: damaged log" in err and f"chunk {ref.number}" in err, (argv, err)
         assert main([*argv, "--strict"]) == 2, argv
         err = capsys.readouterr().err
         errors = [line for line in err.splitlines() if line.startswith("error:")]
