@@ -21,6 +21,10 @@ records it as ``frames_sha256`` (equal to ``sha256sum frames.npy``). ``verify_da
 checks either, and with the logs at hand re-decodes the frames and compares them byte for
 byte.
 
+Frames are read straight from the logs' frame chunks (schema 1.1), each chunk's CRC checked
+first: the index does not read them. A frame chunk that fails its CRC is damage under the one
+policy: a warning, and the build starts again without those frames (``strict``: an error).
+
 Incremental (:mod:`~rgdagger.datasets.build_reuse`): frames already decoded in a previous set
 (``reuse``; by default the output directory itself when it holds a set) are copied by (source
 sha256, step) instead of decoded, so iteration i's build decodes only iteration i's log, and
@@ -42,7 +46,7 @@ import shutil
 import tempfile
 import warnings
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -55,7 +59,7 @@ from rgdagger.config.datasets import BuildConfig, SelectConfig
 from rgdagger.datasets.bootstrap import Bootstrap, make_bootstrap
 from rgdagger.datasets.build_result import BuildResult, BuildWarning
 from rgdagger.datasets.build_reuse import copy_reused, previous_frames, reuse_dir, source_rows
-from rgdagger.datasets.frame_decoder import decode_rows, decoder_identity
+from rgdagger.datasets.frame_decoder import FrameChunkDamaged, decode_rows, decoder_identity
 from rgdagger.datasets.frames_file import FrameHasher, FramesFile
 from rgdagger.datasets.index import LogIndex, LogSummary, index_logs
 from rgdagger.datasets.network_input import INPUT_SHAPE
@@ -65,7 +69,7 @@ from rgdagger.datasets.select import (
     apply_selection,
     plan_selection,
 )
-from rgdagger.errors import DataError
+from rgdagger.errors import DataError, LogError
 
 DATASET_VERSION = 2
 """2: ``fingerprint`` + ``decoder`` (+ optional ``frames_sha256``); 1 had ``sha256`` of
@@ -163,16 +167,48 @@ def build_dataset(
     index = index_logs(logs, cache_dir=cache_dir, use_cache=use_cache, strict=strict)
     newest = max(s.iteration for s in index.logs)
     selection = plan_selection(select_name, select_cfg, newest_iteration=newest, extra=extra)
-    result = apply_selection(index.frame, selection)
     # _warn_algorithms and previous_frames warn with stacklevel=3: called from here, the
     # warning names this function's caller.
     _warn_algorithms(index.logs, select_name)
-    boot = _bootstrap(result.frame.height, build_cfg)
-    manifest = _manifest(result, boot.row_parts)
     decoder = decoder_identity()
     prev_frames, prev_rows = previous_frames(reuse_dir(reuse, out), decoder)
-
     out.parent.mkdir(parents=True, exist_ok=True)
+    frame = index.frame
+    while True:  # again without the frames of a frame chunk found damaged (rare)
+        try:
+            built = _build_into(out, frame, index, selection, decoder, prev_frames, prev_rows,
+                                select_cfg, build_cfg, progress)  # fmt: skip
+        except FrameChunkDamaged as exc:
+            frame = _without_frames(frame, exc, strict)
+            logs_seen = tuple(
+                replace(s, problems=(*s.problems, str(exc).split(": ", 1)[1]))
+                if s.file == exc.path else s for s in index.logs
+            )  # fmt: skip
+            index = LogIndex(index.frame, logs_seen)  # dataset.json's sources say it
+            continue
+        break
+    frames, result, boot, manifest = built
+    return BuildResult(out, frames.n, frames.fingerprint, frames.frames_sha256, frames.decoded,
+                       frames.reused, result, boot, manifest)  # fmt: skip
+
+
+def _build_into(
+    out: Path,
+    frame: pl.DataFrame,
+    index: LogIndex,
+    selection: Selection,
+    decoder: dict[str, Any],
+    prev_frames: np.ndarray | None,
+    prev_rows: Any,
+    select_cfg: SelectConfig,
+    build_cfg: BuildConfig,
+    progress: bool,
+) -> tuple[_Frames, SelectionResult, Bootstrap, pl.DataFrame]:
+    """Select from ``frame`` (the index's rows), write the set into a temporary directory
+    beside ``out`` and move it into place."""
+    result = apply_selection(frame, selection)
+    boot = _bootstrap(result.frame.height, build_cfg)
+    manifest = _manifest(result, boot.row_parts)
     tmp = Path(tempfile.mkdtemp(prefix=f"{out.name}.partial-", dir=out.parent))
     try:
         manifest.write_parquet(tmp / "manifest.parquet", compression="zstd", statistics=False)
@@ -187,8 +223,17 @@ def build_dataset(
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
-    return BuildResult(out, frames.n, frames.fingerprint, frames.frames_sha256, frames.decoded,
-                       frames.reused, result, boot, manifest)  # fmt: skip
+    return frames, result, boot, manifest
+
+
+def _without_frames(frame: pl.DataFrame, exc: FrameChunkDamaged, strict: bool) -> pl.DataFrame:
+    """The index rows with ``has_frame`` false for the frames of the damaged chunk, after a
+    warning (the policy: what verifies is used, and said); LogError with ``strict``."""
+    if strict:
+        raise LogError(str(exc)) from None
+    warnings.warn(f"{exc}; the build leaves those frames out", BuildWarning, stacklevel=4)
+    lost = (pl.col("file") == exc.path) & pl.col("step").is_in(exc.steps)
+    return frame.with_columns(has_frame=pl.col("has_frame") & ~lost)
 
 
 def _bootstrap(n: int, cfg: BuildConfig) -> Bootstrap:

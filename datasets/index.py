@@ -293,15 +293,18 @@ def index_log(
 
 
 def check_same_schema(logs: Sequence[LogSummary]) -> None:
-    """DataError when the logs are of different schema versions (their columns may differ)."""
-    versions = sorted({s.schema_version for s in logs})
-    if len(versions) > 1:
+    """DataError when the logs are of different schema majors. Minor versions mix: a minor
+    only adds fields or changes the file's layout (1.1: frame chunks), and the reader gives the
+    columns of its own schema whatever minor wrote the file."""
+    majors = sorted({s.schema_version.split(".")[0] for s in logs})
+    if len(majors) > 1:
+        versions = sorted({s.schema_version for s in logs})
         by = "; ".join(
             f"{v}: " + ", ".join(s.file for s in logs if s.schema_version == v) for v in versions
         )
         raise DataError(
-            f"logs of different schema versions ({by}); index or build logs of one schema "
-            f"version at a time (re-collect or convert the older ones)"
+            f"logs of different schema majors ({by}); index or build logs of one schema "
+            f"major at a time (re-collect or convert the older ones)"
         )
 
 

@@ -232,7 +232,8 @@ class FrameIndexDecoder:
     def result(self) -> FrameIndex:
         parts = self._parts
         table = np.concatenate(parts) if parts else np.zeros((0, _FRAME_COLUMNS), dtype=np.int64)
-        table = table[np.argsort(table[:, 0], kind="stable")]
+        # by step, then chunk: of a step logged twice the copy later in the file is kept
+        table = table[np.lexsort((table[:, 1], table[:, 0]))]
         if len(table) > 1:
             table = table[np.r_[table[1:, 0] != table[:-1, 0], True]]
         return FrameIndex(table, self._formats)

@@ -27,7 +27,7 @@ from rgdagger.datasets.network_input import INPUT_SHAPE, to_network_input
 from rgdagger.datasets.select import select
 from rgdagger.datasets.synthetic import write_synthetic_log
 from rgdagger.datasets.verify import verify_dataset
-from rgdagger.errors import DataError
+from rgdagger.errors import DataError, LogError
 from rgdagger.train.data import TrainingSet, member_rows
 
 
@@ -258,10 +258,11 @@ def test_failed_build_leaves_the_previous_set_and_no_partial(logs, tmp_path, cac
     build_dataset(logs[:1], tmp_path / "ds", "rg", cache_dir=cache)
     before = _files(tmp_path / "ds")
 
-    def boom(self, refs, wanted, frames):
+    def boom(self, refs, wanted, *frames):
         raise RuntimeError("disk full")
 
     monkeypatch.setattr(frame_decoder.ChunkFrames, "decode", boom)
+    monkeypatch.setattr(frame_decoder.ChunkFrames, "decode_in_place", boom)
     with pytest.raises(RuntimeError, match="disk full"):
         build_dataset(logs, tmp_path / "ds", "rg", cache_dir=cache, reuse=False)
     assert _files(tmp_path / "ds") == before
@@ -357,13 +358,17 @@ def test_a_full_disk_is_an_error_before_decoding(logs, tmp_path, cache, monkeypa
             build_dataset(logs[:1], tmp_path / "d4", "rg", cache_dir=cache)
 
 
-def test_a_frame_logged_twice_is_decoded_once_the_last_copy_wins(tmp_path, cache, monkeypatch):
-    """The second copy sits in the last chunk, so another decoding task than the first's
-    finds it too; the row must be the last copy, as LogReader gives, and frames_sha256 must
-    be the file's."""
+@pytest.mark.parametrize("frame_chunks", [True, False])
+def test_a_frame_logged_twice_is_decoded_once_the_last_copy_wins(tmp_path, cache, monkeypatch,
+                                                                 frame_chunks):  # fmt: skip
+    """The second copy sits in the last chunk (a frame chunk, or in the 1.0 layout the last
+    step chunk, which another decoding task than the first's finds too); the row must be the
+    last copy, as LogReader gives, and frames_sha256 must be the file's."""
     import rgdagger.datasets.synthetic as synthetic
     from rgdagger.datasets.log import TOPIC_CAMERA, LogWriter
+    from rgdagger.datasets.mcap_writer import FRAMES, STEPS
 
+    kind = FRAMES if frame_chunks else STEPS
     tracks = [synthetic.arc_track(i, 1) for i in range(3)]
     first = next(r for r in synthetic.synthetic_steps(tracks, 300, 0.2, 1, iteration=0)
                  if r.expert_queried)  # fmt: skip
@@ -372,12 +377,13 @@ def test_a_frame_logged_twice_is_decoded_once_the_last_copy_wins(tmp_path, cache
 
     def exit_with_a_second_copy(self, *exc):
         image = self._encoders[TOPIC_CAMERA](first, synthetic.synthetic_frame(999), t_ns)
-        self._mcap.add_message(self._channel[TOPIC_CAMERA], first.step, t_ns, 0, image)
+        self._mcap.add_message(self._channel[TOPIC_CAMERA], first.step, t_ns, 0, image, kind)
         return close(self, *exc)
 
     monkeypatch.setattr(LogWriter, "__exit__", exit_with_a_second_copy)
     log = write_synthetic_log(tmp_path / "dup.mcap", n_tracks=3, steps_per_track=300, seed=1,
-                              iteration=0, algorithm="vanilla")  # fmt: skip
+                              iteration=0, algorithm="vanilla",
+                              frame_chunks=frame_chunks)  # fmt: skip
     monkeypatch.undo()
     with LogReader(log) as r:
         want = r.frame(first.step)
@@ -408,9 +414,41 @@ def test_no_match_error_names_the_filter(logs, tmp_path, cache):
     assert not (tmp_path / "ds").exists()
 
 
+def _chunk_crc_flipped(log: Path, out: Path, k: int, frames: bool) -> Path:
+    """A copy of ``log`` whose k-th step (or frame) chunk has a wrong CRC."""
+    with LogReader(log) as r:
+        numbers = set(r.frame_chunks())
+        offset = [c for c in r.scan.chunks if (c.number in numbers) == frames][k].offset
+    data = bytearray(log.read_bytes())
+    (crc,) = struct.unpack_from("<I", data, offset + 33)
+    struct.pack_into("<I", data, offset + 33, crc ^ 0xDEADBEEF)
+    out.write_bytes(bytes(data))
+    return out
+
+
+def test_a_damaged_frame_chunk_leaves_its_frames_out_with_a_warning(logs, tmp_path, cache):
+    """The index does not read frame chunks; the build checks the CRC of each one it reads,
+    warns, and builds again without that chunk's frames; --strict refuses."""
+    bad = _chunk_crc_flipped(logs[0], tmp_path / "bad.mcap", 1, frames=True)
+    with pytest.raises(LogError, match=r"bad\.mcap: damaged log: chunk 2 at byte \d+ \(the camera"):
+        build_dataset([bad], tmp_path / "ds", "bc", cache_dir=cache, strict=True)
+    assert not (tmp_path / "ds").exists() and not list(tmp_path.glob("ds.partial-*"))
+    with pytest.warns(BuildWarning, match=r"bad\.mcap: damaged log: chunk 2 .*CRC mismatch"):
+        res = build_dataset([bad], tmp_path / "ds", "bc", cache_dir=cache)
+    with LogReader(logs[0]) as r:
+        queried = [s.step for s in r.steps() if s.expert_queried and not 5 <= s.step < 10]
+        want = np.stack([r.frame(s) for s in queried])
+    assert res.manifest["step"].to_list() == queried and res.decoded == len(queried)
+    assert np.array_equal(np.load(tmp_path / "ds" / "frames.npy"), want)
+    info = json.loads((tmp_path / "ds" / "dataset.json").read_text())
+    assert any("chunk 2" in p for p in info["sources"][0]["problems"])
+    assert verify_dataset(tmp_path / "ds", decode=True).ok
+
+
 def test_damaged_log_builds_from_its_good_chunks(logs, tmp_path, cache):
     with LogReader(logs[0]) as r:
-        offset = r.scan.chunks[1].offset
+        frames = set(r.frame_chunks())
+        offset = [c for c in r.scan.chunks if c.number not in frames][1].offset
     data = bytearray(logs[0].read_bytes())
     (crc,) = struct.unpack_from("<I", data, offset + 33)
     struct.pack_into("<I", data, offset + 33, crc ^ 0xDEADBEEF)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import hashlib
 import struct
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -16,6 +17,7 @@ import rgdagger.datasets.log_writer as log_writer
 from rgdagger.datasets.index import (
     FILE_COLUMNS,
     IndexWarning,
+    check_same_schema,
     default_cache_dir,
     file_kind,
     index_log,
@@ -159,9 +161,11 @@ def test_default_cache_dir(monkeypatch, tmp_path):
     assert default_cache_dir() == tmp_path / "x" / "rgdagger" / "index"
 
 
-def _corrupt_chunk(src: Path, dst: Path, number: int) -> Path:
+def _corrupt_chunk(src: Path, dst: Path, k: int) -> Path:
+    """A copy of ``src`` whose k-th step chunk has a wrong CRC."""
     with LogReader(src) as r:
-        offset = r.scan.chunks[number].offset
+        frames = set(r.frame_chunks())
+        offset = [c for c in r.scan.chunks if c.number not in frames][k].offset
     data = bytearray(src.read_bytes())
     crc_at = offset + 9 + 24
     (crc,) = struct.unpack_from("<I", data, crc_at)
@@ -173,7 +177,7 @@ def _corrupt_chunk(src: Path, dst: Path, number: int) -> Path:
 def test_damaged_log_gives_its_good_chunks_with_a_warning_every_time(logs, tmp_path):
     bad = _corrupt_chunk(logs[0], tmp_path / "bad.mcap", 1)
     for cached in (False, True):
-        with pytest.warns(IndexWarning, match=r"bad\.mcap: damaged log.*chunk 1"):
+        with pytest.warns(IndexWarning, match=r"bad\.mcap: damaged log.*chunk 3"):
             frame, summary = index_log(bad, cache_dir=tmp_path / "c")
         assert summary.cached is cached and summary.problems
         assert frame.height == 15 - STEPS_PER_CHUNK
@@ -181,17 +185,20 @@ def test_damaged_log_gives_its_good_chunks_with_a_warning_every_time(logs, tmp_p
 
 
 def test_logs_of_different_schema_versions(logs, tmp_path, monkeypatch):
-    monkeypatch.setattr(log_writer, "SCHEMA_VERSION", "1.1")
-    newer = write_synthetic_log(tmp_path / "newer.mcap", n_tracks=1, steps_per_track=3)
+    """Minor versions index together (the reader's columns are its own, whatever minor wrote
+    the file: 1.0's frames inside the step chunks, 1.1's apart); another major is refused."""
+    older = write_synthetic_log(tmp_path / "older.mcap", n_tracks=1, steps_per_track=3,
+                                seed=7, frame_chunks=False)  # fmt: skip
+    both = index_logs([logs[0], older], cache_dir=tmp_path / "c")
+    assert [s.schema_version for s in both.logs] == [log.SCHEMA_VERSION, "1.0"]
+    assert both.frame.height == 15 + 3 and both.frame["has_frame"].all()
     monkeypatch.setattr(log_writer, "SCHEMA_VERSION", "2.0")
     future = write_synthetic_log(tmp_path / "future.mcap", n_tracks=1, steps_per_track=3)
     monkeypatch.undo()
-    with pytest.raises(
-        DataError, match=r"different schema versions \(1\.0: .*iter_00.*1\.1: .*newer"
-    ):
-        index_logs([logs[0], newer], cache_dir=tmp_path / "c")
     with pytest.raises(LogError, match=r"future\.mcap: log schema version 2\.0 is not supported"):
         index_logs([logs[0], future], cache_dir=tmp_path / "c")
+    with pytest.raises(DataError, match=r"different schema majors \(1\.1: .*iter_00.*2\.0: "):
+        check_same_schema([both.logs[0], replace(both.logs[1], schema_version="2.0")])
 
 
 def test_bad_inputs(logs, tmp_path):
