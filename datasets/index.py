@@ -14,6 +14,7 @@ else "train"; a file with no track list falls back to the track ids' prefix).
 
 from __future__ import annotations
 
+import concurrent.futures
 import contextlib
 import hashlib
 import json
@@ -159,19 +160,29 @@ class IndexCache:
 
     def sha256(self, path: Path) -> str:
         """The file's sha256, from the stat memo when size, mtime and inode are unchanged."""
+        sha, stamp = self.memo(path)
+        if sha is None:
+            sha = file_sha256(path)
+            self.remember(path, stamp, sha)
+        return sha
+
+    def memo(self, path: Path) -> tuple[str | None, list[int]]:
+        """(the memoised sha256 or None, the file's stamp now: size, mtime, inode)."""
         st = path.stat()
         stamp = [st.st_size, st.st_mtime_ns, st.st_ino]
-        memo = self._stat_path(path)
         try:
-            entry = json.loads(memo.read_text())
+            entry = json.loads(self._stat_path(path).read_text())
             if entry.get("stamp") == stamp and isinstance(entry.get("sha256"), str):
-                return entry["sha256"]
+                return entry["sha256"], stamp
         except (OSError, ValueError):
             pass
-        sha = file_sha256(path)
+        return None, stamp
+
+    def remember(self, path: Path, stamp: list[int], sha: str) -> None:
+        """Memoise ``sha`` for the file as it was at ``stamp`` (taken before hashing)."""
+        memo = self._stat_path(path)
         with contextlib.suppress(OSError):  # a read-only cache still indexes, without the memo
             write_bytes_atomic(memo, json.dumps({"stamp": stamp, "sha256": sha}).encode())
-        return sha
 
 
 # --- one log -------------------------------------------------------------------------------
@@ -236,6 +247,20 @@ def _read_log(path: Path, sha: str) -> tuple[pl.DataFrame, dict[str, Any]]:
     return frame, info
 
 
+def _read_log_and_hash(path: Path, sha: str) -> tuple[pl.DataFrame, dict[str, Any]]:
+    """``_read_log``, with the file's sha256 computed meanwhile on a second thread when not
+    known yet (hashlib and the file reads release the GIL): a cold index costs the larger of
+    the two, not their sum."""
+    if sha:
+        return _read_log(path, sha)
+    with concurrent.futures.ThreadPoolExecutor(1) as pool:
+        digest = pool.submit(file_sha256, path)
+        frame, info = _read_log(path, "")
+        sha = digest.result()
+    info["sha256"] = sha
+    return frame.with_columns(file_sha256=pl.lit(sha)), info
+
+
 def index_log(
     path: str | os.PathLike,
     *,
@@ -249,14 +274,18 @@ def index_log(
     if not path.is_file():
         raise LogError(f"{path}: no such log file")
     cache = IndexCache(cache_dir if cache_dir is not None else default_cache_dir())
-    sha = cache.sha256(path) if use_cache else file_sha256(path)
-    hit = cache.load(sha) if use_cache else None
+    known, stamp = cache.memo(path) if use_cache else (None, [])
+    hit = cache.load(known) if known is not None else None
     if hit is not None:
         frame, info = hit
+        sha: str = info["sha256"]
         cached = True
-    else:
-        frame, info = _read_log(path, sha)
+    else:  # an unknown file: hashed while it is read; a copy of a cached one is read again
+        frame, info = _read_log_and_hash(path, known or "")
+        sha = info["sha256"]
         cached = False
+        if use_cache and known is None:
+            cache.remember(path, stamp, sha)
         if use_cache:
             try:
                 cache.store(sha, frame, info)

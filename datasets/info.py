@@ -1,4 +1,4 @@
-"""What a log holds, in numbers: channels, tracks, duration, expert/novice split, falls."""
+"""What a log holds, in numbers: channels, chunks, tracks, duration, expert/novice split, falls."""
 
 from __future__ import annotations
 
@@ -65,7 +65,27 @@ def summarize(reader: LogReader) -> dict[str, Any]:
         "tracks": per_track,
         "planned_tracks": [t.track_id for t in meta.tracks],
         "channels": [c.__dict__ for c in reader.channels()],
+        "chunks": chunk_kinds(reader),
     }
+
+
+def chunk_kinds(reader: LogReader) -> list[dict[str, Any]]:
+    """The file's chunks by kind: ``frames`` (schema 1.1's uncompressed frame chunks, which
+    opening the log located but did not read) and ``steps`` (every other chunk; in a 1.0 file
+    they hold the frames too): count, bytes stored and uncompressed, compressions."""
+    frames = set(reader.frame_chunks())
+    out = []
+    for kind in ("steps", "frames"):
+        refs = [c for c in reader.scan.chunks if (c.number in frames) == (kind == "frames")]
+        if refs:
+            out.append({
+                "kind": kind,
+                "count": len(refs),
+                "bytes": sum(c.data_end - c.data_start for c in refs),
+                "uncompressed_bytes": sum(c.uncompressed_size for c in refs),
+                "compression": sorted({c.compression or "none" for c in refs}),
+            })  # fmt: skip
+    return out
 
 
 def _pct(part: int, whole: int) -> str:
@@ -102,6 +122,13 @@ def format_summary(s: dict[str, Any]) -> str:
             f"({t['seconds']:.1f} s), expert {t['expert_steps']}, falls {t['falls']}, "
             f"takeovers {t['takeovers']}"
         )
+    kinds = []
+    for c in s.get("chunks", []):
+        size = f"{c['bytes'] / 1e3:,.1f} kB"
+        if c["uncompressed_bytes"] != c["bytes"]:
+            size += f" ({c['uncompressed_bytes'] / 1e3:,.1f} kB uncompressed)"
+        kinds.append(f"{c['count']} {c['kind']}, {', '.join(c['compression'])}, {size}")
+    lines.append("  chunks      " + ("; ".join(kinds) if kinds else "none"))
     lines.append("  channels")
     width = max((len(c["topic"]) for c in s["channels"]), default=0)
     for c in s["channels"]:

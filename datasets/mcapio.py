@@ -14,6 +14,7 @@ import threading
 import zlib
 from collections.abc import Iterator
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import lz4.frame
 import numpy as np
@@ -44,9 +45,9 @@ class ChunkCorrupt(Exception):
     """A chunk's data does not decompress or does not match its CRC."""
 
 
-@dataclass(frozen=True)
-class ChunkRef:
-    """Where one Chunk record's data lies in the file."""
+class ChunkRef(NamedTuple):
+    """Where one Chunk record's data lies in the file (a named tuple: a log has one per
+    second of driving and kind, and a frozen dataclass costs microseconds to make)."""
 
     number: int
     offset: int
@@ -506,7 +507,7 @@ def read_chunk(buf, ref: ChunkRef, *, require_crc: bool = False) -> bytes:
     return data
 
 
-def iter_chunk_records(data: bytes) -> Iterator[tuple[int, int, int]]:
+def iter_chunk_records(data: bytes | memoryview) -> Iterator[tuple[int, int, int]]:
     """(opcode, body start, body end) of each record inside decompressed chunk data."""
     pos = 0
     size = len(data)
@@ -522,7 +523,7 @@ def iter_chunk_records(data: bytes) -> Iterator[tuple[int, int, int]]:
         pos = end
 
 
-def parse_chunk_records(data: bytes, schemas: dict, channels: dict) -> list[tuple]:
+def parse_chunk_records(data: bytes | memoryview, schemas: dict, channels: dict) -> list[tuple]:
     """Messages of a decompressed chunk as (channel_id, sequence, log_time, publish_time,
     data start, data end); schema/channel records inside the chunk are added to the dicts."""
     out = []

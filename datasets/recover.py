@@ -161,12 +161,12 @@ def recover(
                         att.name, att.media_type, att.data, log_time=att.log_time,
                         create_time=att.create_time,
                     )  # fmt: skip
-            for ref, data in reader.raw_good_chunks():
+            for ref, records in reader.raw_good_chunks():
                 if ref.number in orphans:
                     continue
                 kind = FRAMES if ref.compression == "" else STEP_CHUNK  # as it was
-                for cid, seq, log_time, pub, s, e in mcapio.parse_chunk_records(data, {}, {}):
-                    writer.add_message(cid, seq, log_time, pub, data[s:e], kind)
+                for cid, seq, log_time, pub, s, e in mcapio.parse_chunk_records(records, {}, {}):
+                    writer.add_message(cid, seq, log_time, pub, bytes(records[s:e]), kind)
                 writer.flush_chunk()
                 kept += 1
             writer.add_metadata(

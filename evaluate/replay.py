@@ -82,6 +82,7 @@ class _LogReplay:
         self.batch = batch
         self.steps = reader.steps_frame()
         self.out = EntitySender(rec, root, self.steps.columns)
+        reader.verify_frames()  # frame chunks' CRCs (opening reads none): warned, or refused
         self._frame_steps = np.asarray(reader.frame_steps(), dtype=np.int64)
 
     def send(self) -> ReplayStats:

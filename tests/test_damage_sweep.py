@@ -79,6 +79,12 @@ def _check_reader(path: Path, truth, *, allow: bool) -> str:
         except LogError as exc:
             assert str(path) in str(exc)
             return "error"
+        try:  # opening reads no frame chunk (schema 1.1): a reader of frames checks them
+            r.verify_frames()
+        except LogError as exc:
+            r.close()
+            assert str(path) in str(exc)
+            return "error"
     with r:
         got = r.steps()
         for s in got:
@@ -190,9 +196,13 @@ def test_every_command_on_damaged_copies_reads_right_or_says_why(good, truth, tm
             count("index", "error") if _refused(code, err, path) else None
         else:
             rows = pl.read_parquet(ix).drop(_FILE_COLUMNS).to_dicts()
+            framed = 0
             for row in rows:
-                assert row == good_rows[row["step"]], (name, row["step"])
-            if len(rows) != len(good_rows):
+                want = good_rows[row["step"]]
+                # a damaged frame chunk costs its steps their frames (schema 1.1), not the steps
+                assert row == {**want, "has_frame": row["has_frame"]}, (name, row["step"])
+                framed += row["has_frame"] != want["has_frame"]
+            if len(rows) != len(good_rows) or framed:
                 assert "warning: " in err, name
             count("index", "warned" if "warning: " in err else "same")
             ix.unlink()
