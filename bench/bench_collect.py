@@ -2,7 +2,8 @@
 
 The loop should cost little next to what it drives: the rows give collection steps per
 second and the share of a step spent in the simulator + camera and in the novice, each
-measured alone on the same poses in the same run. The live view's rows: a whole collection
+measured alone on the same poses in the same run; the log writer's overhead on that loop
+(with against without a writer, goal <= 1.15). The live view's rows: a whole collection
 (``run_drive``, log written) with ``--rerun serve`` against the same collection without it
 (goal: at least 0.9 of its steps/s), and the memory the serving side (the ``rerun
 --serve-web`` server and its viewer binary) holds after a 1,200 s drive with the default
@@ -107,6 +108,7 @@ def main(quick: bool = False) -> list[dict]:
                 "bound": f"x (simulator + camera + expert) + novice alone "
                          f"({(sim_step + t_novice) * 1e3:.3f} ms/step; the loop is the rest)",
             })  # fmt: skip
+        rows += logging_rows(Path(tmp), repeats)
         rows += live_rows(quick, tmp, novices["1 network"])
     for r in rows:
         print(
@@ -117,6 +119,15 @@ def main(quick: bool = False) -> list[dict]:
 
 if __name__ == "__main__":
     main()
+
+
+def logging_rows(tmp: Path, repeats: int) -> list[dict]:
+    """The log writer's overhead on the real collection loop (``drive()`` with and without a
+    ``LogWriter``, RG with one PilotNet, 66x200, alternating runs; goal <= 1.15): the row of
+    ``bench_log``, here beside the loop it measures."""
+    from bench.bench_log import _real_loop_rows
+
+    return [{**r, "bench": "collect"} for r in _real_loop_rows(tmp, repeats)]
 
 
 def _process_tree(pid: int) -> Iterator[int]:

@@ -4,9 +4,12 @@ The bound of ``build`` is a bare loop of ``cv2.imdecode`` over the very JPEG byt
 decodes (taken out of the log beforehand), on one thread, measured in the same run; the build
 itself runs end to end (index from the cache, selection, reading the MCAP, decoding on two
 threads, writing frames.npy, manifest and dataset.json with the set's fingerprint). Target:
->= 0.8 of the loop. A third row builds with ``build.hash_frames`` (the opt-in sha256 of
-frames.npy), the largest work a build can do besides decoding.
-The index is timed cold (no cache: the MCAP is parsed) and cached (Parquet read back).
+>= 0.9 of the loop (#18; 0.8 before). A third row builds with ``build.hash_frames`` (the
+opt-in sha256 of frames.npy), the largest work a build can do besides decoding.
+The index is timed cold (no cache: the MCAP is parsed and hashed) and cached (Parquet read
+back); cold targets (#18): 150,000 steps/s at 66x200, 50,000 at 480x640. The logs are
+synthetic (``write_synthetic_log``: gradient frames, which zstd halves, unlike camera renders:
+see bench_log's bytes per step); the last row gives their bytes per step.
 """
 
 from __future__ import annotations
@@ -75,12 +78,13 @@ def _case(root: Path, name: str, steps: int, shape: tuple[int, int], repeats: in
     t_bare, t_pool, t_build, t_hashed = map(statistics.median, (t_bare, t_pool, t_build, t_hashed))
     t_cold = median_time(lambda: index_logs([log], use_cache=False), repeats)
     t_warm = median_time(lambda: index_logs([log], cache_dir=cache), repeats)
+    goal = 150_000 if shape == (66, 200) else 50_000
     bare_fps, pool_fps, build_fps, hashed_fps = n / t_bare, n / t_pool, n / t_build, n / t_hashed
     size = f"{shape[0]}x{shape[1]}"
     return [
         {"bench": f"datasets.build {size}", "metric": "frames/s (2 threads, end to end)",
          "value": build_fps, "unit": "frames/s", "ratio": build_fps / bare_fps,
-         "bound": f"bare cv2.imdecode loop, 1 thread ({bare_fps:,.0f}/s)"},
+         "bound": f"bare cv2.imdecode loop, 1 thread ({bare_fps:,.0f}/s); target >= 0.9"},
         {"bench": f"datasets.build {size}", "metric": "frames/s vs 2-thread bare decode",
          "value": build_fps, "unit": "frames/s", "ratio": build_fps / pool_fps,
          "bound": f"bare cv2.imdecode, 2 threads ({pool_fps:,.0f}/s)"},
@@ -88,11 +92,13 @@ def _case(root: Path, name: str, steps: int, shape: tuple[int, int], repeats: in
          "value": hashed_fps, "unit": "frames/s", "ratio": hashed_fps / bare_fps,
          "bound": f"bare cv2.imdecode loop, 1 thread ({bare_fps:,.0f}/s)"},
         {"bench": f"datasets.index {size}", "metric": "steps/s cold (MCAP parsed)",
-         "value": steps / t_cold, "unit": "steps/s", "ratio": steps / t_cold / 50_000,
-         "bound": "target 50,000 steps/s"},
+         "value": steps / t_cold, "unit": "steps/s", "ratio": steps / t_cold / goal,
+         "bound": f"target {goal:,} steps/s"},
         {"bench": f"datasets.index {size}", "metric": "steps/s cached",
-         "value": steps / t_warm, "unit": "steps/s", "ratio": steps / t_warm / 50_000,
-         "bound": "target 50,000 steps/s"},
+         "value": steps / t_warm, "unit": "steps/s", "ratio": steps / t_warm / goal,
+         "bound": f"target {goal:,} steps/s"},
+        {"bench": f"datasets.index {size}", "metric": "bytes per step of the synthetic log",
+         "value": log.stat().st_size / steps, "unit": "B", "ratio": None, "bound": ""},
     ]  # fmt: skip
 
 

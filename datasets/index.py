@@ -274,18 +274,18 @@ def index_log(
     if not path.is_file():
         raise LogError(f"{path}: no such log file")
     cache = IndexCache(cache_dir if cache_dir is not None else default_cache_dir())
-    known, stamp = cache.memo(path) if use_cache else (None, [])
-    hit = cache.load(known) if known is not None else None
+    # with the cache, the hash comes first (a known content is not read again); without it,
+    # the file is hashed while it is read
+    known = cache.sha256(path) if use_cache else ""
+    hit = cache.load(known) if use_cache else None
     if hit is not None:
         frame, info = hit
         sha: str = info["sha256"]
         cached = True
-    else:  # an unknown file: hashed while it is read; a copy of a cached one is read again
-        frame, info = _read_log_and_hash(path, known or "")
+    else:
+        frame, info = _read_log_and_hash(path, known)
         sha = info["sha256"]
         cached = False
-        if use_cache and known is None:
-            cache.remember(path, stamp, sha)
         if use_cache:
             try:
                 cache.store(sha, frame, info)

@@ -25,7 +25,6 @@ from mcap.records import (
     Attachment,
     AttachmentIndex,
     Channel,
-    ChunkIndex,
     Header,
     Metadata,
     MetadataIndex,
@@ -87,7 +86,7 @@ class Summary:
     schemas: dict[int, Schema] = field(default_factory=dict)
     channels: dict[int, Channel] = field(default_factory=dict)
     statistics: Statistics | None = None
-    chunk_indexes: list[ChunkIndex] = field(default_factory=list)
+    chunk_indexes: list[ChunkIndexEntry] = field(default_factory=list)
     record_offsets: list[int] = field(default_factory=list)
     """Offsets of the data-section records the indexes name (chunks, metadata, attachments)."""
     problem: str | None = None
@@ -139,6 +138,8 @@ def metadata_crc_ok(data: dict[str, str]) -> bool:
 
 
 _OPCODE_NAMES = {op.value: op.name.title().replace("_", "") for op in Opcode}
+_MESSAGE_INDEX = int(Opcode.MESSAGE_INDEX)
+_MI_HEAD = struct.Struct("<HI")  # channel, length of the entries
 _KNOWN_OPCODES = frozenset(op.value for op in Opcode)
 _FOOTER = struct.Struct("<BQQQI")  # opcode, length (20), summary start, offsets start, crc
 _DATA_END_SIZE = 9 + 4
@@ -226,19 +227,33 @@ def _read_summary(buf, size: int) -> Summary | None:
 
 
 _CHUNK_INDEX_HEAD = struct.Struct("<QQQQI")
+_CHANNEL_OFFSET = struct.Struct("<HQ")
 
 
-def _chunk_index(buf, start: int, end: int) -> ChunkIndex:
+class ChunkIndexEntry(NamedTuple):
+    """A ChunkIndex record as read (the fields of ``mcap.records.ChunkIndex``, as a named
+    tuple: a log has one per second of driving and kind, and the library's dataclass costs
+    microseconds to make)."""
+
+    message_start_time: int
+    message_end_time: int
+    chunk_start_offset: int
+    chunk_length: int
+    message_index_offsets: dict[int, int]
+    message_index_length: int
+    compression: str
+    compressed_size: int
+    uncompressed_size: int
+
+
+def _chunk_index(buf, start: int, end: int) -> ChunkIndexEntry:
     """A ChunkIndex record body, parsed with struct (the library's reader costs ~50 us each:
     most of opening a long log)."""
     t0, t1, offset, length, map_len = _CHUNK_INDEX_HEAD.unpack_from(buf, start)
     pos = start + _CHUNK_INDEX_HEAD.size
     if map_len % 10 or pos + map_len + 12 > end:
         raise ValueError("malformed chunk index")
-    offsets = {}
-    for i in range(map_len // 10):
-        channel, at = struct.unpack_from("<HQ", buf, pos + 10 * i)
-        offsets[channel] = at
+    offsets = dict(_CHANNEL_OFFSET.iter_unpack(buf[pos : pos + map_len])) if map_len else {}
     pos += map_len
     index_length, clen = struct.unpack_from("<QI", buf, pos)
     pos += 12
@@ -246,11 +261,9 @@ def _chunk_index(buf, start: int, end: int) -> ChunkIndex:
         raise ValueError("malformed chunk index")
     compression = bytes(buf[pos : pos + clen]).decode("utf-8")
     compressed, uncompressed = struct.unpack_from("<QQ", buf, pos + clen)
-    return ChunkIndex(
-        message_start_time=t0, message_end_time=t1, chunk_start_offset=offset,
-        chunk_length=length, message_index_offsets=offsets, message_index_length=index_length,
-        compression=compression, compressed_size=compressed, uncompressed_size=uncompressed,
-    )  # fmt: skip
+    return ChunkIndexEntry(
+        t0, t1, offset, length, offsets, index_length, compression, compressed, uncompressed
+    )
 
 
 def _plausible_chunk(buf, pos: int, limit: int) -> ChunkRef | None:
@@ -323,6 +336,8 @@ def scan(buf) -> Scan:
         hints = sorted([*hints, summary.start - _DATA_END_SIZE])
     pos = len(MAGIC)
     last_chunk: int | None = None
+    message_indexes = result.message_indexes
+    spans = result.message_index_spans
     while True:
         if pos >= limit:
             if summary is None:
@@ -356,6 +371,19 @@ def scan(buf) -> Scan:
                 )
             elif opcode == 0 or (ours and opcode not in _KNOWN_OPCODES):
                 why = f"{_record_name(opcode)} record at byte {pos}"
+            elif opcode == _MESSAGE_INDEX and last_chunk is not None and length >= 6:
+                # the hot path (one per channel per chunk), as _walk_record does it
+                channel, rlen = _MI_HEAD.unpack_from(buf, body)
+                if rlen == length - 6 and not rlen % 16:
+                    counts = message_indexes.get(last_chunk)
+                    if counts is None:
+                        counts = message_indexes[last_chunk] = {}
+                    counts[channel] = counts.get(channel, 0) + rlen // 16
+                    spans.append((last_chunk, channel, body + 6, end))
+                    result.end = pos = end
+                    continue
+                why = (f"{_record_name(opcode)} record at byte {pos} is malformed (its entries "
+                       f"are {rlen} bytes, the record has {length - 6})")  # fmt: skip
             else:
                 try:
                     last_chunk = _walk_record(result, buf, opcode, pos, body, end, last_chunk)
