@@ -14,6 +14,7 @@ else "train"; a file with no track list falls back to the track ids' prefix).
 
 from __future__ import annotations
 
+import concurrent.futures
 import contextlib
 import hashlib
 import json
@@ -159,19 +160,29 @@ class IndexCache:
 
     def sha256(self, path: Path) -> str:
         """The file's sha256, from the stat memo when size, mtime and inode are unchanged."""
+        sha, stamp = self.memo(path)
+        if sha is None:
+            sha = file_sha256(path)
+            self.remember(path, stamp, sha)
+        return sha
+
+    def memo(self, path: Path) -> tuple[str | None, list[int]]:
+        """(the memoised sha256 or None, the file's stamp now: size, mtime, inode)."""
         st = path.stat()
         stamp = [st.st_size, st.st_mtime_ns, st.st_ino]
-        memo = self._stat_path(path)
         try:
-            entry = json.loads(memo.read_text())
+            entry = json.loads(self._stat_path(path).read_text())
             if entry.get("stamp") == stamp and isinstance(entry.get("sha256"), str):
-                return entry["sha256"]
+                return entry["sha256"], stamp
         except (OSError, ValueError):
             pass
-        sha = file_sha256(path)
+        return None, stamp
+
+    def remember(self, path: Path, stamp: list[int], sha: str) -> None:
+        """Memoise ``sha`` for the file as it was at ``stamp`` (taken before hashing)."""
+        memo = self._stat_path(path)
         with contextlib.suppress(OSError):  # a read-only cache still indexes, without the memo
             write_bytes_atomic(memo, json.dumps({"stamp": stamp, "sha256": sha}).encode())
-        return sha
 
 
 # --- one log -------------------------------------------------------------------------------
@@ -236,6 +247,20 @@ def _read_log(path: Path, sha: str) -> tuple[pl.DataFrame, dict[str, Any]]:
     return frame, info
 
 
+def _read_log_and_hash(path: Path, sha: str) -> tuple[pl.DataFrame, dict[str, Any]]:
+    """``_read_log``, with the file's sha256 computed meanwhile on a second thread when not
+    known yet (hashlib and the file reads release the GIL): a cold index costs the larger of
+    the two, not their sum."""
+    if sha:
+        return _read_log(path, sha)
+    with concurrent.futures.ThreadPoolExecutor(1) as pool:
+        digest = pool.submit(file_sha256, path)
+        frame, info = _read_log(path, "")
+        sha = digest.result()
+    info["sha256"] = sha
+    return frame.with_columns(file_sha256=pl.lit(sha)), info
+
+
 def index_log(
     path: str | os.PathLike,
     *,
@@ -249,13 +274,17 @@ def index_log(
     if not path.is_file():
         raise LogError(f"{path}: no such log file")
     cache = IndexCache(cache_dir if cache_dir is not None else default_cache_dir())
-    sha = cache.sha256(path) if use_cache else file_sha256(path)
-    hit = cache.load(sha) if use_cache else None
+    # with the cache, the hash comes first (a known content is not read again); without it,
+    # the file is hashed while it is read
+    known = cache.sha256(path) if use_cache else ""
+    hit = cache.load(known) if use_cache else None
     if hit is not None:
         frame, info = hit
+        sha: str = info["sha256"]
         cached = True
     else:
-        frame, info = _read_log(path, sha)
+        frame, info = _read_log_and_hash(path, known)
+        sha = info["sha256"]
         cached = False
         if use_cache:
             try:
@@ -293,15 +322,18 @@ def index_log(
 
 
 def check_same_schema(logs: Sequence[LogSummary]) -> None:
-    """DataError when the logs are of different schema versions (their columns may differ)."""
-    versions = sorted({s.schema_version for s in logs})
-    if len(versions) > 1:
+    """DataError when the logs are of different schema majors. Minor versions mix: a minor
+    only adds fields or changes the file's layout (1.1: frame chunks), and the reader gives the
+    columns of its own schema whatever minor wrote the file."""
+    majors = sorted({s.schema_version.split(".")[0] for s in logs})
+    if len(majors) > 1:
+        versions = sorted({s.schema_version for s in logs})
         by = "; ".join(
             f"{v}: " + ", ".join(s.file for s in logs if s.schema_version == v) for v in versions
         )
         raise DataError(
-            f"logs of different schema versions ({by}); index or build logs of one schema "
-            f"version at a time (re-collect or convert the older ones)"
+            f"logs of different schema majors ({by}); index or build logs of one schema "
+            f"major at a time (re-collect or convert the older ones)"
         )
 
 

@@ -232,7 +232,8 @@ class FrameIndexDecoder:
     def result(self) -> FrameIndex:
         parts = self._parts
         table = np.concatenate(parts) if parts else np.zeros((0, _FRAME_COLUMNS), dtype=np.int64)
-        table = table[np.argsort(table[:, 0], kind="stable")]
+        # by step, then chunk: of a step logged twice the copy later in the file is kept
+        table = table[np.lexsort((table[:, 1], table[:, 0]))]
         if len(table) > 1:
             table = table[np.r_[table[1:, 0] != table[:-1, 0], True]]
         return FrameIndex(table, self._formats)
@@ -319,6 +320,9 @@ class Channel:
     noun: str = ""
     """What a reader's error calls one message ("a NOUN does not decode"); default
     ``TOPIC message``."""
+    frame_chunks: bool = False
+    """Its messages go into chunks of their own, uncompressed (schema 1.1: the camera), which
+    a reader that wants no frames skips without reading them."""
 
     @property
     def what(self) -> str:
@@ -348,7 +352,7 @@ def _road(data: bytes):
 
 CAMERA = Channel(
     TOPIC_CAMERA, CompressedImage, per="step", encoder=_FrameMessages,
-    decoder=FrameIndexDecoder, accessor="frame", noun="camera frame",
+    decoder=FrameIndexDecoder, accessor="frame", noun="camera frame", frame_chunks=True,
 )  # fmt: skip
 """The camera frame (JPEG or PNG) of every step that has one."""
 STEPS = Channel(

@@ -14,6 +14,7 @@ import threading
 import zlib
 from collections.abc import Iterator
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import lz4.frame
 import numpy as np
@@ -24,7 +25,6 @@ from mcap.records import (
     Attachment,
     AttachmentIndex,
     Channel,
-    ChunkIndex,
     Header,
     Metadata,
     MetadataIndex,
@@ -44,9 +44,9 @@ class ChunkCorrupt(Exception):
     """A chunk's data does not decompress or does not match its CRC."""
 
 
-@dataclass(frozen=True)
-class ChunkRef:
-    """Where one Chunk record's data lies in the file."""
+class ChunkRef(NamedTuple):
+    """Where one Chunk record's data lies in the file (a named tuple: a log has one per
+    second of driving and kind, and a frozen dataclass costs microseconds to make)."""
 
     number: int
     offset: int
@@ -86,7 +86,7 @@ class Summary:
     schemas: dict[int, Schema] = field(default_factory=dict)
     channels: dict[int, Channel] = field(default_factory=dict)
     statistics: Statistics | None = None
-    chunk_indexes: list[ChunkIndex] = field(default_factory=list)
+    chunk_indexes: list[ChunkIndexEntry] = field(default_factory=list)
     record_offsets: list[int] = field(default_factory=list)
     """Offsets of the data-section records the indexes name (chunks, metadata, attachments)."""
     problem: str | None = None
@@ -138,6 +138,8 @@ def metadata_crc_ok(data: dict[str, str]) -> bool:
 
 
 _OPCODE_NAMES = {op.value: op.name.title().replace("_", "") for op in Opcode}
+_MESSAGE_INDEX = int(Opcode.MESSAGE_INDEX)
+_MI_HEAD = struct.Struct("<HI")  # channel, length of the entries
 _KNOWN_OPCODES = frozenset(op.value for op in Opcode)
 _FOOTER = struct.Struct("<BQQQI")  # opcode, length (20), summary start, offsets start, crc
 _DATA_END_SIZE = 9 + 4
@@ -225,19 +227,33 @@ def _read_summary(buf, size: int) -> Summary | None:
 
 
 _CHUNK_INDEX_HEAD = struct.Struct("<QQQQI")
+_CHANNEL_OFFSET = struct.Struct("<HQ")
 
 
-def _chunk_index(buf, start: int, end: int) -> ChunkIndex:
+class ChunkIndexEntry(NamedTuple):
+    """A ChunkIndex record as read (the fields of ``mcap.records.ChunkIndex``, as a named
+    tuple: a log has one per second of driving and kind, and the library's dataclass costs
+    microseconds to make)."""
+
+    message_start_time: int
+    message_end_time: int
+    chunk_start_offset: int
+    chunk_length: int
+    message_index_offsets: dict[int, int]
+    message_index_length: int
+    compression: str
+    compressed_size: int
+    uncompressed_size: int
+
+
+def _chunk_index(buf, start: int, end: int) -> ChunkIndexEntry:
     """A ChunkIndex record body, parsed with struct (the library's reader costs ~50 us each:
     most of opening a long log)."""
     t0, t1, offset, length, map_len = _CHUNK_INDEX_HEAD.unpack_from(buf, start)
     pos = start + _CHUNK_INDEX_HEAD.size
     if map_len % 10 or pos + map_len + 12 > end:
         raise ValueError("malformed chunk index")
-    offsets = {}
-    for i in range(map_len // 10):
-        channel, at = struct.unpack_from("<HQ", buf, pos + 10 * i)
-        offsets[channel] = at
+    offsets = dict(_CHANNEL_OFFSET.iter_unpack(buf[pos : pos + map_len])) if map_len else {}
     pos += map_len
     index_length, clen = struct.unpack_from("<QI", buf, pos)
     pos += 12
@@ -245,11 +261,9 @@ def _chunk_index(buf, start: int, end: int) -> ChunkIndex:
         raise ValueError("malformed chunk index")
     compression = bytes(buf[pos : pos + clen]).decode("utf-8")
     compressed, uncompressed = struct.unpack_from("<QQ", buf, pos + clen)
-    return ChunkIndex(
-        message_start_time=t0, message_end_time=t1, chunk_start_offset=offset,
-        chunk_length=length, message_index_offsets=offsets, message_index_length=index_length,
-        compression=compression, compressed_size=compressed, uncompressed_size=uncompressed,
-    )  # fmt: skip
+    return ChunkIndexEntry(
+        t0, t1, offset, length, offsets, index_length, compression, compressed, uncompressed
+    )
 
 
 def _plausible_chunk(buf, pos: int, limit: int) -> ChunkRef | None:
@@ -322,6 +336,8 @@ def scan(buf) -> Scan:
         hints = sorted([*hints, summary.start - _DATA_END_SIZE])
     pos = len(MAGIC)
     last_chunk: int | None = None
+    message_indexes = result.message_indexes
+    spans = result.message_index_spans
     while True:
         if pos >= limit:
             if summary is None:
@@ -355,6 +371,19 @@ def scan(buf) -> Scan:
                 )
             elif opcode == 0 or (ours and opcode not in _KNOWN_OPCODES):
                 why = f"{_record_name(opcode)} record at byte {pos}"
+            elif opcode == _MESSAGE_INDEX and last_chunk is not None and length >= 6:
+                # the hot path (one per channel per chunk), as _walk_record does it
+                channel, rlen = _MI_HEAD.unpack_from(buf, body)
+                if rlen == length - 6 and not rlen % 16:
+                    counts = message_indexes.get(last_chunk)
+                    if counts is None:
+                        counts = message_indexes[last_chunk] = {}
+                    counts[channel] = counts.get(channel, 0) + rlen // 16
+                    spans.append((last_chunk, channel, body + 6, end))
+                    result.end = pos = end
+                    continue
+                why = (f"{_record_name(opcode)} record at byte {pos} is malformed (its entries "
+                       f"are {rlen} bytes, the record has {length - 6})")  # fmt: skip
             else:
                 try:
                     last_chunk = _walk_record(result, buf, opcode, pos, body, end, last_chunk)
@@ -506,7 +535,7 @@ def read_chunk(buf, ref: ChunkRef, *, require_crc: bool = False) -> bytes:
     return data
 
 
-def iter_chunk_records(data: bytes) -> Iterator[tuple[int, int, int]]:
+def iter_chunk_records(data: bytes | memoryview) -> Iterator[tuple[int, int, int]]:
     """(opcode, body start, body end) of each record inside decompressed chunk data."""
     pos = 0
     size = len(data)
@@ -522,7 +551,7 @@ def iter_chunk_records(data: bytes) -> Iterator[tuple[int, int, int]]:
         pos = end
 
 
-def parse_chunk_records(data: bytes, schemas: dict, channels: dict) -> list[tuple]:
+def parse_chunk_records(data: bytes | memoryview, schemas: dict, channels: dict) -> list[tuple]:
     """Messages of a decompressed chunk as (channel_id, sequence, log_time, publish_time,
     data start, data end); schema/channel records inside the chunk are added to the dicts."""
     out = []
@@ -641,3 +670,130 @@ def chunk_record_table(joined, bounds) -> ChunkRecords:
         log_time[m] = head[:, 6:14].copy().view("<u8").ravel().view(np.int64)
         start[m] += _MESSAGE_FIXED
     return ChunkRecords(chunk, opcode, start, end, channel, sequence, log_time, bad)
+
+
+# --- frame chunks (schema 1.1): read in place, not decompressed --------------------------------
+_MESSAGE_HEAD = struct.Struct("<BQHIQQ")  # opcode, length, channel, sequence, log, publish
+
+
+@dataclass
+class InPlaceMessages:
+    """The messages of uncompressed chunks located from their message indexes, without reading
+    the chunks' data: one row per message, in (chunk, offset) order. Offsets are into the
+    file (``data_start`` of a row's chunk + the offset in its records)."""
+
+    chunk: np.ndarray
+    """Number (in the file) of each message's chunk."""
+    channel: np.ndarray
+    sequence: np.ndarray
+    log_time: np.ndarray
+    offset: np.ndarray
+    """Offset of the message record in its chunk's records (as its message index says)."""
+    start: np.ndarray
+    """File offset of the message data."""
+    end: np.ndarray
+    chunks: list[int]
+    """The chunks these are (each checked: see :func:`in_place_messages`)."""
+
+    def __len__(self) -> int:
+        return len(self.chunk)
+
+
+def in_place_chunks(scan: Scan, channel_ids, *, require_crc: bool = False) -> list[int]:
+    """The chunks that can be read in place: uncompressed, holding messages of ``channel_ids``
+    only by their message indexes (schema 1.1's frame chunks), with a CRC when
+    ``require_crc``."""
+    ids = set(channel_ids)
+    out = []
+    for ref in scan.chunks:
+        counts = scan.message_indexes.get(ref.number)
+        if (
+            ref.compression == ""
+            and counts
+            and set(counts) <= ids
+            and ref.uncompressed_size == ref.data_end - ref.data_start
+            and (ref.crc or not require_crc)
+        ):
+            out.append(ref.number)
+    return out
+
+
+def in_place_messages(buf, scan: Scan, numbers: list[int]) -> tuple[InPlaceMessages, list[int]]:
+    """Locate the messages of the uncompressed chunks ``numbers`` from their message indexes,
+    reading only each message's record header (not its data, and no CRC): (the messages of the
+    chunks that check out, the chunks that do not). A chunk checks out when the headers at its
+    index's offsets are message records on the indexed channel at the indexed log_time, and
+    those records fill the chunk exactly, back to back: then it holds those messages and
+    nothing else (its data's integrity is its CRC's, which the reader of a frame checks)."""
+    wanted = set(numbers)
+    spans = [s for s in scan.message_index_spans if s[0] in wanted]
+    empty = np.zeros(0, dtype=np.int64)
+    if not spans:
+        return InPlaceMessages(empty, empty, empty, empty, empty, empty, empty, []), sorted(wanted)
+    span = np.asarray(spans, dtype=np.int64)
+    raw = b"".join(bytes(buf[a:b]) for _, _, a, b in spans)
+    pairs = np.frombuffer(raw, dtype="<u8").reshape(-1, 2).view(np.int64)
+    n = (span[:, 3] - span[:, 2]) // 16
+    chunk = np.repeat(span[:, 0], n)
+    channel = np.repeat(span[:, 1], n)
+    log_time, offset = pairs[:, 0], pairs[:, 1]
+    order = np.lexsort((offset, chunk))
+    chunk, channel, log_time, offset = chunk[order], channel[order], log_time[order], offset[order]
+    refs = scan.chunks
+    numbers_all = np.asarray(sorted(wanted), dtype=np.int64)
+    data_start = np.array([refs[i].data_start for i in numbers_all.tolist()], dtype=np.int64)
+    data_end = np.array([refs[i].data_end for i in numbers_all.tolist()], dtype=np.int64)
+    row = np.searchsorted(numbers_all, chunk)
+    at = data_start[row] + offset
+    bad = np.zeros(len(numbers_all), dtype=bool)
+    fits = (offset >= 0) & (at + _MESSAGE_HEAD.size <= data_end[row])
+    bad[row[~fits]] = True
+    data = np.frombuffer(buf, dtype=np.uint8)
+    head = data[np.where(fits, at, 0)[:, None] + np.arange(_MESSAGE_HEAD.size)]
+    opcode = head[:, 0]
+    length = head[:, 1:9].copy().view("<u8").ravel().view(np.int64)
+    h_channel = head[:, 9:11].copy().view("<u2").ravel().astype(np.int64)
+    sequence = head[:, 11:15].copy().view("<u4").ravel().astype(np.int64)
+    h_time = head[:, 15:23].copy().view("<u8").ravel().view(np.int64)
+    end = at + 9 + length
+    ok = (
+        fits & (opcode == Opcode.MESSAGE) & (length >= _MESSAGE_FIXED) & (length >= 0)
+        & (h_channel == channel) & (h_time == log_time) & (end <= data_end[row])
+    )  # fmt: skip
+    bad[row[~ok]] = True
+    # back to back from the chunk's first byte to its last
+    first = np.r_[True, chunk[1:] != chunk[:-1]]
+    last = np.r_[chunk[1:] != chunk[:-1], True]
+    prev_end = np.r_[0, end[:-1]]
+    tiles = np.where(first, at == data_start[row], at == prev_end)
+    bad[row[~tiles]] = True
+    bad[row[last & (end != data_end[row])]] = True
+    present = np.zeros(len(numbers_all), dtype=bool)
+    present[row] = True
+    bad |= ~present
+    keep = ~bad[row]
+    good_chunks = numbers_all[~bad].tolist()
+    msgs = InPlaceMessages(
+        chunk[keep], channel[keep], sequence[keep], log_time[keep], offset[keep],
+        at[keep] + _MESSAGE_HEAD.size, end[keep], good_chunks,
+    )  # fmt: skip
+    return msgs, numbers_all[bad].tolist()
+
+
+def check_chunk_crc(buf, ref: ChunkRef, *, require_crc: bool = False) -> None:
+    """Check an uncompressed chunk's CRC where it lies (no copy; zlib releases the GIL);
+    raises ChunkCorrupt."""
+    if ref.compression != "":
+        read_chunk(buf, ref, require_crc=require_crc)
+        return
+    if not ref.crc and not require_crc:
+        return
+    view = memoryview(buf)[ref.data_start : ref.data_end]
+    try:
+        actual = zlib.crc32(view)
+    finally:
+        view.release()
+    if actual != ref.crc:
+        if not ref.crc:
+            raise ChunkCorrupt(f"no CRC stored (its records' CRC is 0x{actual:08x})")
+        raise ChunkCorrupt(f"CRC mismatch (stored 0x{ref.crc:08x}, computed 0x{actual:08x})")
