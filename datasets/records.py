@@ -261,7 +261,7 @@ class RunMetadata:
             ),
             "novice_sha256": self.novice_sha256,
             "created_unix": repr(float(self.created_unix)),
-            "threads": self.threads,
+            **({"threads": self.threads} if self.threads else {}),  # unknown: left out
         }
 
     @classmethod
