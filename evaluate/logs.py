@@ -12,7 +12,7 @@ import polars as pl
 
 from rgdagger.algorithms import BASE
 from rgdagger.atomic import atomic_write, write_text_atomic
-from rgdagger.collect.pictures import plot_track_topdown
+from rgdagger.collect.pictures import DrivenTrack, plot_drive_map
 from rgdagger.collect.rules import make_rule
 from rgdagger.collect.session import rule_rng
 from rgdagger.config import Config
@@ -20,6 +20,7 @@ from rgdagger.datasets.index import file_kind
 from rgdagger.datasets.log import LogReader, LogWarning, read_metadata
 from rgdagger.datasets.network_input import to_network_input
 from rgdagger.errors import DataError
+from rgdagger.evaluate.metrics import display_name
 from rgdagger.evaluate.rescore import logged_control, logged_rules, novice_error, rescore_rule
 from rgdagger.evaluate.tables import frame_markdown
 
@@ -39,37 +40,45 @@ def split_index(frame: pl.DataFrame) -> tuple[pl.DataFrame, pl.DataFrame]:
 
 
 def write_drive_maps(logs: Sequence[Path], out_dir: Path) -> list[Path]:
-    """A top-down map per algorithm of its newest training drive's first (readable) track: the road,
-    the path coloured by who drove, the falls (``out_dir/<algo>_iter_NN.png``)."""
-    newest: dict[str, tuple[int, Path]] = {}
+    """A top-down map per algorithm of its newest training drive (the lowest seed of the
+    newest iteration): a panel per (readable) track, the road, the path coloured by who drove,
+    the falls (``out_dir/<algo>_iter_NN.png``), titled with the algorithm's display name."""
+    newest: dict[str, tuple[int, int, Path]] = {}
     for path in logs:
         meta = read_metadata(path)
         if meta.kind != "train" or meta.algorithm == BASE:
             continue
-        if meta.iteration >= newest.get(meta.algorithm, (-1, path))[0]:
-            newest[meta.algorithm] = (meta.iteration, Path(path))
+        key = (meta.iteration, -meta.seed)
+        old = newest.get(meta.algorithm)
+        if old is None or key >= (old[0], -old[1]):
+            newest[meta.algorithm] = (meta.iteration, meta.seed, Path(path))
     written = []
-    for algo, (iteration, path) in sorted(newest.items()):
+    for algo, (iteration, seed, path) in sorted(newest.items()):
         with warnings.catch_warnings():  # the index has said what it skipped
             warnings.simplefilter("ignore", LogWarning)
             reader = LogReader(path, allow_damaged=True)
         roads = {r.track_index: r for r in reader.tracks()}
         frame = reader.steps_frame()
-        first = [i for i in frame["track_index"].unique(maintain_order=True) if i in roads]
-        if not first:  # a damaged log lost every road it has steps for (the index warned)
-            reader.close()
-            continue
-        steps = frame.filter(pl.col("track_index") == first[0])
-        road = roads[first[0]]
-        falls = steps.filter(pl.col("fall")).select("x", "y").to_numpy()
-        out = out_dir / f"{algo}_iter_{iteration:02d}.png"
-        plot_track_topdown(
-            road.to_track(), steps.select("x", "y").to_numpy(), steps["controller"].to_numpy(),
-            out, falls_xy=falls if len(falls) else None,
-            title=f"{algo}, iteration {iteration}: {road.track_id}",
-        )  # fmt: skip
-        written.append(out)
+        driven = []
+        for index in frame["track_index"].unique(maintain_order=True):
+            if index not in roads:  # a damaged log lost this road (the index warned)
+                continue
+            steps = frame.filter(pl.col("track_index") == index)
+            falls = steps.filter(pl.col("fall")).select("x", "y").to_numpy()
+            road = roads[index]
+            n_falls = len(falls)
+            driven.append(DrivenTrack(
+                road.to_track(), steps.select("x", "y").to_numpy(), steps["controller"].to_numpy(),
+                falls if n_falls else None,
+                label=f"track {index}: {road.track_id}, {n_falls} fall{'s' * (n_falls != 1)}",
+            ))  # fmt: skip
         reader.close()
+        if not driven:  # a damaged log lost every road it has steps for (the index warned)
+            continue
+        out = out_dir / f"{algo}_iter_{iteration:02d}.png"
+        plot_drive_map(driven, out, title=f"{display_name(algo)}, iteration {iteration}, "
+                       f"seed {seed}: training drive, {len(driven)} tracks")  # fmt: skip
+        written.append(out)
     return written
 
 

@@ -66,11 +66,32 @@ FIGURE_TITLES: dict[str, str] = {
 _PALETTE = [to_rgb(c) for c in matplotlib.color_sequences["tab10"]]
 
 
+_MARKERS = ("o", "s", "^", "D", "v", "P", "X", "*", "h", "<", ">")
+MARKER_SIZE: float = 5.0
+"""Marker size (points) of Figures 4.1 (t_full) and 4.3."""
+LIMITED_MARKER_SIZE: float = 8.0
+"""Figure 4.1's hollow t_limited markers: larger, so a filled t_full marker shows inside."""
+DODGE_SPAN: float = 0.6
+"""Figures 4.1 and 4.3: the algorithms at one iteration stand side by side over at most this
+much of an iteration ..."""
+DODGE_MAX_STEP: float = 0.15
+"""... and at most this far apart."""
+
+
+def _algorithm_slot(algorithm: str) -> int:
+    keys = list(ALGORITHMS)
+    return keys.index(algorithm) if algorithm in keys else len(keys) + sum(map(ord, algorithm))
+
+
 def algorithm_color(algorithm: str) -> tuple[float, float, float]:
     """A fixed colour per algorithm, the same in every figure."""
-    keys = list(ALGORITHMS)
-    i = keys.index(algorithm) if algorithm in keys else len(keys) + sum(map(ord, algorithm))
-    return _PALETTE[i % len(_PALETTE)]
+    return _PALETTE[_algorithm_slot(algorithm) % len(_PALETTE)]
+
+
+def algorithm_marker(algorithm: str) -> str:
+    """A fixed marker shape per algorithm (the seven known ones all differ), so that lines of
+    equal values still show every algorithm."""
+    return _MARKERS[_algorithm_slot(algorithm) % len(_MARKERS)]
 
 
 def _new_figure() -> tuple[Figure, Axes]:
@@ -144,9 +165,22 @@ def plot_expert_time_per_iteration(
     exclude_iterations: Collection[int] = BASE_ITERATIONS,
     spec: IntervalSpec = DEFAULT_INTERVALS,
 ) -> Path:
-    """Figure 4.1: expert time per iteration per algorithm; t_full solid, t_limited dashed.
+    """Figure 4.1 as a PNG (see :func:`figure_expert_time_per_iteration`)."""
+    return _save(figure_expert_time_per_iteration(train, exclude_iterations, spec), path)
 
-    The base iteration is left out by default (its 1200 s would flatten the rest).
+
+def figure_expert_time_per_iteration(
+    train: pl.DataFrame,
+    exclude_iterations: Collection[int] = BASE_ITERATIONS,
+    spec: IntervalSpec = DEFAULT_INTERVALS,
+) -> Figure:
+    """Figure 4.1: expert time per iteration per algorithm; t_full solid with filled markers,
+    t_limited dashed with hollow (larger) markers of the same shape, so where the two are
+    equal the filled marker sits in its ring.
+
+    Algorithms whose values coincide stay visible: each has its own marker shape and a small
+    x offset (:func:`_dodge`), and the legend sits outside the axes. The base iteration is
+    left out by default (its 1200 s would flatten the rest).
     """
     fig, ax = _new_figure()
     agg = _aggregate(
@@ -155,12 +189,10 @@ def plot_expert_time_per_iteration(
     )  # fmt: skip
     if agg.is_empty():
         _empty(ax, "no training drives")
-        return _save(fig, path)
+        return fig
     for k, ((alg,), part) in enumerate(agg.group_by(["algorithm"], maintain_order=True)):
         it = part.get_column("iteration").to_numpy() + _dodge(k, agg)
         for value, style in (("t_limited", "--"), ("t_full", "-")):
-            # t_limited underneath, wide and faded: where it equals t_full the pair shows as a
-            # solid line in a dashed halo.
             limited = value == "t_limited"
             ax.errorbar(
                 it,
@@ -168,42 +200,61 @@ def plot_expert_time_per_iteration(
                 yerr=_whiskers(part, value),
                 color=algorithm_color(alg),
                 linestyle=style,
-                linewidth=3.0 if limited else 1.5,
-                alpha=0.5 if limited else 1.0,
-                marker=None if limited else "o",
-                markersize=4,
+                linewidth=1.0 if limited else 1.5,
+                marker=algorithm_marker(alg),
+                markersize=LIMITED_MARKER_SIZE if limited else MARKER_SIZE,
+                markerfacecolor="none" if limited else algorithm_color(alg),
+                markeredgewidth=1.0,
                 capsize=3,
+                label=f"{display_name(alg)} {value}",
+                zorder=2 if limited else 3,
             )
     handles = [
-        Line2D([], [], color=algorithm_color(a), marker="o", markersize=4, label=display_name(a))
+        Line2D([], [], color=algorithm_color(a), marker=algorithm_marker(a),
+               markersize=MARKER_SIZE, label=display_name(a))
         for a in agg.get_column("algorithm").unique(maintain_order=True).to_list()
-    ]
+    ]  # fmt: skip
     handles += [
-        Line2D([], [], color="black", linestyle="-", label="t_full (expert controls)"),
-        Line2D(
-            [],
-            [],
-            color="black",
-            linestyle="--",
-            linewidth=3.0,
-            alpha=0.5,
-            label="t_limited (expert queried)",
-        ),
-    ]
-    ax.set_xlabel("DAgger iteration")
+        Line2D([], [], color="black", linestyle="-", marker="o", markersize=MARKER_SIZE,
+               label="t_full (expert controls)"),
+        Line2D([], [], color="black", linestyle="--", linewidth=1.0, marker="o",
+               markersize=LIMITED_MARKER_SIZE, markerfacecolor="none",
+               label="t_limited (expert queried)"),
+    ]  # fmt: skip
+    ax.set_xlabel("DAgger iteration (algorithms side by side)")
     ax.set_ylabel("expert time (s)")
     ax.set_xticks(np.unique(agg.get_column("iteration").to_numpy()))
-    ax.set_ylim(bottom=0)
+    _floor_band(ax)
     ax.grid(alpha=0.3)
     ax.set_title(f"{FIGURE_TITLES['fig_4_1']} ({_seeds_label(_max(agg), spec)})", fontsize=10)
-    ax.legend(handles=handles, fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))
-    return _save(fig, path)
+    _outside_legend(ax, handles)
+    return fig
 
 
-def _dodge(k: int, agg: pl.DataFrame, step: float = 0.06) -> float:
-    """Small x offset of the k-th algorithm so that error bars at one iteration do not overlap."""
+def _floor_band(ax: Axes) -> None:
+    """A little room under 0, so markers at 0 (an algorithm that never asks the expert) are
+    drawn whole instead of cut in half by the axis."""
+    _, top = ax.get_ylim()
+    top = max(top, 1.0)
+    ax.set_ylim(-0.05 * top, top * 1.04)
+
+
+def _outside_legend(ax: Axes, handles: list | None = None) -> None:
+    """The legend in a band right of the axes (constrained layout makes room for it), so it
+    never covers data."""
+    kw = {} if handles is None else {"handles": handles}
+    ax.legend(**kw, fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0.0)
+
+
+def _dodge(k: int, agg: pl.DataFrame) -> float:
+    """The x offset of the k-th of n algorithms: they stand side by side around each iteration,
+    over at most 0.6 of an iteration, so that equal values (and error bars) do not hide one
+    another."""
     n = agg.get_column("algorithm").n_unique()
-    return (k - (n - 1) / 2) * step if _max(agg) > 1 else 0.0
+    if n < 2:
+        return 0.0
+    step = min(DODGE_MAX_STEP, DODGE_SPAN / n)
+    return (k - (n - 1) / 2) * step
 
 
 def _max(agg: pl.DataFrame) -> int:
@@ -322,33 +373,43 @@ def plot_falls_per_model(
     exclude_iterations: Collection[int] = (),
     spec: IntervalSpec = DEFAULT_INTERVALS,
 ) -> Path:
-    """Figure 4.3: falls on the test track per model iteration per algorithm (0 included)."""
+    """Figure 4.3 as a PNG (see :func:`figure_falls_per_model`)."""
+    return _save(figure_falls_per_model(test, exclude_iterations, spec), path)
+
+
+def figure_falls_per_model(
+    test: pl.DataFrame,
+    exclude_iterations: Collection[int] = (),
+    spec: IntervalSpec = DEFAULT_INTERVALS,
+) -> Figure:
+    """Figure 4.3: falls on the test track per model iteration per algorithm (0 included);
+    each algorithm its own marker and x offset, the legend outside the axes."""
     fig, ax = _new_figure()
     agg = _aggregate(
         without_iterations(test, exclude_iterations), ["falls"], ("algorithm", "iteration"), spec
     )
     if agg.is_empty():
         _empty(ax, "no test drives")
-        return _save(fig, path)
+        return fig
     for k, ((alg,), part) in enumerate(agg.group_by(["algorithm"], maintain_order=True)):
         ax.errorbar(
             part.get_column("iteration").to_numpy() + _dodge(k, agg),
             part.get_column("falls_mean").to_numpy(),
             yerr=_whiskers(part, "falls"),
             color=algorithm_color(alg),
-            marker="o",
-            markersize=4,
+            marker=algorithm_marker(alg),
+            markersize=MARKER_SIZE,
             capsize=3,
             label=display_name(alg),
         )
-    ax.set_xlabel("model (DAgger iteration)")
+    ax.set_xlabel("model (DAgger iteration; algorithms side by side)")
     ax.set_ylabel("falls")
     ax.set_xticks(np.unique(agg.get_column("iteration").to_numpy()))
-    ax.set_ylim(bottom=0)
+    _floor_band(ax)
     ax.grid(alpha=0.3)
     ax.set_title(f"{FIGURE_TITLES['fig_4_3']} ({_seeds_label(_max(agg), spec)})", fontsize=10)
-    ax.legend(fontsize=8)
-    return _save(fig, path)
+    _outside_legend(ax)
+    return fig
 
 
 def plot_total_falls(

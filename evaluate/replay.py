@@ -81,7 +81,7 @@ class _LogReplay:
         self.reader = reader
         self.batch = batch
         self.steps = reader.steps_frame()
-        self.out = EntitySender(rec, root, self.steps.columns)
+        self.out = EntitySender(rec, root, self.steps.columns, reader.metadata)
         self._frame_steps = np.asarray(reader.frame_steps(), dtype=np.int64)
 
     def send(self) -> ReplayStats:

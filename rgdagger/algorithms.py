@@ -32,18 +32,27 @@ class Algorithm:
     """The novice it needs."""
     label_steps: LabelSteps = "expert_controlled"
     """Which of its steps become training labels."""
+    rule_inputs: tuple[str, ...] = ()
+    """The numbers its rule compares and logs (``RuleInputs`` field names: ``z``, ``beta``,
+    ``discrepancy``, ``doubt``, ``p``, ``safety``; the log's ``rule_<name>`` columns). The
+    replay shows exactly these; the rule's ``decide_arrays`` returns exactly these (a test
+    holds the two together)."""
 
 
 ALGORITHMS: dict[str, Algorithm] = {
     a.name: a
     for a in (
         Algorithm("bc", "Behavior Cloning", label_steps="queried"),
-        Algorithm("vanilla", "Vanilla DAgger", label_steps="queried"),
-        Algorithm("ensemble", "Ensemble DAgger", variant="ensemble"),
-        Algorithm("rg", "RG-DAgger"),
-        Algorithm("safe", "SafeDAgger", variant="safe"),
+        Algorithm("vanilla", "Vanilla DAgger", label_steps="queried", rule_inputs=("z", "beta")),
+        Algorithm(
+            "ensemble", "Ensemble DAgger", variant="ensemble", rule_inputs=("discrepancy", "doubt")
+        ),
+        Algorithm("rg", "RG-DAgger", rule_inputs=("z", "p")),
+        Algorithm("safe", "SafeDAgger", variant="safe", rule_inputs=("safety",)),
         Algorithm("hg", "HG-DAgger"),
-        Algorithm("rg_doubt", "RG-DAgger + doubt", variant="ensemble"),
+        Algorithm(
+            "rg_doubt", "RG-DAgger + doubt", variant="ensemble", rule_inputs=("z", "doubt", "p")
+        ),
     )
 }
 """Every algorithm, in display order."""
@@ -89,4 +98,6 @@ def algorithm_of(name: str) -> Algorithm | None:
     spec = ALGORITHMS.get(base)
     if spec is None or budget is None:
         return spec
-    return Algorithm(name, f"{spec.title} @{budget * 100:.6g}%", spec.variant, spec.label_steps)
+    return Algorithm(
+        name, f"{spec.title} @{budget * 100:.6g}%", spec.variant, spec.label_steps, spec.rule_inputs
+    )

@@ -26,8 +26,10 @@ from rgdagger.evaluate import replay
 from rgdagger.evaluate.replay import Sinks, replay_logs
 from rgdagger.view import viewer
 from rgdagger.view.entities import (
+    SERIES,
     change_rows,
     controller_runs,
+    drive_series,
     gap_rows,
     log_stem,
     media_type,
@@ -248,6 +250,80 @@ def test_iteration_zero_has_no_novice_series_and_png_frames(tmp_path: Path) -> N
         assert bytes(_column(chunks, "/camera", "EncodedImage:blob")[0][0]) == bytes(
             reader.frame_bytes(0)
         )
+
+
+RULE_ENTITIES = {
+    "bc": set(),
+    "vanilla": {"rule/z", "rule/beta"},
+    "ensemble": {"rule/discrepancy", "rule/doubt", "rule/novice_var"},
+    "rg": {"rule/z", "rule/p"},
+    "safe": {"rule/safety", "rule/novice_p_unsafe"},
+    "hg": set(),
+    "rg_doubt": {"rule/z", "rule/doubt", "rule/p", "rule/novice_var"},
+}
+"""What each rule's training drive shows under rule/: its declared inputs, and its novice's
+outputs (an ensemble's variance, a safety head's P(unsafe)), written out by hand."""
+
+
+def _rule_entities(series) -> set[str]:
+    return {s.entity for s in series if s.entity.startswith("rule/")}
+
+
+@pytest.mark.parametrize(("algorithm", "expected"), sorted(RULE_ENTITIES.items()))
+def test_rule_entities_per_rule(algorithm: str, expected: set[str]) -> None:
+    assert _rule_entities(drive_series(algorithm, "train")) == expected
+    # a budget variant decides with its algorithm's rule
+    assert _rule_entities(drive_series(f"{algorithm}@10", "train")) == expected
+    # a test drive: the novice alone decides (no rule inputs), its novice's outputs stay
+    novice_only = {e for e in expected if e.startswith("rule/novice_")}
+    assert _rule_entities(drive_series(algorithm, "test")) == novice_only
+    # every other series is untouched
+    others = {s.entity for s in SERIES if not s.entity.startswith("rule/")}
+    assert {s.entity for s in drive_series(algorithm)} - expected == others
+
+
+def test_rule_entities_base_unknown_and_missing_columns() -> None:
+    every_rule = {s.entity for s in SERIES if s.entity.startswith("rule/")}
+    assert _rule_entities(drive_series("base", "train")) == set()  # the expert alone
+    assert _rule_entities(drive_series("outside", "train")) == every_rule  # not known: all
+    assert _rule_entities(drive_series(None)) == every_rule
+    assert _rule_entities(drive_series("rg", columns=["rule_z", "expert_steer"])) == {"rule/z"}
+
+
+def test_declared_inputs_are_what_each_rule_returns() -> None:
+    """Algorithm.rule_inputs (what the replay shows) is what the rule computes: the keys of
+    decide_arrays' inputs and the non-None fields of decide's RuleInputs."""
+    from rgdagger.collect.rule_types import RuleContext, StepArrays
+    from rgdagger.collect.rules import RULES, make_rule
+    from tests.test_rules import Sig, random_columns
+
+    n = 40
+    steps = StepArrays.from_columns(random_columns(n, seed=3), 2)
+    starts = np.zeros(n, bool)
+    starts[0] = True
+    ctx = RuleContext(2, Sig(signal_lane=0.5), novice_mean=0.1, novice_var=0.01,
+                      novice_p_unsafe=0.3)  # fmt: skip
+    for name in RULES:
+        rule = make_rule(name)
+        _, _, inputs = rule.decide_arrays(steps, np.zeros(n), np.full(n, 0.5), starts)
+        assert set(inputs) == set(rule.spec.rule_inputs), name
+        decision = rule.decide(ctx, lambda: 0.0, np.random.default_rng(0))
+        record = decision.inputs.as_record()
+        used = {k.removeprefix("rule_") for k, v in record.items() if v is not None}
+        assert used == set(rule.spec.rule_inputs), name
+
+
+def test_rg_replay_logs_only_its_rule_inputs(tmp_path: Path) -> None:
+    """An RG log has every rule_* column (the synthetic log fills them all); its replay sends
+    rule/z and rule/p only. The same log named as an ensemble's sends the ensemble's."""
+    out = tmp_path / "rg.rrd"
+    replay_logs([_log(tmp_path, "rg.mcap")], Sinks(rrd=out))
+    assert {e for e in _chunks(out) if e.startswith("/rule/")} == {"/rule/z", "/rule/p"}
+    out = tmp_path / "ens.rrd"
+    replay_logs([_log(tmp_path, "ens.mcap", algorithm="ensemble")], Sinks(rrd=out))
+    assert {e for e in _chunks(out) if e.startswith("/rule/")} == {
+        "/rule/discrepancy", "/rule/doubt", "/rule/novice_var",
+    }  # fmt: skip
 
 
 def test_session_recording_and_folder_of_recordings(tmp_path: Path) -> None:

@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import math
 import os
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -16,6 +16,8 @@ os.environ.setdefault("RERUN_ANALYTICS", "off")  # before rerun is imported
 import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
+
+from rgdagger.algorithms import ALGORITHMS, BASE, TEST_DRIVE, Algorithm, algorithm_of
 
 APPLICATION_ID = "rgdagger"
 """Rerun application id of every replay and live view (blueprints are per application)."""
@@ -177,7 +179,52 @@ SERIES: tuple[Series, ...] = (
     Series("rule/novice_var", "novice_var", "novice variance", 0x0072B2FF),
     Series("rule/novice_p_unsafe", "novice_p_unsafe", "novice P(unsafe)", 0xF0E442FF),
 )  # fmt: skip
-"""Every scalar series of a replay; a column missing from the log is skipped."""
+"""Every scalar series of a replay; a column missing from the log is skipped, and so is a
+``rule/*`` series the log's rule does not use (:func:`drive_series`)."""
+
+RULE_INPUT_PREFIX = "rule_"
+"""A rule input's column: ``rule_<RuleInputs field>`` (``rule_z``, ``rule_p``, ...)."""
+NOVICE_OUTPUT_VARIANT: dict[str, str] = {"novice_var": "ensemble", "novice_p_unsafe": "safe"}
+"""The novice outputs shown beside the rule inputs, and the novice variant that has each."""
+
+
+def logged_rule(algorithm: str, kind: str = "train") -> Algorithm | None:
+    """The algorithm whose rule decided a log's steps: a test drive's (the novice alone), the
+    base drive's (Behavior Cloning: the expert alone), else the log's algorithm or budget
+    variant; None for a name rgdagger does not know (an outside log)."""
+    if kind == "test":
+        return TEST_DRIVE
+    if algorithm == BASE:
+        return ALGORITHMS["bc"]
+    return algorithm_of(algorithm)
+
+
+def drive_series(
+    algorithm: str | None = None, kind: str = "train", columns: Iterable[str] | None = None
+) -> tuple[Series, ...]:
+    """The series a log's replay shows: those whose column the log has (``columns``; None:
+    all), less the ``rule/*`` series its rule never uses. A rule input is shown when the
+    rule declares it (``Algorithm.rule_inputs``); a novice output (``novice_var``,
+    ``novice_p_unsafe``) when the drive's novice has it (its variant: an ensemble's variance,
+    a safety head's P(unsafe)). ``algorithm`` None or unknown: every rule series is kept (what
+    an outside log's rule reads is not known)."""
+    have = None if columns is None else set(columns)
+    rule = logged_rule(algorithm, kind) if algorithm is not None else None
+    novice = None if algorithm is None else algorithm_of(algorithm)
+
+    def shown(s: Series) -> bool:
+        if have is not None and s.column not in have:
+            return False
+        if s.column.startswith(RULE_INPUT_PREFIX) and rule is not None:
+            return s.column.removeprefix(RULE_INPUT_PREFIX) in rule.rule_inputs
+        if s.column in NOVICE_OUTPUT_VARIANT and algorithm == BASE:
+            return False  # the expert alone: no novice
+        if s.column in NOVICE_OUTPUT_VARIANT and novice is not None:
+            return novice.variant == NOVICE_OUTPUT_VARIANT[s.column]
+        return True
+
+    keep = [s for s in SERIES if shown(s)]
+    return tuple(keep)
 
 
 # =============================================================================================
@@ -221,7 +268,7 @@ def _layout(root: str, name: str, window_s: float | None, dt: float) -> rrb.Cont
             rrb.TextDocumentView(origin=e["log"], name="log"),
             active_tab=0,
         ),
-        row_shares=[3, 2.5, 1.2, 2],
+        row_shares=[3, 2.5, 1.8, 1.6],  # both controller lanes in view, not one cut off
     )  # fmt: skip
     views = rrb.Vertical(
         rrb.Spatial2DView(origin=e.camera, name="camera"),

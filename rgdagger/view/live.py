@@ -257,7 +257,7 @@ class LiveView:
                                          dt=metadata.dt)  # fmt: skip
             self.rec = open_recording(f"{title} ({path.name})", self._make_sinks(), None)
             self.rec.send_blueprint(blueprint)
-            self.out = EntitySender(self.rec)
+            self.out = EntitySender(self.rec, meta=metadata)
             self.out.static()
             self.out.card(self.name, metadata, 0, False)
 

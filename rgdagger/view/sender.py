@@ -51,10 +51,10 @@ from rgdagger.view.entities import (
     QUERIED_COLOUR,
     ROAD_CENTRE_COLOUR,
     ROAD_EDGE_COLOUR,
-    SERIES,
     Entities,
     change_rows,
     controller_runs,
+    drive_series,
     gap_rows,
     rgba,
 )
@@ -127,16 +127,22 @@ class EntitySender:
     track its road and path, per batch of steps the series, lanes, car and camera, and events.
 
     ``columns``: the step columns the drive has (a series whose column is missing is skipped;
-    None: all of them).
+    None: all of them); ``meta``: the drive's metadata, whose algorithm and kind say which
+    rule decided, so only the rule inputs that rule uses are sent (``drive_series``; None:
+    every rule series).
     """
 
     def __init__(
-        self, rec: rr.RecordingStream, root: str = "", columns: Iterable[str] | None = None
+        self,
+        rec: rr.RecordingStream,
+        root: str = "",
+        columns: Iterable[str] | None = None,
+        meta: RunMetadata | None = None,
     ) -> None:
         self.rec = rec
         self.e = Entities(root)
-        have = None if columns is None else set(columns)
-        self.series = [s for s in SERIES if have is None or s.column in have]
+        algorithm, kind = (None, "train") if meta is None else (meta.algorithm, meta.kind)
+        self.series = list(drive_series(algorithm, kind, columns))
         self._carry = {s.entity: False for s in self.series}
         self._prev_controller: str | None = None
         self._prev_queried: str | None = None
@@ -164,8 +170,9 @@ class EntitySender:
         )  # fmt: skip
         rec.log(
             e["controller/expert_queried"],
-            rr.StateConfiguration(values=["queried", "not queried"],
-                                  labels=["expert queried", "not queried"],
+            # Short labels: a lane's segment of a step or two is narrower than "not queried";
+            # the lane's name says what "yes" and "no" answer.
+            rr.StateConfiguration(values=["queried", "not queried"], labels=["yes", "no"],
                                   colors=rgba([QUERIED_COLOUR, NOT_QUERIED_COLOUR])),
             static=True,
         )  # fmt: skip
