@@ -16,7 +16,7 @@ EXECUTOR ?= make
 RAY_ADDRESS ?=
 EXPERIMENT = $(MAKE) --no-print-directory -f experiment.mk CONFIG=$(CONFIG) RUNS=$(RUNS) PY=$(PY)
 
-.PHONY: setup test lint demo bench clean experiment iter report replay look
+.PHONY: setup test lint demo bench clean experiment iter report replay look docs
 
 setup: $(STAMP)
 
@@ -42,6 +42,7 @@ demo: $(STAMP)
 	@echo
 	@echo "report:  $(RUNS)/quick/report/report.md (tables in report/tables, plots in report/plots)"
 	@echo "replay:  rerun $(RUNS)/quick/replay/rg_seed0.rrd"
+	@$(PY) -m rgdagger.evaluate.docs --check $(RUNS)/quick
 
 # Every algorithm, iteration and seed of CONFIG, then its report. EXECUTOR=ray runs the same
 # plan on Ray: a local one, or the cluster at RAY_ADDRESS (auto, HOST:PORT, ray://HOST:PORT).
@@ -62,6 +63,12 @@ report: $(STAMP)
 
 replay: $(STAMP)
 	$(EXPERIMENT) replay
+
+# The README's result blocks (between <!-- results:NAME:begin/end --> comments) and the
+# pictures in docs/images, regenerated from a run folder: make docs [DOCS_RUN=runs/quick]
+DOCS_RUN ?= $(RUNS)/quick
+docs: $(STAMP)
+	$(PY) -m rgdagger.evaluate.docs $(DOCS_RUN)
 
 # A look at the simulator: driver-view contact sheet and top-down maps.
 look: $(STAMP)
