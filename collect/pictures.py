@@ -117,6 +117,23 @@ def _is_expert(controller: np.ndarray, n: int) -> np.ndarray:
     return ctl.astype(bool) if ctl.dtype == bool else ctl == "expert"
 
 
+VIEW_MARGIN_M = 8.0
+"""Room around the driven path (or the whole road, without a path) in a map panel, m."""
+
+
+def _extent(driven: DrivenTrack) -> tuple[np.ndarray, np.ndarray]:
+    """(lower left, upper right) of a panel's view: the driven path with its falls, or the
+    whole road without a path, plus :data:`VIEW_MARGIN_M`."""
+    if driven.path_xy is not None and len(driven.path_xy) > 1:
+        parts = [np.asarray(driven.path_xy, float)]
+        if driven.falls_xy is not None and len(driven.falls_xy):
+            parts.append(np.asarray(driven.falls_xy, float).reshape(-1, 2))
+        xy = np.concatenate(parts)
+    else:
+        xy = np.concatenate(driven.track.edges())
+    return xy.min(axis=0) - VIEW_MARGIN_M, xy.max(axis=0) + VIEW_MARGIN_M
+
+
 def _panel(ax, driven: DrivenTrack) -> set[str]:
     """One track's road, path and falls on ``ax``; returns the marks drawn (legend keys)."""
     track = driven.track
@@ -154,10 +171,15 @@ def _panel(ax, driven: DrivenTrack) -> set[str]:
         falls = np.asarray(driven.falls_xy, float).reshape(-1, 2)
         ax.plot(falls[:, 0], falls[:, 1], "x", color=FALL_COLOUR, ms=8, mew=2, zorder=5)
         drawn.add("fall")
-    # adjustable="datalim": the panel keeps its box and widens the data range to equal
-    # scales, so a long thin road fills the canvas instead of a strip in a square.
+    # The view is the driven part (the road runs on past where a short drive ended), and
+    # adjustable="datalim" keeps the panel's box and widens the data range to equal scales,
+    # so a long thin road fills the canvas instead of a strip in a square.
+    # (The extent replaces the data limits rather than fixing the view limits: the aspect may
+    # then widen either axis.)
+    ax.ignore_existing_data_limits = True
+    ax.update_datalim(np.stack(_extent(driven)))
+    ax.autoscale_view(tight=True)
     ax.set_aspect("equal", adjustable="datalim")
-    ax.autoscale_view()
     ax.set_title(driven.label or f"{track.track_id} ({track.theme}, {track.length:.0f} m)",
                  fontsize=9)  # fmt: skip
     ax.grid(True, lw=0.3, alpha=0.5)
@@ -192,11 +214,8 @@ def drive_map_figure(
     rows = (len(tracks) + cols - 1) // cols
     aspects = []
     for d in tracks:
-        pts = [d.track.points] + ([np.asarray(d.path_xy, float)] if d.path_xy is not None
-                                  and len(d.path_xy) else [])  # fmt: skip
-        xy = np.concatenate(pts)
-        w, h = np.ptp(xy[:, 0]) + 8.0, np.ptp(xy[:, 1]) + 8.0  # + the road's width
-        aspects.append(h / w)
+        (x0, y0), (x1, y1) = _extent(d)
+        aspects.append((y1 - y0) / (x1 - x0))
     aspect = float(np.clip(np.median(aspects), 0.45, 1.2))
     panel_w = 9.0 / cols if cols > 1 else 7.0
     fig = Figure(figsize=(panel_w * cols, panel_w * aspect * rows + 1.1), dpi=110,

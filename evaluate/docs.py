@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import argparse
 import difflib
+import math
 import os
 import re
 import sys
@@ -54,12 +55,14 @@ last match in name order: the newest iteration's map)."""
 
 DEFAULT_RUN = Path("runs/quick")
 BLOCK = re.compile(
-    r"(?P<begin><!-- results:(?P<name>[\w.-]+)(?::(?P<part>[\w-]+))?:begin -->\n)"
+    r"^(?P<begin><!-- results:(?P<name>[\w.-]+)(?::(?P<part>[\w-]+))?:begin -->\n)"
     r"(?P<body>.*?)"
-    r"(?P<end><!-- results:(?P=name)(?::(?P=part))?:end -->)",
-    re.S,
+    r"^(?P<end><!-- results:(?P=name)(?::(?P=part))?:end -->)$",
+    re.S | re.M,
 )
-_MARK = re.compile(r"<!-- results:([\w.:-]+):(begin|end) -->")
+"""A generated block: its markers each on a line of their own (a marker quoted in prose, as
+in the README's own explanation, is text)."""
+_MARK = re.compile(r"^<!-- results:([\w.:-]+):(begin|end) -->$", re.M)
 
 
 @dataclass(frozen=True)
@@ -96,20 +99,22 @@ def render_tables_block(tables: Mapping[str, ReportTable], names: Sequence[str] 
 
 
 def format_size(n_bytes: int) -> str:
-    """Bytes in du -h's units, two significant digits (1.1 GB, 340 MB, 12 kB): a run's size
-    varies by a few kB from run to run, the block should not."""
+    """Bytes as ``du -h`` shows them: binary units, rounded up, one decimal under 10
+    (1.1 GB for 1.02 GiB, as ``du -sh`` says 1.1G), whole numbers from 10 up."""
     for unit, scale in (("GB", 1 << 30), ("MB", 1 << 20), ("kB", 1 << 10)):
         if n_bytes >= scale:
             value = n_bytes / scale
-            return f"{value:.2g} {unit}" if value < 100 else f"{value:.0f} {unit}"
+            if value < 10:
+                return f"{math.ceil(round(value * 10, 6)) / 10:.1f} {unit}"
+            return f"{math.ceil(round(value, 6))} {unit}"
     return f"{n_bytes} B"
 
 
 def render_disk_block(run_name: str, n_bytes: int) -> str:
     """The body of a ``results:RUN:disk`` block: one sentence with the run folder's size."""
     return (
-        f"The run needs about **{format_size(n_bytes)}** of disk "
-        f"(`du -sh runs/{run_name}` after the run, measured by `make docs`).\n"
+        f"The {run_name} run takes about **{format_size(n_bytes)}** of disk "
+        f"(`du -sh runs/{run_name}`, measured by `make docs` after the run).\n"
     )
 
 
@@ -118,6 +123,7 @@ def disk_usage(folder: Path) -> int:
     file once)."""
     total, seen = 0, set()
     for root, _dirs, files in os.walk(folder):
+        total += os.lstat(root).st_blocks * 512  # du counts the folders too
         for f in files:
             st = os.lstat(os.path.join(root, f))
             if (st.st_dev, st.st_ino) in seen:
@@ -288,10 +294,15 @@ def docs_main(argv: Sequence[str] | None = None) -> int:
                         help="with --check: exit 1 when something differs")  # fmt: skip
     parser.add_argument("--debug", action="store_true", help="tracebacks on errors")
     args = parser.parse_args(argv)
-    plan = plan_docs(args.run, args.readme, args.images)
     if args.check:
+        try:
+            plan = plan_docs(args.run, args.readme, args.images)
+        except DataError as exc:  # the check says, it does not fail a demo that ran
+            print(f"{args.readme}: cannot compare with {args.run}: {exc}")
+            return 1 if args.exit_code else 0
         print(describe_differences(plan, args.run))
         return 1 if args.exit_code and not plan.up_to_date else 0
+    plan = plan_docs(args.run, args.readme, args.images)
     written = write_docs(plan)
     what = ", ".join(str(p) for p in written) if written else "nothing (already up to date)"
     print(f"{args.run} -> {', '.join(plan.blocks)} and {len(plan.pictures)} pictures; wrote {what}")

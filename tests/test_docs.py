@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import os
+import shutil
+import subprocess
 from pathlib import Path
 
 import pytest
@@ -62,18 +65,30 @@ def test_render_tables_block_order_and_text():
 
 
 def test_format_size_and_disk_block():
-    assert format_size(int(1.14 * (1 << 30))) == "1.1 GB"
+    assert format_size(int(1.0154 * (1 << 30))) == "1.1 GB"  # du -h rounds up
+    assert format_size(1 << 30) == "1.0 GB"
     assert format_size(340 * (1 << 20)) == "340 MB"
-    assert format_size(12 * 1024 + 5) == "12 kB"
+    assert format_size(340 * (1 << 20) + 1) == "341 MB"
+    assert format_size(12 * 1024) == "12 kB"
     assert format_size(3 * (1 << 20) + 100_000) == "3.1 MB"
     assert format_size(10) == "10 B"
     assert "**1.1 GB**" in render_disk_block("quick", int(1.1 * (1 << 30)))
     assert "du -sh runs/quick" in render_disk_block("quick", 1)
 
 
+@pytest.mark.skipif(shutil.which("du") is None, reason="needs du")
+def test_disk_usage_is_what_du_counts(tmp_path):
+    (tmp_path / "a").mkdir()
+    (tmp_path / "a" / "f").write_bytes(b"x" * 50_000)
+    (tmp_path / "g").write_bytes(b"y" * 3)
+    os.link(tmp_path / "g", tmp_path / "a" / "g_link")  # a hard link counts once
+    du = subprocess.run(["du", "-s", "-B1", str(tmp_path)], capture_output=True, text=True)
+    assert docs.disk_usage(tmp_path) == int(du.stdout.split()[0])
+
+
 README = """# x
 
-before
+before (prose may quote `<!-- results:quick:begin -->`: only a marker on its own line counts)
 <!-- results:quick:begin -->
 old tables
 <!-- results:quick:end -->
@@ -158,6 +173,9 @@ def test_docs_errors_are_one_line_and_write_nothing(tmp_path, capsys, monkeypatc
     common = ["--readme", str(readme), "--images", str(tmp_path / "img")]
     assert _cli(str(tmp_path / "nope"), *common) == 2
     assert "no such run folder" in capsys.readouterr().err
+    assert _cli(str(tmp_path / "nope"), "--check", *common) == 0  # says, does not fail
+    assert "cannot compare" in capsys.readouterr().out
+    assert _cli(str(tmp_path / "nope"), "--check", "--exit-code", *common) == 1
     run = _run(tmp_path)
     (run / "report" / "maps" / "rg_iter_01.png").unlink()
     (run / "report" / "maps" / "rg_iter_02.png").unlink()

@@ -216,11 +216,17 @@ def test_drive_map_has_every_track_every_mark_and_fills_the_canvas():
     # the legend sits in its own band, over no panel
     lb = legend.get_window_extent()
     assert not any(lb.overlaps(ax.get_window_extent()) for ax in panels)
-    # each panel's data fills its box: the road spans most of both axes
+    # each panel's view is its driven path: the path spans most of one axis, at equal scales
     for ax, d in zip(panels, tracks, strict=True):
         (x0, x1), (y0, y1) = ax.get_xlim(), ax.get_ylim()
-        pts = d.track.points
-        assert np.ptp(pts[:, 0]) / (x1 - x0) > 0.8 or np.ptp(pts[:, 1]) / (y1 - y0) > 0.8
+        pts = d.path_xy
+        assert np.ptp(pts[:, 0]) / (x1 - x0) > 0.75 or np.ptp(pts[:, 1]) / (y1 - y0) > 0.75
+        assert x0 <= pts[:, 0].min() and pts[:, 0].max() <= x1
+        assert y0 <= pts[:, 1].min() and pts[:, 1].max() <= y1
+        assert x1 < d.track.points[:, 0].max()  # the road runs on; the view stops after the path
+        box = ax.get_window_extent()
+        scale_x, scale_y = box.width / (x1 - x0), box.height / (y1 - y0)
+        assert scale_x == pytest.approx(scale_y, rel=0.02)  # 1 m is 1 m both ways
         box = ax.get_window_extent()
         assert box.width * box.height > 0.15 * fig.bbox.width * fig.bbox.height
     # a one-step expert stint is a dot of at least EXPERT_MARK_PT
