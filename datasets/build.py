@@ -70,6 +70,7 @@ from rgdagger.datasets.select import (
     plan_selection,
 )
 from rgdagger.errors import DataError, LogError
+from rgdagger.threads import process_threads
 
 DATASET_VERSION = 2
 """2: ``fingerprint`` + ``decoder`` (+ optional ``frames_sha256``); 1 had ``sha256`` of
@@ -276,9 +277,8 @@ def _write_frames(
         try:
             reused_rows = copy_reused(prev_frames, src, frames, hasher)
             todo = np.flatnonzero(src < 0)
-            decoded = decode_rows(
-                frames, manifest, todo, files, build_cfg.threads, progress, hasher
-            )
+            threads = process_threads(build_cfg.threads).count  # decoding: one OpenCV thread each
+            decoded = decode_rows(frames, manifest, todo, files, threads, progress, hasher)
             frames_sha = hasher.hexdigest() if hasher is not None else None
         except BaseException:
             if hasher is not None:

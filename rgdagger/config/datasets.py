@@ -123,8 +123,10 @@ class BuildConfig:
     """Chance a member takes a part on each pass (thesis: 50%)."""
     seed: int = 0
     """Seed of the bootstrap parts and draws."""
-    threads: int = 2
-    """Decoding threads (one OpenCV thread each)."""
+    threads: int = 0
+    """Decoding threads (one OpenCV thread each); 0: the thread rule (rgdagger.threads): the
+    executor's slot (OMP_NUM_THREADS), else the cores shared among make's -jN jobs, else
+    every core."""
     fsync: bool = False
     """Also fsync frames.npy before the rename (survives power loss, not only a killed
     process; slower), as log.fsync does for the logs."""
@@ -145,5 +147,5 @@ class BuildConfig:
             raise ValueError(
                 f"build.part_probability must be in (0, 1], got {self.part_probability!r}"
             )
-        if self.threads < 1:
-            raise ValueError(f"build.threads must be >= 1, got {self.threads!r}")
+        if not isinstance(self.threads, int) or self.threads < 0:
+            raise ValueError(f"build.threads must be an integer >= 0, got {self.threads!r}")
