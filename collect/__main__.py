@@ -15,9 +15,15 @@ import importlib
 import sys
 from collections.abc import Sequence
 
-from rgdagger.cli import add_common_args, add_drive_args, config_overrides, run_main
+from rgdagger import configlib
+from rgdagger.cli import (
+    add_common_args,
+    add_drive_args,
+    config_overrides,
+    run_main,
+)
 from rgdagger.collect.rules import make_rule
-from rgdagger.config import load_config
+from rgdagger.config import config_dict, load_config
 
 WORLDS = {
     "sim": None,
@@ -67,6 +73,7 @@ def collect_main(argv: Sequence[str] | None = None) -> int:
 
     cfg = load_config(args.config, config_overrides(args))
     make_rule(args.algo, cfg.rules)  # unknown names fail before anything is driven
+    configlib.warn_novice_config(config_dict(cfg), args.novice)
     job = DriveJob(args.algo, args.iteration, args.kind, args.novice)
     hooks: dict = {}
     factory = WORLDS[args.world]

@@ -9,11 +9,12 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import warnings
 from collections.abc import Sequence
 
 from rgdagger import configlib
 from rgdagger.cli import Subcommand, SubcommandTool, add_strict_arg
-from rgdagger.config.datasets import BuildConfig
+from rgdagger.config.datasets import BuildConfig, SelectConfig
 from rgdagger.datasets import select as sel
 from rgdagger.errors import ConfigError, RgDaggerError
 
@@ -205,6 +206,10 @@ def _filter_args(p: argparse.ArgumentParser) -> None:
     _cache_args(p)
 
 
+_TABLES = {"select": SelectConfig, "build": BuildConfig}
+"""The config tables select and build read (--config's other tables are ignored)."""
+
+
 def _config_tables(args: argparse.Namespace) -> dict:
     data: dict = {}
     for path in configlib.config_paths(args.config):  # --config given more than once: merged
@@ -214,9 +219,26 @@ def _config_tables(args: argparse.Namespace) -> dict:
         key, value = configlib.parse_override(text)
         section, _, rest = key.partition(".")
         if section not in tables or not rest:
-            raise ConfigError(f"--set {text!r}: keys start with select. or build.")
+            raise ConfigError(f"--set {text}: keys start with select. or build.")
+        configlib.check_override_key(_TABLES[section], rest, text, prefix=f"{section}.")
         configlib._set_dotted(tables[section], rest, value)
     return tables
+
+
+def _warn_config_differs(tables: dict, logs: Sequence[str], names: Sequence[str]) -> None:
+    """Warn when the ``names`` tables of this command's config (files and --set, not its
+    filter flags) differ from those recorded in the logs' metadata."""
+    from rgdagger.datasets.log import read_metadata  # cv2, mcap: log stack
+
+    ours = {n: configlib.to_dict(configlib.from_dict(_TABLES[n], tables[n], n)) for n in names}
+    recorded = {}
+    for log in logs:
+        try:
+            config = read_metadata(log).config
+        except (RgDaggerError, OSError):  # the index reports what cannot be read
+            continue
+        recorded[str(log)] = {n: config[n] for n in names if n in config} or None
+    configlib.warn_config_differs(ours, recorded)
 
 
 def _select_config(args: argparse.Namespace, table: dict):
@@ -261,7 +283,11 @@ def _select_run(args: argparse.Namespace) -> int:
 
 
 def _build_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--logs", nargs="+", required=True, metavar="LOG", help="MCAP logs")
+    p.add_argument("logs", nargs="*", metavar="LOG", help="MCAP logs (as for index and select)")
+    p.add_argument(
+        "--logs", dest="logs_option", nargs="+", default=[], metavar="LOG",
+        help=argparse.SUPPRESS,  # deprecated: the logs used to follow --logs
+    )  # fmt: skip
     p.add_argument("--out", required=True, metavar="DIR", help="training set directory")
     _filter_args(p)
     g = p.add_argument_group("build (override the config's [build] table)")
@@ -286,15 +312,27 @@ def _build_args(p: argparse.ArgumentParser) -> None:
 def _build_run(args: argparse.Namespace) -> int:
     from rgdagger.datasets.build import build_dataset  # cv2, mcap: log stack
 
+    logs = [*args.logs, *args.logs_option]
+    if not logs:
+        raise ConfigError(
+            "build: give the MCAP logs to build from (rgdagger-datasets build LOG...)"
+        )
+    if args.logs_option:
+        warnings.warn(
+            "build --logs LOG... is deprecated: give the logs as positionals, as for index and "
+            "select (rgdagger-datasets build LOG... --select NAME --out DIR)",
+            FutureWarning, stacklevel=1,
+        )  # fmt: skip
     tables = _config_tables(args)
     cfg = _select_config(args, tables["select"])
     flags = {"members": args.members, "parts": args.parts, "seed": args.seed,
              "threads": args.threads, "hash_frames": args.hash_frames}  # fmt: skip
     build_table = dict(tables["build"], **{k: v for k, v in flags.items() if v is not None})
     build_cfg = configlib.from_dict(BuildConfig, build_table, "build")
+    _warn_config_differs(tables, logs, ["select", "build"])
     reuse = False if args.no_reuse else (args.reuse if args.reuse is not None else True)
     result = build_dataset(
-        args.logs, args.out, args.selection, cfg, build_cfg, reuse=reuse,
+        logs, args.out, args.selection, cfg, build_cfg, reuse=reuse,
         cache_dir=args.cache_dir, use_cache=not args.no_cache, strict=args.strict,
         progress=not args.no_progress and sys.stderr.isatty(),
     )  # fmt: skip

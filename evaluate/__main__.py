@@ -14,6 +14,7 @@ import time
 from pathlib import Path
 from urllib.parse import quote
 
+from rgdagger import configlib
 from rgdagger.atomic import atomic_folder
 from rgdagger.cli import (
     Subcommand,
@@ -148,6 +149,7 @@ def _drive_run(args: argparse.Namespace) -> int:
 
     cfg = load_config(args.config, config_overrides(args))
     make_rule(args.algo, cfg.rules)  # an unknown algorithm name fails before driving
+    configlib.warn_novice_config(config_dict(cfg), args.novice)
     job = DriveJob(args.algo, args.iteration, "test", args.novice)
     view = None
     if args.rerun is not None:
@@ -186,16 +188,31 @@ def _report_args(p: argparse.ArgumentParser) -> None:
 
 def _report_run(args: argparse.Namespace) -> int:
     from rgdagger.datasets.index import find_logs, index_logs  # cv2, mcap: the log reader
-    from rgdagger.evaluate.logs import split_index, write_drive_maps  # matplotlib: the maps
+    from rgdagger.evaluate.logs import (  # matplotlib: the maps
+        RUN_VARYING,
+        RunConfig,
+        recorded_configs,
+        run_config,
+        split_index,
+        write_drive_maps,
+    )
     from rgdagger.evaluate.stats import IntervalSpec
     from rgdagger.evaluate.tables import write_report  # matplotlib: the plots
 
     if args.out.exists() and not args.out.is_dir():
         raise ConfigError(f"{args.out}: the report folder is an existing file")
 
-    cfg = load_config(args.config, args.overrides)
     logs = find_logs(args.logs, include_partial=False)
     index = index_logs(logs, strict=args.strict)
+    recorded = recorded_configs(logs)
+    cfg = load_config(args.config, args.overrides)
+    if args.config or args.overrides:  # the user's config: said where it differs from the logs'
+        configlib.warn_config_differs(config_dict(cfg), recorded, ignore=RUN_VARYING)
+        given = " ".join([*(f"--config {c}" for c in args.config or ()),
+                          *(f"--set {o}" for o in args.overrides)])  # fmt: skip
+        run = RunConfig(config_dict(cfg), given)
+    else:  # the run's own config, as its logs recorded it (not the built-in defaults)
+        run = run_config(recorded)
     train, test = split_index(index.frame)
     seeds = sorted(set(index.frame["seed"].unique().to_list()))
     try:
@@ -205,7 +222,12 @@ def _report_run(args: argparse.Namespace) -> int:
     from rgdagger.evaluate.budgets import write_budget_report  # matplotlib, as above
 
     with atomic_folder(args.out) as tmp:  # no half a report under --out (a full disk)
-        path = args.out / write_report(tmp, train, test, config_dict(cfg), seeds, spec=spec).name
+        path = (
+            args.out
+            / write_report(
+                tmp, train, test, run.config, seeds, spec=spec, config_note=run.note()
+            ).name
+        )
         write_budget_report(tmp, train, test, config_dict(cfg))  # its section of report.md
         maps = write_drive_maps(logs, tmp / "maps")  # damage: index_logs warned or refused
     print(

@@ -4,14 +4,17 @@ logged frames), re-scoring tables out. The tables themselves are built in ``tabl
 from __future__ import annotations
 
 import warnings
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import polars as pl
 
+from rgdagger import configlib
 from rgdagger.algorithms import BASE
-from rgdagger.atomic import atomic_write, write_text_atomic
+from rgdagger.atomic import write_text_atomic
 from rgdagger.collect.pictures import plot_track_topdown
 from rgdagger.collect.rules import make_rule
 from rgdagger.collect.session import rule_rng
@@ -21,7 +24,7 @@ from rgdagger.datasets.log import LogReader, LogWarning, read_metadata
 from rgdagger.datasets.network_input import to_network_input
 from rgdagger.errors import DataError
 from rgdagger.evaluate.rescore import logged_control, logged_rules, novice_error, rescore_rule
-from rgdagger.evaluate.tables import frame_markdown
+from rgdagger.evaluate.tables import frame_markdown, write_csv
 
 
 def split_index(frame: pl.DataFrame) -> tuple[pl.DataFrame, pl.DataFrame]:
@@ -36,6 +39,51 @@ def split_index(frame: pl.DataFrame) -> tuple[pl.DataFrame, pl.DataFrame]:
         copies = [base.with_columns(pl.lit(a).alias("algorithm")) for a in algos]
         train = pl.concat([*copies, rest], how="vertical")
     return train, test
+
+
+RUN_VARYING = ("seed", "rules")
+"""Keys the logs of one run differ in by design: each seed's own, and the thresholds of
+the calibrated budget variants (``rules.target_rate`` and the ``[rules]`` fragment)."""
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    """The config a report records: the run's own (from its logs, or --config)."""
+
+    config: dict[str, Any]
+    source: str
+    """Where it comes from: "--config ..." or the log it was read from."""
+    varying: tuple[str, ...] = ()
+    """Keys whose values differ between the logs (the Config section names them)."""
+
+    def note(self) -> str:
+        text = f"The run's config, from {self.source}."
+        if self.varying:
+            text += f" Keys that differ between the logs: {', '.join(self.varying)}."
+        return text
+
+
+def recorded_configs(logs: Sequence[Path]) -> dict[str, dict[str, Any]]:
+    """Each log's recorded config (the metadata's resolved config), by file name."""
+    return {str(p): dict(read_metadata(p).config) for p in logs}
+
+
+def run_config(recorded: Mapping[str, Mapping[str, Any]]) -> RunConfig:
+    """The run's config from its logs' records: the first log's (in file-name order), with
+    every key any other log differs in (``seed`` across seeds, ``rules.*`` of calibrated
+    variants, or a stage run with another config)."""
+    names = sorted(n for n, c in recorded.items() if c)
+    if not names:
+        return RunConfig({}, "no log (none records its config)")
+    first = recorded[names[0]]
+    varying = sorted(
+        {
+            d.key
+            for n in names[1:]
+            for d in configlib.config_differences(first, recorded[n], ignore=configlib.STAGE_KEYS)
+        }
+    )
+    return RunConfig(dict(first), f"the logs' metadata ({names[0]})", tuple(varying))
 
 
 def write_drive_maps(logs: Sequence[Path], out_dir: Path) -> list[Path]:
@@ -157,6 +205,5 @@ def rescore_logs(
     if out is not None:
         out.mkdir(parents=True, exist_ok=True)
         write_text_atomic(out / "rescore.md", frame_markdown(table))
-        with atomic_write(out / "rescore.csv") as tmp:
-            table.write_csv(tmp)
+        write_csv(table, out / "rescore.csv")
     return table

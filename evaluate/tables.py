@@ -577,6 +577,23 @@ def improvement_table(
 SOURCE_COLUMNS = ("file", "file_sha256", "algorithm", "seed", "iteration", "kind")
 
 
+def sources_order(frame: pl.DataFrame) -> pl.DataFrame:
+    """The sources' rows in the run's order, whatever the order of the logs given: seed (as a
+    number: seed 2 before seed 10), algorithm (report order), iteration, kind (train before
+    test), then the file and every other column, so no two rows tie (the shared base drive
+    is one file under every algorithm)."""
+    extra = []
+    if "algorithm" in frame.columns:
+        order = {a: i for i, a in enumerate(algorithm_order(frame["algorithm"].to_list()))}
+        extra.append(pl.col("algorithm").replace_strict(order, return_dtype=pl.Int64).alias("_a"))
+    if "kind" in frame.columns:
+        extra.append((pl.col("kind") != "train").alias("_k"))
+    present = {*frame.columns, *(e.meta.output_name() for e in extra)}
+    keys = [c for c in ("seed", "_a", "iteration", "_k") if c in present]
+    by = keys + [c for c in frame.columns if c not in keys]
+    return frame.with_columns(extra).sort(by).drop(["_a", "_k"], strict=False)
+
+
 def sources_table(*indexes: pl.DataFrame) -> Table:
     """The logs behind the report: one row per file with its hash, keys and step count."""
     parts = [
@@ -586,9 +603,7 @@ def sources_table(*indexes: pl.DataFrame) -> Table:
     ]
     frame = pl.concat(parts, how="diagonal_relaxed").unique() if parts else None
     frame = (
-        # every column in the sort: the shared base drive is one file under every algorithm,
-        # and rows that tie on the file alone came out in a different order each run
-        frame.sort(["file", *[c for c in frame.columns if c != "file"]])
+        sources_order(frame)
         if frame is not None
         else (pl.DataFrame(schema={c: pl.String for c in SOURCE_COLUMNS}))
     )
@@ -607,6 +622,74 @@ def sources_table(*indexes: pl.DataFrame) -> Table:
 
 # --- writing ---------------------------------------------------------------------------------
 
+CSV_SECONDS_DECIMALS = 3
+"""Seconds in a CSV are rounded to the millisecond: a drive's times are step counts x dt
+(dt a multiple of 1 ms), so sums and means over seeds stay exact at that resolution."""
+CSV_METRES_DECIMALS = 3
+"""Distances (``*_m``) to the millimetre."""
+CSV_SIGNIFICANT = 6
+"""Every other float (falls, rates, falls per km, probabilities, errors): six significant
+digits, which keeps a small MSE (0.0284522) and drops float noise (5.999999999999999 -> 6.0)."""
+
+_STAT_ENDINGS = ("_mean_low", "_mean_high", "_iqm_low", "_iqm_high", "_low", "_high",
+                 "_mean", "_std", "_iqm", "_std_over_seeds")  # fmt: skip
+
+
+def csv_rounding(column: str) -> tuple[str, int]:
+    """How a float column is rounded in the report's CSVs, by the quantity it holds:
+    ("decimals", 3) for seconds (``t_full``, ``t_limited``, ``*_s``) and metres (``*_m``),
+    ("significant", 6) for the rest. A statistic's suffix (``_mean_low`` ...) is ignored."""
+    base = column
+    for ending in _STAT_ENDINGS:
+        if base.endswith(ending):
+            base = base[: -len(ending)]
+            break
+    if base.endswith(("t_full", "t_limited", "_s")) or base in ("t_full", "t_limited"):
+        return "decimals", CSV_SECONDS_DECIMALS
+    if base.endswith("_m"):
+        return "decimals", CSV_METRES_DECIMALS
+    return "significant", CSV_SIGNIFICANT
+
+
+def round_significant(values, digits: int):
+    """numpy array ``values`` rounded to ``digits`` significant digits (NaN, inf and 0 kept)."""
+    import numpy as np  # polars brings it; only the writers need it
+
+    a = np.asarray(values, dtype=np.float64)
+    finite = np.isfinite(a) & (a != 0)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        mag = np.where(finite, np.floor(np.log10(np.abs(np.where(finite, a, 1.0)))), 0.0)
+    decimals = digits - 1 - mag
+    up = decimals >= 0  # dividing by an exact power of ten rounds correctly; multiplying by
+    scale = 10.0 ** np.abs(decimals)  # 0.1 would not
+    out = np.where(up, np.round(a * scale) / scale, np.round(a / scale) * scale)
+    return np.where(finite, out, a)
+
+
+def round_for_csv(frame: pl.DataFrame) -> pl.DataFrame:
+    """``frame`` with every float column rounded as ``csv_rounding`` says (nulls kept)."""
+    columns = []
+    for name, dtype in frame.schema.items():
+        if not dtype.is_float():
+            continue
+        how, digits = csv_rounding(name)
+        col = frame.get_column(name)
+        if how == "decimals":
+            columns.append(col.round(digits))
+        else:
+            rounded = pl.Series(name, round_significant(col.to_numpy(), digits), dtype=dtype)
+            columns.append(pl.select(pl.when(col.is_null()).then(None).otherwise(rounded))
+                           .to_series().alias(name))  # fmt: skip
+    return frame.with_columns(columns) if columns else frame
+
+
+def write_csv(frame: pl.DataFrame, path: Path) -> Path:
+    """Write ``frame`` as CSV atomically, its floats rounded (``round_for_csv``): the one CSV
+    writer of the report and of re-scoring."""
+    with atomic_write(path) as tmp:
+        round_for_csv(frame).write_csv(tmp)
+    return path
+
 
 def write_table(table: Table, out_dir: Path) -> tuple[Path, Path]:
     """Write ``<name>.md`` (title, table, caption) and ``<name>.csv``; return both paths."""
@@ -614,9 +697,7 @@ def write_table(table: Table, out_dir: Path) -> tuple[Path, Path]:
     md = write_text_atomic(
         out_dir / f"{table.name}.md", f"# {table.title}\n\n{table.markdown}\n{table.caption}\n"
     )
-    csv = out_dir / f"{table.name}.csv"
-    with atomic_write(csv) as tmp:
-        table.frame.write_csv(tmp)
+    csv = write_csv(table.frame, out_dir / f"{table.name}.csv")
     return md, csv
 
 
@@ -650,8 +731,9 @@ def _rows_of_kind(index: pl.DataFrame, kind: str) -> pl.DataFrame:
     return index.filter(pl.col("kind") == kind) if "kind" in index.columns else index
 
 
-def _config_block(config: dict) -> str:
-    return "```json\n" + json.dumps(config, indent=2, sort_keys=True, default=str) + "\n```\n"
+def _config_block(config: dict, note: str = "") -> str:
+    block = "```json\n" + json.dumps(config, indent=2, sort_keys=True, default=str) + "\n```\n"
+    return f"{note}\n\n{block}" if note else block
 
 
 def statistics_note(seed_counts: Sequence[int], spec: IntervalSpec) -> str:
@@ -702,13 +784,15 @@ def write_report(
     *,
     exclude_iterations: Collection[int] = BASE_ITERATIONS,
     spec: IntervalSpec = DEFAULT_INTERVALS,
+    config_note: str = "",
 ) -> Path:
     """Write tables (tables/*.md, *.csv), plots (plots/*.png) and ``report.md``; return its path.
 
-    `train_index` and `test_index` are step indexes (rows of other kinds are ignored, so one
-    index holding both works for both). `config` and `seeds` are recorded in the report;
-    `spec` says how the intervals over seeds are made. The same logs give the same bytes.
-    Raises DataError when neither index has a drive.
+        `train_index` and `test_index` are step indexes (rows of other kinds are ignored, so one
+        index holding both works for both). `config` and `seeds` are recorded in the report;
+        `spec` says how the intervals over seeds are made; `config_note` (where the config comes
+    from) heads the Config section. The same logs give the same bytes.
+        Raises DataError when neither index has a drive.
     """
     if Path(out_dir).exists() and not Path(out_dir).is_dir():
         raise DataError(f"{out_dir}: the report folder is an existing file")
@@ -723,8 +807,7 @@ def write_report(
     for table in [*tables, sources]:
         write_table(table, table_dir)
     for name, frame in (("train_metrics", train), ("test_metrics", test)):
-        with atomic_write(table_dir / f"{name}.csv") as tmp:
-            frame.write_csv(tmp)
+        write_csv(frame, table_dir / f"{name}.csv")
     figures = plots.write_plots(train, test, plot_dir, exclude_iterations, spec)
 
     data_seeds = sorted(
@@ -767,6 +850,6 @@ def write_report(
         f"{sources.frame.height} log file(s): [sources.md](tables/sources.md), "
         "[sources.csv](tables/sources.csv).\n",
         "## Config\n",
-        _config_block(config),
+        _config_block(config, config_note),
     ]
     return write_text_atomic(out_dir / "report.md", "\n".join(lines))

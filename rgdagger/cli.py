@@ -26,6 +26,7 @@ def add_common_args(parser: argparse.ArgumentParser, *, config: bool = True) -> 
     if config:
         parser.add_argument(
             "--config", metavar="FILE", default=None, action="append",
+            type=file_arg("FILE.toml", str),
             help="TOML config (defaults built in); repeatable: a later file (e.g. the [rules] "
             "fragment of `rgdagger-evaluate calibrate`) is merged over the earlier ones",
         )  # fmt: skip
@@ -37,6 +38,41 @@ def add_common_args(parser: argparse.ArgumentParser, *, config: bool = True) -> 
             default=[],
             help="override a config value, e.g. --set sim.speed_kmh=30 (repeatable)",
         )
+
+
+# --- paths of the right kind ------------------------------------------------------------------
+def path_kind_problem(path: str | Path, expected: str, metavar: str) -> str | None:
+    """What is wrong with ``path`` being of the other kind than ``expected`` ("file" or
+    "folder"), in words; None when it is of that kind or does not exist (a missing path is
+    the reader's to report, with what it looked for)."""
+    path = Path(path)
+    if expected == "file" and path.is_dir():
+        return f"{path}: is a folder, expected {metavar}"
+    if expected == "folder" and path.exists() and not path.is_dir():
+        return f"{path}: is a file, expected {metavar}"
+    return None
+
+
+def _path_type(expected: str, metavar: str, result: Callable = Path) -> Callable:
+    def convert(text: str):
+        problem = path_kind_problem(text, expected, metavar)
+        if problem is not None:
+            raise argparse.ArgumentTypeError(problem)
+        return result(text)
+
+    convert.__name__ = metavar  # argparse names the type in its own messages
+    return convert
+
+
+def file_arg(metavar: str = "FILE", result: Callable = Path) -> Callable:
+    """argparse type of an input file: a folder is refused as "is a folder, expected FILE";
+    the value is ``result(text)`` (a Path unless told)."""
+    return _path_type("file", metavar, result)
+
+
+def folder_arg(metavar: str = "DIR", result: Callable = Path) -> Callable:
+    """argparse type of an input folder: a file is refused as "is a file, expected DIR"."""
+    return _path_type("folder", metavar, result)
 
 
 RERUN_MODES = ("serve", "spawn", "connect")
@@ -114,7 +150,7 @@ def add_drive_args(
     parser.add_argument("--iteration", type=int, required=True, metavar="N", help=text.iteration)
     parser.add_argument(
         "--novice",
-        type=Path,
+        type=file_arg("CHECKPOINT.safetensors"),
         required=kinds == ("test",),
         default=None,
         metavar="CHECKPOINT",
@@ -179,7 +215,8 @@ def config_overrides(args: argparse.Namespace) -> list[str]:
 def run_main(
     main: Callable[[Sequence[str] | None], int | None], argv: Sequence[str] | None = None
 ) -> int:
-    """Run a command's main: user errors become one `error:` line and exit status 2.
+    """Run a command's main: user errors become one `error:` line and exit status 2, and
+    warnings one `warning:` line each (every command, not only the ``tool COMMAND`` ones).
 
     With --debug anywhere on the command line, exceptions propagate with their traceback.
     """
@@ -189,7 +226,14 @@ def run_main(
         level=logging.DEBUG if debug else logging.INFO, format="%(levelname)s: %(message)s"
     )
     try:
-        return int(main(args) or 0)
+        with warnings.catch_warnings():
+            warnings.simplefilter("always")
+            # a file the garbage collector closes is the developer's business, as in Python's
+            # default filters, not a warning the user must read (--debug shows them)
+            warnings.simplefilter("default" if debug else "ignore", ResourceWarning)
+            if not debug:
+                warnings.showwarning = _show_warning
+            return int(main(args) or 0)
     except KeyboardInterrupt:
         if debug:
             raise
@@ -258,16 +302,10 @@ class SubcommandTool:
         return parser
 
     def run(self, argv: Sequence[str] | None) -> int:
-        """Parse and run the chosen command; warnings print as one ``warning:`` line."""
+        """Parse and run the chosen command (``run_main`` prints its warnings as one
+        ``warning:`` line each)."""
         args = self.build_parser().parse_args(argv)
-        with warnings.catch_warnings():
-            warnings.simplefilter("always")
-            # a file the garbage collector closes is the developer's business, as in Python's
-            # default filters, not a warning the user must read (--debug shows them)
-            warnings.simplefilter("default" if args.debug else "ignore", ResourceWarning)
-            if not args.debug:
-                warnings.showwarning = _show_warning
-            return int(args._run(args) or 0)
+        return int(args._run(args) or 0)
 
     def main(self, argv: Sequence[str] | None = None) -> int:
         """The console script: user errors as one line, tracebacks only with --debug."""

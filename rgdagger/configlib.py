@@ -9,14 +9,17 @@ from __future__ import annotations
 
 import ast
 import dataclasses
+import difflib
 import functools
 import inspect
 import itertools
+import json
 import textwrap
 import tomllib
 import types
 import typing
-from collections.abc import Mapping, Sequence
+import warnings
+from collections.abc import Collection, Mapping, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, TypeVar
 
@@ -134,8 +137,8 @@ def from_dict(cls: type[T], data: Mapping[str, Any], where: str = "config") -> T
     unknown = sorted(set(data) - set(fields))
     if unknown:
         raise ConfigError(
-            f"{where or 'config'}: unknown key {', '.join(unknown)} "
-            f"(known: {', '.join(sorted(fields))})"
+            f"{where or 'config'}: unknown key {', '.join(unknown)}"
+            f"{_did_you_mean(unknown[0], fields)} (known: {', '.join(sorted(fields))})"
         )
     kwargs = {
         name: _coerce(value, hints[name], f"{where}.{name}" if where else name)
@@ -170,6 +173,48 @@ def _set_dotted(tree: dict[str, Any], dotted: str, value: Any) -> None:
             raise ConfigError(f"--set {dotted}: {key} is not a table")
         node = child
     node[keys[-1]] = value
+
+
+def _did_you_mean(key: str, known: Collection[str]) -> str:
+    """``"; did you mean X?"`` for the nearest of ``known`` (difflib), or nothing."""
+    close = difflib.get_close_matches(key, sorted(known), n=1, cutoff=0.6)
+    return f"; did you mean {close[0]}?" if close else ""
+
+
+def leaf_keys(cls: type, prefix: str = "") -> list[str]:
+    """Every dotted key a config class takes (``sim.speed_kmh``, ...), tables descended."""
+    return [key for key, _, _ in describe(cls, prefix)]
+
+
+def check_override_key(cls: type, key: str, text: str, prefix: str = "") -> None:
+    """Refuse a ``--set`` key ``cls`` does not have, naming the ``--set`` argument (not a
+    config file) and the nearest known key (``prefix`` + key, where ``cls`` is one table of
+    a larger config); a key under a free-form table (a ``dict`` field such as
+    ``select.ranges``) is the field's to check."""
+    node: Any = cls
+    parts = key.split(".")
+    for depth, part in enumerate(parts):
+        if not (isinstance(node, type) and dataclasses.is_dataclass(node)):
+            return  # below a dict/Any field: its own validation answers
+        fields = {f.name: f for f in dataclasses.fields(node) if f.init}
+        if part not in fields:
+            near = _did_you_mean(prefix + key, leaf_keys(cls, prefix))
+            if not near:  # e.g. a key of a table that has no leaves by that name
+                near = _did_you_mean(part, fields)
+                where = prefix + ".".join(parts[:depth])
+                if near and where:
+                    near = near.replace("mean ", f"mean {where.rstrip('.')}.")
+            raise ConfigError(f"--set {text}: unknown key {prefix + key!r}{near}")
+        node = typing.get_type_hints(node)[part]
+        if depth < len(parts) - 1 and not (
+            isinstance(node, type) and dataclasses.is_dataclass(node)
+        ):
+            origin = typing.get_origin(node)
+            if node is Any or origin is dict or node is dict:
+                return
+            raise ConfigError(
+                f"--set {text}: {'.'.join(parts[: depth + 1])} is a value, not a table"
+            )
 
 
 def parse_override(text: str) -> tuple[str, Any]:
@@ -233,6 +278,7 @@ def load(cls: type[T], path: ConfigPaths = None, overrides: Sequence[str] = ()) 
         data = merge(data, read_toml(p))
     for text in overrides:
         key, value = parse_override(text)
+        check_override_key(cls, key, text)  # a bad key is the --set argument's, not a file's
         _set_dotted(data, key, value)
     try:
         return from_dict(cls, data, where="")
@@ -263,3 +309,150 @@ def describe(cls: type, prefix: str = "") -> list[tuple[str, str, str]]:
         else:
             rows.append((key, repr(to_dict(getattr(default, f.name))), docs.get(f.name, "")))
     return rows
+
+
+# --- the same run's config? ------------------------------------------------------------------
+STAGE_KEYS = (
+    "train.members",
+    "train.safety_head",
+    "train.warm_start",
+    "train.device",
+    "train.threads",
+    "train.progress",
+    "experiment.runs_dir",
+)
+"""Keys that differ between the stages of one run by design: a stage's own flags set them
+(``rgdagger-train --members 3 --safety-head --warm-start``) or they change how, not what, a
+stage computes. A config-differs warning never names them."""
+
+ABSENT = "(absent)"
+"""How a key that only one of two configs has is shown."""
+
+
+@dataclasses.dataclass(frozen=True)
+class Difference:
+    """One dotted key whose value differs: ours (this stage's) and the recorded one."""
+
+    key: str
+    ours: Any
+    recorded: Any
+
+    def __str__(self) -> str:
+        return f"{self.key} {_short(self.ours)} here, {_short(self.recorded)} recorded"
+
+
+def _short(value: Any) -> str:
+    text = ABSENT if value is _MISSING else repr(value)
+    return text if len(text) <= 40 else text[:37] + "..."
+
+
+_MISSING = object()
+
+
+def _leaves(tree: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for key, value in tree.items():
+        dotted = f"{prefix}{key}"
+        if isinstance(value, Mapping) and value:
+            out |= _leaves(value, dotted + ".")
+        else:
+            out[dotted] = value
+    return out
+
+
+def _ignored(key: str, ignore: Collection[str]) -> bool:
+    return any(key == p or key.startswith(p + ".") for p in ignore)
+
+
+def _same(a: Any, b: Any) -> bool:
+    numbers = isinstance(a, (int, float)) and isinstance(b, (int, float))
+    if numbers and not (isinstance(a, bool) or isinstance(b, bool)):
+        return float(a) == float(b)  # 300 and 300.0 (a TOML integer for a float key)
+    if isinstance(a, (list, tuple)) and isinstance(b, (list, tuple)):
+        return len(a) == len(b) and all(_same(x, y) for x, y in zip(a, b, strict=True))
+    return bool(a == b)
+
+
+def config_differences(
+    ours: Mapping[str, Any], recorded: Mapping[str, Any], *, ignore: Collection[str] = ()
+) -> list[Difference]:
+    """The dotted keys whose values differ between two resolved configs (plain data, as
+    ``to_dict`` and the log metadata / checkpoint card hold them), in ``ours``' order (the
+    config's sections in their order: seed, sim, tracks, ...), then keys only the recorded
+    one has. ``ignore``
+    holds dotted keys or prefixes (``"rules"`` leaves out the whole table); a key only one
+    side has differs (its other side is ``ABSENT``). Pure: no I/O."""
+    a, b = _leaves(ours), _leaves(recorded)
+    out = []
+    for key in [*a, *(k for k in b if k not in a)]:
+        if _ignored(key, ignore):
+            continue
+        x, y = a.get(key, _MISSING), b.get(key, _MISSING)
+        if x is _MISSING or y is _MISSING or not _same(x, y):
+            out.append(Difference(key, x, y))
+    return out
+
+
+def describe_differences(diffs: Sequence[Difference], limit: int = 4) -> str:
+    """The first ``limit`` differences in one line, then how many more keys differ."""
+    text = "; ".join(map(str, diffs[:limit]))
+    more = len(diffs) - limit
+    return text + (f" (and {more} more key{'s' if more != 1 else ''})" if more > 0 else "")
+
+
+class ConfigWarning(UserWarning):
+    """A stage runs with another config than the one its inputs were made with."""
+
+
+def warn_config_differs(
+    ours: Mapping[str, Any], recorded: Mapping[str, Mapping[str, Any] | None],
+    *, ignore: Collection[str] = (),
+) -> dict[str, list[Difference]]:  # fmt: skip
+    """Warn when ``ours`` (this stage's resolved config) differs from the configs recorded in
+    its inputs (``recorded``: a name such as a log's path or "the card of X.safetensors" ->
+    its config), outside ``STAGE_KEYS`` and ``ignore``: one ``ConfigWarning`` line per
+    distinct set of differences, naming how many inputs share it. An input that records no
+    config (an older file) is skipped. Returns the differences by input."""
+    found: dict[str, list[Difference]] = {}
+    groups: dict[str, list[str]] = {}
+    for name, config in recorded.items():
+        if not config:
+            continue
+        diffs = config_differences(ours, config, ignore=(*STAGE_KEYS, *ignore))
+        if diffs:
+            found[name] = diffs
+            groups.setdefault(describe_differences(diffs), []).append(name)
+    for text, names in groups.items():
+        what = names[0] if len(names) == 1 else f"{len(names)} inputs ({names[0]}, ...)"
+        warnings.warn(
+            f"the config differs from the one recorded in {what}: {text}; "
+            "pass the run's --config (and --set) to every stage",
+            ConfigWarning,
+            stacklevel=2,
+        )
+    return found
+
+
+def card_config(checkpoint: str | Path) -> dict | None:
+    """The config recorded in a checkpoint's card (``X.json`` beside ``X.safetensors``), or
+    None when there is no readable card (the loader reports that, with what it looked for)."""
+    card = Path(checkpoint).with_suffix(".json")
+    try:
+        config = json.loads(card.read_text(encoding="utf-8")).get("config")
+    except (OSError, ValueError, AttributeError):
+        return None
+    return config if isinstance(config, dict) else None
+
+
+NOVICE_VARYING = ("rules",)
+"""What a drive may change against its novice's card: the rule's thresholds (a calibrated
+budget variant's ``[rules]`` fragment); the novice does not depend on them."""
+
+
+def warn_novice_config(config: dict, novice: Path | None) -> None:
+    """Warn when a drive's resolved ``config`` differs from the one its novice was trained
+    with (its card), outside ``configlib.STAGE_KEYS`` and ``NOVICE_VARYING``."""
+    if novice is not None:
+        warn_config_differs(
+            config, {f"the card of {novice}": card_config(novice)}, ignore=NOVICE_VARYING
+        )

@@ -1,29 +1,44 @@
-"""``python -m rgdagger.train --data DIR --out FILE``: train the novice, write its checkpoint."""
+"""``rgdagger-train --data DIR --out FILE``: train the novice, write its checkpoint."""
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import json
 import logging
 from collections.abc import Sequence
 from pathlib import Path
 
-from rgdagger.cli import add_common_args, run_main
+from rgdagger import configlib
+from rgdagger.cli import add_common_args, file_arg, folder_arg, run_main
 from rgdagger.config import config_dict, load_config
-from rgdagger.errors import ConfigError
+from rgdagger.errors import ConfigError, RgDaggerError
 from rgdagger.train.novice import init_novice
 
 log = logging.getLogger("rgdagger.train")
+
+EXAMPLES = """examples:
+  rgdagger-train --config configs/quick.toml --data runs/quick/seed_0/base/data \\
+      --members 1 --out runs/quick/seed_0/base/novice_single.safetensors
+  rgdagger-train --config configs/quick.toml --data runs/quick/seed_0/rg/iter_01/data \\
+      --warm-start runs/quick/seed_0/base/novice_single.safetensors \\
+      --out runs/quick/seed_0/rg/iter_01/novice.safetensors
+  rgdagger-train --random-init --members 3 --out pi_random.safetensors
+"""
 
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="rgdagger-train",
+        usage="rgdagger-train (--data DIR | --random-init) --out FILE [options]",
         description="Train the novice (Fig. 3.3 network, or an ensemble) on a built training set.",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog=EXAMPLES,
     )
     p.add_argument(
-        "--data", metavar="DIR", type=Path, help="training set directory (datasets build)"
-    )
+        "--data", metavar="DIR", type=folder_arg("a training set folder (DIR)"),
+        help="training set directory (rgdagger-datasets build); required unless --random-init",
+    )  # fmt: skip
     p.add_argument(
         "--out",
         metavar="FILE",
@@ -35,7 +50,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--warm-start",
         metavar="FILE",
-        type=Path,
+        type=file_arg("a checkpoint (FILE.safetensors)"),
         default=None,
         help="warm start from this checkpoint, the previous iteration's (sets train.warm_start)",
     )
@@ -52,6 +67,33 @@ def build_parser() -> argparse.ArgumentParser:
     )
     add_common_args(p)
     return p
+
+
+SOURCE_VARYING = ("rules",)
+"""What a training set's logs may differ in from the training: the rule's thresholds (a
+calibrated budget variant's drives carry their ``[rules]`` fragment)."""
+
+
+def _source_configs(data: Path) -> dict[str, dict | None]:
+    """The configs recorded in the logs a training set was built from (its dataset.json's
+    sources, those still where they were); none when the set or a log cannot be read (the
+    training set's own checks report a broken set)."""
+    try:
+        sources = json.loads((data / "dataset.json").read_text(encoding="utf-8"))["sources"]
+    except (OSError, ValueError, KeyError, TypeError):
+        return {}
+    from rgdagger.datasets.log import read_metadata  # the log stack: only a training needs it
+
+    out: dict[str, dict | None] = {}
+    for source in sources:
+        path = Path(str(source.get("file", ""))) if isinstance(source, dict) else None
+        if path is None or not path.is_file() or not source.get("used", True):
+            continue
+        try:
+            out[str(path)] = dict(read_metadata(path).config)
+        except (RgDaggerError, OSError, ValueError):
+            continue
+    return out
 
 
 def train_main(argv: Sequence[str] | None = None) -> int:
@@ -88,10 +130,11 @@ def train_main(argv: Sequence[str] | None = None) -> int:
         return 0
     if args.data is None:
         raise ConfigError("--data DIR is required (or --random-init)")
-    if cfg.train.warm_start and args.warm_start is None:
-        log.info(
-            "train.warm_start is set but no --warm-start was given (a base model): from scratch"
-        )
+    # train.warm_start without --warm-start is a base model, trained from scratch: no message
+    recorded = {f"the card of {args.warm_start}": configlib.card_config(args.warm_start)} if (
+        args.warm_start is not None) else {}  # fmt: skip
+    recorded |= _source_configs(args.data)
+    configlib.warn_config_differs(config_dict(cfg), recorded, ignore=SOURCE_VARYING)
 
     # --help and argument errors answer without these (seconds):
     from rgdagger.train.checkpoint import load_checkpoint, save_checkpoint  # torch

@@ -250,7 +250,7 @@ class _Planner:
         """A training set built from ``logs`` by the ``select`` selection, reusing the frames
         already decoded into ``reuse`` (the previous iteration's set); its dataset.json."""
         members = str(self.cfg.experiment.ensemble_members)
-        args = ("-m", "rgdagger.datasets", "build", *self.common(seed), "--logs", *logs,
+        args = ("-m", "rgdagger.datasets", "build", *logs, *self.common(seed),
                 "--select", select, "--members", members, "--parts", members,
                 "--out", out_dir, QUIET) + (("--reuse", reuse) if reuse else ())  # fmt: skip
         inputs = (*logs, self.stamps["data"]) + ((f"{reuse}/dataset.json",) if reuse else ())
