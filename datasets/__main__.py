@@ -1,4 +1,4 @@
-"""``python -m rgdagger.datasets COMMAND``: inspect, repair, index, select, build, verify.
+"""``rgdagger-datasets COMMAND``: inspect, repair, index, select, build, verify.
 
 Subcommands live in ``COMMANDS`` (name -> Subcommand(help, add_arguments, run)); a stage adds
 its own (e.g. index, build) by adding an entry.
@@ -13,13 +13,19 @@ import warnings
 from collections.abc import Sequence
 
 from rgdagger import configlib
-from rgdagger.cli import Subcommand, SubcommandTool, add_strict_arg
+from rgdagger.cli import Subcommand, SubcommandTool, add_strict_arg, file_arg, folder_arg
 from rgdagger.config.datasets import BuildConfig, SelectConfig
 from rgdagger.datasets import select as sel
 from rgdagger.errors import ConfigError, RgDaggerError
 
 # The commands that read logs import the log stack (cv2, mcap, protobuf schemas) inside their
 # run functions: at module level it would add ~0.5 s to every --help.
+
+
+LOG_FILE = file_arg("FILE.mcap", str)
+"""A log argument: one file (a folder is refused as "is a folder, expected FILE.mcap")."""
+SET_FOLDER = folder_arg("a training set folder (DIR)", str)
+"""A training set argument: a folder (a file is refused as "is a file, expected ...")."""
 
 
 def _positive_int(text: str) -> int:
@@ -50,7 +56,9 @@ def _for_each(args: argparse.Namespace, names: Sequence[str], report, sep: str =
 
 # --- info --------------------------------------------------------------------------------------
 def _info_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("files", nargs="+", metavar="FILE", help="MCAP logs (.mcap or .mcap.partial)")
+    p.add_argument(
+        "files", nargs="+", metavar="FILE", type=LOG_FILE, help="MCAP logs (.mcap or .mcap.partial)"
+    )
     p.add_argument("--json", action="store_true", help="print one JSON object per file")
     add_strict_arg(p)
 
@@ -71,7 +79,10 @@ def _info_run(args: argparse.Namespace) -> int:
 # --- recover -----------------------------------------------------------------------------------
 def _recover_args(p: argparse.ArgumentParser) -> None:
     p.add_argument(
-        "file", metavar="FILE", help="incomplete or damaged log, e.g. drive.mcap.partial"
+        "file",
+        metavar="FILE",
+        type=LOG_FILE,
+        help="incomplete or damaged log, e.g. drive.mcap.partial",
     )
     p.add_argument(
         "-o", "--output", default=None,
@@ -99,8 +110,11 @@ def _cache_args(p: argparse.ArgumentParser) -> None:
 
 
 def _index_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("logs", nargs="+", metavar="LOG", help="MCAP logs")
-    p.add_argument("--out", default=None, metavar="FILE.parquet", help="write the index here")
+    p.add_argument("logs", nargs="+", metavar="LOG", type=LOG_FILE, help="MCAP logs")
+    p.add_argument(
+        "--out", default=None, metavar="FILE.parquet", type=file_arg("FILE.parquet", str),
+        help="write the index here",
+    )  # fmt: skip
     _cache_args(p)
 
 
@@ -192,8 +206,11 @@ def _filter_args(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--config",
         default=None,
+        action="append",
         metavar="FILE",
-        help="TOML with [select] and [build] tables (other tables are ignored)",
+        type=file_arg("FILE.toml", str),
+        help="TOML with [select] and [build] tables (other tables are ignored; repeatable: "
+        "merged in order)",
     )
     p.add_argument(
         "--set",
@@ -263,9 +280,12 @@ def _select_config(args: argparse.Namespace, table: dict):
 
 
 def _select_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("logs", nargs="+", metavar="LOG", help="MCAP logs")
+    p.add_argument("logs", nargs="+", metavar="LOG", type=LOG_FILE, help="MCAP logs")
     _filter_args(p)
-    p.add_argument("--out", default=None, metavar="FILE.parquet", help="write the selected rows")
+    p.add_argument(
+        "--out", default=None, metavar="FILE.parquet", type=file_arg("FILE.parquet", str),
+        help="write the selected rows",
+    )  # fmt: skip
 
 
 def _select_run(args: argparse.Namespace) -> int:
@@ -283,12 +303,16 @@ def _select_run(args: argparse.Namespace) -> int:
 
 
 def _build_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("logs", nargs="*", metavar="LOG", help="MCAP logs (as for index and select)")
     p.add_argument(
-        "--logs", dest="logs_option", nargs="+", default=[], metavar="LOG",
+        "logs", nargs="*", metavar="LOG", type=LOG_FILE, help="MCAP logs (as for index and select)"
+    )
+    p.add_argument(
+        "--logs", dest="logs_option", nargs="+", default=[], metavar="LOG", type=LOG_FILE,
         help=argparse.SUPPRESS,  # deprecated: the logs used to follow --logs
     )  # fmt: skip
-    p.add_argument("--out", required=True, metavar="DIR", help="training set directory")
+    p.add_argument(
+        "--out", required=True, metavar="DIR", type=SET_FOLDER, help="training set directory"
+    )
     _filter_args(p)
     g = p.add_argument_group("build (override the config's [build] table)")
     g.add_argument("--members", type=int, default=None, metavar="K", help="bootstrap members")
@@ -299,6 +323,7 @@ def _build_args(p: argparse.ArgumentParser) -> None:
         "--reuse",
         default=None,
         metavar="DIR",
+        type=SET_FOLDER,
         help="copy already decoded frames from this set (default: --out if a set)",
     )
     g.add_argument("--no-reuse", action="store_true", help="decode every frame")
@@ -342,7 +367,9 @@ def _build_run(args: argparse.Namespace) -> int:
 
 # --- verify ------------------------------------------------------------------------------------
 def _verify_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("sets", nargs="+", metavar="DIR", help="training set directories (first)")
+    p.add_argument(
+        "sets", nargs="+", metavar="DIR", type=SET_FOLDER, help="training set directories (first)"
+    )
     p.add_argument(
         "--decode", action="store_true",
         help="also re-decode every frame from its log and compare (the logs must be readable)",
@@ -368,37 +395,72 @@ def _verify_run(args: argparse.Namespace) -> int:
     return _for_each(args, args.sets, report)
 
 
+R = "runs/quick/seed_0"
+"""The quick run's first seed: where the examples' logs are."""
+
 COMMANDS: dict[str, Subcommand] = {
     "info": Subcommand(
-        "channels, tracks, duration, expert/novice split, falls, metadata", _info_args, _info_run
+        "channels, tracks, duration, expert/novice split, falls, metadata",
+        _info_args,
+        _info_run,
+        examples=f"""
+            rgdagger-datasets info {R}/base/drive.mcap
+            rgdagger-datasets info --json {R}/rg/iter_01/drive.mcap {R}/rg/iter_01/test.mcap
+        """,
     ),
     "recover": Subcommand(
         "rewrite a crashed .partial (or damaged) log as a complete indexed file",
         _recover_args,
         _recover_run,
+        examples=f"""
+            rgdagger-datasets recover {R}/rg/iter_01/drive.mcap.partial
+            rgdagger-datasets recover damaged.mcap -o repaired.mcap
+        """,
     ),
     "index": Subcommand(
-        "logs -> one Parquet table, a row per step (cached)", _index_args, _index_run
+        "logs -> one Parquet table, a row per step (cached)",
+        _index_args,
+        _index_run,
+        examples=f"""
+            rgdagger-datasets index {R}/base/drive.mcap {R}/rg/iter_01/drive.mcap --out steps.parquet
+        """,
     ),
     "select": Subcommand(
         "count (and optionally write) the steps a selection keeps, filter by filter",
         _select_args,
         _select_run,
+        examples=f"""
+            rgdagger-datasets select {R}/base/drive.mcap {R}/rg/iter_01/drive.mcap --select rg
+            rgdagger-datasets select {R}/rg/iter_01/drive.mcap --select rg --falls exclude \\
+                --where "signal_lane > 0.3" --out rows.parquet
+        """,
     ),
     "build": Subcommand(
         "decode the selected frames into a training set (frames.npy, manifest, dataset.json)",
         _build_args,
         _build_run,
+        examples=f"""
+            rgdagger-datasets build {R}/base/drive.mcap --config configs/quick.toml \\
+                --select bc --members 3 --parts 3 --out {R}/base/data
+            rgdagger-datasets build {R}/base/drive.mcap {R}/rg/iter_01/drive.mcap \\
+                --config configs/quick.toml --select rg --reuse {R}/base/data --out {R}/rg/iter_01/data
+        """,
+        description="The logs come first, as for index and select (--logs LOG... still works "
+        "but is deprecated).",
     ),
     "verify": Subcommand(
         "check a built set: shape, fingerprint, frames_sha256, and (--decode) frames = logs",
         _verify_args,
         _verify_run,
+        examples=f"""
+            rgdagger-datasets verify {R}/base/data {R}/rg/iter_01/data
+            rgdagger-datasets verify {R}/rg/iter_01/data --decode
+        """,
     ),
 }
 
 
-TOOL = SubcommandTool("python -m rgdagger.datasets", __doc__.splitlines()[0], COMMANDS)
+TOOL = SubcommandTool("rgdagger-datasets", __doc__.splitlines()[0], COMMANDS)
 build_parser, main = TOOL.build_parser, TOOL.main  # main: the console script rgdagger-datasets
 
 

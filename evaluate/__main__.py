@@ -1,4 +1,4 @@
-"""``python -m rgdagger.evaluate COMMAND``: test drives, reports, re-scoring, Rerun replay.
+"""``rgdagger-evaluate COMMAND``: test drives, reports, re-scoring, Rerun replay.
 
 Subcommands live in ``COMMANDS`` (name -> Subcommand(help, add_arguments, run)); a command is
 added by adding an entry: ``add_arguments(parser)`` declares its options (the common --debug,
@@ -22,6 +22,8 @@ from rgdagger.cli import (
     add_drive_args,
     add_strict_arg,
     config_overrides,
+    file_arg,
+    folder_arg,
 )
 from rgdagger.collect.rules import RULES, make_rule
 from rgdagger.config import config_dict, load_config
@@ -173,7 +175,10 @@ def _drive_run(args: argparse.Namespace) -> int:
 # --- report -----------------------------------------------------------------------------------
 def _report_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("logs", nargs="+", metavar="LOG", help="drive and test logs, or folders")
-    p.add_argument("--out", type=Path, required=True, metavar="DIR", help="report folder")
+    p.add_argument(
+        "--out", type=folder_arg("a report folder (DIR)"), required=True, metavar="DIR",
+        help="report folder",
+    )  # fmt: skip
     add_strict_arg(p)
     p.add_argument(
         "--intervals",
@@ -244,7 +249,8 @@ def _rescore_args(p: argparse.ArgumentParser) -> None:
         "--rule",
         default=None,
         metavar="NAME",
-        help=f"apply this rule ({', '.join(RULES)}) with the config's [rules]",
+        help=f"apply this rule ({', '.join(RULES)}) with the config's [rules] (default: "
+        "each log's own rule, as it was driven)",
     )
     p.add_argument(
         "--draws",
@@ -261,7 +267,7 @@ def _rescore_args(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument(
         "--checkpoint",
-        type=Path,
+        type=file_arg("a checkpoint (CKPT.safetensors)"),
         default=None,
         metavar="CKPT",
         help="also score this novice on the logged frames against expert labels",
@@ -271,7 +277,7 @@ def _rescore_args(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument(
         "--out",
-        type=Path,
+        type=folder_arg("a folder (DIR)"),
         default=None,
         metavar="DIR",
         help="write rescore.md and rescore.csv here",
@@ -284,8 +290,6 @@ def _rescore_run(args: argparse.Namespace) -> int:
     from rgdagger.evaluate.logs import rescore_logs  # cv2, matplotlib: frames, maps
     from rgdagger.evaluate.tables import frame_markdown  # matplotlib: the plots
 
-    if args.rule is None and args.checkpoint is None and not args.attached:
-        raise ConfigError("rescore: give --rule NAME, --checkpoint CKPT and/or --attached")
     cfg = load_config(args.config, args.overrides)
     table = rescore_logs(
         find_logs(args.logs, include_partial=False),
@@ -327,11 +331,12 @@ def _calibrate_args(p: argparse.ArgumentParser) -> None:
         help="the DAgger iteration the values are for (Vanilla's β_N; default: the logs')",
     )  # fmt: skip
     p.add_argument(
-        "--novice", type=Path, default=None, metavar="CKPT",
+        "--novice", type=file_arg("a checkpoint (CKPT.safetensors)"), default=None,
+        metavar="CKPT",
         help="score this novice on the logged frames instead of the logged novice outputs",
     )  # fmt: skip
     p.add_argument(
-        "--out", type=Path, default=None, metavar="FILE.toml",
+        "--out", type=file_arg("FILE.toml"), default=None, metavar="FILE.toml",
         help="write the [rules] fragment here, and FILE.md / FILE.csv beside it "
         "(default: the fragment on stdout, the table on stderr)",
     )  # fmt: skip
@@ -360,35 +365,87 @@ def _calibrate_run(args: argparse.Namespace) -> int:
     return 0
 
 
+R = "runs/quick/seed_0"
+"""The quick run's first seed: where the examples' logs are."""
+
 COMMANDS: dict[str, Subcommand] = {
     "drive": Subcommand(
-        "drive a model on the held-out test track(s); log it", _drive_args, _drive_run, True
+        "drive a model on the held-out test track(s); log it",
+        _drive_args,
+        _drive_run,
+        True,
+        examples=f"""
+            rgdagger-evaluate drive --config configs/quick.toml --algo rg --iteration 1 \\
+                --novice {R}/rg/iter_01/novice.safetensors --out {R}/rg/iter_01/test.mcap
+            rgdagger-evaluate drive --config configs/quick.toml --algo rg --iteration 1 \\
+                --novice {R}/rg/iter_01/novice.safetensors --out test.mcap --rerun serve
+        """,
     ),
     "report": Subcommand(
-        "tables (Markdown, CSV), plots and report.md from logs", _report_args, _report_run, True
+        "tables (Markdown, CSV), plots and report.md from logs",
+        _report_args,
+        _report_run,
+        True,
+        examples="""
+            rgdagger-evaluate report runs/quick/seed_0 --out runs/quick/report
+            rgdagger-evaluate report runs/thesis/seed_* --out runs/thesis/report --resamples 20000
+        """,
+        description="Folders are searched for logs. The report's Config section is the run's "
+        "own config: the one its logs recorded, or --config/--set when given (a warning says "
+        "where the logs' differ).",
     ),
     "rescore": Subcommand(
         "what another rule or novice would have done on logged drives",
         _rescore_args,
         _rescore_run,
         True,
+        examples=f"""
+            rgdagger-evaluate rescore {R} --config configs/quick.toml
+            rgdagger-evaluate rescore {R}/rg/iter_01/drive.mcap --rule hg
+            rgdagger-evaluate rescore {R}/rg/iter_01/drive.mcap --rules logged --draws logged
+            rgdagger-evaluate rescore {R}/rg --checkpoint {R}/rg/iter_01/novice.safetensors
+        """,
+        description="With no --rule each log is re-scored with its own rule (the expert alone "
+        "at iteration 0, the novice alone in a test drive); with the drive's seed and "
+        "--rules logged that reproduces the logged controller sequence (agreement 1). A rule "
+        "reads only what the log recorded: the expert's label wherever it queries the expert "
+        "(BC, Vanilla, Ensemble and test drives query it at every step); Ensemble DAgger and "
+        "RG-DAgger + doubt need the novice's variance (logged by drives with an ensemble "
+        "novice), SafeDAgger its P(unsafe) (logged by SafeDAgger drives). A log that lacks "
+        "an input is refused with what it lacks. --checkpoint / --attached score a novice on "
+        "the logged frames instead (or as well).",
     ),
     "calibrate": Subcommand(
         "a rule's thresholds for an expert-time budget, from logs ([rules] TOML + table)",
         _calibrate_args,
         _calibrate_run,
         True,
+        examples=f"""
+            rgdagger-evaluate calibrate {R}/base/drive.mcap --rule rg --budget 0.1 --iteration 1 \\
+                --config configs/quick.toml --out calib.toml
+            rgdagger-evaluate calibrate {R}/ensemble/iter_01/drive.mcap --rule ensemble \\
+                --budget 0.05 --novice {R}/ensemble/iter_01/novice.safetensors
+        """,
     ),
     "replay": Subcommand(
         "replay logs into Rerun (.rrd file, spawned viewer or served over gRPC/web)",
         _replay_args,
         _replay_run,
         config=False,
+        examples=f"""
+            rgdagger-evaluate replay {R}/rg/iter_01/drive.mcap         # drive.rrd beside it
+            rgdagger-evaluate replay {R}/rg --session --rrd rg.rrd
+            rgdagger-evaluate replay {R}/rg --serve                     # no display needed
+            rgdagger-evaluate replay {R}/rg/iter_01/drive.mcap --spawn  # needs a display
+        """,
+        description="--spawn opens a native viewer and needs a display; without one use "
+        "--serve (a web viewer on localhost: gRPC port 9876, web port 9090) or --rrd FILE. "
+        "--serve runs until Ctrl-C or SIGTERM, and stops its server with it.",
     ),
 }
 
 
-TOOL = SubcommandTool("python -m rgdagger.evaluate", __doc__.splitlines()[0], COMMANDS)
+TOOL = SubcommandTool("rgdagger-evaluate", __doc__.splitlines()[0], COMMANDS)
 build_parser, main = TOOL.build_parser, TOOL.main  # main: the console script rgdagger-evaluate
 
 

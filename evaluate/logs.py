@@ -3,6 +3,7 @@ logged frames), re-scoring tables out. The tables themselves are built in ``tabl
 
 from __future__ import annotations
 
+import dataclasses
 import warnings
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
@@ -17,7 +18,7 @@ from rgdagger.algorithms import BASE
 from rgdagger.atomic import write_text_atomic
 from rgdagger.collect.pictures import plot_track_topdown
 from rgdagger.collect.rules import make_rule
-from rgdagger.collect.session import rule_rng
+from rgdagger.collect.session import DriveJob, rule_rng
 from rgdagger.config import Config
 from rgdagger.datasets.index import file_kind
 from rgdagger.datasets.log import LogReader, LogWarning, read_metadata
@@ -148,7 +149,7 @@ def rescore_logs(
     or with ``rules="logged"`` each log's own ``[rules]``) and/or a novice would have done.
     Writes rescore.md/.csv to ``out`` when given."""
 
-    chosen = make_rule(rule, cfg.rules) if rule is not None else None
+    fixed_rule = make_rule(rule, cfg.rules) if rule is not None else None
     fixed = None
     if checkpoint is not None:
         from rgdagger.train.novice import load_novice  # torch: only a novice needs it
@@ -170,6 +171,12 @@ def rescore_logs(
             "logged_t_full": logged.t_full, "logged_t_limited": logged.t_limited,
             "logged_switches": switches.total,
         }  # fmt: skip
+        # no rule given: each log's own, as the drive ran it (the expert alone at
+        # iteration 0, the novice alone in a test drive), unless only novices are scored
+        own = rule is None and checkpoint is None and not attached
+        chosen = fixed_rule
+        if own:
+            chosen = DriveJob(meta.algorithm, meta.iteration, kind).rule(cfg)
         if chosen is not None:
             z = None
             if draws == "logged":
@@ -178,7 +185,14 @@ def rescore_logs(
                 z = steps["rule_z"].to_numpy()
             rng = rule_rng(meta.seed, meta.algorithm, meta.iteration, kind)
             if rules == "logged":  # the thresholds the drive ran with (a calibrated drive's)
-                chosen = make_rule(chosen.name, logged_rules(meta.config, where=str(path)))
+                logged_cfg = logged_rules(meta.config, where=str(path))
+                chosen = (
+                    DriveJob(meta.algorithm, meta.iteration, kind).rule(
+                        dataclasses.replace(cfg, rules=logged_cfg)
+                    )
+                    if own
+                    else make_rule(chosen.name, logged_cfg)
+                )
             res = rescore_rule(steps, chosen, meta.iteration, rng, dt, z=z, where=str(path))
             row |= {
                 "rule": chosen.name, "t_full": res.t_full, "t_limited": res.t_limited,

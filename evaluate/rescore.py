@@ -25,6 +25,7 @@ import numpy as np
 import polars as pl
 
 from rgdagger import configlib
+from rgdagger.algorithms import ALGORITHMS
 from rgdagger.collect.rule_arrays import replay_arrays
 from rgdagger.collect.rule_types import Rule, RuleInputError, StepArrays
 from rgdagger.config.collect import RulesConfig
@@ -66,6 +67,40 @@ def logged_control(steps: pl.DataFrame, dt: float) -> tuple[ExpertTime, Switches
     return expert_time(expert, queried, dt), control_switches(expert, track, step)
 
 
+def _drives_with(variant: str) -> str:
+    names = [a.title for a in ALGORITHMS.values() if a.variant == variant]
+    return ", ".join(names)
+
+
+NOVICE_INPUTS: tuple[tuple[str, str, str, str], ...] = (
+    ("needs_novice", "novice_mean", "the novice's steering",
+     "a drive with a novice: iteration >= 1 or a test drive"),
+    ("needs_novice_variance", "novice_var", "the novice's variance",
+     f"drives with an ensemble novice ({_drives_with('ensemble')})"),
+    ("needs_novice_p_unsafe", "novice_p_unsafe", "the novice's P(unsafe)",
+     f"drives with a safety-head novice ({_drives_with('safe')})"),
+)  # fmt: skip
+"""What a rule may read of the novice: (the rule's flag, the step column, in words, which
+logs have it)."""
+
+
+def missing_inputs(rule: Rule, arrays: StepArrays) -> list[str]:
+    """What ``rule`` needs that the logged steps lack, one phrase each (the column, how many
+    steps lack it, which drives log it); empty when the rule can be replayed on them."""
+    out = []
+    for flag, column, words, source in NOVICE_INPUTS:
+        if not getattr(rule, flag):
+            continue
+        values = getattr(arrays, column)
+        bad = ~np.isfinite(values)
+        if bad.any():
+            out.append(
+                f"{words} ({column}) at every step, which {int(bad.sum())} of {len(values)} "
+                f"steps lack (it is logged by {source})"
+            )
+    return out
+
+
 def rescore_rule(
     steps: pl.DataFrame, rule: Rule, iteration: int, rng: np.random.Generator | None,
     dt: float, *, z: np.ndarray | None = None, where: str = "log",
@@ -76,6 +111,12 @@ def rescore_rule(
     track, step = _track_and_step(steps)
     starts = track_starts(track, step)
     arrays = StepArrays.from_columns(steps, iteration)
+    missing = missing_inputs(rule, arrays)
+    if missing:
+        raise DataError(
+            f"{where}: rule {rule.name!r} cannot be re-scored on this log: it needs "
+            + "; and ".join(missing)
+        )
     try:
         out = replay_arrays(
             rule, arrays, steps["expert_steer"].to_numpy(), rng, z=z, track_starts=starts

@@ -7,6 +7,7 @@ from __future__ import annotations
 import argparse
 import logging
 import sys
+import textwrap
 import warnings
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -275,6 +276,29 @@ class Subcommand(NamedTuple):
     run: Callable[[argparse.Namespace], int]
     config: bool = False
     """Whether the command takes --config FILE / --set KEY=VALUE."""
+    examples: str = ""
+    """Command lines shown under "examples:" in its --help, one per line (a trailing ``\\``
+    continues a line); the first also goes into the tool's own --help."""
+    description: str = ""
+    """More about the command (its defaults, what it needs) after the help line in --help."""
+
+
+def _fill(text: str) -> str:
+    """Paragraphs (blank-line separated) wrapped at 88 columns, for a raw --help text."""
+    return "\n\n".join(textwrap.fill(" ".join(p.split()), 88) for p in text.split("\n\n"))
+
+
+def _first_example(examples: str) -> str:
+    """The first command line of ``examples`` with its continuation lines."""
+    lines = textwrap.dedent(examples).strip("\n").splitlines()
+    end = next((i for i, line in enumerate(lines) if not line.endswith("\\")), len(lines) - 1)
+    return "\n".join(lines[: end + 1])
+
+
+def examples_epilog(examples: str) -> str | None:
+    """The ``examples:`` block of a --help (None when there are none)."""
+    lines = [line for line in textwrap.dedent(examples).strip("\n").splitlines()]
+    return "examples:\n" + "\n".join(f"  {line}" for line in lines) if lines else None
 
 
 def _show_warning(message, category, filename, lineno, file=None, line=None) -> None:
@@ -291,11 +315,27 @@ class SubcommandTool:
     commands: dict[str, Subcommand]
 
     def build_parser(self) -> argparse.ArgumentParser:
-        """One sub-parser per command (each with --debug, and --config/--set)."""
-        parser = argparse.ArgumentParser(prog=self.prog, description=self.description)
+        """One sub-parser per command (each with --debug, and --config/--set), each with its
+        examples; the tool's --help shows the first example of every command."""
+        firsts = [_first_example(c.examples) for c in self.commands.values() if c.examples]
+        parser = argparse.ArgumentParser(
+            prog=self.prog,
+            description=self.description,
+            formatter_class=argparse.RawDescriptionHelpFormatter,
+            epilog=examples_epilog("\n".join(firsts)),
+        )
         sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
         for name, cmd in self.commands.items():
-            p = sub.add_parser(name, help=cmd.help, description=cmd.help)
+            text = _fill(cmd.help[:1].upper() + cmd.help[1:] + ".")
+            if cmd.description:
+                text += "\n\n" + _fill(cmd.description)
+            p = sub.add_parser(
+                name,
+                help=cmd.help,
+                description=text,
+                epilog=examples_epilog(cmd.examples),
+                formatter_class=argparse.RawDescriptionHelpFormatter,
+            )
             add_common_args(p, config=cmd.config)
             cmd.add_arguments(p)
             p.set_defaults(_run=cmd.run)

@@ -42,7 +42,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--out",
         metavar="FILE",
-        type=Path,
+        type=file_arg("FILE.safetensors"),
         required=True,
         help="checkpoint to write (X.safetensors; the card goes to X.json)",
     )
