@@ -422,7 +422,7 @@ COMMANDS: dict[str, Subcommand] = {
         _index_args,
         _index_run,
         examples=f"""
-            rgdagger-datasets index {R}/base/drive.mcap {R}/rg/iter_01/drive.mcap --out steps.parquet
+            rgdagger-datasets index {R}/base/drive.mcap {R}/rg/iter_01/drive.mcap --out s.parquet
         """,
     ),
     "select": Subcommand(
@@ -443,7 +443,8 @@ COMMANDS: dict[str, Subcommand] = {
             rgdagger-datasets build {R}/base/drive.mcap --config configs/quick.toml \\
                 --select bc --members 3 --parts 3 --out {R}/base/data
             rgdagger-datasets build {R}/base/drive.mcap {R}/rg/iter_01/drive.mcap \\
-                --config configs/quick.toml --select rg --reuse {R}/base/data --out {R}/rg/iter_01/data
+                --config configs/quick.toml --select rg --reuse {R}/base/data \\
+                --out {R}/rg/iter_01/data
         """,
         description="The logs come first, as for index and select (--logs LOG... still works "
         "but is deprecated).",
