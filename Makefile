@@ -55,6 +55,7 @@ endif
 
 # One iteration of one algorithm (and everything it needs): make iter ALGO=rg N=3
 iter: $(STAMP)
+	@$(PY) -m rgdagger.experiment plan --config $(CONFIG) --set experiment.runs_dir=$(RUNS) iter-$(ALGO)-$(N) >/dev/null
 	$(EXPERIMENT) -j2 iter-$(ALGO)-$(N)
 
 report: $(STAMP)

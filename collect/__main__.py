@@ -3,6 +3,10 @@
     rgdagger-collect --config configs/quick.toml --iteration 0 --out runs/x/base/drive.mcap
     rgdagger-collect --config configs/quick.toml --algo rg --iteration 3 \\
         --novice runs/x/rg/iter_02/novice.safetensors --out runs/x/rg/iter_03/drive.mcap
+    rgdagger-collect --config configs/quick.toml --algo hg --iteration 1 --expert live \\
+        --novice runs/x/base/novice_single.safetensors --out runs/x/hg/iter_01/drive.mcap
+    xvfb-run -a rgdagger-collect --config configs/quick.toml --iteration 0 --expert live \\
+        --autostart --out drive.mcap         # the live window with no person and no display
 
 Iteration 0 drives the base track with the expert alone (shared by every algorithm);
 iteration N >= 1 drives the training tracks with the given novice and the algorithm's rule.
@@ -51,7 +55,8 @@ def build_parser() -> argparse.ArgumentParser:
         "--world",
         choices=sorted(WORLDS),
         default="sim",
-        help="what is driven: the built-in simulator, or Gymnasium's CarRacing-v3",
+        help="what is driven: the built-in simulator, or Gymnasium's CarRacing-v3 (carracing "
+        "needs the carracing extra: pip install 'rgdagger[carracing]', Box2D)",
     )
     parser.add_argument(
         "--expert",
@@ -59,7 +64,14 @@ def build_parser() -> argparse.ArgumentParser:
         choices=["config", "live"],
         default="config",
         help="config: the config's expert (AI or simulated human); live: a human "
-        "at the keyboard or gamepad in a window, paced in real time",
+        "at the keyboard or gamepad in a window, paced in real time (needs the human extra: "
+        "pip install 'rgdagger[human]', pygame-ce; headless: see --autostart)",
+    )
+    parser.add_argument(
+        "--autostart",
+        action="store_true",
+        help="--expert live: start driving at once, without waiting for ENTER in the window "
+        "(sets expert.live_autostart; for an unattended drive, e.g. under Xvfb)",
     )
     add_common_args(parser)
     return parser
@@ -71,7 +83,8 @@ def collect_main(argv: Sequence[str] | None = None) -> int:
     # the session loads the log stack (cv2, mcap, polars): not needed for --help or a bad flag
     from rgdagger.collect.session import DriveJob, run_drive
 
-    cfg = load_config(args.config, config_overrides(args))
+    overrides = config_overrides(args) + (["expert.live_autostart=true"] if args.autostart else [])
+    cfg = load_config(args.config, overrides)
     make_rule(args.algo, cfg.rules)  # unknown names fail before anything is driven
     configlib.warn_novice_config(config_dict(cfg), args.novice)
     job = DriveJob(args.algo, args.iteration, args.kind, args.novice)
@@ -85,18 +98,28 @@ def collect_main(argv: Sequence[str] | None = None) -> int:
 
         view = open_live(args)
     live = None
+    stops: tuple[type[BaseException], ...] = ()  # how a live drive ends early
     try:
         if args.expert_source == "live":
-            from rgdagger.collect.human import LiveSession  # lazy: pygame-ce, an optional extra
+            # lazy: pygame-ce, an optional extra
+            from rgdagger.collect.human import DriveStopped, DriveTerminated, LiveSession
 
+            stops = (DriveStopped, DriveTerminated)
             live = LiveSession(cfg)
             hooks |= {"expert": live.expert, "pace": live.pace, "rule_wrapper": live.wrap_rule}
             if view is not None:
                 live.on_alert = view.alert  # the window's TAKE OVER moments, as events
-        summary = run_drive(
-            cfg, job, args.out, progress=not args.no_progress and sys.stderr.isatty(),
-            live=view, **hooks,
-        )  # fmt: skip
+        try:
+            summary = run_drive(
+                cfg, job, args.out, progress=not args.no_progress and sys.stderr.isatty(),
+                live=view, **hooks,
+            )  # fmt: skip
+        except stops as exc:  # the human (ESC, the window closed) or a SIGTERM ended it
+            partial = f"{args.out}.partial"
+            raise type(exc)(
+                f"{exc}; the steps driven so far are in {partial} "
+                f"(`rgdagger-datasets recover {partial}` makes it a complete log)"
+            ) from None
     finally:
         if live is not None:
             live.close()

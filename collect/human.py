@@ -38,6 +38,8 @@ from __future__ import annotations
 
 import math
 import os
+import signal
+import threading
 import time
 from collections.abc import Callable, Iterable
 from typing import Any, Protocol
@@ -45,6 +47,9 @@ from typing import Any, Protocol
 import numpy as np
 
 os.environ.setdefault("PYGAME_HIDE_SUPPORT_PROMPT", "1")
+# SDL turns SIGINT and SIGTERM into a window-close event: a SIGTERM then read as "stopped by
+# the human (window closed)". Python keeps both signals (LiveSession handles SIGTERM).
+os.environ.setdefault("SDL_NO_SIGNAL_HANDLERS", "1")
 import pygame
 
 from rgdagger.collect.camera import Camera
@@ -58,7 +63,15 @@ from rgdagger.config import Config
 from rgdagger.datasets.track import Track
 from rgdagger.errors import RgDaggerError
 
-__all__ = ["Clock", "DriveStopped", "EventSource", "LiveExpert", "LiveSession", "RealClock"]
+__all__ = [
+    "Clock",
+    "DriveStopped",
+    "DriveTerminated",
+    "EventSource",
+    "LiveExpert",
+    "LiveSession",
+    "RealClock",
+]
 
 
 class DriveStopped(RgDaggerError):
@@ -67,6 +80,13 @@ class DriveStopped(RgDaggerError):
     Raised out of the collection loop like a Ctrl-C: the collection aborts its log writer, so
     everything driven so far stays in ``OUT.partial``, readable with ``LogReader``.
     """
+
+
+class DriveTerminated(RgDaggerError):
+    """The live drive was ended by a signal (SIGTERM), not by the human.
+
+    Raised out of the collection loop like :class:`DriveStopped`: the steps driven so far
+    stay in ``OUT.partial`` (``rgdagger-datasets recover`` makes it a complete log)."""
 
 
 class Clock(Protocol):
@@ -119,7 +139,9 @@ class LiveSession:
     (without one, the keyboard). ``clock`` paces and times the window (inject a fake one in
     tests); ``event_source`` replaces ``pygame.event.get`` (scripted events in tests).
     ``wait_for_start``: before the first step, show the road and wait for ENTER (or a gamepad
-    button).
+    button); None (the default) waits unless the config's ``expert.live_autostart`` is set.
+    While the session is open a SIGTERM raises :class:`DriveTerminated` out of the loop (in
+    the main thread; the previous handler comes back on ``close``).
     """
 
     def __init__(
@@ -131,14 +153,16 @@ class LiveSession:
         clock: Clock | None = None,
         event_source: EventSource | None = None,
         settings: WheelSettings | None = None,
-        wait_for_start: bool = True,
+        wait_for_start: bool | None = None,
     ) -> None:
         self.cfg = cfg
         self.dt = cfg.sim.dt
         self.settings = settings or WheelSettings()
         self.clock: Clock = clock or RealClock()
         self.input = HumanInput(self.settings)
-        self.wait_for_start = wait_for_start
+        self.wait_for_start = (
+            not cfg.expert.live_autostart if wait_for_start is None else wait_for_start
+        )
         self._events: EventSource = event_source or pygame.event.get
         camera = Camera(cfg.camera)
         self.expert = LiveExpert(self)
@@ -178,6 +202,14 @@ class LiveSession:
         """The window, its gamepad and its alert sound."""
         if self.window.joystick is not None:
             self.input.source = "gamepad"
+        self._old_sigterm: Any = None
+        if threading.current_thread() is threading.main_thread():
+            self._old_sigterm = signal.signal(signal.SIGTERM, self._on_sigterm)
+
+    def _on_sigterm(self, signum: int, frame: object) -> None:
+        raise DriveTerminated(
+            f"live drive terminated by SIGTERM after {self.step} step(s) (not by the human)"
+        )
 
     @property
     def audio(self) -> bool:
@@ -226,7 +258,10 @@ class LiveSession:
             now = self.clock.time()
 
     def close(self) -> None:
-        """Close the window, the gamepad and the audio (idempotent)."""
+        """Close the window, the gamepad and the audio, and give SIGTERM back (idempotent)."""
+        if self._old_sigterm is not None:
+            signal.signal(signal.SIGTERM, self._old_sigterm)
+            self._old_sigterm = None
         self.window.close()
 
     def __enter__(self) -> LiveSession:
@@ -259,6 +294,8 @@ class LiveSession:
             self._alert()
             if self.on_alert is not None:
                 self.on_alert(self.step)
+        elif not by_rule and self._prev_by_rule:
+            self.window.flash(-math.inf)  # the rule gave control back: TAKE OVER is over
         self._prev_by_rule = by_rule
         self.forced_steps += forced
         self.controller = "human (key)" if forced else "human (rule)" if by_rule else "novice"
@@ -304,8 +341,7 @@ class LiveSession:
         if self.input.stop_reason is not None:
             raise DriveStopped(
                 f"live drive stopped by the human ({self.input.stop_reason}) after "
-                f"{self.step} step(s); the steps driven so far stay in the log's .partial "
-                f"file, readable with rgdagger.datasets.log.LogReader"
+                f"{self.step} step(s)"
             )
 
     def _tick(self, now: float) -> None:

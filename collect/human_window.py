@@ -168,8 +168,12 @@ class LiveWindow:
         self._frame_dirty = True
 
     def flash(self, until: float) -> None:
-        """Flash the TAKE OVER banner until the clock reads ``until``."""
+        """Flash the TAKE OVER banner until the clock reads ``until`` (-inf clears it)."""
         self._alert_until = until
+
+    def alerting(self, now: float) -> bool:
+        """Whether the TAKE OVER banner shows at ``now``."""
+        return now < self._alert_until
 
     def beep(self) -> bool:
         """Play the alert sound; whether it played."""
@@ -218,7 +222,7 @@ class LiveWindow:
         if frame is not None:
             screen.blit(frame, frame.get_rect(center=area.center))
         human = status.controller.startswith("human")
-        if now < self._alert_until:
+        if self.alerting(now):
             flash = "alert_a" if int(now * 8) % 2 == 0 else "alert_b"
             pygame.draw.rect(screen, _COLOURS[flash], area, 10)
             label = self._big_font.render("TAKE OVER", True, _COLOURS[flash])

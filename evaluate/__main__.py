@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import signal
 import sys
 import time
 from pathlib import Path
@@ -79,6 +80,16 @@ def _check_replay_args(args: argparse.Namespace) -> None:
         raise ConfigError(f"--batch-steps must be >= 1, got {args.batch_steps}")
     if args.window < 0:
         raise ConfigError(f"--window must be >= 0 s, got {args.window}")
+    if args.spawn:
+        from rgdagger.view.viewer import missing_display  # rerun: only replay needs it
+
+        why = missing_display()
+        if why is not None:
+            raise ConfigError(
+                f"--spawn opens a native Rerun viewer, which needs a display: {why}. Use "
+                f"--serve (a web viewer on this machine, for a browser or `rerun URL`) or "
+                f"--rrd FILE (open it later with `rerun FILE`)"
+            )
     if args.spawn and args.serve and args.viewer_port == args.grpc_port:
         raise ConfigError(
             f"--spawn and --serve both want port {args.grpc_port}: give the viewer another "
@@ -102,6 +113,9 @@ def _replay_run(args: argparse.Namespace) -> int:
     server = None
     try:
         if args.serve:
+            # SIGTERM ends serving as Ctrl-C does, so `finally` stops the server too (it runs
+            # in a session of its own: killed unhandled, this process left it running)
+            signal.signal(signal.SIGTERM, _terminated)
             server = start_server(
                 args.bind, args.grpc_port, args.web_port, args.server_memory_limit
             )
@@ -132,13 +146,23 @@ def _replay_run(args: argparse.Namespace) -> int:
     return 0
 
 
+class Terminated(KeyboardInterrupt):
+    """SIGTERM, raised where the main thread is: the same ending as Ctrl-C."""
+
+
+def _terminated(signum: int, frame: object) -> None:
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)  # a second SIGTERM kills at once
+    raise Terminated()
+
+
 def serve_until_interrupted(server) -> None:
-    """Block while the server runs; Ctrl-C ends serving normally."""
+    """Block while the server runs; Ctrl-C or SIGTERM ends serving normally."""
     try:
         while server.process.poll() is None:
             time.sleep(0.5)
-    except KeyboardInterrupt:
-        print("stopped serving", file=sys.stderr)
+    except KeyboardInterrupt as exc:
+        how = " (SIGTERM)" if isinstance(exc, Terminated) else ""
+        print(f"stopped serving{how}", file=sys.stderr)
 
 
 # --- drive ------------------------------------------------------------------------------------

@@ -285,7 +285,9 @@ class Subcommand(NamedTuple):
 
 def _fill(text: str) -> str:
     """Paragraphs (blank-line separated) wrapped at 88 columns, for a raw --help text."""
-    return "\n\n".join(textwrap.fill(" ".join(p.split()), 88) for p in text.split("\n\n"))
+    return "\n\n".join(
+        textwrap.fill(" ".join(p.split()), 88, break_on_hyphens=False) for p in text.split("\n\n")
+    )
 
 
 def _first_example(examples: str) -> str:

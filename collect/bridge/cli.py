@@ -188,15 +188,40 @@ COMMANDS: dict[str, Subcommand] = {
         _serve_args,
         _serve_run,
         True,
+        examples="""
+            rgdagger-bridge serve --config configs/quick.toml --algo rg --iteration 1 \\
+                --novice runs/quick/seed_0/base/novice_single.safetensors --out drive.mcap
+            rgdagger-bridge serve --config configs/quick.toml --kind test --algo rg --iteration 1 \\
+                --novice runs/quick/seed_0/rg/iter_01/novice.safetensors --out test.mcap --port 0
+        """,
+        description=f"The toolkit is the server: it listens on {DEFAULT_HOST}:{DEFAULT_PORT} "
+        f"(--bind, --port), waits for one simulator to complete the handshake (for ever "
+        f"unless --accept-timeout), plans the tracks, runs the rule, the novice and the log "
+        f"exactly as rgdagger-collect does, and writes --out. A simulator message may take "
+        f"{DEFAULT_TIMEOUT_S:g} s (--timeout) and {DEFAULT_MAX_MESSAGE_BYTES // 2**20} MiB "
+        f"(--max-message-mib); a client that breaks the protocol gets an ERROR and is "
+        f"dropped, and the next one is served. Protocol {PROTOCOL_VERSION}: "
+        f"docs/BRIDGE_PROTOCOL.md.",
     ),
     "client": Subcommand(
-        "the reference simulator: our simulator over TCP", _client_args, _client_run, True
+        "the reference simulator: our simulator over TCP",
+        _client_args,
+        _client_run,
+        True,
+        examples="""
+            rgdagger-bridge client --config configs/quick.toml
+            rgdagger-bridge client --config configs/quick.toml --port 7448 --frame-format png
+        """,
+        description=f"Connects to a serving toolkit at {DEFAULT_HOST}:{DEFAULT_PORT} (--host, "
+        f"--port), drives the tracks it is sent with the built-in simulator and sends rgb "
+        f"frames (--frame-format), waiting up to {DEFAULT_CLIENT_TIMEOUT_S:g} s for each "
+        f"toolkit message (--timeout). Use the same --config as the server.",
     ),
 }
 
 
 TOOL = SubcommandTool(
-    "python -m rgdagger.collect.bridge",
+    "rgdagger-bridge",
     f"The TCP bridge between the toolkit and a simulator (protocol {PROTOCOL_VERSION}, "
     "see docs/BRIDGE_PROTOCOL.md).",
     COMMANDS,

@@ -193,6 +193,9 @@ class ExpertConfig:
     """Simulated human: std of Gaussian steering noise (in steering units)."""
     lag_tau_s: float = 0.15
     """Simulated human: time constant of the first-order actuator lag."""
+    live_autostart: bool = False
+    """``--expert live``: start driving at once instead of waiting for ENTER in the window
+    (``rgdagger-collect --autostart``; a headless or unattended drive, e.g. under Xvfb)."""
 
     def __post_init__(self) -> None:
         _positive("expert.lookahead_m", self.lookahead_m)

@@ -18,6 +18,7 @@ import re
 import signal
 import subprocess
 import sys
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -146,11 +147,43 @@ def parse_scales(items: list[str]) -> dict[str, float]:
     return scales
 
 
+ITER_GOAL = re.compile(r"iter-(?P<algo>.+)-(?P<n>[^-]+)")
+"""``make iter ALGO=rg N=3`` asks for the alias ``iter-rg-3``."""
+
+
+def unknown_goal(p: Plan, goals: Sequence[str]) -> str:
+    """What a goal the plan lacks should have been: for ``iter-ALGO-N`` the algorithms and
+    iterations this config plans (``make iter`` checks with it), else the aliases."""
+    known = set(p.aliases) | {n.output for n in p.nodes}
+    bad = next(g for g in goals if g not in known)
+    iters: dict[str, list[int]] = {}
+    for alias in p.aliases:
+        m = ITER_GOAL.fullmatch(alias)
+        if m and m["n"].isdigit():
+            iters.setdefault(m["algo"], []).append(int(m["n"]))
+    m = ITER_GOAL.fullmatch(bad)
+    if m and iters:
+        algos = ", ".join(sorted(iters))
+        if m["algo"] not in iters:
+            return f"unknown algorithm {m['algo']!r} (ALGO=): this config plans {algos}"
+        ns = sorted(iters[m["algo"]])
+        return (
+            f"{m['algo']} has no iteration {m['n']!r} (N=): this config plans iterations "
+            f"{ns[0]}..{ns[-1]}"
+        )
+    return (
+        f"unknown goal {bad!r}: the aliases are {', '.join(sorted(p.aliases))}, or any planned file"
+    )
+
+
 def _plan(args: argparse.Namespace) -> int:
     """List the nodes (kind, output); with --timings, the critical path and run lengths."""
     _, p = _load(args)
     goals = args.goals or (DEFAULT_GOALS if args.timings else ())
-    nodes = needed(p, goals) if goals else list(p.nodes)
+    try:
+        nodes = needed(p, goals) if goals else list(p.nodes)
+    except KeyError:
+        raise ConfigError(unknown_goal(p, goals)) from None
     if args.timings is None:
         for n in nodes:
             print(f"{n.kind}\t{n.output}")
@@ -289,10 +322,20 @@ TOOL = SubcommandTool(
     description=__doc__.splitlines()[0],
     commands={
         "makefile": Subcommand("write targets.mk and the config stamps", _makefile_args,
-                               _makefile, config=True),
+                               _makefile, config=True, examples="""
+            rgdagger-experiment makefile --config configs/quick.toml   # runs/quick/targets.mk
+        """),
         "plan": Subcommand("list the plan's nodes, or time it from a timings.csv", _plan_args,
-                           _plan, config=True),
-        "run": Subcommand("run the plan with make or on Ray", _run_args, _run, config=True),
+                           _plan, config=True, examples="""
+            rgdagger-experiment plan --config configs/quick.toml iter-rg-1
+            rgdagger-experiment plan --config configs/thesis.toml \\
+                --timings runs/quick/timings.csv --cpus 10 40
+        """),
+        "run": Subcommand("run the plan with make or on Ray", _run_args, _run, config=True,
+                          examples="""
+            rgdagger-experiment run --config configs/quick.toml
+            rgdagger-experiment run --config configs/quick.toml --executor ray --address auto
+        """),
     },
 )  # fmt: skip
 main = TOOL.main
