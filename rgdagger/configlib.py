@@ -325,9 +325,6 @@ STAGE_KEYS = (
 (``rgdagger-train --members 3 --safety-head --warm-start``) or they change how, not what, a
 stage computes. A config-differs warning never names them."""
 
-ABSENT = "(absent)"
-"""How a key that only one of two configs has is shown."""
-
 
 @dataclasses.dataclass(frozen=True)
 class Difference:
@@ -342,11 +339,8 @@ class Difference:
 
 
 def _short(value: Any) -> str:
-    text = ABSENT if value is _MISSING else repr(value)
+    text = repr(value)
     return text if len(text) <= 40 else text[:37] + "..."
-
-
-_MISSING = object()
 
 
 def _leaves(tree: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
@@ -365,8 +359,9 @@ def _ignored(key: str, ignore: Collection[str]) -> bool:
 
 
 def _same(a: Any, b: Any) -> bool:
-    numbers = isinstance(a, (int, float)) and isinstance(b, (int, float))
-    if numbers and not (isinstance(a, bool) or isinstance(b, bool)):
+    if isinstance(a, bool) or isinstance(b, bool):
+        return type(a) is type(b) and a == b  # true is not 1
+    if isinstance(a, (int, float)) and isinstance(b, (int, float)):
         return float(a) == float(b)  # 300 and 300.0 (a TOML integer for a float key)
     if isinstance(a, (list, tuple)) and isinstance(b, (list, tuple)):
         return len(a) == len(b) and all(_same(x, y) for x, y in zip(a, b, strict=True))
@@ -378,19 +373,16 @@ def config_differences(
 ) -> list[Difference]:
     """The dotted keys whose values differ between two resolved configs (plain data, as
     ``to_dict`` and the log metadata / checkpoint card hold them), in ``ours``' order (the
-    config's sections in their order: seed, sim, tracks, ...), then keys only the recorded
-    one has. ``ignore``
-    holds dotted keys or prefixes (``"rules"`` leaves out the whole table); a key only one
-    side has differs (its other side is ``ABSENT``). Pure: no I/O."""
+    config's sections in their order: seed, sim, tracks, ...). Only keys both have are
+    compared: a config another version of the toolkit recorded lacks the keys added since
+    (and has those removed), which is no difference in the run. ``ignore``
+    holds dotted keys or prefixes (``"rules"`` leaves out the whole table). Pure: no I/O."""
     a, b = _leaves(ours), _leaves(recorded)
-    out = []
-    for key in [*a, *(k for k in b if k not in a)]:
-        if _ignored(key, ignore):
-            continue
-        x, y = a.get(key, _MISSING), b.get(key, _MISSING)
-        if x is _MISSING or y is _MISSING or not _same(x, y):
-            out.append(Difference(key, x, y))
-    return out
+    return [
+        Difference(key, a[key], b[key])
+        for key in a
+        if key in b and not _ignored(key, ignore) and not _same(a[key], b[key])
+    ]
 
 
 def describe_differences(diffs: Sequence[Difference], limit: int = 4) -> str:

@@ -285,11 +285,18 @@ def test_rule_takeover_flashes_and_beeps(tmp_path, cfg, novice_ckpt, sessions, m
     assert session.beeps == (2 if audio == "dummy" else 0)
     steps = LogReader(out).steps_frame()
     assert steps.filter(steps["takeover"])["step"].to_list() == [4, 9]
-    # the border flashes red/yellow after the hand-over at step 4 (wall 0.8 s), not before
+    # the border flashes red/yellow after the hand-over at step 4 (wall 0.8 s), not before,
+    # and stops when the novice drives again at step 7 (1.4 s), although the alert's 1.5 s
+    # have not passed (before: it flashed on over the novice's steps until 2.3 s)
     alert = {(230, 30, 30), (250, 210, 0)}
     before = {c for t, c in samples if t < 0.8}
-    during = {c for t, c in samples if 0.85 < t < 0.8 + 1.4}
+    during = {c for t, c in samples if 0.85 < t < 1.35}
+    novice = {c for t, c in samples if 1.5 < t < 1.75}
+    again = {c for t, c in samples if 1.85 < t < 2.15}  # the hand-over at step 9 (1.8 s)
+    after = {c for t, c in samples if 2.3 < t < 2.9}  # the novice again from step 11 (2.2 s)
     assert not before & alert and during == alert
+    assert not novice & alert and again == alert and not after & alert
+    assert not session.window.alerting(clock.t)
 
 
 def test_escape_stops_the_drive_and_leaves_a_readable_partial(tmp_path, cfg, novice_ckpt, sessions):
@@ -298,7 +305,7 @@ def test_escape_stops_the_drive_and_leaves_a_readable_partial(tmp_path, cfg, nov
         cfg, clock=clock, event_source=ScriptedHuman(clock, [key(0.5, True, pygame.K_ESCAPE)])
     )
     out = tmp_path / "stopped.mcap"
-    with pytest.raises(DriveStopped, match=r"Escape pressed.*\.partial"):
+    with pytest.raises(DriveStopped, match=r"stopped by the human \(Escape pressed\) after 3"):
         live_drive(cfg, session, DriveJob("rg", 1, "train", novice_ckpt), out)
     partial = out.with_name(out.name + ".partial")
     assert not out.exists() and partial.exists()

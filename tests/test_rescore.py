@@ -88,8 +88,42 @@ def test_rescore_command_writes_tables_and_scores_the_attached_novice(logs, tmp_
     mse = float(np.mean((pred - steps["expert_steer"].to_numpy()) ** 2))
     assert float(rows[1]["attached_mse"]) == pytest.approx(mse, rel=1e-5)
     assert "| vanilla |" in capsys.readouterr().out
-    rc = evaluate_cli(["rescore", str(logs["vanilla"])])
-    assert rc == 2 and "--rule NAME" in capsys.readouterr().err
+
+
+def test_rescore_without_a_rule_uses_each_logs_own_rule(logs, tmp_path, capsys):
+    paths = [str(logs[k]) for k in ("vanilla", "rg", "test")]
+    rc = evaluate_cli(["rescore", *paths, "--out", str(tmp_path)])
+    assert rc == 0, capsys.readouterr().err
+    rows = list(csv.DictReader((tmp_path / "rescore.csv").open()))
+    # each log's own rule, as it was driven (a test drive: the novice alone), with the drive's
+    # seed: the logged controller sequence exactly
+    assert [r["rule"] for r in rows] == ["vanilla", "rg", "test"]
+    assert [float(r["agreement"]) for r in rows] == [1.0, 1.0, 1.0]
+    assert [r["t_full"] for r in rows] == [r["logged_t_full"] for r in rows]
+    assert float(rows[2]["t_full"]) == 0.0
+
+
+@pytest.mark.parametrize(
+    ("rule", "lacks"),
+    [
+        ("ensemble", "the novice's variance (novice_var) at every step, which 80 of 80 steps "
+                     "lack (it is logged by drives with an ensemble novice (Ensemble DAgger, "
+                     "RG-DAgger + doubt))"),
+        ("safe", "the novice's P(unsafe) (novice_p_unsafe) at every step, which 80 of 80 steps "
+                 "lack (it is logged by drives with a safety-head novice (SafeDAgger))"),
+    ],
+)  # fmt: skip
+def test_a_rule_whose_inputs_a_log_lacks_says_what_is_missing(logs, capsys, rule, lacks):
+    # before: "rule 'ensemble' cannot be applied to this log: step 0: rule 'ensemble' needs
+    # novice_var at every step, got np.float64(nan)"
+    rc = evaluate_cli(["rescore", str(logs["vanilla"]), "--rule", rule])
+    err = capsys.readouterr().err
+    assert rc == 2
+    assert err == (
+        f"error: {logs['vanilla']}: rule {rule!r} cannot be re-scored on this log: it needs "
+        f"{lacks}\n"
+    )
+    assert "nan" not in err
 
 
 def test_report_command_on_real_logs(logs, tmp_path, capsys):
@@ -132,8 +166,10 @@ def test_drive_command_errors(tmp_path, capsys):
 def test_bad_outputs_and_names_fail_before_work(logs, tmp_path, capsys):
     report_file = tmp_path / "report.md"
     report_file.write_text("not a folder")
-    rc = evaluate_cli(["report", str(logs["vanilla"]), "--out", str(report_file)])
-    assert rc == 2 and "existing file" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as exit_:  # argparse: the usage and the reason
+        evaluate_cli(["report", str(logs["vanilla"]), "--out", str(report_file)])
+    assert exit_.value.code == 2
+    assert f"{report_file}: is a file, expected a report folder (DIR)" in capsys.readouterr().err
     rc = evaluate_cli(["drive", "--novice", str(logs["ckpt"]), "--algo", "rgg", "--iteration", "1",
                        "--out", str(tmp_path / "t.mcap")])  # fmt: skip
     assert rc == 2 and "unknown decision rule 'rgg'" in capsys.readouterr().err
