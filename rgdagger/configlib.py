@@ -415,7 +415,7 @@ def warn_config_differs(
             found[name] = diffs
             groups.setdefault(describe_differences(diffs), []).append(name)
     for text, names in groups.items():
-        what = names[0] if len(names) == 1 else f"{len(names)} inputs ({names[0]}, ...)"
+        what = " and ".join(names) if len(names) <= 2 else f"{len(names)} inputs ({names[0]}, ...)"
         warnings.warn(
             f"the config differs from the one recorded in {what}: {text}; "
             "pass the run's --config (and --set) to every stage",

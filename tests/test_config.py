@@ -186,10 +186,12 @@ def test_the_warning_names_the_input_and_skips_the_stage_keys():
         assert configlib.warn_config_differs(quick, {"a": quick, "b": None}) == {}
         members = dict(quick, train=dict(quick["train"], members=7, safety_head=True))
         assert configlib.warn_config_differs(quick, {"card": members}) == {}  # stage keys
-        found = configlib.warn_config_differs(ours, {"x.mcap": quick, "y.mcap": quick})
-    assert set(found) == {"x.mcap", "y.mcap"}
+        found = configlib.warn_config_differs(
+            ours, {"x.mcap": quick, "y.mcap": quick, "z.mcap": quick}
+        )
+    assert set(found) == {"x.mcap", "y.mcap", "z.mcap"}
     assert len(caught) == 1 and caught[0].category is configlib.ConfigWarning
     text = str(caught[0].message)
-    assert "2 inputs (x.mcap, ...)" in text
+    assert "3 inputs (x.mcap, ...)" in text
     assert "tracks.base_seconds 1200.0 here, 300.0 recorded" in text
     assert "more key" in text and "--config" in text
