@@ -387,3 +387,81 @@ def test_a_missing_gamepad_is_a_clear_error_and_closes_the_window(cfg):
     with pytest.raises(LiveWindowError, match="gamepad 3 not found"):
         LiveSession(cfg, joystick=3, wait_for_start=False)
     assert not pygame.display.get_init()
+
+
+# ------------------------------------------------------------------ unattended: autostart, SIGTERM
+
+
+def test_autostart_is_a_config_key_and_does_not_wait_for_enter(cfg, sessions):
+    from rgdagger.collect.tracks import make_track
+
+    auto = load_config(overrides=[*SHORT, "expert.live_autostart=true"])
+    clock = FakeClock()
+    session = LiveSession(auto, clock=clock, event_source=lambda: [])  # no ENTER ever comes
+    try:
+        assert not session.wait_for_start
+        track = make_track("train", 0, 3.0, auto.sim, auto.tracks, auto.seed)
+        session.expert.reset(track, np.random.default_rng(0))  # returns: no wait
+        assert clock.t == 0.0
+    finally:
+        session.close()
+    waits = LiveSession(cfg, clock=FakeClock(), event_source=lambda: [])
+    try:
+        assert waits.wait_for_start  # the default still waits for the person
+    finally:
+        waits.close()
+
+
+def _collect(out, *extra, base_seconds=2.0):
+    """rgdagger-collect --expert live in a subprocess, headless (SDL's dummy drivers)."""
+    import subprocess
+    import sys
+
+    env = {**os.environ, "SDL_VIDEODRIVER": "dummy", "SDL_AUDIODRIVER": "dummy"}
+    argv = [sys.executable, "-m", "rgdagger.collect", "--iteration", "0", "--expert", "live",
+            "--set", f"tracks.base_seconds={base_seconds}", "--no-progress", "--out", str(out),
+            *extra]  # fmt: skip
+    return subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env=env)  # fmt: skip
+
+
+def test_autostart_drives_headless_through_the_command(tmp_path):
+    # before: SDL_VIDEODRIVER=dummy waited for ENTER for ever
+    out = tmp_path / "auto.mcap"
+    proc = _collect(out, "--autostart")
+    stdout, stderr = proc.communicate(timeout=120)
+    assert proc.returncode == 0, stderr
+    assert out.exists() and "10 steps" in stdout  # 2 s at 5 Hz, in real time
+    assert LogReader(out).steps_frame().height == 10
+
+
+def test_sigterm_is_reported_as_a_termination_with_the_partial(tmp_path):
+    import signal
+
+    out = tmp_path / "live.mcap"
+    partial = out.with_name(out.name + ".partial")
+    proc = _collect(out, "--autostart", base_seconds=120.0)
+    try:
+        deadline = time.monotonic() + 60
+        while not (partial.exists() and partial.stat().st_size > 20_000):
+            assert proc.poll() is None and time.monotonic() < deadline, proc.stderr.read()
+            time.sleep(0.2)
+        proc.send_signal(signal.SIGTERM)
+        _, stderr = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    # before: "live drive stopped by the human (window closed) after N step(s)" (SDL turned
+    # the signal into a window-close event), without the file's name
+    assert proc.returncode == 2
+    assert "stopped by the human" not in stderr
+    line = stderr.strip().splitlines()[-1]
+    assert line.startswith("error: live drive terminated by SIGTERM after ")
+    assert line.endswith(
+        f"step(s) (not by the human); the steps driven so far are in {partial} "
+        f"(`rgdagger-datasets recover {partial}` makes it a complete log)"
+    )
+    assert not out.exists()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        assert LogReader(partial).steps_frame().height >= 1

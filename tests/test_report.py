@@ -418,3 +418,120 @@ def test_report_command_interval_options(tmp_path, capsys):
     rc = evaluate_cli(["report", str(logs), "--out", str(tmp_path / "x"), "--resamples", "0"])
     assert rc == 2 and "resamples must be a positive integer" in capsys.readouterr().err
     assert not (tmp_path / "x").exists()
+
+
+# --- the report's Config section, CSV rounding, sources order (#17) ----------------------------
+
+
+def _log_with_config(path: Path, algorithm: str, seed: int, iteration: int, config: dict) -> Path:
+    arc = arc_track(0, seed)
+    track = Track(f"train-{seed:04d}", "train", seed, arc.points, arc.heading, arc.width,
+                  arc.theme)  # fmt: skip
+    meta = RunMetadata(algorithm=algorithm, iteration=iteration, seed=seed, dt=0.2,
+                       config=config, tracks=(TrackInfo.of(track),))  # fmt: skip
+    with LogWriter(path, meta, clock=lambda: 1.7e9) as w:
+        w.begin_track(track, 0, 0.0)
+        for rec in synthetic_steps([track], 12, 0.2, seed=seed, iteration=iteration):
+            w.write_step(rec, synthetic_frame(rec.step))
+    return path
+
+
+def _config_json(report: str) -> dict:
+    import json
+
+    return json.loads(report.split("## Config")[1].split("```json\n")[1].split("```")[0])
+
+
+def test_the_config_section_is_the_runs_own_config(tmp_path, capsys):
+    from rgdagger.config import config_dict, load_config
+
+    run = config_dict(load_config(overrides=["tracks.train_seconds=15.0", "train.epochs=8"]))
+    logs = tmp_path / "logs"
+    for seed in (0, 1):
+        _log_with_config(logs / f"rg_{seed}.mcap", "rg", seed, 1, dict(run, seed=seed))
+    # without --config: the config the logs recorded (before: the built-in defaults,
+    # tracks.train_seconds 30 and train.epochs 30)
+    assert evaluate_cli(["report", str(logs), "--out", str(tmp_path / "a")]) == 0
+    assert "warning" not in capsys.readouterr().err
+    text = (tmp_path / "a" / "report.md").read_text()
+    config = _config_json(text)
+    assert config["tracks"]["train_seconds"] == 15.0 and config["train"]["epochs"] == 8
+    assert f"The run's config, from the logs' metadata ({logs / 'rg_0.mcap'})." in text
+    assert "Keys that differ between the logs: seed." in text
+    # with --config/--set: that config, and a warning where the logs' differ
+    assert evaluate_cli(["report", str(logs), "--out", str(tmp_path / "b"),
+                         "--set", "train.epochs=30"]) == 0  # fmt: skip
+    err = capsys.readouterr().err
+    assert err.count("warning:") == 1
+    assert "recorded in 2 inputs" not in err and f"recorded in {logs / 'rg_0.mcap'} and " in err
+    assert "tracks.train_seconds 30.0 here, 15.0 recorded; train.epochs 30 here, 8 recorded" in err
+    text = (tmp_path / "b" / "report.md").read_text()
+    assert _config_json(text)["train"]["epochs"] == 30
+    assert "The run's config, from --set train.epochs=30." in text
+
+
+@pytest.mark.parametrize(
+    ("column", "rounding"),
+    [
+        ("t_full", ("decimals", 3)), ("rg_t_limited_mean_low", ("decimals", 3)),
+        ("drive_s", ("decimals", 3)), ("mean_takeover_s_iqm", ("decimals", 3)),
+        ("expert_s_mean", ("decimals", 3)), ("distance_m_mean_high", ("decimals", 3)),
+        ("falls_per_km_mean", ("significant", 6)), ("novice_mse_std", ("significant", 6)),
+        ("mean_falls", ("significant", 6)), ("rg", ("significant", 6)),
+        ("probability", ("significant", 6)),
+    ],
+)  # fmt: skip
+def test_csv_rounding_by_column_kind(column, rounding):
+    assert r.csv_rounding(column) == rounding
+
+
+def test_csv_values_are_rounded_to_what_they_mean(tmp_path):
+    import numpy as np
+
+    assert r.round_significant(np.array([90.00000000000011, 333.33333333333337,
+                                         5.999999999999999, 0.028452161950209547, 0.0,
+                                         -0.26666666666666666, 123456789.0]), 6).tolist() == [
+        90.0, 333.333, 6.0, 0.0284522, 0.0, -0.266667, 123457000.0,
+    ]  # fmt: skip
+    frame = pl.DataFrame({
+        "t_full_mean": [90.00000000000011, None, 5.8000000000000007],
+        "falls_per_km": [5.999999999999999, float("nan"), 1.0 / 3.0],
+        "distance_m": [333.33333333333337, 1.0, 0.0006],
+        "steps": [1, 2, 3], "algorithm": ["rg", "bc", "hg"],
+    })  # fmt: skip
+    path = r.write_csv(frame, tmp_path / "x.csv")
+    assert path.read_text().splitlines() == [
+        "t_full_mean,falls_per_km,distance_m,steps,algorithm",
+        "90.0,6.0,333.333,1,rg",
+        ",NaN,1.0,2,bc",
+        "5.8,0.333333,0.001,3,hg",
+    ]
+
+
+def test_report_csvs_carry_no_float_noise(tmp_path):
+    index = synthetic_index((1, 2, 3))
+    out = r.write_report(tmp_path / "rep", index, index, {}, seeds=[1, 2, 3]).parent
+    for csv in sorted((out / "tables").glob("*.csv")):
+        for cell in csv.read_text().replace("\n", ",").split(","):
+            if "." in cell and cell.replace(".", "").replace("-", "").isdigit():
+                digits = cell.lstrip("-0.").replace(".", "")
+                assert len(digits) <= 6, (csv.name, cell)
+
+
+def test_sources_are_in_the_runs_order_whatever_the_input_order():
+    rows = []
+    for seed in (10, 2):
+        for alg in ("rg", "bc", "vanilla"):
+            for it, kind in ((1, "test"), (1, "train"), (0, "train")):
+                rows.append((f"runs/x/seed_{seed}/{alg}/iter_0{it}/{kind}.mcap", f"{seed}{alg}",
+                             alg, seed, it, kind, 5))  # fmt: skip
+    cols = ["file", "file_sha256", "algorithm", "seed", "iteration", "kind", "steps"]
+    frame = pl.DataFrame(rows, schema=cols, orient="row")
+    ordered = r.sources_order(frame)
+    keys = list(zip(ordered["seed"], ordered["algorithm"], ordered["iteration"], ordered["kind"],
+                    strict=True))  # fmt: skip
+    # seed 2 before seed 10 (numbers, not text), algorithms in report order, train before test
+    assert keys[:4] == [(2, "bc", 0, "train"), (2, "bc", 1, "train"), (2, "bc", 1, "test"),
+                        (2, "vanilla", 0, "train")]  # fmt: skip
+    assert keys[-1] == (10, "rg", 1, "test")
+    assert ordered.equals(r.sources_order(frame.sample(fraction=1.0, shuffle=True, seed=3)))
