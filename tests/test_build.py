@@ -474,7 +474,7 @@ def test_build_records_bootstrap_options(logs, tmp_path, cache):
 def test_command_line_build_index_select(logs, tmp_path, cache, capsys):
     cfg = tmp_path / "run.toml"
     cfg.write_text('[select]\nfalls = "exclude"\n[build]\nmembers = 4\n[sim]\nspeed_kmh = 20\n')
-    argv = ["build", "--logs", *map(str, logs), "--select", "rg", "--out", str(tmp_path / "ds"),
+    argv = ["build", *map(str, logs), "--select", "rg", "--out", str(tmp_path / "ds"),
             "--cache-dir", str(cache), "--config", str(cfg), "--range", "signal_lane=0.2:",
             "--parts", "5", "--no-progress"]  # fmt: skip
     assert datasets_main(argv) == 0
@@ -498,7 +498,7 @@ def test_command_line_build_index_select(logs, tmp_path, cache, capsys):
     out = capsys.readouterr().out
     assert "| fingerprint | ok |" in out and "| frames = logs | ok |" in out
     assert "| frames_sha256 | skipped | not recorded" in out
-    hashed = ["build", "--logs", *map(str, logs), "--select", "rg", "--out", str(tmp_path / "h"),
+    hashed = ["build", *map(str, logs), "--select", "rg", "--out", str(tmp_path / "h"),
               "--cache-dir", str(cache), "--hash-frames", "--no-progress"]  # fmt: skip
     assert datasets_main(hashed) == 0
     capsys.readouterr()
@@ -518,10 +518,10 @@ def test_command_line_build_index_select(logs, tmp_path, cache, capsys):
         datasets_main(["verify", str(tmp_path / "h"), "--threads", "0"])
     assert exit_.value.code == 2 and "must be >= 1, got 0" in capsys.readouterr().err
 
-    bad = ["build", "--logs", str(logs[0]), "--select", "rg", "--out", str(tmp_path / "x"),
+    bad = ["build", str(logs[0]), "--select", "rg", "--out", str(tmp_path / "x"),
            "--cache-dir", str(cache), "--where", "controller = 'nobody'"]  # fmt: skip
     assert datasets_main(bad) == 2
     err = capsys.readouterr().err
     assert err.startswith("error: no step matches: filter \"where controller = 'nobody'\"")
     assert datasets_main([*bad[:-2], "--set", "select.colour=red"]) == 2
-    assert "unknown key colour" in capsys.readouterr().err
+    assert "unknown key 'select.colour'" in capsys.readouterr().err

@@ -111,7 +111,7 @@ def test_datasets_build_members_0_is_refused(tmp_path, capsys):
     from rgdagger.datasets.synthetic import write_synthetic_log
 
     log = write_synthetic_log(tmp_path / "d.mcap", n_tracks=1, steps_per_track=5)
-    argv = ["build", "--logs", str(log), "--select", "rg", "--out", str(tmp_path / "ds"),
+    argv = ["build", str(log), "--select", "rg", "--out", str(tmp_path / "ds"),
             "--members", "0", "--no-cache", "--no-progress"]  # fmt: skip
     assert datasets_main(argv) == 2
     assert "build.members must be >= 1, got 0" in capsys.readouterr().err

@@ -221,7 +221,7 @@ def test_every_command_on_damaged_copies_reads_right_or_says_why(good, truth, tm
         if int(name[:3]) % 12 == 0:  # the slower commands on every twelfth copy
             ds = tmp_path / "ds"
             code, out, err = _run(
-                datasets_main, ["build", "--logs", str(path), "--select", "rg", "--out", str(ds),
+                datasets_main, ["build", str(path), "--select", "rg", "--out", str(ds),
                                 "--no-cache", "--no-progress"], capsys,
             )  # fmt: skip
             if code == 0:

@@ -309,7 +309,7 @@ def test_one_policy_for_every_command(good, tmp_path, capsys):
         (datasets_main, ["info", str(bad)]),
         (datasets_main, ["index", str(bad), "--no-cache"]),
         (datasets_main, ["select", str(bad), "--select", "rg", "--no-cache"]),
-        (datasets_main, ["build", "--logs", str(bad), "--select", "rg", "--no-cache",
+        (datasets_main, ["build", str(bad), "--select", "rg", "--no-cache",
                          "--no-progress", "--out", str(tmp_path / "ds")]),
         (evaluate_main, ["report", str(bad), "--out", str(tmp_path / "report")]),
         (evaluate_main, ["rescore", str(bad), "--rule", "rg"]),

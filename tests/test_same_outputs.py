@@ -46,7 +46,7 @@ def test_the_report_is_byte_identical_whatever_the_cache_holds(logs, tmp_path, m
     for name, fill in (("filled", True), ("fresh", False)):
         monkeypatch.setenv("RGDAGGER_CACHE_DIR", str(tmp_path / f"cache-{name}"))
         if fill:
-            argv = ["build", "--logs", *map(str, logs), "--select", "rg", "--no-progress",
+            argv = ["build", *map(str, logs), "--select", "rg", "--no-progress",
                     "--out", str(tmp_path / "ds")]  # fmt: skip
             assert datasets_main(argv) == 0
         out = tmp_path / f"report-{name}"
