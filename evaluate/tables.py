@@ -627,9 +627,11 @@ CSV_SECONDS_DECIMALS = 3
 (dt a multiple of 1 ms), so sums and means over seeds stay exact at that resolution."""
 CSV_METRES_DECIMALS = 3
 """Distances (``*_m``) to the millimetre."""
-CSV_SIGNIFICANT = 6
-"""Every other float (falls, rates, falls per km, probabilities, errors): six significant
-digits, which keeps a small MSE (0.0284522) and drops float noise (5.999999999999999 -> 6.0)."""
+CSV_SIGNIFICANT = 7
+"""Every other float (falls, rates, falls per km, probabilities, errors): seven significant
+digits, which drops float noise (5.999999999999999 -> 6.0) and keeps a small MSE (0.02845216);
+the rounding error stays below 5e-7 of the value, so a reader comparing with a relative
+tolerance of 1e-6 (pytest.approx, numpy.isclose) sees the value it computed."""
 
 _STAT_ENDINGS = ("_mean_low", "_mean_high", "_iqm_low", "_iqm_high", "_low", "_high",
                  "_mean", "_std", "_iqm", "_std_over_seeds")  # fmt: skip
@@ -638,7 +640,7 @@ _STAT_ENDINGS = ("_mean_low", "_mean_high", "_iqm_low", "_iqm_high", "_low", "_h
 def csv_rounding(column: str) -> tuple[str, int]:
     """How a float column is rounded in the report's CSVs, by the quantity it holds:
     ("decimals", 3) for seconds (``t_full``, ``t_limited``, ``*_s``) and metres (``*_m``),
-    ("significant", 6) for the rest. A statistic's suffix (``_mean_low`` ...) is ignored."""
+    ("significant", 7) for the rest. A statistic's suffix (``_mean_low`` ...) is ignored."""
     base = column
     for ending in _STAT_ENDINGS:
         if base.endswith(ending):

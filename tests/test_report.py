@@ -476,9 +476,9 @@ def test_the_config_section_is_the_runs_own_config(tmp_path, capsys):
         ("t_full", ("decimals", 3)), ("rg_t_limited_mean_low", ("decimals", 3)),
         ("drive_s", ("decimals", 3)), ("mean_takeover_s_iqm", ("decimals", 3)),
         ("expert_s_mean", ("decimals", 3)), ("distance_m_mean_high", ("decimals", 3)),
-        ("falls_per_km_mean", ("significant", 6)), ("novice_mse_std", ("significant", 6)),
-        ("mean_falls", ("significant", 6)), ("rg", ("significant", 6)),
-        ("probability", ("significant", 6)),
+        ("falls_per_km_mean", ("significant", 7)), ("novice_mse_std", ("significant", 7)),
+        ("mean_falls", ("significant", 7)), ("rg", ("significant", 7)),
+        ("probability", ("significant", 7)),
     ],
 )  # fmt: skip
 def test_csv_rounding_by_column_kind(column, rounding):
@@ -490,9 +490,10 @@ def test_csv_values_are_rounded_to_what_they_mean(tmp_path):
 
     assert r.round_significant(np.array([90.00000000000011, 333.33333333333337,
                                          5.999999999999999, 0.028452161950209547, 0.0,
-                                         -0.26666666666666666, 123456789.0]), 6).tolist() == [
-        90.0, 333.333, 6.0, 0.0284522, 0.0, -0.266667, 123457000.0,
+                                         -0.26666666666666666, 123456789.0]), 7).tolist() == [
+        90.0, 333.3333, 6.0, 0.02845216, 0.0, -0.2666667, 123456800.0,
     ]  # fmt: skip
+    assert r.round_significant(np.array([1 / 3]), 6).tolist() == [0.333333]
     frame = pl.DataFrame({
         "t_full_mean": [90.00000000000011, None, 5.8000000000000007],
         "falls_per_km": [5.999999999999999, float("nan"), 1.0 / 3.0],
@@ -504,7 +505,7 @@ def test_csv_values_are_rounded_to_what_they_mean(tmp_path):
         "t_full_mean,falls_per_km,distance_m,steps,algorithm",
         "90.0,6.0,333.333,1,rg",
         ",NaN,1.0,2,bc",
-        "5.8,0.333333,0.001,3,hg",
+        "5.8,0.3333333,0.001,3,hg",
     ]
 
 
@@ -515,7 +516,7 @@ def test_report_csvs_carry_no_float_noise(tmp_path):
         for cell in csv.read_text().replace("\n", ",").split(","):
             if "." in cell and cell.replace(".", "").replace("-", "").isdigit():
                 digits = cell.lstrip("-0.").replace(".", "")
-                assert len(digits) <= 6, (csv.name, cell)
+                assert len(digits) <= 7, (csv.name, cell)
 
 
 def test_sources_are_in_the_runs_order_whatever_the_input_order():
