@@ -1,4 +1,4 @@
-"""``python -m rgdagger.datasets COMMAND``: inspect, repair, index, select, build, verify.
+"""``rgdagger-datasets COMMAND``: inspect, repair, index, select, build, verify.
 
 Subcommands live in ``COMMANDS`` (name -> Subcommand(help, add_arguments, run)); a stage adds
 its own (e.g. index, build) by adding an entry.
@@ -9,16 +9,23 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import warnings
 from collections.abc import Sequence
 
 from rgdagger import configlib
-from rgdagger.cli import Subcommand, SubcommandTool, add_strict_arg
-from rgdagger.config.datasets import BuildConfig
+from rgdagger.cli import Subcommand, SubcommandTool, add_strict_arg, file_arg, folder_arg
+from rgdagger.config.datasets import BuildConfig, SelectConfig
 from rgdagger.datasets import select as sel
 from rgdagger.errors import ConfigError, RgDaggerError
 
 # The commands that read logs import the log stack (cv2, mcap, protobuf schemas) inside their
 # run functions: at module level it would add ~0.5 s to every --help.
+
+
+LOG_FILE = file_arg("FILE.mcap", str)
+"""A log argument: one file (a folder is refused as "is a folder, expected FILE.mcap")."""
+SET_FOLDER = folder_arg("a training set folder (DIR)", str)
+"""A training set argument: a folder (a file is refused as "is a file, expected ...")."""
 
 
 def _positive_int(text: str) -> int:
@@ -49,7 +56,9 @@ def _for_each(args: argparse.Namespace, names: Sequence[str], report, sep: str =
 
 # --- info --------------------------------------------------------------------------------------
 def _info_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("files", nargs="+", metavar="FILE", help="MCAP logs (.mcap or .mcap.partial)")
+    p.add_argument(
+        "files", nargs="+", metavar="FILE", type=LOG_FILE, help="MCAP logs (.mcap or .mcap.partial)"
+    )
     p.add_argument("--json", action="store_true", help="print one JSON object per file")
     add_strict_arg(p)
 
@@ -70,7 +79,10 @@ def _info_run(args: argparse.Namespace) -> int:
 # --- recover -----------------------------------------------------------------------------------
 def _recover_args(p: argparse.ArgumentParser) -> None:
     p.add_argument(
-        "file", metavar="FILE", help="incomplete or damaged log, e.g. drive.mcap.partial"
+        "file",
+        metavar="FILE",
+        type=LOG_FILE,
+        help="incomplete or damaged log, e.g. drive.mcap.partial",
     )
     p.add_argument(
         "-o", "--output", default=None,
@@ -98,8 +110,11 @@ def _cache_args(p: argparse.ArgumentParser) -> None:
 
 
 def _index_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("logs", nargs="+", metavar="LOG", help="MCAP logs")
-    p.add_argument("--out", default=None, metavar="FILE.parquet", help="write the index here")
+    p.add_argument("logs", nargs="+", metavar="LOG", type=LOG_FILE, help="MCAP logs")
+    p.add_argument(
+        "--out", default=None, metavar="FILE.parquet", type=file_arg("FILE.parquet", str),
+        help="write the index here",
+    )  # fmt: skip
     _cache_args(p)
 
 
@@ -191,8 +206,11 @@ def _filter_args(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--config",
         default=None,
+        action="append",
         metavar="FILE",
-        help="TOML with [select] and [build] tables (other tables are ignored)",
+        type=file_arg("FILE.toml", str),
+        help="TOML with [select] and [build] tables (other tables are ignored; repeatable: "
+        "merged in order)",
     )
     p.add_argument(
         "--set",
@@ -205,6 +223,10 @@ def _filter_args(p: argparse.ArgumentParser) -> None:
     _cache_args(p)
 
 
+_TABLES = {"select": SelectConfig, "build": BuildConfig}
+"""The config tables select and build read (--config's other tables are ignored)."""
+
+
 def _config_tables(args: argparse.Namespace) -> dict:
     data: dict = {}
     for path in configlib.config_paths(args.config):  # --config given more than once: merged
@@ -214,9 +236,26 @@ def _config_tables(args: argparse.Namespace) -> dict:
         key, value = configlib.parse_override(text)
         section, _, rest = key.partition(".")
         if section not in tables or not rest:
-            raise ConfigError(f"--set {text!r}: keys start with select. or build.")
+            raise ConfigError(f"--set {text}: keys start with select. or build.")
+        configlib.check_override_key(_TABLES[section], rest, text, prefix=f"{section}.")
         configlib._set_dotted(tables[section], rest, value)
     return tables
+
+
+def _warn_config_differs(tables: dict, logs: Sequence[str], names: Sequence[str]) -> None:
+    """Warn when the ``names`` tables of this command's config (files and --set, not its
+    filter flags) differ from those recorded in the logs' metadata."""
+    from rgdagger.datasets.log import read_metadata  # cv2, mcap: log stack
+
+    ours = {n: configlib.to_dict(configlib.from_dict(_TABLES[n], tables[n], n)) for n in names}
+    recorded = {}
+    for log in logs:
+        try:
+            config = read_metadata(log).config
+        except (RgDaggerError, OSError):  # the index reports what cannot be read
+            continue
+        recorded[str(log)] = {n: config[n] for n in names if n in config} or None
+    configlib.warn_config_differs(ours, recorded)
 
 
 def _select_config(args: argparse.Namespace, table: dict):
@@ -241,9 +280,12 @@ def _select_config(args: argparse.Namespace, table: dict):
 
 
 def _select_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("logs", nargs="+", metavar="LOG", help="MCAP logs")
+    p.add_argument("logs", nargs="+", metavar="LOG", type=LOG_FILE, help="MCAP logs")
     _filter_args(p)
-    p.add_argument("--out", default=None, metavar="FILE.parquet", help="write the selected rows")
+    p.add_argument(
+        "--out", default=None, metavar="FILE.parquet", type=file_arg("FILE.parquet", str),
+        help="write the selected rows",
+    )  # fmt: skip
 
 
 def _select_run(args: argparse.Namespace) -> int:
@@ -261,8 +303,16 @@ def _select_run(args: argparse.Namespace) -> int:
 
 
 def _build_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--logs", nargs="+", required=True, metavar="LOG", help="MCAP logs")
-    p.add_argument("--out", required=True, metavar="DIR", help="training set directory")
+    p.add_argument(
+        "logs", nargs="*", metavar="LOG", type=LOG_FILE, help="MCAP logs (as for index and select)"
+    )
+    p.add_argument(
+        "--logs", dest="logs_option", nargs="+", default=[], metavar="LOG", type=LOG_FILE,
+        help=argparse.SUPPRESS,  # deprecated: the logs used to follow --logs
+    )  # fmt: skip
+    p.add_argument(
+        "--out", required=True, metavar="DIR", type=SET_FOLDER, help="training set directory"
+    )
     _filter_args(p)
     g = p.add_argument_group("build (override the config's [build] table)")
     g.add_argument("--members", type=int, default=None, metavar="K", help="bootstrap members")
@@ -273,6 +323,7 @@ def _build_args(p: argparse.ArgumentParser) -> None:
         "--reuse",
         default=None,
         metavar="DIR",
+        type=SET_FOLDER,
         help="copy already decoded frames from this set (default: --out if a set)",
     )
     g.add_argument("--no-reuse", action="store_true", help="decode every frame")
@@ -286,15 +337,27 @@ def _build_args(p: argparse.ArgumentParser) -> None:
 def _build_run(args: argparse.Namespace) -> int:
     from rgdagger.datasets.build import build_dataset  # cv2, mcap: log stack
 
+    logs = [*args.logs, *args.logs_option]
+    if not logs:
+        raise ConfigError(
+            "build: give the MCAP logs to build from (rgdagger-datasets build LOG...)"
+        )
+    if args.logs_option:
+        warnings.warn(
+            "build --logs LOG... is deprecated: give the logs as positionals, as for index and "
+            "select (rgdagger-datasets build LOG... --select NAME --out DIR)",
+            FutureWarning, stacklevel=1,
+        )  # fmt: skip
     tables = _config_tables(args)
     cfg = _select_config(args, tables["select"])
     flags = {"members": args.members, "parts": args.parts, "seed": args.seed,
              "threads": args.threads, "hash_frames": args.hash_frames}  # fmt: skip
     build_table = dict(tables["build"], **{k: v for k, v in flags.items() if v is not None})
     build_cfg = configlib.from_dict(BuildConfig, build_table, "build")
+    _warn_config_differs(tables, logs, ["select", "build"])
     reuse = False if args.no_reuse else (args.reuse if args.reuse is not None else True)
     result = build_dataset(
-        args.logs, args.out, args.selection, cfg, build_cfg, reuse=reuse,
+        logs, args.out, args.selection, cfg, build_cfg, reuse=reuse,
         cache_dir=args.cache_dir, use_cache=not args.no_cache, strict=args.strict,
         progress=not args.no_progress and sys.stderr.isatty(),
     )  # fmt: skip
@@ -304,7 +367,9 @@ def _build_run(args: argparse.Namespace) -> int:
 
 # --- verify ------------------------------------------------------------------------------------
 def _verify_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("sets", nargs="+", metavar="DIR", help="training set directories (first)")
+    p.add_argument(
+        "sets", nargs="+", metavar="DIR", type=SET_FOLDER, help="training set directories (first)"
+    )
     p.add_argument(
         "--decode", action="store_true",
         help="also re-decode every frame from its log and compare (the logs must be readable)",
@@ -330,37 +395,73 @@ def _verify_run(args: argparse.Namespace) -> int:
     return _for_each(args, args.sets, report)
 
 
+R = "runs/quick/seed_0"
+"""The quick run's first seed: where the examples' logs are."""
+
 COMMANDS: dict[str, Subcommand] = {
     "info": Subcommand(
-        "channels, tracks, duration, expert/novice split, falls, metadata", _info_args, _info_run
+        "channels, tracks, duration, expert/novice split, falls, metadata",
+        _info_args,
+        _info_run,
+        examples=f"""
+            rgdagger-datasets info {R}/base/drive.mcap
+            rgdagger-datasets info --json {R}/rg/iter_01/drive.mcap {R}/rg/iter_01/test.mcap
+        """,
     ),
     "recover": Subcommand(
         "rewrite a crashed .partial (or damaged) log as a complete indexed file",
         _recover_args,
         _recover_run,
+        examples=f"""
+            rgdagger-datasets recover {R}/rg/iter_01/drive.mcap.partial
+            rgdagger-datasets recover damaged.mcap -o repaired.mcap
+        """,
     ),
     "index": Subcommand(
-        "logs -> one Parquet table, a row per step (cached)", _index_args, _index_run
+        "logs -> one Parquet table, a row per step (cached)",
+        _index_args,
+        _index_run,
+        examples=f"""
+            rgdagger-datasets index {R}/base/drive.mcap {R}/rg/iter_01/drive.mcap --out s.parquet
+        """,
     ),
     "select": Subcommand(
         "count (and optionally write) the steps a selection keeps, filter by filter",
         _select_args,
         _select_run,
+        examples=f"""
+            rgdagger-datasets select {R}/base/drive.mcap {R}/rg/iter_01/drive.mcap --select rg
+            rgdagger-datasets select {R}/rg/iter_01/drive.mcap --select rg --falls exclude \\
+                --where "signal_lane > 0.3" --out rows.parquet
+        """,
     ),
     "build": Subcommand(
         "decode the selected frames into a training set (frames.npy, manifest, dataset.json)",
         _build_args,
         _build_run,
+        examples=f"""
+            rgdagger-datasets build {R}/base/drive.mcap --config configs/quick.toml \\
+                --select bc --members 3 --parts 3 --out {R}/base/data
+            rgdagger-datasets build {R}/base/drive.mcap {R}/rg/iter_01/drive.mcap \\
+                --config configs/quick.toml --select rg --reuse {R}/base/data \\
+                --out {R}/rg/iter_01/data
+        """,
+        description="The logs come first, as for index and select (--logs LOG... still works "
+        "but is deprecated).",
     ),
     "verify": Subcommand(
         "check a built set: shape, fingerprint, frames_sha256, and (--decode) frames = logs",
         _verify_args,
         _verify_run,
+        examples=f"""
+            rgdagger-datasets verify {R}/base/data {R}/rg/iter_01/data
+            rgdagger-datasets verify {R}/rg/iter_01/data --decode
+        """,
     ),
 }
 
 
-TOOL = SubcommandTool("python -m rgdagger.datasets", __doc__.splitlines()[0], COMMANDS)
+TOOL = SubcommandTool("rgdagger-datasets", __doc__.splitlines()[0], COMMANDS)
 build_parser, main = TOOL.build_parser, TOOL.main  # main: the console script rgdagger-datasets
 
 

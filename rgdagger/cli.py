@@ -7,6 +7,7 @@ from __future__ import annotations
 import argparse
 import logging
 import sys
+import textwrap
 import warnings
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -26,6 +27,7 @@ def add_common_args(parser: argparse.ArgumentParser, *, config: bool = True) -> 
     if config:
         parser.add_argument(
             "--config", metavar="FILE", default=None, action="append",
+            type=file_arg("FILE.toml", str),
             help="TOML config (defaults built in); repeatable: a later file (e.g. the [rules] "
             "fragment of `rgdagger-evaluate calibrate`) is merged over the earlier ones",
         )  # fmt: skip
@@ -37,6 +39,41 @@ def add_common_args(parser: argparse.ArgumentParser, *, config: bool = True) -> 
             default=[],
             help="override a config value, e.g. --set sim.speed_kmh=30 (repeatable)",
         )
+
+
+# --- paths of the right kind ------------------------------------------------------------------
+def path_kind_problem(path: str | Path, expected: str, metavar: str) -> str | None:
+    """What is wrong with ``path`` being of the other kind than ``expected`` ("file" or
+    "folder"), in words; None when it is of that kind or does not exist (a missing path is
+    the reader's to report, with what it looked for)."""
+    path = Path(path)
+    if expected == "file" and path.is_dir():
+        return f"{path}: is a folder, expected {metavar}"
+    if expected == "folder" and path.exists() and not path.is_dir():
+        return f"{path}: is a file, expected {metavar}"
+    return None
+
+
+def _path_type(expected: str, metavar: str, result: Callable = Path) -> Callable:
+    def convert(text: str):
+        problem = path_kind_problem(text, expected, metavar)
+        if problem is not None:
+            raise argparse.ArgumentTypeError(problem)
+        return result(text)
+
+    convert.__name__ = metavar  # argparse names the type in its own messages
+    return convert
+
+
+def file_arg(metavar: str = "FILE", result: Callable = Path) -> Callable:
+    """argparse type of an input file: a folder is refused as "is a folder, expected FILE";
+    the value is ``result(text)`` (a Path unless told)."""
+    return _path_type("file", metavar, result)
+
+
+def folder_arg(metavar: str = "DIR", result: Callable = Path) -> Callable:
+    """argparse type of an input folder: a file is refused as "is a file, expected DIR"."""
+    return _path_type("folder", metavar, result)
 
 
 RERUN_MODES = ("serve", "spawn", "connect")
@@ -120,7 +157,7 @@ def add_drive_args(
     parser.add_argument("--iteration", type=int, required=True, metavar="N", help=text.iteration)
     parser.add_argument(
         "--novice",
-        type=Path,
+        type=file_arg("CHECKPOINT.safetensors"),
         required=kinds == ("test",) if novice_required is None else novice_required,
         default=None,
         metavar="CHECKPOINT",
@@ -185,7 +222,8 @@ def config_overrides(args: argparse.Namespace) -> list[str]:
 def run_main(
     main: Callable[[Sequence[str] | None], int | None], argv: Sequence[str] | None = None
 ) -> int:
-    """Run a command's main: user errors become one `error:` line and exit status 2.
+    """Run a command's main: user errors become one `error:` line and exit status 2, and
+    warnings one `warning:` line each (every command, not only the ``tool COMMAND`` ones).
 
     With --debug anywhere on the command line, exceptions propagate with their traceback.
     """
@@ -195,7 +233,14 @@ def run_main(
         level=logging.DEBUG if debug else logging.INFO, format="%(levelname)s: %(message)s"
     )
     try:
-        return int(main(args) or 0)
+        with warnings.catch_warnings():
+            warnings.simplefilter("always")
+            # a file the garbage collector closes is the developer's business, as in Python's
+            # default filters, not a warning the user must read (--debug shows them)
+            warnings.simplefilter("default" if debug else "ignore", ResourceWarning)
+            if not debug:
+                warnings.showwarning = _show_warning
+            return int(main(args) or 0)
     except KeyboardInterrupt:
         if debug:
             raise
@@ -237,6 +282,31 @@ class Subcommand(NamedTuple):
     run: Callable[[argparse.Namespace], int]
     config: bool = False
     """Whether the command takes --config FILE / --set KEY=VALUE."""
+    examples: str = ""
+    """Command lines shown under "examples:" in its --help, one per line (a trailing ``\\``
+    continues a line); the first also goes into the tool's own --help."""
+    description: str = ""
+    """More about the command (its defaults, what it needs) after the help line in --help."""
+
+
+def _fill(text: str) -> str:
+    """Paragraphs (blank-line separated) wrapped at 88 columns, for a raw --help text."""
+    return "\n\n".join(
+        textwrap.fill(" ".join(p.split()), 88, break_on_hyphens=False) for p in text.split("\n\n")
+    )
+
+
+def _first_example(examples: str) -> str:
+    """The first command line of ``examples`` with its continuation lines."""
+    lines = textwrap.dedent(examples).strip("\n").splitlines()
+    end = next((i for i, line in enumerate(lines) if not line.endswith("\\")), len(lines) - 1)
+    return "\n".join(lines[: end + 1])
+
+
+def examples_epilog(examples: str) -> str | None:
+    """The ``examples:`` block of a --help (None when there are none)."""
+    lines = [line for line in textwrap.dedent(examples).strip("\n").splitlines()]
+    return "examples:\n" + "\n".join(f"  {line}" for line in lines) if lines else None
 
 
 def _show_warning(message, category, filename, lineno, file=None, line=None) -> None:
@@ -253,27 +323,37 @@ class SubcommandTool:
     commands: dict[str, Subcommand]
 
     def build_parser(self) -> argparse.ArgumentParser:
-        """One sub-parser per command (each with --debug, and --config/--set)."""
-        parser = argparse.ArgumentParser(prog=self.prog, description=self.description)
+        """One sub-parser per command (each with --debug, and --config/--set), each with its
+        examples; the tool's --help shows the first example of every command."""
+        firsts = [_first_example(c.examples) for c in self.commands.values() if c.examples]
+        parser = argparse.ArgumentParser(
+            prog=self.prog,
+            description=self.description,
+            formatter_class=argparse.RawDescriptionHelpFormatter,
+            epilog=examples_epilog("\n".join(firsts)),
+        )
         sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
         for name, cmd in self.commands.items():
-            p = sub.add_parser(name, help=cmd.help, description=cmd.help)
+            text = _fill(cmd.help[:1].upper() + cmd.help[1:] + ".")
+            if cmd.description:
+                text += "\n\n" + _fill(cmd.description)
+            p = sub.add_parser(
+                name,
+                help=cmd.help,
+                description=text,
+                epilog=examples_epilog(cmd.examples),
+                formatter_class=argparse.RawDescriptionHelpFormatter,
+            )
             add_common_args(p, config=cmd.config)
             cmd.add_arguments(p)
             p.set_defaults(_run=cmd.run)
         return parser
 
     def run(self, argv: Sequence[str] | None) -> int:
-        """Parse and run the chosen command; warnings print as one ``warning:`` line."""
+        """Parse and run the chosen command (``run_main`` prints its warnings as one
+        ``warning:`` line each)."""
         args = self.build_parser().parse_args(argv)
-        with warnings.catch_warnings():
-            warnings.simplefilter("always")
-            # a file the garbage collector closes is the developer's business, as in Python's
-            # default filters, not a warning the user must read (--debug shows them)
-            warnings.simplefilter("default" if args.debug else "ignore", ResourceWarning)
-            if not args.debug:
-                warnings.showwarning = _show_warning
-            return int(args._run(args) or 0)
+        return int(args._run(args) or 0)
 
     def main(self, argv: Sequence[str] | None = None) -> int:
         """The console script: user errors as one line, tracebacks only with --debug."""
