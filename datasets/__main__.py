@@ -318,7 +318,8 @@ def _build_args(p: argparse.ArgumentParser) -> None:
     g.add_argument("--members", type=int, default=None, metavar="K", help="bootstrap members")
     g.add_argument("--parts", type=int, default=None, metavar="K", help="bootstrap parts")
     g.add_argument("--seed", type=int, default=None, help="bootstrap seed")
-    g.add_argument("--threads", type=int, default=None, help="decoding threads (default 2)")
+    g.add_argument("--threads", type=int, default=None,
+                   help="decoding threads (build.threads; default: the thread rule)")  # fmt: skip
     g.add_argument(
         "--reuse",
         default=None,
