@@ -115,7 +115,6 @@ class Camera:
         v.sample_sky(sc.pano, yaw, out)
         ground = out[v.r_ground :]
         v.ground_maps(x, y, cy, sy, sc.light.texture_offset, sc.tile_m)
-        v.sample_ground(sc.terrain, ground)
         sel = self._road.window(sc, idx, yaw)
         pose = (x, y, cy, sy)
         self._road.draw(sc, pose, sel, out, ground)

@@ -58,21 +58,37 @@ class RoadPainter:
         out: np.ndarray,
         ground: np.ndarray,
     ) -> None:
-        """The road of window ``sel`` seen from ``pose`` (x, y, cos yaw, sin yaw) into
-        ``out`` (``ground`` its ground rows): kerbs, asphalt, edge lines, centre dashes."""
+        """The ground and the road of window ``sel`` seen from ``pose`` (x, y, cos yaw,
+        sin yaw) into ``out`` (``ground`` its ground rows, the view's ground maps already set
+        for the pose): ground texture, kerbs, asphalt, edge lines, centre dashes."""
         v = self.view
         fwd, left = to_camera(sc.lines[sel], *pose)
         polys = self.polygons(sc, fwd, left)
-        if polys["kerb"]:
-            assert sc.kerb is not None  # kerb polygons are only made when the road has kerbs
-            cv2.fillPoly(out, polys["kerb"], sc.kerb, cv2.LINE_AA, SHIFT)
         mask = self.mask
         mask.fill(0)
         if polys["road"]:
             cv2.fillPoly(mask, polys["road"], 255, cv2.LINE_8, SHIFT)
-            top = min(int(p[:, 1].min()) for p in polys["road"]) >> SHIFT
-            v.sample_ground(sc.asphalt, self._asphalt, max(0, top - v.r_ground))
-            cv2.copyTo(self._asphalt, mask[v.r_ground :], ground)
+        if sc.atlas is not None:
+            # Ground and asphalt in one lookup; the kerbs are drawn under the asphalt, so
+            # the road pixels are kept aside while the kerb strip (kerb to kerb) is filled.
+            road = mask[v.r_ground :] if polys["road"] else None
+            v.sample_atlas(sc.atlas, road, ground)
+            if polys["kerb"]:
+                assert sc.kerb is not None  # kerb polygons are only made when the road has kerbs
+                if road is not None:
+                    np.copyto(self._asphalt, ground)
+                cv2.fillPoly(out, polys["kerb"], sc.kerb, cv2.LINE_AA, SHIFT)
+                if road is not None:
+                    cv2.copyTo(self._asphalt, road, ground)
+        else:
+            v.sample_ground(sc.terrain, ground)
+            if polys["kerb"]:
+                assert sc.kerb is not None  # kerb polygons are only made when the road has kerbs
+                cv2.fillPoly(out, polys["kerb"], sc.kerb, cv2.LINE_AA, SHIFT)
+            if polys["road"]:
+                top = min(int(p[:, 1].min()) for p in polys["road"]) >> SHIFT
+                v.sample_ground(sc.asphalt, self._asphalt, max(0, top - v.r_ground))
+                cv2.copyTo(self._asphalt, mask[v.r_ground :], ground)
         if polys["line"]:
             cv2.fillPoly(out, polys["line"], sc.marking, cv2.LINE_AA, SHIFT)
             cv2.polylines(out, polys["thin"], True, sc.marking, 1, cv2.LINE_AA, SHIFT)

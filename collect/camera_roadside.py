@@ -19,7 +19,7 @@ import cv2
 import numpy as np
 
 from rgdagger.collect import themes as th
-from rgdagger.collect.camera_view import ONE, SHIFT, ViewGeometry, to_camera
+from rgdagger.collect.camera_view import ONE, SHIFT, ViewGeometry
 from rgdagger.datasets.track import Track
 
 KERB_W = 0.25
@@ -177,23 +177,64 @@ def _building_lots(
     return boxes, anchors, heights, colours
 
 
-@dataclass(frozen=True)
-class Buildings:
-    """Building blocks beside the road, sorted by the centreline index they stand at."""
+_QUAD = np.array([0, 1, 1, 0])
+"""A wall's screen quad from its footprint ends: start, end at the ground, end, start on top."""
 
-    quad: np.ndarray
-    """(B, 4, 2) world footprints, counter-clockwise."""
-    anchor: np.ndarray
-    """(B,) centreline index of each block, ascending."""
-    height: np.ndarray
-    colour: np.ndarray
-    """(B, 3) facade colour under the track's light."""
-    normal: np.ndarray
-    """(B, 4, 2) outward normal of each wall."""
-    shade: np.ndarray
-    """(B, 4) sunlight on each wall."""
-    spacing: float
-    """The track's centreline spacing."""
+
+@dataclass(frozen=True)
+class _WallView:
+    """What one camera's view fixes about every wall corner (see :meth:`Buildings.walls_for`)."""
+
+    f_cut: np.ndarray
+    """(B * 4,) forward distance where the wall's top passes behind the camera."""
+    z_rel: np.ndarray
+    """(B * 4, 4) depth term (camera height - vertex height) * sin(pitch) of the wall quad."""
+    y_rel: np.ndarray
+    """(B * 4, 4) the same times cos(pitch), for the image row."""
+
+
+class Buildings:
+    """Building blocks beside the road, sorted by the centreline index they stand at.
+
+    Everything that does not depend on the pose is laid out once per track (per wall
+    corner, flat: corner ``4 * block + k`` starts wall ``k``): corners, outward normals,
+    lit facade colours, and per camera the wall quads' fixed projection terms, so a frame
+    costs a few dozen whole-array operations however many blocks are near.
+    """
+
+    def __init__(
+        self,
+        quad: np.ndarray,
+        anchor: np.ndarray,
+        height: np.ndarray,
+        colour: np.ndarray,
+        normal: np.ndarray,
+        shade: np.ndarray,
+        spacing: float,
+    ) -> None:
+        self.quad = quad
+        """(B, 4, 2) world footprints, counter-clockwise."""
+        self.anchor = anchor
+        """(B,) centreline index of each block, ascending."""
+        self.height = height
+        self.colour = colour
+        """(B, 3) facade colour under the track's light."""
+        self.normal = normal
+        """(B, 4, 2) outward normal of each wall."""
+        self.shade = shade
+        """(B, 4) sunlight on each wall."""
+        self.spacing = spacing
+        """The track's centreline spacing."""
+        self._anchors = anchor.tolist()
+        self._pad = int(25.0 / spacing)
+        self._qx, self._qy = np.ascontiguousarray(quad[..., 0]), np.ascontiguousarray(quad[..., 1])
+        self._nx = np.ascontiguousarray(normal[..., 0])
+        self._ny = np.ascontiguousarray(normal[..., 1])
+        self._wall_colour = (colour[:, None, :] * shade[:, :, None]).reshape(-1, 3)
+        corner = np.arange(4 * len(quad))
+        self._next = corner + np.where(corner % 4 == 3, -3, 1)  # the wall's other corner
+        self._quad_idx = np.stack([corner, self._next, self._next, corner], axis=1)
+        self._views: dict[tuple[float, float, float], _WallView] = {}
 
     @classmethod
     def place(cls, track: Track, road: th.RoadsideObjects, light: th.Lighting) -> Buildings | None:
@@ -227,6 +268,25 @@ class Buildings:
             spacing=track.spacing,
         )
 
+    def walls_for(self, v: ViewGeometry) -> _WallView:
+        """The pose-independent projection terms of every wall for view ``v`` (cached)."""
+        key = (v.cam_h, v.sp, v.cp)
+        cached = self._views.get(key)
+        if cached is not None:
+            return cached
+        hgt = np.repeat(self.height, 4)  # per corner: its block's height
+        # Where a wall's top would pass behind the camera (a wall that close to the side is
+        # outside the field of view when the car is on the road).
+        f_cut = (0.05 - (v.cam_h - hgt) * v.sp) / v.cp + 0.05
+        rel = np.zeros((len(hgt), 4))
+        rel[:, 2:] = hgt[:, None]
+        rel = v.cam_h - rel  # camera height above each quad vertex
+        out = _WallView(f_cut, rel * v.sp, rel * v.cp)
+        if len(self._views) > 4:
+            self._views.clear()
+        self._views[key] = out
+        return out
+
     def draw(
         self,
         v: ViewGeometry,
@@ -240,45 +300,47 @@ class Buildings:
         """The blocks beside centreline points ``i0:i1`` (and 25 m more) seen from ``pose``
         (x, y, cos yaw, sin yaw): the walls turned towards the camera, far to near (painter's)."""
         x, y, c, s = pose
-        pad = int(25.0 / self.spacing)
-        a, b = np.searchsorted(self.anchor, [i0 - pad, i1 + pad])
+        a = bisect.bisect_left(self._anchors, i0 - self._pad)
+        b = bisect.bisect_left(self._anchors, i1 + self._pad)
         if b <= a:
             return
-        quads = self.quad[a:b]  # (m, 4, 2) world footprints, counter-clockwise
-        fwd, left = to_camera(quads, x, y, c, s)  # (m, 4)
+        dx, dy = self._qx[a:b] - x, self._qy[a:b] - y  # (m, 4) corners from the car
+        fwd, left = dx * c + dy * s, dy * c - dx * s
         dist = np.hypot(fwd, left).mean(axis=1)
-        rel_w = quads - np.array([x, y])
-        facing = (self.normal[a:b] * rel_w).sum(axis=-1) < 0  # (m, 4) walls seen from outside
+        facing = self._nx[a:b] * dx + self._ny[a:b] * dy < 0  # (m, 4) walls seen from outside
         facing &= ((fwd.max(axis=1) > 0.5) & (dist < 1.3 * v.view))[:, None]
-        bi, fj = np.nonzero(facing)
-        if len(bi) == 0:
+        w = np.flatnonzero(facing)  # local corner index = the wall it starts
+        if len(w) == 0:
             return
-        fn = (fj + 1) % 4
-        fp = np.stack([fwd[bi, fj], fwd[bi, fn]], axis=1)  # (q, 2) wall footprint ends
-        lp = np.stack([left[bi, fj], left[bi, fn]], axis=1)
-        # Cut each wall's footprint where its top would pass behind the camera (a wall that
-        # close to the side is outside the field of view when the car is on the road).
-        hgt = self.height[a:b][bi]
-        f_cut = (0.05 - (v.cam_h - hgt) * v.sp) / v.cp + 0.05
-        ahead = fp >= f_cut[:, None]
-        seen = ahead[:, 0] | ahead[:, 1]  # either end of the wall ahead of the cut
-        part = seen & (ahead[:, 0] != ahead[:, 1])
-        if part.any():
-            t = np.where(part, (f_cut - fp[:, 0]) / np.where(part, fp[:, 1] - fp[:, 0], 1.0), 0)
-            l_hit = lp[:, 0] + t * (lp[:, 1] - lp[:, 0])
-            behind = ~ahead & part[:, None]
-            fp = np.where(behind, f_cut[:, None], fp)
-            lp = np.where(behind, l_hit[:, None], lp)
-        f4, l4 = fp[:, [0, 1, 1, 0]], lp[:, [0, 1, 1, 0]]
-        h4 = np.zeros_like(f4)
-        h4[:, 2:] = hgt[:, None]
-        pts = v.project_points(f4, l4, h4)
+        walls = self.walls_for(v)
+        k0 = 4 * a
+        g = w + k0  # global corner index
+        quad = self._quad_idx[g] - k0
+        fq, lq = fwd.ravel()[quad], left.ravel()[quad]  # (q, 4) wall quads: start, end, end, start
+        f_cut = walls.f_cut[g]
+        ahead0, ahead1 = fq[:, 0] >= f_cut, fq[:, 1] >= f_cut
+        seen = ahead0 | ahead1  # either end of the wall ahead of the cut
+        part = ahead0 != ahead1
+        if part.any():  # cut the wall's footprint where its top passes behind the camera
+            f0, f1, l0, l1 = fq[:, 0], fq[:, 1], lq[:, 0], lq[:, 1]
+            t = np.where(part, (f_cut - f0) / np.where(part, f1 - f0, 1.0), 0)
+            l_hit = l0 + t * (l1 - l0)
+            for col, behind in ((0, ~ahead0 & part), (1, ~ahead1 & part)):
+                fq[behind, col] = fq[behind, 3 - col] = f_cut[behind]
+                lq[behind, col] = lq[behind, 3 - col] = l_hit[behind]
+        if not seen.all():
+            w, g, fq, lq = w[seen], g[seen], fq[seen], lq[seen]
+        z = fq * v.cp + walls.z_rel[g]
+        inv = v.f / z
+        pts = np.empty((*fq.shape, 2), np.int32)
+        pts[..., 0] = np.rint((v.cx - 0.5 - lq * inv) * ONE)
+        pts[..., 1] = np.rint((v.cy - 0.5 + (walls.y_rel[g] - fq * v.sp) * inv) * ONE)
         # Colours: facade under the sun, then the haze at the building's distance.
-        d = dist[bi] / v.view
+        dw = dist[w >> 2]
+        d = dw / v.view
         near = haze * np.minimum(d, 1.0) ** 1.5
-        w = (near + (1 - near) * np.clip((d - 1.0) / 0.6, 0.0, 1.0))[:, None]
-        col = self.colour[a:b][bi] * self.shade[a:b][bi, fj][:, None]
-        colours = np.rint(col * (1 - w) + haze_rgb * w).astype(int).tolist()
-        order = np.argsort(-dist[bi], kind="stable")
-        for i in order[seen[order]].tolist():
+        wt = (near + (1 - near) * np.minimum(np.maximum((d - 1.0) / 0.6, 0.0), 1.0))[:, None]
+        col = self._wall_colour[g]
+        colours = np.rint(col * (1 - wt) + haze_rgb * wt).astype(int).tolist()
+        for i in np.argsort(-dw, kind="stable").tolist():
             cv2.fillConvexPoly(out, pts[i], colours[i], cv2.LINE_AA, SHIFT)

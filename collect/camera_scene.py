@@ -16,7 +16,7 @@ import numpy as np
 from rgdagger.collect import themes as th
 from rgdagger.collect.camera_clip import PolyLayout, poly_layout
 from rgdagger.collect.camera_roadside import KERB_W, Buildings, Poles
-from rgdagger.collect.camera_view import ViewGeometry
+from rgdagger.collect.camera_view import ViewGeometry, texture_atlas
 from rgdagger.config.collect import CameraConfig
 from rgdagger.datasets.track import Track
 
@@ -117,6 +117,14 @@ class Scene:
         self.asphalt = [
             th.light_texture(a, sh, light) for a, sh in zip(tex.asphalt, tex.shadow, strict=True)
         ]
+        self.atlas: np.ndarray | None = None
+        """Nearest-neighbour cameras: every level of both textures in one image (the levels
+        above are then views into it), sampled in one lookup per frame."""
+        if view.nearest:
+            self.atlas = texture_atlas(self.terrain, self.asphalt)
+            size, n = th.TEXTURE_SIZE, th.MIP_LEVELS
+            tiles = [self.atlas[:, i * size : (i + 1) * size] for i in range(2 * n)]
+            self.terrain, self.asphalt = tiles[:n], tiles[n:]
         self.tile_m = th.TEXTURE_SIZE * th.TEXEL_M
         self.haze = light.apply(theme.sky_horizon) * 0.85 + 0.15 * 255 * light.brightness
         self.haze = np.clip(self.haze, 0, 255)

@@ -23,6 +23,17 @@ SHIFT = 4
 """Fixed-point fraction bits of the polygon vertices handed to OpenCV."""
 ONE = 1 << SHIFT
 
+ROAD_COLUMNS = th.MIP_LEVELS * th.TEXTURE_SIZE
+"""Column of a texture atlas where the road surface's levels start (after the ground's)."""
+_WRAP = (th.TEXTURE_SIZE - 1, th.TEXTURE_SIZE - 1, 0, 0)  # texel index modulo the tile
+
+
+def texture_atlas(ground: list[np.ndarray], road: list[np.ndarray]) -> np.ndarray:
+    """(S, 2 * MIP_LEVELS * S, 3) uint8: every detail level of the ground texture side by
+    side, then every level of the road surface, so one nearest-neighbour lookup samples any
+    ground pixel from its level of either texture (see :meth:`ViewGeometry.sample_atlas`)."""
+    return np.ascontiguousarray(np.concatenate([*ground, *road], axis=1))
+
 
 def to_camera(
     xy: np.ndarray, x: float, y: float, c: float, s: float
@@ -86,6 +97,8 @@ class ViewGeometry:
             "nearest": cv2.INTER_NEAREST,
             "linear": cv2.INTER_LINEAR,
         }[cfg.texture_filter]
+        self.nearest = self.interp == cv2.INTER_NEAREST
+        """Textures are sampled nearest-neighbour: one atlas lookup per frame (sample_atlas)."""
 
     def _ground_rows(self, u: np.ndarray, down: np.ndarray, fwd_dir: np.ndarray) -> None:
         """Ground rows: distances along the ground plane, in texels, and their detail bands."""
@@ -105,6 +118,12 @@ class ViewGeometry:
         n_ground = h - self.r_ground
         self.map_x = np.empty((n_ground, w), np.float32)
         self.map_y = np.empty((n_ground, w), np.float32)
+        self.map_xy = np.empty((n_ground, w, 2), np.int16)
+        """Per frame: the atlas texel (column, row) of every ground pixel."""
+        self.level_xy = np.zeros((n_ground, w, 2), np.int16)
+        """Atlas column where each ground row's detail level starts."""
+        for band in self.bands:
+            self.level_xy[band.r0 : band.r1, :, 0] = band.level * th.TEXTURE_SIZE
 
     def _sky_rows(self, u: np.ndarray, down: np.ndarray, fwd_dir: np.ndarray) -> None:
         """Sky rows: azimuth/elevation of each pixel, as panorama pixel coordinates."""
@@ -189,6 +208,25 @@ class ViewGeometry:
         self.map_x += self.ground_fwd * c + ox
         np.multiply(self.ground_left, c, out=self.map_y)
         self.map_y += self.ground_fwd * s + oy
+
+    def sample_atlas(self, atlas: np.ndarray, road: np.ndarray | None, dst: np.ndarray) -> None:
+        """Every ground pixel of ``dst`` in one lookup of a :func:`texture_atlas` through the
+        ground maps (nearest-neighbour only): the ground texture, or the road surface where
+        the (ground rows) mask ``road`` is set.
+
+        The same texels as :meth:`sample_ground` of each texture, one remap per detail band
+        with BORDER_WRAP: a coordinate is rounded as remap rounds it (convertMaps), wrapped
+        into the tile (a power of two, so a bitwise and) and moved to its level's (and
+        texture's) columns, so every lookup lands inside the atlas.
+        """
+        xy = self.map_xy
+        cv2.convertMaps(self.map_x, self.map_y, cv2.CV_16SC2, dstmap1=xy, nninterpolation=True)
+        cv2.bitwise_and(xy, _WRAP, dst=xy)
+        cv2.add(xy, self.level_xy, dst=xy)
+        if road is not None:
+            cv2.add(xy, (ROAD_COLUMNS, 0, 0, 0), dst=xy, mask=road)
+        # The stub wants a map2 array; cv2 takes None for a CV_16SC2 map1 alone.
+        cv2.remap(atlas, xy, None, cv2.INTER_NEAREST, dst=dst)  # type: ignore[call-overload]  # cv2 stubs
 
     def sample_ground(self, levels: list[np.ndarray], dst: np.ndarray, first_row: int = 0) -> None:
         """Sample a texture (one remap per detail band) through the ground maps into ``dst``
