@@ -18,6 +18,8 @@ from rgdagger.collect.camera_clip import clip
 from rgdagger.collect.camera_scene import Scene
 from rgdagger.collect.camera_view import SHIFT, ViewGeometry, to_camera
 
+_DASH_CORNERS = np.array([0, 1, 3, 2])
+
 
 def _wrap(angle: float) -> float:
     return (angle + math.pi) % (2 * math.pi) - math.pi
@@ -103,17 +105,23 @@ class RoadPainter:
 
     def polygons(self, sc: Scene, fwd: np.ndarray, left: np.ndarray) -> dict[str, list[np.ndarray]]:
         """Projected, near-clipped road/marking/kerb polygons by role from the window's
-        offset polylines (n, K) in camera coordinates.
+        offset polylines (n, K) in camera coordinates (``fwd`` and ``left`` may be changed).
 
-        Fast path: along each polyline the points go from behind the near line to in front
+        Fast paths: along each polyline the points go from behind the near line to in front
         of it at most once (the usual case), so each polyline is clipped by one interpolated
-        point. Otherwise every polygon goes through the general clipper.
+        point; when every polyline crosses it between the same two window points (nearly
+        always), the polygons are one gather of the projected points. Otherwise every
+        polygon goes through the general clipper.
         """
         v = self.view
         n, k = fwd.shape
+        valid = fwd >= v.f_near
+        col = valid[:, 0]
+        first = int(col.argmax())
+        if col[first] and col[first:].all() and (valid == col[:, None]).all():
+            return self._crossing_once(sc, fwd, left, first)
         roles = sc.roles
         polys: dict[str, list[np.ndarray]] = {"road": [], "line": [], "thin": [], "kerb": []}
-        valid = fwd >= v.f_near
         if n > 1 and not (valid[1:] >= valid[:-1]).all():
             layout = sc.layout(n)
             flat = np.stack([fwd.ravel()[layout.gather], left.ravel()[layout.gather]], axis=1)
@@ -146,6 +154,31 @@ class RoadPainter:
                 polys[role].append(poly)
         return polys
 
+    def _crossing_once(
+        self, sc: Scene, fwd: np.ndarray, left: np.ndarray, first: int
+    ) -> dict[str, list[np.ndarray]]:
+        """The polygons when every polyline's points ``first:`` are in front of the near line
+        and those before it behind: point ``first - 1`` of each is moved onto the line (as
+        the per-polyline path does), the rest projected, and the strips gathered at once."""
+        v = self.view
+        if first > 0:
+            a = first - 1
+            f0, f1 = fwd[a], fwd[first]
+            t = (v.f_near - f0) / (f1 - f0)
+            left[a] = left[a] + t * (left[first] - left[a])
+            fwd[a] = v.f_near
+        begin = max(first - 1, 0)
+        m = len(fwd) - begin
+        polys: dict[str, list[np.ndarray]] = {"road": [], "line": [], "thin": [], "kerb": []}
+        if m < 2:  # every strip would have fewer than three vertices
+            return polys
+        pts = v.project_ground(fwd[begin:].ravel(), left[begin:].ravel())
+        gather, bounds = sc.strip_gather(m)
+        flat = pts[gather]
+        for role, (a, b) in zip(sc.roles, bounds, strict=True):
+            polys[role].append(flat[a:b])
+        return polys
+
     def dashes(
         self, sc: Scene, pose: tuple[float, float, float, float], a: int, b: int
     ) -> np.ndarray | None:
@@ -166,8 +199,6 @@ class RoadPainter:
             fwd = np.where(behind, v.f_near, fwd)
             left = np.where(behind, lcut[..., None], left)
             fwd = np.maximum(fwd, v.f_near)
-        # vertex order: left start, left end, right end, right start
-        pts = v.project_ground(fwd.ravel(), left.ravel()).reshape(-1, 2, 2, 2)
-        return np.ascontiguousarray(
-            np.stack([pts[:, 0, 0], pts[:, 0, 1], pts[:, 1, 1], pts[:, 1, 0]], axis=1)
-        )
+        # (side, end) order to the vertex order: left start, left end, right end, right start
+        pts = v.project_ground(fwd.ravel(), left.ravel()).reshape(-1, 4, 2)
+        return np.take(pts, _DASH_CORNERS, axis=1)

@@ -104,6 +104,7 @@ class Scene:
         self.kerb = _rgb(light.apply(road.kerb_colour)) if road.kerb_colour else None
         self._road_lines(track, view)
         self._layouts: dict[int, PolyLayout] = {}
+        self._gathers: dict[int, tuple[np.ndarray, list[tuple[int, int]]]] = {}
         self._dashes(track)
         self.poles = Poles.place(track, road, light)
         self.buildings = Buildings.place(track, road, light)
@@ -178,6 +179,21 @@ class Scene:
         if len(self._layouts) > 8:
             self._layouts.clear()
         self._layouts[n] = out
+        return out
+
+    def strip_gather(self, m: int) -> tuple[np.ndarray, list[tuple[int, int]]]:
+        """The strips as polygons over ``m`` projected window points (K per point, row by
+        row): one gather index into those points and each strip's (start, end) in it."""
+        cached = self._gathers.get(m)
+        if cached is not None:
+            return cached
+        idx = np.arange(m) * self.n_lines
+        polys = [np.concatenate([idx + a, (idx + b)[::-1]]) for a, b in self.strips]
+        ends = np.cumsum([len(p) for p in polys]).tolist()
+        out = np.concatenate(polys), list(zip([0, *ends[:-1]], ends, strict=True))
+        if len(self._gathers) > 16:
+            self._gathers.clear()
+        self._gathers[m] = out
         return out
 
     def _dashes(self, track: Track) -> None:

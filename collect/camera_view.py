@@ -161,12 +161,23 @@ class ViewGeometry:
         return np.clip(near + (1.0 - near) * far, 0.0, 1.0)
 
     def project_ground(self, fwd: np.ndarray, left: np.ndarray) -> np.ndarray:
-        """Ground points (camera frame, metres) -> int32 fixed-point pixel coordinates."""
-        z = fwd * self.cp + self.cam_h * self.sp
-        inv = self.f / z
+        """Ground points (camera frame, metres, (N,)) -> (N, 2) int32 fixed-point pixel
+        coordinates. (In-place steps and a rounding straight into the int32 result: the
+        same arithmetic as the plain expressions, fewer temporary arrays.)"""
+        z = fwd * self.cp
+        z += self.cam_h * self.sp
+        inv = np.divide(self.f, z, out=z)
         pts = np.empty((len(fwd), 2), np.int32)
-        pts[:, 0] = np.rint((self.cx - 0.5 - left * inv) * ONE)
-        pts[:, 1] = np.rint((self.cy - 0.5 + (self.cam_h * self.cp - fwd * self.sp) * inv) * ONE)
+        u = left * inv
+        np.subtract(self.cx - 0.5, u, out=u)
+        u *= ONE
+        np.rint(u, out=pts[:, 0], casting="unsafe")
+        r = fwd * self.sp
+        np.subtract(self.cam_h * self.cp, r, out=r)
+        r *= inv
+        r += self.cy - 0.5
+        r *= ONE
+        np.rint(r, out=pts[:, 1], casting="unsafe")
         return pts
 
     def project_points(self, fwd: np.ndarray, left: np.ndarray, height: np.ndarray) -> np.ndarray:
