@@ -118,7 +118,7 @@ class RoadPainter:
         valid = fwd >= v.f_near
         col = valid[:, 0]
         first = int(col.argmax())
-        if col[first] and col[first:].all() and (valid == col[:, None]).all():
+        if col[first] and all(col[first:].tolist()) and (valid == col[:, None]).all():
             return self._crossing_once(sc, fwd, left, first)
         roles = sc.roles
         polys: dict[str, list[np.ndarray]] = {"road": [], "line": [], "thin": [], "kerb": []}
@@ -186,12 +186,14 @@ class RoadPainter:
         v = self.view
         fwd, left = to_camera(sc.dash_ends[a:b], *pose)  # (m, 2 sides, 2 ends)
         ahead = fwd >= v.f_near
-        keep = ahead.any(axis=(1, 2))
-        if not keep.any():
+        keep = np.logical_or.reduce(ahead.reshape(len(ahead), 4), axis=1)
+        kept = keep.tolist()  # a handful: Python's any/all cost less than numpy's here
+        if not any(kept):
             return None
-        fwd, left, ahead = fwd[keep], left[keep], ahead[keep]
+        if not all(kept):
+            fwd, left, ahead = fwd[keep], left[keep], ahead[keep]
         part = ahead[..., 0] != ahead[..., 1]  # (m, 2) side crossing the near line
-        if part.any():
+        if any(part.ravel().tolist()):
             f0, f1 = fwd[..., 0], fwd[..., 1]
             t = np.where(part, (v.f_near - f0) / np.where(part, f1 - f0, 1.0), 0.0)
             behind = ~ahead & part[..., None]

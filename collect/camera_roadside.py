@@ -306,9 +306,9 @@ class Buildings:
             return
         dx, dy = self._qx[a:b] - x, self._qy[a:b] - y  # (m, 4) corners from the car
         fwd, left = dx * c + dy * s, dy * c - dx * s
-        dist = np.hypot(fwd, left).mean(axis=1)
+        dist = np.add.reduce(np.hypot(fwd, left), axis=1) / 4.0  # mean corner distance
         facing = self._nx[a:b] * dx + self._ny[a:b] * dy < 0  # (m, 4) walls seen from outside
-        facing &= ((fwd.max(axis=1) > 0.5) & (dist < 1.3 * v.view))[:, None]
+        facing &= ((np.maximum.reduce(fwd, axis=1) > 0.5) & (dist < 1.3 * v.view))[:, None]
         w = np.flatnonzero(facing)  # local corner index = the wall it starts
         if len(w) == 0:
             return
@@ -321,14 +321,14 @@ class Buildings:
         ahead0, ahead1 = fq[:, 0] >= f_cut, fq[:, 1] >= f_cut
         seen = ahead0 | ahead1  # either end of the wall ahead of the cut
         part = ahead0 != ahead1
-        if part.any():  # cut the wall's footprint where its top passes behind the camera
+        if any(part.tolist()):  # cut the wall's footprint where its top passes behind the camera
             f0, f1, l0, l1 = fq[:, 0], fq[:, 1], lq[:, 0], lq[:, 1]
             t = np.where(part, (f_cut - f0) / np.where(part, f1 - f0, 1.0), 0)
             l_hit = l0 + t * (l1 - l0)
             for col, behind in ((0, ~ahead0 & part), (1, ~ahead1 & part)):
                 fq[behind, col] = fq[behind, 3 - col] = f_cut[behind]
                 lq[behind, col] = lq[behind, 3 - col] = l_hit[behind]
-        if not seen.all():
+        if not all(seen.tolist()):
             w, g, fq, lq = w[seen], g[seen], fq[seen], lq[seen]
         z = fq * v.cp + walls.z_rel[g]
         inv = v.f / z
