@@ -9,6 +9,7 @@ and the asphalt buffer it draws with.
 
 from __future__ import annotations
 
+import bisect
 import math
 
 import cv2
@@ -45,8 +46,8 @@ class RoadPainter:
         behind = (margin + reach * max(-math.cos(err), 0.0)) / track.spacing
         n = len(track.points)
         offs = sc.window_offsets
-        lo = int(np.searchsorted(offs, max(-behind, -idx), side="left"))
-        hi = int(np.searchsorted(offs, min(ahead, n - 1 - idx), side="right"))
+        lo = bisect.bisect_left(sc.window_offset_list, max(-behind, -idx))
+        hi = bisect.bisect_right(sc.window_offset_list, min(ahead, n - 1 - idx))
         sel = idx + offs[lo:hi]
         if len(sel) < 2:
             sel = np.array([max(0, idx - 1), min(n - 1, max(idx, 1))])

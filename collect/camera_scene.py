@@ -162,6 +162,7 @@ class Scene:
         self.lines = _offset_lines(track, offs)  # (N, K, 2)
         self.n_lines = len(offs)
         self.window_offsets = _window_offsets(track.spacing, 1.25 * view.view + 6.0 + track.width)
+        self.window_offset_list = self.window_offsets.tolist()  # for bisect (cheaper per frame)
         self.strips = [(0, 1), (2, 3), (4, 5), (6, 6), (7, 7)]
         self.roles = ["road", "line", "line", "thin", "thin"]
         if self.kerb is not None:

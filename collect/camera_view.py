@@ -25,7 +25,7 @@ ONE = 1 << SHIFT
 
 ROAD_COLUMNS = th.MIP_LEVELS * th.TEXTURE_SIZE
 """Column of a texture atlas where the road surface's levels start (after the ground's)."""
-_WRAP = (th.TEXTURE_SIZE - 1, th.TEXTURE_SIZE - 1, 0, 0)  # texel index modulo the tile
+_INV_TILE = np.float32(1.0 / th.TEXTURE_SIZE)  # a power of two: exact scaling
 
 
 def texture_atlas(ground: list[np.ndarray], road: list[np.ndarray]) -> np.ndarray:
@@ -118,12 +118,13 @@ class ViewGeometry:
         n_ground = h - self.r_ground
         self.map_x = np.empty((n_ground, w), np.float32)
         self.map_y = np.empty((n_ground, w), np.float32)
-        self.map_xy = np.empty((n_ground, w, 2), np.int16)
-        """Per frame: the atlas texel (column, row) of every ground pixel."""
-        self.level_xy = np.zeros((n_ground, w, 2), np.int16)
+        self.atlas_x = np.empty((n_ground, w), np.float32)
+        self.atlas_y = np.empty((n_ground, w), np.float32)
+        self._tiles = np.empty((n_ground, w), np.float32)
+        self.level_x = np.zeros((n_ground, 1), np.float32)
         """Atlas column where each ground row's detail level starts."""
         for band in self.bands:
-            self.level_xy[band.r0 : band.r1, :, 0] = band.level * th.TEXTURE_SIZE
+            self.level_x[band.r0 : band.r1] = band.level * th.TEXTURE_SIZE
 
     def _sky_rows(self, u: np.ndarray, down: np.ndarray, fwd_dir: np.ndarray) -> None:
         """Sky rows: azimuth/elevation of each pixel, as panorama pixel coordinates."""
@@ -226,18 +227,23 @@ class ViewGeometry:
         the (ground rows) mask ``road`` is set.
 
         The same texels as :meth:`sample_ground` of each texture, one remap per detail band
-        with BORDER_WRAP: a coordinate is rounded as remap rounds it (convertMaps), wrapped
-        into the tile (a power of two, so a bitwise and) and moved to its level's (and
-        texture's) columns, so every lookup lands inside the atlas.
+        with BORDER_WRAP: each coordinate is rounded as remap rounds it (half to even), wrapped
+        into the tile (``r - S * floor(r / S)``, exact in float32 for these integers) and moved
+        to its level's (and texture's) columns, so every lookup lands inside the atlas and
+        remap takes its fast in-range path.
         """
-        xy = self.map_xy
-        cv2.convertMaps(self.map_x, self.map_y, cv2.CV_16SC2, dstmap1=xy, nninterpolation=True)
-        cv2.bitwise_and(xy, _WRAP, dst=xy)
-        cv2.add(xy, self.level_xy, dst=xy)
+        for src, dst_map, level in ((self.map_x, self.atlas_x, self.level_x),
+                                    (self.map_y, self.atlas_y, None)):  # fmt: skip
+            np.rint(src, out=dst_map)
+            tiles = np.multiply(dst_map, _INV_TILE, out=self._tiles)
+            np.floor(tiles, out=tiles)
+            tiles *= th.TEXTURE_SIZE
+            dst_map -= tiles
+            if level is not None:
+                dst_map += level
         if road is not None:
-            cv2.add(xy, (ROAD_COLUMNS, 0, 0, 0), dst=xy, mask=road)
-        # The stub wants a map2 array; cv2 takes None for a CV_16SC2 map1 alone.
-        cv2.remap(atlas, xy, None, cv2.INTER_NEAREST, dst=dst)  # type: ignore[call-overload]  # cv2 stubs
+            cv2.add(self.atlas_x, ROAD_COLUMNS, dst=self.atlas_x, mask=road)
+        cv2.remap(atlas, self.atlas_x, self.atlas_y, cv2.INTER_NEAREST, dst=dst)
 
     def sample_ground(self, levels: list[np.ndarray], dst: np.ndarray, first_row: int = 0) -> None:
         """Sample a texture (one remap per detail band) through the ground maps into ``dst``
