@@ -9,6 +9,7 @@ and the asphalt buffer it draws with.
 
 from __future__ import annotations
 
+import bisect
 import math
 
 import cv2
@@ -17,6 +18,8 @@ import numpy as np
 from rgdagger.collect.camera_clip import clip
 from rgdagger.collect.camera_scene import Scene
 from rgdagger.collect.camera_view import SHIFT, ViewGeometry, to_camera
+
+_DASH_CORNERS = np.array([0, 1, 3, 2])
 
 
 def _wrap(angle: float) -> float:
@@ -43,8 +46,8 @@ class RoadPainter:
         behind = (margin + reach * max(-math.cos(err), 0.0)) / track.spacing
         n = len(track.points)
         offs = sc.window_offsets
-        lo = int(np.searchsorted(offs, max(-behind, -idx), side="left"))
-        hi = int(np.searchsorted(offs, min(ahead, n - 1 - idx), side="right"))
+        lo = bisect.bisect_left(sc.window_offset_list, max(-behind, -idx))
+        hi = bisect.bisect_right(sc.window_offset_list, min(ahead, n - 1 - idx))
         sel = idx + offs[lo:hi]
         if len(sel) < 2:
             sel = np.array([max(0, idx - 1), min(n - 1, max(idx, 1))])
@@ -58,21 +61,37 @@ class RoadPainter:
         out: np.ndarray,
         ground: np.ndarray,
     ) -> None:
-        """The road of window ``sel`` seen from ``pose`` (x, y, cos yaw, sin yaw) into
-        ``out`` (``ground`` its ground rows): kerbs, asphalt, edge lines, centre dashes."""
+        """The ground and the road of window ``sel`` seen from ``pose`` (x, y, cos yaw,
+        sin yaw) into ``out`` (``ground`` its ground rows, the view's ground maps already set
+        for the pose): ground texture, kerbs, asphalt, edge lines, centre dashes."""
         v = self.view
         fwd, left = to_camera(sc.lines[sel], *pose)
         polys = self.polygons(sc, fwd, left)
-        if polys["kerb"]:
-            assert sc.kerb is not None  # kerb polygons are only made when the road has kerbs
-            cv2.fillPoly(out, polys["kerb"], sc.kerb, cv2.LINE_AA, SHIFT)
         mask = self.mask
         mask.fill(0)
         if polys["road"]:
             cv2.fillPoly(mask, polys["road"], 255, cv2.LINE_8, SHIFT)
-            top = min(int(p[:, 1].min()) for p in polys["road"]) >> SHIFT
-            v.sample_ground(sc.asphalt, self._asphalt, max(0, top - v.r_ground))
-            cv2.copyTo(self._asphalt, mask[v.r_ground :], ground)
+        if sc.atlas is not None:
+            # Ground and asphalt in one lookup; the kerbs are drawn under the asphalt, so
+            # the road pixels are kept aside while the kerb strip (kerb to kerb) is filled.
+            road = mask[v.r_ground :] if polys["road"] else None
+            v.sample_atlas(sc.atlas, road, ground)
+            if polys["kerb"]:
+                assert sc.kerb is not None  # kerb polygons are only made when the road has kerbs
+                if road is not None:
+                    np.copyto(self._asphalt, ground)
+                cv2.fillPoly(out, polys["kerb"], sc.kerb, cv2.LINE_AA, SHIFT)
+                if road is not None:
+                    cv2.copyTo(self._asphalt, road, ground)
+        else:
+            v.sample_ground(sc.terrain, ground)
+            if polys["kerb"]:
+                assert sc.kerb is not None  # kerb polygons are only made when the road has kerbs
+                cv2.fillPoly(out, polys["kerb"], sc.kerb, cv2.LINE_AA, SHIFT)
+            if polys["road"]:
+                top = min(int(p[:, 1].min()) for p in polys["road"]) >> SHIFT
+                v.sample_ground(sc.asphalt, self._asphalt, max(0, top - v.r_ground))
+                cv2.copyTo(self._asphalt, mask[v.r_ground :], ground)
         if polys["line"]:
             cv2.fillPoly(out, polys["line"], sc.marking, cv2.LINE_AA, SHIFT)
             cv2.polylines(out, polys["thin"], True, sc.marking, 1, cv2.LINE_AA, SHIFT)
@@ -87,17 +106,23 @@ class RoadPainter:
 
     def polygons(self, sc: Scene, fwd: np.ndarray, left: np.ndarray) -> dict[str, list[np.ndarray]]:
         """Projected, near-clipped road/marking/kerb polygons by role from the window's
-        offset polylines (n, K) in camera coordinates.
+        offset polylines (n, K) in camera coordinates (``fwd`` and ``left`` may be changed).
 
-        Fast path: along each polyline the points go from behind the near line to in front
+        Fast paths: along each polyline the points go from behind the near line to in front
         of it at most once (the usual case), so each polyline is clipped by one interpolated
-        point. Otherwise every polygon goes through the general clipper.
+        point; when every polyline crosses it between the same two window points (nearly
+        always), the polygons are one gather of the projected points. Otherwise every
+        polygon goes through the general clipper.
         """
         v = self.view
         n, k = fwd.shape
+        valid = fwd >= v.f_near
+        col = valid[:, 0]
+        first = int(col.argmax())
+        if col[first] and all(col[first:].tolist()) and (valid == col[:, None]).all():
+            return self._crossing_once(sc, fwd, left, first)
         roles = sc.roles
         polys: dict[str, list[np.ndarray]] = {"road": [], "line": [], "thin": [], "kerb": []}
-        valid = fwd >= v.f_near
         if n > 1 and not (valid[1:] >= valid[:-1]).all():
             layout = sc.layout(n)
             flat = np.stack([fwd.ravel()[layout.gather], left.ravel()[layout.gather]], axis=1)
@@ -130,6 +155,31 @@ class RoadPainter:
                 polys[role].append(poly)
         return polys
 
+    def _crossing_once(
+        self, sc: Scene, fwd: np.ndarray, left: np.ndarray, first: int
+    ) -> dict[str, list[np.ndarray]]:
+        """The polygons when every polyline's points ``first:`` are in front of the near line
+        and those before it behind: point ``first - 1`` of each is moved onto the line (as
+        the per-polyline path does), the rest projected, and the strips gathered at once."""
+        v = self.view
+        if first > 0:
+            a = first - 1
+            f0, f1 = fwd[a], fwd[first]
+            t = (v.f_near - f0) / (f1 - f0)
+            left[a] = left[a] + t * (left[first] - left[a])
+            fwd[a] = v.f_near
+        begin = max(first - 1, 0)
+        m = len(fwd) - begin
+        polys: dict[str, list[np.ndarray]] = {"road": [], "line": [], "thin": [], "kerb": []}
+        if m < 2:  # every strip would have fewer than three vertices
+            return polys
+        pts = v.project_ground(fwd[begin:].ravel(), left[begin:].ravel())
+        gather, bounds = sc.strip_gather(m)
+        flat = pts[gather]
+        for role, (a, b) in zip(sc.roles, bounds, strict=True):
+            polys[role].append(flat[a:b])
+        return polys
+
     def dashes(
         self, sc: Scene, pose: tuple[float, float, float, float], a: int, b: int
     ) -> np.ndarray | None:
@@ -137,12 +187,14 @@ class RoadPainter:
         v = self.view
         fwd, left = to_camera(sc.dash_ends[a:b], *pose)  # (m, 2 sides, 2 ends)
         ahead = fwd >= v.f_near
-        keep = ahead.any(axis=(1, 2))
-        if not keep.any():
+        keep = np.logical_or.reduce(ahead.reshape(len(ahead), 4), axis=1)
+        kept = keep.tolist()  # a handful: Python's any/all cost less than numpy's here
+        if not any(kept):
             return None
-        fwd, left, ahead = fwd[keep], left[keep], ahead[keep]
+        if not all(kept):
+            fwd, left, ahead = fwd[keep], left[keep], ahead[keep]
         part = ahead[..., 0] != ahead[..., 1]  # (m, 2) side crossing the near line
-        if part.any():
+        if any(part.ravel().tolist()):
             f0, f1 = fwd[..., 0], fwd[..., 1]
             t = np.where(part, (v.f_near - f0) / np.where(part, f1 - f0, 1.0), 0.0)
             behind = ~ahead & part[..., None]
@@ -150,8 +202,6 @@ class RoadPainter:
             fwd = np.where(behind, v.f_near, fwd)
             left = np.where(behind, lcut[..., None], left)
             fwd = np.maximum(fwd, v.f_near)
-        # vertex order: left start, left end, right end, right start
-        pts = v.project_ground(fwd.ravel(), left.ravel()).reshape(-1, 2, 2, 2)
-        return np.ascontiguousarray(
-            np.stack([pts[:, 0, 0], pts[:, 0, 1], pts[:, 1, 1], pts[:, 1, 0]], axis=1)
-        )
+        # (side, end) order to the vertex order: left start, left end, right end, right start
+        pts = v.project_ground(fwd.ravel(), left.ravel()).reshape(-1, 4, 2)
+        return np.take(pts, _DASH_CORNERS, axis=1)

@@ -16,7 +16,7 @@ import numpy as np
 from rgdagger.collect import themes as th
 from rgdagger.collect.camera_clip import PolyLayout, poly_layout
 from rgdagger.collect.camera_roadside import KERB_W, Buildings, Poles
-from rgdagger.collect.camera_view import ViewGeometry
+from rgdagger.collect.camera_view import ViewGeometry, texture_atlas
 from rgdagger.config.collect import CameraConfig
 from rgdagger.datasets.track import Track
 
@@ -104,6 +104,7 @@ class Scene:
         self.kerb = _rgb(light.apply(road.kerb_colour)) if road.kerb_colour else None
         self._road_lines(track, view)
         self._layouts: dict[int, PolyLayout] = {}
+        self._gathers: dict[int, tuple[np.ndarray, list[tuple[int, int]]]] = {}
         self._dashes(track)
         self.poles = Poles.place(track, road, light)
         self.buildings = Buildings.place(track, road, light)
@@ -117,6 +118,14 @@ class Scene:
         self.asphalt = [
             th.light_texture(a, sh, light) for a, sh in zip(tex.asphalt, tex.shadow, strict=True)
         ]
+        self.atlas: np.ndarray | None = None
+        """Nearest-neighbour cameras: every level of both textures in one image (the levels
+        above are then views into it), sampled in one lookup per frame."""
+        if view.nearest:
+            self.atlas = texture_atlas(self.terrain, self.asphalt)
+            size, n = th.TEXTURE_SIZE, th.MIP_LEVELS
+            tiles = [self.atlas[:, i * size : (i + 1) * size] for i in range(2 * n)]
+            self.terrain, self.asphalt = tiles[:n], tiles[n:]
         self.tile_m = th.TEXTURE_SIZE * th.TEXEL_M
         self.haze = light.apply(theme.sky_horizon) * 0.85 + 0.15 * 255 * light.brightness
         self.haze = np.clip(self.haze, 0, 255)
@@ -153,6 +162,7 @@ class Scene:
         self.lines = _offset_lines(track, offs)  # (N, K, 2)
         self.n_lines = len(offs)
         self.window_offsets = _window_offsets(track.spacing, 1.25 * view.view + 6.0 + track.width)
+        self.window_offset_list = self.window_offsets.tolist()  # for bisect (cheaper per frame)
         self.strips = [(0, 1), (2, 3), (4, 5), (6, 6), (7, 7)]
         self.roles = ["road", "line", "line", "thin", "thin"]
         if self.kerb is not None:
@@ -170,6 +180,21 @@ class Scene:
         if len(self._layouts) > 8:
             self._layouts.clear()
         self._layouts[n] = out
+        return out
+
+    def strip_gather(self, m: int) -> tuple[np.ndarray, list[tuple[int, int]]]:
+        """The strips as polygons over ``m`` projected window points (K per point, row by
+        row): one gather index into those points and each strip's (start, end) in it."""
+        cached = self._gathers.get(m)
+        if cached is not None:
+            return cached
+        idx = np.arange(m) * self.n_lines
+        polys = [np.concatenate([idx + a, (idx + b)[::-1]]) for a, b in self.strips]
+        ends = np.cumsum([len(p) for p in polys]).tolist()
+        out = np.concatenate(polys), list(zip([0, *ends[:-1]], ends, strict=True))
+        if len(self._gathers) > 16:
+            self._gathers.clear()
+        self._gathers[m] = out
         return out
 
     def _dashes(self, track: Track) -> None:

@@ -23,6 +23,17 @@ SHIFT = 4
 """Fixed-point fraction bits of the polygon vertices handed to OpenCV."""
 ONE = 1 << SHIFT
 
+ROAD_COLUMNS = th.MIP_LEVELS * th.TEXTURE_SIZE
+"""Column of a texture atlas where the road surface's levels start (after the ground's)."""
+_INV_TILE = np.float32(1.0 / th.TEXTURE_SIZE)  # a power of two: exact scaling
+
+
+def texture_atlas(ground: list[np.ndarray], road: list[np.ndarray]) -> np.ndarray:
+    """(S, 2 * MIP_LEVELS * S, 3) uint8: every detail level of the ground texture side by
+    side, then every level of the road surface, so one nearest-neighbour lookup samples any
+    ground pixel from its level of either texture (see :meth:`ViewGeometry.sample_atlas`)."""
+    return np.ascontiguousarray(np.concatenate([*ground, *road], axis=1))
+
 
 def to_camera(
     xy: np.ndarray, x: float, y: float, c: float, s: float
@@ -86,6 +97,8 @@ class ViewGeometry:
             "nearest": cv2.INTER_NEAREST,
             "linear": cv2.INTER_LINEAR,
         }[cfg.texture_filter]
+        self.nearest = self.interp == cv2.INTER_NEAREST
+        """Textures are sampled nearest-neighbour: one atlas lookup per frame (sample_atlas)."""
 
     def _ground_rows(self, u: np.ndarray, down: np.ndarray, fwd_dir: np.ndarray) -> None:
         """Ground rows: distances along the ground plane, in texels, and their detail bands."""
@@ -105,6 +118,13 @@ class ViewGeometry:
         n_ground = h - self.r_ground
         self.map_x = np.empty((n_ground, w), np.float32)
         self.map_y = np.empty((n_ground, w), np.float32)
+        self.atlas_x = np.empty((n_ground, w), np.float32)
+        self.atlas_y = np.empty((n_ground, w), np.float32)
+        self._tiles = np.empty((n_ground, w), np.float32)
+        self.level_x = np.zeros((n_ground, 1), np.float32)
+        """Atlas column where each ground row's detail level starts."""
+        for band in self.bands:
+            self.level_x[band.r0 : band.r1] = band.level * th.TEXTURE_SIZE
 
     def _sky_rows(self, u: np.ndarray, down: np.ndarray, fwd_dir: np.ndarray) -> None:
         """Sky rows: azimuth/elevation of each pixel, as panorama pixel coordinates."""
@@ -142,12 +162,23 @@ class ViewGeometry:
         return np.clip(near + (1.0 - near) * far, 0.0, 1.0)
 
     def project_ground(self, fwd: np.ndarray, left: np.ndarray) -> np.ndarray:
-        """Ground points (camera frame, metres) -> int32 fixed-point pixel coordinates."""
-        z = fwd * self.cp + self.cam_h * self.sp
-        inv = self.f / z
+        """Ground points (camera frame, metres, (N,)) -> (N, 2) int32 fixed-point pixel
+        coordinates. (In-place steps and a rounding straight into the int32 result: the
+        same arithmetic as the plain expressions, fewer temporary arrays.)"""
+        z = fwd * self.cp
+        z += self.cam_h * self.sp
+        inv = np.divide(self.f, z, out=z)
         pts = np.empty((len(fwd), 2), np.int32)
-        pts[:, 0] = np.rint((self.cx - 0.5 - left * inv) * ONE)
-        pts[:, 1] = np.rint((self.cy - 0.5 + (self.cam_h * self.cp - fwd * self.sp) * inv) * ONE)
+        u = left * inv
+        np.subtract(self.cx - 0.5, u, out=u)
+        u *= ONE
+        np.rint(u, out=pts[:, 0], casting="unsafe")
+        r = fwd * self.sp
+        np.subtract(self.cam_h * self.cp, r, out=r)
+        r *= inv
+        r += self.cy - 0.5
+        r *= ONE
+        np.rint(r, out=pts[:, 1], casting="unsafe")
         return pts
 
     def project_points(self, fwd: np.ndarray, left: np.ndarray, height: np.ndarray) -> np.ndarray:
@@ -189,6 +220,30 @@ class ViewGeometry:
         self.map_x += self.ground_fwd * c + ox
         np.multiply(self.ground_left, c, out=self.map_y)
         self.map_y += self.ground_fwd * s + oy
+
+    def sample_atlas(self, atlas: np.ndarray, road: np.ndarray | None, dst: np.ndarray) -> None:
+        """Every ground pixel of ``dst`` in one lookup of a :func:`texture_atlas` through the
+        ground maps (nearest-neighbour only): the ground texture, or the road surface where
+        the (ground rows) mask ``road`` is set.
+
+        The same texels as :meth:`sample_ground` of each texture, one remap per detail band
+        with BORDER_WRAP: each coordinate is rounded as remap rounds it (half to even), wrapped
+        into the tile (``r - S * floor(r / S)``, exact in float32 for these integers) and moved
+        to its level's (and texture's) columns, so every lookup lands inside the atlas and
+        remap takes its fast in-range path.
+        """
+        for src, dst_map, level in ((self.map_x, self.atlas_x, self.level_x),
+                                    (self.map_y, self.atlas_y, None)):  # fmt: skip
+            np.rint(src, out=dst_map)
+            tiles = np.multiply(dst_map, _INV_TILE, out=self._tiles)
+            np.floor(tiles, out=tiles)
+            tiles *= th.TEXTURE_SIZE
+            dst_map -= tiles
+            if level is not None:
+                dst_map += level
+        if road is not None:
+            cv2.add(self.atlas_x, ROAD_COLUMNS, dst=self.atlas_x, mask=road)
+        cv2.remap(atlas, self.atlas_x, self.atlas_y, cv2.INTER_NEAREST, dst=dst)
 
     def sample_ground(self, levels: list[np.ndarray], dst: np.ndarray, first_row: int = 0) -> None:
         """Sample a texture (one remap per detail band) through the ground maps into ``dst``
