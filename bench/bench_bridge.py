@@ -18,12 +18,15 @@ medians.
 
 from __future__ import annotations
 
+import contextlib
 import statistics
 import sys
 import tempfile
 import threading
 import time
+from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -63,20 +66,27 @@ def in_process(cfg: Config) -> tuple[int, float]:
     return steps, time.perf_counter() - t0
 
 
-def over_bridge(cfg: Config, frame_format: str) -> tuple[int, float]:
-    """(steps, seconds) of the same drive through the socket (handshake included)."""
-    tracks = iteration_tracks(cfg, 1)
+@contextlib.contextmanager
+def _bridged(cfg: Config, frame_format: str) -> Iterator[tuple[Any, Any, float]]:
+    """A reference client on a thread, connected: (connection, its bc rule, start time);
+    the connection says bye and the client is joined on leaving."""
     client = ReferenceSimulator(cfg, frame_format=frame_format)
     with BridgeServer() as server:
         t0 = time.perf_counter()
         thread = threading.Thread(target=client.run, args=server.address, daemon=True)
         thread.start()
         conn = server.accept(30)
-        rule = conn.wrap_rule(make_rule("bc", cfg.rules))
-        steps = _drive(cfg, conn.worlds(cfg, tracks), rule, make_expert(cfg.expert, cfg.sim))
+        yield conn, conn.wrap_rule(make_rule("bc", cfg.rules)), t0
         conn.bye()
         thread.join(30)
-        return steps, time.perf_counter() - t0
+
+
+def over_bridge(cfg: Config, frame_format: str) -> tuple[int, float]:
+    """(steps, seconds) of the same drive through the socket (handshake included)."""
+    tracks = iteration_tracks(cfg, 1)
+    with _bridged(cfg, frame_format) as (conn, rule, t0):
+        steps = _drive(cfg, conn.worlds(cfg, tracks), rule, make_expert(cfg.expert, cfg.sim))
+    return steps, time.perf_counter() - t0
 
 
 class _ReEncoded:
@@ -140,15 +150,9 @@ def logged_bridge(cfg: Config, mode: str, folder: Path) -> tuple[int, float, flo
     (``no log``: the loop still decodes every frame, as it renders whether or not anyone
     looks)."""
     tracks = iteration_tracks(cfg, 1)
-    client = ReferenceSimulator(cfg, frame_format="jpeg")
     infos = tuple(TrackInfo.of(t) for t, _ in tracks)
     meta = RunMetadata("bc", 1, cfg.seed, cfg.sim.dt, tracks=infos)
-    with BridgeServer() as server:
-        t0 = time.perf_counter()
-        thread = threading.Thread(target=client.run, args=server.address, daemon=True)
-        thread.start()
-        conn = server.accept(30)
-        rule = conn.wrap_rule(make_rule("bc", cfg.rules))
+    with _bridged(cfg, "jpeg") as (conn, rule, t0):
         timer = [0.0]
         wrap = _ReEncoded if mode == "decode+re-encode" else _PassedThrough
         worlds = (wrap(w, timer) for w in conn.worlds(cfg, tracks))
@@ -156,10 +160,8 @@ def logged_bridge(cfg: Config, mode: str, folder: Path) -> tuple[int, float, flo
         steps = _drive(cfg, worlds, rule, make_expert(cfg.expert, cfg.sim), writer)
         if writer is not None:
             writer.close()
-        conn.bye()
-        thread.join(30)
-        in_log = 0.0 if writer is None else writer.seconds
-        return steps, time.perf_counter() - t0, in_log, in_log + timer[0]
+    in_log = 0.0 if writer is None else writer.seconds
+    return steps, time.perf_counter() - t0, in_log, in_log + timer[0]
 
 
 def _logged_rows(cfg: Config, repeats: int, size: str) -> list[dict]:

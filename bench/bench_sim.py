@@ -57,6 +57,20 @@ def main(quick: bool = False) -> list[dict]:
     return rows
 
 
+def expert_actions(sim: Simulator, track: Track, sim_cfg: SimConfig, n_steps: int) -> list:
+    """The AI expert's actions over ``n_steps`` of ``track``, recorded once to be replayed
+    (so a timing measures the step, not the expert's choice)."""
+    expert = make_expert(ExpertConfig(), sim_cfg)
+    sim.reset()
+    expert.reset(track, np.random.default_rng(0))
+    actions = []
+    for _ in range(n_steps):
+        a = expert.act(sim.expert_view(), True)
+        actions.append(a)
+        sim.step(a)
+    return actions
+
+
 def _step_row(metric: str, step_s: float) -> dict:
     return row("sim", metric, 1.0 / step_s, "steps/s", step_s / STEP_BUDGET_S, STEP_BUDGET)
 
@@ -66,14 +80,7 @@ def _step_rows(
 ) -> tuple[list[dict], float]:
     """A step alone (the AI expert's actions, recorded once, replayed), then a step with the
     AI expert and with the simulated human choosing each action; and the lone step's time."""
-    expert = make_expert(ExpertConfig(), sim_cfg)
-    sim.reset()
-    expert.reset(track, np.random.default_rng(0))
-    actions = []
-    for _ in range(n_steps):
-        a = expert.act(sim.expert_view(), True)
-        actions.append(a)
-        sim.step(a)
+    actions = expert_actions(sim, track, sim_cfg, n_steps)
 
     def steps() -> None:
         sim.reset()
@@ -92,7 +99,7 @@ def _step_rows(
     step_s = median_time(steps, repeats) / n_steps
     rows = [
         _step_row("sim step (physics + geometry + signals)", step_s),
-        _step_row("sim step + AI expert act", driven_step_s(expert)),
+        _step_row("sim step + AI expert act", driven_step_s(make_expert(ExpertConfig(), sim_cfg))),
     ]
     human = make_expert(ExpertConfig(kind="human"), sim_cfg)
     rows.append(_step_row("sim step + simulated human act", driven_step_s(human)))
@@ -128,14 +135,7 @@ def step_render_rate(
     differs), driven by the AI expert's actions recorded once and replayed."""
     track = make_track("test", 0, 900, sim_cfg, TracksConfig(themes=(theme,)), 0)
     sim = Simulator(track, sim_cfg, signals)
-    expert = make_expert(ExpertConfig(), sim_cfg)
-    sim.reset()
-    expert.reset(track, np.random.default_rng(0))
-    actions = []
-    for _ in range(n_steps):
-        a = expert.act(sim.expert_view(), True)
-        actions.append(a)
-        sim.step(a)
+    actions = expert_actions(sim, track, sim_cfg, n_steps)
     cam = Camera(CameraConfig())
     frame = np.empty((cam.cfg.height, cam.cfg.width, 3), np.uint8)
 

@@ -190,7 +190,13 @@ class ChunkFrames:
                 raise FrameChunkDamaged(
                     self.path, ref.number, ref.offset, str(exc), self.chunk_steps(ref.number)
                 ) from None
-        data = np.frombuffer(self.buf, dtype=np.uint8)
+        return self._decode_spans(np.frombuffer(self.buf, dtype=np.uint8), spans, wanted, out)
+
+    def _decode_spans(
+        self, data: Any, spans: dict[int, tuple[int, int]], wanted: dict[int, int], out: FramesFile
+    ) -> list[int]:
+        """Decode each step's JPEG ``data[a:b]`` (``spans``: step -> byte span) into its row
+        ``wanted[step]`` of ``out``, written in batches; the rows filled."""
         filled: list[int] = []
         batch_rows: list[int] = []
         batch: list[np.ndarray] = []
@@ -228,31 +234,16 @@ class ChunkFrames:
             & np.isin(recs.sequence, keys)
         )
         image, data_field, _ = decode_images(joined, recs.start[rows], recs.end[rows])
-        filled: list[int] = []
-        if data_field is not None:
-            view = memoryview(joined)
-            ok = image.ok & data_field.present
-            spans = {  # a step logged with two frames: the last one, as LogReader does
-                seq: (a, b)
-                for seq, a, b in zip(recs.sequence[rows][ok].tolist(),
-                                     data_field.value[ok].tolist(), data_field.end[ok].tolist(),
-                                     strict=True)
-            }  # fmt: skip
-            batch_rows: list[int] = []
-            batch: list[np.ndarray] = []
-            for seq, (a, b) in spans.items():
-                img = _decode_frame(view[a:b])
-                if img is None:
-                    raise DataError(f"{self.path}: step {seq}: the frame does not decode")
-                batch_rows.append(wanted[seq])
-                batch.append(_network_frame(img))
-                if len(batch) == _WRITE_BATCH:
-                    out.write_frames(batch_rows, batch)
-                    filled += batch_rows
-                    batch_rows, batch = [], []
-            out.write_frames(batch_rows, batch)
-            filled += batch_rows
-        return filled
+        if data_field is None:
+            return []
+        ok = image.ok & data_field.present
+        spans = {  # a step logged with two frames: the last one, as LogReader does
+            seq: (a, b)
+            for seq, a, b in zip(recs.sequence[rows][ok].tolist(),
+                                 data_field.value[ok].tolist(), data_field.end[ok].tolist(),
+                                 strict=True)
+        }  # fmt: skip
+        return self._decode_spans(memoryview(joined), spans, wanted, out)
 
     def close(self) -> None:
         with contextlib.suppress(BufferError):  # a view still held: unmapped when it goes

@@ -152,9 +152,10 @@ def test_rrd_under_a_file_and_config_a_folder(log, tmp_path, capsys):
 
     assert evaluate_main(["replay", str(log), "--rrd", str(log / "r.rrd"), "--quiet"]) == 2
     assert f"error: {log}: a file is in the way" in capsys.readouterr().err
-    assert evaluate_main(["report", str(log), "--out", str(tmp_path / "o"),
-                          "--config", str(tmp_path)]) == 2  # fmt: skip
-    assert f"error: {tmp_path}: is a folder, expected a file" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as exit_:  # argparse's own refusal of the argument
+        evaluate_main(["report", str(log), "--out", str(tmp_path / "o"), "--config", str(tmp_path)])
+    assert exit_.value.code == 2
+    assert f"{tmp_path}: is a folder, expected FILE.toml" in capsys.readouterr().err
     with pytest.raises(OutputError, match="a file is in the way"), atomic_folder(log / "x"):
         pass
 

@@ -452,6 +452,7 @@ def test_cli_serve_binds_localhost_and_spawn_streams(tmp_path: Path, monkeypatch
     server = viewer.start_server(grpc_port=_free_port(), web_port=_free_port())
     spawned = []
     monkeypatch.setattr(replay, "spawn_viewer", spawned.append)
+    monkeypatch.setenv("DISPLAY", ":0")  # the spawn is faked: the no-display refusal stays out
     try:
         out = tmp_path / "both.rrd"
         args = ["replay", str(log), "--spawn", "--viewer-port", str(server.grpc_port)]
