@@ -52,7 +52,9 @@ def _case(root: Path, name: str, steps: int, shape: tuple[int, int], repeats: in
     index_logs([log], cache_dir=cache)  # warm the cache for the build runs
     runs = iter(range(10**6))
 
-    def build(cfg: BuildConfig | None = None) -> float:
+    two = BuildConfig(threads=2)  # the rows say 2 threads (the thread rule would give 1 here)
+
+    def build(cfg: BuildConfig = two) -> float:
         """Seconds of one full build into a fresh directory (no old set to replace)."""
         out = root / f"ds-{name}-{next(runs)}"
         t = time.perf_counter()
@@ -68,7 +70,7 @@ def _case(root: Path, name: str, steps: int, shape: tuple[int, int], repeats: in
         bufs = [np.frombuffer(bytes(r.frame_bytes(s)), np.uint8) for s in picked]
     cv2.setNumThreads(1)
     t_bare, t_pool, t_build, t_hashed = [], [], [], []
-    hashed = BuildConfig(hash_frames=True)
+    hashed = BuildConfig(hash_frames=True, threads=2)
     with ThreadPoolExecutor(2) as pool:
         for _ in range(repeats):  # interleaved, so that load from elsewhere hits all four
             t_bare.append(median_time(lambda: _bare_loop(bufs), 1))
