@@ -120,6 +120,8 @@ def test_the_timing_wrapper_records_a_node_and_keeps_the_exit_status(tmp_path):
     assert timed.main([*ok, "--", "-c", "import time; time.sleep(0.2)"]) == 0
     bad = ["--timings", str(csv_path), "--kind", "drive", "--output", "run/y"]
     assert timed.main([*bad, "--", "-c", "raise SystemExit(7)"]) == 7
+    killed = "import os, signal; os.kill(os.getpid(), signal.SIGTERM)"
+    assert timed.main([*bad, "--", "-c", killed]) == 128 + 15  # as the shell reports it
     rows = list(csv.DictReader(csv_path.open()))
     assert [(r["output"], r["kind"], r["members"]) for r in rows] == [("run/x", "train", "3")]
     assert 0.2 <= float(rows[0]["seconds"]) < 5

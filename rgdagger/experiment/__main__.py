@@ -215,13 +215,15 @@ def _plan(args: argparse.Namespace) -> int:
     rel = {n.output: n.output.removeprefix(run) for n in nodes}
     outputs = list(rel.values())
     measured = member_stand_ins(seed_stand_ins(read_timings(args.timings), outputs), outputs)
-    guessed = [n for n in nodes if n.kind == "merge" and _kind(measured, rel[n.output]) != "merge"]
-    missing = [o for n in nodes if (o := rel[n.output]) not in measured and n not in guessed]
+    guessed = {
+        n.output for n in nodes if n.kind == "merge" and _kind(measured, rel[n.output]) != "merge"
+    }
+    missing = [o for n in nodes if (o := rel[n.output]) not in measured and n.output not in guessed]
     if missing:
         raise ConfigError(f"{args.timings} has no time for {len(missing)} nodes, e.g. {missing[0]}")
     seconds = {}
     for n in nodes:
-        if n in guessed:  # an ensemble measured as one task: its merge was never timed
+        if n.output in guessed:  # an ensemble measured as one task: its merge was never timed
             seconds[n.output] = DEFAULT_SECONDS["merge"] * scales.get("merge", 1.0)
             continue
         m = measured[rel[n.output]]

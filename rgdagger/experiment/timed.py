@@ -42,7 +42,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         write_timings(
             args.timings, [Timing(args.output, args.kind, seconds, started, host, args.members)]
         )
-    return rc
+    return rc if rc >= 0 else 128 - rc  # killed by signal N: the shell's 128 + N
 
 
 if __name__ == "__main__":
