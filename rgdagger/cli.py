@@ -17,6 +17,7 @@ from typing import NamedTuple
 from rgdagger.algorithms import ALGORITHMS
 from rgdagger.atomic import output_problem
 from rgdagger.errors import RgDaggerError
+from rgdagger.heap import keep_freed_memory
 
 
 def add_common_args(parser: argparse.ArgumentParser, *, config: bool = True) -> None:
@@ -229,6 +230,7 @@ def run_main(
     """
     args = list(sys.argv[1:] if argv is None else argv)
     debug = "--debug" in args
+    keep_freed_memory()
     logging.basicConfig(
         level=logging.DEBUG if debug else logging.INFO, format="%(levelname)s: %(message)s"
     )

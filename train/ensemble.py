@@ -114,7 +114,7 @@ class StackedNet(nn.Module):
             w = getattr(self, f"{name}_weight")
             b = getattr(self, f"{name}_bias")
             groups = 1 if (j == 0 and shared) else m
-            x = F.relu(F.conv2d(x, w, b, stride=stride, groups=groups))
+            x = F.relu_(F.conv2d(x, w, b, stride=stride, groups=groups))  # in place: no copy
         return x
 
     def _fcs(self, x: torch.Tensor) -> torch.Tensor:
@@ -122,7 +122,7 @@ class StackedNet(nn.Module):
         for name in _FCS[:-1]:
             w = getattr(self, f"{name}_weight")
             b = getattr(self, f"{name}_bias")
-            x = self.dropout(F.relu(torch.baddbmm(b, x, w.transpose(1, 2))))
+            x = self.dropout(F.relu_(torch.baddbmm(b, x, w.transpose(1, 2))))
         x = torch.baddbmm(self.out_bias, x, self.out_weight.transpose(1, 2))
         return x.squeeze(2)
 

@@ -49,6 +49,10 @@ class ExperimentConfig:
     executors run them in parallel: the same weights, bit for bit, as one process training
     them one after another (the CPU path). false: one task trains every member (on a GPU the
     batched path, all members in one network, is faster)."""
+    fork_server: bool = True
+    """make's recipes fork each command from one warm interpreter per run (its imports of
+    torch and the like paid once: rgdagger.experiment.forkserver) instead of starting a fresh
+    Python for each; the same outputs either way. false: a fresh process per command."""
 
     def __post_init__(self) -> None:
         unknown = [a for a in self.algorithms if a not in ALGORITHMS]

@@ -58,7 +58,7 @@ def _makefile(args: argparse.Namespace) -> int:
     cfg, p = _load(args)
     write_stamps(cfg, p)
     out = args.out or Path(p.run_dir) / "targets.mk"
-    write_if_changed(out, render_makefile(p))
+    write_if_changed(out, render_makefile(p, cfg.experiment.fork_server))
     out.touch()  # newer than the config: make re-reads it once, then it is up to date
     digest = hashlib.sha256(out.read_bytes()).hexdigest()[:12]
     print(f"{out}: {len(p.nodes)} targets (rules {digest})", file=sys.stderr)
