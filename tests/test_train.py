@@ -410,3 +410,29 @@ def test_cli_member_tasks_and_merge(tiny, tmp_path, capsys):
     capsys.readouterr()
     rc = train_cli([*flags, "--member", "0", "--merge", str(parts[0]), "--out", str(merged)])
     assert rc == 2 and "give one of them" in capsys.readouterr().err
+
+
+def test_the_cards_train_mse_uses_at_most_the_limit_of_evenly_spaced_rows():
+    rows = np.arange(10, 20)
+    assert trainer.mse_sample(rows, 10) is rows
+    assert trainer.mse_sample(rows, 4).tolist() == [10, 13, 16, 19]  # linspace 0, 3, 6, 9
+    assert trainer.mse_sample(np.array([2, 5, 7]), 2).tolist() == [2, 7]
+
+
+def test_a_sampled_train_mse_is_the_mean_over_those_rows(tmp_path, monkeypatch):
+    data = TrainingSet.open(make_synthetic_set(tmp_path / "d", n=48, tracks=4, members=1))
+    cfg = TrainConfig(epochs=1, batch_size=8, val_fraction=0.25, threads=1, progress=False)
+    full = train_novice(data, cfg, seed=0).metrics
+    monkeypatch.setattr(trainer, "TRAIN_MSE_ROWS", 5)
+    result = train_novice(data, cfg, seed=0)
+    sampled = result.metrics
+    n_train = full["split"]["train"]
+    assert full["ensemble_train_mse_rows"] == n_train and sampled["ensemble_train_mse_rows"] == 5
+    assert sampled["ensemble_val_mse"] == pytest.approx(full["ensemble_val_mse"], rel=1e-5)
+    split = trainer._split(data, cfg, 0)
+    rows = trainer.mse_sample(split.train, 5)
+    net = trainer.StackedNet.from_stacked(result.checkpoint.steer)
+    reader = BatchReader(data.frames, data.labels, torch.device("cpu"))
+    pred = torch.tanh(trainer.predict_raw(net, reader, rows)).mean(0)
+    by_hand = float(((pred - reader.targets[torch.from_numpy(rows)]) ** 2).mean())
+    assert sampled["ensemble_train_mse"] == pytest.approx(by_hand, rel=1e-5)

@@ -37,6 +37,9 @@ from rgdagger.train.model import PARAM_NAMES, PilotNet
 log = logging.getLogger(__name__)
 
 EVAL_BATCH = 256
+TRAIN_MSE_ROWS = 4096
+"""At most this many training frames (evenly spaced) give the card's ensemble train MSE: on
+the thesis's late sets (21,000 frames) every frame took a ten-member ensemble 100 s."""
 STEER_STREAM, SAFETY_STREAM = 0, 1
 """Seed streams: SeedSequence([seed, stream, member]) seeds each network's init and dropout."""
 
@@ -180,6 +183,14 @@ def augments(cfg: TrainConfig, loss: str) -> bool:
     flipped frame's steering is the negated label; the safety label, whether the ensemble's
     error on that exact frame exceeds tau, has no such rule)."""
     return cfg.augment and loss == "mse"
+
+
+def mse_sample(rows: np.ndarray, limit: int) -> np.ndarray:
+    """``rows`` itself when it has at most ``limit``; else ``limit`` of them evenly spaced,
+    first and last included (no draw: the same set gives the same sample)."""
+    if len(rows) <= limit:
+        return rows
+    return rows[np.linspace(0, len(rows) - 1, limit).round().astype(np.int64)]
 
 
 @torch.no_grad()
@@ -571,9 +582,14 @@ def _finish(
 ) -> TrainResult:
     """The ensemble's train/val MSE, the optional safety classifier, and the checkpoint."""
     ensemble = StackedNet.from_stacked(steer).to(device)
-    mean = torch.tanh(predict_raw(ensemble, reader, np.arange(len(data)))).mean(0).cpu()
-    sq_err = (mean - reader.targets) ** 2
-    metrics["ensemble_train_mse"] = float(sq_err[split.train].mean())
+    # the safety head's labels need the error on every frame; the card's MSE does not
+    train_rows = split.train if cfg.safety_head else mse_sample(split.train, TRAIN_MSE_ROWS)
+    rows = np.union1d(train_rows, split.val)
+    mean = torch.tanh(predict_raw(ensemble, reader, rows)).mean(0).cpu()
+    sq_err = torch.full_like(reader.targets, float("nan"))
+    sq_err[torch.from_numpy(rows)] = (mean - reader.targets[torch.from_numpy(rows)]) ** 2
+    metrics["ensemble_train_mse"] = float(sq_err[train_rows].mean())
+    metrics["ensemble_train_mse_rows"] = len(train_rows)
     metrics["ensemble_val_mse"] = float(sq_err[split.val].mean()) if len(split.val) else None
     safety = None
     if cfg.safety_head:
