@@ -3,6 +3,10 @@ the Ray executor's schedule comes to the plan's critical path.
 
 - overhead: the tiny test config, make -j2 against Ray local mode with 2 CPUs, wall time
   ratio (goal <= 1.1). Both run the same commands with one thread each.
+- fork server: the same command (a random-init `rgdagger-train`, torch imported) through the
+  timing wrapper as make runs it, forked from a warm server against a fresh interpreter
+  (median ratio of alternating runs), and the tiny config's make -j2 with the fork server
+  against `experiment.fork_server = false`.
 - scheduling: the quick config's plan with every command replaced by a sleep of its kind's
   expected length (x SCALE) on a local Ray with plenty of logical CPUs, so the run is bound
   by its longest chain: critical path (from the measured task times) / the span from the
@@ -82,6 +86,54 @@ def overhead(pairs: int) -> list[dict]:
     ]  # fmt: skip
 
 
+def fork_server(pairs: int) -> list[dict]:
+    """One command warm against cold, and a whole tiny make run with and without the server."""
+    from rgdagger.experiment import forkserver
+
+    ratios, warm, cold = [], [], []
+    with tempfile.TemporaryDirectory() as tmp:
+        d = Path(tmp)
+        serve = [sys.executable, "-m", "rgdagger.experiment.forkserver", str(d / "srv")]
+        server = subprocess.Popen(serve, cwd=ROOT, env={**os.environ, **ENV})
+        try:
+            deadline = time.monotonic() + 120
+            while not (d / "srv" / forkserver.SOCKET).exists() and time.monotonic() < deadline:
+                time.sleep(0.1)
+            for i in range(pairs * 3):
+                argv = [sys.executable, "-m", "rgdagger.experiment.timed", "--timings",
+                        str(d / "t.csv"), "--kind", "train", "--output", "o"]  # fmt: skip
+                cmd = ["--", "-m", "rgdagger.train", "--random-init", "--out", str(d / f"{i}.st")]
+                cold.append(timed([*argv, *cmd], ROOT))
+                warm.append(timed([*argv, "--server", str(d / "srv"), *cmd], ROOT))
+                ratios.append(warm[-1] / cold[-1])
+        finally:
+            server.terminate()
+            server.wait(30)
+    makes: dict[bool, list[float]] = {True: [], False: []}
+    for _ in range(pairs):
+        for on in (False, True):
+            with tempfile.TemporaryDirectory() as tmp:
+                d = Path(tmp)
+                text = TINY.replace(
+                    "[experiment]\n", f"[experiment]\nfork_server = {str(on).lower()}\n"
+                )
+                (d / "tiny.toml").write_text(text)
+                make = ["make", "--no-print-directory", "-f", str(ROOT / "experiment.mk"), "-j2",
+                        "CONFIG=tiny.toml", "RUNS=make", f"PY={sys.executable}", "experiment",
+                        "report"]  # fmt: skip
+                makes[on].append(timed(make, d))
+    whole = statistics.median(a / b for a, b in zip(makes[True], makes[False], strict=True))
+    return [
+        row("experiment", "one command, fresh interpreter (random-init rgdagger-train)",
+            statistics.median(cold), "s"),
+        row("experiment", "one command, forked from the warm server", statistics.median(warm),
+            "s", statistics.median(ratios), "warm / fresh wall time (lower is better)"),
+        row("experiment", "tiny config, make -j2 with the fork server",
+            statistics.median(makes[True]), "s", whole,
+            f"/ without it ({statistics.median(makes[False]):.1f} s), 1 thread/task"),
+    ]  # fmt: skip
+
+
 def schedule_run() -> dict:
     """(In the private namespace.) The quick plan as sleeps on a wide local Ray."""
     from rgdagger.config import load_config
@@ -120,10 +172,11 @@ def scheduling() -> list[dict]:
 
 
 def main(quick: bool = False) -> list[dict]:
+    rows = fork_server(1 if quick else 3)
     why = private_network()
     if why:
-        return [row("experiment", f"Ray executor: not measured ({why})", 0.0, "")]
-    rows = scheduling()
+        return [*rows, row("experiment", f"Ray executor: not measured ({why})", 0.0, "")]
+    rows += scheduling()
     rows += overhead(1 if quick else 3)
     return rows
 
