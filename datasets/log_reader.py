@@ -291,7 +291,7 @@ class LogReader:
         message's fields but not its image bytes); a chunk with a message that does not
         decode is dropped whole, as in ``_decode_batch``."""
         sc = self._scan
-        starts = np.array([c.data_start for c in sc.chunks], dtype=np.int64)
+        starts = sc.chunk_columns["data_start"]
         decoder = self._decoders[CAMERA.topic]
         where = log_channels.Messages(
             self._buf, msgs.start, msgs.end, msgs.sequence, msgs.chunk, starts[msgs.chunk]
@@ -327,6 +327,8 @@ class LogReader:
         pass their CRC (e.g. a zeroed CRC) is caught here. Indexed chunks the walk did not
         find are added to ``problems``."""
         summary = self._scan.summary
+        if self._scan.index_checked:  # the scan took every chunk as the index says
+            return {}
         if summary is None or not summary.crc_ok or summary.problem or not summary.chunk_indexes:
             return {}
         index = {ci.chunk_start_offset: ci for ci in summary.chunk_indexes}
@@ -396,18 +398,12 @@ class LogReader:
         log_time, offset) triples (chunks without indexes are not checked: other writers may
         leave them out). Both sides are sorted by (chunk, offset) and compared as arrays."""
         sc = self._scan
-        spans = [s for s in sc.message_index_spans if s[0] in self._chunk_counts]
-        if not spans:
+        rows = np.flatnonzero(np.isin(sc.mi_table[:, 0], list(self._chunk_counts)))
+        if not rows.size:
             return []
-        span = np.asarray(spans, dtype=np.int64)
-        raw = b"".join(bytes(self._buf[a:b]) for _, _, a, b in spans)
-        pairs = np.frombuffer(raw, dtype="<u8").reshape(-1, 2).view(np.int64)
-        n = (span[:, 3] - span[:, 2]) // 16
-        indexed = np.stack(
-            [np.repeat(span[:, 0], n), np.repeat(span[:, 1], n), pairs[:, 0], pairs[:, 1]], axis=1
-        )
+        indexed = sc.index_entries(self._buf, rows)
         read = np.concatenate(self._index_rows) if self._index_rows else np.zeros((0, 4), int)
-        read = read[np.isin(read[:, 0], np.unique(span[:, 0]))]
+        read = read[np.isin(read[:, 0], np.unique(sc.mi_table[rows, 0]))]
         a, b = (x[np.argsort((x[:, 0] << 32) + x[:, 3], kind="stable")] for x in (indexed, read))
         if len(a) == len(b) and np.array_equal(a, b):
             return []

@@ -14,6 +14,7 @@ import threading
 import zlib
 from collections.abc import Iterator
 from dataclasses import dataclass, field
+from functools import cached_property
 from typing import NamedTuple
 
 import lz4.frame
@@ -86,10 +87,16 @@ class Summary:
     schemas: dict[int, Schema] = field(default_factory=dict)
     channels: dict[int, Channel] = field(default_factory=dict)
     statistics: Statistics | None = None
-    chunk_indexes: list[ChunkIndexEntry] = field(default_factory=list)
+    chunk_table: ChunkIndexTable | None = None
+    """The ChunkIndex records as columns, in summary order (parsed with numpy)."""
     record_offsets: list[int] = field(default_factory=list)
     """Offsets of the data-section records the indexes name (chunks, metadata, attachments)."""
     problem: str | None = None
+
+    @property
+    def chunk_indexes(self) -> list[ChunkIndexEntry]:
+        """The ChunkIndex records, one entry each, in summary order."""
+        return self.chunk_table.entries() if self.chunk_table is not None else []
 
 
 @dataclass
@@ -105,13 +112,18 @@ class Scan:
     chunks: list[ChunkRef] = field(default_factory=list)
     bad_metadata: list[str] = field(default_factory=list)
     """Names of metadata records left out because they fail their CRC."""
-    message_indexes: dict[int, dict[int, int]] = field(default_factory=dict)
-    """Chunk number -> {channel id: entries} of the MessageIndex records that follow it."""
-    message_index_spans: list[tuple[int, int, int, int]] = field(default_factory=list)
+    mi_table: np.ndarray = field(default_factory=lambda: np.zeros((0, 4), dtype=np.int64))
     """(chunk number, channel id, start, end) of each MessageIndex record's entries in the
-    file: (log_time, offset) pairs, u64 each."""
+    file, in file order: (log_time, offset) pairs, u64 each (an array: a long log has
+    thousands; see ``message_indexes`` and ``message_index_spans`` for the Python forms)."""
+    _spans: list[tuple[int, int, int, int]] = field(default_factory=list, repr=False)
+    _span_blocks: list[np.ndarray] = field(default_factory=list, repr=False)
     summary: Summary | None = None
     """The summary section, when the file ends with a footer and closing magic."""
+    index_checked: bool = False
+    """Every chunk was found where the verified summary's chunk index says, agreeing with it
+    on its length, times, sizes and compression, with its MessageIndex records where the index
+    says and nothing else: the walk took them in bulk (see :func:`_indexed_groups`)."""
     data_end: bool = False
     footer: bool = False
     end: int = 0
@@ -123,6 +135,62 @@ class Scan:
     def problem(self) -> str | None:
         """The problems in one line, or None."""
         return "; ".join(self.problems) if self.problems else None
+
+    @cached_property
+    def message_indexes(self) -> dict[int, dict[int, int]]:
+        """Chunk number -> {channel id: entries} of the MessageIndex records that follow it."""
+        out: dict[int, dict[int, int]] = {}
+        for chunk, channel, start, end in self.mi_table.tolist():
+            counts = out.setdefault(chunk, {})
+            counts[channel] = counts.get(channel, 0) + (end - start) // 16
+        return out
+
+    @property
+    def message_index_spans(self) -> list[tuple[int, int, int, int]]:
+        """``mi_table`` as tuples."""
+        return [(a, b, c, d) for a, b, c, d in self.mi_table.tolist()]
+
+    @cached_property
+    def chunk_columns(self) -> dict[str, np.ndarray]:
+        """Columns of ``chunks`` (by ChunkRef field; ``uncompressed``: compression ''), for
+        numpy."""
+        names = ("offset", "uncompressed_size", "crc", "data_start", "data_end")
+        if not self.chunks:
+            out = {n: np.zeros(0, dtype=np.int64) for n in names}
+            out["uncompressed"] = np.zeros(0, dtype=bool)
+            return out
+        cols = list(zip(*self.chunks, strict=True))
+        fields = ChunkRef._fields
+        out = {n: np.asarray(cols[fields.index(n)], dtype=np.int64) for n in names}
+        out["uncompressed"] = np.asarray(
+            [c == "" for c in cols[fields.index("compression")]], dtype=bool
+        )
+        return out
+
+    def index_entries(self, buf, rows: np.ndarray) -> np.ndarray:
+        """(chunk, channel, log_time, offset) of every entry of the MessageIndex records
+        ``mi_table[rows]``, read from ``buf`` at once."""
+        span = self.mi_table[rows]
+        n = (span[:, 3] - span[:, 2]) // 16
+        if not n.sum():
+            return np.zeros((0, 4), dtype=np.int64)
+        first = np.cumsum(n) - n
+        at = np.repeat(span[:, 2], n) + 16 * (np.arange(int(n.sum())) - np.repeat(first, n))
+        data = np.frombuffer(buf, dtype=np.uint8)
+        pairs = data[at[:, None] + np.arange(16)].view("<u8").view(np.int64)
+        return np.stack(
+            [np.repeat(span[:, 0], n), np.repeat(span[:, 1], n), pairs[:, 0], pairs[:, 1]],
+            axis=1,
+        )
+
+    def _finish_spans(self) -> None:
+        parts = [*self._span_blocks]
+        if self._spans:
+            parts.append(np.asarray(self._spans, dtype=np.int64).reshape(-1, 4))
+        if parts:
+            table = np.concatenate(parts) if len(parts) > 1 else parts[0]
+            self.mi_table = table[np.argsort(table[:, 2], kind="stable")]
+        self._spans, self._span_blocks = [], []
 
 
 def metadata_crc(data: dict[str, str]) -> str:
@@ -197,6 +265,8 @@ def _read_summary(buf, size: int) -> Summary | None:
         )  # fmt: skip
     summary = Summary(start=start, footer=at, crc_ok=True, verified=bool(crc))
     pos = start
+    ci_bodies: list[int] = []
+    ci_ends: list[int] = []
     try:
         while pos < at:
             opcode, length = _RECORD_HEAD.unpack_from(buf, pos)
@@ -212,14 +282,16 @@ def _read_summary(buf, size: int) -> Summary | None:
             elif opcode == Opcode.STATISTICS:
                 summary.statistics = _parse(Statistics, buf, body, end)
             elif opcode == Opcode.CHUNK_INDEX:
-                index = _chunk_index(buf, body, end)
-                summary.chunk_indexes.append(index)
-                summary.record_offsets.append(index.chunk_start_offset)
+                ci_bodies.append(body)
+                ci_ends.append(end)
             elif opcode == Opcode.ATTACHMENT_INDEX:
                 summary.record_offsets.append(_parse(AttachmentIndex, buf, body, end).offset)
             elif opcode == Opcode.METADATA_INDEX:
                 summary.record_offsets.append(_parse(MetadataIndex, buf, body, end).offset)
             pos = end
+        if ci_bodies:
+            table = summary.chunk_table = chunk_index_table(buf, ci_bodies, ci_ends)
+            summary.record_offsets += table.offset.tolist()
     except Exception as exc:
         summary.problem = f"the summary section does not parse ({exc})"
     summary.record_offsets.sort()
@@ -264,6 +336,216 @@ def _chunk_index(buf, start: int, end: int) -> ChunkIndexEntry:
     return ChunkIndexEntry(
         t0, t1, offset, length, offsets, index_length, compression, compressed, uncompressed
     )
+
+
+def _u64(data: np.ndarray, pos: np.ndarray) -> np.ndarray:
+    """Little-endian u64 at each of ``pos`` (in bounds) as int64."""
+    return data[pos[:, None] + np.arange(8)].view("<u8").ravel().view(np.int64)
+
+
+def _u32(data: np.ndarray, pos: np.ndarray) -> np.ndarray:
+    return data[pos[:, None] + np.arange(4)].view("<u4").ravel().astype(np.int64)
+
+
+def _u16(data: np.ndarray, pos: np.ndarray) -> np.ndarray:
+    return data[pos[:, None] + np.arange(2)].view("<u2").ravel().astype(np.int64)
+
+
+@dataclass
+class ChunkIndexTable:
+    """The summary's ChunkIndex records as columns (one row each, in summary order) and their
+    message-index offsets as rows of their own (``mi_row`` names the record). Parsed with numpy
+    at once: a long log has thousands, and a Python parse of each is most of opening it."""
+
+    start_time: np.ndarray
+    end_time: np.ndarray
+    offset: np.ndarray
+    length: np.ndarray
+    mi_length: np.ndarray
+    compression_code: np.ndarray
+    """Index into ``compressions`` of each record's compression."""
+    compressions: list[str]
+    compressed: np.ndarray
+    uncompressed: np.ndarray
+    mi_row: np.ndarray
+    mi_channel: np.ndarray
+    mi_offset: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.offset)
+
+    @property
+    def compression(self) -> list[str]:
+        names = self.compressions
+        return [names[c] for c in self.compression_code.tolist()]
+
+    def entries(self) -> list[ChunkIndexEntry]:
+        maps: list[dict[int, int]] = [{} for _ in range(len(self))]
+        for row, channel, offset in zip(
+            self.mi_row.tolist(), self.mi_channel.tolist(), self.mi_offset.tolist(), strict=True
+        ):
+            maps[row][channel] = offset
+        return list(map(ChunkIndexEntry, self.start_time.tolist(), self.end_time.tolist(),
+                        self.offset.tolist(), self.length.tolist(), maps,
+                        self.mi_length.tolist(), self.compression, self.compressed.tolist(),
+                        self.uncompressed.tolist()))  # fmt: skip
+
+
+def chunk_index_table(buf, bodies: list[int], ends: list[int]) -> ChunkIndexTable:
+    """Parse the ChunkIndex record bodies ``buf[bodies[i]:ends[i]]`` at once (the fields of
+    ``_chunk_index``, the same checks); ValueError when one is malformed."""
+    data = np.frombuffer(buf, dtype=np.uint8)
+    body = np.asarray(bodies, dtype=np.int64)
+    end = np.asarray(ends, dtype=np.int64)
+    if ((end - body) < _CHUNK_INDEX_HEAD.size + 12 + 16).any():
+        raise ValueError("malformed chunk index")
+    map_len = _u32(data, body + 32)
+    tail = body + _CHUNK_INDEX_HEAD.size + map_len  # message_index_length, then compression
+    if (map_len % 10).any() or (tail + 12 > end).any():
+        raise ValueError("malformed chunk index")
+    clen = _u32(data, tail + 8)
+    if (tail + 12 + clen + 16 != end).any():
+        raise ValueError("malformed chunk index")
+    # the names are short ('', 'zstd', 'lz4'): grouped by (length, first 8 bytes) with numpy
+    width = np.minimum(clen, 8)
+    window = data[np.minimum((tail + 12)[:, None] + np.arange(8), data.size - 1)]
+    window = np.where(np.arange(8) < width[:, None], window, 0)
+    key = np.concatenate([window, clen[:, None].astype("<u8").view(np.uint8)], axis=1)
+    key = np.ascontiguousarray(key).view(np.dtype((np.void, 16))).ravel()
+    _, first, codes = np.unique(key, return_index=True, return_inverse=True)
+    names = []
+    for row in first.tolist():
+        a = int(tail[row]) + 12
+        names.append(bytes(buf[a : a + int(clen[row])]).decode("utf-8"))
+    if (clen > 8).any():  # longer (unknown) names: compared in full
+        seen: dict[str, int] = {}
+        full = [bytes(buf[a : a + n]).decode("utf-8")
+                for a, n in zip((tail + 12).tolist(), clen.tolist(), strict=True)]  # fmt: skip
+        codes = np.array([seen.setdefault(t, len(seen)) for t in full], dtype=np.int64)
+        names = list(seen)
+    count = map_len // 10
+    mi_row = np.repeat(np.arange(len(body)), count)
+    first = np.cumsum(count) - count
+    k = np.arange(len(mi_row)) - np.repeat(first, count)
+    at = np.repeat(body + _CHUNK_INDEX_HEAD.size, count) + 10 * k
+    return ChunkIndexTable(
+        _u64(data, body), _u64(data, body + 8), _u64(data, body + 16), _u64(data, body + 24),
+        _u64(data, tail), codes.ravel().astype(np.int64), names, _u64(data, end - 16),
+        _u64(data, end - 8),
+        mi_row, _u16(data, at), _u64(data, at + 2),
+    )  # fmt: skip
+
+
+class _Run(NamedTuple):
+    """Consecutive chunk groups (a chunk record and its MessageIndex records) that the verified
+    chunk index vouches for, back to back in the file: columns for the walk to take at once."""
+
+    end: int
+    offset: list[int]
+    start_time: list[int]
+    end_time: list[int]
+    compression: list[str]
+    uncompressed: list[int]
+    crc: list[int]
+    data_start: list[int]
+    data_end: list[int]
+    mi_chunk: np.ndarray
+    """Per MessageIndex record (in file order): the run's chunk (0, 1, ...) it follows."""
+    mi_channel: np.ndarray
+    mi_start: np.ndarray
+    mi_end: np.ndarray
+
+
+def _indexed_groups(buf, table: ChunkIndexTable, limit: int) -> dict[int, _Run]:
+    """The runs of chunk groups the walk may take in bulk, by their first chunk's offset. A
+    chunk's group qualifies when its record is where the index says and reads as the walk
+    would read it (opcode, length, the header's fields, its records filling it exactly) with
+    the index's times, sizes and compression, and its MessageIndex records, well formed and
+    on the indexed channels, fill the index's message_index_length right after it: then the
+    record-by-record walk would meet exactly these records and find exactly this."""
+    data = np.frombuffer(buf, dtype=np.uint8)
+    order = np.argsort(table.offset, kind="stable")
+    off, length = table.offset[order], table.length[order]
+    mi_len = table.mi_length[order]
+    n = len(off)
+    group_end = off + length + mi_len
+    ok = (off >= len(MAGIC)) & (length >= 9 + 40) & (mi_len >= 0) & (group_end <= limit)
+    ok &= np.r_[off[1:] > off[:-1], True] & np.r_[True, off[1:] > off[:-1]]
+    safe = np.where(ok, off, len(MAGIC))
+    ok &= data[safe] == Opcode.CHUNK
+    ok &= _u64(data, safe + 1) == length - 9
+    body = safe + 9
+    t0, t1, usize = _u64(data, body), _u64(data, body + 8), _u64(data, body + 16)
+    crc, clen = _u32(data, body + 24), _u32(data, body + 28)
+    code = table.compression_code[order]
+    encoded = [c.encode() for c in table.compressions]
+    want_len = np.array([len(c) for c in encoded], dtype=np.int64)[code]
+    ok &= (clen == want_len) & (body + 40 + clen <= safe + length)
+    rlen_at = np.where(ok, body + 32 + clen, body)
+    rlen = _u64(data, rlen_at)
+    data_start = body + 40 + clen
+    ok &= (data_start + rlen == off + length) & (t1 >= t0)
+    ok &= (t0 == table.start_time[order]) & (t1 == table.end_time[order])
+    ok &= (usize == table.uncompressed[order]) & (rlen == table.compressed[order])
+    for c, name in enumerate(encoded):  # the name's bytes, compared with numpy
+        rows = np.flatnonzero(ok & (code == c))
+        if name and rows.size:
+            got = data[(body[rows] + 32)[:, None] + np.arange(len(name))]
+            ok[rows[(got != np.frombuffer(name, dtype=np.uint8)).any(axis=1)]] = False
+    # the MessageIndex records: sorted by (chunk, offset), back to back after the chunk
+    rank = np.empty(n, dtype=np.int64)
+    rank[order] = np.arange(n)
+    mrow = rank[table.mi_row]
+    mo = table.mi_offset
+    mi_order = np.lexsort((mo, mrow))
+    mrow, mo, mch = mrow[mi_order], mo[mi_order], table.mi_channel[mi_order]
+    inside = (mo >= 0) & (mo + 15 <= limit)
+    mo_safe = np.where(inside, mo, len(MAGIC))
+    ml = _u64(data, mo_safe + 1)
+    rl = _u32(data, mo_safe + 11)
+    mi_end = mo + 9 + ml
+    good = inside & (data[mo_safe] == Opcode.MESSAGE_INDEX) & (ml >= 6) & (rl == ml - 6)
+    good &= (rl % 16 == 0) & (_u16(data, mo_safe + 9) == mch)
+    first = np.r_[True, mrow[1:] != mrow[:-1]] if len(mrow) else np.zeros(0, dtype=bool)
+    prev_end = np.r_[0, mi_end[:-1]] if len(mrow) else mi_end
+    good &= np.where(first, mo == (off + length)[mrow], mo == prev_end)
+    last = np.r_[mrow[1:] != mrow[:-1], True] if len(mrow) else first
+    good &= ~last | (mi_end == group_end[mrow])
+    np.logical_and.at(ok, mrow, good)
+    has_mi = np.zeros(n, dtype=bool)
+    has_mi[mrow] = True
+    ok &= has_mi | (mi_len == 0)
+    # runs of good groups, each starting where the one before ends
+    joined = ok[:-1] & ok[1:] & (group_end[:-1] == off[1:])
+    starts = np.flatnonzero(ok & ~np.r_[False, joined])
+    stops = np.flatnonzero(ok & ~np.r_[joined, False]) + 1
+    runs: dict[int, _Run] = {}
+    bounds = np.searchsorted(mrow, np.r_[starts, stops[-1:]]) if len(starts) else []
+    for k, (a, b) in enumerate(zip(starts.tolist(), stops.tolist(), strict=True)):
+        ma, mb = int(bounds[k]), int(np.searchsorted(mrow, b))
+        runs[int(off[a])] = _Run(
+            int(group_end[b - 1]), off[a:b].tolist(), t0[a:b].tolist(), t1[a:b].tolist(),
+            [table.compressions[c] for c in code[a:b].tolist()], usize[a:b].tolist(),
+            crc[a:b].tolist(), data_start[a:b].tolist(),
+            (off[a:b] + length[a:b]).tolist(), mrow[ma:mb] - a, mch[ma:mb], mo[ma:mb] + 15,
+            mi_end[ma:mb],
+        )  # fmt: skip
+    return runs
+
+
+def _take_run(result: Scan, run: _Run) -> int:
+    """Add a run's chunks and message indexes to ``result`` as the walk would; returns the
+    number of its last chunk."""
+    base = len(result.chunks)
+    count = len(run.offset)
+    result.chunks.extend(
+        map(ChunkRef, range(base, base + count), run.offset, run.start_time, run.end_time,
+            run.compression, run.uncompressed, run.crc, run.data_start, run.data_end)
+    )  # fmt: skip
+    result._span_blocks.append(
+        np.stack([run.mi_chunk + base, run.mi_channel, run.mi_start, run.mi_end], axis=1)
+    )
+    return base + count - 1
 
 
 def _plausible_chunk(buf, pos: int, limit: int) -> ChunkRef | None:
@@ -336,8 +618,10 @@ def scan(buf) -> Scan:
         hints = sorted([*hints, summary.start - _DATA_END_SIZE])
     pos = len(MAGIC)
     last_chunk: int | None = None
-    message_indexes = result.message_indexes
-    spans = result.message_index_spans
+    spans = result._spans
+    table = summary.chunk_table if usable and summary is not None and summary.verified else None
+    runs = _indexed_groups(buf, table, limit) if table is not None and size > 256 else {}
+    taken = 0
     while True:
         if pos >= limit:
             if summary is None:
@@ -346,6 +630,12 @@ def scan(buf) -> Scan:
                 result.footer = True
                 result.end = size
             break
+        run = runs.get(pos) if runs else None
+        if run is not None and not result.data_end and result.header is not None:
+            last_chunk = _take_run(result, run)
+            taken += len(run.offset)
+            result.end = pos = run.end
+            continue
         why = None
         opcode = -1
         if pos + _RECORD_HEAD.size > limit:
@@ -375,10 +665,6 @@ def scan(buf) -> Scan:
                 # the hot path (one per channel per chunk), as _walk_record does it
                 channel, rlen = _MI_HEAD.unpack_from(buf, body)
                 if rlen == length - 6 and not rlen % 16:
-                    counts = message_indexes.get(last_chunk)
-                    if counts is None:
-                        counts = message_indexes[last_chunk] = {}
-                    counts[channel] = counts.get(channel, 0) + rlen // 16
                     spans.append((last_chunk, channel, body + 6, end))
                     result.end = pos = end
                     continue
@@ -409,6 +695,10 @@ def scan(buf) -> Scan:
         result.footer = True
     if summary is not None and usable:
         _merge_summary(result, summary)
+    result._finish_spans()
+    result.index_checked = (
+        table is not None and taken == len(table) == len(result.chunks) and not result.problems
+    )
     return result
 
 
@@ -425,9 +715,7 @@ def _walk_record(result: Scan, buf, opcode: int, pos: int, body: int, end: int, 
         channel, rlen = struct.unpack_from("<HI", buf, body)
         if rlen != end - body - 6 or rlen % 16:
             raise ValueError(f"its entries are {rlen} bytes, the record has {end - body - 6}")
-        counts = result.message_indexes.setdefault(last_chunk, {})
-        counts[channel] = counts.get(channel, 0) + rlen // 16
-        result.message_index_spans.append((last_chunk, channel, body + 6, end))
+        result._spans.append((last_chunk, channel, body + 6, end))
         return last_chunk
     if opcode == Opcode.HEADER:
         result.header = _parse(Header, buf, body, end)
@@ -703,19 +991,17 @@ def in_place_chunks(scan: Scan, channel_ids, *, require_crc: bool = False) -> li
     """The chunks that can be read in place: uncompressed, holding messages of ``channel_ids``
     only by their message indexes (schema 1.1's frame chunks), with a CRC when
     ``require_crc``."""
-    ids = set(channel_ids)
-    out = []
-    for ref in scan.chunks:
-        counts = scan.message_indexes.get(ref.number)
-        if (
-            ref.compression == ""
-            and counts
-            and set(counts) <= ids
-            and ref.uncompressed_size == ref.data_end - ref.data_start
-            and (ref.crc or not require_crc)
-        ):
-            out.append(ref.number)
-    return out
+    cols = scan.chunk_columns
+    n = len(scan.chunks)
+    mi = scan.mi_table
+    has_mi = np.bincount(mi[:, 0], minlength=n)[:n] > 0
+    other = ~np.isin(mi[:, 1], np.asarray(list(channel_ids), dtype=np.int64))
+    has_other = np.bincount(mi[other, 0], minlength=n)[:n] > 0
+    ok = cols["uncompressed"] & has_mi & ~has_other
+    ok &= cols["uncompressed_size"] == cols["data_end"] - cols["data_start"]
+    if require_crc:
+        ok &= cols["crc"] != 0
+    return np.flatnonzero(ok).tolist()
 
 
 def in_place_messages(buf, scan: Scan, numbers: list[int]) -> tuple[InPlaceMessages, list[int]]:
@@ -726,23 +1012,16 @@ def in_place_messages(buf, scan: Scan, numbers: list[int]) -> tuple[InPlaceMessa
     those records fill the chunk exactly, back to back: then it holds those messages and
     nothing else (its data's integrity is its CRC's, which the reader of a frame checks)."""
     wanted = set(numbers)
-    spans = [s for s in scan.message_index_spans if s[0] in wanted]
     empty = np.zeros(0, dtype=np.int64)
-    if not spans:
+    rows = np.flatnonzero(np.isin(scan.mi_table[:, 0], np.asarray(sorted(wanted), dtype=np.int64)))
+    if not rows.size:
         return InPlaceMessages(empty, empty, empty, empty, empty, empty, empty, []), sorted(wanted)
-    span = np.asarray(spans, dtype=np.int64)
-    raw = b"".join(bytes(buf[a:b]) for _, _, a, b in spans)
-    pairs = np.frombuffer(raw, dtype="<u8").reshape(-1, 2).view(np.int64)
-    n = (span[:, 3] - span[:, 2]) // 16
-    chunk = np.repeat(span[:, 0], n)
-    channel = np.repeat(span[:, 1], n)
-    log_time, offset = pairs[:, 0], pairs[:, 1]
+    chunk, channel, log_time, offset = scan.index_entries(buf, rows).T
     order = np.lexsort((offset, chunk))
     chunk, channel, log_time, offset = chunk[order], channel[order], log_time[order], offset[order]
-    refs = scan.chunks
     numbers_all = np.asarray(sorted(wanted), dtype=np.int64)
-    data_start = np.array([refs[i].data_start for i in numbers_all.tolist()], dtype=np.int64)
-    data_end = np.array([refs[i].data_end for i in numbers_all.tolist()], dtype=np.int64)
+    data_start = scan.chunk_columns["data_start"][numbers_all]
+    data_end = scan.chunk_columns["data_end"][numbers_all]
     row = np.searchsorted(numbers_all, chunk)
     at = data_start[row] + offset
     bad = np.zeros(len(numbers_all), dtype=bool)
