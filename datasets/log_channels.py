@@ -36,8 +36,9 @@ from rgdagger.datasets import wire
 from rgdagger.datasets.imagecodec import FrameEncoder
 from rgdagger.datasets.proto import rgdagger_log_v1_pb2 as pb
 from rgdagger.datasets.records import (
+    EVENT_NAMES,
+    DriveEvent,
     StepRecord,
-    event_from_proto,
     event_to_proto_bytes,
     road_from_proto,
     road_to_proto_bytes,
@@ -147,6 +148,73 @@ class StepColumnsDecoder:
 
     def result(self) -> StepColumns:
         return StepColumns.concat(self._parts)
+
+
+_EVENT_FIELDS = pb.DriveEvent.DESCRIPTOR.fields_by_name
+_EVENT_SCHEMA = wire.schema_of(pb.DriveEvent.DESCRIPTOR)
+
+
+class EventColumnsDecoder:
+    """Decodes ``DriveEvent`` messages column-wise (``wire``) into a list of records, as
+    ``pb.DriveEvent.FromString`` and ``event_from_proto`` would (proto3 defaults, the enum and
+    uint32 truncated to 32 bits, the last of a repeated field wins), and stricter where the
+    column decoder is: a known field of another wire type marks the message malformed. A long
+    drive has thousands of events; one protobuf parse and one call each was most of their
+    cost."""
+
+    def __init__(self) -> None:
+        self._pending: dict[str, np.ndarray] = {}
+        self._parts: list[dict[str, np.ndarray]] = []
+
+    def decode(self, msgs: Messages) -> tuple[np.ndarray, np.ndarray]:
+        cols = wire.decode_columns(msgs.buf, msgs.start, msgs.end, _EVENT_SCHEMA)
+        ok, problem = cols.ok.copy(), cols.problem.copy()
+        n = ok.size
+
+        def raw(name: str) -> np.ndarray:
+            col = cols.get(_EVENT_FIELDS[name].number)
+            if col is None:
+                return np.zeros(n, dtype=np.uint64)
+            return np.where(col.present, col.value, np.uint64(0))
+
+        kind = (raw("kind") & np.uint64(0xFFFFFFFF)).astype(np.uint32).view(np.int32)
+        known = np.isin(kind, list(EVENT_NAMES))
+        for bad in np.unique(kind[~known & ok]).tolist():
+            rows = np.flatnonzero((kind == bad) & ok)
+            ok[rows], problem[rows] = False, f"unknown event kind code {bad}"
+        names = np.array([EVENT_NAMES.get(c, "") for c in range(max(EVENT_NAMES) + 1)], object)
+        detail = np.full(n, "", dtype=object)
+        col = cols.get(_EVENT_FIELDS["detail"].number)
+        if col is not None:
+            codes, payloads = wire.unique_payloads(msgs.buf, col)
+            texts = []
+            for code, payload in enumerate(payloads):
+                try:
+                    texts.append(payload.decode("utf-8"))
+                except UnicodeDecodeError:
+                    rows = np.flatnonzero((codes == code) & ok)
+                    ok[rows], problem[rows] = False, "field detail is not UTF-8"
+                    texts.append("")
+            detail = np.array([*texts, ""], dtype=object)[codes]
+        self._pending = {
+            "kind": names[np.where(known, kind, 0)],
+            "sim_time": raw("sim_time").view(np.float64),
+            "track_index": (raw("track_index") & np.uint64(0xFFFFFFFF)).astype(np.int64),
+            "step": raw("step"),
+            "detail": detail,
+        }
+        return ok, problem
+
+    def keep(self, good: np.ndarray) -> None:
+        self._parts.append({k: v[good] for k, v in self._pending.items()})
+
+    def result(self) -> list[DriveEvent]:
+        out: list[DriveEvent] = []
+        for part in self._parts:
+            out += map(DriveEvent, part["kind"].tolist(), part["sim_time"].tolist(),
+                       part["track_index"].tolist(), part["step"].tolist(),
+                       part["detail"].tolist())  # fmt: skip
+        return out
 
 
 _IMAGE_DATA = CompressedImage.DESCRIPTOR.fields_by_name["data"].number
@@ -342,10 +410,6 @@ def _descriptor_set(message: Any) -> bytes:
     return build_file_descriptor_set(message).SerializeToString()
 
 
-def _event(data: bytes):
-    return event_from_proto(pb.DriveEvent.FromString(data))
-
-
 def _road(data: bytes):
     return road_from_proto(SceneUpdate.FromString(data))
 
@@ -362,7 +426,7 @@ STEPS = Channel(
 """The step record of every step."""
 EVENTS = Channel(
     TOPIC_EVENT, pb.DriveEvent, per="event", encoder=_event_messages,
-    decoder=lambda: RecordList(_event), accessor="events",
+    decoder=EventColumnsDecoder, accessor="events",
 )  # fmt: skip
 """Track start/end, fall, reset, takeover, handback."""
 POSE = Channel(TOPIC_POSE, PoseInFrame, per="step", encoder=_PoseMessages)
