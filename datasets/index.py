@@ -14,10 +14,10 @@ else "train"; a file with no track list falls back to the track ids' prefix).
 
 from __future__ import annotations
 
-import concurrent.futures
 import contextlib
 import hashlib
 import json
+import mmap
 import os
 import warnings
 from collections.abc import Iterable, Sequence
@@ -30,6 +30,7 @@ import polars as pl
 
 from rgdagger.atomic import atomic_write, write_bytes_atomic
 from rgdagger.datasets.log import LogReader, LogWarning
+from rgdagger.datasets.log_reader import update_sha256
 from rgdagger.errors import DataError, LogError
 
 INDEX_VERSION = 1
@@ -49,7 +50,7 @@ DERIVED_COLUMNS: tuple[str, ...] = ("track_kind", "track_time", "has_frame")
 """Columns the index adds to the reader's: the track's kind, time since the track start (s),
 and whether the step has a camera frame."""
 
-_HASH_BLOCK = 1 << 20
+_HASH_BLOCK = 64 << 20
 
 
 class IndexWarning(UserWarning):
@@ -98,12 +99,14 @@ class LogIndex:
 
 # --- hashing and cache ---------------------------------------------------------------------
 def file_sha256(*paths: str | os.PathLike) -> str:
-    """sha256 (hex) of the files' bytes, back to back (usually one file)."""
+    """sha256 (hex) of the files' bytes, back to back (usually one file), hashed where the
+    files are mapped (no copy into Python blocks)."""
     h = hashlib.sha256()
     for path in paths:
         with open(path, "rb") as fh:
-            while block := fh.read(_HASH_BLOCK):
-                h.update(block)
+            if os.fstat(fh.fileno()).st_size:
+                with mmap.mmap(fh.fileno(), 0, access=mmap.ACCESS_READ) as mapped:
+                    update_sha256(h, mapped, _HASH_BLOCK)
     return h.hexdigest()
 
 
@@ -199,6 +202,8 @@ def _read_log(path: Path, sha: str) -> tuple[pl.DataFrame, dict[str, Any]]:
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always", LogWarning)
         with LogReader(path, allow_damaged=True) as reader:
+            if not sha:  # the bytes just read, hashed where they are mapped
+                sha = reader.sha256()
             meta = reader.metadata
             steps = reader.steps_frame()
             frame_steps = reader.frame_steps()
@@ -247,20 +252,6 @@ def _read_log(path: Path, sha: str) -> tuple[pl.DataFrame, dict[str, Any]]:
     return frame, info
 
 
-def _read_log_and_hash(path: Path, sha: str) -> tuple[pl.DataFrame, dict[str, Any]]:
-    """``_read_log``, with the file's sha256 computed meanwhile on a second thread when not
-    known yet (hashlib and the file reads release the GIL): a cold index costs the larger of
-    the two, not their sum."""
-    if sha:
-        return _read_log(path, sha)
-    with concurrent.futures.ThreadPoolExecutor(1) as pool:
-        digest = pool.submit(file_sha256, path)
-        frame, info = _read_log(path, "")
-        sha = digest.result()
-    info["sha256"] = sha
-    return frame.with_columns(file_sha256=pl.lit(sha)), info
-
-
 def index_log(
     path: str | os.PathLike,
     *,
@@ -275,7 +266,7 @@ def index_log(
         raise LogError(f"{path}: no such log file")
     cache = IndexCache(cache_dir if cache_dir is not None else default_cache_dir())
     # with the cache, the hash comes first (a known content is not read again); without it,
-    # the file is hashed while it is read
+    # the file is hashed after it is read, from the reader's map
     known = cache.sha256(path) if use_cache else ""
     hit = cache.load(known) if use_cache else None
     if hit is not None:
@@ -283,7 +274,7 @@ def index_log(
         sha: str = info["sha256"]
         cached = True
     else:
-        frame, info = _read_log_and_hash(path, known)
+        frame, info = _read_log(path, known)
         sha = info["sha256"]
         cached = False
         if use_cache:

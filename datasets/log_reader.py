@@ -15,6 +15,7 @@ Frames of such chunks are handed out as views of the mapped file (no copy).
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import mmap
 import os
 import warnings
@@ -721,6 +722,14 @@ class LogReader:
             else:
                 yield ref, mcapio.read_chunk(self._buf, ref, require_crc=self._require_crc)
 
+    def sha256(self) -> str:
+        """sha256 (hex) of the bytes this reader read (the whole file as mapped)."""
+        if self._buf is None:
+            raise LogError(f"{self.name}: the reader is closed")
+        h = hashlib.sha256()
+        update_sha256(h, self._buf)
+        return h.hexdigest()
+
     @property
     def scan(self) -> mcapio.Scan:
         """The file's top-level structure (header, schemas, channels, metadata records)."""
@@ -780,6 +789,18 @@ def steps_to_frame(steps: StepColumns | list[StepRecord], dt: float) -> pl.DataF
         handback=(changed & (pl.col("controller") == "novice")).fill_null(False),
         dt=pl.lit(float(dt), dtype=pl.Float64),
     )
+
+
+def update_sha256(h: Any, buf: Any, block: int = 64 << 20) -> None:
+    """Feed ``buf`` (bytes, an mmap) to the hash ``h`` as views of ``block`` bytes (hashlib
+    releases the GIL over each; nothing is copied)."""
+    view = memoryview(buf)
+    try:
+        for start in range(0, len(view), block):
+            with view[start : start + block] as part:
+                h.update(part)
+    finally:
+        view.release()
 
 
 RECOVERY_METADATA = "rgdagger.recovery"

@@ -105,9 +105,14 @@ def _varints(data: np.ndarray, pos: np.ndarray, end: np.ndarray):
 
 
 def _fixed(data: np.ndarray, pos: np.ndarray, width: int) -> np.ndarray:
-    """Little-endian fixed64/fixed32 values at ``pos`` as uint64."""
-    window = data[np.minimum(pos[:, None] + np.arange(width), data.size - 1)]  # (n, width)
-    return window.view("<u8" if width == 8 else "<u4").ravel().astype(np.uint64)
+    """Little-endian fixed64/fixed32 values at ``pos`` as uint64 (a position whose value
+    would run past the buffer reads garbage: such a field overruns its message anyway)."""
+    if data.size < width:
+        return np.zeros(pos.size, dtype=np.uint64)
+    # the buffer seen as overlapping width-byte items, one per byte offset: one gather
+    items = np.ndarray((data.size - width + 1,), f"V{width}", data, strides=(1,))
+    got = items[np.minimum(pos, data.size - width)]
+    return got.view("<u8" if width == 8 else "<u4").astype(np.uint64)
 
 
 _WIRE_OF_FIELD_TYPE = {
