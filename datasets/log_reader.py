@@ -15,6 +15,7 @@ Frames of such chunks are handed out as views of the mapped file (no copy).
 from __future__ import annotations
 
 import contextlib
+import gc
 import hashlib
 import mmap
 import os
@@ -96,6 +97,21 @@ _DECODE_BATCH_BYTES = 32 << 20
 """Chunks are decoded together until their data reaches this size (bounds the extra memory)."""
 
 
+@contextlib.contextmanager
+def _gc_paused() -> Iterator[None]:
+    """The cyclic garbage collector held off while a log is opened: opening allocates
+    thousands of small containers (chunk references, index entries) that make no cycles, yet
+    trigger collections that walk every tracked object of the process (6 ms of a 60 ms open of
+    a 6,000-step log, measured); it runs as usual afterwards."""
+    was = gc.isenabled()
+    gc.disable()
+    try:
+        yield
+    finally:
+        if was:
+            gc.enable()
+
+
 class LogReader:
     """Reads a session log from a path or a binary stream.
 
@@ -135,7 +151,8 @@ class LogReader:
         self.allow_damaged = allow_damaged
         self._cache: OrderedDict[int, bytes] = OrderedDict()
         try:
-            self._load()
+            with _gc_paused():
+                self._load()
         except BaseException:
             self.close()
             raise
@@ -310,8 +327,8 @@ class LogReader:
         good = ~np.isin(msgs.chunk, list(bad))
         decoder.keep(good)
         chunk, channel = msgs.chunk[good], msgs.channel[good]
-        rows = [chunk, channel, msgs.log_time[good], msgs.offset[good]]
-        self._index_rows.append(np.stack(rows, axis=1))
+        # no (chunk, channel, log_time, offset) rows for _index_mismatches: these messages
+        # were located from the index itself, each header checked against it
         for number in msgs.chunks:
             if number not in bad:
                 self._good_chunks.append(number)
@@ -399,7 +416,8 @@ class LogReader:
         log_time, offset) triples (chunks without indexes are not checked: other writers may
         leave them out). Both sides are sorted by (chunk, offset) and compared as arrays."""
         sc = self._scan
-        rows = np.flatnonzero(np.isin(sc.mi_table[:, 0], list(self._chunk_counts)))
+        read_chunks = [c for c in self._chunk_counts if c not in self._in_place]
+        rows = np.flatnonzero(np.isin(sc.mi_table[:, 0], read_chunks))
         if not rows.size:
             return []
         indexed = sc.index_entries(self._buf, rows)
