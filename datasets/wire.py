@@ -91,7 +91,7 @@ def _varints(data: np.ndarray, pos: np.ndarray, end: np.ndarray):
         rest = long[~two]
         if rest.size:
             # bytes past the buffer read as its last byte: such a varint overruns anyway
-            window = data[np.minimum(pos[rest, None] + np.arange(_MAX_VARINT), last)]
+            window = _window(data, pos[rest], _MAX_VARINT)
             more = window >= 0x80
             n = np.argmin(more, axis=1) + 1  # first byte without the continuation bit
             ok[rest] = ~more.all(axis=1)
@@ -102,6 +102,14 @@ def _varints(data: np.ndarray, pos: np.ndarray, end: np.ndarray):
     after = pos + length
     ok &= after <= end
     return value, after, ok
+
+
+def _window(data: np.ndarray, pos: np.ndarray, width: int) -> np.ndarray:
+    """(n, width) bytes from each of ``pos``; bytes past the buffer read as its last byte."""
+    if data.size < width or (pos > data.size - width).any():
+        return data[np.minimum(pos[:, None] + np.arange(width), data.size - 1)]
+    items = np.ndarray((data.size - width + 1,), f"V{width}", data, strides=(1,))
+    return items[pos].view(np.uint8).reshape(-1, width)
 
 
 def _fixed(data: np.ndarray, pos: np.ndarray, width: int) -> np.ndarray:
