@@ -93,3 +93,55 @@ def test_a_new_channel_is_one_declaration(tmp_path, monkeypatch):
         with LogReader(path) as old:
             assert old.steps() == steps
             assert {c.topic: c.count for c in old.channels()}["/test/speed"] == len(steps)
+
+
+def test_events_decode_column_wise_as_protobuf_does():
+    """The events' column decoder against ``pb.DriveEvent.FromString`` + ``event_from_proto``
+    on seeded mutations of real messages: it never accepts what protobuf refuses, and gives
+    the same record wherever both accept (it may refuse more: a known field sent with another
+    wire type, which protobuf keeps as an unknown field)."""
+    import random
+
+    import numpy as np
+
+    from rgdagger.datasets.proto import rgdagger_log_v1_pb2 as pb
+    from rgdagger.datasets.records import DriveEvent, event_from_proto, event_to_proto_bytes
+
+    rng = random.Random(18)
+    base = [
+        event_to_proto_bytes(
+            DriveEvent(kind, rng.uniform(0, 500), rng.randrange(7), rng.randrange(2**40), detail)
+        )
+        for kind in ("track_start", "track_end", "fall", "reset", "takeover", "handback")
+        for detail in ("", "train-003001", "é" * 40)
+    ]
+    msgs = list(base)
+    for _ in range(2000):
+        m = bytearray(rng.choice(base))
+        for _ in range(rng.randrange(1, 4)):
+            op = rng.randrange(3)
+            if op == 0 and m:
+                m[rng.randrange(len(m))] = rng.randrange(256)
+            elif op == 1:
+                m.insert(rng.randrange(len(m) + 1), rng.randrange(256))
+            elif m:
+                del m[rng.randrange(len(m))]
+        msgs.append(bytes(m))
+    ends = np.cumsum([len(m) for m in msgs])
+    starts = ends - np.array([len(m) for m in msgs])
+    zeros = np.zeros(len(msgs), dtype=np.int64)
+    decoder = log_channels.EventColumnsDecoder()
+    ok, _ = decoder.decode(log_channels.Messages(b"".join(msgs), starts, ends, zeros, zeros, zeros))
+    decoder.keep(np.ones(len(msgs), dtype=bool))
+    got = decoder.result()
+    both = 0
+    for i, m in enumerate(msgs):
+        try:
+            want = event_from_proto(pb.DriveEvent.FromString(m))
+        except Exception:
+            assert not ok[i], m
+            continue
+        if ok[i]:
+            both += 1
+            assert repr(got[i]) == repr(want)  # every field, a NaN time too
+    assert ok[: len(base)].all() and both > len(base)  # the real messages, and some mutations

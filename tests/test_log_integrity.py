@@ -342,3 +342,67 @@ def test_one_policy_for_every_command(good, tmp_path, capsys):
         err = capsys.readouterr().err
         errors = [line for line in err.splitlines() if line.startswith("error:")]
         assert len(errors) == 1 and errors[0].startswith(f"error: {bad}: damaged log"), (argv, err)
+
+
+# --- the bulk walk of a verified summary's chunk groups (#18) --------------------------------
+
+
+def _both_scans(path: Path, monkeypatch) -> tuple[mcapio.Scan, mcapio.Scan]:
+    """The scan as made (chunk groups the verified index vouches for taken in bulk) and the
+    record-by-record walk of the same bytes."""
+    data = path.read_bytes()
+    bulk = mcapio.scan(data)
+    with monkeypatch.context() as m:
+        m.setattr(mcapio, "_indexed_groups", lambda *args: {})
+        walked = mcapio.scan(data)
+    return bulk, walked
+
+
+def _edited(good: Path, tmp_path: Path, name: str) -> Path:
+    """Copies of ``good`` whose data section disagrees with its (still verified) summary, or
+    whose records are damaged, one way each."""
+    refs = _chunks(good)
+    data = bytearray(good.read_bytes())
+    if name == "end time":  # a chunk's header (no CRC) no longer says what the index says
+        data[refs[2].offset + 9 + 8] ^= 0x01
+    elif name == "message index channel":  # a MessageIndex record names another channel
+        data[refs[4].data_end + 9] ^= 0x04
+    elif name == "message index entry":  # an entry's offset (no CRC): the walk takes it too
+        data[refs[1].data_end + 15 + 8] ^= 0x10
+    elif name == "length":
+        data[refs[5].offset + 6] ^= 0x20
+    elif name == "opcode":
+        data[refs[3].offset] = 0x7E
+    return _write(tmp_path / f"{name.replace(' ', '-')}.mcap", data)
+
+
+@pytest.mark.parametrize(
+    "name",
+    ["none", "end time", "message index channel", "message index entry", "length", "opcode"],
+)
+def test_the_bulk_walk_finds_what_the_record_walk_finds(good, tmp_path, monkeypatch, name):
+    path = good if name == "none" else _edited(good, tmp_path, name)
+    bulk, walked = _both_scans(path, monkeypatch)
+    assert bulk.chunks == walked.chunks
+    assert bulk.mi_table.tolist() == walked.mi_table.tolist()
+    assert bulk.message_indexes == walked.message_indexes
+    assert (bulk.problems, bulk.end, bulk.footer) == (walked.problems, walked.end, walked.footer)
+    assert bulk.index_checked == (name in ("none", "message index entry"))
+    assert not walked.index_checked  # nothing was taken in bulk
+    if name != "none":  # and the reader says the file is damaged, whichever walk it took
+        with pytest.raises(LogError):
+            LogReader(path)
+
+
+def test_the_chunk_index_parsed_at_once_is_the_record_by_record_parse(good):
+    data = good.read_bytes()
+    summary = mcapio.scan(data).summary
+    assert summary is not None and summary.verified
+    pos, parsed = summary.start, []
+    while pos < summary.footer:
+        opcode, length = struct.unpack_from("<BQ", data, pos)
+        if opcode == mcapio.Opcode.CHUNK_INDEX:
+            parsed.append(mcapio._chunk_index(data, pos + 9, pos + 9 + length))
+        pos += 9 + length
+    assert len(parsed) == len(_chunks(good)) + len(_frame_chunks(good))
+    assert summary.chunk_indexes == parsed
