@@ -253,13 +253,13 @@ class LogReader:
         joined = b"".join(data for _, data in batch)
         recs = mcapio.chunk_record_table(joined, bounds)
         bad = dict(recs.bad)  # batch index of a chunk -> why it is dropped
-        topic = self._topics(joined, recs, bad)
+        topic, topics = self._topics(joined, recs, bad)
         is_msg = recs.opcode == mcapio.Opcode.MESSAGE
         numbers = np.array([number for number, _ in batch], dtype=np.int64)
         owners = []
         failures = []  # (record row, batch index of its chunk, why)
         for name, decoder in self._decoders.items():
-            rows = np.flatnonzero(topic == name)
+            rows = np.flatnonzero(topic == (topics.index(name) if name in topics else -2))
             owner = recs.chunk[rows]
             msgs = log_channels.Messages(
                 joined, recs.start[rows], recs.end[rows], recs.sequence[rows], numbers[owner],
@@ -300,7 +300,7 @@ class LogReader:
             counts = self._chunk_counts.get(int(numbers[k // 65536]))
             if counts is not None and k // 65536 not in bad:
                 counts[k % 65536] = count
-        good_msg = is_msg & ~np.isin(recs.chunk, bad_list) & (topic != "")
+        good_msg = is_msg & ~np.isin(recs.chunk, bad_list) & (topic >= 0)
         for cid, count in zip(*np.unique(recs.channel[good_msg], return_counts=True), strict=True):
             self._counts[int(cid)] = self._counts.get(int(cid), 0) + int(count)
 
@@ -444,15 +444,20 @@ class LogReader:
             return
         problems.append(f"steps missing: {gaps}")
 
-    def _topics(self, joined, recs: mcapio.ChunkRecords, bad: dict[int, str]) -> np.ndarray:
-        """The topic of every record ('' for non-messages); channels and schemas defined inside
-        chunks (other writers do this) are added first, in file order; a chunk with a message
-        on an undefined channel is marked bad."""
+    def _topics(
+        self, joined, recs: mcapio.ChunkRecords, bad: dict[int, str]
+    ) -> tuple[np.ndarray, list[str]]:
+        """The topic of every record, as (a code per record, -1 for non-messages and undefined
+        channels; the topics the codes name): integers, as comparing an object array of names
+        costs a Python comparison per record. Channels and schemas defined inside chunks (other
+        writers do this) are added first, in file order; a chunk with a message on an
+        undefined channel is marked bad."""
         sc = self._scan
         for i, why in mcapio.add_definitions(joined, recs, sc.schemas, sc.channels).items():
             bad.setdefault(i, why)
         is_msg = recs.opcode == mcapio.Opcode.MESSAGE
-        topic = np.full(len(recs.chunk), "", dtype=object)
+        code = np.full(len(recs.chunk), -1, dtype=np.int64)
+        names: list[str] = []
         for cid in np.unique(recs.channel[is_msg]).tolist():
             rows = is_msg & (recs.channel == cid)
             channel = sc.channels.get(cid)
@@ -461,8 +466,10 @@ class LogReader:
                     bad.setdefault(i, f"message on undefined channel {cid}")
                 continue
             self._check_channels({cid: channel})
-            topic[rows] = channel.topic
-        return topic
+            if channel.topic not in names:
+                names.append(channel.topic)
+            code[rows] = names.index(channel.topic)
+        return code, names
 
     def _what_was_read(self) -> str:
         times = self._step_columns.values["sim_time"]
