@@ -520,9 +520,10 @@ def _indexed_groups(buf, table: ChunkIndexTable, limit: int) -> dict[int, _Run]:
     starts = np.flatnonzero(ok & ~np.r_[False, joined])
     stops = np.flatnonzero(ok & ~np.r_[joined, False]) + 1
     runs: dict[int, _Run] = {}
-    bounds = np.searchsorted(mrow, np.r_[starts, stops[-1:]]) if len(starts) else []
+    first_mi = np.searchsorted(mrow, starts).tolist()
+    stop_mi = np.searchsorted(mrow, stops).tolist()
     for k, (a, b) in enumerate(zip(starts.tolist(), stops.tolist(), strict=True)):
-        ma, mb = int(bounds[k]), int(np.searchsorted(mrow, b))
+        ma, mb = first_mi[k], stop_mi[k]
         runs[int(off[a])] = _Run(
             int(group_end[b - 1]), off[a:b].tolist(), t0[a:b].tolist(), t1[a:b].tolist(),
             [table.compressions[c] for c in code[a:b].tolist()], usize[a:b].tolist(),
