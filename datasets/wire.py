@@ -136,6 +136,8 @@ _WIRE_OF_FIELD_TYPE = {
 }
 """Wire type of each field type that is not a varint (non-packed fields)."""
 _MAX_TAG = np.uint64(2**32 - 1)
+_WIRE_OK = np.isin(np.arange(8), [VARINT, FIXED64, LENGTH, FIXED32])
+"""Wire types a field may have (3 and 4, the deprecated groups, and 6, 7 are refused)."""
 
 
 def schema_of(descriptor) -> dict[int, int]:
@@ -161,13 +163,21 @@ def decode_columns(buf, starts, ends, schema: dict[int, int] | None = None) -> W
         raise ValueError("message offsets outside the buffer")
     ok = np.ones(n, dtype=bool)
     problem = np.full(n, "", dtype=object)
-    fields: dict[int, WireField] = {}
+    # every field's columns are columns of three (message, slot) arrays, one slot per field
+    # number: a round (whose messages are at up to a dozen different fields) assigns all its
+    # fields with one flat scatter each instead of one loop step per field number
+    slots: dict[int, int] = {}
+    wires: list[int] = []
     if schema is not None:
         for field_number, wtype in schema.items():
-            fields[field_number] = WireField(
-                field_number, wtype, np.zeros(n, dtype=bool), np.zeros(n, dtype=np.uint64),
-                np.zeros(n, dtype=np.int64) if wtype == LENGTH else None,
-            )  # fmt: skip
+            slots[field_number] = len(wires)
+            wires.append(wtype)
+    cap = max(len(wires), 1 if schema is not None else 16)
+    present2d = np.zeros((n, cap), dtype=bool)
+    value2d = np.zeros((n, cap), dtype=np.uint64)
+    end2d = np.zeros((n, cap), dtype=np.int64)
+    lut = _slot_table(slots)  # field number -> slot, -1 for none (numbers < 2^16)
+    slot_wire = np.array(wires, dtype=np.int64)
     pos = starts.copy()
 
     def fail(rows: np.ndarray, why: str) -> None:
@@ -185,21 +195,22 @@ def decode_columns(buf, starts, ends, schema: dict[int, int] | None = None) -> W
         # as protobuf: a tag is at most 5 bytes and 32 bits, its field number > 0, its wire
         # type not a (deprecated) group, and a value follows it inside the message
         good &= (p - start <= 5) & (key <= _MAX_TAG) & (number > 0) & (p < e)
-        good &= (wire == VARINT) | (wire == FIXED64) | (wire == LENGTH) | (wire == FIXED32)
+        good &= _WIRE_OK[wire]
         value = np.zeros(active.size, dtype=np.uint64)
         stop = np.zeros(active.size, dtype=np.int64)
-        is_var = good & (wire == VARINT)
-        if is_var.any():
+        kinds = np.bincount(wire[good], minlength=8)
+        if kinds[VARINT]:
+            is_var = good & (wire == VARINT)
             v, q, g = _varints(data, p[is_var], e[is_var])
             value[is_var], p[is_var] = v, q
             good[np.flatnonzero(is_var)[~g]] = False
         for wtype, width in ((FIXED64, 8), (FIXED32, 4)):
-            sel = good & (wire == wtype)
-            if sel.any():
+            if kinds[wtype]:
+                sel = good & (wire == wtype)
                 value[sel] = _fixed(data, p[sel], width)
                 p[sel] += width
-        is_len = good & (wire == LENGTH)
-        if is_len.any():
+        if kinds[LENGTH]:
+            is_len = good & (wire == LENGTH)
             size, q, g = _varints(data, p[is_len], e[is_len])
             g &= size <= np.uint64(2**62)
             value[is_len] = q
@@ -207,36 +218,67 @@ def decode_columns(buf, starts, ends, schema: dict[int, int] | None = None) -> W
             p[is_len] = stop[is_len]
             good[np.flatnonzero(is_len)[~g]] = False
         good &= p <= e
-        if (~good).any():
+        if not good.all():
             fail(active[~good], "truncated or malformed field")
-        nums = number[good]
-        small = nums.size and nums.max() < 1 << 16  # field numbers of real schemas
-        for num in np.flatnonzero(np.bincount(nums)) if small else np.unique(nums):
-            sel = np.flatnonzero(good & (number == num))
-            col = fields.get(int(num))
-            if col is None:
-                if schema is not None:
-                    continue  # not in the schema: skipped, whatever its wire type
-                first = int(wire[sel[0]])  # of the first message that has it
-                col = fields[int(num)] = WireField(
-                    int(num), first, np.zeros(n, dtype=bool), np.zeros(n, dtype=np.uint64),
-                    np.zeros(n, dtype=np.int64) if first == LENGTH else None,
-                )  # fmt: skip
-            mismatch = wire[sel] != col.wire_type
-            if mismatch.any():
-                fail(active[sel[mismatch]], f"field {int(num)} of wire type "
-                     f"{int(wire[sel[mismatch][0]])}, expected {col.wire_type}")  # fmt: skip
-                sel = sel[~mismatch]
-            rows = active[sel]
-            col.present[rows] = True
-            col.value[rows] = value[sel]
-            if col.end is not None:
-                col.end[rows] = stop[sel]
+        g_rows = np.flatnonzero(good)
+        nums = number[g_rows]
+        slot = _slots_of(nums, lut, slots)
+        if schema is None and (slot < 0).any():  # fields seen first: their first message's type
+            fresh = g_rows[slot < 0]
+            new_nums, first = np.unique(number[fresh], return_index=True)
+            for num, row in zip(new_nums.tolist(), fresh[first].tolist(), strict=True):
+                slots[num] = len(wires)
+                wires.append(int(wire[row]))
+            lut = _slot_table(slots)
+            slot_wire = np.array(wires, dtype=np.int64)
+            if len(wires) > present2d.shape[1]:
+                grow = len(wires) - present2d.shape[1] + 16
+                present2d = np.concatenate([present2d, np.zeros((n, grow), dtype=bool)], 1)
+                value2d = np.concatenate([value2d, np.zeros((n, grow), dtype=np.uint64)], 1)
+                end2d = np.concatenate([end2d, np.zeros((n, grow), dtype=np.int64)], 1)
+            slot = _slots_of(nums, lut, slots)
+        known = slot >= 0  # not in the schema: skipped, whatever its wire type
+        mismatch = known & (slot_wire[slot] != wire[g_rows])
+        if mismatch.any():
+            for num in np.unique(nums[mismatch]).tolist():
+                these = mismatch & (nums == num)
+                got = int(wire[g_rows[np.flatnonzero(these)[0]]])
+                fail(active[g_rows[these]], f"field {num} of wire type {got}, expected "
+                     f"{wires[slots[num]]}")  # fmt: skip
+            known &= ~mismatch
+        at = g_rows[known]
+        flat = active[at] * present2d.shape[1] + slot[known]
+        present2d.ravel()[flat] = True
+        value2d.ravel()[flat] = value[at]
+        end2d.ravel()[flat] = stop[at]
         pos[active] = np.where(good, p, e)  # a malformed message stops here
         active = active[good & (p < e)]
+    fields = {  # columns as (strided) views, not copied
+        num: WireField(num, wires[k], present2d[:, k], value2d[:, k],
+                       end2d[:, k] if wires[k] == LENGTH else None)
+        for num, k in slots.items()
+    }  # fmt: skip
     if schema is not None:
         fields = {k: f for k, f in fields.items() if f.present.any()}
     return WireColumns(fields, ok, problem)
+
+
+def _slot_table(slots: dict[int, int]) -> np.ndarray:
+    """Field number -> slot as an array (-1: no slot), for the numbers below 2^16."""
+    small = [k for k in slots if k < 1 << 16]
+    table = np.full(max(small, default=0) + 1, -1, dtype=np.int64)
+    for k in small:
+        table[k] = slots[k]
+    return table
+
+
+def _slots_of(nums: np.ndarray, table: np.ndarray, slots: dict[int, int]) -> np.ndarray:
+    """The slot of each field number in ``nums`` (-1: none)."""
+    if not nums.size or nums.max() < table.size:
+        return table[nums]
+    if nums.max() < 1 << 16:  # above every slotted number: none there
+        return np.where(nums < table.size, table[np.minimum(nums, table.size - 1)], -1)
+    return np.array([slots.get(x, -1) for x in nums.tolist()], dtype=np.int64)
 
 
 _SHORT_STRING = 64
