@@ -15,6 +15,8 @@ Frames of such chunks are handed out as views of the mapped file (no copy).
 from __future__ import annotations
 
 import contextlib
+import gc
+import hashlib
 import mmap
 import os
 import warnings
@@ -95,6 +97,21 @@ _DECODE_BATCH_BYTES = 32 << 20
 """Chunks are decoded together until their data reaches this size (bounds the extra memory)."""
 
 
+@contextlib.contextmanager
+def _gc_paused() -> Iterator[None]:
+    """The cyclic garbage collector held off while a log is opened: opening allocates
+    thousands of small containers (chunk references, index entries) that make no cycles, yet
+    trigger collections that walk every tracked object of the process (6 ms of a 60 ms open of
+    a 6,000-step log, measured); it runs as usual afterwards."""
+    was = gc.isenabled()
+    gc.disable()
+    try:
+        yield
+    finally:
+        if was:
+            gc.enable()
+
+
 class LogReader:
     """Reads a session log from a path or a binary stream.
 
@@ -134,7 +151,8 @@ class LogReader:
         self.allow_damaged = allow_damaged
         self._cache: OrderedDict[int, bytes] = OrderedDict()
         try:
-            self._load()
+            with _gc_paused():
+                self._load()
         except BaseException:
             self.close()
             raise
@@ -235,13 +253,13 @@ class LogReader:
         joined = b"".join(data for _, data in batch)
         recs = mcapio.chunk_record_table(joined, bounds)
         bad = dict(recs.bad)  # batch index of a chunk -> why it is dropped
-        topic = self._topics(joined, recs, bad)
+        topic, topics = self._topics(joined, recs, bad)
         is_msg = recs.opcode == mcapio.Opcode.MESSAGE
         numbers = np.array([number for number, _ in batch], dtype=np.int64)
         owners = []
         failures = []  # (record row, batch index of its chunk, why)
         for name, decoder in self._decoders.items():
-            rows = np.flatnonzero(topic == name)
+            rows = np.flatnonzero(topic == (topics.index(name) if name in topics else -2))
             owner = recs.chunk[rows]
             msgs = log_channels.Messages(
                 joined, recs.start[rows], recs.end[rows], recs.sequence[rows], numbers[owner],
@@ -282,7 +300,7 @@ class LogReader:
             counts = self._chunk_counts.get(int(numbers[k // 65536]))
             if counts is not None and k // 65536 not in bad:
                 counts[k % 65536] = count
-        good_msg = is_msg & ~np.isin(recs.chunk, bad_list) & (topic != "")
+        good_msg = is_msg & ~np.isin(recs.chunk, bad_list) & (topic >= 0)
         for cid, count in zip(*np.unique(recs.channel[good_msg], return_counts=True), strict=True):
             self._counts[int(cid)] = self._counts.get(int(cid), 0) + int(count)
 
@@ -291,7 +309,7 @@ class LogReader:
         message's fields but not its image bytes); a chunk with a message that does not
         decode is dropped whole, as in ``_decode_batch``."""
         sc = self._scan
-        starts = np.array([c.data_start for c in sc.chunks], dtype=np.int64)
+        starts = sc.chunk_columns["data_start"]
         decoder = self._decoders[CAMERA.topic]
         where = log_channels.Messages(
             self._buf, msgs.start, msgs.end, msgs.sequence, msgs.chunk, starts[msgs.chunk]
@@ -309,8 +327,8 @@ class LogReader:
         good = ~np.isin(msgs.chunk, list(bad))
         decoder.keep(good)
         chunk, channel = msgs.chunk[good], msgs.channel[good]
-        rows = [chunk, channel, msgs.log_time[good], msgs.offset[good]]
-        self._index_rows.append(np.stack(rows, axis=1))
+        # no (chunk, channel, log_time, offset) rows for _index_mismatches: these messages
+        # were located from the index itself, each header checked against it
         for number in msgs.chunks:
             if number not in bad:
                 self._good_chunks.append(number)
@@ -327,6 +345,8 @@ class LogReader:
         pass their CRC (e.g. a zeroed CRC) is caught here. Indexed chunks the walk did not
         find are added to ``problems``."""
         summary = self._scan.summary
+        if self._scan.index_checked:  # the scan took every chunk as the index says
+            return {}
         if summary is None or not summary.crc_ok or summary.problem or not summary.chunk_indexes:
             return {}
         index = {ci.chunk_start_offset: ci for ci in summary.chunk_indexes}
@@ -396,18 +416,13 @@ class LogReader:
         log_time, offset) triples (chunks without indexes are not checked: other writers may
         leave them out). Both sides are sorted by (chunk, offset) and compared as arrays."""
         sc = self._scan
-        spans = [s for s in sc.message_index_spans if s[0] in self._chunk_counts]
-        if not spans:
+        read_chunks = [c for c in self._chunk_counts if c not in self._in_place]
+        rows = np.flatnonzero(np.isin(sc.mi_table[:, 0], read_chunks))
+        if not rows.size:
             return []
-        span = np.asarray(spans, dtype=np.int64)
-        raw = b"".join(bytes(self._buf[a:b]) for _, _, a, b in spans)
-        pairs = np.frombuffer(raw, dtype="<u8").reshape(-1, 2).view(np.int64)
-        n = (span[:, 3] - span[:, 2]) // 16
-        indexed = np.stack(
-            [np.repeat(span[:, 0], n), np.repeat(span[:, 1], n), pairs[:, 0], pairs[:, 1]], axis=1
-        )
+        indexed = sc.index_entries(self._buf, rows)
         read = np.concatenate(self._index_rows) if self._index_rows else np.zeros((0, 4), int)
-        read = read[np.isin(read[:, 0], np.unique(span[:, 0]))]
+        read = read[np.isin(read[:, 0], np.unique(sc.mi_table[rows, 0]))]
         a, b = (x[np.argsort((x[:, 0] << 32) + x[:, 3], kind="stable")] for x in (indexed, read))
         if len(a) == len(b) and np.array_equal(a, b):
             return []
@@ -429,15 +444,20 @@ class LogReader:
             return
         problems.append(f"steps missing: {gaps}")
 
-    def _topics(self, joined, recs: mcapio.ChunkRecords, bad: dict[int, str]) -> np.ndarray:
-        """The topic of every record ('' for non-messages); channels and schemas defined inside
-        chunks (other writers do this) are added first, in file order; a chunk with a message
-        on an undefined channel is marked bad."""
+    def _topics(
+        self, joined, recs: mcapio.ChunkRecords, bad: dict[int, str]
+    ) -> tuple[np.ndarray, list[str]]:
+        """The topic of every record, as (a code per record, -1 for non-messages and undefined
+        channels; the topics the codes name): integers, as comparing an object array of names
+        costs a Python comparison per record. Channels and schemas defined inside chunks (other
+        writers do this) are added first, in file order; a chunk with a message on an
+        undefined channel is marked bad."""
         sc = self._scan
         for i, why in mcapio.add_definitions(joined, recs, sc.schemas, sc.channels).items():
             bad.setdefault(i, why)
         is_msg = recs.opcode == mcapio.Opcode.MESSAGE
-        topic = np.full(len(recs.chunk), "", dtype=object)
+        code = np.full(len(recs.chunk), -1, dtype=np.int64)
+        names: list[str] = []
         for cid in np.unique(recs.channel[is_msg]).tolist():
             rows = is_msg & (recs.channel == cid)
             channel = sc.channels.get(cid)
@@ -446,8 +466,10 @@ class LogReader:
                     bad.setdefault(i, f"message on undefined channel {cid}")
                 continue
             self._check_channels({cid: channel})
-            topic[rows] = channel.topic
-        return topic
+            if channel.topic not in names:
+                names.append(channel.topic)
+            code[rows] = names.index(channel.topic)
+        return code, names
 
     def _what_was_read(self) -> str:
         times = self._step_columns.values["sim_time"]
@@ -725,6 +747,14 @@ class LogReader:
             else:
                 yield ref, mcapio.read_chunk(self._buf, ref, require_crc=self._require_crc)
 
+    def sha256(self) -> str:
+        """sha256 (hex) of the bytes this reader read (the whole file as mapped)."""
+        if self._buf is None:
+            raise LogError(f"{self.name}: the reader is closed")
+        h = hashlib.sha256()
+        update_sha256(h, self._buf)
+        return h.hexdigest()
+
     @property
     def scan(self) -> mcapio.Scan:
         """The file's top-level structure (header, schemas, channels, metadata records)."""
@@ -784,6 +814,18 @@ def steps_to_frame(steps: StepColumns | list[StepRecord], dt: float) -> pl.DataF
         handback=(changed & (pl.col("controller") == "novice")).fill_null(False),
         dt=pl.lit(float(dt), dtype=pl.Float64),
     )
+
+
+def update_sha256(h: Any, buf: Any, block: int = 64 << 20) -> None:
+    """Feed ``buf`` (bytes, an mmap) to the hash ``h`` as views of ``block`` bytes (hashlib
+    releases the GIL over each; nothing is copied)."""
+    view = memoryview(buf)
+    try:
+        for start in range(0, len(view), block):
+            with view[start : start + block] as part:
+                h.update(part)
+    finally:
+        view.release()
 
 
 RECOVERY_METADATA = "rgdagger.recovery"
