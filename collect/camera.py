@@ -124,7 +124,7 @@ class Camera:
         if sc.poles is not None:
             sc.poles.draw(v, sc.light.haze, sc.haze_list, pose, i0, i1, out)
         if sc.buildings is not None:
-            sc.buildings.draw(v, sc.light.haze, sc.haze, pose, i0, i1, out)
+            sc.buildings.draw(v, sc.light.haze, sc.haze_list, pose, i0, i1, out)
         return out
 
     def _window(self, sc: Scene, idx: int, yaw: float) -> np.ndarray:

@@ -65,8 +65,21 @@ class RoadPainter:
         sin yaw) into ``out`` (``ground`` its ground rows, the view's ground maps already set
         for the pose): ground texture, kerbs, asphalt, edge lines, centre dashes."""
         v = self.view
-        fwd, left = to_camera(sc.lines[sel], *pose)
-        polys = self.polygons(sc, fwd, left)
+        n, k = len(sel), sc.n_lines
+        a = b = 0
+        if sc.centre is not None:
+            i0, i1 = int(sel[0]), int(sel[-1]) + 1
+            a = bisect.bisect_left(sc.dash_start_list, i0)
+            b = bisect.bisect_left(sc.dash_start_list, i1)
+        # The window's offset polylines and the dashes beside it in one move to the camera.
+        world = sc.lines[sel].reshape(n * k, 2)
+        if b > a:
+            world = np.concatenate((world, sc.dash_corners[4 * a : 4 * b]))
+        fwd_all, left_all = to_camera(world, *pose)
+        kept = self.cut_dashes(
+            fwd_all[n * k :].reshape(-1, 2, 2), left_all[n * k :].reshape(-1, 2, 2)
+        )
+        polys, tail = self.polygons(sc, fwd_all, left_all, n)
         mask = self.mask
         mask.fill(0)
         if polys["road"]:
@@ -95,18 +108,25 @@ class RoadPainter:
         if polys["line"]:
             cv2.fillPoly(out, polys["line"], sc.marking, cv2.LINE_AA, SHIFT)
             cv2.polylines(out, polys["thin"], True, sc.marking, 1, cv2.LINE_AA, SHIFT)
-        if sc.centre is not None and len(sc.dash_start):
-            i0, i1 = int(sel[0]), int(sel[-1]) + 1
-            a, b = np.searchsorted(sc.dash_start, [i0, i1])
-            if b > a:
-                dashes = self.dashes(sc, pose, a, b)
-                if dashes is not None:
-                    # The stub wants a sequence of polygons; cv2 takes an (m, 4, 2) array as one.
-                    cv2.fillPoly(out, dashes, sc.centre, cv2.LINE_AA, SHIFT)  # type: ignore[call-overload]  # cv2 stubs
+        if kept is not None:
+            if tail is None:  # the road took a path that projects its points apart
+                tail = v.project_ground(fwd_all[n * k :], left_all[n * k :])
+            dashes = tail.reshape(-1, 4, 2)
+            if kept is not True:
+                dashes = dashes[kept]
+            # (side, end) order to the vertex order: left start, left end, right end, right start
+            dashes = np.take(dashes, _DASH_CORNERS, axis=1)
+            # The stub wants a sequence of polygons; cv2 takes an (m, 4, 2) array as one.
+            cv2.fillPoly(out, dashes, sc.centre, cv2.LINE_AA, SHIFT)  # type: ignore[call-overload]  # cv2 stubs
 
-    def polygons(self, sc: Scene, fwd: np.ndarray, left: np.ndarray) -> dict[str, list[np.ndarray]]:
+    def polygons(
+        self, sc: Scene, fwd_all: np.ndarray, left_all: np.ndarray, n: int
+    ) -> tuple[dict[str, list[np.ndarray]], np.ndarray | None]:
         """Projected, near-clipped road/marking/kerb polygons by role from the window's
-        offset polylines (n, K) in camera coordinates (``fwd`` and ``left`` may be changed).
+        ``n`` rows of offset polylines in camera coordinates: the first ``n * K`` values of
+        ``fwd_all`` and ``left_all`` (which may be changed); the points after them (the
+        dashes, already cut) are projected with the road's when the road's fast path
+        projects its points in one call, and returned (else None).
 
         Fast paths: along each polyline the points go from behind the near line to in front
         of it at most once (the usual case), so each polyline is clipped by one interpolated
@@ -114,13 +134,14 @@ class RoadPainter:
         always), the polygons are one gather of the projected points. Otherwise every
         polygon goes through the general clipper.
         """
+        k = sc.n_lines
+        fwd, left = fwd_all[: n * k].reshape(n, k), left_all[: n * k].reshape(n, k)
         v = self.view
-        n, k = fwd.shape
         valid = fwd >= v.f_near
         col = valid[:, 0]
         first = int(col.argmax())
         if col[first] and all(col[first:].tolist()) and (valid == col[:, None]).all():
-            return self._crossing_once(sc, fwd, left, first)
+            return self._crossing_once(sc, fwd_all, left_all, n, first)
         roles = sc.roles
         polys: dict[str, list[np.ndarray]] = {"road": [], "line": [], "thin": [], "kerb": []}
         if n > 1 and not (valid[1:] >= valid[:-1]).all():
@@ -132,7 +153,7 @@ class RoadPainter:
             for role, a, b in zip(roles, starts[:-1], starts[1:], strict=True):
                 if b - a >= 3:
                     polys[role].append(pts[a:b])
-            return polys
+            return polys, None
         first = np.argmax(valid, axis=0)  # first point in front of the near line, per line
         alive = valid[-1]
         f_cut, l_cut = np.where(valid, fwd, v.f_near), left
@@ -153,15 +174,18 @@ class RoadPainter:
             poly = np.concatenate([la, lb[::-1]])
             if len(poly) >= 3:
                 polys[role].append(poly)
-        return polys
+        return polys, None
 
     def _crossing_once(
-        self, sc: Scene, fwd: np.ndarray, left: np.ndarray, first: int
-    ) -> dict[str, list[np.ndarray]]:
+        self, sc: Scene, fwd_all: np.ndarray, left_all: np.ndarray, n: int, first: int
+    ) -> tuple[dict[str, list[np.ndarray]], np.ndarray | None]:
         """The polygons when every polyline's points ``first:`` are in front of the near line
         and those before it behind: point ``first - 1`` of each is moved onto the line (as
-        the per-polyline path does), the rest projected, and the strips gathered at once."""
+        the per-polyline path does), the rest projected (with the points after the window's
+        ``n`` rows, returned), and the strips gathered at once."""
         v = self.view
+        k = sc.n_lines
+        fwd, left = fwd_all[: n * k].reshape(n, k), left_all[: n * k].reshape(n, k)
         if first > 0:
             a = first - 1
             f0, f1 = fwd[a], fwd[first]
@@ -169,39 +193,39 @@ class RoadPainter:
             left[a] = left[a] + t * (left[first] - left[a])
             fwd[a] = v.f_near
         begin = max(first - 1, 0)
-        m = len(fwd) - begin
+        m = n - begin
         polys: dict[str, list[np.ndarray]] = {"road": [], "line": [], "thin": [], "kerb": []}
         if m < 2:  # every strip would have fewer than three vertices
-            return polys
-        pts = v.project_ground(fwd[begin:].ravel(), left[begin:].ravel())
+            return polys, None
+        pts = v.project_ground(fwd_all[begin * k :], left_all[begin * k :])
         gather, bounds = sc.strip_gather(m)
         flat = pts[gather]
         for role, (a, b) in zip(sc.roles, bounds, strict=True):
             polys[role].append(flat[a:b])
-        return polys
+        return polys, pts[m * k :]
 
-    def dashes(
-        self, sc: Scene, pose: tuple[float, float, float, float], a: int, b: int
-    ) -> np.ndarray | None:
-        """Centre-line dashes ``a:b`` (m, 4, 2) int32, each side cut at the near line."""
-        v = self.view
-        fwd, left = to_camera(sc.dash_ends[a:b], *pose)  # (m, 2 sides, 2 ends)
-        ahead = fwd >= v.f_near
+    def cut_dashes(self, fwd: np.ndarray, left: np.ndarray) -> np.ndarray | bool | None:
+        """Cut the dashes (m, 2 sides, 2 ends) in camera coordinates at the near line, in
+        place: a side crossing it has its end behind moved onto it, along the side. Returns
+        which dashes are drawn (a mask, True for all, None for none); those not drawn are
+        moved onto the near line, so they project to finite points."""
+        if len(fwd) == 0:
+            return None
+        f_near = self.view.f_near
+        ahead = fwd >= f_near
         keep = np.logical_or.reduce(ahead.reshape(len(ahead), 4), axis=1)
         kept = keep.tolist()  # a handful: Python's any/all cost less than numpy's here
         if not any(kept):
+            fwd.fill(f_near)
             return None
-        if not all(kept):
-            fwd, left, ahead = fwd[keep], left[keep], ahead[keep]
         part = ahead[..., 0] != ahead[..., 1]  # (m, 2) side crossing the near line
         if any(part.ravel().tolist()):
             f0, f1 = fwd[..., 0], fwd[..., 1]
-            t = np.where(part, (v.f_near - f0) / np.where(part, f1 - f0, 1.0), 0.0)
+            t = np.where(part, (f_near - f0) / np.where(part, f1 - f0, 1.0), 0.0)
             behind = ~ahead & part[..., None]
             lcut = left[..., 0] + t * (left[..., 1] - left[..., 0])
-            fwd = np.where(behind, v.f_near, fwd)
-            left = np.where(behind, lcut[..., None], left)
-            fwd = np.maximum(fwd, v.f_near)
-        # (side, end) order to the vertex order: left start, left end, right end, right start
-        pts = v.project_ground(fwd.ravel(), left.ravel()).reshape(-1, 4, 2)
-        return np.take(pts, _DASH_CORNERS, axis=1)
+            np.copyto(left, lcut[..., None], where=behind)
+            np.maximum(fwd, f_near, out=fwd)  # the ends behind (and nothing else) onto the line
+        elif not all(kept):
+            fwd[~keep] = f_near
+        return True if all(kept) else keep

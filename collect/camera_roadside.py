@@ -177,20 +177,18 @@ def _building_lots(
     return boxes, anchors, heights, colours
 
 
-_QUAD = np.array([0, 1, 1, 0])
-"""A wall's screen quad from its footprint ends: start, end at the ground, end, start on top."""
-
-
 @dataclass(frozen=True)
 class _WallView:
-    """What one camera's view fixes about every wall corner (see :meth:`Buildings.walls_for`)."""
+    """What one camera's view fixes about every wall corner (see :meth:`Buildings.walls_for`),
+    as Python lists: a frame sees a handful of walls, so they are projected in plain Python."""
 
-    f_cut: np.ndarray
-    """(B * 4,) forward distance where the wall's top passes behind the camera."""
-    z_rel: np.ndarray
-    """(B * 4, 4) depth term (camera height - vertex height) * sin(pitch) of the wall quad."""
-    y_rel: np.ndarray
-    """(B * 4, 4) the same times cos(pitch), for the image row."""
+    f_cut: list[float]
+    """Per corner: forward distance where the wall's top passes behind the camera."""
+    z_rel: list[list[float]]
+    """Per corner: the depth term (camera height - vertex height) * sin(pitch) of the
+    wall quad's four vertices (start, end at the ground; end, start on top)."""
+    y_rel: list[list[float]]
+    """The same times cos(pitch), for the image row."""
 
 
 class Buildings:
@@ -230,10 +228,8 @@ class Buildings:
         self._qx, self._qy = np.ascontiguousarray(quad[..., 0]), np.ascontiguousarray(quad[..., 1])
         self._nx = np.ascontiguousarray(normal[..., 0])
         self._ny = np.ascontiguousarray(normal[..., 1])
-        self._wall_colour = (colour[:, None, :] * shade[:, :, None]).reshape(-1, 3)
-        corner = np.arange(4 * len(quad))
-        self._next = corner + np.where(corner % 4 == 3, -3, 1)  # the wall's other corner
-        self._quad_idx = np.stack([corner, self._next, self._next, corner], axis=1)
+        self._wall_colour = (colour[:, None, :] * shade[:, :, None]).reshape(-1, 3).tolist()
+        """Per corner: the lit colour of the wall it starts."""
         self._views: dict[tuple[float, float, float], _WallView] = {}
 
     @classmethod
@@ -281,7 +277,7 @@ class Buildings:
         rel = np.zeros((len(hgt), 4))
         rel[:, 2:] = hgt[:, None]
         rel = v.cam_h - rel  # camera height above each quad vertex
-        out = _WallView(f_cut, rel * v.sp, rel * v.cp)
+        out = _WallView(f_cut.tolist(), (rel * v.sp).tolist(), (rel * v.cp).tolist())
         if len(self._views) > 4:
             self._views.clear()
         self._views[key] = out
@@ -291,7 +287,7 @@ class Buildings:
         self,
         v: ViewGeometry,
         haze: float,
-        haze_rgb: np.ndarray,
+        haze_rgb: Sequence[float],
         pose: tuple[float, float, float, float],
         i0: int,
         i1: int,
@@ -309,38 +305,67 @@ class Buildings:
         dist = np.add.reduce(np.hypot(fwd, left), axis=1) / 4.0  # mean corner distance
         facing = self._nx[a:b] * dx + self._ny[a:b] * dy < 0  # (m, 4) walls seen from outside
         facing &= ((np.maximum.reduce(fwd, axis=1) > 0.5) & (dist < 1.3 * v.view))[:, None]
-        w = np.flatnonzero(facing)  # local corner index = the wall it starts
-        if len(w) == 0:
+        w = np.flatnonzero(facing).tolist()  # local corner index = the wall it starts
+        if not w:
             return
         walls = self.walls_for(v)
+        fw, lf, dists = fwd.ravel().tolist(), left.ravel().tolist(), dist.tolist()
         k0 = 4 * a
-        g = w + k0  # global corner index
-        quad = self._quad_idx[g] - k0
-        fq, lq = fwd.ravel()[quad], left.ravel()[quad]  # (q, 4) wall quads: start, end, end, start
-        f_cut = walls.f_cut[g]
-        ahead0, ahead1 = fq[:, 0] >= f_cut, fq[:, 1] >= f_cut
-        seen = ahead0 | ahead1  # either end of the wall ahead of the cut
-        part = ahead0 != ahead1
-        if any(part.tolist()):  # cut the wall's footprint where its top passes behind the camera
-            f0, f1, l0, l1 = fq[:, 0], fq[:, 1], lq[:, 0], lq[:, 1]
-            t = np.where(part, (f_cut - f0) / np.where(part, f1 - f0, 1.0), 0)
-            l_hit = l0 + t * (l1 - l0)
-            for col, behind in ((0, ~ahead0 & part), (1, ~ahead1 & part)):
-                fq[behind, col] = fq[behind, 3 - col] = f_cut[behind]
-                lq[behind, col] = lq[behind, 3 - col] = l_hit[behind]
-        if not all(seen.tolist()):
-            w, g, fq, lq = w[seen], g[seen], fq[seen], lq[seen]
-        z = fq * v.cp + walls.z_rel[g]
-        inv = v.f / z
-        pts = np.empty((*fq.shape, 2), np.int32)
-        pts[..., 0] = np.rint((v.cx - 0.5 - lq * inv) * ONE)
-        pts[..., 1] = np.rint((v.cy - 0.5 + (walls.y_rel[g] - fq * v.sp) * inv) * ONE)
-        # Colours: facade under the sun, then the haze at the building's distance.
-        dw = dist[w >> 2]
-        d = dw / v.view
-        near = haze * np.minimum(d, 1.0) ** 1.5
-        wt = (near + (1 - near) * np.minimum(np.maximum((d - 1.0) / 0.6, 0.0), 1.0))[:, None]
-        col = self._wall_colour[g]
-        colours = np.rint(col * (1 - wt) + haze_rgb * wt).astype(int).tolist()
-        for i in np.argsort(-dw, kind="stable").tolist():
-            cv2.fillConvexPoly(out, pts[i], colours[i], cv2.LINE_AA, SHIFT)
+        seen = []
+        for k in w:
+            wall = _wall_quad(k, k0 + k, fw, lf, walls)
+            if wall is not None:
+                seen.append((dists[k >> 2], k0 + k, wall))
+        seen.sort(key=_farther_first)  # far to near; stable: a block's walls keep their order
+        for dw, g, (f, lt) in seen:
+            pts = _project_wall(v, f, lt, walls.z_rel[g], walls.y_rel[g])
+            col = fogged(self._wall_colour[g], dw, v.view, haze, haze_rgb)
+            cv2.fillConvexPoly(out, pts, col, cv2.LINE_AA, SHIFT)
+
+
+def _farther_first(wall: tuple) -> float:
+    return -wall[0]
+
+
+def _wall_quad(
+    k: int, g: int, fw: list[float], lf: list[float], walls: _WallView
+) -> tuple[tuple[float, float], tuple[float, float]] | None:
+    """The footprint ends (forward, left) of the wall starting at local corner ``k`` (global
+    ``g``), cut where its top passes behind the camera; None when all of it is behind."""
+    j = k - 3 if k % 4 == 3 else k + 1  # the wall's other corner
+    f0, f1, l0, l1 = fw[k], fw[j], lf[k], lf[j]
+    cut = walls.f_cut[g]
+    ahead0, ahead1 = f0 >= cut, f1 >= cut
+    if not (ahead0 or ahead1):
+        return None
+    if ahead0 != ahead1:  # move the end behind the cut onto it, along the wall
+        t = (cut - f0) / (f1 - f0)
+        l_hit = l0 + t * (l1 - l0)
+        if ahead0:
+            f1, l1 = cut, l_hit
+        else:
+            f0, l0 = cut, l_hit
+    return (f0, f1), (l0, l1)
+
+
+def _project_wall(
+    v: ViewGeometry,
+    f: tuple[float, float],
+    lt: tuple[float, float],
+    z_rel: list[float],
+    y_rel: list[float],
+) -> np.ndarray:
+    """(4, 2) int32 fixed-point screen quad of a wall from its footprint ends: start, end at
+    the ground, end, start on top (the arithmetic of :meth:`ViewGeometry.project_points`)."""
+    pts = []
+    for fq, lq, zr, yr in zip(
+        (f[0], f[1], f[1], f[0]), (lt[0], lt[1], lt[1], lt[0]), z_rel, y_rel, strict=True
+    ):
+        inv = v.f / (fq * v.cp + zr)
+        pts.append(
+            (
+                round((v.cx - 0.5 - lq * inv) * ONE),
+                round((v.cy - 0.5 + (yr - fq * v.sp) * inv) * ONE),
+            )
+        )
+    return np.array(pts, np.int32)

@@ -201,6 +201,10 @@ class Scene:
         """The centre-line dashes: their first centreline index and their corners."""
         self.dash_start = np.zeros(0, np.int64)
         self.dash_ends = np.zeros((0, 2, 2, 2))
+        self.dash_start_list: list[int] = []
+        """The first centreline index of each dash, for bisect (cheaper per frame)."""
+        self.dash_corners = np.zeros((0, 2))
+        """``dash_ends`` flat, (D * 4, 2): dash ``d``'s corners are rows ``4d:4d + 4``."""
         if self.centre is None:
             return
         step = max(1, round(_DASH_PERIOD / track.spacing))
@@ -213,3 +217,5 @@ class Scene:
         hw = _CENTRE_W / 2
         self.dash_ends = np.stack([pts + nrm * hw, pts - nrm * hw], axis=1)  # (D, side, end, 2)
         self.dash_start = starts
+        self.dash_start_list = starts.tolist()
+        self.dash_corners = self.dash_ends.reshape(-1, 2)
