@@ -98,3 +98,52 @@ def test_atlas_lookup_matches_the_per_band_lookups(theme):
         np.testing.assert_array_equal(got, want)
         v.sample_atlas(sc.atlas, None, got)
         np.testing.assert_array_equal(got, ground)
+
+
+def test_dashes_are_cut_at_the_near_line_in_place():
+    """By hand: a dash ahead is kept as it is; a dash whose sides cross the near line has
+    each side's end behind moved onto the line, along the side; a dash behind is dropped
+    (and moved onto the line, so it projects to finite points)."""
+    cam = Camera(CameraConfig())
+    near = cam._view.f_near
+    # (dash, side, end): start and end of each side
+    fwd = np.array([[[near + 1, near + 4]] * 2,
+                    [[near - 1, near + 1], [near - 2, near + 2]],
+                    [[near - 3, near - 2]] * 2])  # fmt: skip
+    left = np.array([[[0.5, 0.5], [-0.5, -0.5]], [[0.0, 2.0], [1.0, 3.0]], [[4.0, 4.0]] * 2])
+    f, lt = fwd.copy(), left.copy()
+    kept = cam._road.cut_dashes(f, lt)
+    assert isinstance(kept, np.ndarray) and kept.tolist() == [True, True, False]
+    np.testing.assert_array_equal(f[0], fwd[0])
+    np.testing.assert_array_equal(lt[0], left[0])
+    assert f[1].tolist() == [[near, near + 1], [near, near + 2]]
+    np.testing.assert_allclose(lt[1], [[1.0, 2.0], [2.0, 3.0]])  # halfway / a quarter along
+    assert (f[2] == near).all()
+    f, lt = fwd[:1].copy(), left[:1].copy()
+    assert cam._road.cut_dashes(f, lt) is True
+    f, lt = fwd[2:].copy(), left[2:].copy()
+    assert cam._road.cut_dashes(f, lt) is None and (f == near).all()
+
+
+def test_a_wall_is_projected_as_project_points_does():
+    """The walls' plain-Python projection gives the very integers of the view's numpy one,
+    and a wall crossing the cut keeps only the part ahead of it."""
+    from rgdagger.collect import camera_roadside as rs
+
+    v = Camera(CameraConfig())._view
+    rng = np.random.default_rng(5)
+    for _ in range(200):
+        f = (float(rng.uniform(1.0, 80.0)), float(rng.uniform(1.0, 80.0)))
+        lt = (float(rng.uniform(-40.0, 40.0)), float(rng.uniform(-40.0, 40.0)))
+        h = float(rng.uniform(4.0, 16.0))
+        rel = [v.cam_h, v.cam_h, v.cam_h - h, v.cam_h - h]
+        got = rs._project_wall(v, f, lt, [r * v.sp for r in rel], [r * v.cp for r in rel])
+        want = v.project_points(np.array([f[0], f[1], f[1], f[0]]),
+                                np.array([lt[0], lt[1], lt[1], lt[0]]),
+                                np.array([0.0, 0.0, h, h]))  # fmt: skip
+        np.testing.assert_array_equal(got, want)
+    walls = rs._WallView(f_cut=[2.0] * 8, z_rel=[], y_rel=[])
+    fw, lf = [1.0, 5.0, 5.0, 1.0, 0.0, 0.5, 0.5, 0.0], [0.0, 3.0, 3.0, 0.0, 0, 0, 0, 0]
+    assert rs._wall_quad(0, 0, fw, lf, walls) == ((2.0, 5.0), (0.75, 3.0))
+    assert rs._wall_quad(1, 1, fw, lf, walls) == ((5.0, 5.0), (3.0, 3.0))
+    assert rs._wall_quad(4, 4, fw, lf, walls) is None  # both ends behind the cut
