@@ -76,9 +76,10 @@ class RoadPainter:
         if b > a:
             world = np.concatenate((world, sc.dash_corners[4 * a : 4 * b]))
         fwd_all, left_all = to_camera(world, *pose)
-        kept = self.cut_dashes(
-            fwd_all[n * k :].reshape(-1, 2, 2), left_all[n * k :].reshape(-1, 2, 2)
-        )
+        kept = None  # the dashes drawn (see cut_dashes)
+        if b > a:
+            dash_f, dash_l = fwd_all[n * k :], left_all[n * k :]
+            kept = self.cut_dashes(dash_f.reshape(-1, 2, 2), dash_l.reshape(-1, 2, 2))
         polys, tail = self.polygons(sc, fwd_all, left_all, n)
         mask = self.mask
         mask.fill(0)
