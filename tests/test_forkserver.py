@@ -231,3 +231,22 @@ def test_freed_memory_is_kept_so_a_reallocation_does_not_fault_again():
 
     faults_of_one_round()
     assert faults_of_one_round() < 1000  # the default: 6,000 faults (24 MB of 4 kB pages) a round
+
+
+def test_a_client_with_another_hash_seed_is_not_served(tmp_path):
+    """The hash seed is fixed when an interpreter starts (make exports PYTHONHASHSEED): a
+    server started under another one would run the command under the wrong seed."""
+    folder = tmp_path / "srv"
+    serve = f"from pathlib import Path; from rgdagger.experiment.forkserver import serve; " \
+            f"serve(Path({str(folder)!r}), preload=())"  # fmt: skip
+    proc = subprocess.Popen(
+        [sys.executable, "-c", serve], env={**os.environ, "PYTHONHASHSEED": "7"}
+    )
+    assert wait_for(lambda: (folder / forkserver.SOCKET).exists())
+    client = f"from pathlib import Path; from rgdagger.experiment.forkserver import run; " \
+             f"print(run(Path({str(folder)!r}), ['-m', 'json.tool', '--help']))"  # fmt: skip
+    for seed, answer in (("7", "0"), ("8", "None")):
+        out = subprocess.run([sys.executable, "-c", client], capture_output=True, text=True,
+                             env={**os.environ, "PYTHONHASHSEED": seed}, check=True)  # fmt: skip
+        assert out.stdout.splitlines()[-1] == answer, (seed, out.stdout)
+    assert proc.wait(10) == 0 and "refused: stale" in (folder / forkserver.LOG).read_text()

@@ -113,10 +113,14 @@ def _source_dirs() -> list[Path]:
 
 
 def server_key() -> str:
-    """What a client and the server must share: this interpreter, its import path, and every
-    source file of the package (path, size, mtime), so an edit is never served stale."""
+    """What a client and the server must share: this interpreter, its start-up settings, its
+    import path, and every source file of the package (path, size, mtime), so an edit is
+    never served stale."""
     path = sys.path[1:]  # [0] is the script's folder or the working directory: set per command
-    h = hashlib.sha256(json.dumps([sys.executable, sys.version, path]).encode())
+    # what the interpreter fixes at its start and a fork cannot change: the hash seed (make
+    # exports PYTHONHASHSEED), -O, -X and the other flags
+    start = [os.environ.get("PYTHONHASHSEED"), list(sys.flags), sorted(sys._xoptions.items())]
+    h = hashlib.sha256(json.dumps([sys.executable, sys.version, path, start]).encode())
     for d in _source_dirs():
         for f in sorted(d.rglob("*.py")):
             st = f.stat()
@@ -281,7 +285,11 @@ def _accept(
 ) -> tuple[Request | None, bool]:
     """Take one connection: fork its command (the request, in the child), or refuse it (and
     say whether for stale code)."""
-    conn, _ = listener.accept()
+    try:
+        conn, _ = listener.accept()
+    except OSError as e:  # the client gave up between select and accept
+        log(f"accept failed: {e}")
+        return None, False
     conn.settimeout(READ_TIMEOUT_S)
     try:
         if _peer_uid(conn) != os.getuid():
@@ -304,6 +312,8 @@ def _accept(
     if pid == 0:
         _become_child(listener, jobs, conn, fds)
         return req, False
+    with contextlib.suppress(OSError):  # the child does it too: whichever runs first
+        os.setpgid(pid, pid)  # so a signal forwarded at once finds the group
     for fd in fds:
         os.close(fd)
     conn.settimeout(None)

@@ -38,7 +38,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     if not command:
         p.error("no command after --")
     started, t0 = time.time(), time.perf_counter()
-    rc = forkserver.run(args.server, command) if args.server else None
+    try:
+        rc = forkserver.run(args.server, command) if args.server else None
+    except forkserver.ProtocolError as e:  # the server died under a running command
+        print(f"error: {e}", file=sys.stderr)
+        return 1
     if rc is None:
         rc = _run_here(command)
     if rc == 0:
