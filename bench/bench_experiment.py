@@ -102,7 +102,14 @@ def fork_server(pairs: int) -> list[dict]:
             for i in range(pairs * 3):
                 argv = [sys.executable, "-m", "rgdagger.experiment.timed", "--timings",
                         str(d / "t.csv"), "--kind", "train", "--output", "o"]  # fmt: skip
-                cmd = ["--", "-m", "rgdagger.train", "--random-init", "--out", str(d / f"{i}.st")]
+                cmd = [
+                    "--",
+                    "-m",
+                    "rgdagger.train",
+                    "--random-init",
+                    "--out",
+                    str(d / f"{i}.safetensors"),
+                ]
                 cold.append(timed([*argv, *cmd], ROOT))
                 warm.append(timed([*argv, "--server", str(d / "srv"), *cmd], ROOT))
                 ratios.append(warm[-1] / cold[-1])
