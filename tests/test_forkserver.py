@@ -139,7 +139,7 @@ def test_a_client_of_other_code_is_refused_and_the_server_steps_aside(tmp_path, 
                              "from rgdagger.experiment.forkserver import serve; "
                              f"serve(Path({str(folder)!r}), preload=())"])  # fmt: skip
     assert wait_for(lambda: (folder / forkserver.SOCKET).exists())
-    monkeypatch.setattr(forkserver, "server_key", lambda: "edited since")
+    monkeypatch.setattr(forkserver, "server_key", lambda env=None: "edited since")
     assert forkserver.run(folder, ["-m", "json.tool", "--help"]) is None  # the caller runs it
     assert proc.wait(10) == 0, "a stale server exits once its commands are done"
     assert not (folder / forkserver.SOCKET).exists()
@@ -250,3 +250,21 @@ def test_a_client_with_another_hash_seed_is_not_served(tmp_path):
                              env={**os.environ, "PYTHONHASHSEED": seed}, check=True)  # fmt: skip
         assert out.stdout.splitlines()[-1] == answer, (seed, out.stdout)
     assert proc.wait(10) == 0 and "refused: stale" in (folder / forkserver.LOG).read_text()
+
+
+def test_a_folder_others_may_enter_is_never_used(tmp_path):
+    """A server folder others can write to could hold their socket: the client sends its
+    environment to none (the caller runs the command itself) and starts no server there."""
+    folder = tmp_path / "shared"
+    folder.mkdir(mode=0o755)
+    folder.chmod(0o755)
+    assert forkserver.run(folder, ["-m", "json.tool", "--help"]) is None
+    time.sleep(0.5)
+    assert not (folder / forkserver.LOCK).exists() and not forkserver.server_running(folder)
+
+
+def test_ray_hosts_keep_their_servers_on_their_own_disk(tmp_path):
+    a, b = forkserver.local_folder(tmp_path / "runs/x"), forkserver.local_folder("/elsewhere/x")
+    assert a != b and a.parent == b.parent
+    assert a.parent.name == f"rgdagger-forkserver-{os.getuid()}"
+    assert forkserver.local_folder(tmp_path / "runs/x/../x") == a  # the path, resolved

@@ -335,10 +335,12 @@ def _run_ray(cfg: Config, p: Plan, opts: RunOptions) -> int:
     if not todo:
         return 0
     signal.signal(signal.SIGTERM, _interrupt)  # a killed run ends as Ctrl-C does: timings kept
+    server = str(Path(p.run_dir).resolve()) if cfg.experiment.fork_server else None
     with ProgressView(len(todo), enabled=opts.progress) as view:
         run_on_ray(todo, cwd=Path.cwd(), address=opts.address, cpus=opts.jobs,
                    dashboard=opts.dashboard, max_retries=opts.max_retries,
-                   timings=Path(p.run_dir) / "timings.csv", progress=view.update)  # fmt: skip
+                   timings=Path(p.run_dir) / "timings.csv", progress=view.update,
+                   fork_server=server)  # fmt: skip
     return 0
 
 

@@ -41,6 +41,7 @@ import socket
 import struct
 import subprocess
 import sys
+import tempfile
 import threading
 import time
 import traceback
@@ -112,20 +113,26 @@ def _source_dirs() -> list[Path]:
     return dirs
 
 
-def server_key() -> str:
-    """What a client and the server must share: this interpreter, its start-up settings, its
-    import path, and every source file of the package (path, size, mtime), so an edit is
-    never served stale."""
-    path = sys.path[1:]  # [0] is the script's folder or the working directory: set per command
-    # what the interpreter fixes at its start and a fork cannot change: the hash seed (make
-    # exports PYTHONHASHSEED), -O, -X and the other flags
-    start = [os.environ.get("PYTHONHASHSEED"), list(sys.flags), sorted(sys._xoptions.items())]
-    h = hashlib.sha256(json.dumps([sys.executable, sys.version, path, start]).encode())
+def server_key(env: Mapping[str, str] | None = None) -> str:
+    """What a client and the server must share: this interpreter, the ``PYTHON*`` variables a
+    fresh ``python`` started with ``env`` would read (its import path, the hash seed make
+    exports, -O and the rest: fixed at a start, a fork cannot change them), and every source
+    file of the package (path, size, mtime), so an edit is never served stale."""
+    env = os.environ if env is None else env
+    start = sorted((k, v) for k, v in env.items() if k.startswith("PYTHON"))
+    h = hashlib.sha256(json.dumps([sys.executable, sys.version, start]).encode())
     for d in _source_dirs():
         for f in sorted(d.rglob("*.py")):
             st = f.stat()
             h.update(f"{f}\0{st.st_size}\0{st.st_mtime_ns}\n".encode())
     return h.hexdigest()
+
+
+def local_folder(run_dir: str | Path) -> Path:
+    """A server folder on this host's own disk for a run (Ray's nodes share the runs folder,
+    and a Unix socket belongs to one host): under the temporary directory, per user."""
+    digest = hashlib.sha256(str(Path(run_dir).resolve()).encode()).hexdigest()[:16]
+    return Path(tempfile.gettempdir()) / f"rgdagger-forkserver-{os.getuid()}" / digest
 
 
 def thread_count() -> int:
@@ -406,13 +413,14 @@ def exit_without_teardown(code: int) -> None:
 # -- client ----------------------------------------------------------------------------------
 
 
-def start(folder: Path) -> None:
-    """Start a server for ``folder`` in the background (it exits at once if one runs)."""
+def start(folder: Path, env: Mapping[str, str] | None = None) -> None:
+    """Start a server for ``folder`` in the background, with ``env`` (default: this
+    process's; it exits at once if one runs)."""
     folder.mkdir(parents=True, exist_ok=True, mode=0o700)
     with open(os.devnull, "rb") as null, open(folder / LOG, "ab") as out:
         subprocess.Popen([sys.executable, "-m", "rgdagger.experiment.forkserver", str(folder)],
                          stdin=null, stdout=out, stderr=out, start_new_session=True,
-                         close_fds=True)  # fmt: skip
+                         close_fds=True, env=None if env is None else dict(env))  # fmt: skip
 
 
 def server_running(folder: Path) -> bool:
@@ -430,13 +438,29 @@ def server_running(folder: Path) -> bool:
         os.close(fd)
 
 
-def run(folder: Path, argv: Sequence[str]) -> int | None:
-    """Run ``python ARGV`` through ``folder``'s server: the exit status (128 + N for a signal),
-    or None when no server took it (none yet, a stale one, a refusal): the caller runs the
-    command itself. Starts a server when none holds the folder, for the commands after this."""
-    req = Request(server_key(), tuple(argv), os.getcwd(), dict(os.environ), _umask())
+def run(
+    folder: Path,
+    argv: Sequence[str],
+    env: Mapping[str, str] | None = None,
+    cwd: str | None = None,
+    stdio: Sequence[int] = (0, 1, 2),
+) -> int | None:
+    """Run ``python ARGV`` through ``folder``'s server, with ``env`` (default: this process's),
+    ``cwd`` and the descriptors ``stdio`` as its stdin/stdout/stderr: the exit status (128 + N
+    for a signal), or None when no server took it (none yet, a stale one, a refusal, a folder
+    not this user's alone): the caller runs the command itself. Starts a server when none
+    holds the folder, for the commands after this."""
+    env = dict(os.environ if env is None else env)
+    req = Request(server_key(env), tuple(argv), cwd or os.getcwd(), env, _umask())
     if req.module is None:
         return None
+    try:
+        st = folder.stat()
+        private = st.st_uid == os.getuid() and not st.st_mode & 0o077
+    except FileNotFoundError:
+        private = True  # the server makes it, 0700
+    if not private:
+        return None  # someone else's folder: never hand them our environment
     conn = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
     try:
         with _in_dir(folder):
@@ -444,26 +468,37 @@ def run(folder: Path, argv: Sequence[str]) -> int | None:
     except OSError:
         conn.close()
         if not server_running(folder):
-            start(folder)
+            start(folder, env)
         return None
     with conn:
-        socket.send_fds(conn, [req.encode()], [0, 1, 2])
+        socket.send_fds(conn, [req.encode()], list(stdio))
         replies = conn.makefile("rb")
         first = _next_reply(replies)
         if "pid" not in first:
             return None  # refused (stale code: the server exits, the next command starts one)
         pid = int(first["pid"])
-        forward = lambda s, _f: _kill(pid, s)  # noqa: E731
-        old = {s: signal.signal(s, forward) for s in (signal.SIGTERM, signal.SIGINT, signal.SIGHUP)}
-        try:
+        with _forwarding_signals(pid):
             last = _next_reply(replies)
-        finally:
-            for s, h in old.items():
-                signal.signal(s, h)
     if "status" not in last:
         raise ProtocolError(f"the fork server lost command {pid}: {last}")
     code = int(last["status"])
     return code if code >= 0 else 128 - code
+
+
+@contextlib.contextmanager
+def _forwarding_signals(pid: int) -> Iterator[None]:
+    """SIGTERM/SIGINT/SIGHUP to this process go to the command's process group (only the
+    main thread may set handlers: a client in another thread, a Ray task's, does without)."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    forward = lambda s, _f: _kill(pid, s)  # noqa: E731
+    old = {s: signal.signal(s, forward) for s in (signal.SIGTERM, signal.SIGINT, signal.SIGHUP)}
+    try:
+        yield
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
 
 
 def _next_reply(replies: object) -> dict:

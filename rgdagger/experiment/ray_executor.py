@@ -18,6 +18,7 @@ import signal
 import socket
 import subprocess
 import sys
+import tempfile
 import time
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
@@ -25,6 +26,7 @@ from pathlib import Path
 from typing import Any
 
 from rgdagger.errors import RgDaggerError
+from rgdagger.experiment import forkserver
 from rgdagger.experiment.makefile import thread_env
 from rgdagger.experiment.plan import Node
 from rgdagger.experiment.schedule import (
@@ -60,22 +62,34 @@ def _die_with_parent() -> None:
     ctypes.CDLL("libc.so.6", use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGKILL)
 
 
-def run_node_command(args: Sequence[str], cwd: str, env: dict[str, str], folder: str) -> dict:
+def run_node_command(
+    args: Sequence[str], cwd: str, env: dict[str, str], folder: str, server: str | None = None
+) -> dict:
     """Run one node's command (the body of a Ray task): its exit status, seconds, the host and
     the tail of its stderr. A failing command is a result, not an exception, so Ray does not
-    retry it: only a dead worker or node is retried."""
+    retry it: only a dead worker or node is retried. With ``server`` (a run folder), the
+    command is forked from this host's fork server for that run, as make's recipes are."""
     os.makedirs(os.path.join(cwd, folder), exist_ok=True)
     t0 = time.time()
-    proc = subprocess.run(
-        [sys.executable, *args], cwd=cwd, env={**os.environ, **env}, stdout=subprocess.DEVNULL,
-        stderr=subprocess.PIPE, text=True, preexec_fn=_die_with_parent,
-    )  # fmt: skip
+    full_env = {**os.environ, **env}
+    rc = None
+    with tempfile.TemporaryFile("w+") as err, open(os.devnull, "r+b") as null:
+        if server is not None:
+            stdio = (null.fileno(), null.fileno(), err.fileno())
+            rc = forkserver.run(forkserver.local_folder(server), args, full_env, cwd, stdio)
+        if rc is None:
+            rc = subprocess.run(
+                [sys.executable, *args], cwd=cwd, env=full_env, stdout=subprocess.DEVNULL,
+                stderr=err, preexec_fn=_die_with_parent,
+            ).returncode  # fmt: skip
+        err.seek(0)
+        stderr = err.read()
     return {
-        "rc": proc.returncode,
+        "rc": rc,
         "seconds": time.time() - t0,
         "start": t0,
         "host": socket.gethostname(),
-        "stderr": proc.stderr[-STDERR_TAIL:],
+        "stderr": stderr[-STDERR_TAIL:],
     }
 
 
@@ -184,10 +198,11 @@ def ray_session(address: str | None, cpus: int | None, dashboard: bool) -> Itera
 def run_on_ray(
     nodes: list[Node], *, cwd: Path, address: str | None = None, cpus: int | None = None,
     dashboard: bool = False, max_retries: int = 3, timings: Path | None = None,
-    progress: Callable[[RayRun], None] | None = None,
+    progress: Callable[[RayRun], None] | None = None, fork_server: str | None = None,
 ) -> RayRun:  # fmt: skip
     """Run ``nodes`` (stale nodes, plan order) on Ray; raise :class:`TaskFailed` with the
-    first failed task's error once the tasks already running have finished."""
+    first failed task's error once the tasks already running have finished. ``fork_server``
+    (the run's folder): each host forks the commands from a warm server of its own."""
     with ray_session(address, cpus, dashboard) as ray:
         task = ray.remote(run_node_command)
         gpus = ray.cluster_resources().get("GPU", 0) > 0
@@ -204,7 +219,7 @@ def run_on_ray(
                 written = time.time()
 
         try:
-            _drive(ray, task, run, str(cwd), max_retries, tick)
+            _drive(ray, task, run, str(cwd), max_retries, tick, fork_server)
         finally:
             if timings is not None:
                 write_timings(timings, run.timings)
@@ -218,7 +233,13 @@ def run_on_ray(
 
 
 def _drive(
-    ray: Any, task: Any, run: RayRun, cwd: str, retries: int, tick: Callable[[RayRun], None]
+    ray: Any,
+    task: Any,
+    run: RayRun,
+    cwd: str,
+    retries: int,
+    tick: Callable[[RayRun], None],
+    server: str | None = None,
 ) -> None:
     """Submit ready nodes while there is room, collect finished ones, until nothing is left
     (or, after a failure, until the running ones have finished)."""
@@ -226,7 +247,7 @@ def _drive(
         while (node := run.next_ready()) is not None:
             env = {**TASK_ENV, **thread_env(node, reserved=True)}
             opts = {**run.options(node), "max_retries": retries, "retry_exceptions": False}
-            run.started(task.options(**opts).remote(node.args, cwd, env, node.folder), node)
+            run.started(task.options(**opts).remote(node.args, cwd, env, node.folder, server), node)
         if not run.running:
             break
         done, _ = ray.wait(list(run.running), num_returns=1, timeout=1.0)
