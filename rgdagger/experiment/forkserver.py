@@ -1,4 +1,4 @@
-"""A fork server for make's recipes: the heavy imports paid once per run, not once per task.
+"""A fork server for the planned commands: the heavy imports paid once per run, not per task.
 
 Every planned node is a fresh ``python -m rgdagger.<stage>`` process, and in the quick
 experiment a third of the CPU went to imports before any work: ``import torch`` (1.9 s here)
@@ -10,13 +10,16 @@ The pieces, smallest first:
 
 - :class:`Request`, the command a client asks for (argv, cwd, environment, umask) and the
   JSON it travels as, with a size limit;
-- :func:`server_key`, what must match between a client and the server (interpreter, import
-  path, the package's source files): a server started before an edit is never used after it;
+- :func:`server_key`, what must match between a client and the server (interpreter, the
+  ``PYTHON*`` variables, the package's source files): a server started before an edit is
+  never used after it;
 - :func:`serve`, the server: one per folder (a lock file), bound to a Unix socket in that folder
   (mode 0700, peers checked to be this user), exits after ``idle_s`` without work;
-- :func:`run`, the client ``rgdagger.experiment.timed`` calls: passes its stdin/stdout/stderr
-  with the request, forwards SIGINT/SIGTERM/SIGHUP to the child and returns its exit status;
-  None when no server can take the command (the caller runs it itself, and one is started).
+- :func:`run`, the client make's recipes (through ``rgdagger.experiment.timed``) and Ray's
+  tasks call: passes the command's stdin/stdout/stderr with the request, forwards
+  SIGINT/SIGTERM/SIGHUP to the child and returns its exit status; None when no server can
+  take the command (the caller runs it itself, and one is started);
+- :func:`local_folder`, a run's server folder on a host's own disk (for Ray's hosts).
 
 Forking is only safe from a process with one thread: the server checks that after its imports
 and refuses to serve otherwise (polars, for one, starts threads on import, so it is not
