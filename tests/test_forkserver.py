@@ -156,6 +156,25 @@ def test_no_server_means_the_caller_runs_it_and_one_is_started(tmp_path):
                     not (folder / forkserver.SOCKET).exists(), 10)  # fmt: skip
 
 
+def test_a_folder_deeper_than_a_socket_path_may_be_is_served(tmp_path):
+    folder = tmp_path / ("d" * 60) / ("e" * 60) / "srv"
+    assert len(str(folder / forkserver.SOCKET)) > 107  # AF_UNIX's limit
+    code = f"from pathlib import Path; from rgdagger.experiment.forkserver import serve; " \
+           f"serve(Path({str(folder)!r}), preload=(), idle_s=60)"  # fmt: skip
+    proc = subprocess.Popen([sys.executable, "-c", code])
+    try:
+        assert wait_for(lambda: (folder / forkserver.SOCKET).exists())
+        client = f"from pathlib import Path; from rgdagger.experiment.forkserver import run; " \
+                 f"print(run(Path({str(folder)!r}), ['-m', 'json.tool', '--help']))"  # fmt: skip
+        out = subprocess.run([sys.executable, "-c", client], capture_output=True, text=True,
+                             check=True)  # fmt: skip
+        assert out.stdout.splitlines()[-1] == "0"
+        assert " forked " in (folder / forkserver.LOG).read_text()
+    finally:
+        proc.terminate()
+        proc.wait(10)
+
+
 def test_an_idle_server_exits(tmp_path):
     code = f"from pathlib import Path; from rgdagger.experiment.forkserver import serve; " \
            f"serve(Path({str(tmp_path)!r}), preload=(), idle_s=0.5)"  # fmt: skip
@@ -182,12 +201,7 @@ def test_a_server_whose_imports_started_threads_does_not_serve(tmp_path):
 def test_a_stranger_on_the_socket_is_refused_and_the_server_keeps_serving(server):
     root, folder, proc = server
     conn = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
-    here = os.getcwd()
-    os.chdir(folder)
-    try:
-        conn.connect(forkserver.SOCKET)
-    finally:
-        os.chdir(here)
+    conn.connect(str(folder / forkserver.SOCKET))
     conn.sendall(b"\xff\xff\xff\xffgarbage")  # no descriptors, a length over the limit
     reply = json.loads(conn.makefile().readline())
     conn.close()
@@ -268,3 +282,7 @@ def test_ray_hosts_keep_their_servers_on_their_own_disk(tmp_path):
     assert a != b and a.parent == b.parent
     assert a.parent.name == f"rgdagger-forkserver-{os.getuid()}"
     assert forkserver.local_folder(tmp_path / "runs/x/../x") == a  # the path, resolved
+
+
+def test_exit_codes_read_as_the_shell_reports_them():
+    assert [forkserver.shell_status(c) for c in (0, 3, -9, -15)] == [0, 3, 137, 143]

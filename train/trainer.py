@@ -586,8 +586,9 @@ def _finish(
     train_rows = split.train if cfg.safety_head else mse_sample(split.train, TRAIN_MSE_ROWS)
     rows = np.union1d(train_rows, split.val)
     mean = torch.tanh(predict_raw(ensemble, reader, rows)).mean(0).cpu()
-    sq_err = torch.full_like(reader.targets, float("nan"))
-    sq_err[torch.from_numpy(rows)] = (mean - reader.targets[torch.from_numpy(rows)]) ** 2
+    at = torch.from_numpy(rows)
+    sq_err = torch.full_like(reader.targets, float("nan"))  # NaN: frames not predicted
+    sq_err[at] = (mean - reader.targets[at]) ** 2
     metrics["ensemble_train_mse"] = float(sq_err[train_rows].mean())
     metrics["ensemble_train_mse_rows"] = len(train_rows)
     metrics["ensemble_val_mse"] = float(sq_err[split.val].mean()) if len(split.val) else None

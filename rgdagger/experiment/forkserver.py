@@ -188,15 +188,15 @@ def _peer_uid(conn: socket.socket) -> int:
 
 
 @contextlib.contextmanager
-def _in_dir(folder: Path) -> Iterator[None]:
-    """Run with ``folder`` as the working directory: a socket's path is bound and connected
-    relative to it, so a deep runs folder does not hit the 107-byte limit of AF_UNIX paths."""
-    here = os.getcwd()
-    os.chdir(folder)
+def _socket_path(folder: Path) -> Iterator[str]:
+    """A short path to ``folder``'s socket, through a descriptor of the folder: AF_UNIX paths
+    are limited to 107 bytes and a runs folder can be deeper. No chdir: a Ray worker is one
+    process for all its tasks."""
+    fd = os.open(folder, os.O_PATH | os.O_DIRECTORY | os.O_CLOEXEC)
     try:
-        yield
+        yield f"/proc/self/fd/{fd}/{SOCKET}"
     finally:
-        os.chdir(here)
+        os.close(fd)
 
 
 # -- server ----------------------------------------------------------------------------------
@@ -247,11 +247,11 @@ def serve(folder: Path, preload: Sequence[str] = PRELOAD, idle_s: float = IDLE_S
         os.close(lock)
         return None
     listener = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
-    with _in_dir(folder):
-        with contextlib.suppress(FileNotFoundError):
-            os.unlink(SOCKET)  # a dead server's: the lock says no live one has it
-        listener.bind(SOCKET)
-        listener.listen(16)
+    with contextlib.suppress(FileNotFoundError):
+        os.unlink(folder / SOCKET)  # a dead server's: the lock says no live one has it
+    with _socket_path(folder) as path:
+        listener.bind(path)
+    listener.listen(16)
     log(f"serving, imports took {time.perf_counter() - t0:.2f} s")
     jobs: dict[int, _Job] = {}  # pidfd -> job
     last_work = time.monotonic()
@@ -285,8 +285,8 @@ def serve(folder: Path, preload: Sequence[str] = PRELOAD, idle_s: float = IDLE_S
 
 
 def _unbind(folder: Path, listener: socket.socket) -> None:
-    with _in_dir(folder), contextlib.suppress(FileNotFoundError):
-        os.unlink(SOCKET)
+    with contextlib.suppress(FileNotFoundError):
+        os.unlink(folder / SOCKET)
     listener.close()
 
 
@@ -466,8 +466,8 @@ def run(
         return None  # someone else's folder: never hand them our environment
     conn = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
     try:
-        with _in_dir(folder):
-            conn.connect(SOCKET)
+        with _socket_path(folder) as path:
+            conn.connect(path)
     except OSError:
         conn.close()
         if not server_running(folder):
@@ -484,7 +484,12 @@ def run(
             last = _next_reply(replies)
     if "status" not in last:
         raise ProtocolError(f"the fork server lost command {pid}: {last}")
-    code = int(last["status"])
+    return shell_status(int(last["status"]))
+
+
+def shell_status(code: int) -> int:
+    """An exit code as the shell reports it: a command killed by signal N (``-N`` from
+    ``waitstatus_to_exitcode`` or ``subprocess``) is 128 + N."""
     return code if code >= 0 else 128 - code
 
 

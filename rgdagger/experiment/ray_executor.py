@@ -78,10 +78,10 @@ def run_node_command(
             stdio = (null.fileno(), null.fileno(), err.fileno())
             rc = forkserver.run(forkserver.local_folder(server), args, full_env, cwd, stdio)
         if rc is None:
-            rc = subprocess.run(
+            rc = forkserver.shell_status(subprocess.run(
                 [sys.executable, *args], cwd=cwd, env=full_env, stdout=subprocess.DEVNULL,
                 stderr=err, preexec_fn=_die_with_parent,
-            ).returncode  # fmt: skip
+            ).returncode)  # fmt: skip
         err.seek(0)
         stderr = err.read()
     return {

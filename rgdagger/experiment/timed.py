@@ -59,8 +59,7 @@ def _run_here(command: Sequence[str]) -> int:
     proc = subprocess.Popen([sys.executable, *command])
     for sig in (signal.SIGTERM, signal.SIGINT, signal.SIGHUP):
         signal.signal(sig, lambda s, _f: proc.send_signal(s))
-    rc = proc.wait()
-    return rc if rc >= 0 else 128 - rc  # killed by signal N: the shell's 128 + N
+    return forkserver.shell_status(proc.wait())
 
 
 if __name__ == "__main__":
