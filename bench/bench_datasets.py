@@ -6,8 +6,10 @@ itself runs end to end (index from the cache, selection, reading the MCAP, decod
 threads, writing frames.npy, manifest and dataset.json with the set's fingerprint). Target:
 >= 0.9 of the loop (#18; 0.8 before). A third row builds with ``build.hash_frames`` (the
 opt-in sha256 of frames.npy), the largest work a build can do besides decoding.
-The index is timed cold (no cache: the MCAP is parsed and hashed) and cached (Parquet read
-back); cold targets (#18): 150,000 steps/s at 66x200, 50,000 at 480x640. The logs are
+The index is timed cold (no cache: a closed 1.2 log's step table read and the file hashed, on
+a second thread) and cached (Parquet read back); cold targets (#18): 150,000 steps/s at 66x200,
+50,000 at 480x640. A third index row times the same drive written as a 1.1 log (no step table:
+every step chunk decoded), the path of older, recovered and damaged logs. The logs are
 synthetic (``write_synthetic_log``: gradient frames, which zstd halves, unlike camera renders:
 see bench_log's bytes per step); the last row gives their bytes per step.
 """
@@ -48,6 +50,9 @@ def _case(root: Path, name: str, steps: int, shape: tuple[int, int], repeats: in
     log = write_synthetic_log(root / f"{name}.mcap", n_tracks=tracks,
                               steps_per_track=steps // tracks, frame_shape=shape,
                               algorithm="vanilla")  # fmt: skip
+    old = write_synthetic_log(root / f"{name}-1.1.mcap", n_tracks=tracks,
+                              steps_per_track=steps // tracks, frame_shape=shape,
+                              algorithm="vanilla", step_table=False)  # fmt: skip
     cache = root / f"cache-{name}"
     index_logs([log], cache_dir=cache)  # warm the cache for the build runs
     runs = iter(range(10**6))
@@ -79,6 +84,7 @@ def _case(root: Path, name: str, steps: int, shape: tuple[int, int], repeats: in
             t_hashed.append(build(hashed))
     t_bare, t_pool, t_build, t_hashed = map(statistics.median, (t_bare, t_pool, t_build, t_hashed))
     t_cold = median_time(lambda: index_logs([log], use_cache=False), repeats)
+    t_chunks = median_time(lambda: index_logs([old], use_cache=False), repeats)
     t_warm = median_time(lambda: index_logs([log], cache_dir=cache), repeats)
     goal = 150_000 if shape == (66, 200) else 50_000
     bare_fps, pool_fps, build_fps, hashed_fps = n / t_bare, n / t_pool, n / t_build, n / t_hashed
@@ -93,9 +99,12 @@ def _case(root: Path, name: str, steps: int, shape: tuple[int, int], repeats: in
         {"bench": f"datasets.build {size}", "metric": "frames/s with build.hash_frames",
          "value": hashed_fps, "unit": "frames/s", "ratio": hashed_fps / bare_fps,
          "bound": f"bare cv2.imdecode loop, 1 thread ({bare_fps:,.0f}/s)"},
-        {"bench": f"datasets.index {size}", "metric": "steps/s cold (MCAP parsed)",
+        {"bench": f"datasets.index {size}", "metric": "steps/s cold (step table, hashed)",
          "value": steps / t_cold, "unit": "steps/s", "ratio": steps / t_cold / goal,
          "bound": f"target {goal:,} steps/s"},
+        {"bench": f"datasets.index {size}", "metric": "steps/s cold, 1.1 log (chunks decoded)",
+         "value": steps / t_chunks, "unit": "steps/s", "ratio": steps / t_chunks / goal,
+         "bound": f"target {goal:,} steps/s (for 1.2 logs)"},
         {"bench": f"datasets.index {size}", "metric": "steps/s cached",
          "value": steps / t_warm, "unit": "steps/s", "ratio": steps / t_warm / goal,
          "bound": f"target {goal:,} steps/s"},

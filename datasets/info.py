@@ -7,6 +7,7 @@ from typing import Any
 import polars as pl
 
 from rgdagger.datasets.log_reader import LogReader
+from rgdagger.datasets.step_table import STEP_TABLE_ATTACHMENT, decode_step_table
 
 
 def summarize(reader: LogReader) -> dict[str, Any]:
@@ -35,6 +36,7 @@ def summarize(reader: LogReader) -> dict[str, Any]:
         row["length_m"] = round(road.to_track().length, 1) if road is not None else None
         row["seconds"] = round(row["steps"] * dt, 3)
     atts = reader.attachments()
+    table = atts.pop(STEP_TABLE_ATTACHMENT, None)
     report = reader.report
     return {
         "file": reader.name,
@@ -66,7 +68,16 @@ def summarize(reader: LogReader) -> dict[str, Any]:
         "planned_tracks": [t.track_id for t in meta.tracks],
         "channels": [c.__dict__ for c in reader.channels()],
         "chunks": chunk_kinds(reader),
+        "step_table": _step_table(table.data) if table is not None else None,
     }
+
+
+def _step_table(data: bytes) -> dict[str, Any]:
+    """Size and rows of a step table (schema 1.2), or why it does not read."""
+    try:
+        return {"bytes": len(data), "steps": len(decode_step_table(data).columns)}
+    except ValueError as exc:
+        return {"bytes": len(data), "steps": None, "problem": str(exc)}
 
 
 def chunk_kinds(reader: LogReader) -> list[dict[str, Any]]:
@@ -129,6 +140,14 @@ def format_summary(s: dict[str, Any]) -> str:
             size += f" ({c['uncompressed_bytes'] / 1e3:,.1f} kB uncompressed)"
         kinds.append(f"{c['count']} {c['kind']}, {', '.join(c['compression'])}, {size}")
     lines.append("  chunks      " + ("; ".join(kinds) if kinds else "none"))
+    table = s.get("step_table")
+    if table is None:
+        lines.append("  step table  none (the index decodes the step chunks)")
+    elif table["steps"] is None:
+        lines.append(f"  step table  unreadable: {table['problem']}")
+    else:
+        lines.append(f"  step table  {table['steps']} steps, {table['bytes'] / 1e3:,.1f} kB "
+                     "(what the index reads)")  # fmt: skip
     lines.append("  channels")
     width = max((len(c["topic"]) for c in s["channels"]), default=0)
     for c in s["channels"]:

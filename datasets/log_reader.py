@@ -19,6 +19,7 @@ import gc
 import hashlib
 import mmap
 import os
+import struct
 import warnings
 from collections import OrderedDict
 from collections.abc import Iterable, Iterator
@@ -52,6 +53,7 @@ from rgdagger.datasets.records import (
     check_schema_version,
 )
 from rgdagger.datasets.step_columns import StepColumns
+from rgdagger.datasets.step_table import STEP_TABLE_ATTACHMENT, StepTable, decode_step_table
 from rgdagger.errors import LogError
 
 BASE_TOPICS = frozenset(
@@ -113,7 +115,8 @@ def _gc_paused() -> Iterator[None]:
 
 
 class LogReader:
-    """Reads a session log from a path or a binary stream.
+    """Reads a session log from a path, a binary stream, or a buffer (bytes, an mmap: read
+    where it lies, no copy; ``name`` names it in messages, and the caller keeps it open).
 
     Steps, events, tracks and metadata are decoded on opening (images are not: frames are
     decoded on request, by step). A complete file must be undamaged; a damaged or incomplete
@@ -124,11 +127,19 @@ class LogReader:
     """
 
     def __init__(
-        self, source: str | os.PathLike | BinaryIO, *, allow_damaged: bool | None = None
+        self,
+        source: str | os.PathLike | BinaryIO | bytes | mmap.mmap,
+        *,
+        allow_damaged: bool | None = None,
+        name: str | None = None,
     ) -> None:
         self._mmap: mmap.mmap | None = None
         self._file: BinaryIO | None = None
-        if isinstance(source, (str, os.PathLike)):
+        self._buf: Any
+        if isinstance(source, (bytes, bytearray, memoryview, mmap.mmap)):
+            self.name = name or "<buffer>"  # read where it lies: the caller keeps it open
+            self._buf = source
+        elif isinstance(source, (str, os.PathLike)):
             path = Path(source)
             self.name = str(path)
             if not path.is_file():
@@ -137,7 +148,7 @@ class LogReader:
             size = os.fstat(self._file.fileno()).st_size
             if size:
                 self._mmap = mmap.mmap(self._file.fileno(), 0, access=mmap.ACCESS_READ)
-                self._buf: Any = self._mmap
+                self._buf = self._mmap
             else:
                 self._buf = b""
         else:
@@ -231,6 +242,7 @@ class LogReader:
             for topic in sorted(BASE_TOPICS - have):
                 problems.append(f"channel {topic} is missing (every rgdagger log has it)")
         self._check_step_numbers(problems)
+        self._check_step_table(problems)
         complete = sc.footer and not problems
         self.report = ReadReport(
             file_size=sc.size,
@@ -444,6 +456,21 @@ class LogReader:
             return
         problems.append(f"steps missing: {gaps}")
 
+    def _check_step_table(self, problems: list[str]) -> None:
+        """A step table (schema 1.2) must hold exactly the steps and frames read from the
+        chunks: the index trusts it, so a disagreement is damage to one of them."""
+        tables = [a for a in self._scan.attachments if a.name == STEP_TABLE_ATTACHMENT]
+        if problems or not tables or not tables[-1].crc_ok:  # damage already said
+            return
+        try:
+            table = decode_step_table(tables[-1].data)
+        except ValueError as exc:
+            problems.append(f"the step table attachment is unreadable: {exc}")
+            return
+        why = step_table_mismatch(table, self._step_columns, self._frames.steps())
+        if why:
+            problems.append(f"the step table attachment disagrees with the chunks: {why}")
+
     def _topics(
         self, joined, recs: mcapio.ChunkRecords, bad: dict[int, str]
     ) -> tuple[np.ndarray, list[str]]:
@@ -590,10 +617,12 @@ class LogReader:
         return out
 
     def attachments(self) -> dict[str, Attachment]:
-        """Attachments by name."""
+        """Attachments by name; one that fails its CRC is left out (the report names it), as
+        its bytes are not the ones written."""
         return {
             a.name: Attachment(a.name, a.media_type, a.data, a.log_time, a.create_time)
             for a in self._scan.attachments
+            if a.crc_ok
         }
 
     def novice_checkpoint(self) -> NoviceCheckpoint | None:
@@ -814,6 +843,80 @@ def steps_to_frame(steps: StepColumns | list[StepRecord], dt: float) -> pl.DataF
         handback=(changed & (pl.col("controller") == "novice")).fill_null(False),
         dt=pl.lit(float(dt), dtype=pl.Float64),
     )
+
+
+def step_table_mismatch(table: StepTable, columns: StepColumns, frame_steps: list[int]) -> str:
+    """How ``table`` differs from the steps and frame steps read from the chunks ('' when
+    it holds exactly them; floats compared bit for bit)."""
+    if len(table.columns) != len(columns):
+        return f"it holds {len(table.columns)} steps, the chunks {len(columns)}"
+    pairs = (("", table.columns.values, columns.values),
+             ("presence of ", table.columns.present, columns.present))  # fmt: skip
+    for kind, mine, theirs in pairs:
+        for name, col in mine.items():
+            other = theirs[name]
+            if col.dtype == np.float64:
+                col, other = col.view(np.int64), other.view(np.int64)
+            rows = np.flatnonzero(col != other)
+            if len(rows):
+                step = int(columns.values["step"][rows[0]])
+                return f"{kind}{name} differs at step {step} ({len(rows)} rows)"
+    if not np.array_equal(table.frame_steps, np.asarray(frame_steps, dtype=np.int64)):
+        return f"it lists {len(table.frame_steps)} frames, the chunks {len(frame_steps)}"
+    return ""
+
+
+@dataclass(frozen=True)
+class LogSteps:
+    """A closed log's metadata and steps, read from its summary and step table alone."""
+
+    metadata: RunMetadata
+    table: StepTable
+
+
+def read_step_table(buf: Any, name: str) -> LogSteps | None:
+    """The metadata and step table of a log closed by rgdagger (schema 1.2) in ``buf`` (bytes,
+    an mmap), from the footer, the summary and the two records it indexes, without a chunk
+    read; None when the file does not qualify: not our writer's, not closed, a summary
+    without a matching CRC, no step table, a record or count that does not check. The caller
+    then reads the chunks (``LogReader``), which says what is wrong. ``name`` is for
+    messages."""
+    if not len(buf):
+        return None
+    return _step_table_of(buf, name)
+
+
+def _step_table_of(buf: Any, name: str) -> LogSteps | None:
+    header = mcapio.read_header(buf)
+    if header is None or not header.library.startswith("rgdagger/"):
+        return None
+    summary = mcapio.read_summary(buf)
+    if summary is None or not summary.verified or summary.problem or summary.statistics is None:
+        return None
+    meta = [m for m in summary.metadata_indexes if m.name == METADATA_NAME]
+    att = [a for a in summary.attachment_indexes if a.name == STEP_TABLE_ATTACHMENT]
+    if len(meta) != 1 or len(att) != 1:
+        return None
+    if not mcapio.data_section_crc_ok(buf, summary):  # a changed byte: read the chunks
+        return None
+    try:
+        record = mcapio.indexed_metadata(buf, summary, meta[0])
+        attachment = mcapio.indexed_attachment(buf, summary, att[0])
+        if not mcapio.metadata_crc_ok(record.metadata) or not attachment.crc_ok:
+            return None
+        metadata = RunMetadata.from_mcap(record.metadata, name)
+        table = decode_step_table(attachment.data)
+    except (ValueError, LogError, struct.error):
+        return None
+    counts = summary.statistics.channel_message_counts
+    topics = {c.topic: counts.get(cid, 0) for cid, c in summary.channels.items()}
+    steps = table.columns.values["step"]
+    frames = len(table.frame_steps)
+    if topics.get(STEPS.topic) != len(steps) or topics.get(CAMERA.topic, 0) != frames:
+        return None
+    if step_gaps(steps):
+        return None
+    return LogSteps(metadata, table)
 
 
 def update_sha256(h: Any, buf: Any, block: int = 64 << 20) -> None:

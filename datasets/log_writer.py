@@ -11,6 +11,10 @@ clock; a chunk is written as soon as one more step would leave more than
 Schema 1.1: the camera frames go into chunks of their own, uncompressed, written just before
 the step chunk of the same steps in the same ``write`` (``mcap_writer``); ``frame_chunks=False``
 writes the 1.0 layout (frames inside the step chunks), which every reader still reads.
+
+Schema 1.2: ``close`` adds the step table (``step_table``): the steps' ``/drive/step`` bytes,
+kept as they were written, decoded by the reader's column decoder into one attachment, so the
+index reads one record where it decoded every step chunk; ``step_table=False`` writes 1.1.
 """
 
 from __future__ import annotations
@@ -28,19 +32,32 @@ import numpy as np
 from rgdagger import __version__
 from rgdagger.atomic import as_output_error, output_problem
 from rgdagger.config.datasets import LogConfig
-from rgdagger.datasets import log_channels
+from rgdagger.datasets import log_channels, wire
 from rgdagger.datasets.control import control_switches
-from rgdagger.datasets.log_channels import CHANNEL_SCHEMA_KEY, EVENTS, step_write_order
+from rgdagger.datasets.log_channels import (
+    CAMERA,
+    CHANNEL_SCHEMA_KEY,
+    EVENTS,
+    STEPS,
+    step_write_order,
+)
 from rgdagger.datasets.mcap_writer import FRAMES, McapFileWriter
 from rgdagger.datasets.records import (
     CONTROLLER_CODES,
     FIRST_LAYOUT_VERSION,
+    FRAME_CHUNKS_VERSION,
     METADATA_NAME,
     SCHEMA_VERSION,
     DriveEvent,
     NoviceCheckpoint,
     RunMetadata,
     StepRecord,
+)
+from rgdagger.datasets.step_columns import STEP_WIRE_SCHEMA, StepColumns, steps_from_wire
+from rgdagger.datasets.step_table import (
+    STEP_TABLE_ATTACHMENT,
+    STEP_TABLE_MEDIA_TYPE,
+    encode_step_table,
 )
 from rgdagger.datasets.track import Track
 from rgdagger.errors import OutputError
@@ -71,8 +88,8 @@ class LogWriter:
     Input is checked at the call (ValueError, and nothing is written). ``clock`` (wall clock,
     s) is injectable: with a fixed clock the same records give the same bytes. ``on_event``
     is called with every event written, derived or given (a live view shows them).
-    ``frame_chunks=False`` writes the schema-1.0 layout (frames in the zstd step chunks), for
-    tests of older files.
+    ``frame_chunks=False`` writes the schema-1.0 layout (frames in the zstd step chunks) and
+    ``step_table=False`` the 1.1 layout (no step table), for tests of older files.
     """
 
     def __init__(
@@ -85,9 +102,12 @@ class LogWriter:
         clock: Callable[[], float] = time.time,
         on_event: Callable[[DriveEvent], None] | None = None,
         frame_chunks: bool = True,
+        step_table: bool = True,
     ) -> None:
         self.cfg = cfg or LogConfig()
-        version = SCHEMA_VERSION if frame_chunks else FIRST_LAYOUT_VERSION
+        self._step_table = step_table and frame_chunks  # 1.0 files have none
+        version = (SCHEMA_VERSION if self._step_table else FRAME_CHUNKS_VERSION) if frame_chunks \
+            else FIRST_LAYOUT_VERSION  # fmt: skip
         self._on_event = on_event
         self.path = Path(path)
         self.partial_path = partial_path(self.path)
@@ -128,6 +148,7 @@ class LogWriter:
                 library=f"rgdagger/{__version__}",
                 zstd_level=self.cfg.zstd_level,
                 fsync=self.cfg.fsync,
+                data_crc=self._step_table,  # 1.2 with its table; older layouts byte for byte
             )
             self._channel: dict[str, int] = {}  # topic -> channel id
             for channel in channels:
@@ -167,6 +188,12 @@ class LogWriter:
                                 if c.frame_chunks and frame_chunks]  # fmt: skip
         self._track_encoders = [pairs[c.topic] for c in channels if c.per == "track"]
         self._event_id, encode_event = pairs[EVENTS.topic]
+        # the step table's sources: each written step's /drive/step bytes, end to end
+        self._step_cid = self._channel[STEPS.topic]
+        self._camera_cid = self._channel[CAMERA.topic]
+        self._step_bytes = bytearray()
+        self._step_ends: list[int] = []
+        self._frame_steps: list[int] = []
         # an event always encodes (only a step's optional channels may have nothing to write)
         self._encode_event = cast(Callable[[DriveEvent], bytes], encode_event)
         self._last_ns = 0
@@ -372,6 +399,13 @@ class LogWriter:
         self._next_step = step + 1
         self._last_sim_time = rec.sim_time
         self._emit_step(t, step, pub, items, frames, events)
+        if self._step_table:
+            for cid, data in items:
+                if cid == self._step_cid:
+                    self._step_bytes += data
+                    self._step_ends.append(len(self._step_bytes))
+            if any(cid == self._camera_cid for cid, _ in frames):
+                self._frame_steps.append(step)
 
     def _refuse(self, rec: StepRecord) -> None:
         """Raise the ValueError that says why ``write_step`` cannot take ``rec``."""
@@ -407,6 +441,11 @@ class LogWriter:
         if self._track is not None:
             self.end_track()
         try:
+            if self._step_table:
+                self._mcap.add_attachment(
+                    STEP_TABLE_ATTACHMENT, STEP_TABLE_MEDIA_TYPE, self._table_bytes(),
+                    create_time=self._publish_ns(),
+                )  # fmt: skip
             self._mcap.finish()
             assert self._fh is not None
             with contextlib.suppress(OSError):
@@ -417,6 +456,22 @@ class LogWriter:
         except OSError as exc:
             raise self._write_failed(exc) from exc
         return self.path
+
+    def _table_bytes(self) -> bytes:
+        """The step table of the steps written: their /drive/step bytes decoded as a reader
+        decodes them (``steps_from_wire``), so the table holds what the chunks hold."""
+        frames = np.array(self._frame_steps, dtype=np.int64)
+        if not self._step_ends:
+            return encode_step_table(StepColumns.empty(), frames)
+        buf = bytes(self._step_bytes)
+        ends = np.array(self._step_ends, dtype=np.int64)
+        starts = np.concatenate(([0], ends[:-1])).astype(np.int64)
+        columns, ok, problem = steps_from_wire(
+            wire.decode_columns(buf, starts, ends, STEP_WIRE_SCHEMA), buf
+        )
+        if not ok.all():  # the writer's own encoding: a bug, not bad input
+            raise RuntimeError(f"{self.path}: a step written does not decode ({problem[~ok][0]})")
+        return encode_step_table(columns, frames)
 
     def abort(self) -> Path:
         """Stop without finishing: what was written stays in ``NAME.partial`` (readable,

@@ -76,6 +76,7 @@ class McapFileWriter:
 
     Every ``flush_chunk`` writes the chunk and its message indexes in one ``write`` and flushes
     the file object, so a process killed afterwards (SIGKILL) leaves that chunk on disk.
+    ``data_crc=False`` stores no data-section CRC (0, as files before schema 1.2 did).
     """
 
     def __init__(
@@ -86,8 +87,10 @@ class McapFileWriter:
         profile: str = "",
         zstd_level: int = 3,
         fsync: bool = False,
+        data_crc: bool = True,
     ) -> None:
         self._fh = fh
+        self._with_data_crc = data_crc
         self._fsync = fsync
         self._compressor = zstandard.ZstdCompressor(level=zstd_level)
         self._pos = 0
@@ -102,6 +105,7 @@ class McapFileWriter:
         self._end_time = 0
         self._open = (_OpenChunk(), _OpenChunk())  # STEPS, FRAMES
         self._pending = 0  # bytes of this flush's records before the one being built
+        self._data_crc = 0  # CRC32 of every byte written so far (the data section, at the end)
         self._finished = False
         self._write(MAGIC)
         self._write_record(Header(profile=profile, library=library))
@@ -110,6 +114,7 @@ class McapFileWriter:
     def _write(self, data: bytes | bytearray) -> None:
         self._fh.write(data)
         self._pos += len(data)
+        self._data_crc = zlib.crc32(data, self._data_crc)
 
     def _write_record(self, record) -> int:
         """Serialise a library record at the current position; returns its start offset."""
@@ -303,9 +308,9 @@ class McapFileWriter:
         if self._finished:
             return
         self.flush_chunk()
-        # no data-section CRC (0 = not computed, as the spec allows): every chunk carries the
-        # CRC of its records and every attachment its own, which is what a reader checks
-        self._write_record(DataEnd(data_section_crc=0))
+        # the data section's CRC (from the magic on, as the mcap library checks it): a reader
+        # that takes a closed file's step table instead of its chunks checks every byte with it
+        self._write_record(DataEnd(data_section_crc=self._data_crc if self._with_data_crc else 0))
         summary_start = self._pos
         builder = RecordBuilder()
         offsets: list[SummaryOffset] = []

@@ -91,6 +91,8 @@ class Summary:
     """The ChunkIndex records as columns, in summary order (parsed with numpy)."""
     record_offsets: list[int] = field(default_factory=list)
     """Offsets of the data-section records the indexes name (chunks, metadata, attachments)."""
+    attachment_indexes: list[AttachmentIndex] = field(default_factory=list)
+    metadata_indexes: list[MetadataIndex] = field(default_factory=list)
     problem: str | None = None
 
     @property
@@ -285,9 +287,11 @@ def _read_summary(buf, size: int) -> Summary | None:
                 ci_bodies.append(body)
                 ci_ends.append(end)
             elif opcode == Opcode.ATTACHMENT_INDEX:
-                summary.record_offsets.append(_parse(AttachmentIndex, buf, body, end).offset)
+                summary.attachment_indexes.append(_parse(AttachmentIndex, buf, body, end))
+                summary.record_offsets.append(summary.attachment_indexes[-1].offset)
             elif opcode == Opcode.METADATA_INDEX:
-                summary.record_offsets.append(_parse(MetadataIndex, buf, body, end).offset)
+                summary.metadata_indexes.append(_parse(MetadataIndex, buf, body, end))
+                summary.record_offsets.append(summary.metadata_indexes[-1].offset)
             pos = end
         if ci_bodies:
             table = summary.chunk_table = chunk_index_table(buf, ci_bodies, ci_ends)
@@ -703,6 +707,73 @@ def scan(buf) -> Scan:
     return result
 
 
+def _attachment(buf, pos: int, body: int, end: int) -> AttachmentRef:
+    att = _parse(Attachment, buf, body, end)
+    (stored,) = struct.unpack_from("<I", buf, end - 4)
+    crc_ok = stored == 0 or stored == zlib.crc32(buf[body : end - 4])
+    return AttachmentRef(
+        pos, att.name, att.media_type, att.log_time, att.create_time, bytes(att.data), crc_ok
+    )
+
+
+def _indexed_body(buf, summary: Summary, opcode: Opcode, offset: int, length: int):
+    """(body, end) of the ``opcode`` record a summary index puts at ``offset``; ValueError
+    when the bytes there are not that record or it overruns the data section."""
+    if not len(MAGIC) <= offset or offset + length > summary.start or length < 9:
+        raise ValueError(f"the index puts a {_record_name(opcode)} outside the data section")
+    got, body_len = _RECORD_HEAD.unpack_from(buf, offset)
+    if got != opcode or 9 + body_len != length:
+        raise ValueError(f"no {_record_name(opcode)} of {length} bytes at byte {offset}")
+    return offset + 9, offset + length
+
+
+def indexed_attachment(buf, summary: Summary, index: AttachmentIndex) -> AttachmentRef:
+    """The attachment a summary's AttachmentIndex points at (read from there alone)."""
+    body, end = _indexed_body(buf, summary, Opcode.ATTACHMENT, index.offset, index.length)
+    att = _attachment(buf, index.offset, body, end)
+    if att.name != index.name:
+        raise ValueError(f"the attachment at byte {index.offset} is not {index.name!r}")
+    return att
+
+
+def indexed_metadata(buf, summary: Summary, index: MetadataIndex) -> Metadata:
+    """The metadata record a summary's MetadataIndex points at (read from there alone)."""
+    body, end = _indexed_body(buf, summary, Opcode.METADATA, index.offset, index.length)
+    record = _parse(Metadata, buf, body, end)
+    if record.name != index.name:
+        raise ValueError(f"the metadata record at byte {index.offset} is not {index.name!r}")
+    return record
+
+
+def data_section_crc_ok(buf, summary: Summary) -> bool:
+    """The DataEnd record just before ``summary`` stores a CRC (not 0) and the data section
+    (every byte before the record, from the magic on) matches it."""
+    at = summary.start - _DATA_END_SIZE
+    if at < len(MAGIC) or summary.start == summary.footer:
+        return False
+    opcode, length, crc = struct.unpack_from("<BQI", buf, at)
+    return opcode == Opcode.DATA_END and length == 4 and crc != 0 and crc == zlib.crc32(buf[:at])
+
+
+def read_summary(buf) -> Summary | None:
+    """The footer's summary section alone (None when the file does not end in a footer)."""
+    return _read_summary(buf, len(buf))
+
+
+def read_header(buf) -> Header | None:
+    """The Header record after the magic, or None when the file does not start with one."""
+    if len(buf) < len(MAGIC) + 9 or bytes(buf[: len(MAGIC)]) != MAGIC:
+        return None
+    opcode, length = _RECORD_HEAD.unpack_from(buf, len(MAGIC))
+    body = len(MAGIC) + 9
+    if opcode != Opcode.HEADER or body + length > len(buf):
+        return None
+    try:
+        return _parse(Header, buf, body, body + length)
+    except Exception:  # the library raises what the bytes make it raise
+        return None
+
+
 class _EndOfFile(Exception):
     """A footer met in the walk (a file without one at its very end): stop."""
 
@@ -739,15 +810,7 @@ def _walk_record(result: Scan, buf, opcode: int, pos: int, body: int, end: int, 
             result.bad_metadata.append(record.name)
             result.problems.append(f"metadata record {record.name!r} at byte {pos} fails its CRC")
     elif opcode == Opcode.ATTACHMENT and not result.data_end:
-        att = _parse(Attachment, buf, body, end)
-        (stored,) = struct.unpack_from("<I", buf, end - 4)
-        crc_ok = stored == 0 or stored == zlib.crc32(buf[body : end - 4])
-        result.attachments.append(
-            AttachmentRef(
-                pos, att.name, att.media_type, att.log_time, att.create_time,
-                bytes(att.data), crc_ok,
-            )
-        )  # fmt: skip
+        result.attachments.append(_attachment(buf, pos, body, end))
     elif opcode == Opcode.DATA_END:
         result.data_end = True
     elif opcode == Opcode.FOOTER:  # only met when the file does not end with it

@@ -29,10 +29,14 @@ from rgdagger.datasets.proto import rgdagger_log_v1_pb2 as pb
 from rgdagger.datasets.track import Track
 from rgdagger.errors import CheckpointError, LogError
 
-SCHEMA_VERSION = "1.1"
+SCHEMA_VERSION = "1.2"
 """Version of the log schema this code writes: MAJOR.MINOR (see the README's versioning).
-1.1: camera frames in uncompressed chunks of their own (1.0: in the zstd chunks with the
-steps); the messages and fields are those of 1.0."""
+1.2: a closed log carries its steps as one table attachment too (``step_table``); 1.1: camera
+frames in uncompressed chunks of their own (1.0: in the zstd chunks with the steps); the
+messages and fields are those of 1.0."""
+FRAME_CHUNKS_VERSION = "1.1"
+"""The version of files with frame chunks but no step table (still read; ``LogWriter(...,
+step_table=False)`` writes one, for tests)."""
 FIRST_LAYOUT_VERSION = "1.0"
 """The version of files with frames inside the step chunks (still read; ``LogWriter(...,
 frame_chunks=False)`` writes one, for tests)."""

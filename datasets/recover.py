@@ -24,6 +24,7 @@ from rgdagger.datasets.log_reader import RECOVERY_METADATA, LogReader, LogWarnin
 from rgdagger.datasets.mcap_writer import FRAMES, McapFileWriter
 from rgdagger.datasets.mcap_writer import STEPS as STEP_CHUNK
 from rgdagger.datasets.records import SCHEMA_VERSION
+from rgdagger.datasets.step_table import STEP_TABLE_ATTACHMENT
 from rgdagger.errors import LogError
 
 PARTIAL_SUFFIX = ".partial"
@@ -156,7 +157,9 @@ def recover(
                 if record.name != RECOVERY_METADATA:
                     writer.add_metadata(record.name, record.metadata)
             for att in scan.attachments:
-                if att.crc_ok:
+                # the step table indexes the chunks as written, some of which may be gone:
+                # the recovered file is read from its chunks
+                if att.crc_ok and att.name != STEP_TABLE_ATTACHMENT:
                     writer.add_attachment(
                         att.name, att.media_type, att.data, log_time=att.log_time,
                         create_time=att.create_time,

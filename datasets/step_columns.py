@@ -52,7 +52,7 @@ class StepColumns:
             if name in OPTIONAL_STEP_FIELDS:
                 present[name] = np.array([v is not None for v in raw], dtype=bool)
                 raw = [0.0 if v is None else v for v in raw]
-            values[name] = np.array(raw, dtype=_STEP_DTYPES[name])
+            values[name] = np.array(raw, dtype=STEP_DTYPES[name])
         return cls(values, present)
 
     @classmethod
@@ -88,7 +88,7 @@ class StepColumns:
         ]
 
 
-_STEP_DTYPES: dict[str, Any] = {
+STEP_DTYPES: dict[str, Any] = {
     name: {
         FieldDescriptor.TYPE_DOUBLE: np.float64,
         FieldDescriptor.TYPE_BOOL: bool,

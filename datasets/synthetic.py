@@ -104,10 +104,10 @@ def write_synthetic_log(
     path: str | os.PathLike, *, n_tracks: int = 2, steps_per_track: int = 20,
     frame_shape: tuple[int, int] = INPUT_SHAPE[:2], seed: int = 0, iteration: int = 1,
     cfg: LogConfig | None = None, clock: Callable[[], float] = lambda: 1.7e9,
-    algorithm: str = "rg", frame_chunks: bool = True,
+    algorithm: str = "rg", frame_chunks: bool = True, step_table: bool = True,
 ) -> Path:  # fmt: skip
     """Write a complete synthetic log; returns its path (``frame_chunks=False``: the schema-1.0
-    layout, frames inside the step chunks)."""
+    layout, frames inside the step chunks; ``step_table=False``: the 1.1 layout, no table)."""
     dt = 0.2
     tracks = [arc_track(i, seed) for i in range(n_tracks)]
     meta = RunMetadata(
@@ -117,7 +117,8 @@ def write_synthetic_log(
     )  # fmt: skip
     novice = fake_checkpoint(seed) if iteration > 0 else None
     records = synthetic_steps(tracks, steps_per_track, dt, seed, iteration=iteration)
-    with LogWriter(path, meta, cfg, novice=novice, clock=clock, frame_chunks=frame_chunks) as log:
+    with LogWriter(path, meta, cfg, novice=novice, clock=clock, frame_chunks=frame_chunks,
+                   step_table=step_table) as log:  # fmt: skip
         for ti, track in enumerate(tracks):
             log.begin_track(track, ti, round(ti * steps_per_track * dt, 9))
             for _ in range(steps_per_track):

@@ -197,7 +197,7 @@ def test_logs_of_different_schema_versions(logs, tmp_path, monkeypatch):
     monkeypatch.undo()
     with pytest.raises(LogError, match=r"future\.mcap: log schema version 2\.0 is not supported"):
         index_logs([logs[0], future], cache_dir=tmp_path / "c")
-    with pytest.raises(DataError, match=r"different schema majors \(1\.1: .*iter_00.*2\.0: "):
+    with pytest.raises(DataError, match=r"different schema majors \(1\.2: .*iter_00.*2\.0: "):
         check_same_schema([both.logs[0], replace(both.logs[1], schema_version="2.0")])
 
 

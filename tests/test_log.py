@@ -31,6 +31,7 @@ from rgdagger.datasets.records import (
     StepRecord,
     TrackInfo,
 )
+from rgdagger.datasets.step_table import STEP_TABLE_ATTACHMENT, decode_step_table
 from rgdagger.datasets.synthetic import (
     arc_track,
     fake_checkpoint,
@@ -164,7 +165,7 @@ def test_metadata_attachments_and_checkpoint_round_trip(tmp_path):
         assert meta == dataclasses.replace(expected, novice_sha256=ckpt.sha256,
                                            created_unix=1.7e9)  # fmt: skip
         atts = r.attachments()
-        assert set(atts) == {"novice.safetensors", "novice.json"}
+        assert set(atts) == {"novice.safetensors", "novice.json", STEP_TABLE_ATTACHMENT}
         assert atts["novice.safetensors"].data == ckpt.weights
         assert atts["novice.json"].media_type == "application/json"
         got = r.novice_checkpoint()
@@ -180,7 +181,7 @@ def test_iteration_zero_has_no_novice(tmp_path):
     _drive(path, iteration=0, novice=False)
     with LogReader(path) as r:
         assert r.metadata.novice_sha256 == "" and r.novice_checkpoint() is None
-        assert r.attachments() == {}
+        assert set(r.attachments()) == {STEP_TABLE_ATTACHMENT}  # no novice: only the table
         assert all(s.novice_mean is None for s in r)
 
 
@@ -372,9 +373,14 @@ def test_only_wall_clock_fields_differ_between_runs(tmp_path):
     assert dataclasses.replace(ra.metadata, created_unix=0) == dataclasses.replace(
         rb.metadata, created_unix=0
     )
-    assert {k: v.data for k, v in ra.attachments().items()} == {
-        k: v.data for k, v in rb.attachments().items()
-    }
+    atts_a, atts_b = ra.attachments(), rb.attachments()
+    table_a = decode_step_table(atts_a.pop(STEP_TABLE_ATTACHMENT).data).columns
+    table_b = decode_step_table(atts_b.pop(STEP_TABLE_ATTACHMENT).data).columns
+    assert {k: v.data for k, v in atts_a.items()} == {k: v.data for k, v in atts_b.items()}
+    # the step tables: the same steps but for their wall times
+    assert (table_a.values["wall_time"] != table_b.values["wall_time"]).all()
+    for name in set(table_a.values) - {"wall_time"}:
+        assert (table_a.values[name] == table_b.values[name]).all(), name
 
 
 # --- the writer refuses inconsistent input ---------------------------------------------------

@@ -26,6 +26,7 @@ from rgdagger.datasets.index import index_logs
 from rgdagger.datasets.info import format_summary, summarize
 from rgdagger.datasets.log import TOPIC_CAMERA, LogReader, LogWarning
 from rgdagger.datasets.recover import recover
+from rgdagger.datasets.step_table import STEP_TABLE_ATTACHMENT
 from rgdagger.datasets.synthetic import arc_track, synthetic_steps, write_synthetic_log
 from tests.test_log_integrity import RERUN, independent_read, rerun_check
 
@@ -49,7 +50,7 @@ def _kinds(path: Path) -> list[str]:
 
 def test_each_second_is_a_frame_chunk_then_a_step_chunk(new):
     with LogReader(new) as r:
-        assert r.metadata.schema_version == "1.1" and r.report.complete
+        assert r.metadata.schema_version == "1.2" and r.report.complete
         frames = set(r.frame_chunks())
         camera = {cid for cid, c in r.scan.channels.items() if c.topic == TOPIC_CAMERA}
         for c in r.scan.chunks:
@@ -174,17 +175,21 @@ def test_a_stored_schema_1_0_file_still_reads():
         assert r.verify_frames() == []
 
 
-def test_the_1_0_layout_and_the_1_1_layout_hold_the_same_drive(tmp_path):
+def test_the_1_0_1_1_and_1_2_layouts_hold_the_same_drive(tmp_path):
     kw = dict(n_tracks=2, steps_per_track=8, seed=2, clock=lambda: 1.7e9)
     old = write_synthetic_log(tmp_path / "old.mcap", frame_chunks=False, **kw)
+    mid = write_synthetic_log(tmp_path / "mid.mcap", step_table=False, **kw)
     new = write_synthetic_log(tmp_path / "new.mcap", **kw)
     assert old.read_bytes() == OLD.read_bytes()  # the old layout, byte for byte
-    with LogReader(old) as a, LogReader(new) as b:
-        assert a.steps() == b.steps() and a.events() == b.events()
-        assert a.frame_steps() == b.frame_steps()
+    with LogReader(old) as a, LogReader(mid) as m, LogReader(new) as b:
+        assert a.steps() == m.steps() == b.steps() and a.events() == m.events() == b.events()
+        assert a.frame_steps() == m.frame_steps() == b.frame_steps()
         assert all(bytes(a.frame_bytes(s)) == bytes(b.frame_bytes(s)) for s in a.frame_steps())
-        assert a.metadata.schema_version == "1.0" and b.metadata.schema_version == "1.1"
-    index = index_logs([OLD, new], use_cache=False)  # minor versions index together
+        versions = [r.metadata.schema_version for r in (a, m, b)]
+        assert versions == ["1.0", "1.1", "1.2"]
+        assert STEP_TABLE_ATTACHMENT in b.attachments()
+        assert STEP_TABLE_ATTACHMENT not in m.attachments()
+    index = index_logs([OLD, mid, new], use_cache=False)  # minor versions index together
     assert index.frame["has_frame"].all()
 
 
