@@ -33,15 +33,20 @@ def fogged(
 ) -> tuple[int, int, int]:
     """A colour seen through the haze at ``dist`` metres (same law as the ground): ``haze``
     the track's haze strength, ``haze_rgb`` its colour, ``view_m`` the view distance."""
-    d = dist / view_m
-    near = haze * min(d, 1.0) ** 1.5
-    w = near + (1 - near) * min(max((d - 1.0) / 0.6, 0.0), 1.0)
+    w = fog_weight(dist, view_m, haze)
     hz = haze_rgb
     return (
         round(colour[0] * (1 - w) + hz[0] * w),
         round(colour[1] * (1 - w) + hz[1] * w),
         round(colour[2] * (1 - w) + hz[2] * w),
     )
+
+
+def fog_weight(dist: float, view_m: float, haze: float) -> float:
+    """The weight of the haze colour at ``dist`` metres (see :func:`fogged`)."""
+    d = dist / view_m
+    near = haze * min(d, 1.0) ** 1.5
+    return near + (1 - near) * min(max((d - 1.0) / 0.6, 0.0), 1.0)
 
 
 # --------------------------------------------------------------------------- posts
@@ -196,8 +201,10 @@ class Buildings:
 
     Everything that does not depend on the pose is laid out once per track (per wall
     corner, flat: corner ``4 * block + k`` starts wall ``k``): corners, outward normals,
-    lit facade colours, and per camera the wall quads' fixed projection terms, so a frame
-    costs a few dozen whole-array operations however many blocks are near.
+    lit facade colours, and per camera the wall quads' fixed projection terms. A frame sees
+    a handful of blocks (about four at 66x200 in the city), too few for numpy's per-call
+    cost to pay: they are culled, cut and projected in plain Python, with the float64
+    expressions the earlier whole-array version computed, element by element.
     """
 
     def __init__(
@@ -225,9 +232,10 @@ class Buildings:
         """The track's centreline spacing."""
         self._anchors = anchor.tolist()
         self._pad = int(25.0 / spacing)
-        self._qx, self._qy = np.ascontiguousarray(quad[..., 0]), np.ascontiguousarray(quad[..., 1])
-        self._nx = np.ascontiguousarray(normal[..., 0])
-        self._ny = np.ascontiguousarray(normal[..., 1])
+        self._corners = [tuple(c) for c in quad.reshape(len(quad), 8).tolist()]
+        """Per block: its corners (x0, y0, ..., x3, y3) as Python floats."""
+        self._normals = [tuple(c) for c in normal.reshape(len(normal), 8).tolist()]
+        """Per block: its walls' outward normals (nx0, ny0, ..., nx3, ny3)."""
         self._wall_colour = (colour[:, None, :] * shade[:, :, None]).reshape(-1, 3).tolist()
         """Per corner: the lit colour of the wall it starts."""
         self._views: dict[tuple[float, float, float], _WallView] = {}
@@ -294,33 +302,63 @@ class Buildings:
         out: np.ndarray,
     ) -> None:
         """The blocks beside centreline points ``i0:i1`` (and 25 m more) seen from ``pose``
-        (x, y, cos yaw, sin yaw): the walls turned towards the camera, far to near (painter's)."""
+        (x, y, cos yaw, sin yaw): the walls turned towards the camera, far to near (painter's),
+        each block's fog computed once for its walls."""
         x, y, c, s = pose
         a = bisect.bisect_left(self._anchors, i0 - self._pad)
         b = bisect.bisect_left(self._anchors, i1 + self._pad)
         if b <= a:
             return
-        dx, dy = self._qx[a:b] - x, self._qy[a:b] - y  # (m, 4) corners from the car
-        fwd, left = dx * c + dy * s, dy * c - dx * s
-        dist = np.add.reduce(np.hypot(fwd, left), axis=1) / 4.0  # mean corner distance
-        facing = self._nx[a:b] * dx + self._ny[a:b] * dy < 0  # (m, 4) walls seen from outside
-        facing &= ((np.maximum.reduce(fwd, axis=1) > 0.5) & (dist < 1.3 * v.view))[:, None]
-        w = np.flatnonzero(facing).tolist()  # local corner index = the wall it starts
-        if not w:
-            return
         walls = self.walls_for(v)
-        fw, lf, dists = fwd.ravel().tolist(), left.ravel().tolist(), dist.tolist()
-        k0 = 4 * a
+        reach = 1.3 * v.view
         seen = []
-        for k in w:
-            wall = _wall_quad(k, k0 + k, fw, lf, walls)
-            if wall is not None:
-                seen.append((dists[k >> 2], k0 + k, wall))
-        seen.sort(key=_farther_first)  # far to near; stable: a block's walls keep their order
-        for dw, g, (f, lt) in seen:
-            pts = _project_wall(v, f, lt, walls.z_rel[g], walls.y_rel[g])
-            col = fogged(self._wall_colour[g], dw, v.view, haze, haze_rgb)
-            cv2.fillConvexPoly(out, pts, col, cv2.LINE_AA, SHIFT)
+        for blk in range(a, b):
+            # The corners from the car (the float64 arithmetic numpy would do, element by
+            # element; abs(complex) is C's hypot, as numpy's hypot is).
+            x0, y0, x1, y1, x2, y2, x3, y3 = self._corners[blk]
+            dx0, dy0, dx1, dy1 = x0 - x, y0 - y, x1 - x, y1 - y
+            dx2, dy2, dx3, dy3 = x2 - x, y2 - y, x3 - x, y3 - y
+            fw = [dx0 * c + dy0 * s, dx1 * c + dy1 * s, dx2 * c + dy2 * s, dx3 * c + dy3 * s]
+            if not max(fw) > 0.5:
+                continue
+            lf = [dy0 * c - dx0 * s, dy1 * c - dx1 * s, dy2 * c - dx2 * s, dy3 * c - dx3 * s]
+            dist = (
+                abs(complex(fw[0], lf[0]))
+                + abs(complex(fw[1], lf[1]))
+                + abs(complex(fw[2], lf[2]))
+                + abs(complex(fw[3], lf[3]))
+            ) / 4.0  # mean corner distance
+            if not dist < reach:
+                continue
+            nx0, ny0, nx1, ny1, nx2, ny2, nx3, ny3 = self._normals[blk]
+            k0 = 4 * blk
+            quads = []
+            for k, facing in enumerate(
+                (
+                    nx0 * dx0 + ny0 * dy0 < 0,
+                    nx1 * dx1 + ny1 * dy1 < 0,
+                    nx2 * dx2 + ny2 * dy2 < 0,
+                    nx3 * dx3 + ny3 * dy3 < 0,
+                )
+            ):  # the walls seen from outside
+                if facing:
+                    wall = _wall_quad(k, k0 + k, fw, lf, walls)
+                    if wall is not None:
+                        quads.append((k0 + k, wall))
+            if quads:
+                seen.append((dist, quads))
+        # Far to near; stable: blocks as far keep their order, a block's walls theirs.
+        seen.sort(key=_farther_first)
+        hz0, hz1, hz2 = haze_rgb
+        for dist, quads in seen:
+            wt = fog_weight(dist, v.view, haze)
+            keep = 1 - wt
+            for g, (f, lt) in quads:
+                pts = _project_wall(v, f, lt, walls.z_rel[g], walls.y_rel[g])
+                r, gr, bl = self._wall_colour[g]
+                col = (round(r * keep + hz0 * wt), round(gr * keep + hz1 * wt),
+                       round(bl * keep + hz2 * wt))  # fmt: skip
+                cv2.fillConvexPoly(out, pts, col, cv2.LINE_AA, SHIFT)
 
 
 def _farther_first(wall: tuple) -> float:
@@ -357,15 +395,19 @@ def _project_wall(
 ) -> np.ndarray:
     """(4, 2) int32 fixed-point screen quad of a wall from its footprint ends: start, end at
     the ground, end, start on top (the arithmetic of :meth:`ViewGeometry.project_points`)."""
-    pts = []
-    for fq, lq, zr, yr in zip(
-        (f[0], f[1], f[1], f[0]), (lt[0], lt[1], lt[1], lt[0]), z_rel, y_rel, strict=True
-    ):
-        inv = v.f / (fq * v.cp + zr)
-        pts.append(
-            (
-                round((v.cx - 0.5 - lq * inv) * ONE),
-                round((v.cy - 0.5 + (yr - fq * v.sp) * inv) * ONE),
-            )
-        )
-    return np.array(pts, np.int32)
+    f0, f1 = f
+    l0, l1 = lt
+    z0, z1, z2, z3 = z_rel
+    y0, y1, y2, y3 = y_rel
+    cp, sp, fl, cx, cy = v.cp, v.sp, v.f, v.cx - 0.5, v.cy - 0.5
+    c0, c1, s0, s1 = f0 * cp, f1 * cp, f0 * sp, f1 * sp
+    i0, i1, i2, i3 = fl / (c0 + z0), fl / (c1 + z1), fl / (c1 + z2), fl / (c0 + z3)
+    return np.array(
+        [
+            (round((cx - l0 * i0) * ONE), round((cy + (y0 - s0) * i0) * ONE)),
+            (round((cx - l1 * i1) * ONE), round((cy + (y1 - s1) * i1) * ONE)),
+            (round((cx - l1 * i2) * ONE), round((cy + (y2 - s1) * i2) * ONE)),
+            (round((cx - l0 * i3) * ONE), round((cy + (y3 - s0) * i3) * ONE)),
+        ],
+        np.int32,
+    )
