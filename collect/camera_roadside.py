@@ -97,28 +97,39 @@ class Poles:
         sin yaw): a handful per frame, so plain Python arithmetic."""
         x, y, c, s = pose
         a, b = bisect.bisect_left(self.anchor, i0), bisect.bisect_left(self.anchor, i1)
+        if b <= a:
+            return
         h, hp, cp, sp, f = v.cam_h, v.cam_h - self.height, v.cp, v.sp, v.f
+        hsp, hpsp = h * sp, hp * sp
         spread = v.width / v.f
         drawn = []
-        for j in range(a, b):
-            px, py = self.xy[j]
+        for px, py in self.xy[a:b]:
             dx, dy = px - x, py - y
             fw, lf = dx * c + dy * s, dy * c - dx * s
-            z0, z1 = fw * cp + h * sp, fw * cp + hp * sp
+            fc = fw * cp
+            z0, z1 = fc + hsp, fc + hpsp
             if fw < 0.5 or z1 < 0.05 or abs(lf) > fw * spread + 1.0:
                 continue
             drawn.append((fw, lf, z0, z1))
-        for fw, lf, z0, z1 in sorted(drawn, reverse=True):
-            p0 = (
-                round((v.cx - 0.5 - f * lf / z0) * ONE),
-                round((v.cy - 0.5 + f * (h * cp - fw * sp) / z0) * ONE),
-            )
-            p1 = (
-                round((v.cx - 0.5 - f * lf / z1) * ONE),
-                round((v.cy - 0.5 + f * (hp * cp - fw * sp) / z1) * ONE),
-            )
-            thick = max(1, round(f * POLE_W / z0))
-            col = fogged(self.colour, fw, v.view, haze, haze_rgb)
+        if not drawn:
+            return
+        if len(drawn) > 1:
+            drawn.sort(reverse=True)
+        # The expressions of the projection with their pose-free parts taken out (the same
+        # values: each was computed first, left to right, in the full expressions).
+        cx, cy, hcp, hpcp, thick_f = v.cx - 0.5, v.cy - 0.5, h * cp, hp * cp, f * POLE_W
+        c0, c1, c2 = self.colour
+        hz0, hz1, hz2 = haze_rgb
+        view = v.view
+        for fw, lf, z0, z1 in drawn:
+            fl, fs = f * lf, fw * sp
+            p0 = (round((cx - fl / z0) * ONE), round((cy + f * (hcp - fs) / z0) * ONE))
+            p1 = (round((cx - fl / z1) * ONE), round((cy + f * (hpcp - fs) / z1) * ONE))
+            thick = max(1, round(thick_f / z0))
+            wt = fog_weight(fw, view, haze)
+            keep = 1 - wt
+            col = (round(c0 * keep + hz0 * wt), round(c1 * keep + hz1 * wt),
+                   round(c2 * keep + hz2 * wt))  # fmt: skip
             cv2.line(out, p0, p1, col, thick, cv2.LINE_AA, SHIFT)
 
 
