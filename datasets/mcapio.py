@@ -752,7 +752,10 @@ def data_section_crc_ok(buf, summary: Summary) -> bool:
     if at < len(MAGIC) or summary.start == summary.footer:
         return False
     opcode, length, crc = struct.unpack_from("<BQI", buf, at)
-    return opcode == Opcode.DATA_END and length == 4 and crc != 0 and crc == zlib.crc32(buf[:at])
+    if opcode != Opcode.DATA_END or length != 4 or crc == 0:
+        return False
+    with memoryview(buf) as whole, whole[:at] as data:  # no copy of a mapped file's bytes
+        return crc == zlib.crc32(data)
 
 
 def read_summary(buf) -> Summary | None:
