@@ -189,7 +189,7 @@ class LogWriter:
         self._track_encoders = [pairs[c.topic] for c in channels if c.per == "track"]
         self._event_id, encode_event = pairs[EVENTS.topic]
         # the step table's sources: each written step's /drive/step bytes, end to end
-        self._step_cid = self._channel[STEPS.topic]
+        assert self._step_encoders[0][0] == self._channel[STEPS.topic]  # step_write_order
         self._camera_cid = self._channel[CAMERA.topic]
         self._step_bytes = bytearray()
         self._step_ends: list[int] = []
@@ -400,10 +400,8 @@ class LogWriter:
         self._last_sim_time = rec.sim_time
         self._emit_step(t, step, pub, items, frames, events)
         if self._step_table:
-            for cid, data in items:
-                if cid == self._step_cid:
-                    self._step_bytes += data
-                    self._step_ends.append(len(self._step_bytes))
+            self._step_bytes += items[0][1]  # the step record is written first
+            self._step_ends.append(len(self._step_bytes))
             if any(cid == self._camera_cid for cid, _ in frames):
                 self._frame_steps.append(step)
 
