@@ -19,7 +19,6 @@ import gc
 import hashlib
 import mmap
 import os
-import struct
 import warnings
 from collections import OrderedDict
 from collections.abc import Iterable, Iterator
@@ -53,7 +52,13 @@ from rgdagger.datasets.records import (
     check_schema_version,
 )
 from rgdagger.datasets.step_columns import StepColumns
-from rgdagger.datasets.step_table import STEP_TABLE_ATTACHMENT, StepTable, decode_step_table
+from rgdagger.datasets.step_table import (
+    STEP_TABLE_ATTACHMENT,
+    StepTable,
+    UnknownTableLayout,
+    decode_step_table,
+    table_size_bound,
+)
 from rgdagger.errors import LogError
 
 BASE_TOPICS = frozenset(
@@ -463,7 +468,9 @@ class LogReader:
         if problems or not tables or not tables[-1].crc_ok:  # damage already said
             return
         try:
-            table = decode_step_table(tables[-1].data)
+            table = decode_step_table(tables[-1].data, table_size_bound(len(self._step_columns)))
+        except UnknownTableLayout:  # a newer minor version's table: not damage, not checked
+            return
         except ValueError as exc:
             problems.append(f"the step table attachment is unreadable: {exc}")
             return
@@ -899,17 +906,17 @@ def _step_table_of(buf: Any, name: str) -> LogSteps | None:
         return None
     if not mcapio.data_section_crc_ok(buf, summary):  # a changed byte: read the chunks
         return None
+    counts = summary.statistics.channel_message_counts
+    topics = {c.topic: counts.get(cid, 0) for cid, c in summary.channels.items()}
     try:
         record = mcapio.indexed_metadata(buf, summary, meta[0])
         attachment = mcapio.indexed_attachment(buf, summary, att[0])
         if not mcapio.metadata_crc_ok(record.metadata) or not attachment.crc_ok:
             return None
         metadata = RunMetadata.from_mcap(record.metadata, name)
-        table = decode_step_table(attachment.data)
-    except (ValueError, LogError, struct.error):
-        return None
-    counts = summary.statistics.channel_message_counts
-    topics = {c.topic: counts.get(cid, 0) for cid, c in summary.channels.items()}
+        table = decode_step_table(attachment.data, table_size_bound(topics.get(STEPS.topic, 0)))
+    except Exception:  # any bytes that do not parse (the mcap library's errors,
+        return None  # deep JSON, a huge declared length): the chunk reader says what is wrong
     steps = table.columns.values["step"]
     frames = len(table.frame_steps)
     if topics.get(STEPS.topic) != len(steps) or topics.get(CAMERA.topic, 0) != frames:

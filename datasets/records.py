@@ -290,7 +290,7 @@ class RunMetadata:
             )
         except KeyError as exc:
             raise LogError(f"{where}: metadata record '{METADATA_NAME}' lacks {exc}") from None
-        except (ValueError, TypeError) as exc:
+        except (ValueError, TypeError, RecursionError) as exc:  # RecursionError: deep JSON
             raise LogError(
                 f"{where}: metadata record '{METADATA_NAME}' is invalid: {exc}"
             ) from None

@@ -36,6 +36,21 @@ STEP_TABLE_VERSION = "1"
 """Layout version of the table, in its metadata."""
 _MAX_TABLE_BYTES = 1 << 31
 """A decompressed table larger than this is refused (about 10 million steps)."""
+_BYTES_PER_ROW_BOUND = 2048
+"""More decompressed bytes a step than a table can hold (~400 written, vocabularies apart)."""
+
+
+class UnknownTableLayout(ValueError):
+    """The table is in a layout this reader does not know (a newer minor version's): not
+    damage, just not readable here."""
+
+
+def table_size_bound(rows: int) -> int:
+    """The most decompressed bytes a table of ``rows`` steps may have: a larger one is refused
+    before it is made (a small attachment may inflate to gigabytes)."""
+    return min(_MAX_TABLE_BYTES, (1 << 20) + _BYTES_PER_ROW_BOUND * max(rows, 0))
+
+
 _ZSTD_LEVEL = 3
 
 
@@ -54,9 +69,12 @@ def encode_step_table(columns: StepColumns, frame_steps: np.ndarray) -> bytes:
     for name in STEP_FIELDS:
         values = columns.values[name]
         if STEP_DTYPES[name] is object:
-            vocab, codes = np.unique(values.astype(str), return_inverse=True)
-            meta[f"vocab/{name}"] = json.dumps(vocab.tolist())
-            values = codes.astype(np.int32).reshape(-1)
+            # sorted Python strings, not numpy's fixed-width unicode (which drops trailing NULs)
+            strings = values.tolist()
+            vocab = sorted(set(strings))
+            code = {v: i for i, v in enumerate(vocab)}
+            meta[f"vocab/{name}"] = json.dumps(vocab)
+            values = np.fromiter((code[v] for v in strings), np.int32, len(strings))
         tensors[f"values/{name}"] = np.ascontiguousarray(values)
     for name in OPTIONAL_STEP_FIELDS:
         tensors[f"present/{name}"] = np.ascontiguousarray(columns.present[name])
@@ -66,15 +84,22 @@ def encode_step_table(columns: StepColumns, frame_steps: np.ndarray) -> bytes:
     return zstandard.ZstdCompressor(level=_ZSTD_LEVEL).compress(raw)
 
 
-def decode_step_table(data: bytes) -> StepTable:
-    """The table in an attachment's bytes; ValueError saying what is wrong with them."""
+def decode_step_table(data: bytes, max_bytes: int = _MAX_TABLE_BYTES) -> StepTable:
+    """The table in an attachment's bytes (at most ``max_bytes`` decompressed, see
+    :func:`table_size_bound`); ValueError saying what is wrong with them (UnknownTableLayout
+    for a layout of a newer writer)."""
     try:
-        raw = zstandard.ZstdDecompressor().decompress(data, max_output_size=_MAX_TABLE_BYTES)
-    except zstandard.ZstdError as exc:
+        # the frame's declared size, checked first: with one, zstandard allocates it whole
+        # (max_output_size bounds only frames that declare none)
+        size = zstandard.frame_content_size(data)
+        if size > max_bytes:
+            raise ValueError(f"it would inflate to {size} bytes, more than {max_bytes}")
+        raw = zstandard.ZstdDecompressor().decompress(data, max_output_size=max_bytes)
+    except (zstandard.ZstdError, ValueError) as exc:
         raise ValueError(f"the step table does not decompress ({exc})") from None
     meta = _metadata(raw)
     if meta.get("version") != STEP_TABLE_VERSION:
-        raise ValueError(
+        raise UnknownTableLayout(
             f"step table layout {meta.get('version')!r}, this reader reads {STEP_TABLE_VERSION}"
         )
     try:
@@ -109,7 +134,7 @@ def _metadata(raw: bytes) -> dict[str, str]:
     try:
         head = json.loads(raw[8 : 8 + size])
         meta = json.loads(head["__metadata__"]["table"])
-    except (ValueError, KeyError, TypeError) as exc:
+    except (ValueError, KeyError, TypeError, RecursionError) as exc:  # deep nesting too
         raise ValueError(f"the step table's header does not parse ({exc})") from None
     if not isinstance(meta, dict) or not all(isinstance(v, str) for v in meta.values()):
         raise ValueError("the step table's metadata is not a map of strings")
@@ -131,7 +156,7 @@ def _tensor(tensors: dict[str, np.ndarray], key: str, dtype, rows: int) -> np.nd
 def _vocab(meta: dict[str, str], name: str) -> list[str]:
     try:
         vocab = json.loads(meta[f"vocab/{name}"])
-    except (KeyError, ValueError):
+    except (KeyError, ValueError, RecursionError):
         raise ValueError(f"the step table has no vocabulary for {name}") from None
     if not isinstance(vocab, list) or not all(isinstance(v, str) for v in vocab):
         raise ValueError(f"the step table's vocabulary for {name} is not a list of strings")

@@ -7,6 +7,8 @@ from __future__ import annotations
 import json
 import mmap
 import struct
+import warnings
+import zlib
 
 import numpy as np
 import pytest
@@ -24,8 +26,10 @@ from rgdagger.datasets.recover import recover
 from rgdagger.datasets.step_columns import StepColumns
 from rgdagger.datasets.step_table import (
     STEP_TABLE_ATTACHMENT,
+    UnknownTableLayout,
     decode_step_table,
     encode_step_table,
+    table_size_bound,
 )
 from rgdagger.datasets.synthetic import arc_track, synthetic_steps, write_synthetic_log
 
@@ -84,7 +88,7 @@ def test_bad_tables_say_what_is_wrong():
         decode_step_table(b"not zstd at all")
     with pytest.raises(ValueError, match="shorter than its header"):
         decode_step_table(zstandard.ZstdCompressor().compress(b"abc"))
-    with pytest.raises(ValueError, match="layout '9', this reader reads 1"):
+    with pytest.raises(UnknownTableLayout, match="layout '9', this reader reads 1"):
         decode_step_table(_pack(tensors, {**meta, "version": "9"}))
     missing = {k: v for k, v in tensors.items() if k != "values/speed"}
     with pytest.raises(ValueError, match="has no values/speed"):
@@ -97,6 +101,39 @@ def test_bad_tables_say_what_is_wrong():
         decode_step_table(_pack(codes, meta))
     with pytest.raises(ValueError, match="no vocabulary for track_id"):
         decode_step_table(_pack(tensors, {k: v for k, v in meta.items() if k != "vocab/track_id"}))
+
+
+def test_strings_keep_trailing_nuls():
+    """The vocabulary is made of Python strings: numpy's fixed-width unicode would drop a
+    trailing NUL, and the table would disagree with the chunks of a log its writer made."""
+    cols = _columns()
+    ids = np.array([v + "\x00" * (i % 3) for i, v in enumerate(cols.values["track_id"])], object)
+    named = StepColumns({**cols.values, "track_id": ids}, cols.present)
+    table = decode_step_table(encode_step_table(named, np.arange(3)))
+    assert table.columns.values["track_id"].tolist() == ids.tolist()
+
+
+def test_a_table_is_refused_before_it_inflates_past_its_bound():
+    assert table_size_bound(0) == 1 << 20
+    assert table_size_bound(1000) == (1 << 20) + 2048 * 1000
+    assert table_size_bound(10**12) == 1 << 31  # never more than 2 GiB
+    cols = _columns()
+    data = encode_step_table(cols, np.arange(3))
+    assert len(decode_step_table(data, table_size_bound(len(cols))).columns) == len(cols)
+    with pytest.raises(ValueError, match="does not decompress"):
+        decode_step_table(data, 100)
+    bomb = zstandard.ZstdCompressor().compress(bytes(64 << 20))  # 64 MiB of zeros in ~2 kB
+    with pytest.raises(ValueError, match="does not decompress"):
+        decode_step_table(bomb, table_size_bound(45))
+
+
+def test_deeply_nested_json_is_a_value_error():
+    deep = b"[" * 100_000
+    with pytest.raises(ValueError, match="header does not parse"):
+        decode_step_table(zstandard.ZstdCompressor().compress(struct.pack("<Q", len(deep)) + deep))
+    tensors, meta = _raw(_columns())
+    with pytest.raises(ValueError, match="no vocabulary for track_id"):
+        decode_step_table(_pack(tensors, {**meta, "vocab/track_id": "[" * 100_000}))
 
 
 def test_mismatch_names_the_field_and_step():
@@ -235,3 +272,46 @@ def test_info_shows_the_table(log, tmp_path):
         s = summarize(r)
     assert s["step_table"] is None
     assert "step table  none (the index decodes the step chunks)" in format_summary(s)
+
+
+def test_a_newer_layout_is_not_damage(tmp_path, monkeypatch):
+    """A table in a layout this reader does not know (a newer minor version's) is neither
+    trusted nor called damage: the chunks are read, without a warning."""
+    real = log_writer.encode_step_table
+
+    def future(columns, frames):
+        raw = zstandard.ZstdDecompressor().decompress(real(columns, frames))
+        (size,) = struct.unpack_from("<Q", raw)
+        meta = json.loads(json.loads(raw[8 : 8 + size])["__metadata__"]["table"])
+        return _pack(safetensors.numpy.load(raw), {**meta, "version": "9"})
+
+    monkeypatch.setattr(log_writer, "encode_step_table", future)
+    path = write_synthetic_log(tmp_path / "new.mcap", n_tracks=1, steps_per_track=10)
+    assert _fast(path) is None
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # any LogWarning or IndexWarning fails the test
+        with LogReader(path) as r:
+            assert r.report.complete and not r.report.problems
+        assert index_logs([path], use_cache=False).logs[0].steps == 10
+
+
+def test_a_malformed_table_record_with_every_crc_kept_is_not_trusted(log):
+    """The table's record says it holds more bytes than it does, and the data section's CRC is
+    made to match: the mcap library's own errors (EndOfFile, OverflowError) must not escape
+    the fast path; the chunks are read and say what is wrong."""
+    data = bytearray(log.read_bytes())
+    summary = mcapio.read_summary(bytes(data))
+    (ref,) = [a for a in summary.attachment_indexes if a.name == STEP_TABLE_ATTACHMENT]
+    pos = ref.offset + 9 + 16  # opcode and length, log and create time
+    pos += 4 + struct.unpack_from("<I", data, pos)[0]  # the name
+    pos += 4 + struct.unpack_from("<I", data, pos)[0]  # the media type
+    (length,) = struct.unpack_from("<Q", data, pos)
+    crc_at = summary.start - 4  # DataEnd's CRC, the last 4 bytes before the summary
+    for declared in (length + 4, (1 << 64) - 1):
+        bad = bytearray(data)
+        struct.pack_into("<Q", bad, pos, declared)
+        struct.pack_into("<I", bad, crc_at, zlib.crc32(bytes(bad[: summary.start - 13])))
+        log.write_bytes(bytes(bad))
+        assert _fast(log) is None
+        with pytest.warns(index_mod.IndexWarning, match="Attachment record at byte"):
+            assert index_logs([log], use_cache=False).logs[0].steps == 45
