@@ -640,9 +640,12 @@ class LogReader:
         card = atts.get(NoviceCheckpoint.CARD_ATTACHMENT)
         if weights is None:
             if self.metadata.novice_sha256:
+                damaged = any(a.name == NoviceCheckpoint.WEIGHTS_ATTACHMENT
+                              for a in self._scan.attachments)  # fmt: skip
+                what = "attachment fails its CRC" if damaged else "attachment is missing"
                 raise LogError(
                     f"{self.name}: metadata names novice {self.metadata.novice_sha256[:12]} "
-                    f"but the file has no {NoviceCheckpoint.WEIGHTS_ATTACHMENT} attachment"
+                    f"but its {NoviceCheckpoint.WEIGHTS_ATTACHMENT} {what}"
                 )
             return None
         ckpt = NoviceCheckpoint(weights.data, card.data if card else b"{}")

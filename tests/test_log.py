@@ -19,6 +19,7 @@ from rgdagger.datasets.log import (
     TOPIC_CAMERA,
     TOPIC_STEP,
     LogReader,
+    LogWarning,
     LogWriter,
     read_metadata,
 )
@@ -39,6 +40,7 @@ from rgdagger.datasets.synthetic import (
     synthetic_steps,
     write_synthetic_log,
 )
+from rgdagger.errors import LogError
 
 DT = 0.2
 
@@ -174,6 +176,22 @@ def test_metadata_attachments_and_checkpoint_round_trip(tmp_path):
         assert saved.name == "novice.safetensors" and (tmp_path / "ck" / "novice.json").exists()
         assert NoviceCheckpoint.from_path(saved).sha256 == ckpt.sha256
     assert read_metadata(path) == meta
+
+
+def test_a_novice_that_fails_its_crc_is_not_returned_and_says_so(tmp_path):
+    path = tmp_path / "drive.mcap"
+    _drive(path)
+    weights = fake_checkpoint(1).weights
+    data = bytearray(path.read_bytes())
+    at = data.find(weights[-64:]) + 10  # inside the attached weights' bytes
+    data[at] ^= 0xFF
+    path.write_bytes(bytes(data))
+    with pytest.warns(LogWarning, match="attachment 'novice.safetensors' .*fails its CRC"):
+        r = LogReader(path, allow_damaged=True)
+    with r:
+        assert "novice.safetensors" not in r.attachments()
+        with pytest.raises(LogError, match=r"its novice\.safetensors attachment fails its CRC"):
+            r.novice_checkpoint()
 
 
 def test_iteration_zero_has_no_novice(tmp_path):
