@@ -28,25 +28,23 @@ POLE_W = 0.12
 """Width of a post, metres."""
 
 
-def fogged(
-    colour: Sequence[float], dist: float, view_m: float, haze: float, haze_rgb: Sequence[float]
-) -> tuple[int, int, int]:
-    """A colour seen through the haze at ``dist`` metres (same law as the ground): ``haze``
-    the track's haze strength, ``haze_rgb`` its colour, ``view_m`` the view distance."""
-    w = fog_weight(dist, view_m, haze)
-    hz = haze_rgb
-    return (
-        round(colour[0] * (1 - w) + hz[0] * w),
-        round(colour[1] * (1 - w) + hz[1] * w),
-        round(colour[2] * (1 - w) + hz[2] * w),
-    )
-
-
 def fog_weight(dist: float, view_m: float, haze: float) -> float:
-    """The weight of the haze colour at ``dist`` metres (see :func:`fogged`)."""
+    """The weight of the haze colour at ``dist`` metres (same law as the ground): ``haze`` the
+    track's haze strength, ``view_m`` the view distance."""
     d = dist / view_m
     near = haze * min(d, 1.0) ** 1.5
     return near + (1 - near) * min(max((d - 1.0) / 0.6, 0.0), 1.0)
+
+
+def hazed(colour: Sequence[float], w: float, haze_rgb: Sequence[float]) -> tuple[int, int, int]:
+    """``colour`` seen through haze of weight ``w`` (:func:`fog_weight`) and colour
+    ``haze_rgb``, rounded to 8-bit channels."""
+    keep = 1 - w
+    return (
+        round(colour[0] * keep + haze_rgb[0] * w),
+        round(colour[1] * keep + haze_rgb[1] * w),
+        round(colour[2] * keep + haze_rgb[2] * w),
+    )
 
 
 # --------------------------------------------------------------------------- posts
@@ -118,18 +116,13 @@ class Poles:
         # The expressions of the projection with their pose-free parts taken out (the same
         # values: each was computed first, left to right, in the full expressions).
         cx, cy, hcp, hpcp, thick_f = v.cx - 0.5, v.cy - 0.5, h * cp, hp * cp, f * POLE_W
-        c0, c1, c2 = self.colour
-        hz0, hz1, hz2 = haze_rgb
-        view = v.view
+        colour, view = self.colour, v.view
         for fw, lf, z0, z1 in drawn:
             fl, fs = f * lf, fw * sp
             p0 = (round((cx - fl / z0) * ONE), round((cy + f * (hcp - fs) / z0) * ONE))
             p1 = (round((cx - fl / z1) * ONE), round((cy + f * (hpcp - fs) / z1) * ONE))
             thick = max(1, round(thick_f / z0))
-            wt = fog_weight(fw, view, haze)
-            keep = 1 - wt
-            col = (round(c0 * keep + hz0 * wt), round(c1 * keep + hz1 * wt),
-                   round(c2 * keep + hz2 * wt))  # fmt: skip
+            col = hazed(colour, fog_weight(fw, view, haze), haze_rgb)
             cv2.line(out, p0, p1, col, thick, cv2.LINE_AA, SHIFT)
 
 
@@ -360,15 +353,11 @@ class Buildings:
                 seen.append((dist, quads))
         # Far to near; stable: blocks as far keep their order, a block's walls theirs.
         seen.sort(key=_farther_first)
-        hz0, hz1, hz2 = haze_rgb
         for dist, quads in seen:
             wt = fog_weight(dist, v.view, haze)
-            keep = 1 - wt
             for g, (f, lt) in quads:
                 pts = _project_wall(v, f, lt, walls.z_rel[g], walls.y_rel[g])
-                r, gr, bl = self._wall_colour[g]
-                col = (round(r * keep + hz0 * wt), round(gr * keep + hz1 * wt),
-                       round(bl * keep + hz2 * wt))  # fmt: skip
+                col = hazed(self._wall_colour[g], wt, haze_rgb)
                 cv2.fillConvexPoly(out, pts, col, cv2.LINE_AA, SHIFT)
 
 

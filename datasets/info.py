@@ -7,7 +7,11 @@ from typing import Any
 import polars as pl
 
 from rgdagger.datasets.log_reader import LogReader
-from rgdagger.datasets.step_table import STEP_TABLE_ATTACHMENT, decode_step_table
+from rgdagger.datasets.step_table import (
+    STEP_TABLE_ATTACHMENT,
+    decode_step_table,
+    table_size_bound,
+)
 
 
 def summarize(reader: LogReader) -> dict[str, Any]:
@@ -68,14 +72,16 @@ def summarize(reader: LogReader) -> dict[str, Any]:
         "planned_tracks": [t.track_id for t in meta.tracks],
         "channels": [c.__dict__ for c in reader.channels()],
         "chunks": chunk_kinds(reader),
-        "step_table": _step_table(table.data) if table is not None else None,
+        "step_table": _step_table(table.data, len(reader)) if table is not None else None,
     }
 
 
-def _step_table(data: bytes) -> dict[str, Any]:
-    """Size and rows of a step table (schema 1.2), or why it does not read."""
+def _step_table(data: bytes, steps: int) -> dict[str, Any]:
+    """Size and rows of a step table (schema 1.2) of a log of ``steps`` steps, or why it does
+    not read."""
     try:
-        return {"bytes": len(data), "steps": len(decode_step_table(data).columns)}
+        table = decode_step_table(data, table_size_bound(steps))
+        return {"bytes": len(data), "steps": len(table.columns)}
     except ValueError as exc:
         return {"bytes": len(data), "steps": None, "problem": str(exc)}
 

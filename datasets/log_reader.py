@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import contextlib
 import gc
-import hashlib
 import mmap
 import os
 import warnings
@@ -786,14 +785,6 @@ class LogReader:
             else:
                 yield ref, mcapio.read_chunk(self._buf, ref, require_crc=self._require_crc)
 
-    def sha256(self) -> str:
-        """sha256 (hex) of the bytes this reader read (the whole file as mapped)."""
-        if self._buf is None:
-            raise LogError(f"{self.name}: the reader is closed")
-        h = hashlib.sha256()
-        update_sha256(h, self._buf)
-        return h.hexdigest()
-
     @property
     def scan(self) -> mcapio.Scan:
         """The file's top-level structure (header, schemas, channels, metadata records)."""
@@ -891,12 +882,6 @@ def read_step_table(buf: Any, name: str) -> LogSteps | None:
     without a matching CRC, no step table, a record or count that does not check. The caller
     then reads the chunks (``LogReader``), which says what is wrong. ``name`` is for
     messages."""
-    if not len(buf):
-        return None
-    return _step_table_of(buf, name)
-
-
-def _step_table_of(buf: Any, name: str) -> LogSteps | None:
     header = mcapio.read_header(buf)
     if header is None or not header.library.startswith("rgdagger/"):
         return None
