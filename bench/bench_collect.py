@@ -3,11 +3,11 @@
 The loop should cost little next to what it drives: the rows give collection steps per
 second and the share of a step spent in the simulator + camera and in the novice, each
 measured alone on the same poses in the same run; the log writer's overhead on that loop
-(with against without a writer, goal <= 1.15). The live view's rows: a whole collection
-(``run_drive``, log written) with ``--rerun serve`` against the same collection without it
-(goal: at least 0.9 of its steps/s), and the memory the serving side (the ``rerun
---serve-web`` server and its viewer binary) holds after a 1,200 s drive with the default
-limit.
+(with against without a writer, goal <= 1.15; inline and as a writer process). The live
+view's rows: a whole collection (``run_drive``, log written) with ``--rerun serve`` against
+the same collection without it (goal: at least 0.9 of its steps/s), and the memory the
+serving side (the ``rerun --serve-web`` server and its viewer binary) holds after a 1,200 s
+drive with the default limit.
 
     python -m bench.bench_collect
 """

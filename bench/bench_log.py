@@ -9,7 +9,9 @@
 - overhead: a collection-like loop (a fixed 0.5 ms of CPU work per step standing in for
   simulate + render, then build the step record and write it with its frame) against the same
   loop without logging; the target is at most 1.15 at 66x200; the same ratio with
-  ``Camera.render`` as the work, and for the real ``drive()`` loop;
+  ``Camera.render`` as the work, and for the real ``drive()`` loop, with the writer in the
+  loop's process and with its file side in a writer process (``log.writer = "process"``),
+  as the median of each round's ratio to the same round's loop without a writer;
 - crash loss: a paced writer in a child process, SIGKILLed at a seeded random moment; the child
   counts each step on its stdout before writing it (the step in flight counts as lost), the
   parent reads the .partial: steps lost, max over the trials, against chunk_seconds / dt.
@@ -26,6 +28,7 @@ import sys
 import tempfile
 import time
 from collections.abc import Callable
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -220,7 +223,9 @@ def main(quick: bool = False) -> list[dict]:
 def _real_loop_rows(tmp: Path, repeats: int) -> list[dict]:
     """The actual collection loop (``rgdagger.collect.rollout.drive``: simulator, camera,
     a randomly initialised PilotNet novice, pure-pursuit expert, RG-DAgger rule) on two
-    training tracks, with and without the log writer."""
+    training tracks, without a log writer, with the writer in the loop's process
+    (``log.writer = "inline"``) and with its file side in a writer process (``"process"``),
+    in alternating rounds (nine per repeat: a run is 0.3 s, and the ratios are noisy here)."""
     cfg = load_config()
     tracks = iteration_tracks(cfg, 1)[:2]
     novice_path = init_novice(1, seed=0, out=tmp / "novice.safetensors")
@@ -229,8 +234,12 @@ def _real_loop_rows(tmp: Path, repeats: int) -> list[dict]:
     meta = RunMetadata("rg", 1, cfg.seed, cfg.sim.dt, config_dict(cfg),
                        tuple(TrackInfo.of(t) for t, _ in tracks))  # fmt: skip
 
-    def run(log: bool) -> tuple[float, int]:
-        writer = LogWriter(tmp / "real.mcap", meta, cfg.log, novice=novice_path) if log else None
+    def run(writer_kind: str | None) -> tuple[float, int]:
+        writer = None
+        if writer_kind is not None:
+            log_cfg = replace(cfg.log, writer=writer_kind)
+            writer = LogWriter(tmp / "real.mcap", meta, log_cfg, novice=novice_path)
+            _until_started(writer)
         start = time.perf_counter()
         summary = drive(
             sim_worlds(cfg, tracks, camera), dt=cfg.sim.dt, rule=make_rule("rg", cfg.rules),
@@ -243,19 +252,38 @@ def _real_loop_rows(tmp: Path, repeats: int) -> list[dict]:
             writer.close()
         return elapsed, summary.steps
 
-    run(False)  # warm up (scenes, torch)
-    base, logged = [], []
-    for _ in range(repeats):
-        t, steps = run(False)
-        base.append(t)
-        logged.append(run(True)[0])
-    b, lg = statistics.median(base), statistics.median(logged)
-    return [
-        {"bench": "log", "metric": "real collect loop overhead (drive(), 66x200, rg, PilotNet)",
-         "value": (lg - b) / steps * 1e6, "unit": "us/step", "ratio": lg / b,
-         "bound": f"drive() without a writer ({b / steps * 1e3:.3f} ms/step, {steps} steps); "
-                  "target <= 1.15"}
-    ]  # fmt: skip
+    run(None)  # warm up (scenes, torch)
+    times: dict[str | None, list[float]] = {None: [], "inline": [], "process": []}
+    rounds = 9 * repeats
+    for _ in range(rounds):
+        for kind, runs in times.items():
+            t, steps = run(kind)
+            runs.append(t)
+    b = statistics.median(times[None])
+    rows = []
+    # the ratio of each round's run to the same round's run without a writer: the machine's
+    # slow swings hit both alike, so the median of those ratios is steadier than one of medians
+    for kind, metric, note in (
+        ("inline", "real collect loop overhead (drive(), 66x200, rg, PilotNet)", ""),
+        ("process", "real collect loop overhead, log.writer = process",
+         "; the writer process started before the clock (its start: ~0.3 s of CPU once per "
+         "log, on the other core)"),
+    ):  # fmt: skip
+        paired = statistics.median(t / t0 for t, t0 in zip(times[kind], times[None], strict=True))
+        rows.append({
+            "bench": "log", "metric": metric, "value": (paired - 1) * b / steps * 1e6,
+            "unit": "us/step", "ratio": paired,
+            "bound": f"drive() without a writer in the same round ({b / steps * 1e3:.3f} ms/step, "
+                     f"{steps} steps; median of {rounds} rounds' ratios); target <= 1.15{note}",
+        })  # fmt: skip
+    return rows
+
+
+def _until_started(writer: LogWriter, timeout_s: float = 30.0) -> None:
+    """Wait until a writer process has written the file's head (inline: at once)."""
+    deadline = time.monotonic() + timeout_s
+    while writer.partial_path.stat().st_size == 0 and time.monotonic() < deadline:
+        time.sleep(0.01)
 
 
 _CRASH_CHILD = """

@@ -25,7 +25,9 @@ applied), whatever the query flag says.
 
 from __future__ import annotations
 
+from collections.abc import Hashable
 from dataclasses import dataclass
+from typing import Literal
 
 import numpy as np
 from numpy.typing import ArrayLike
@@ -94,6 +96,18 @@ def control_switches(expert: ArrayLike, track: ArrayLike, step: ArrayLike) -> Sw
         switch[1:] = controls[1:] != controls[:-1]
     switch &= ~starts
     return Switches(starts, switch & controls, switch & ~controls)
+
+
+def switch_between(
+    before: tuple[bool, Hashable, int], after: tuple[bool, Hashable, int]
+) -> Literal["takeover", "handback"] | None:
+    """The switch at step ``after`` that follows step ``before``, each (expert controlled,
+    track, step number): :func:`control_switches` of the two steps, for one step at a time
+    (the log writer's events), without building arrays. Tested against it on every case."""
+    (expert_before, track_before, step_before), (expert, track, step) = before, after
+    if expert == expert_before or track != track_before or step - step_before != 1:
+        return None
+    return "takeover" if expert else "handback"
 
 
 @dataclass(frozen=True)

@@ -61,13 +61,17 @@ class FrameEncoder:
             bgr = self._bgr = np.empty(rgb.shape, np.uint8)
         return self.encode_bgr(self.to_bgr(rgb, bgr))
 
-    def check_encoded(self, data: bytes) -> bytes:
-        """Already-encoded bytes, checked to be in this encoder's format."""
+    def check_format(self, data: bytes | memoryview) -> None:
+        """ValueError unless already-encoded bytes are in this encoder's format."""
         found = sniff_format(data)
         if found != self.format:
             raise ValueError(
                 f"encoded frame is {found or 'not JPEG or PNG'}, the log writes {self.format}"
             )
+
+    def check_encoded(self, data: bytes | memoryview) -> bytes:
+        """Already-encoded bytes, checked to be in this encoder's format."""
+        self.check_format(data)
         return bytes(data)
 
 

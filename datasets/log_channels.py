@@ -61,6 +61,15 @@ Per = Literal["step", "event", "track"]
 Encoder = Callable[..., bytes | None]
 
 
+class FrameChannelEncoder(Protocol):
+    """The encoder of a channel declared ``frame_chunks``: it runs on the file side (record
+    None), and offers the check the log writer makes at the call."""
+
+    def __call__(self, rec: Any, frame: Any, t: int) -> bytes | None: ...
+
+    def check(self, frame: Any) -> None: ...
+
+
 # =============================================================================================
 # reading: a channel's decoder
 
@@ -320,7 +329,17 @@ class _FrameMessages:
         self._encoder = FrameEncoder(cfg.image_format, cfg.jpeg_quality, cfg.png_compression)
         self._msg = CompressedImage(frame_id=CAMERA_FRAME_ID, format=cfg.image_format)
 
-    def __call__(self, rec: StepRecord, frame: np.ndarray | bytes | None, t: int) -> bytes | None:
+    def check(self, frame: np.ndarray | bytes | None) -> None:
+        """ValueError unless ``frame`` is what this encoder takes (cheap: nothing is encoded);
+        the log writer checks at the call what the file side encodes later."""
+        if isinstance(frame, np.ndarray):
+            self._encoder.check_frame(frame)
+        elif frame is not None:
+            self._encoder.check_format(frame)
+
+    def __call__(
+        self, rec: StepRecord | None, frame: np.ndarray | bytes | None, t: int
+    ) -> bytes | None:
         if frame is None:
             return None
         if isinstance(frame, np.ndarray):
@@ -390,7 +409,8 @@ class Channel:
     ``TOPIC message``."""
     frame_chunks: bool = False
     """Its messages go into chunks of their own, uncompressed (schema 1.1: the camera), which
-    a reader that wants no frames skips without reading them."""
+    a reader that wants no frames skips without reading them. Its encoder is a
+    ``FrameChannelEncoder``: the file side (``log_file``) encodes, the writer checks."""
 
     @property
     def what(self) -> str:

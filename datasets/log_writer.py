@@ -1,12 +1,12 @@
 """The session log's writer: one drive, step by step, into ``NAME.partial``, renamed on close.
 
-What goes on which channel is declared in ``log_channels`` (the writer registers every declared
-channel, then encodes each step's messages with the step channels' encoders); the writer adds
-the events it derives (track start/end, fall, takeover, handback), the metadata record and the
-novice's attachments. ``log_time`` is the simulation clock in ns, ``publish_time`` the wall
-clock; a chunk is written as soon as one more step would leave more than
-``LogConfig.chunk_seconds`` of driving unwritten, so a killed writer loses at most that much
-(the open chunk's steps and the step in flight; at dt 0.2 s and 1 s: 4 + 1 steps).
+What goes on which channel is declared in ``log_channels`` (every declared channel is
+registered; each step's messages are encoded with the step channels' encoders); the writer
+checks every call, keeps the clock and derives the events (track start/end, fall, takeover,
+handback), and hands what is to be written to the file side (``log_file``: the metadata
+record, the novice's attachments, the camera frames' encoding, the chunks and their crash-loss
+rule, the step table, the summary). ``log_time`` is the simulation clock in ns,
+``publish_time`` the wall clock.
 
 Schema 1.1: the camera frames go into chunks of their own, uncompressed, written just before
 the step chunk of the same steps in the same ``write`` (``mcap_writer``); ``frame_chunks=False``
@@ -32,43 +32,26 @@ import numpy as np
 from rgdagger import __version__
 from rgdagger.atomic import as_output_error, output_problem
 from rgdagger.config.datasets import LogConfig
-from rgdagger.datasets import log_channels, wire
-from rgdagger.datasets.control import control_switches
-from rgdagger.datasets.log_channels import (
-    CAMERA,
-    CHANNEL_SCHEMA_KEY,
-    EVENTS,
-    STEPS,
-    step_write_order,
-)
-from rgdagger.datasets.mcap_writer import FRAMES, McapFileWriter
+from rgdagger.datasets import log_channels
+from rgdagger.datasets.control import switch_between
+from rgdagger.datasets.log_channels import EVENTS, STEPS, FrameChannelEncoder, step_write_order
+from rgdagger.datasets.log_file import LogFile, LogSpec, channel_ids, frame_channels, ns
+from rgdagger.datasets.log_process import ProcessLogFile
 from rgdagger.datasets.records import (
     CONTROLLER_CODES,
     FIRST_LAYOUT_VERSION,
     FRAME_CHUNKS_VERSION,
-    METADATA_NAME,
     SCHEMA_VERSION,
     DriveEvent,
     NoviceCheckpoint,
     RunMetadata,
     StepRecord,
 )
-from rgdagger.datasets.step_columns import STEP_WIRE_SCHEMA, StepColumns, steps_from_wire
-from rgdagger.datasets.step_table import (
-    STEP_TABLE_ATTACHMENT,
-    STEP_TABLE_MEDIA_TYPE,
-    encode_step_table,
-)
 from rgdagger.datasets.track import Track
 from rgdagger.errors import OutputError
 
 AUTOMATIC_EVENTS = frozenset({"track_start", "track_end", "fall", "takeover", "handback"})
 """Events the writer derives itself (from begin_track/end_track and the step records)."""
-_CHUNK_SLACK_NS = 1_000  # tolerance for sim clocks accumulated in floating point
-
-
-def _ns(seconds: float) -> int:
-    return round(seconds * 1e9)
 
 
 def partial_path(path: Path) -> Path:
@@ -89,7 +72,9 @@ class LogWriter:
     s) is injectable: with a fixed clock the same records give the same bytes. ``on_event``
     is called with every event written, derived or given (a live view shows them).
     ``frame_chunks=False`` writes the schema-1.0 layout (frames in the zstd step chunks) and
-    ``step_table=False`` the 1.1 layout (no step table), for tests of older files.
+    ``step_table=False`` the 1.1 layout (no step table), for tests of older files. What is
+    written goes to a ``LogFile`` (``log_file``): in this process, or with ``cfg.writer =
+    "process"`` in a writer process of its own (``log_process``); the bytes are the same.
     """
 
     def __init__(
@@ -105,8 +90,8 @@ class LogWriter:
         step_table: bool = True,
     ) -> None:
         self.cfg = cfg or LogConfig()
-        self._step_table = step_table and frame_chunks  # 1.0 files have none
-        version = (SCHEMA_VERSION if self._step_table else FRAME_CHUNKS_VERSION) if frame_chunks \
+        with_table = step_table and frame_chunks  # 1.0 files have none
+        version = (SCHEMA_VERSION if with_table else FRAME_CHUNKS_VERSION) if frame_chunks \
             else FIRST_LAYOUT_VERSION  # fmt: skip
         self._on_event = on_event
         self.path = Path(path)
@@ -132,70 +117,44 @@ class LogWriter:
         )
         channels = log_channels.CHANNELS
         # encoders first: a bad config (e.g. an unknown image format) opens no file
-        self._encoders = {c.topic: c.encoder(self.cfg) for c in channels}
-        self._chunk_ns = max(_ns(self.cfg.chunk_seconds) - _CHUNK_SLACK_NS, 1)
-        self._loss_ns = 2 * _ns(metadata.dt)  # the last buffered step and the one in flight
-        self._loss_limit_ns = _ns(self.cfg.chunk_seconds) + _CHUNK_SLACK_NS
-        self._chunk_max_bytes = int(self.cfg.chunk_max_mib * 2**20)
+        encoders = {c.topic: c.encoder(self.cfg) for c in channels}
+        self._channel = channel_ids()  # topic -> channel id
+        on_file_side = {c.topic for c in frame_channels(frame_chunks)}
+        # a step's messages this side encodes (its record first, by step_write_order); the
+        # frame channels' (schema 1.1: the camera) are checked here and encoded by the file
+        self._step_encoders = [(self._channel[c.topic], encoders[c.topic])
+                               for c in step_write_order(channels)
+                               if c.topic not in on_file_side]  # fmt: skip
+        self._frame_checks = [cast(FrameChannelEncoder, encoders[t]).check for t in on_file_side]
+        self._frames_to_file = bool(on_file_side)
+        self._track_encoders = [(self._channel[c.topic], encoders[c.topic])
+                                for c in channels if c.per == "track"]  # fmt: skip
+        self._event_id = self._channel[EVENTS.topic]
+        # an event always encodes (only a step's optional channels may have nothing to write)
+        self._encode_event = cast(Callable[[DriveEvent], bytes], encoders[EVENTS.topic])
+        assert self._step_encoders[0][0] == self._channel[STEPS.topic]  # step_write_order
+        spec = LogSpec(
+            library=f"rgdagger/{__version__}", version=version, metadata=self.metadata.to_mcap(),
+            cfg=self.cfg, dt_ns=ns(metadata.dt), created_ns=ns(created),
+            frame_chunks=frame_chunks, step_table=step_table,
+        )  # fmt: skip
         try:
             self.partial_path.parent.mkdir(parents=True, exist_ok=True)
-            self._fh: BinaryIO | None = open(self.partial_path, "wb")  # noqa: SIM115
+            fh: BinaryIO = open(self.partial_path, "wb")  # noqa: SIM115
         except OSError as exc:
             raise as_output_error(exc, self.partial_path) from exc
         try:
-            self._mcap = McapFileWriter(
-                self._fh,
-                library=f"rgdagger/{__version__}",
-                zstd_level=self.cfg.zstd_level,
-                fsync=self.cfg.fsync,
-                data_crc=self._step_table,  # 1.2 with its table; older layouts byte for byte
-            )
-            self._channel: dict[str, int] = {}  # topic -> channel id
-            for channel in channels:
-                schema_id = self._mcap.add_schema(
-                    channel.schema_name, "protobuf", channel.schema_data()
-                )
-                self._channel[channel.topic] = self._mcap.add_channel(
-                    channel.topic, "protobuf", schema_id, {CHANNEL_SCHEMA_KEY: version}
-                )
-            self._mcap.add_metadata(METADATA_NAME, self.metadata.to_mcap())
-            if ckpt is not None:
-                created_ns = _ns(created)
-                self._mcap.add_attachment(
-                    NoviceCheckpoint.WEIGHTS_ATTACHMENT, "application/octet-stream",
-                    ckpt.weights, create_time=created_ns,
-                )  # fmt: skip
-                self._mcap.add_attachment(
-                    NoviceCheckpoint.CARD_ATTACHMENT, "application/json", ckpt.card,
-                    create_time=created_ns,
-                )  # fmt: skip
-            self._mcap.flush()
+            if self.cfg.writer == "process":
+                self._file: LogFile | ProcessLogFile = ProcessLogFile(fh, spec, ckpt)
+            else:
+                self._file = LogFile(fh, spec, ckpt)
         except BaseException as exc:
             with contextlib.suppress(OSError):
-                self._fh.close()
+                fh.close()
             self.partial_path.unlink(missing_ok=True)  # nothing driven yet: nothing to keep
             if isinstance(exc, OSError):
                 raise as_output_error(exc, self.partial_path) from exc
             raise
-        # (channel id, encoder) of the messages written with each step, each track
-        pairs = {c.topic: (self._channel[c.topic], self._encoders[c.topic]) for c in channels}
-        # a step's messages: those of the step chunk, then (schema 1.1) its frame's, which go
-        # into a chunk of their own
-        order = step_write_order(channels)
-        self._step_encoders = [pairs[c.topic] for c in order
-                               if not (c.frame_chunks and frame_chunks)]  # fmt: skip
-        self._frame_encoders = [pairs[c.topic] for c in order
-                                if c.frame_chunks and frame_chunks]  # fmt: skip
-        self._track_encoders = [pairs[c.topic] for c in channels if c.per == "track"]
-        self._event_id, encode_event = pairs[EVENTS.topic]
-        # the step table's sources: each written step's /drive/step bytes, end to end
-        assert self._step_encoders[0][0] == self._channel[STEPS.topic]  # step_write_order
-        self._camera_cid = self._channel[CAMERA.topic]
-        self._step_bytes = bytearray()
-        self._step_ends: list[int] = []
-        self._frame_steps: list[int] = []
-        # an event always encodes (only a step's optional channels may have nothing to write)
-        self._encode_event = cast(Callable[[DriveEvent], bytes], encode_event)
         self._last_ns = 0
         self._next_step = 0
         self._tracks_begun = 0
@@ -206,7 +165,6 @@ class LogWriter:
         self._last_sim_time = 0.0
         self._events = 0
         self._closed = False
-        self._broken = False
 
     # -- state ---------------------------------------------------------------------------------
     def _check_open(self) -> None:
@@ -215,7 +173,7 @@ class LogWriter:
 
     def _check_time(self, sim_time: float, what: str) -> int:
         """log_time (ns) of ``sim_time``; ValueError if it would go backwards."""
-        t = _ns(sim_time)
+        t = ns(sim_time)
         if t < self._last_ns:
             raise ValueError(
                 f"{what}: sim_time {sim_time!r} s is before the previous message "
@@ -226,29 +184,16 @@ class LogWriter:
     def _publish_ns(self) -> int:
         return int(self._clock() * 1e9)
 
-    def _advance(self, t: int) -> None:
-        """Move the clock to ``t`` (already checked) and close the chunk when it is due."""
-        self._last_ns = t
-        self._tick(t)
-
-    def _tick(self, t: int) -> None:
-        """Before the messages of a call at ``t``: close the chunk when it is due. A chunk
-        holds less than ``chunk_seconds`` of sim time (or ``chunk_max_mib``) and closes only
-        between calls, so a step never straddles two chunks."""
-        mcap = self._mcap
-        start = mcap.chunk_start_time
-        if start is not None and (
-            t - start >= self._chunk_ns or mcap.chunk_bytes >= self._chunk_max_bytes
-        ):
-            try:
-                mcap.flush_chunk()
-            except OSError as exc:
-                raise self._write_failed(exc) from exc
+    def _write(self, write: Callable[..., None], *args) -> None:
+        """Hand a call's messages to the file side; a failed write is reported as such."""
+        try:
+            write(*args)
+        except OSError as exc:
+            raise self._write_failed(exc) from exc
 
     def _write_failed(self, exc: OSError) -> OSError:
         """The error of a failed write: an OutputError that names the ``.partial`` and says
         that the steps already in it are kept (it is data) and how to make it whole."""
-        self._broken = True
         problem = output_problem(exc, self.partial_path, whole=False)
         if problem is None:
             return exc
@@ -257,24 +202,6 @@ class LogWriter:
             f"room, then `rgdagger-datasets recover {self.partial_path}`"
         )
 
-    def _emit_step(self, t, step, pub, items, frames, events) -> None:
-        self._tick(t)
-        mcap = self._mcap
-        mcap.add_messages(step, t, pub, items)
-        if frames:
-            mcap.add_messages(step, t, pub, frames, FRAMES)
-        for seq, data in events:
-            mcap.add_message(self._event_id, seq, t, pub, data)
-        # the crash-loss bound, by construction: a kill now loses the open chunk's steps and
-        # the step in flight, (t - start) + 2 dt of driving; write the chunk now if the next
-        # step would take that past chunk_seconds (not when that step comes: 1.2 s were lost)
-        start = mcap.chunk_start_time
-        if start is not None and t - start + self._loss_ns > self._loss_limit_ns:
-            try:
-                mcap.flush_chunk()
-            except OSError as exc:
-                raise self._write_failed(exc) from exc
-
     def _event_bytes(self, kind: str, step: int, detail: str, sim_time: float):
         """(sequence, bytes) of the next event."""
         ev = DriveEvent(kind, sim_time, self._track_index, step, detail)  # type: ignore[arg-type]  # str kind
@@ -282,10 +209,6 @@ class LogWriter:
             self._on_event(ev)
         self._events += 1
         return self._events - 1, self._encode_event(ev)
-
-    def _event(self, kind: str, t: int, pub: int, step: int, detail: str, sim_time: float):
-        seq, data = self._event_bytes(kind, step, detail, sim_time)
-        self._mcap.add_message(self._event_id, seq, t, pub, data)
 
     # -- tracks and events ---------------------------------------------------------------------
     def begin_track(self, track: Track, track_index: int, sim_time: float) -> None:
@@ -314,11 +237,11 @@ class LogWriter:
         self._tracks_begun += 1
         self._track_steps = 0
         self._last_sim_time = sim_time
-        self._advance(t)
-        for cid, data in messages:
-            if data is not None:  # a per-track channel with nothing for this track
-                self._mcap.add_message(cid, track_index, t, pub, data)
-        self._event("track_start", t, pub, self._next_step, track.track_id, sim_time)
+        self._last_ns = t
+        # (a per-track channel may have nothing for this track)
+        writes = [(cid, track_index, data) for cid, data in messages if data is not None]
+        seq, data = self._event_bytes("track_start", self._next_step, track.track_id, sim_time)
+        self._write(self._file.messages, t, pub, [*writes, (self._event_id, seq, data)])
 
     def end_track(self, sim_time: float | None = None) -> None:
         """End the open track (track_end event at ``sim_time``, default its last step's)."""
@@ -328,9 +251,11 @@ class LogWriter:
         when = self._last_sim_time if sim_time is None else sim_time
         t = self._check_time(when, f"track {self._track.track_id} end")
         last = max(self._next_step - 1, 0)
-        self._advance(t)
-        self._event("track_end", t, self._publish_ns(), last, f"{self._track_steps} steps", when)
+        self._last_ns = t
+        pub = self._publish_ns()
+        seq, data = self._event_bytes("track_end", last, f"{self._track_steps} steps", when)
         self._track = None
+        self._write(self._file.messages, t, pub, [(self._event_id, seq, data)])
 
     def write_event(self, event: DriveEvent) -> None:
         """Write an event the writer cannot derive (e.g. 'reset'); the automatic kinds
@@ -342,11 +267,12 @@ class LogWriter:
             )
         t = self._check_time(event.sim_time, f"event {event.kind}")
         data = self._encode_event(event)
-        self._advance(t)
-        self._mcap.add_message(self._event_id, self._events, t, self._publish_ns(), data)
+        self._last_ns = t
+        seq = self._events
         self._events += 1
         if self._on_event is not None:
             self._on_event(event)
+        self._write(self._file.messages, t, self._publish_ns(), [(self._event_id, seq, data)])
 
     # -- steps ---------------------------------------------------------------------------------
     def write_step(self, rec: StepRecord, frame: np.ndarray | bytes | None = None) -> None:
@@ -374,10 +300,8 @@ class LogWriter:
             (cid, data) for cid, encode in self._step_encoders
             if (data := encode(rec, frame, t)) is not None
         ]  # fmt: skip
-        frames = [
-            (cid, data) for cid, encode in self._frame_encoders
-            if (data := encode(rec, frame, t)) is not None
-        ]  # fmt: skip
+        for check in self._frame_checks:
+            check(frame)
         # everything above only checks and prepares: a refused step leaves no trace
         self._last_ns = t
         pub = int(self._clock() * 1e9)
@@ -385,11 +309,8 @@ class LogWriter:
         expert = rec.controller == "expert"
         prev = self._prev_control
         if prev is not None and expert != prev[0]:  # a change of controller: is it a switch?
-            switch = control_switches(
-                [prev[0], expert], [prev[1], rec.track_index], [prev[2], step]
-            )
-            if switch.total:
-                kind = "takeover" if switch.takeovers else "handback"
+            kind = switch_between(prev, (expert, rec.track_index, step))
+            if kind is not None:
                 events.append(self._event_bytes(kind, step, "", rec.sim_time))
         if rec.fall:
             detail = f"boundary_distance={rec.boundary_distance:.3f}"
@@ -398,12 +319,8 @@ class LogWriter:
         self._track_steps += 1
         self._next_step = step + 1
         self._last_sim_time = rec.sim_time
-        self._emit_step(t, step, pub, items, frames, events)
-        if self._step_table:
-            self._step_bytes += items[0][1]  # the step record is written first
-            self._step_ends.append(len(self._step_bytes))
-            if any(cid == self._camera_cid for cid, _ in frames):
-                self._frame_steps.append(step)
+        to_file = frame if self._frames_to_file else None  # 1.0: encoded among the items
+        self._write(self._file.step, t, step, pub, items, to_file, events)
 
     def _refuse(self, rec: StepRecord) -> None:
         """Raise the ValueError that says why ``write_step`` cannot take ``rec``."""
@@ -433,43 +350,19 @@ class LogWriter:
 
     # -- closing -------------------------------------------------------------------------------
     def close(self) -> Path:
-        """End the open track, write the index and summary, rename to the final name."""
+        """End the open track, write the step table, index and summary, rename to the final
+        name."""
         if self._closed:
             return self.path
         if self._track is not None:
             self.end_track()
+        self._write(self._file.close, self._publish_ns())
+        self._closed = True
         try:
-            if self._step_table:
-                self._mcap.add_attachment(
-                    STEP_TABLE_ATTACHMENT, STEP_TABLE_MEDIA_TYPE, self._table_bytes(),
-                    create_time=self._publish_ns(),
-                )  # fmt: skip
-            self._mcap.finish()
-            assert self._fh is not None
-            with contextlib.suppress(OSError):
-                os.fsync(self._fh.fileno())
-            self._fh.close()
-            self._closed = True
             os.replace(self.partial_path, self.path)
         except OSError as exc:
             raise self._write_failed(exc) from exc
         return self.path
-
-    def _table_bytes(self) -> bytes:
-        """The step table of the steps written: their /drive/step bytes decoded as a reader
-        decodes them (``steps_from_wire``), so the table holds what the chunks hold."""
-        frames = np.array(self._frame_steps, dtype=np.int64)
-        if not self._step_ends:
-            return encode_step_table(StepColumns.empty(), frames)
-        buf = bytes(self._step_bytes)
-        ends = np.array(self._step_ends, dtype=np.int64)
-        starts = np.concatenate(([0], ends[:-1])).astype(np.int64)
-        columns, ok, problem = steps_from_wire(
-            wire.decode_columns(buf, starts, ends, STEP_WIRE_SCHEMA), buf
-        )
-        if not ok.all():  # the writer's own encoding: a bug, not bad input
-            raise RuntimeError(f"{self.path}: a step written does not decode ({problem[~ok][0]})")
-        return encode_step_table(columns, frames)
 
     def abort(self) -> Path:
         """Stop without finishing: what was written stays in ``NAME.partial`` (readable,
@@ -477,15 +370,7 @@ class LogWriter:
         if self._closed:
             return self.partial_path
         self._closed = True
-        assert self._fh is not None
-        try:
-            if not self._broken:  # after a failed write the disk is full: keep what is there
-                self._mcap.flush_chunk()
-        except OSError:
-            pass  # the error that stopped the drive is the one to report
-        finally:
-            with contextlib.suppress(OSError):
-                self._fh.close()
+        self._file.abort()
         return self.partial_path
 
     def __enter__(self) -> LogWriter:

@@ -20,6 +20,7 @@ import numpy as np
 from foxglove_schemas_protobuf.Color_pb2 import Color
 from foxglove_schemas_protobuf.KeyValuePair_pb2 import KeyValuePair
 from foxglove_schemas_protobuf.LinePrimitive_pb2 import LinePrimitive
+from foxglove_schemas_protobuf.Point3_pb2 import Point3
 from foxglove_schemas_protobuf.SceneEntity_pb2 import SceneEntity
 from foxglove_schemas_protobuf.SceneEntityDeletion_pb2 import SceneEntityDeletion
 from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
@@ -419,13 +420,18 @@ def _timestamp(msg, log_time_ns: int) -> None:
 
 def road_to_proto_bytes(track: Track, track_index: int, log_time_ns: int) -> bytes:
     """The SceneUpdate drawing the track (edges white, centreline yellow); it first deletes
-    the previous track's entities so Foxglove shows the road being driven."""
+    the previous track's entities so Foxglove shows the road being driven.
+
+    The bytes are protobuf's own serialisation (fields in number order, so a message is the
+    concatenation of its fields' bytes): the small fields through the library, the lines'
+    points (thousands a track) in one numpy pass (``_points_field``), which a call per point
+    made ~2 ms a track."""
     update = SceneUpdate()
     if track_index > 0:
         deletion = update.deletions.add()
         _timestamp(deletion.timestamp, log_time_ns)
         deletion.type = SceneEntityDeletion.ALL
-    entity: SceneEntity = update.entities.add()
+    entity = SceneEntity()  # everything before its lines (field 11, the last it has)
     _timestamp(entity.timestamp, log_time_ns)
     entity.frame_id = "map"
     entity.id = f"road/{track_index}"
@@ -440,17 +446,57 @@ def road_to_proto_bytes(track: Track, track_index: int, log_time_ns: int) -> byt
         "lines": ",".join(_ROAD_LINES),
     }
     entity.metadata.extend(KeyValuePair(key=k, value=v) for k, v in meta.items())
+    parts = [entity.SerializeToString()]
     left, right = track.edges()
     for name, pts in zip(_ROAD_LINES, (left, right, track.points), strict=True):
-        line: LinePrimitive = entity.lines.add()
-        line.type = LinePrimitive.LINE_STRIP
-        line.pose.orientation.w = 1.0
-        line.thickness = 0.15 if name != "centre" else 0.08
-        line.color.CopyFrom(_ROAD_COLOURS[name])
-        add = line.points.add
-        for x, y in pts.tolist():
-            add(x=x, y=y)
-    return update.SerializeToString()
+        head = LinePrimitive(type=LinePrimitive.LINE_STRIP,
+                             thickness=0.15 if name != "centre" else 0.08)  # fmt: skip
+        head.pose.orientation.w = 1.0  # fields 1-3; then the points (5), the colour (6)
+        line = b"".join((head.SerializeToString(), _points_field(pts),
+                         LinePrimitive(color=_ROAD_COLOURS[name]).SerializeToString()))  # fmt: skip
+        parts += [_ENTITY_LINES_TAG, _varint(len(line)), line]
+    body = b"".join(parts)
+    return update.SerializeToString() + _UPDATE_ENTITIES_TAG + _varint(len(body)) + body
+
+
+def _tag(message: Any, field_name: str, wire_type: int) -> int:
+    return message.DESCRIPTOR.fields_by_name[field_name].number << 3 | wire_type
+
+
+_LEN, _I64 = 2, 1  # protobuf wire types: length-delimited, 64-bit
+_ENTITY_LINES_TAG = bytes([_tag(SceneEntity, "lines", _LEN)])
+_UPDATE_ENTITIES_TAG = bytes([_tag(SceneUpdate, "entities", _LEN)])
+_POINTS_TAG = _tag(LinePrimitive, "points", _LEN)
+_X_TAG, _Y_TAG = _tag(Point3, "x", _I64), _tag(Point3, "y", _I64)
+
+
+def _varint(n: int) -> bytes:
+    out = bytearray()
+    while n >= 0x80:
+        out.append(n & 0x7F | 0x80)
+        n >>= 7
+    out.append(n)
+    return bytes(out)
+
+
+def _points_field(pts: np.ndarray) -> bytes:
+    """A LinePrimitive's repeated ``points`` field for (N, 2) x, y, as protobuf writes it: one
+    Point3 per point, z left out (0), and so is a coordinate of +0.0 (proto3; -0.0 is kept)."""
+    xy = np.ascontiguousarray(pts, dtype="<f8").reshape(-1, 2)
+    n = len(xy)
+    has = xy.view("<u8") != 0  # (n, 2): x, y present (any bit set)
+    rec = np.empty((n, 20), np.uint8)  # tag, length, x tag, x, y tag, y
+    rec[:, 0] = _POINTS_TAG
+    rec[:, 1] = 9 * has.sum(axis=1)
+    rec[:, 2] = _X_TAG
+    rec[:, 11] = _Y_TAG
+    raw = xy.view(np.uint8).reshape(n, 16)
+    rec[:, 3:11] = raw[:, :8]
+    rec[:, 12:20] = raw[:, 8:]
+    keep = np.ones((n, 20), dtype=bool)
+    keep[:, 2:11] = has[:, :1]
+    keep[:, 11:20] = has[:, 1:]
+    return rec[keep].tobytes()
 
 
 def road_from_proto(update: SceneUpdate) -> RoadRecord:

@@ -366,6 +366,7 @@ def test_a_frame_logged_twice_is_decoded_once_the_last_copy_wins(tmp_path, cache
     last copy, as LogReader gives, and frames_sha256 must be the file's."""
     import rgdagger.datasets.synthetic as synthetic
     from rgdagger.datasets.log import TOPIC_CAMERA, LogWriter
+    from rgdagger.datasets.log_channels import CAMERA
     from rgdagger.datasets.mcap_writer import FRAMES, STEPS
 
     kind = FRAMES if frame_chunks else STEPS
@@ -376,8 +377,9 @@ def test_a_frame_logged_twice_is_decoded_once_the_last_copy_wins(tmp_path, cache
     close = LogWriter.__exit__
 
     def exit_with_a_second_copy(self, *exc):
-        image = self._encoders[TOPIC_CAMERA](first, synthetic.synthetic_frame(999), t_ns)
-        self._mcap.add_message(self._channel[TOPIC_CAMERA], first.step, t_ns, 0, image, kind)
+        image = CAMERA.encoder(self.cfg)(first, synthetic.synthetic_frame(999), t_ns)
+        self._file._mcap.add_message(self._channel[TOPIC_CAMERA], first.step, t_ns, 0, image,
+                                     kind)  # fmt: skip
         return close(self, *exc)
 
     monkeypatch.setattr(LogWriter, "__exit__", exit_with_a_second_copy)

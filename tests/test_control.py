@@ -12,7 +12,12 @@ from rgdagger.collect.rollout import DriveSummary
 from rgdagger.collect.rule_types import RuleContext
 from rgdagger.collect.rules import HGDAgger
 from rgdagger.collect.signals import Signals
-from rgdagger.datasets.control import control_switches, expert_time, track_starts
+from rgdagger.datasets.control import (
+    control_switches,
+    expert_time,
+    switch_between,
+    track_starts,
+)
 from rgdagger.datasets.log import LogReader, LogWriter
 from rgdagger.datasets.records import RunMetadata, StepRecord, TrackInfo
 from rgdagger.datasets.synthetic import arc_track, synthetic_frame
@@ -43,6 +48,21 @@ def test_a_step_gap_starts_a_new_track():
     assert track_starts(["a", "a", "b", "b"], [0, 1, 2, 3]).tolist() == [1, 0, 1, 0]
     # an expert-driven track start is never a takeover (Behavior Cloning has none)
     assert control_switches([1, 1, 1, 1], [0, 0, 1, 1], range(4)).total == 0
+
+
+@pytest.mark.parametrize("expert_before", [False, True])
+@pytest.mark.parametrize("expert", [False, True])
+@pytest.mark.parametrize("track_before", [0, 1])
+@pytest.mark.parametrize("step_gap", [1, 2, 0, -1])
+def test_one_pair_of_steps_switches_as_the_columns_say(expert_before, expert, track_before,
+                                                       step_gap):  # fmt: skip
+    before, after = (expert_before, track_before, 10), (expert, 0, 10 + step_gap)
+    columns = control_switches([expert_before, expert], [track_before, 0], [10, 10 + step_gap])
+    want = "takeover" if columns.takeovers else "handback" if columns.handbacks else None
+    assert switch_between(before, after) == want
+    # by hand: a change of controller between consecutive steps of one track, nothing else
+    switch = expert != expert_before and track_before == 0 and step_gap == 1
+    assert (want is not None) == switch
 
 
 def test_expert_time_counts_control_as_a_query():

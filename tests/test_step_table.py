@@ -17,7 +17,7 @@ import zstandard
 from mcap.stream_reader import StreamReader
 
 from rgdagger.datasets import index as index_mod
-from rgdagger.datasets import log_writer, mcapio
+from rgdagger.datasets import log_file, mcapio
 from rgdagger.datasets.index import index_logs
 from rgdagger.datasets.info import format_summary, summarize
 from rgdagger.datasets.log import LogReader, LogWarning
@@ -231,14 +231,14 @@ def test_a_damaged_table_is_reported_and_the_chunks_are_used(log):
 
 
 def test_a_table_that_disagrees_with_the_chunks_is_damage(tmp_path, monkeypatch):
-    real = log_writer.encode_step_table
+    real = log_file.encode_step_table
 
     def lying(columns, frames):
         speed = columns.values["speed"].copy()
         speed[7] += 1.0
         return real(StepColumns({**columns.values, "speed": speed}, columns.present), frames)
 
-    monkeypatch.setattr(log_writer, "encode_step_table", lying)
+    monkeypatch.setattr(log_file, "encode_step_table", lying)
     path = write_synthetic_log(tmp_path / "lie.mcap", n_tracks=1, steps_per_track=10)
     with pytest.warns(LogWarning, match="step table attachment disagrees with the chunks: "
                       "speed differs at step 7"):  # fmt: skip
@@ -277,7 +277,7 @@ def test_info_shows_the_table(log, tmp_path):
 def test_a_newer_layout_is_not_damage(tmp_path, monkeypatch):
     """A table in a layout this reader does not know (a newer minor version's) is neither
     trusted nor called damage: the chunks are read, without a warning."""
-    real = log_writer.encode_step_table
+    real = log_file.encode_step_table
 
     def future(columns, frames):
         raw = zstandard.ZstdDecompressor().decompress(real(columns, frames))
@@ -285,7 +285,7 @@ def test_a_newer_layout_is_not_damage(tmp_path, monkeypatch):
         meta = json.loads(json.loads(raw[8 : 8 + size])["__metadata__"]["table"])
         return _pack(safetensors.numpy.load(raw), {**meta, "version": "9"})
 
-    monkeypatch.setattr(log_writer, "encode_step_table", future)
+    monkeypatch.setattr(log_file, "encode_step_table", future)
     path = write_synthetic_log(tmp_path / "new.mcap", n_tracks=1, steps_per_track=10)
     assert _fast(path) is None
     with warnings.catch_warnings():

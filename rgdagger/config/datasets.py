@@ -28,8 +28,15 @@ class LogConfig:
 
     fsync: bool = False
     """Also fsync every chunk (survives power loss, not only a killed process; slower)."""
+    writer: Literal["inline", "process"] = "inline"
+    """Where the file side runs (the frames' JPEG, chunks, zstd, writes): in the drive's
+    process, or in a writer process of its own, which takes that work off the drive where a
+    core is free (not under ``make -j2`` on two cores, where it costs more than it saves). The
+    bytes are the same; a killed drive loses nothing it handed over."""
 
     def __post_init__(self) -> None:
+        if self.writer not in ("inline", "process"):
+            raise ValueError(f"log.writer must be 'inline' or 'process', got {self.writer!r}")
         if self.image_format not in ("jpeg", "png"):
             raise ValueError(f"log.image_format must be 'jpeg' or 'png', got {self.image_format!r}")
         if not isinstance(self.jpeg_quality, int) or not 1 <= self.jpeg_quality <= 100:

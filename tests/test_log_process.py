@@ -1,0 +1,190 @@
+"""The log's file side in a writer process of its own (``log.writer = "process"``): the same
+bytes as in the caller's process, input refused at the call, and nothing lost when either
+side dies."""
+
+from __future__ import annotations
+
+import functools
+import os
+import resource
+import signal
+import subprocess
+import sys
+import time
+import warnings
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from rgdagger.config.datasets import LogConfig
+from rgdagger.datasets import log_process
+from rgdagger.datasets.log import LogReader, LogWarning, LogWriter
+from rgdagger.datasets.records import DriveEvent, RunMetadata, TrackInfo
+from rgdagger.datasets.synthetic import (
+    arc_track,
+    fake_checkpoint,
+    synthetic_frame,
+    synthetic_steps,
+    write_synthetic_log,
+)
+from rgdagger.errors import OutputError
+
+PROCESS = LogConfig(writer="process")
+
+
+@pytest.mark.parametrize(
+    ("frame_chunks", "step_table"), [(True, True), (True, False), (False, True)],
+    ids=["1.2", "1.1", "1.0"],
+)  # fmt: skip
+def test_the_writer_process_writes_the_same_bytes(tmp_path, frame_chunks, step_table):
+    kw = dict(n_tracks=3, steps_per_track=40, iteration=1, frame_chunks=frame_chunks,
+              step_table=step_table)  # fmt: skip  # iteration 1: a novice, falls, resets
+    inline = write_synthetic_log(tmp_path / "inline.mcap", **kw)
+    process = write_synthetic_log(tmp_path / "process.mcap", cfg=PROCESS, **kw)
+    assert process.read_bytes() == inline.read_bytes()
+    assert not list(tmp_path.glob("*.partial"))
+
+
+def _writer(path: Path, cfg: LogConfig, n_tracks: int = 1) -> tuple[LogWriter, list]:
+    tracks = [arc_track(i, 3) for i in range(n_tracks)]
+    meta = RunMetadata(algorithm="rg", iteration=1, seed=3, dt=0.2,
+                       tracks=tuple(TrackInfo.of(t) for t in tracks))  # fmt: skip
+    writer = LogWriter(path, meta, cfg, novice=fake_checkpoint(3), clock=lambda: 1.7e9)
+    writer.begin_track(tracks[0], 0, 0.0)
+    return writer, list(synthetic_steps(tracks, 60, 0.2, 3, iteration=1))
+
+
+def test_bad_input_is_refused_at_the_call_and_leaves_no_trace(tmp_path):
+    logs = {}
+    for name, cfg in (("inline", LogConfig()), ("process", PROCESS)):
+        writer, records = _writer(tmp_path / f"{name}.mcap", cfg)
+        for i, rec in enumerate(records):
+            if i == 10 and name == "process":
+                with pytest.raises(ValueError, match="RGB uint8"):
+                    writer.write_step(rec, np.zeros((66, 200), np.uint8))
+                with pytest.raises(ValueError, match="encoded frame is png, the log writes jpeg"):
+                    writer.write_step(rec, b"\x89PNG\r\n\x1a\n" + bytes(40))
+                with pytest.raises(ValueError, match="expected step 10"):
+                    writer.write_step(records[i + 1], synthetic_frame(rec.step + 1))
+            writer.write_step(rec, synthetic_frame(rec.step))
+        logs[name] = writer.close().read_bytes()
+    assert logs["process"] == logs["inline"]
+
+
+def test_an_abort_keeps_the_same_partial(tmp_path):
+    partials = {}
+    for name, cfg in (("inline", LogConfig(chunk_seconds=5.0)), ("process",
+                      LogConfig(chunk_seconds=5.0, writer="process"))):  # fmt: skip
+        writer, records = _writer(tmp_path / f"{name}.mcap", cfg)
+        for rec in records[:23]:
+            writer.write_step(rec, synthetic_frame(rec.step))
+        partials[name] = writer.abort().read_bytes()
+    assert partials["process"] == partials["inline"]
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", LogWarning)
+        with LogReader(tmp_path / "process.mcap.partial", allow_damaged=True) as r:
+            assert len(r.steps()) == 23  # the open chunk was written by the abort
+
+
+def test_a_writer_process_that_dies_is_said_and_the_steps_it_wrote_are_kept(tmp_path):
+    writer, records = _writer(tmp_path / "died.mcap", PROCESS)
+    for rec in records[:20]:
+        writer.write_step(rec, synthetic_frame(rec.step))
+    proc = writer._file._proc  # type: ignore[union-attr]
+    deadline = time.monotonic() + 30
+    while os.path.getsize(writer.partial_path) < 20_000 and time.monotonic() < deadline:
+        time.sleep(0.05)  # until the writer has started and written its first chunks
+    proc.kill()
+    proc.wait()
+    with pytest.raises(OSError, match=rf"writer process \(pid {proc.pid}\) exited with code -9"):
+        for rec in records[20:]:
+            writer.write_step(rec, synthetic_frame(rec.step))
+            time.sleep(0.001)
+    writer.abort()
+    with pytest.warns(LogWarning), LogReader(writer.partial_path, allow_damaged=True) as r:
+        assert 10 <= len(r.steps()) <= 20
+
+
+def test_a_failed_write_in_the_writer_is_raised_by_the_caller(tmp_path, monkeypatch):
+    """The writer process starts with a file-size limit (and SIGXFSZ ignored): its write
+    fails with EFBIG, which the drive's next call raises, worded as a full disk."""
+
+    def limited():
+        signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+        resource.setrlimit(resource.RLIMIT_FSIZE, (60_000, resource.RLIM_INFINITY))
+
+    monkeypatch.setattr(log_process.subprocess, "Popen",
+                        functools.partial(subprocess.Popen, preexec_fn=limited))  # fmt: skip
+    writer, records = _writer(tmp_path / "full.mcap", PROCESS)
+    monkeypatch.undo()
+    with pytest.raises(OutputError, match=r"full\.mcap\.partial: no space left on the device.*"
+                       r"the steps written before it are kept in .*recover"):  # fmt: skip
+        for rec in records:
+            writer.write_step(rec, synthetic_frame(rec.step))
+            time.sleep(0.002)  # the writer's failure reaches the caller a call or two later
+        writer.close()
+    writer.abort()
+    assert writer.partial_path.exists() and not writer.path.exists()
+    with pytest.warns(LogWarning), LogReader(writer.partial_path, allow_damaged=True) as r:
+        assert 0 < len(r.steps()) < len(records)
+
+
+_KILLED_DRIVE = """
+import os, signal, sys
+from rgdagger.config.datasets import LogConfig
+from rgdagger.datasets.log import LogWriter
+from rgdagger.datasets.records import RunMetadata, TrackInfo
+from rgdagger.datasets.synthetic import arc_track, synthetic_frame, synthetic_steps
+path, n = sys.argv[1], int(sys.argv[2])
+track = arc_track(0, 5)
+meta = RunMetadata(algorithm="bc", iteration=0, seed=5, dt=0.2, tracks=(TrackInfo.of(track),))
+w = LogWriter(path, meta, LogConfig(chunk_seconds=30.0, writer="process"))
+w.begin_track(track, 0, 0.0)
+for rec, _ in zip(synthetic_steps([track], 100, 0.2, seed=5, iteration=0), range(n)):
+    w.write_step(rec, synthetic_frame(rec.step))
+print(w._file._proc.pid, flush=True)
+os.kill(os.getpid(), signal.SIGKILL)
+"""
+
+
+def _gone(pid: int) -> bool:
+    try:
+        with open(f"/proc/{pid}/stat") as fh:
+            return fh.read().rsplit(")", 1)[1].split()[0] == "Z"
+    except FileNotFoundError:
+        return True
+
+
+@pytest.mark.skipif(not Path("/proc").is_dir(), reason="reads /proc to see the writer exit")
+def test_a_killed_drive_loses_nothing_it_handed_over(tmp_path):
+    """With chunks of 30 s, the caller's own writer would lose all 37 steps to a SIGKILL; the
+    writer process reads the pipe to its end and writes them all."""
+    path = tmp_path / "killed.mcap"
+    out = subprocess.run([sys.executable, "-c", _KILLED_DRIVE, str(path), "37"],
+                         capture_output=True, text=True, timeout=120)  # fmt: skip
+    assert out.returncode == -signal.SIGKILL, out.stderr
+    pid = int(out.stdout.split()[0])
+    deadline = time.monotonic() + 60
+    while not _gone(pid) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert _gone(pid)
+    with pytest.warns(LogWarning), LogReader(Path(f"{path}.partial"), allow_damaged=True) as r:
+        assert [s.step for s in r.steps()] == list(range(37))
+        assert r.frame(36).shape == (66, 200, 3)
+
+
+def test_an_unknown_writer_is_a_config_error():
+    with pytest.raises(
+        ValueError, match=r"log\.writer must be 'inline' or 'process', got 'thread'"
+    ):
+        LogConfig(writer="thread")  # type: ignore[arg-type]
+
+
+def test_events_given_reach_the_file(tmp_path):
+    writer, records = _writer(tmp_path / "ev.mcap", PROCESS)
+    for rec in records[:5]:
+        writer.write_step(rec, synthetic_frame(rec.step))
+    writer.write_event(DriveEvent("reset", records[4].sim_time, 0, 4, "centreline"))
+    with LogReader(writer.close()) as r:
+        assert [e.kind for e in r.events()] == ["track_start", "reset", "track_end"]
