@@ -4,6 +4,7 @@ side dies."""
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import os
 import resource
@@ -188,3 +189,24 @@ def test_events_given_reach_the_file(tmp_path):
     writer.write_event(DriveEvent("reset", records[4].sim_time, 0, 4, "centreline"))
     with LogReader(writer.close()) as r:
         assert [e.kind for e in r.events()] == ["track_start", "reset", "track_end"]
+
+
+def test_the_collect_command_writes_through_a_writer_process(tmp_path):
+    """The same base drive through the real command, inline and with ``--set
+    log.writer=process``: the same steps, frames and events (the wall clock differs)."""
+    from rgdagger.collect.__main__ import main as collect_cli
+
+    logs = {}
+    for writer in ("inline", "process"):
+        out = tmp_path / f"{writer}.mcap"
+        argv = ["--iteration", "0", "--no-progress", "--set", "tracks.base_seconds=6",
+                "--set", f"log.writer={writer}", "--out", str(out)]  # fmt: skip
+        assert collect_cli(argv) == 0
+        logs[writer] = LogReader(out)
+    inline, process = logs["inline"], logs["process"]
+    assert len(process.steps()) == len(inline.steps()) == 30
+    strip = [dataclasses.replace(s, wall_time=0.0) for s in inline.steps()]
+    assert [dataclasses.replace(s, wall_time=0.0) for s in process.steps()] == strip
+    assert process.events() == inline.events()
+    assert bytes(process.frame_bytes(29)) == bytes(inline.frame_bytes(29))
+    assert not list(tmp_path.glob("*.partial"))
