@@ -21,7 +21,7 @@ from __future__ import annotations
 import contextlib
 import os
 from dataclasses import dataclass
-from typing import BinaryIO
+from typing import BinaryIO, NamedTuple
 
 import numpy as np
 
@@ -52,6 +52,19 @@ def channel_ids() -> dict[str, int]:
     """Topic -> channel id: every declared channel in declaration order, from 1 (the order a
     ``LogFile`` registers them, so the caller's side knows the ids without asking)."""
     return {c.topic: i for i, c in enumerate(log_channels.CHANNELS, start=1)}
+
+
+class StepWrite(NamedTuple):
+    """What one step hands the file side: its log and publish times (ns), its step number
+    (the messages' sequence), its step-chunk messages as (channel id, bytes), its record's
+    first, its frame, and the events it raised as (sequence, bytes)."""
+
+    t: int
+    step: int
+    pub: int
+    items: list[tuple[int, bytes]]
+    frame: Frame
+    events: list[tuple[int, bytes]]
 
 
 def frame_channels(frame_chunks: bool) -> list[log_channels.Channel]:
@@ -157,17 +170,10 @@ class LogFile:
         for cid, seq, data in messages:
             self._mcap.add_message(cid, seq, t, pub, data)
 
-    def step(
-        self,
-        t: int,
-        step: int,
-        pub: int,
-        items: list[tuple[int, bytes]],
-        frame: Frame,
-        events: list[tuple[int, bytes]],
-    ) -> None:
-        """One step: its step-chunk messages ``items`` (its record first), its ``frame``
-        (encoded here), the events it raised as (sequence, bytes)."""
+    def step(self, write: StepWrite) -> None:
+        """One step: its step-chunk messages (its record first), its frame (encoded here),
+        the events it raised."""
+        t, step, pub, items, frame, events = write
         frames = [
             (cid, data) for cid, encode in self._frame_encoders
             if (data := encode(None, frame, t)) is not None

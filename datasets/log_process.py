@@ -40,7 +40,7 @@ from typing import BinaryIO
 import numpy as np
 
 from rgdagger.config.datasets import LogConfig
-from rgdagger.datasets.log_file import Frame, LogFile, LogSpec
+from rgdagger.datasets.log_file import Frame, LogFile, LogSpec, StepWrite
 from rgdagger.datasets.records import NoviceCheckpoint
 from rgdagger.errors import OutputError
 
@@ -209,15 +209,8 @@ class ProcessLogFile:
         parts += [data for _, _, data in messages]
         self._send(b"".join(parts))
 
-    def step(
-        self,
-        t: int,
-        step: int,
-        pub: int,
-        items: list[tuple[int, bytes]],
-        frame: Frame,
-        events: list[tuple[int, bytes]],
-    ) -> None:
+    def step(self, write: StepWrite) -> None:
+        t, step, pub, items, frame, events = write
         if frame is None:
             kind, h, w = _NO_FRAME, 0, 0
         elif isinstance(frame, np.ndarray):
@@ -423,7 +416,7 @@ class _Writer:
                 frame = np.frombuffer(body, np.uint8, h * w * 3, at).reshape(h, w, 3)
             elif kind == _ENCODED:
                 frame = body[at : at + h]
-            file.step(t, step, pub, item_bytes, frame, event_bytes)
+            file.step(StepWrite(t, step, pub, item_bytes, frame, event_bytes))
         else:
             raise ValueError(f"unknown call {op}")
 

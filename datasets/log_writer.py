@@ -35,7 +35,14 @@ from rgdagger.config.datasets import LogConfig
 from rgdagger.datasets import log_channels
 from rgdagger.datasets.control import switch_between
 from rgdagger.datasets.log_channels import EVENTS, STEPS, FrameChannelEncoder, step_write_order
-from rgdagger.datasets.log_file import LogFile, LogSpec, channel_ids, frame_channels, ns
+from rgdagger.datasets.log_file import (
+    LogFile,
+    LogSpec,
+    StepWrite,
+    channel_ids,
+    frame_channels,
+    ns,
+)
 from rgdagger.datasets.log_process import ProcessLogFile
 from rgdagger.datasets.records import (
     CONTROLLER_CODES,
@@ -320,7 +327,7 @@ class LogWriter:
         self._next_step = step + 1
         self._last_sim_time = rec.sim_time
         to_file = frame if self._frames_to_file else None  # 1.0: encoded among the items
-        self._write(self._file.step, t, step, pub, items, to_file, events)
+        self._write(self._file.step, StepWrite(t, step, pub, items, to_file, events))
 
     def _refuse(self, rec: StepRecord) -> None:
         """Raise the ValueError that says why ``write_step`` cannot take ``rec``."""
