@@ -6,6 +6,8 @@ import cv2
 import numpy as np
 
 FORMATS = ("jpeg", "png")
+JPEG_MAX_SIDE = 65_500
+"""The most pixels a JPEG frame may have a side (libjpeg's JPEG_MAX_DIMENSION)."""
 _MAGIC = {"jpeg": b"\xff\xd8\xff", "png": b"\x89PNG\r\n\x1a\n"}
 
 
@@ -41,6 +43,16 @@ class FrameEncoder:
                 f"a frame must be RGB uint8 (H, W, 3), got {rgb.dtype} {tuple(rgb.shape)}"
             )
 
+    def check_pixels(self, rgb: np.ndarray) -> None:
+        """ValueError unless ``rgb`` is a frame this encoder can encode: RGB uint8 (H, W, 3),
+        at least 1x1, and for JPEG at most 65,500 pixels a side (the format's limit)."""
+        self.check_frame(rgb)
+        h, w = rgb.shape[:2]
+        if h < 1 or w < 1:
+            raise ValueError(f"a frame must have pixels, got {h}x{w}")
+        if self.format == "jpeg" and max(h, w) > JPEG_MAX_SIDE:
+            raise ValueError(f"a JPEG frame is at most {JPEG_MAX_SIDE} pixels a side, got {w}x{h}")
+
     @staticmethod
     def to_bgr(rgb: np.ndarray, out: np.ndarray) -> np.ndarray:
         """``rgb`` converted into ``out`` (same shape): OpenCV's channel order, and a copy."""
@@ -48,14 +60,17 @@ class FrameEncoder:
 
     def encode_bgr(self, bgr: np.ndarray) -> bytes:
         """The encoded bytes of a BGR uint8 frame."""
-        ok, buf = cv2.imencode(self._ext, bgr, self._params)
+        try:
+            ok, buf = cv2.imencode(self._ext, bgr, self._params)
+        except cv2.error as exc:
+            raise ValueError(f"OpenCV could not encode a {tuple(bgr.shape)} frame: {exc}") from None
         if not ok:
             raise ValueError(f"OpenCV could not encode a {tuple(bgr.shape)} frame as {self.format}")
         return buf.tobytes()
 
     def encode(self, rgb: np.ndarray) -> bytes:
         """The encoded bytes of one RGB uint8 (H, W, 3) frame."""
-        self.check_frame(rgb)
+        self.check_pixels(rgb)
         bgr = self._bgr
         if bgr is None or bgr.shape != rgb.shape:
             bgr = self._bgr = np.empty(rgb.shape, np.uint8)

@@ -333,7 +333,7 @@ class _FrameMessages:
         """ValueError unless ``frame`` is what this encoder takes (cheap: nothing is encoded);
         the log writer checks at the call what the file side encodes later."""
         if isinstance(frame, np.ndarray):
-            self._encoder.check_frame(frame)
+            self._encoder.check_pixels(frame)
         elif frame is not None:
             self._encoder.check_format(frame)
 

@@ -96,9 +96,9 @@ class LogFile:
     """Writes one log's records to an open binary file ``fh`` (the caller's ``.partial``).
 
     Every method takes what a ``LogWriter`` call writes and raises ``OSError`` as the file
-    gives it; ValueError only from encoding a camera frame (which the caller checked first,
-    so it does not happen). After an ``OSError`` the file is ``broken``: ``abort`` keeps what
-    is on disk without writing more.
+    gives it; ``step`` raises ValueError for a frame it cannot encode (the caller checks
+    first, with the encoder's own check), before anything of the step is written. After an
+    ``OSError`` the file is ``broken``: ``abort`` keeps what is on disk without writing more.
     """
 
     def __init__(self, fh: BinaryIO, spec: LogSpec, novice: NoviceCheckpoint | None) -> None:

@@ -34,6 +34,7 @@ import struct
 import subprocess
 import sys
 import time
+import weakref
 from dataclasses import asdict
 from typing import BinaryIO
 
@@ -51,14 +52,15 @@ _HEADER_BYTES = 64  # before the ring: [0:8] bytes taken (the writer's), [8] a w
 _ANNOUNCE = struct.Struct("<BIQ")  # where the body is (ring or pipe), its length, ring position
 _IN_RING, _ON_PIPE = 0, 1
 _OPEN, _MESSAGES, _STEP, _CLOSE, _ABORT = range(5)
-_STEP_HEAD = struct.Struct("<BqqqHHBII")  # op, t, step, pub, items, events, frame kind, h, w
+_STEP_HEAD = struct.Struct("<BQqQHHBII")  # op, t, step, pub, items, events, frame kind, h, w
 _ITEM = struct.Struct("<HI")  # channel id, length
 _EVENT = struct.Struct("<II")  # sequence, length
 _MESSAGE = struct.Struct("<HII")  # channel id, sequence, length
-_MESSAGES_HEAD = struct.Struct("<BqqH")  # op, t, pub, count
+_MESSAGES_HEAD = struct.Struct("<BQQH")  # op, t, pub, count
 _NO_FRAME, _PIXELS, _ENCODED = range(3)
 _REPLY = struct.Struct("<I")
-_WAIT_S = 0.0005  # the caller's poll while the ring is full, and the writer's while idle
+_WAIT_S = 0.0005  # the caller's poll while the ring is full, and the writer's at first
+_IDLE_S = 0.008  # the writer's longest sleep while the pipe stays empty
 _PIPE_BYTES = 1 << 20  # asked for the announcement pipe (Linux; the default 64 KiB otherwise)
 
 
@@ -89,36 +91,58 @@ class ProcessLogFile:
     """
 
     def __init__(self, fh: BinaryIO, spec: LogSpec, novice: NoviceCheckpoint | None) -> None:
-        self._ring_fd = _shared_memory(_HEADER_BYTES + RING_BYTES)
-        self._map = _map_ring(self._ring_fd)
-        self._ring = memoryview(self._map)[_HEADER_BYTES:]
+        self._proc: subprocess.Popen | None = None  # set once started
+        self._failure: Exception | None = None  # the writer's first failure, once known
+        self._torn = False  # a body was cut short on the pipe: the pipe is out of step
         self._written = 0  # ring bytes handed over (a position that only grows)
-        ops_r, self._ops = os.pipe()
-        self._replies, reply_w = os.pipe()
-        with contextlib.suppress(AttributeError, OSError):  # F_SETPIPE_SZ: Linux only
-            import fcntl
-
-            fcntl.fcntl(self._ops, fcntl.F_SETPIPE_SZ, _PIPE_BYTES)
-        out = fh.fileno()
+        fds: list[int] = []
         try:
-            self._proc = subprocess.Popen(
-                [sys.executable, "-m", "rgdagger.datasets.log_process",
+            self._ring_fd = _shared_memory(_HEADER_BYTES + RING_BYTES)
+            fds.append(self._ring_fd)
+            ops_r, self._ops = os.pipe()
+            fds += (ops_r, self._ops)
+            self._replies, reply_w = os.pipe()
+            fds += (self._replies, reply_w)
+            self._map = _map_ring(self._ring_fd)
+            self._ring = memoryview(self._map)[_HEADER_BYTES:]
+            with contextlib.suppress(AttributeError, OSError):  # F_SETPIPE_SZ: Linux only
+                import fcntl
+
+                fcntl.fcntl(self._ops, fcntl.F_SETPIPE_SZ, _PIPE_BYTES)
+            out = fh.fileno()
+            # -P: the caller's working directory is not put on the writer's path (a stray
+            # module there would shadow what the writer imports)
+            proc = subprocess.Popen(
+                [sys.executable, "-P", "-m", "rgdagger.datasets.log_process",
                  str(ops_r), str(reply_w), str(self._ring_fd), str(out)],
                 pass_fds=(ops_r, reply_w, self._ring_fd, out), stdin=subprocess.DEVNULL,
                 start_new_session=True,
             )  # fmt: skip
+            self._proc = proc
+            # also when the writer is dropped without close or abort: its pipe closes, the
+            # writer keeps what it was handed and exits
+            self._release = weakref.finalize(self, _release, self._ops, self._replies,
+                                             self._ring_fd, proc)  # fmt: skip
+            fds = [ops_r, reply_w]  # the writer's ends: closed here, the rest by _release
+            for fd in (ops_r, reply_w):
+                os.close(fd)
+                fds.remove(fd)
+            weights = novice.weights if novice is not None else b""
+            card = novice.card if novice is not None else b""
+            head = json.dumps({
+                "spec": {**asdict(spec), "cfg": asdict(spec.cfg)},
+                "weights": len(weights) if novice is not None else None, "card": len(card),
+            }).encode()  # fmt: skip
+            self._send(b"".join((bytes([_OPEN]), _REPLY.pack(len(head)), head, weights, card)))
+        except BaseException:
+            for fd in fds:
+                with contextlib.suppress(OSError):
+                    os.close(fd)
+            if self._proc is not None:
+                self._release()
+            raise
         finally:
-            os.close(ops_r)
-            os.close(reply_w)
             fh.close()  # the writer has its own copy
-        self._failure: Exception | None = None  # the writer's first failure, once known
-        weights = novice.weights if novice is not None else b""
-        card = novice.card if novice is not None else b""
-        head = json.dumps({
-            "spec": {**asdict(spec), "cfg": asdict(spec.cfg)},
-            "weights": len(weights) if novice is not None else None, "card": len(card),
-        }).encode()  # fmt: skip
-        self._send(b"".join((bytes([_OPEN]), _REPLY.pack(len(head)), head, weights, card)))
 
     # -- handing calls over ------------------------------------------------------------------
     def _check(self) -> None:
@@ -174,14 +198,20 @@ class ProcessLogFile:
             while view:
                 view = view[os.write(self._ops, view) :]
         except BrokenPipeError:
+            self._torn = True
             self._alive()
             raise self._died() from None
+        except BaseException:  # a Ctrl-C inside a body: the writer would read on into it
+            self._torn = bool(view)
+            raise
 
     def _alive(self) -> None:
+        assert self._proc is not None  # started before anything is sent
         if self._proc.poll() is not None:
             raise self._died()
 
     def _died(self) -> Exception:
+        assert self._proc is not None
         code = self._proc.wait()
         self._failure = self._failure or self._reply_error(missing_ok=True) or OutputError(
             f"the log's writer process (pid {self._proc.pid}) exited with code {code}"
@@ -226,18 +256,25 @@ class ProcessLogFile:
 
     def close(self, create_ns: int) -> None:
         """Finish the file in the writer; its failure, if any, is raised here."""
-        self._finish(struct.pack("<Bq", _CLOSE, create_ns))
+        self._finish(struct.pack("<BQ", _CLOSE, create_ns))
 
     def abort(self) -> None:
         """Tell the writer to close the open chunk and stop; whatever it says is dropped (the
-        error that stopped the drive is the one to report)."""
-        if self._ops == -1:  # already finished (a close that failed)
+        error that stopped the drive is the one to report). After a body cut short on the
+        pipe nothing more is sent: the pipe is closed, and the writer, reading a body that
+        ends early, takes it as the caller gone (keeps what came before it)."""
+        if not self._release.alive:  # already finished (a close that failed)
             return
-        with contextlib.suppress(OSError):
+        if self._torn:
+            self._shut()
+            return
+        with contextlib.suppress(Exception):
             self._finish(bytes([_ABORT]))
 
     def _finish(self, op: bytes) -> None:
         try:
+            if self._torn:
+                raise OutputError("the log's writer process was cut off in the middle of a call")
             failure = self._failure
             if failure is None:
                 self._send(op)
@@ -250,15 +287,19 @@ class ProcessLogFile:
 
     def _shut(self) -> None:
         """Let the writer go (it exits at the end of the pipe) and release the ring."""
-        for fd in (self._ops, self._replies, self._ring_fd):
-            with contextlib.suppress(OSError):
-                os.close(fd)
-        self._ops = self._replies = self._ring_fd = -1
-        with contextlib.suppress(subprocess.TimeoutExpired):
-            self._proc.wait(timeout=60)
+        self._release()
         with contextlib.suppress(BufferError):  # a frame array still viewing it: the GC's job
             self._ring.release()
             self._map.close()
+
+
+def _release(ops: int, replies: int, ring_fd: int, proc: subprocess.Popen) -> None:
+    """Close the caller's ends and wait for the writer to finish what it was handed."""
+    for fd in (ops, replies, ring_fd):
+        with contextlib.suppress(OSError):
+            os.close(fd)
+    with contextlib.suppress(subprocess.TimeoutExpired):
+        proc.wait(timeout=60)
 
 
 def _read_exactly(fd: int, n: int) -> bytes | None:
@@ -302,16 +343,21 @@ class _PolledPipe:
         self._buf = bytearray()
 
     def read(self, n: int) -> bytes:
-        """``n`` bytes, or fewer at the pipe's end (the caller has closed it or gone)."""
+        """``n`` bytes, or fewer at the pipe's end (the caller has closed it or gone). The
+        sleep doubles while the pipe stays empty, up to ``_IDLE_S``: a drive's steps come
+        every millisecond or so, a human's every 200 ms."""
+        wait = _WAIT_S
         while len(self._buf) < n:
             try:
                 chunk = os.read(self._fd, max(1 << 16, n - len(self._buf)))
             except BlockingIOError:
-                time.sleep(_WAIT_S)
+                time.sleep(wait)
+                wait = min(2 * wait, _IDLE_S)
                 continue
             if not chunk:
                 break
             self._buf += chunk
+            wait = _WAIT_S
         out = bytes(self._buf[:n])
         del self._buf[:n]
         return out
@@ -356,6 +402,9 @@ class _Writer:
                 body: memoryview | bytes = self._ring[at : at + n]
             else:
                 body = self._ops.read(n)
+                if len(body) < n:  # cut short: the caller has gone mid-call
+                    self._abort()
+                    return
             op = body[0]
             if op == _CLOSE:
                 self.reply(self._failed or self._close(body))
@@ -421,7 +470,7 @@ class _Writer:
             raise ValueError(f"unknown call {op}")
 
     def _close(self, body: memoryview | bytes) -> dict:
-        (create_ns,) = struct.unpack_from("<q", body, 1)
+        (create_ns,) = struct.unpack_from("<Q", body, 1)
         try:
             assert self._file is not None
             self._file.close(create_ns)
@@ -430,9 +479,8 @@ class _Writer:
         return {"ok": True}
 
     def _abort(self) -> None:
+        """Close the open chunk (unless a write failed: the file says so) and the file."""
         if self._file is not None:
-            if self._failed is not None:
-                self._file.broken = True
             self._file.abort()
 
 

@@ -209,9 +209,12 @@ class LogWriter:
             f"room, then `rgdagger-datasets recover {self.partial_path}`"
         )
 
+    def _new_event(self, kind: str, step: int, detail: str, sim_time: float) -> DriveEvent:
+        return DriveEvent(kind, sim_time, self._track_index, step, detail)  # type: ignore[arg-type]  # str kind
+
     def _event_bytes(self, kind: str, step: int, detail: str, sim_time: float):
-        """(sequence, bytes) of the next event."""
-        ev = DriveEvent(kind, sim_time, self._track_index, step, detail)  # type: ignore[arg-type]  # str kind
+        """(sequence, bytes) of the next event, which is counted and told to ``on_event``."""
+        ev = self._new_event(kind, step, detail, sim_time)
         if self._on_event is not None:
             self._on_event(ev)
         self._events += 1
@@ -309,8 +312,6 @@ class LogWriter:
         ]  # fmt: skip
         for check in self._frame_checks:
             check(frame)
-        # everything above only checks and prepares: a refused step leaves no trace
-        self._last_ns = t
         pub = int(self._clock() * 1e9)
         events = []
         expert = rec.controller == "expert"
@@ -318,16 +319,24 @@ class LogWriter:
         if prev is not None and expert != prev[0]:  # a change of controller: is it a switch?
             kind = switch_between(prev, (expert, rec.track_index, step))
             if kind is not None:
-                events.append(self._event_bytes(kind, step, "", rec.sim_time))
+                events.append(self._new_event(kind, step, "", rec.sim_time))
         if rec.fall:
             detail = f"boundary_distance={rec.boundary_distance:.3f}"
-            events.append(self._event_bytes("fall", step, detail, rec.sim_time))
+            events.append(self._new_event("fall", step, detail, rec.sim_time))
+        encoded = [(self._events + i, self._encode_event(ev)) for i, ev in enumerate(events)]
+        to_file = frame if self._frames_to_file else None  # 1.0: encoded among the items
+        self._write(self._file.step, StepWrite(t, step, pub, items, to_file, encoded))
+        # everything above only checks, prepares and writes (the file side refuses a frame it
+        # cannot encode before it writes): a refused step leaves no trace
+        self._last_ns = t
         self._prev_control = (expert, rec.track_index, step)
         self._track_steps += 1
         self._next_step = step + 1
         self._last_sim_time = rec.sim_time
-        to_file = frame if self._frames_to_file else None  # 1.0: encoded among the items
-        self._write(self._file.step, StepWrite(t, step, pub, items, to_file, events))
+        self._events += len(events)
+        if self._on_event is not None:
+            for ev in events:
+                self._on_event(ev)
 
     def _refuse(self, rec: StepRecord) -> None:
         """Raise the ValueError that says why ``write_step`` cannot take ``rec``."""

@@ -56,21 +56,30 @@ def _writer(path: Path, cfg: LogConfig, n_tracks: int = 1) -> tuple[LogWriter, l
     return writer, list(synthetic_steps(tracks, 60, 0.2, 3, iteration=1))
 
 
-def test_bad_input_is_refused_at_the_call_and_leaves_no_trace(tmp_path):
-    logs = {}
-    for name, cfg in (("inline", LogConfig()), ("process", PROCESS)):
-        writer, records = _writer(tmp_path / f"{name}.mcap", cfg)
-        for i, rec in enumerate(records):
-            if i == 10 and name == "process":
-                with pytest.raises(ValueError, match="RGB uint8"):
-                    writer.write_step(rec, np.zeros((66, 200), np.uint8))
-                with pytest.raises(ValueError, match="encoded frame is png, the log writes jpeg"):
-                    writer.write_step(rec, b"\x89PNG\r\n\x1a\n" + bytes(40))
-                with pytest.raises(ValueError, match="expected step 10"):
-                    writer.write_step(records[i + 1], synthetic_frame(rec.step + 1))
-            writer.write_step(rec, synthetic_frame(rec.step))
-        logs[name] = writer.close().read_bytes()
-    assert logs["process"] == logs["inline"]
+def _write_all(path: Path, cfg: LogConfig, bad_calls: bool) -> bytes:
+    writer, records = _writer(path, cfg)
+    for i, rec in enumerate(records):
+        if i == 10 and bad_calls:
+            for frame, says in (
+                (np.zeros((66, 200), np.uint8), "RGB uint8"),
+                (b"\x89PNG\r\n\x1a\n" + bytes(40), "encoded frame is png, the log writes jpeg"),
+                (np.zeros((1, 70_000, 3), np.uint8), "at most 65500 pixels a side, got 70000x1"),
+                (np.zeros((0, 200, 3), np.uint8), "a frame must have pixels, got 0x200"),
+            ):  # fmt: skip
+                with pytest.raises(ValueError, match=says):
+                    writer.write_step(rec, frame)
+            with pytest.raises(ValueError, match="expected step 10"):
+                writer.write_step(records[i + 1], synthetic_frame(rec.step + 1))
+        writer.write_step(rec, synthetic_frame(rec.step))
+    return writer.close().read_bytes()
+
+
+@pytest.mark.parametrize("writer", ["inline", "process"])
+def test_bad_input_is_refused_at_the_call_and_leaves_no_trace(tmp_path, writer):
+    """Frames the encoder cannot take (too wide for JPEG, empty) are refused by the check
+    the writer makes at the call, in both writers: the file equals one without the calls."""
+    clean = _write_all(tmp_path / "clean.mcap", LogConfig(), bad_calls=False)
+    assert _write_all(tmp_path / "bad.mcap", LogConfig(writer=writer), bad_calls=True) == clean
 
 
 def test_an_abort_keeps_the_same_partial(tmp_path):
@@ -210,3 +219,52 @@ def test_the_collect_command_writes_through_a_writer_process(tmp_path):
     assert process.events() == inline.events()
     assert bytes(process.frame_bytes(29)) == bytes(inline.frame_bytes(29))
     assert not list(tmp_path.glob("*.partial"))
+
+
+_BIG_FRAMES = """
+import os, signal, sys, threading
+from rgdagger.config.datasets import LogConfig
+from rgdagger.datasets.log import LogWriter
+from rgdagger.datasets.records import RunMetadata, TrackInfo
+from rgdagger.datasets.synthetic import arc_track, synthetic_frame, synthetic_steps
+path, how = sys.argv[1], sys.argv[2]
+track = arc_track(0, 5, n_points=400)
+meta = RunMetadata(algorithm="bc", iteration=0, seed=5, dt=0.2, tracks=(TrackInfo.of(track),))
+w = LogWriter(path, meta, LogConfig(chunk_seconds=30.0, writer="process"))
+w.begin_track(track, 0, 0.0)
+frames = [synthetic_frame(i, (1200, 1600)) for i in range(2)]  # 5.8 MB: bodies on the pipe
+print(w._file._proc.pid, flush=True)
+sig = signal.SIGKILL if how == "kill" else signal.SIGINT
+try:
+    for handed, rec in enumerate(synthetic_steps([track], 1000, 0.2, seed=5, iteration=0)):
+        if handed == 6:  # from another thread: it lands inside a pipe write (nearly always)
+            threading.Timer(0.01, os.kill, (os.getpid(), sig)).start()
+        w.write_step(rec, frames[rec.step % 2])
+        print(handed + 1, flush=True)  # steps handed over whole
+except KeyboardInterrupt:
+    w.abort()
+    print("aborted", flush=True)
+"""
+
+
+@pytest.mark.parametrize("how", ["kill", "interrupt"])
+def test_a_drive_stopped_inside_a_big_frame_keeps_what_it_handed_over(tmp_path, how):
+    """A SIGKILL or a Ctrl-C while a 5.8 MB frame is on the pipe: the writer takes the body
+    that ends early as the caller gone and keeps every step before it; abort() returns."""
+    path = tmp_path / "big.mcap"
+    out = subprocess.run([sys.executable, "-c", _BIG_FRAMES, str(path), how],
+                         capture_output=True, text=True, timeout=120)  # fmt: skip
+    pid, *lines = out.stdout.split()
+    if how == "kill":
+        assert out.returncode == -signal.SIGKILL, out.stderr
+    else:
+        assert out.returncode == 0 and lines[-1] == "aborted", out.stderr
+        lines = lines[:-1]
+    handed = int(lines[-1])
+    assert handed >= 6
+    deadline = time.monotonic() + 60
+    while not _gone(int(pid)) and time.monotonic() < deadline:  # it finishes what it has
+        time.sleep(0.05)
+    assert _gone(int(pid))
+    with pytest.warns(LogWarning), LogReader(Path(f"{path}.partial"), allow_damaged=True) as r:
+        assert [s.step for s in r.steps()][:handed] == list(range(handed))
