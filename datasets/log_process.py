@@ -12,16 +12,19 @@ What cannot be lost, by construction:
 
 * The file is the caller's ``.partial``, opened by the caller (its errors are the caller's,
   at the call) and handed over as a file descriptor.
-* A call's body is in the ring before its announcement is on the pipe, and the writer reads
-  the pipe in order, so whatever the caller handed over reaches the file. When the caller
-  dies (SIGKILL, a crash), the writer reads the pipe to its end, writes every step it was
-  given, closes the open chunk and exits: nothing handed over is lost. The writer runs in a
-  session of its own, so a Ctrl-C in the terminal reaches only the drive, whose ``abort``
-  then tells the writer to stop.
+* A call's body is in the ring before its announcement is on the pipe (the write to the pipe
+  is the barrier that makes it visible), and the writer reads the pipe in order, so whatever
+  the caller handed over reaches the file. When the caller dies (SIGKILL, a crash), the
+  writer reads the pipe to its end, writes every step it was given, closes the open chunk
+  and exits. A body on the pipe that ends early is the caller gone too: what came before it
+  is kept. The writer runs in a session of its own, so a Ctrl-C in the terminal reaches only
+  the drive, whose ``abort`` then tells the writer to stop (or, after a Ctrl-C inside a pipe
+  write, only closes the pipe).
 * A failed write in the writer (a full disk) sets a flag in the ring's header, with the
-  error on the reply pipe; the caller's next call raises it as its own ``OSError``, and
-  ``close`` raises it in any case. A writer that has died is said as such (its exit code).
-* The ring never overwrites what the writer has not taken: the caller waits for room.
+  error on the reply pipe; one of the caller's next calls raises it as its own ``OSError``,
+  and ``close`` raises it in any case. A writer that has died is said as such (its exit code).
+* The ring never overwrites what the writer has not taken: the caller waits for room (the
+  writer's count of bytes taken only grows; a stale read of it only makes the caller wait).
 """
 
 from __future__ import annotations
@@ -171,9 +174,9 @@ class ProcessLogFile:
             if view is not None:
                 self._ring[mid : at + n] = view
             self._written = pos + n
-            self._announce(_ANNOUNCE.pack(_IN_RING, n, pos))
+            self._pipe_write(_ANNOUNCE.pack(_IN_RING, n, pos))
         else:
-            self._announce(_ANNOUNCE.pack(_ON_PIPE, n, 0))
+            self._pipe_write(_ANNOUNCE.pack(_ON_PIPE, n, 0))
             self._pipe_write(head)
             if view is not None:
                 self._pipe_write(view)
@@ -188,9 +191,6 @@ class ProcessLogFile:
             self._alive()
             time.sleep(_WAIT_S)
         return pos
-
-    def _announce(self, data: bytes) -> None:
-        self._pipe_write(data)
 
     def _pipe_write(self, data: bytes | memoryview) -> None:
         view = memoryview(data).cast("B")
