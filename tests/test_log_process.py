@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import os
 import resource
 import signal
 import subprocess
@@ -101,10 +100,12 @@ def test_a_writer_process_that_dies_is_said_and_the_steps_it_wrote_are_kept(tmp_
     writer, records = _writer(tmp_path / "died.mcap", PROCESS)
     for rec in records[:20]:
         writer.write_step(rec, synthetic_frame(rec.step))
-    proc = writer._file._proc  # type: ignore[union-attr]
+    side = writer._file  # the ProcessLogFile
+    proc = side._proc  # type: ignore[union-attr]
     deadline = time.monotonic() + 30
-    while os.path.getsize(writer.partial_path) < 20_000 and time.monotonic() < deadline:
-        time.sleep(0.05)  # until the writer has started and written its first chunks
+    while (int.from_bytes(side._map[0:8], "little") < side._written  # type: ignore[union-attr]
+           and time.monotonic() < deadline):  # fmt: skip
+        time.sleep(0.05)  # until the writer has taken all 20 steps (chunks of 4 written)
     proc.kill()
     proc.wait()
     with pytest.raises(OSError, match=rf"writer process \(pid {proc.pid}\) exited with code -9"):
@@ -113,7 +114,7 @@ def test_a_writer_process_that_dies_is_said_and_the_steps_it_wrote_are_kept(tmp_
             time.sleep(0.001)
     writer.abort()
     with pytest.warns(LogWarning), LogReader(writer.partial_path, allow_damaged=True) as r:
-        assert 10 <= len(r.steps()) <= 20
+        assert 16 <= len(r.steps()) <= 20  # all but the open chunk's (the crash-loss bound)
 
 
 def test_a_failed_write_in_the_writer_is_raised_by_the_caller(tmp_path, monkeypatch):
