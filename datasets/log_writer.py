@@ -212,13 +212,16 @@ class LogWriter:
     def _new_event(self, kind: str, step: int, detail: str, sim_time: float) -> DriveEvent:
         return DriveEvent(kind, sim_time, self._track_index, step, detail)  # type: ignore[arg-type]  # str kind
 
-    def _event_bytes(self, kind: str, step: int, detail: str, sim_time: float):
-        """(sequence, bytes) of the next event, which is counted and told to ``on_event``."""
-        ev = self._new_event(kind, step, detail, sim_time)
+    def _encoded(self, events: list[DriveEvent]) -> list[tuple[int, bytes]]:
+        """(sequence, bytes) of the next events, not yet counted (see ``_written``)."""
+        return [(self._events + i, self._encode_event(ev)) for i, ev in enumerate(events)]
+
+    def _written(self, events: list[DriveEvent]) -> None:
+        """Count events handed to the file side and tell ``on_event``."""
+        self._events += len(events)
         if self._on_event is not None:
-            self._on_event(ev)
-        self._events += 1
-        return self._events - 1, self._encode_event(ev)
+            for ev in events:
+                self._on_event(ev)
 
     # -- tracks and events ---------------------------------------------------------------------
     def begin_track(self, track: Track, track_index: int, sim_time: float) -> None:
@@ -250,8 +253,10 @@ class LogWriter:
         self._last_ns = t
         # (a per-track channel may have nothing for this track)
         writes = [(cid, track_index, data) for cid, data in messages if data is not None]
-        seq, data = self._event_bytes("track_start", self._next_step, track.track_id, sim_time)
-        self._write(self._file.messages, t, pub, [*writes, (self._event_id, seq, data)])
+        start = [self._new_event("track_start", self._next_step, track.track_id, sim_time)]
+        events = [(self._event_id, seq, data) for seq, data in self._encoded(start)]
+        self._write(self._file.messages, t, pub, writes + events)
+        self._written(start)
 
     def end_track(self, sim_time: float | None = None) -> None:
         """End the open track (track_end event at ``sim_time``, default its last step's)."""
@@ -263,9 +268,11 @@ class LogWriter:
         last = max(self._next_step - 1, 0)
         self._last_ns = t
         pub = self._publish_ns()
-        seq, data = self._event_bytes("track_end", last, f"{self._track_steps} steps", when)
+        end = [self._new_event("track_end", last, f"{self._track_steps} steps", when)]
         self._track = None
-        self._write(self._file.messages, t, pub, [(self._event_id, seq, data)])
+        events = [(self._event_id, seq, data) for seq, data in self._encoded(end)]
+        self._write(self._file.messages, t, pub, events)
+        self._written(end)
 
     def write_event(self, event: DriveEvent) -> None:
         """Write an event the writer cannot derive (e.g. 'reset'); the automatic kinds
@@ -276,13 +283,10 @@ class LogWriter:
                 f"write_event: {event.kind!r} events are written automatically by LogWriter"
             )
         t = self._check_time(event.sim_time, f"event {event.kind}")
-        data = self._encode_event(event)
+        events = [(self._event_id, seq, data) for seq, data in self._encoded([event])]
         self._last_ns = t
-        seq = self._events
-        self._events += 1
-        if self._on_event is not None:
-            self._on_event(event)
-        self._write(self._file.messages, t, self._publish_ns(), [(self._event_id, seq, data)])
+        self._write(self._file.messages, t, self._publish_ns(), events)
+        self._written([event])
 
     # -- steps ---------------------------------------------------------------------------------
     def write_step(self, rec: StepRecord, frame: np.ndarray | bytes | None = None) -> None:
@@ -323,9 +327,8 @@ class LogWriter:
         if rec.fall:
             detail = f"boundary_distance={rec.boundary_distance:.3f}"
             events.append(self._new_event("fall", step, detail, rec.sim_time))
-        encoded = [(self._events + i, self._encode_event(ev)) for i, ev in enumerate(events)]
         to_file = frame if self._frames_to_file else None  # 1.0: encoded among the items
-        self._write(self._file.step, StepWrite(t, step, pub, items, to_file, encoded))
+        self._write(self._file.step, StepWrite(t, step, pub, items, to_file, self._encoded(events)))
         # everything above only checks, prepares and writes (the file side refuses a frame it
         # cannot encode before it writes): a refused step leaves no trace
         self._last_ns = t
@@ -333,10 +336,7 @@ class LogWriter:
         self._track_steps += 1
         self._next_step = step + 1
         self._last_sim_time = rec.sim_time
-        self._events += len(events)
-        if self._on_event is not None:
-            for ev in events:
-                self._on_event(ev)
+        self._written(events)
 
     def _refuse(self, rec: StepRecord) -> None:
         """Raise the ValueError that says why ``write_step`` cannot take ``rec``."""
