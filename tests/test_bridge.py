@@ -737,11 +737,11 @@ def test_roads_message_round_trips_and_rejects(track):
     assert Hello.from_message(_round(Hello(own_roads=True).to_message())).own_roads
 
 
-def test_versions_old_clients_keep_working_a_new_client_gets_a_clear_error():
+def test_versions_old_clients_keep_working_a_new_client_gets_a_clear_error(tmp_path):
     # a 1.0 simulator (no roads) is welcomed and asked for the toolkit's tracks, as before
     cfg = load_config(overrides=["tracks.base_seconds=0.4"])
     with BridgeServer(timeout_s=5) as server:
-        thread, _ = _serve(server, cfg, DriveJob("bc", 0), "unused.mcap")
+        thread, _ = _serve(server, cfg, DriveJob("bc", 0), tmp_path / "unused.mcap")
         with socket.create_connection(server.address, timeout=5) as sock:
             s = MessageStream(sock, timeout_s=5)
             s.send(Hello("1.0", "old").to_message())
