@@ -30,6 +30,7 @@ import time
 from collections.abc import Callable
 from dataclasses import replace
 from pathlib import Path
+from typing import cast
 
 import numpy as np
 
@@ -42,6 +43,7 @@ from rgdagger.collect.session import expert_rng, iteration_tracks, rule_rng, sim
 from rgdagger.config import config_dict, load_config
 from rgdagger.config.collect import CameraConfig
 from rgdagger.config.datasets import LogConfig
+from rgdagger.datasets.imagecodec import FrameEncoder
 from rgdagger.datasets.log import LogReader, LogWriter
 from rgdagger.datasets.records import RunMetadata, StepRecord, TrackInfo
 from rgdagger.datasets.synthetic import arc_track
@@ -223,9 +225,10 @@ def main(quick: bool = False) -> list[dict]:
 def _real_loop_rows(tmp: Path, repeats: int) -> list[dict]:
     """The actual collection loop (``rgdagger.collect.rollout.drive``: simulator, camera,
     a randomly initialised PilotNet novice, pure-pursuit expert, RG-DAgger rule) on two
-    training tracks, without a log writer, with the writer in the loop's process
-    (``log.writer = "inline"``) and with its file side in a writer process (``"process"``),
-    in alternating rounds (nine per repeat: a run is 0.3 s, and the ratios are noisy here)."""
+    training tracks, without a log writer, with only the frame's JPEG encode (``_EncodeOnly``:
+    the floor), with the writer in the loop's process (``log.writer = "inline"``) and with its
+    file side in a writer process (``"process"``), in alternating rounds (nine per repeat: a
+    run is 0.3 s, and the ratios are noisy here)."""
     cfg = load_config()
     tracks = iteration_tracks(cfg, 1)[:2]
     novice_path = init_novice(1, seed=0, out=tmp / "novice.safetensors")
@@ -235,8 +238,10 @@ def _real_loop_rows(tmp: Path, repeats: int) -> list[dict]:
                        tuple(TrackInfo.of(t) for t, _ in tracks))  # fmt: skip
 
     def run(writer_kind: str | None) -> tuple[float, int]:
-        writer = None
-        if writer_kind is not None:
+        writer: LogWriter | None = None
+        if writer_kind == "jpeg":
+            writer = cast(LogWriter, _EncodeOnly(cfg.log))
+        elif writer_kind is not None:
             log_cfg = replace(cfg.log, writer=writer_kind)
             writer = LogWriter(tmp / "real.mcap", meta, log_cfg, novice=novice_path)
             _until_started(writer)
@@ -253,7 +258,7 @@ def _real_loop_rows(tmp: Path, repeats: int) -> list[dict]:
         return elapsed, summary.steps
 
     run(None)  # warm up (scenes, torch)
-    times: dict[str | None, list[float]] = {None: [], "inline": [], "process": []}
+    times: dict[str | None, list[float]] = {None: [], "jpeg": [], "inline": [], "process": []}
     rounds = 9 * repeats
     for _ in range(rounds):
         for kind, runs in times.items():
@@ -264,19 +269,48 @@ def _real_loop_rows(tmp: Path, repeats: int) -> list[dict]:
     # the ratio of each round's run to the same round's run without a writer: the machine's
     # slow swings hit both alike, so the median of those ratios is steadier than one of medians
     for kind, metric, note in (
-        ("inline", "real collect loop overhead (drive(), 66x200, rg, PilotNet)", ""),
+        ("jpeg", "real collect loop, the frame's JPEG encode alone (no log)",
+         "; no target: the floor of any JPEG log written in the loop's process"),
+        ("inline", "real collect loop overhead (drive(), 66x200, rg, PilotNet)",
+         "; target <= 1.15"),
         ("process", "real collect loop overhead, log.writer = process",
-         "; the writer process started before the clock (its start: ~0.3 s of CPU once per "
-         "log, on the other core)"),
+         "; target <= 1.15; the writer process started before the clock (its start: ~0.3 s "
+         "of CPU once per log, on the other core)"),
     ):  # fmt: skip
         paired = statistics.median(t / t0 for t, t0 in zip(times[kind], times[None], strict=True))
         rows.append({
             "bench": "log", "metric": metric, "value": (paired - 1) * b / steps * 1e6,
             "unit": "us/step", "ratio": paired,
             "bound": f"drive() without a writer in the same round ({b / steps * 1e3:.3f} ms/step, "
-                     f"{steps} steps; median of {rounds} rounds' ratios); target <= 1.15{note}",
+                     f"{steps} steps; median of {rounds} rounds' ratios){note}",
         })  # fmt: skip
     return rows
+
+
+class _EncodeOnly:
+    """Stands in for the log writer in ``drive()``: encodes each step's frame as the writer
+    would (checked, RGB -> BGR, JPEG) and keeps nothing, so the loop's ratio with it is the
+    part of any JPEG log's overhead that no writer can avoid."""
+
+    def __init__(self, cfg: LogConfig) -> None:
+        self.cfg = cfg
+        self._encoder = FrameEncoder(cfg.image_format, cfg.jpeg_quality, cfg.png_compression)
+
+    def begin_track(self, *args) -> None:
+        pass
+
+    def end_track(self, *args) -> None:
+        pass
+
+    def write_event(self, *args) -> None:
+        pass
+
+    def write_step(self, rec: StepRecord, frame: np.ndarray | bytes | None = None) -> None:
+        if isinstance(frame, np.ndarray):
+            self._encoder.encode(frame)
+
+    def close(self) -> None:
+        pass
 
 
 def _until_started(writer: LogWriter, timeout_s: float = 30.0) -> None:
