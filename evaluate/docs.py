@@ -271,7 +271,18 @@ def describe_differences(plan: DocsPlan, run: Path, context: int = 1) -> str:
         lines += [f"    {d}" for d in list(diff)[2:]]
     for path in plan.changed_pictures:
         lines.append(f"  picture {path} (from {plan.sources[path]})")
+    numbers = [key for key in new if key[1] == "tables" and old.get(key) != new[key]]
+    if numbers:
+        lines.append(NUMBERS_DIFFER_HINT)
     return "\n".join(lines)
+
+
+NUMBERS_DIFFER_HINT = (
+    "  (the same seed gives other numbers on a CPU whose convolution kernels differ: torch's\n"
+    "  oneDNN picks AVX-512 or AVX2 kernels by the host, and they round the gradients apart.\n"
+    '  The README says which kernels made its numbers, under "The README\'s results: make docs")'
+)
+"""What ``--check`` adds when the tables differ: the commonest cause, which is not a bug."""
 
 
 def docs_main(argv: Sequence[str] | None = None) -> int:

@@ -165,6 +165,13 @@ def test_docs_writes_blocks_and_pictures_then_check_says_equal(tmp_path, capsys)
     said = capsys.readouterr().out
     assert "-| t_full | 11 |" in said and "+| t_full | 12 |" in said
     assert "results:quick:disk" not in said  # the same size
+    assert docs.NUMBERS_DIFFER_HINT in said  # other numbers: say the commonest cause
+    # the same numbers, more on disk: no word about the numbers
+    same = _run(tmp_path / "c")
+    (same / "seed_0" / "more.mcap").write_bytes(bytes(300_000))
+    assert _cli(str(same), "--check", *common) == 0
+    said = capsys.readouterr().out
+    assert "results:quick:disk" in said and docs.NUMBERS_DIFFER_HINT not in said
 
 
 def test_docs_errors_are_one_line_and_write_nothing(tmp_path, capsys, monkeypatch):
