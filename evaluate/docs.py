@@ -271,8 +271,7 @@ def describe_differences(plan: DocsPlan, run: Path, context: int = 1) -> str:
         lines += [f"    {d}" for d in list(diff)[2:]]
     for path in plan.changed_pictures:
         lines.append(f"  picture {path} (from {plan.sources[path]})")
-    numbers = [key for key in new if key[1] == "tables" and old.get(key) != new[key]]
-    if numbers:
+    if any(key[1] == "tables" and old.get(key) != body for key, body in new.items()):
         lines.append(NUMBERS_DIFFER_HINT)
     return "\n".join(lines)
 
@@ -282,7 +281,8 @@ NUMBERS_DIFFER_HINT = (
     "  oneDNN picks AVX-512 or AVX2 kernels by the host, and they round the gradients apart.\n"
     '  The README says which kernels made its numbers, under "The README\'s results: make docs")'
 )
-"""What ``--check`` adds when the tables differ: the commonest cause, which is not a bug."""
+"""What ``--check`` adds when the tables differ: the cause found so far (the README's blocks
+and a run on an AVX-512 host, 2026-12-25), which is not a bug."""
 
 
 def docs_main(argv: Sequence[str] | None = None) -> int:
