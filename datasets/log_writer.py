@@ -223,6 +223,16 @@ class LogWriter:
             for ev in events:
                 self._on_event(ev)
 
+    def _hand_over(
+        self, t: int, pub: int, events: list[DriveEvent],
+        messages: list[tuple[int, int, bytes]] | None = None,
+    ) -> None:  # fmt: skip
+        """A call that is not a step: its ``messages`` (channel id, sequence, bytes), then its
+        events, to the file side at log time ``t``; the events count once handed over."""
+        encoded = [(self._event_id, seq, data) for seq, data in self._encoded(events)]
+        self._write(self._file.messages, t, pub, (messages or []) + encoded)
+        self._written(events)
+
     # -- tracks and events ---------------------------------------------------------------------
     def begin_track(self, track: Track, track_index: int, sim_time: float) -> None:
         """Start a track: writes its /map/road scene update and a track_start event. An open
@@ -253,10 +263,8 @@ class LogWriter:
         self._last_ns = t
         # (a per-track channel may have nothing for this track)
         writes = [(cid, track_index, data) for cid, data in messages if data is not None]
-        start = [self._new_event("track_start", self._next_step, track.track_id, sim_time)]
-        events = [(self._event_id, seq, data) for seq, data in self._encoded(start)]
-        self._write(self._file.messages, t, pub, writes + events)
-        self._written(start)
+        start = self._new_event("track_start", self._next_step, track.track_id, sim_time)
+        self._hand_over(t, pub, [start], writes)
 
     def end_track(self, sim_time: float | None = None) -> None:
         """End the open track (track_end event at ``sim_time``, default its last step's)."""
@@ -268,11 +276,9 @@ class LogWriter:
         last = max(self._next_step - 1, 0)
         self._last_ns = t
         pub = self._publish_ns()
-        end = [self._new_event("track_end", last, f"{self._track_steps} steps", when)]
+        end = self._new_event("track_end", last, f"{self._track_steps} steps", when)
         self._track = None
-        events = [(self._event_id, seq, data) for seq, data in self._encoded(end)]
-        self._write(self._file.messages, t, pub, events)
-        self._written(end)
+        self._hand_over(t, pub, [end])
 
     def write_event(self, event: DriveEvent) -> None:
         """Write an event the writer cannot derive (e.g. 'reset'); the automatic kinds
@@ -283,10 +289,8 @@ class LogWriter:
                 f"write_event: {event.kind!r} events are written automatically by LogWriter"
             )
         t = self._check_time(event.sim_time, f"event {event.kind}")
-        events = [(self._event_id, seq, data) for seq, data in self._encoded([event])]
         self._last_ns = t
-        self._write(self._file.messages, t, self._publish_ns(), events)
-        self._written([event])
+        self._hand_over(t, self._publish_ns(), [event])
 
     # -- steps ---------------------------------------------------------------------------------
     def write_step(self, rec: StepRecord, frame: np.ndarray | bytes | None = None) -> None:
